@@ -1,0 +1,1 @@
+"""The host side: serial link, device session, logger, noise analysis, AHRS, tuning, viewer, CLIs."""

@@ -1,0 +1,271 @@
+"""MAVLink 2 codec on pymavlink's generated common dialect.
+
+Two halves, as in pyubx2: pure encoding (a message becomes bytes, carrying the link's own sequence
+number; no port is touched) and a streaming decoder that is fed byte chunks of any size and yields
+messages, counting CRC errors, discarded bytes and sequence gaps.
+
+Why not pymavlink's own parser: ``MAVLink.parse_buffer`` trusts the length byte of a frame before it
+has checked the CRC, and on a CRC failure it throws the whole claimed frame away. A corrupted length
+byte therefore swallows up to 280 bytes of good frames behind it (``benchmarks/decoder_robustness.py``
+measures it). This decoder rescans from the byte after a bad frame's start, so no frame that arrived
+intact is lost. The per-message unpacking is still pymavlink's ``MAVLink.decode``.
+
+The array half (bulk packing and unpacking of whole recordings) is in ``protocol._kernels`` and is
+exposed here as ``pack_records`` and ``wire_dtype``.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from typing import Iterator
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from protocol import _kernels
+
+BOARD_SYSTEM = 1
+BOARD_COMPONENT = mavlink.MAV_COMP_ID_IMU
+HOST_SYSTEM = 255
+HOST_COMPONENT = mavlink.MAV_COMP_ID_MISSIONPLANNER
+
+MAGIC_V2 = _kernels.MAGIC_V2
+MAGIC_V1 = _kernels.MAGIC_V1
+_MAGICS = (MAGIC_V1, MAGIC_V2)
+
+
+def _crc_extra_table() -> np.ndarray:
+    """CRC_EXTRA by message id; -1 where the common dialect does not know the id."""
+    table = np.full(max(mavlink.mavlink_map) + 1, -1, dtype=np.int16)
+    for msgid, cls in mavlink.mavlink_map.items():
+        table[msgid] = cls.crc_extra
+    return table
+
+
+CRC_EXTRA = _crc_extra_table()
+
+
+class Encoder:
+    """Turns messages into MAVLink 2 frames for one link endpoint (system, component).
+
+    The sequence number advances once per encoded message, as pymavlink's ``MAVLink.send`` does;
+    ``msg.pack()`` alone would not advance it.
+    """
+
+    def __init__(self, system: int, component: int):
+        self.mav = mavlink.MAVLink(None, srcSystem=system, srcComponent=component)
+
+    @property
+    def seq(self) -> int:
+        """The sequence number the next frame will carry."""
+        return self.mav.seq
+
+    def encode(self, msg: mavlink.MAVLink_message) -> bytes:
+        frame = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) & 0xFF
+        return frame
+
+
+@dataclass
+class DecoderStats:
+    """Counters of a StreamDecoder. Every input byte ends up in exactly one of
+    ``frame_bytes``, ``unknown_bytes``, ``discarded_bytes`` or the decoder's pending buffer."""
+
+    bytes_in: int = 0
+    messages: int = 0
+    frame_bytes: int = 0
+    crc_errors: int = 0
+    discarded_bytes: int = 0
+    unknown_frames: int = 0
+    unknown_bytes: int = 0
+    seq_gaps: int = 0
+    seq_lost: int = 0
+    seq_duplicates: int = 0
+    unknown_ids: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__, unknown_ids=dict(self.unknown_ids))
+
+
+class StreamDecoder:
+    """Feed byte chunks of any size; get back the MAVLink messages that arrived intact.
+
+    Frames of message ids the dialect does not know cannot be CRC-checked; one is skipped (and
+    counted) when the next byte after it starts another frame, otherwise it is treated as garbage.
+    Sequence numbers are tracked per (system, component); gaps and duplicates are counted.
+    """
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self._pos = 0
+        self._mav = mavlink.MAVLink(None)
+        self._last_seq: dict[tuple[int, int], int] = {}
+        self._bad_until = 0  # absolute stream offset up to which a failed frame claimed bytes
+        self._base = 0  # absolute stream offset of self._buf[0]
+        self.stats = DecoderStats()
+
+    @property
+    def pending(self) -> int:
+        """Bytes held back waiting for the rest of a frame."""
+        return len(self._buf) - self._pos
+
+    def feed(self, data: bytes) -> list[mavlink.MAVLink_message]:
+        self.stats.bytes_in += len(data)
+        self._buf += data
+        return self._parse(final=False)
+
+    def finish(self) -> list[mavlink.MAVLink_message]:
+        """End of stream: resolve what is pending (an incomplete frame becomes discarded bytes)."""
+        return self._parse(final=True)
+
+    def _reject(self, start: int, claimed: int) -> None:
+        """The candidate frame at start failed; drop its first byte and rescan after it."""
+        absolute = self._base + start
+        if absolute >= self._bad_until:
+            self.stats.crc_errors += 1
+        self._bad_until = max(self._bad_until, absolute + claimed)
+        self.stats.discarded_bytes += 1
+        self._pos = start + 1
+
+    def _parse(self, final: bool) -> list[mavlink.MAVLink_message]:
+        buf = self._buf
+        out: list[mavlink.MAVLink_message] = []
+        stats = self.stats
+        n = len(buf)
+        while self._pos < n:
+            pos = self._pos
+            if buf[pos] in _MAGICS:
+                i = pos
+            else:
+                i2 = buf.find(b"\xfd", pos)
+                i1 = buf.find(b"\xfe", pos, i2 if i2 >= 0 else n)
+                i = i1 if i1 >= 0 else i2
+                if i < 0:
+                    stats.discarded_bytes += n - pos
+                    self._pos = n
+                    break
+                stats.discarded_bytes += i - pos
+                self._pos = i
+            avail = n - i
+            if buf[i] == MAGIC_V2:
+                if avail < 10:
+                    if final:
+                        self._reject(i, avail)
+                        continue
+                    break
+                incompat = buf[i + 2]
+                length = buf[i + 1] + 12 + (13 if incompat & 1 else 0)
+                msgid = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
+                if incompat & 0xFE:
+                    self._reject(i, length)
+                    continue
+            else:
+                if avail < 6:
+                    if final:
+                        self._reject(i, avail)
+                        continue
+                    break
+                length = buf[i + 1] + 8
+                msgid = buf[i + 5]
+            if avail < length:
+                if final:
+                    self._reject(i, length)
+                    continue
+                break
+            if msgid not in mavlink.mavlink_map:
+                # cannot check the CRC: accept only if another frame (or the end) follows
+                if avail == length and not final:
+                    break
+                if avail == length or buf[i + length] in _MAGICS:
+                    stats.unknown_frames += 1
+                    stats.unknown_bytes += length
+                    stats.unknown_ids[msgid] = stats.unknown_ids.get(msgid, 0) + 1
+                    self._pos = i + length
+                else:
+                    self._reject(i, length)
+                continue
+            try:
+                msg = self._mav.decode(buf[i:i + length])
+            except Exception:  # pymavlink raises MAVError, and struct/str errors on odd payloads
+                self._reject(i, length)
+                continue
+            self._pos = i + length
+            stats.messages += 1
+            stats.frame_bytes += length
+            self._track(msg._header)
+            out.append(msg)
+        if self._pos:
+            del buf[: self._pos]
+            self._base += self._pos
+            self._pos = 0
+        return out
+
+    def _track(self, header) -> None:
+        key = (header.srcSystem, header.srcComponent)
+        last = self._last_seq.get(key)
+        self._last_seq[key] = header.seq
+        if last is None:
+            return
+        step = (header.seq - last) & 0xFF
+        if step == 0:
+            self.stats.seq_duplicates += 1
+        elif step != 1:
+            self.stats.seq_gaps += 1
+            self.stats.seq_lost += step - 1
+
+
+def iter_stream(stream, chunk_size: int = 4096) -> Iterator[mavlink.MAVLink_message]:
+    """Messages from anything with ``read(n)`` until it returns b"" (end of stream)."""
+    decoder = StreamDecoder()
+    while True:
+        data = stream.read(chunk_size)
+        if not data:
+            break
+        yield from decoder.feed(data)
+    yield from decoder.finish()
+
+
+# --- the array half --------------------------------------------------------------------------
+
+_FORMAT_ITEM = re.compile(r"(\d*)([a-zA-Z])")
+_NUMPY_CODE = {"Q": "<u8", "q": "<i8", "I": "<u4", "i": "<i4", "H": "<u2", "h": "<i2",
+               "B": "u1", "b": "i1", "f": "<f4", "d": "<f8", "c": "S1", "s": "S"}
+
+
+def wire_dtype(msgid: int) -> np.dtype:
+    """numpy structured dtype of a message's payload in wire order (fields sorted by size).
+
+    Built from pymavlink's own struct format, so the byte layout cannot drift from the codec.
+    """
+    cls = mavlink.mavlink_map[msgid]
+    fmt = cls.unpacker.format
+    fmt = fmt.decode() if isinstance(fmt, bytes) else fmt
+    names = list(cls.ordered_fieldnames)
+    fields = []
+    for count, code in _FORMAT_ITEM.findall(fmt.lstrip("<")):
+        name = names[len(fields)]
+        if code == "s":
+            fields.append((name, f"S{count or 1}"))
+        elif count and int(count) > 1:
+            fields.append((name, _NUMPY_CODE[code], (int(count),)))
+        else:
+            fields.append((name, _NUMPY_CODE[code]))
+    dtype = np.dtype(fields)
+    assert dtype.itemsize == cls.unpacker.size, (msgid, dtype, cls.unpacker.size)
+    return dtype
+
+
+def pack_records(payloads: np.ndarray, msgids: np.ndarray, seq: np.ndarray, system: int,
+                 component: int, host_usec: np.ndarray | None = None) -> np.ndarray:
+    """Many messages at once as MAVLink 2 frames, or as tlog records when host_usec is given.
+
+    payloads: (n, W) uint8 wire-order payload rows (zero padded); msgids (n,); seq (n,) uint8.
+    Byte-identical to pymavlink's ``pack`` for each row (tested).
+    """
+    msgids = np.asarray(msgids, dtype=np.uint32)
+    crc_extra = CRC_EXTRA[msgids].astype(np.uint8)
+    stamps = np.zeros(0, np.uint64) if host_usec is None else np.asarray(host_usec, np.uint64)
+    return _kernels.pack_frames(np.ascontiguousarray(payloads, dtype=np.uint8), msgids, crc_extra,
+                                np.asarray(seq, dtype=np.uint8), system, component, stamps,
+                                host_usec is not None, _kernels.CRC_TABLE)

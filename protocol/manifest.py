@@ -1,0 +1,158 @@
+"""The manifest beside every tlog (``NAME.json``): what was recorded, and what was lost and why.
+
+Written atomically (a temporary file in the same folder, fsync, rename, fsync of the folder), so a
+reader, or a crash at any moment, sees either the previous manifest or the new one, never half of
+one. The logger rewrites it during a run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+
+from protocol.errors import ManifestError
+
+SCHEMA_VERSION = 1
+
+# Causes a sample can be lost to; samples_lost holds "total" and one count for each.
+LOSS_CAUSES = ("crc", "sequence_gap", "device_overflow", "disconnected")
+
+# key -> (accepted types, required). None is accepted only where listed.
+SCHEMA: dict[str, tuple[tuple[type, ...], bool]] = {
+    "schema_version": ((int,), True),
+    "software_version": ((str,), True),
+    "tlog": ((str,), True),
+    "complete": ((bool,), True),
+    "stop_reason": ((str, type(None)), True),
+    "start_utc": ((str,), True),
+    "stop_utc": ((str, type(None)), True),
+    "device": ((dict,), True),
+    "params": ((dict,), True),
+    "samples_received": ((int,), True),
+    "samples_lost": ((dict,), True),
+    "crc_errors": ((int,), True),
+    "reconnects": ((int,), True),
+    "gaps": ((list,), True),
+    "clock": ((dict,), False),
+    "emulator": ((dict,), False),
+    "sessions": ((list,), False),
+}
+
+
+def software_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("razor-toolkit")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def new_manifest(tlog_name: str, start_utc: str, **fields) -> dict:
+    """A manifest for a run that has just started, with every required key present."""
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "software_version": software_version(),
+        "tlog": tlog_name,
+        "complete": False,
+        "stop_reason": None,
+        "start_utc": start_utc,
+        "stop_utc": None,
+        "device": {},
+        "params": {},
+        "samples_received": 0,
+        "samples_lost": {"total": 0, **{cause: 0 for cause in LOSS_CAUSES}},
+        "crc_errors": 0,
+        "reconnects": 0,
+        "gaps": [],
+    }
+    manifest.update(fields)
+    validate(manifest)
+    return manifest
+
+
+def validate(manifest: dict, where: str = "manifest") -> dict:
+    """Check keys and types; ManifestError names the first key that is wrong."""
+    if not isinstance(manifest, dict):
+        raise ManifestError(f"{where}: not a JSON object")
+    for key, (types, required) in SCHEMA.items():
+        if key not in manifest:
+            if required:
+                raise ManifestError(f"{where}: missing key {key!r}")
+            continue
+        value = manifest[key]
+        if not isinstance(value, types) or (bool not in types and isinstance(value, bool)):
+            names = " or ".join("null" if t is type(None) else t.__name__ for t in types)
+            raise ManifestError(f"{where}: key {key!r} should be {names}, not {value!r:.60}")
+    lost = manifest["samples_lost"]
+    if "total" not in lost:
+        raise ManifestError(f"{where}: samples_lost has no 'total'")
+    causes = sum(v for k, v in lost.items() if k != "total")
+    if causes != lost["total"]:
+        raise ManifestError(f"{where}: samples_lost total {lost['total']} != sum of causes {causes}")
+    for i, gap in enumerate(manifest["gaps"]):
+        if not isinstance(gap, dict) or not {"start", "end", "cause"} <= set(gap):
+            raise ManifestError(f"{where}: gaps[{i}] needs start, end and cause")
+    return manifest
+
+
+def _finite(obj):
+    """JSON has no NaN or infinity: store them as null."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def write_atomic(path, text: str) -> None:
+    """Replace ``path`` with ``text`` so that readers never see a partial file."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    dir_fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def write_manifest(path, manifest: dict) -> None:
+    validate(manifest, os.fspath(path))
+    write_atomic(path, json.dumps(_finite(manifest), indent=2, sort_keys=False) + "\n")
+
+
+def read_manifest(path) -> dict:
+    path = os.fspath(path)
+    try:
+        with open(path, encoding="utf-8") as f:
+            manifest = json.load(f)
+    except FileNotFoundError:
+        raise ManifestError(f"{path}: no such manifest") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ManifestError(f"{path}: cannot read: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise ManifestError(f"{path}: not valid JSON at line {exc.lineno}, column {exc.colno}") from None
+    return validate(manifest, path)
+
+
+def manifest_path(tlog_path) -> str:
+    """NAME.tlog -> NAME.json"""
+    base, ext = os.path.splitext(os.fspath(tlog_path))
+    return (base if ext == ".tlog" else os.fspath(tlog_path)) + ".json"

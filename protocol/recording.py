@@ -1,0 +1,326 @@
+"""The in-memory recording: one type for every part of the toolkit.
+
+Arrays are SI and in the body frame FRD (DESIGN.md): gyro in rad/s, accelerometer specific force in
+m/s^2 (level and at rest z reads about -9.81), magnetic field in ``mag_unit``, temperature in degC.
+Ground truth ``truth_q`` is [w, x, y, z], body -> NED, NaN rows where there is none.
+
+``Recording.from_tlog`` is a bulk decoder: one compiled pass over the file indexes every record, and
+the HIGHRES_IMU and ATT_POS_MOCAP payloads are unpacked as numpy structured arrays; only the few
+metadata messages (HEARTBEAT, AUTOPILOT_VERSION, PARAM_VALUE, STATUSTEXT) go through pymavlink.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from protocol import codec, params as params_table
+from protocol.errors import RecordingError
+from protocol.tlog import TlogWriter, host_now_usec, read_index
+
+HIGHRES_IMU = mavlink.MAVLINK_MSG_ID_HIGHRES_IMU
+ATT_POS_MOCAP = mavlink.MAVLINK_MSG_ID_ATT_POS_MOCAP
+
+ACCEL_FIELDS = 0x0007
+GYRO_FIELDS = 0x0038
+MAG_FIELDS = 0x01C0
+TEMP_FIELD = 0x1000
+IMU_FIELDS = ACCEL_FIELDS | GYRO_FIELDS | MAG_FIELDS | TEMP_FIELD
+
+MAG_UNITS = {"gauss": 1.0, "uT": 0.01}  # factor to gauss, the unit HIGHRES_IMU carries
+
+WRAP_32 = 2**32
+
+
+def unwrap_micros32(time_usec: np.ndarray) -> tuple[np.ndarray, int]:
+    """Undo wraps of a 32-bit microsecond clock (SAMD21 ``micros()`` wraps every 71.6 min).
+
+    A wrap is a step from the upper half of the 32-bit range to the lower half that would be a
+    forward step of under 2^31 us once 2^32 is added. A 64-bit clock is returned as it is.
+    Returns (int64 times, number of wraps undone).
+    """
+    t = np.asarray(time_usec).astype(np.int64)
+    if t.size < 2 or t.max() >= WRAP_32:
+        return t, 0
+    prev, nxt = t[:-1], t[1:]
+    wrap = (prev >= 2**31) & (nxt < 2**31) & (nxt + WRAP_32 - prev < 2**31)
+    if not wrap.any():
+        return t, 0
+    out = t.copy()
+    out[1:] += np.cumsum(wrap) * WRAP_32
+    return out, int(wrap.sum())
+
+
+def _vec3(p, names):
+    return np.column_stack([p[n] for n in names]).astype(np.float64)
+
+
+@dataclass
+class Recording:
+    """IMU samples (N of them) with optional ground truth and metadata.
+
+    time_usec (N,) int64 device time since boot, 64-bit; gyro (N, 3) rad/s; accel (N, 3) m/s^2;
+    mag (N, 3) in ``mag_unit``; temperature (N,) degC; fields_updated (N,) uint16 HIGHRES_IMU
+    fresh-field bits; truth_q (N, 4) or None; host_usec (N,) int64 host Unix time or None;
+    meta: JSON-able dict (``device``, ``params``, ``statustext``, ``source``, ``load``, ...).
+    """
+
+    time_usec: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+    mag: np.ndarray
+    temperature: np.ndarray
+    fields_updated: np.ndarray
+    truth_q: np.ndarray | None = None
+    host_usec: np.ndarray | None = None
+    mag_unit: str = "gauss"
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n = np.shape(self.time_usec)[0] if np.ndim(self.time_usec) == 1 else -1
+        if n < 0:
+            raise RecordingError("time_usec must be one-dimensional")
+        self.time_usec = np.asarray(self.time_usec, dtype=np.int64)
+        for name in ("gyro", "accel", "mag"):
+            value = np.asarray(getattr(self, name), dtype=np.float64)
+            if value.shape != (n, 3):
+                raise RecordingError(f"{name} has shape {value.shape}, expected ({n}, 3)")
+            setattr(self, name, value)
+        self.temperature = np.asarray(self.temperature, dtype=np.float64)
+        self.fields_updated = np.asarray(self.fields_updated, dtype=np.uint16)
+        for name in ("temperature", "fields_updated"):
+            if getattr(self, name).shape != (n,):
+                raise RecordingError(f"{name} has shape {getattr(self, name).shape}, expected ({n},)")
+        if self.truth_q is not None:
+            self.truth_q = np.asarray(self.truth_q, dtype=np.float64)
+            if self.truth_q.shape != (n, 4):
+                raise RecordingError(f"truth_q has shape {self.truth_q.shape}, expected ({n}, 4)")
+        if self.host_usec is not None:
+            self.host_usec = np.asarray(self.host_usec, dtype=np.int64)
+            if self.host_usec.shape != (n,):
+                raise RecordingError(f"host_usec has shape {self.host_usec.shape}, expected ({n},)")
+        if self.mag_unit not in MAG_UNITS:
+            raise RecordingError(f"mag_unit {self.mag_unit!r} is not one of {', '.join(MAG_UNITS)}")
+
+    def __len__(self) -> int:
+        return int(self.time_usec.size)
+
+    @property
+    def t_s(self) -> np.ndarray:
+        """Device time in seconds since boot, float64."""
+        return self.time_usec * 1e-6
+
+    @property
+    def rate_hz(self) -> float:
+        """Sample rate from the median sample period (NaN with fewer than two samples)."""
+        if len(self) < 2:
+            return float("nan")
+        return 1e6 / float(np.median(np.diff(self.time_usec)))
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.time_usec[-1] - self.time_usec[0]) * 1e-6 if len(self) else 0.0
+
+    def fresh(self, bits: int) -> np.ndarray:
+        """Samples where every field in ``bits`` (e.g. MAG_FIELDS) was updated."""
+        return (self.fields_updated & bits) == bits
+
+    @property
+    def has_truth(self) -> bool:
+        return self.truth_q is not None and bool(np.isfinite(self.truth_q).all(axis=1).any())
+
+    def __getitem__(self, index) -> "Recording":
+        """A sub-recording (slice, boolean mask or index array) sharing the metadata."""
+        if isinstance(index, (int, np.integer)):
+            raise TypeError("index a Recording with a slice or mask, not a single integer")
+
+        def take(a):
+            return None if a is None else a[index]
+
+        return replace(self, time_usec=self.time_usec[index], gyro=self.gyro[index],
+                       accel=self.accel[index], mag=self.mag[index],
+                       temperature=self.temperature[index],
+                       fields_updated=self.fields_updated[index], truth_q=take(self.truth_q),
+                       host_usec=take(self.host_usec), meta=dict(self.meta))
+
+    # --- files ------------------------------------------------------------------------------
+
+    @classmethod
+    def from_tlog(cls, path, *, warn: bool = True) -> "Recording":
+        """Load a tlog written by this toolkit or by any MAVLink tool.
+
+        Corrupt records are skipped and a truncated last record ignored, with a TlogWarning naming
+        the file and byte offsets (``meta["load"]`` keeps the details). Raises TlogError for a file
+        that is not a tlog, RecordingError for one without HIGHRES_IMU samples.
+        """
+        index = read_index(path, warn=warn)
+        is_imu = index.msgid == HIGHRES_IMU
+        if not is_imu.any():
+            seen = ", ".join(f"{mavlink.mavlink_map[i].msgname if i in mavlink.mavlink_map else i}"
+                             for i in np.unique(index.msgid)[:12])
+            raise RecordingError(f"{index.path}: no HIGHRES_IMU samples in {len(index)} records "
+                                 f"(messages: {seen})")
+        source_key = index.sysid.astype(np.int32) * 256 + index.compid
+        keys, counts = np.unique(source_key[is_imu], return_counts=True)
+        main = keys[np.argmax(counts)]
+        rows = np.flatnonzero(is_imu & (source_key == main))
+        p = index.payloads(rows, HIGHRES_IMU)
+        time_usec, wraps = unwrap_micros32(p["time_usec"])
+
+        meta = {
+            "source": os.path.abspath(index.path),
+            "system": int(main // 256), "component": int(main % 256),
+            "load": {
+                "records": len(index), "bytes": int(index.data.size),
+                "corrupt": [list(r) for r in index.corrupt], "corrupt_bytes": index.corrupt_bytes,
+                "truncated": None if index.truncated is None else list(index.truncated),
+                "unknown_records": int((~index.known).sum()),
+                "other_imu_sources": {f"{k // 256}/{k % 256}": int(c)
+                                      for k, c in zip(keys, counts) if k != main},
+                "time_wraps_undone": wraps,
+            },
+        }
+        meta.update(_metadata(index, int(main // 256), int(main % 256)))
+        truth = _truth(index, time_usec)
+        return cls(time_usec=time_usec,
+                   gyro=_vec3(p, ("xgyro", "ygyro", "zgyro")),
+                   accel=_vec3(p, ("xacc", "yacc", "zacc")),
+                   mag=_vec3(p, ("xmag", "ymag", "zmag")),
+                   temperature=p["temperature"].astype(np.float64),
+                   fields_updated=p["fields_updated"],
+                   truth_q=truth, host_usec=index.host_usec[rows].astype(np.int64),
+                   mag_unit="gauss", meta=meta)
+
+    def to_tlog(self, path, *, system: int = codec.BOARD_SYSTEM,
+                component: int = codec.BOARD_COMPONENT, start_host_usec: int | None = None,
+                append: bool = False, chunk: int = 200_000) -> int:
+        """Write the recording as a self-describing tlog: HEARTBEAT, AUTOPILOT_VERSION (when the
+        metadata has a device uid), every PARAM_VALUE, then HIGHRES_IMU per sample, each followed
+        by ATT_POS_MOCAP where truth exists. Host stamps are ``host_usec`` when present, else
+        start_host_usec (default now) plus device time. Returns the number of records written."""
+        encoder = codec.Encoder(system, component)
+        if self.host_usec is not None:
+            host = self.host_usec
+        else:
+            start = host_now_usec() if start_host_usec is None else int(start_host_usec)
+            host = start + (self.time_usec - (self.time_usec[0] if len(self) else 0))
+        first = int(host[0]) if len(self) else (start_host_usec or host_now_usec())
+        with TlogWriter(path, append=append, flush_interval_s=None, fsync_interval_s=None) as out:
+            for msg in _header_messages(self.meta):
+                out.write(encoder.encode(msg), first)
+            seq = encoder.seq
+            for lo in range(0, len(self), chunk):
+                hi = min(lo + chunk, len(self))
+                payloads, msgids, order_host = self._payload_rows(lo, hi, host)
+                seqs = (seq + np.arange(msgids.size)) & 0xFF
+                seq = int(seqs[-1] + 1) & 0xFF
+                out.write_records(codec.pack_records(payloads, msgids, seqs, system, component,
+                                                     order_host).tobytes(), msgids.size)
+            return out.records
+
+    def _payload_rows(self, lo: int, hi: int, host: np.ndarray):
+        """Wire payload rows for samples lo:hi: IMU rows, each followed by its truth row if any."""
+        imu_dtype = codec.wire_dtype(HIGHRES_IMU)
+        imu = np.zeros(hi - lo, imu_dtype)
+        imu["time_usec"] = self.time_usec[lo:hi]
+        for i, axis in enumerate("xyz"):
+            imu[axis + "acc"] = self.accel[lo:hi, i]
+            imu[axis + "gyro"] = self.gyro[lo:hi, i]
+            imu[axis + "mag"] = self.mag[lo:hi, i] * MAG_UNITS[self.mag_unit]
+        imu["temperature"] = self.temperature[lo:hi]
+        imu["fields_updated"] = self.fields_updated[lo:hi]
+        imu_rows = imu.view(np.uint8).reshape(hi - lo, -1)
+        if self.truth_q is None:
+            return imu_rows, np.full(hi - lo, HIGHRES_IMU, np.uint32), host[lo:hi]
+        has = np.isfinite(self.truth_q[lo:hi]).all(axis=1)
+        mocap = np.zeros(int(has.sum()), codec.wire_dtype(ATT_POS_MOCAP))
+        mocap["time_usec"] = self.time_usec[lo:hi][has]
+        mocap["q"] = self.truth_q[lo:hi][has]
+        width = mocap.dtype.itemsize
+        rows = np.zeros((hi - lo + mocap.size, width), np.uint8)
+        # position of each IMU row once the truth rows are interleaved after their samples
+        imu_at = np.arange(hi - lo) + np.concatenate(([0], np.cumsum(has)[:-1]))
+        rows[imu_at, :imu_rows.shape[1]] = imu_rows
+        rows[imu_at[has] + 1] = mocap.view(np.uint8).reshape(mocap.size, -1)
+        msgids = np.full(rows.shape[0], ATT_POS_MOCAP, np.uint32)
+        msgids[imu_at] = HIGHRES_IMU
+        stamps = np.empty(rows.shape[0], np.int64)
+        stamps[imu_at] = host[lo:hi]
+        stamps[imu_at[has] + 1] = host[lo:hi][has]
+        return rows, msgids, stamps
+
+
+def _truth(index, time_usec: np.ndarray) -> np.ndarray | None:
+    """ATT_POS_MOCAP quaternions aligned to the IMU samples by device time (exact or within half a
+    sample period); NaN where no truth sample matches."""
+    rows = np.flatnonzero(index.msgid == ATT_POS_MOCAP)
+    if rows.size == 0:
+        return None
+    p = index.payloads(rows, ATT_POS_MOCAP)
+    t_truth, _ = unwrap_micros32(p["time_usec"])
+    q = p["q"].astype(np.float64)
+    order = np.argsort(t_truth, kind="stable")
+    t_truth, q = t_truth[order], q[order]
+    out = np.full((time_usec.size, 4), np.nan)
+    if time_usec.size == 0:
+        return out
+    tol = 0.5 * float(np.median(np.diff(time_usec))) if time_usec.size > 1 else 0.0
+    j = np.clip(np.searchsorted(t_truth, time_usec), 0, t_truth.size - 1)
+    j_prev = np.clip(j - 1, 0, t_truth.size - 1)
+    closer = np.abs(t_truth[j_prev] - time_usec) < np.abs(t_truth[j] - time_usec)
+    j = np.where(closer, j_prev, j)
+    match = np.abs(t_truth[j] - time_usec) <= tol
+    out[match] = q[j[match]]
+    return out
+
+
+def _metadata(index, system: int, component: int) -> dict:
+    """Device identity, parameters and status texts from the (few) metadata messages."""
+    src = (index.sysid == system) & (index.compid == component)
+    meta: dict = {"device": {}, "params": {}, "statustext": []}
+    mav = mavlink.MAVLink(None)
+
+    def decode(row):
+        return mav.decode(bytearray(index.frame(row)))
+
+    for msgid in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION):
+        rows = np.flatnonzero(src & (index.msgid == msgid))
+        if rows.size:
+            msg = decode(rows[0])
+            meta["device"][msg.get_type().lower()] = {
+                k: (v.hex() if isinstance(v, (bytes, bytearray)) else
+                    list(v) if isinstance(v, (list, tuple)) else v)
+                for k, v in msg.to_dict().items() if k != "mavpackettype"}
+    for row in np.flatnonzero(src & (index.msgid == mavlink.MAVLINK_MSG_ID_PARAM_VALUE)):
+        msg = decode(row)
+        meta["params"][params_table.decode_param_id(msg.param_id)] = float(msg.param_value)
+    for row in np.flatnonzero(src & (index.msgid == mavlink.MAVLINK_MSG_ID_STATUSTEXT)):
+        msg = decode(row)
+        meta["statustext"].append({"host_usec": int(index.host_usec[row]),
+                                   "severity": int(msg.severity), "text": msg.text})
+    return meta
+
+
+def _header_messages(meta: dict) -> list:
+    """The messages that make a tlog self-describing, from a recording's metadata."""
+    hb = meta.get("device", {}).get("heartbeat", {})
+    msgs = [mavlink.MAVLink_heartbeat_message(
+        hb.get("type", mavlink.MAV_TYPE_GENERIC), hb.get("autopilot", mavlink.MAV_AUTOPILOT_GENERIC),
+        hb.get("base_mode", 0), hb.get("custom_mode", 0),
+        hb.get("system_status", mavlink.MAV_STATE_ACTIVE), 3)]
+    av = meta.get("device", {}).get("autopilot_version")
+    if av:
+        msgs.append(mavlink.MAVLink_autopilot_version_message(
+            av.get("capabilities", 0), av.get("flight_sw_version", 0),
+            av.get("middleware_sw_version", 0), av.get("os_sw_version", 0),
+            av.get("board_version", 0), bytes(av.get("flight_custom_version", [0] * 8)),
+            bytes(av.get("middleware_custom_version", [0] * 8)),
+            bytes(av.get("os_custom_version", [0] * 8)), av.get("vendor_id", 0),
+            av.get("product_id", 0), av.get("uid", 0), bytes(av.get("uid2", [0] * 18))))
+    for name, value in meta.get("params", {}).items():
+        if name in params_table.BY_NAME:
+            msgs.append(params_table.param_value_message(name, value))
+    return msgs

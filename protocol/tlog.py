@@ -1,0 +1,230 @@
+"""MAVLink telemetry logs (tlog): each record is an 8-byte big-endian uint64 of host Unix time in
+microseconds followed by one raw MAVLink frame. This is the format of MAVProxy, Mission Planner and
+QGroundControl, and pymavlink's ``mavutil.mavlink_connection("x.tlog")`` reads it.
+
+There is one reader: ``read_index`` walks the whole file with a compiled kernel and returns a
+``TlogIndex`` (record offsets, host stamps and header fields as arrays). The bulk loader of
+``Recording`` and the message iterator ``TlogIndex.messages`` are both built on it.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import warnings
+from dataclasses import dataclass
+from typing import Iterator
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from protocol import _kernels
+from protocol.codec import CRC_EXTRA, MAGIC_V2
+from protocol.errors import TlogError, TlogWarning
+
+STAMP = _kernels.TLOG_STAMP
+
+
+def host_now_usec() -> int:
+    return time.time_ns() // 1000
+
+
+def stamp(host_usec: int) -> bytes:
+    """The 8-byte big-endian record prefix."""
+    return int(host_usec).to_bytes(STAMP, "big")
+
+
+class TlogWriter:
+    """Appends tlog records. The caller chooses the durability policy:
+
+    ``flush_interval_s``: hand buffered records to the OS at least this often (None: only on
+    ``flush``/``close``); ``fsync_interval_s``: force them to the disk this often (None: never
+    automatically). Checked on every write against a monotonic clock. OSError (disk full, file size
+    limit) propagates to the caller; records written before it stay readable.
+    """
+
+    def __init__(self, path, *, append: bool = True, flush_interval_s: float | None = 1.0,
+                 fsync_interval_s: float | None = 5.0, clock=time.monotonic):
+        self.path = os.fspath(path)
+        self._file = open(self.path, "ab" if append else "wb")
+        self._flush_interval = flush_interval_s
+        self._fsync_interval = fsync_interval_s
+        self._clock = clock
+        now = clock()
+        self._last_flush = now
+        self._last_fsync = now
+        self.records = 0
+        self.bytes = 0
+
+    def write(self, frame: bytes, host_usec: int | None = None) -> None:
+        """One record: the frame stamped with host_usec (now when None)."""
+        record = stamp(host_now_usec() if host_usec is None else host_usec) + bytes(frame)
+        self.write_records(record, 1)
+
+    def write_records(self, records: bytes, count: int) -> None:
+        """Pre-built records (as ``codec.pack_records(..., host_usec=...)`` makes them)."""
+        self._file.write(records)
+        self.records += count
+        self.bytes += len(records)
+        self._apply_policy()
+
+    def _apply_policy(self) -> None:
+        now = self._clock()
+        if self._fsync_interval is not None and now - self._last_fsync >= self._fsync_interval:
+            self.sync()
+        elif self._flush_interval is not None and now - self._last_flush >= self._flush_interval:
+            self.flush()
+
+    def flush(self) -> None:
+        self._file.flush()
+        self._last_flush = self._clock()
+
+    def sync(self) -> None:
+        self.flush()
+        os.fsync(self._file.fileno())
+        self._last_fsync = self._last_flush
+
+    def close(self) -> None:
+        if self._file.closed:
+            return
+        try:
+            self.sync()
+        finally:
+            self._file.close()
+
+    def __enter__(self) -> "TlogWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+@dataclass(frozen=True)
+class TlogIndex:
+    """Every record of a tlog, as arrays of length n (record order = file order).
+
+    ``corrupt`` holds (byte offset, byte count) of each skipped region; ``truncated`` is the
+    (offset, byte count) of an incomplete last record, or None.
+    """
+
+    path: str
+    data: np.ndarray  # the file's bytes, uint8
+    offset: np.ndarray  # record start, int64
+    frame_len: np.ndarray  # int32
+    host_usec: np.ndarray  # uint64
+    msgid: np.ndarray  # uint32
+    sysid: np.ndarray  # uint8
+    compid: np.ndarray  # uint8
+    seq: np.ndarray  # uint8
+    corrupt: tuple[tuple[int, int], ...]
+    truncated: tuple[int, int] | None
+
+    def __len__(self) -> int:
+        return int(self.offset.size)
+
+    @property
+    def corrupt_bytes(self) -> int:
+        return sum(n for _, n in self.corrupt)
+
+    @property
+    def known(self) -> np.ndarray:
+        """Records whose message id the common dialect knows (their CRC was checked)."""
+        ids = self.msgid
+        ok = ids < CRC_EXTRA.size
+        ok[ok] = CRC_EXTRA[ids[ok]] >= 0
+        return ok
+
+    def frame(self, i: int) -> bytes:
+        start = int(self.offset[i]) + STAMP
+        return self.data[start:start + int(self.frame_len[i])].tobytes()
+
+    def payloads(self, rows: np.ndarray, msgid: int) -> np.ndarray:
+        """Payloads of the records ``rows`` (all of message ``msgid``) as a structured array."""
+        from protocol.codec import wire_dtype
+
+        dtype = wire_dtype(msgid)
+        frames = self.offset[rows] + STAMP
+        raw = _kernels.gather_payloads(self.data, frames, dtype.itemsize)
+        return raw.view(dtype).reshape(-1)
+
+    def messages(self, msgids=None) -> Iterator[tuple[int, mavlink.MAVLink_message]]:
+        """(host_usec, pymavlink message) for the known records, optionally of some ids only."""
+        mav = mavlink.MAVLink(None)
+        rows = np.flatnonzero(self.known if msgids is None
+                              else np.isin(self.msgid, np.asarray(list(msgids), dtype=np.uint32)))
+        for i in rows:
+            yield int(self.host_usec[i]), mav.decode(bytearray(self.frame(i)))
+
+    def problems(self) -> list[str]:
+        """Human-readable lines naming the file and the byte offsets of what was skipped."""
+        lines = []
+        if self.corrupt:
+            where = ", ".join(f"{o} (+{n})" for o, n in self.corrupt[:5])
+            more = f" and {len(self.corrupt) - 5} more" if len(self.corrupt) > 5 else ""
+            lines.append(f"{self.path}: skipped {len(self.corrupt)} corrupt region(s), "
+                         f"{self.corrupt_bytes} bytes, at byte offset {where}{more}")
+        if self.truncated:
+            lines.append(f"{self.path}: last record truncated at byte offset {self.truncated[0]} "
+                         f"({self.truncated[1]} bytes ignored)")
+        return lines
+
+
+def _load_bytes(path) -> tuple[str, np.ndarray]:
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        raise TlogError(f"{path}: is a folder, not a tlog file")
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as exc:
+        raise TlogError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return path, data
+
+
+def read_index(path, *, warn: bool = True) -> TlogIndex:
+    """Index every record of a tlog. Raises TlogError for an empty or unreadable file and for one
+    with no MAVLink record in it; warns (TlogWarning) about skipped regions, keeping the rest."""
+    path, data = _load_bytes(path)
+    if data.size == 0:
+        raise TlogError(f"{path}: empty file, not a tlog")
+    offsets, lengths, bad, truncated = _kernels.scan_tlog(data, CRC_EXTRA, _kernels.CRC_TABLE)
+    if offsets.size == 0:
+        head = data[:16].tobytes()
+        raise TlogError(f"{path}: not a tlog: no MAVLink record found in {data.size} bytes "
+                        f"(starts with {head!r})")
+    f = offsets + STAMP
+    last = data.size - 1
+
+    def at(k):  # header byte k of every frame (clamped: a short v1 frame may end the file)
+        return data[np.minimum(f + k, last)].astype(np.uint32)
+
+    v2 = at(0) == MAGIC_V2
+    stamps = data[offsets[:, None] + np.arange(STAMP)].copy().view(">u8").reshape(-1)
+    index = TlogIndex(
+        path=path, data=data, offset=offsets, frame_len=lengths,
+        host_usec=stamps.astype(np.uint64),
+        msgid=np.where(v2, at(7) | (at(8) << 8) | (at(9) << 16), at(5)).astype(np.uint32),
+        sysid=np.where(v2, at(5), at(3)).astype(np.uint8),
+        compid=np.where(v2, at(6), at(4)).astype(np.uint8),
+        seq=np.where(v2, at(4), at(2)).astype(np.uint8),
+        corrupt=tuple((int(o), int(n)) for o, n in bad),
+        truncated=None if truncated < 0 else (int(truncated), int(data.size - truncated)),
+    )
+    if warn:
+        for line in index.problems():
+            warnings.warn(TlogWarning(line), stacklevel=2)
+    return index
+
+
+def trim_truncated_tail(path) -> int:
+    """Cut an incomplete last record (left by a crash mid-write) so appending can continue cleanly.
+    Returns the number of bytes removed. Corrupt regions inside the file are left as they are."""
+    path = os.fspath(path)
+    if not os.path.exists(path) or os.path.getsize(path) == 0:
+        return 0
+    index = read_index(path, warn=False)
+    if index.truncated is None:
+        return 0
+    with open(path, "r+b") as f:
+        f.truncate(index.truncated[0])
+        os.fsync(f.fileno())
+    return index.truncated[1]
