@@ -90,16 +90,20 @@ def scan_tlog(data, crc_extra, table):
     """Walk a tlog: 8-byte big-endian timestamp, then one MAVLink frame, repeated.
 
     A record is accepted when its frame has a valid CRC, or when its message id is unknown to the
-    dialect (no CRC_EXTRA to check) and the next record starts where it says. Anything else starts a
-    corrupt region, which is rescanned one byte at a time so that no intact record is lost.
+    dialect (no CRC_EXTRA to check; other dialects' messages) and the file ends after it or the next
+    record is well formed. Anything else starts a corrupt region, which is rescanned one byte at a
+    time so that no intact record is lost.
 
-    Returns (record offsets, frame lengths, corrupt regions as (offset, nbytes) rows, truncated tail
-    offset or -1).
+    Returns per record (offset, frame length, host stamp, msgid, sysid, compid, seq), the corrupt
+    regions as (offset, nbytes) rows, and the offset of a truncated last record or -1.
     """
     n = data.size
     cap = n // 16 + 1
     offsets = np.empty(cap, dtype=np.int64)
     lengths = np.empty(cap, dtype=np.int32)
+    stamps = np.empty(cap, dtype=np.uint64)
+    msgids = np.empty(cap, dtype=np.uint32)
+    header = np.empty((cap, 3), dtype=np.uint8)  # sysid, compid, seq
     bad = np.empty((cap, 2), dtype=np.int64)
     nrec = 0
     nbad = 0
@@ -110,10 +114,12 @@ def scan_tlog(data, crc_extra, table):
     while p < n:
         status, length = _frame_at(data, p + TLOG_STAMP, crc_extra, table)
         if status == UNKNOWN:
+            # no CRC to check: accept when the file ends here or a well-formed record follows
             nxt = p + TLOG_STAMP + length
-            if not (nxt >= n or nxt + TLOG_STAMP >= n
-                    or data[nxt + TLOG_STAMP] == MAGIC_V2 or data[nxt + TLOG_STAMP] == MAGIC_V1):
-                status = BAD
+            if nxt < n:
+                after, _ = _frame_at(data, nxt + TLOG_STAMP, crc_extra, table)
+                if after == BAD:
+                    status = BAD
         if status == OK or status == UNKNOWN:
             if in_bad:
                 bad[nbad, 0] = bad_from
@@ -123,6 +129,21 @@ def scan_tlog(data, crc_extra, table):
                 truncated = -1
             offsets[nrec] = p
             lengths[nrec] = length
+            t = np.uint64(0)
+            for k in range(TLOG_STAMP):
+                t = (t << np.uint64(8)) | np.uint64(data[p + k])
+            stamps[nrec] = t
+            f = p + TLOG_STAMP
+            if data[f] == MAGIC_V2:
+                msgids[nrec] = np.uint32(data[f + 7]) | (np.uint32(data[f + 8]) << 8) | (np.uint32(data[f + 9]) << 16)
+                header[nrec, 0] = data[f + 5]
+                header[nrec, 1] = data[f + 6]
+                header[nrec, 2] = data[f + 4]
+            else:
+                msgids[nrec] = data[f + 5]
+                header[nrec, 0] = data[f + 3]
+                header[nrec, 1] = data[f + 4]
+                header[nrec, 2] = data[f + 2]
             nrec += 1
             p += TLOG_STAMP + length
             continue
@@ -138,7 +159,8 @@ def scan_tlog(data, crc_extra, table):
         bad[nbad, 0] = bad_from
         bad[nbad, 1] = n - bad_from
         nbad += 1
-    return offsets[:nrec].copy(), lengths[:nrec].copy(), bad[:nbad].copy(), truncated
+    return (offsets[:nrec].copy(), lengths[:nrec].copy(), stamps[:nrec].copy(),
+            msgids[:nrec].copy(), header[:nrec].copy(), bad[:nbad].copy(), truncated)
 
 
 @njit(cache=True, nogil=True)

@@ -69,8 +69,9 @@ class Encoder:
 
 @dataclass
 class DecoderStats:
-    """Counters of a StreamDecoder. Every input byte ends up in exactly one of
-    ``frame_bytes``, ``unknown_bytes``, ``discarded_bytes`` or the decoder's pending buffer."""
+    """Counters of a StreamDecoder. Every input byte ends up in exactly one of ``frame_bytes``,
+    ``discarded_bytes`` or the decoder's pending buffer. ``crc_errors`` and ``unknown_frames``
+    count candidate frames (one per claimed span, not per rescanned byte)."""
 
     bytes_in: int = 0
     messages: int = 0
@@ -78,7 +79,6 @@ class DecoderStats:
     crc_errors: int = 0
     discarded_bytes: int = 0
     unknown_frames: int = 0
-    unknown_bytes: int = 0
     seq_gaps: int = 0
     seq_lost: int = 0
     seq_duplicates: int = 0
@@ -91,8 +91,8 @@ class DecoderStats:
 class StreamDecoder:
     """Feed byte chunks of any size; get back the MAVLink messages that arrived intact.
 
-    Frames of message ids the dialect does not know cannot be CRC-checked; one is skipped (and
-    counted) when the next byte after it starts another frame, otherwise it is treated as garbage.
+    Frames of message ids the dialect does not know cannot be CRC-checked: they are counted (by
+    id) and their bytes discarded.
     Sequence numbers are tracked per (system, component); gaps and duplicates are counted.
     """
 
@@ -102,6 +102,7 @@ class StreamDecoder:
         self._mav = mavlink.MAVLink(None)
         self._last_seq: dict[tuple[int, int], int] = {}
         self._bad_until = 0  # absolute stream offset up to which a failed frame claimed bytes
+        self._unknown_until = 0  # the same for a frame of an unknown message id
         self._base = 0  # absolute stream offset of self._buf[0]
         self.stats = DecoderStats()
 
@@ -125,6 +126,17 @@ class StreamDecoder:
         if absolute >= self._bad_until:
             self.stats.crc_errors += 1
         self._bad_until = max(self._bad_until, absolute + claimed)
+        self.stats.discarded_bytes += 1
+        self._pos = start + 1
+
+    def _unknown(self, start: int, claimed: int, msgid: int, well_formed: bool) -> None:
+        """A frame of an unknown id: counted when another frame follows it; rescanned after its
+        first byte either way."""
+        absolute = self._base + start
+        if well_formed and absolute >= self._unknown_until:
+            self.stats.unknown_frames += 1
+            self.stats.unknown_ids[msgid] = self.stats.unknown_ids.get(msgid, 0) + 1
+            self._unknown_until = absolute + claimed
         self.stats.discarded_bytes += 1
         self._pos = start + 1
 
@@ -174,16 +186,11 @@ class StreamDecoder:
                     continue
                 break
             if msgid not in mavlink.mavlink_map:
-                # cannot check the CRC: accept only if another frame (or the end) follows
+                # no CRC_EXTRA to check it by: count it, but rescan its bytes, so that a corrupt
+                # header that happens to name an unknown id cannot swallow the frames behind it
                 if avail == length and not final:
-                    break
-                if avail == length or buf[i + length] in _MAGICS:
-                    stats.unknown_frames += 1
-                    stats.unknown_bytes += length
-                    stats.unknown_ids[msgid] = stats.unknown_ids.get(msgid, 0) + 1
-                    self._pos = i + length
-                else:
-                    self._reject(i, length)
+                    break  # one more byte tells whether another frame follows it
+                self._unknown(i, length, msgid, avail == length or buf[i + length] in _MAGICS)
                 continue
             try:
                 msg = self._mav.decode(buf[i:i + length])

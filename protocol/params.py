@@ -125,3 +125,15 @@ def decode_param_id(param_id) -> str:
     if isinstance(param_id, bytes):
         param_id = param_id.decode("ascii", errors="replace")
     return param_id.split("\x00", 1)[0]
+
+
+def markdown_table() -> str:
+    """The table as Markdown for the README; a test keeps the README's copy identical."""
+    rows = ["| name | type | default | allowed | unit | description |", "|---|---|---|---|---|---|"]
+    type_names = {mavlink.MAV_PARAM_TYPE_UINT8: "uint8", mavlink.MAV_PARAM_TYPE_UINT16: "uint16",
+                  mavlink.MAV_PARAM_TYPE_INT32: "int32", mavlink.MAV_PARAM_TYPE_REAL32: "float"}
+    for p in PARAMS:
+        rows.append(f"| `{p.name}` | {type_names[p.type]} | {p.default:g} | {p.allowed()} "
+                    f"| {p.unit} | {p.description} |")
+    return "\n".join(rows)
+

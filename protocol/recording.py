@@ -55,7 +55,10 @@ def unwrap_micros32(time_usec: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 def _vec3(p, names):
-    return np.column_stack([p[n] for n in names]).astype(np.float64)
+    out = np.empty((p.size, 3))
+    for i, name in enumerate(names):
+        out[:, i] = p[name]
+    return out
 
 
 @dataclass

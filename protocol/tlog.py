@@ -19,7 +19,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from protocol import _kernels
-from protocol.codec import CRC_EXTRA, MAGIC_V2
+from protocol.codec import CRC_EXTRA
 from protocol.errors import TlogError, TlogWarning
 
 STAMP = _kernels.TLOG_STAMP
@@ -186,26 +186,15 @@ def read_index(path, *, warn: bool = True) -> TlogIndex:
     path, data = _load_bytes(path)
     if data.size == 0:
         raise TlogError(f"{path}: empty file, not a tlog")
-    offsets, lengths, bad, truncated = _kernels.scan_tlog(data, CRC_EXTRA, _kernels.CRC_TABLE)
+    offsets, lengths, stamps, msgids, header, bad, truncated = _kernels.scan_tlog(
+        data, CRC_EXTRA, _kernels.CRC_TABLE)
     if offsets.size == 0:
         head = data[:16].tobytes()
         raise TlogError(f"{path}: not a tlog: no MAVLink record found in {data.size} bytes "
                         f"(starts with {head!r})")
-    f = offsets + STAMP
-    last = data.size - 1
-
-    def at(k):  # header byte k of every frame (clamped: a short v1 frame may end the file)
-        return data[np.minimum(f + k, last)].astype(np.uint32)
-
-    v2 = at(0) == MAGIC_V2
-    stamps = data[offsets[:, None] + np.arange(STAMP)].copy().view(">u8").reshape(-1)
     index = TlogIndex(
-        path=path, data=data, offset=offsets, frame_len=lengths,
-        host_usec=stamps.astype(np.uint64),
-        msgid=np.where(v2, at(7) | (at(8) << 8) | (at(9) << 16), at(5)).astype(np.uint32),
-        sysid=np.where(v2, at(5), at(3)).astype(np.uint8),
-        compid=np.where(v2, at(6), at(4)).astype(np.uint8),
-        seq=np.where(v2, at(4), at(2)).astype(np.uint8),
+        path=path, data=data, offset=offsets, frame_len=lengths, host_usec=stamps, msgid=msgids,
+        sysid=header[:, 0], compid=header[:, 1], seq=header[:, 2],
         corrupt=tuple((int(o), int(n)) for o, n in bad),
         truncated=None if truncated < 0 else (int(truncated), int(data.size - truncated)),
     )

@@ -1,0 +1,268 @@
+"""tlog files and the Recording: round trips, other tools' logs, and every kind of broken file."""
+
+import os
+import struct
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega, common as mavlink
+
+from conftest import make_recording
+from protocol import Recording, RecordingError, TlogError, TlogWarning, TlogWriter, read_index
+from protocol.codec import Encoder
+from protocol.recording import MAG_FIELDS, unwrap_micros32
+from protocol.tlog import trim_truncated_tail
+
+
+def f32(a):
+    return np.asarray(a, dtype=np.float32).astype(np.float64)
+
+
+def assert_same_recording(a: Recording, b: Recording):
+    np.testing.assert_array_equal(a.time_usec, b.time_usec)
+    for name in ("gyro", "accel", "mag", "temperature"):
+        np.testing.assert_array_equal(f32(getattr(a, name)), getattr(b, name), err_msg=name)
+    np.testing.assert_array_equal(a.fields_updated, b.fields_updated)
+    if a.truth_q is None:
+        assert b.truth_q is None
+    else:
+        np.testing.assert_array_equal(f32(a.truth_q), b.truth_q)
+
+
+def test_round_trip_keeps_samples_truth_gaps_and_metadata(tmp_path, recording):
+    path = tmp_path / "r.tlog"
+    written = recording.to_tlog(path, start_host_usec=1_700_000_000_000_000)
+    back = Recording.from_tlog(path)
+    assert_same_recording(recording, back)
+    assert np.isnan(back.truth_q[recording.truth_q[:, 0] != recording.truth_q[:, 0]]).all()
+    assert back.meta["params"] == {"IMU_ODR_HZ": 100.0}
+    assert back.meta["device"]["heartbeat"]["type"] == mavlink.MAV_TYPE_GENERIC
+    assert back.meta["load"]["records"] == written
+    assert back.host_usec[0] == 1_700_000_000_000_000
+    assert back.fresh(MAG_FIELDS).sum() == (len(recording) + 1) // 2
+    assert back.rate_hz == pytest.approx(100.0)
+
+
+def test_uT_recording_is_stored_in_gauss(tmp_path, recording):
+    rec = make_recording(n=20)
+    rec.mag_unit = "uT"
+    rec.to_tlog(tmp_path / "u.tlog")
+    back = Recording.from_tlog(tmp_path / "u.tlog")
+    assert back.mag_unit == "gauss"
+    np.testing.assert_allclose(back.mag, rec.mag * 0.01, rtol=1e-6)
+
+
+def test_pymavlink_reads_our_tlog(tmp_path, recording):
+    path = tmp_path / "r.tlog"
+    recording.to_tlog(path)
+    conn = mavutil.mavlink_connection(str(path))
+    imu, mocap, types = [], 0, set()
+    while (msg := conn.recv_match()) is not None:
+        types.add(msg.get_type())
+        if msg.get_type() == "HIGHRES_IMU":
+            imu.append((msg.time_usec, msg.xgyro, msg.zacc))
+        mocap += msg.get_type() == "ATT_POS_MOCAP"
+    assert {"HEARTBEAT", "PARAM_VALUE", "HIGHRES_IMU", "ATT_POS_MOCAP"} <= types
+    assert len(imu) == len(recording)
+    assert mocap == int(np.isfinite(recording.truth_q).all(axis=1).sum())
+    np.testing.assert_array_equal([i[0] for i in imu], recording.time_usec)
+    np.testing.assert_array_equal([i[1] for i in imu], f32(recording.gyro[:, 0]))
+
+
+def _other_tool_tlog(path, n=50):
+    """A tlog as MAVProxy writes one: '>Q' stamp + frame, with MAVLink 1 frames, signed frames,
+    another dialect's messages, several systems, and our HIGHRES_IMU stream interleaved."""
+    imu_link = mavlink.MAVLink(None, srcSystem=1, srcComponent=200)
+    gcs_v1 = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    apm = ardupilotmega.MAVLink(None, srcSystem=1, srcComponent=1)
+    signed = mavlink.MAVLink(None, srcSystem=2, srcComponent=1)
+    signed.signing.secret_key = bytes(range(32))
+    signed.signing.sign_outgoing = True
+    signed.signing.link_id = 1
+    with open(path, "wb") as f:
+        for i in range(n):
+            t = 1_600_000_000_000_000 + i * 10_000
+            frames = [
+                mavlink.MAVLink_highres_imu_message(i * 10_000, 0.0, 0.0, -9.8, 0.01 * i, 0.0, 0.0,
+                                                    0.2, 0.0, 0.4, 0, 0, 0, 30.0, 0x11FF, 0).pack(imu_link),
+                mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(gcs_v1, force_mavlink1=True),
+                ardupilotmega.MAVLink_simstate_message(*[0.1] * 9, 0, 0).pack(apm),
+                mavlink.MAVLink_system_time_message(t, i).pack(signed),
+            ]
+            imu_link.seq = (imu_link.seq + 1) & 0xFF
+            for frame in frames:
+                f.write(struct.pack(">Q", t) + frame)
+
+
+def test_reads_tlogs_written_by_other_tools(tmp_path):
+    path = tmp_path / "mavproxy.tlog"
+    _other_tool_tlog(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # nothing here is corrupt
+        rec = Recording.from_tlog(path)
+    assert len(rec) == 50
+    np.testing.assert_allclose(rec.gyro[:, 0], f32(0.01 * np.arange(50)))
+    assert rec.meta["load"]["unknown_records"] == 50  # ardupilotmega SIMSTATE: not in common
+    assert rec.meta["load"]["corrupt"] == []
+    index = read_index(path)
+    assert len(index) == 200
+    assert set(np.unique(index.msgid)) == {105, 0, 164, 2}
+
+
+def test_truncated_last_record_is_ignored_with_a_warning(tmp_path, recording):
+    path = tmp_path / "t.tlog"
+    recording.to_tlog(path)
+    size = os.path.getsize(path)
+    with open(path, "r+b") as f:
+        f.truncate(size - 30)
+    with pytest.warns(TlogWarning, match=r"t\.tlog: last record truncated at byte offset \d+"):
+        back = Recording.from_tlog(path)
+    assert len(back) >= len(recording) - 1
+    # the cut took the last truth record (and perhaps the last sample): all before it is intact
+    assert_same_recording(recording[: len(back) - 1], back[:-1])
+    removed = trim_truncated_tail(path)
+    assert 0 < removed < 200
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert len(Recording.from_tlog(path)) == len(back)
+    assert trim_truncated_tail(path) == 0
+
+
+@pytest.mark.parametrize("damage", ["length", "bit", "stamp_and_magic", "garbage_insert"])
+def test_a_corrupt_record_costs_only_itself(tmp_path, damage):
+    rec = make_recording(n=300, truth=False)
+    path = tmp_path / "c.tlog"
+    rec.to_tlog(path)
+    index = read_index(path)
+    data = bytearray(open(path, "rb").read())
+    victim = int(np.flatnonzero(index.msgid == 105)[100])
+    off = int(index.offset[victim])
+    if damage == "length":
+        data[off + 9] = 255
+    elif damage == "bit":
+        data[off + 40] ^= 0x10
+    elif damage == "stamp_and_magic":
+        data[off + 8] = 0x55
+    else:
+        data[off:off] = os.urandom(37).replace(b"\xfd", b"\x00").replace(b"\xfe", b"\x00")
+    open(path, "wb").write(bytes(data))
+    with pytest.warns(TlogWarning, match=rf"c\.tlog: skipped 1 corrupt region.*byte offset {off}"):
+        back = Recording.from_tlog(path)
+    expected = len(rec) if damage == "garbage_insert" else len(rec) - 1
+    assert len(back) == expected
+    keep = np.ones(len(rec), bool)
+    if damage != "garbage_insert":
+        keep[100] = False
+    assert_same_recording(rec[keep], back)
+
+
+def test_garbage_prefix_is_skipped(tmp_path, recording):
+    path = tmp_path / "g.tlog"
+    recording.to_tlog(path)
+    data = open(path, "rb").read()
+    open(path, "wb").write(b"not a record\n" * 10 + data)
+    with pytest.warns(TlogWarning, match="byte offset 0"):
+        back = Recording.from_tlog(path)
+    assert_same_recording(recording, back)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 10_000), st.integers(0, 7)), max_size=8), st.data())
+def test_random_corruption_never_loses_an_intact_record(tmp_path_factory, hits, data):
+    rec = make_recording(n=120, truth=False, seed=3)
+    path = tmp_path_factory.mktemp("h") / "h.tlog"
+    rec.to_tlog(path)
+    raw = bytearray(open(path, "rb").read())
+    clean = read_index(path)
+    for pos, bit in hits:
+        raw[pos % len(raw)] ^= 1 << bit
+    open(path, "wb").write(bytes(raw))
+    damaged = {int(np.searchsorted(clean.offset, pos % len(raw), side="right") - 1) for pos, _ in hits}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TlogWarning)
+        index = read_index(path)
+    survivors = set(range(len(clean))) - damaged
+    kept = set(map(int, index.offset))
+    assert {int(clean.offset[i]) for i in survivors} <= kept
+
+
+def test_empty_file_is_an_error_naming_it(tmp_path):
+    path = tmp_path / "empty.tlog"
+    path.write_bytes(b"")
+    with pytest.raises(TlogError, match=r"empty\.tlog: empty file"):
+        Recording.from_tlog(path)
+
+
+def test_text_file_is_not_a_tlog(tmp_path):
+    path = tmp_path / "notes.tlog"
+    path.write_text("roll,pitch,yaw\n1,2,3\n" * 100)
+    with pytest.raises(TlogError, match=r"notes\.tlog: not a tlog"):
+        Recording.from_tlog(path)
+
+
+def test_missing_file_and_folder_are_errors(tmp_path):
+    with pytest.raises(TlogError, match="cannot read"):
+        Recording.from_tlog(tmp_path / "nope.tlog")
+    with pytest.raises(TlogError, match="is a folder"):
+        Recording.from_tlog(tmp_path)
+
+
+def test_tlog_without_imu_samples_says_what_it_has(tmp_path):
+    enc = Encoder(1, 1)
+    with TlogWriter(tmp_path / "hb.tlog") as w:
+        for _ in range(3):
+            w.write(enc.encode(mavlink.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3)), 1)
+    with pytest.raises(RecordingError, match="no HIGHRES_IMU samples in 3 records.*HEARTBEAT"):
+        Recording.from_tlog(tmp_path / "hb.tlog")
+
+
+def test_writer_flush_policy_follows_the_callers_clock(tmp_path):
+    now = [0.0]
+    path = tmp_path / "w.tlog"
+    enc = Encoder(1, 200)
+    frame = enc.encode(mavlink.MAVLink_heartbeat_message(0, 0, 0, 0, 0, 3))
+    w = TlogWriter(path, flush_interval_s=1.0, fsync_interval_s=None, clock=lambda: now[0])
+    w.write(frame, 5)
+    assert os.path.getsize(path) == 0  # still in the buffer
+    now[0] = 1.5
+    w.write(frame, 6)
+    assert os.path.getsize(path) == 2 * (8 + len(frame))
+    w.close()
+    index = read_index(path)
+    assert list(index.host_usec) == [5, 6]
+    w2 = TlogWriter(path)  # appends
+    w2.write(frame, 7)
+    w2.close()
+    assert list(read_index(path).host_usec) == [5, 6, 7]
+
+
+def test_unwrap_micros32():
+    t = (np.arange(0, 3 * 2**32, 7_000_000_000 // 7, dtype=np.int64)) % 2**32
+    unwrapped, wraps = unwrap_micros32(t)
+    assert wraps == 2
+    assert (np.diff(unwrapped) > 0).all()
+    big = np.array([2**33, 2**33 + 10], np.int64)
+    assert unwrap_micros32(big)[1] == 0
+    reboot = np.array([600_000_000, 600_010_000, 5, 10_005])  # a restart, not a wrap
+    assert unwrap_micros32(reboot)[1] == 0
+
+
+def test_naive_firmware_wrap_is_undone_on_load(tmp_path):
+    rec = make_recording(n=200, truth=False, t0_usec=2**32 - 1_000_000)
+    rec.time_usec = rec.time_usec % 2**32  # what a 32-bit micros() would have sent
+    rec.to_tlog(tmp_path / "wrap.tlog")
+    back = Recording.from_tlog(tmp_path / "wrap.tlog")
+    assert back.meta["load"]["time_wraps_undone"] == 1
+    assert (np.diff(back.time_usec) == 10_000).all()
+
+
+def test_recording_rejects_inconsistent_arrays():
+    rec = make_recording(n=10)
+    with pytest.raises(RecordingError, match=r"gyro has shape \(9, 3\)"):
+        Recording(rec.time_usec, rec.gyro[:9], rec.accel, rec.mag, rec.temperature, rec.fields_updated)
+    with pytest.raises(RecordingError, match="mag_unit"):
+        Recording(rec.time_usec, rec.gyro, rec.accel, rec.mag, rec.temperature, rec.fields_updated,
+                  mag_unit="tesla")
