@@ -184,7 +184,8 @@ def pack_frames(payloads, msgid, crc_extra, seq, sysid, compid, host_usec, with_
 
     payloads (n, W) uint8; msgid (n,) and crc_extra (n,) per row; seq (n,) uint8; host_usec (n,)
     uint64 big-endian stamps written only when with_stamp. Trailing zero bytes of each payload are
-    truncated, keeping at least one, exactly as pymavlink's MAVLink 2 packer does.
+    truncated, keeping at least one, exactly as pymavlink's MAVLink 2 packer does. Returns the
+    bytes and the end offset of each record.
     """
     n, width = payloads.shape
     plens = np.empty(n, dtype=np.int64)
@@ -196,6 +197,7 @@ def pack_frames(payloads, msgid, crc_extra, seq, sysid, compid, host_usec, with_
         plens[i] = plen
         total += HEADER_V2 + plen + 2 + (TLOG_STAMP if with_stamp else 0)
     out = np.empty(total, dtype=np.uint8)
+    ends = np.empty(n, dtype=np.int64)
     p = 0
     for i in range(n):
         if with_stamp:
@@ -222,4 +224,5 @@ def pack_frames(payloads, msgid, crc_extra, seq, sysid, compid, host_usec, with_
         out[end] = crc & 0xFF
         out[end + 1] = crc >> 8
         p = end + 2
-    return out
+        ends[i] = p
+    return out, ends

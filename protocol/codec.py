@@ -264,15 +264,18 @@ def wire_dtype(msgid: int) -> np.dtype:
 
 
 def pack_records(payloads: np.ndarray, msgids: np.ndarray, seq: np.ndarray, system: int,
-                 component: int, host_usec: np.ndarray | None = None) -> np.ndarray:
+                 component: int, host_usec: np.ndarray | None = None, *, ends: bool = False):
     """Many messages at once as MAVLink 2 frames, or as tlog records when host_usec is given.
 
     payloads: (n, W) uint8 wire-order payload rows (zero padded); msgids (n,); seq (n,) uint8.
-    Byte-identical to pymavlink's ``pack`` for each row (tested).
+    Byte-identical to pymavlink's ``pack`` for each row (tested). Returns the uint8 buffer, and with
+    ``ends=True`` also the end offset of each record.
     """
     msgids = np.asarray(msgids, dtype=np.uint32)
     crc_extra = CRC_EXTRA[msgids].astype(np.uint8)
     stamps = np.zeros(0, np.uint64) if host_usec is None else np.asarray(host_usec, np.uint64)
-    return _kernels.pack_frames(np.ascontiguousarray(payloads, dtype=np.uint8), msgids, crc_extra,
-                                np.asarray(seq, dtype=np.uint8), system, component, stamps,
-                                host_usec is not None, _kernels.CRC_TABLE)
+    buf, record_ends = _kernels.pack_frames(
+        np.ascontiguousarray(payloads, dtype=np.uint8), msgids, crc_extra,
+        np.asarray(seq, dtype=np.uint8), system, component, stamps, host_usec is not None,
+        _kernels.CRC_TABLE)
+    return (buf, record_ends) if ends else buf

@@ -26,3 +26,13 @@ def make_recording(n=500, rate_hz=100.0, truth=True, seed=0, t0_usec=1_000_000, 
 @pytest.fixture
 def recording():
     return make_recording()
+
+
+def script(name):
+    """The installed console script ``name`` of this environment, as an argv prefix."""
+    import os
+    import sysconfig
+
+    path = os.path.join(sysconfig.get_path("scripts"), name)
+    assert os.path.exists(path), f"{name} is not installed: pip install -e '.[test]'"
+    return [path]

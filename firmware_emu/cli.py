@@ -1,0 +1,207 @@
+"""razor-emu and razor-sim: the emulated board behind a pty, and simulated recordings straight to tlog.
+
+Thin programs over the library: argument parsing, printing, signals. Data on stdout, diagnostics
+on stderr, one clear line and exit code 2 for a user's mistake.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as dt
+import json
+import os
+import shutil
+import signal
+import sys
+import tempfile
+import threading
+
+import numpy as np
+
+from firmware_emu.emulator import Emulator, parse_speed
+from firmware_emu.faults import parse_faults
+from firmware_emu.firmware import Firmware
+from firmware_emu.motion import SCENARIOS
+from firmware_emu.sources import ReplaySource, SimSource
+from protocol import RazorError, Recording
+from protocol.manifest import manifest_path, new_manifest, write_atomic, write_manifest
+
+STATS_PERIOD_S = 1.0
+
+
+def _fail(prog: str, message: str) -> int:
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _param_overrides(args) -> dict:
+    out = {}
+    if getattr(args, "rate", None) is not None:
+        out["IMU_ODR_HZ"] = args.rate
+    if getattr(args, "gyro_fsr", None) is not None:
+        out["IMU_GYRO_FSR"] = args.gyro_fsr
+    if getattr(args, "accel_fsr", None) is not None:
+        out["IMU_ACCEL_FSR"] = args.accel_fsr
+    return out
+
+
+def _add_sensor_options(ap) -> None:
+    ap.add_argument("--rate", type=float, help="output data rate, Hz (default 100)")
+    ap.add_argument("--gyro-fsr", type=float, metavar="DPS", help="gyro full scale, deg/s")
+    ap.add_argument("--accel-fsr", type=float, metavar="G", help="accelerometer full scale, g")
+    ap.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+
+
+# --- razor-emu ----------------------------------------------------------------------------------
+
+def emu_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="razor-emu",
+        description="Run the emulated Razor M0 behind a pseudo-terminal. Prints the port path as "
+                    "the first line of stdout, then runs until SIGINT or SIGTERM.")
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--sim", metavar="SCENARIO", help=f"simulate: {', '.join(SCENARIOS)}")
+    src.add_argument("--replay", metavar="FILE", help="replay a recording (any tlog)")
+    _add_sensor_options(ap)
+    ap.add_argument("--speed", default="1", help="time factor, or 'max' for as fast as the host reads")
+    ap.add_argument("--faults", default="", metavar="SPEC",
+                    help="e.g. flip=1e-5,drop=1e-6,garbage=1e-4,stall=300s/3s,unplug=600s/2s,naive")
+    ap.add_argument("--clock-ppm", type=float, default=0.0, help="device crystal error, ppm")
+    ap.add_argument("--uptime", type=float, default=0.0, metavar="S",
+                    help="device time at start, s (a board that has been running for a while)")
+    ap.add_argument("--link", metavar="PATH", help="stable symlink to the port, re-pointed on replug")
+    ap.add_argument("--stats", metavar="FILE", help="write the counters here as JSON (every second and at exit)")
+    return ap
+
+
+def build_emulator(args) -> Emulator:
+    """The Emulator an argument namespace asks for (shared with razor-log --emulate)."""
+    if getattr(args, "replay", None):
+        source = ReplaySource(Recording.from_tlog(args.replay), path=args.replay)
+    else:
+        source = SimSource(args.sim, seed=args.seed)
+    try:
+        speed = parse_speed(args.speed)
+    except ValueError as exc:
+        raise RazorError(str(exc)) from None
+    return Emulator(source, speed=speed, faults=parse_faults(args.faults), seed=args.seed,
+                    link=args.link, params=_param_overrides(args), clock_ppm=args.clock_ppm,
+                    uptime_s=args.uptime)
+
+
+def emu_main(argv=None) -> int:
+    args = emu_parser().parse_args(argv)
+    auto_link_dir = None
+    try:
+        spec = parse_faults(args.faults)
+        if spec.unplug is not None and not args.link:
+            # the pty's name changes on every replug: give the host a path that does not
+            auto_link_dir = tempfile.mkdtemp(prefix="razor-emu-")
+            args.link = os.path.join(auto_link_dir, "ttyRAZOR0")
+        emu = build_emulator(args)
+    except (RazorError, OSError) as exc:
+        return _fail("razor-emu", str(exc))
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+
+    def write_stats():
+        if args.stats:
+            write_atomic(args.stats, json.dumps(emu.stats(), indent=2) + "\n")
+
+    try:
+        emu.start()
+    except RazorError as exc:
+        return _fail("razor-emu", str(exc))
+    print(emu.path, flush=True)
+    print(f"razor-emu: {emu.firmware.source.describe()} at speed {args.speed}, "
+          f"faults: {args.faults or 'none'}", file=sys.stderr)
+    try:
+        while not stop.wait(STATS_PERIOD_S):
+            write_stats()
+            if not emu._thread.is_alive():
+                break
+    finally:
+        stats = emu.stop()
+        write_stats()
+        if auto_link_dir:
+            shutil.rmtree(auto_link_dir, ignore_errors=True)
+    if emu.error is not None:
+        return _fail("razor-emu", f"emulator stopped: {emu.error}")
+    print(f"razor-emu: {stats['samples_emitted']} samples emitted, {stats['samples_sent']} sent, "
+          f"{stats['samples_dropped']['total']} dropped", file=sys.stderr)
+    return 0
+
+
+# --- razor-sim ----------------------------------------------------------------------------------
+
+def sim_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="razor-sim",
+        description="Write a simulated recording with ground truth (ATT_POS_MOCAP) straight to a "
+                    "tlog, with its manifest (NAME.json) describing the simulation.")
+    ap.add_argument("scenario", help=f"one of {', '.join(SCENARIOS)}")
+    ap.add_argument("--out", required=True, metavar="FILE.tlog")
+    ap.add_argument("--duration", type=float, metavar="S",
+                    help="seconds (default: the scenario's, 500 s for thesis)")
+    _add_sensor_options(ap)
+    return ap
+
+
+def simulate(scenario: str, duration_s: float | None = None, *, seed: int = 0,
+             params: dict | None = None, chunk_s: float = 60.0) -> tuple[Recording, dict]:
+    """A simulated Recording (with truth and device metadata) and its description."""
+    source = SimSource(scenario, seed=seed)
+    firmware = Firmware(source, params=params)  # the board's parameter set and identity
+    duration_s = source.scenario.default_duration_s if duration_s is None else duration_s
+    if not duration_s > 0:
+        raise RazorError(f"duration must be positive, not {duration_s:g}")
+    cfg = firmware.config
+    end = int(round(duration_s * 1e6))
+    blocks = []
+    t = 0
+    while source.next_time_usec(cfg) <= end:
+        t = min(end, t + int(chunk_s * 1e6))
+        block = source.take(t, cfg)
+        if block is not None:
+            blocks.append(block)
+    rec = Recording(**{name: np.concatenate([getattr(b, name) for b in blocks])
+                       for name in ("time_usec", "gyro", "accel", "mag", "temperature",
+                                    "fields_updated", "truth_q")})
+    av = firmware._autopilot_version().to_dict()
+    av.pop("mavpackettype")
+    rec.meta = {"params": dict(firmware.params),
+                "device": {"heartbeat": {"type": 0, "autopilot": 0, "system_status": 4},
+                           "autopilot_version": av}}
+    description = {"source": source.describe(), "duration_s": duration_s,
+                   "sensor_model": dataclasses.asdict(source.model), "params": dict(firmware.params),
+                   "device": firmware.describe()}
+    return rec, description
+
+
+def sim_main(argv=None) -> int:
+    args = sim_parser().parse_args(argv)
+    out = args.out
+    try:
+        folder = os.path.dirname(os.path.abspath(out))
+        if not os.path.isdir(folder):
+            raise RazorError(f"cannot write {out}: folder {folder} does not exist")
+        if args.scenario not in SCENARIOS:
+            raise RazorError(f"unknown scenario {args.scenario!r}; choose one of {', '.join(SCENARIOS)}")
+        start = dt.datetime.now(dt.timezone.utc)
+        rec, description = simulate(args.scenario, args.duration, seed=args.seed,
+                                    params=_param_overrides(args))
+        rec.to_tlog(out, start_host_usec=int(start.timestamp() * 1e6))
+        stop = dt.datetime.now(dt.timezone.utc)
+        manifest = new_manifest(
+            os.path.basename(out), start.isoformat(), complete=True, stop_reason="finished",
+            stop_utc=stop.isoformat(), device=description["device"], params=description["params"],
+            samples_received=len(rec), emulator=description)
+        write_manifest(manifest_path(out), manifest)
+    except (RazorError, OSError) as exc:
+        return _fail("razor-sim", str(exc))
+    print(f"{out}: {len(rec)} samples, {rec.duration_s:.1f} s at {rec.rate_hz:g} Hz, "
+          f"scenario {args.scenario}, seed {args.seed}")
+    return 0

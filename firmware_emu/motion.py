@@ -1,0 +1,170 @@
+"""Motion scenarios and the inverse kinematics that turns them into ideal sensor readings.
+
+A scenario is an attitude trajectory (ZYX Euler angles as smooth functions of time, defined for every
+t >= 0 so the emulator can run as long as it likes) and, for the vehicle, a velocity in NED. Ideal
+readings follow DESIGN.md's conventions: body FRD, navigation NED, q = [w, x, y, z] body -> NED;
+
+- gyro: the body angular rate, from the Euler angle rates (ZYX kinematics);
+- accelerometer: specific force f = R^T (a_ned - g_ned), g_ned = [0, 0, +g], so a board at rest and
+  level reads f_z = -g;
+- magnetometer: R^T m_ned with m_ned from the field's total intensity, inclination (dip, positive
+  down) and declination (east of true north).
+
+Angle rates come from central differences of the analytic angle functions with a 10 us step, which
+is exact to about 1e-9 rad/s for these smooth functions (tests check it against scipy's rotations).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from protocol.sensors import STANDARD_GRAVITY
+
+_H = 1e-5  # s, central-difference step for the angle and velocity rates
+
+
+@dataclass(frozen=True)
+class EarthField:
+    """The local magnetic field: total intensity in gauss, dip and declination in degrees."""
+
+    intensity_gauss: float = 0.50
+    inclination_deg: float = 60.0
+    declination_deg: float = 5.0
+
+    def ned(self) -> np.ndarray:
+        inc, dec = np.radians(self.inclination_deg), np.radians(self.declination_deg)
+        return self.intensity_gauss * np.array(
+            [np.cos(inc) * np.cos(dec), np.cos(inc) * np.sin(dec), np.sin(inc)])
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A named motion: angles(t) -> (roll, pitch, yaw) in rad, each shape (n,); velocity(t) -> (n, 3)
+    NED m/s or None for a board that does not translate."""
+
+    name: str
+    description: str
+    angles: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+    velocity: Callable[[np.ndarray], np.ndarray] | None = None
+    default_duration_s: float = 600.0
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """Ideal quantities at n instants: q (n, 4) [w, x, y, z] body -> NED; euler (n, 3) roll, pitch,
+    yaw in rad; omega_body (n, 3) rad/s; specific_force (n, 3) m/s^2; field_body (n, 3) gauss."""
+
+    q: np.ndarray
+    euler: np.ndarray
+    omega_body: np.ndarray
+    specific_force: np.ndarray
+    field_body: np.ndarray
+
+
+def _sines(t, terms):
+    """sum of a * sin(2 pi t / period + phase) over terms (a in degrees), in radians."""
+    out = np.zeros_like(t, dtype=np.float64)
+    for amp_deg, period_s, phase in terms:
+        out += np.radians(amp_deg) * np.sin(2 * np.pi * t / period_s + phase)
+    return out
+
+
+def _stationary(t):
+    z = np.zeros_like(t, dtype=np.float64)
+    return z + np.radians(0.8), z - np.radians(0.5), z + np.radians(30.0)
+
+
+def _thesis(t):
+    """Slow and fast rotations, large roll and pitch, heading over the full circle (thesis fig. 5-1
+    is not given numerically; this trajectory has its features)."""
+    slow = 0.5 * (1 - np.cos(2 * np.pi * t / 250.0))  # alternates calm and lively phases
+    roll = _sines(t, [(45, 61.0, 0.0), (8, 13.0, 1.0)]) + slow * _sines(t, [(15, 4.1, 0.3)])
+    pitch = _sines(t, [(35, 83.0, 0.5), (6, 9.7, 2.0)]) + slow * _sines(t, [(12, 3.3, 1.1)])
+    yaw = 2 * np.pi * t / 125.0 + _sines(t, [(40, 47.0, 0.0)]) + slow * _sines(t, [(10, 5.2, 0.7)])
+    return roll, pitch, yaw
+
+
+def _heading_wrap(t):
+    """Heading swings across +-180 degrees while the board passes through level and steep pitch."""
+    roll = _sines(t, [(30, 20.0, 0.0)])
+    pitch = _sines(t, [(75, 45.0, 0.0)])
+    yaw = np.pi + _sines(t, [(120, 30.0, 0.0)]) + 2 * np.pi * t / 400.0
+    return roll, pitch, yaw
+
+
+def _vehicle_yaw(t):
+    # yaw rate 0.3 sin(2 pi t / 25) + 0.15 sin(2 pi t / 70) rad/s, integrated analytically
+    return (np.radians(20.0) - 0.3 * 25 / (2 * np.pi) * np.cos(2 * np.pi * t / 25)
+            - 0.15 * 70 / (2 * np.pi) * np.cos(2 * np.pi * t / 70))
+
+
+def _vehicle_speed(t):
+    return 10.0 + 5.0 * np.sin(2 * np.pi * t / 40.0) + 2.0 * np.sin(2 * np.pi * t / 11.0)
+
+
+def _vehicle_velocity(t):
+    yaw, v = _vehicle_yaw(t), _vehicle_speed(t)
+    return np.stack([v * np.cos(yaw), v * np.sin(yaw), np.zeros_like(t)], axis=1)
+
+
+def _vehicle(t):
+    """A car: turns, acceleration and braking; the body leans out of turns and pitches under
+    acceleration (about 2 degrees), plus road vibration."""
+    yaw = _vehicle_yaw(t)
+    yaw_rate = (_vehicle_yaw(t + _H) - _vehicle_yaw(t - _H)) / (2 * _H)
+    dv = (_vehicle_speed(t + _H) - _vehicle_speed(t - _H)) / (2 * _H)
+    lateral = _vehicle_speed(t) * yaw_rate
+    roll = np.radians(0.6) * lateral + _sines(t, [(0.3, 0.37, 0.0)])
+    pitch = -np.radians(0.8) * dv + _sines(t, [(0.2, 0.29, 1.0)])
+    return roll, pitch, yaw
+
+
+SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
+    Scenario("stationary", "the board at rest on a bench, slightly tilted", _stationary,
+             default_duration_s=3600.0),
+    Scenario("thesis", "the thesis's simulation test (section 5.1): slow and fast rotations, large "
+             "roll and pitch, heading over the full circle", _thesis, default_duration_s=500.0),
+    Scenario("heading-wrap", "heading crossing +-180 deg, pitch up to 75 deg, level passes",
+             _heading_wrap, default_duration_s=300.0),
+    Scenario("vehicle", "a car turning, accelerating and braking", _vehicle, _vehicle_velocity,
+             default_duration_s=600.0),
+)}
+
+
+def euler_to_quat(roll, pitch, yaw) -> np.ndarray:
+    """ZYX Euler angles (rad) -> q [w, x, y, z] body -> NED, shape (n, 4), w >= 0."""
+    q = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=-1)).as_quat(scalar_first=True)
+    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+def body_rates(roll, pitch, droll, dpitch, dyaw) -> np.ndarray:
+    """Body angular rate (p, q, r) from ZYX Euler angles and their rates."""
+    sr, cr = np.sin(roll), np.cos(roll)
+    sp, cp = np.sin(pitch), np.cos(pitch)
+    return np.stack([droll - dyaw * sp,
+                     dpitch * cr + dyaw * sr * cp,
+                     -dpitch * sr + dyaw * cr * cp], axis=1)
+
+
+def kinematics(scenario: Scenario, t_s: np.ndarray, field: EarthField = EarthField(),
+               gravity: float = STANDARD_GRAVITY) -> Kinematics:
+    """Ideal attitude, rates, specific force and field at times t_s (s), by inverse kinematics."""
+    t = np.asarray(t_s, dtype=np.float64)
+    roll, pitch, yaw = scenario.angles(t)
+    r1, p1, y1 = scenario.angles(t + _H)
+    r0, p0, y0 = scenario.angles(t - _H)
+    omega = body_rates(roll, pitch, (r1 - r0) / (2 * _H), (p1 - p0) / (2 * _H), (y1 - y0) / (2 * _H))
+    rot = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=1))
+    accel_ned = np.zeros((t.size, 3))
+    if scenario.velocity is not None:
+        accel_ned = (scenario.velocity(t + _H) - scenario.velocity(t - _H)) / (2 * _H)
+    force = rot.apply(accel_ned - np.array([0.0, 0.0, gravity]), inverse=True)
+    field_body = rot.apply(np.tile(field.ned(), (t.size, 1)), inverse=True)
+    wrapped_yaw = (yaw + np.pi) % (2 * np.pi) - np.pi
+    return Kinematics(q=euler_to_quat(roll, pitch, yaw),
+                      euler=np.stack([roll, pitch, wrapped_yaw], axis=1),
+                      omega_body=omega, specific_force=force, field_body=field_body)

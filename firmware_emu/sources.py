@@ -1,0 +1,129 @@
+"""Where the emulated board's samples come from: a simulation or a replayed recording.
+
+Both answer ``take(until_usec, config)`` with the samples whose device time is at most
+``until_usec`` (a ``Recording`` block), and ``next_time_usec()``, the time of the next one, so the
+emulator can pace them at any speed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from firmware_emu.motion import SCENARIOS, Scenario
+from firmware_emu.sensor_model import SensorConfig, SensorModel, SensorSimulator
+from protocol import Recording, RazorError
+
+
+class SourceError(RazorError):
+    """An unknown scenario or an unusable replay recording."""
+
+
+def scenario(name: str) -> Scenario:
+    try:
+        return SCENARIOS[name]
+    except KeyError:
+        raise SourceError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}") from None
+
+
+# Board settings a scenario needs unless the user says otherwise. The thesis test uses a gyro
+# range whose quantisation (0.0076 deg/s at 250 deg/s) stays far below its 0.05 deg/s noise, and no
+# low-pass filter (its noise figures are per sample).
+SCENARIO_PARAMS = {"thesis": {"IMU_GYRO_FSR": 250.0, "IMU_DLPF_HZ": 250.0}}
+
+
+class SimSource:
+    """Simulated motion through the MPU-9250 error model; runs for ever from device time 0."""
+
+    kind = "sim"
+
+    def __init__(self, scenario_name: str, model: SensorModel | None = None, seed: int = 0):
+        self.scenario = scenario(scenario_name)
+        self.model = model or (SensorModel.thesis() if scenario_name == "thesis" else SensorModel.mpu9250())
+        self.seed = seed
+        self.default_params = dict(SCENARIO_PARAMS.get(scenario_name, {}))
+        self.restart()
+
+    def restart(self, start_usec: int = 0) -> int:
+        """Back to boot at device time start_usec: fresh sensor state (as after a power cycle),
+        same seed. Returns the device time the clock starts from."""
+        self._sim = SensorSimulator(self.scenario, self.model, self.seed)
+        self._next = None
+        self._start = start_usec
+        return start_usec
+
+    def restart_schedule(self, now_usec: int) -> None:
+        """The output data rate changed: the next sample is one new period after now."""
+        self._next = None
+        self._start = now_usec
+
+    @property
+    def exhausted(self) -> bool:
+        return False
+
+    def next_time_usec(self, config: SensorConfig) -> int:
+        if self._next is None:
+            self._next = self._start + config.period_usec
+        return self._next
+
+    def take(self, until_usec: int, config: SensorConfig) -> Recording | None:
+        first = self.next_time_usec(config)
+        if until_usec < first:
+            return None
+        period = config.period_usec
+        n = (until_usec - first) // period + 1
+        times = first + period * np.arange(n, dtype=np.int64)
+        self._next = int(times[-1] + period)
+        return self._sim.sample(times, config)
+
+    def describe(self) -> dict:
+        return {"kind": "sim", "scenario": self.scenario.name, "seed": self.seed}
+
+
+class ReplaySource:
+    """A recording played back with its own sample times (any tlog ``Recording.from_tlog`` reads)."""
+
+    kind = "replay"
+
+    def __init__(self, recording: Recording, path: str | None = None):
+        if len(recording) == 0:
+            raise SourceError(f"{path or 'recording'}: has no samples to replay")
+        self.recording = recording
+        self.path = path
+        rate = recording.rate_hz
+        self.default_params = {"IMU_ODR_HZ": float(round(rate)) if np.isfinite(rate) else 100.0}
+        self.default_params.update({k: v for k, v in recording.meta.get("params", {}).items()
+                                    if k in ("IMU_GYRO_FSR", "IMU_ACCEL_FSR", "IMU_DLPF_HZ",
+                                             "MAG_ODR_HZ", "MAG_BITS")})
+        self._i = 0
+
+    def restart(self, start_usec: int = 0) -> int:
+        """Back to the first sample; the device clock starts just before it (the recording's
+        own time base)."""
+        self._i = 0
+        return int(self.recording.time_usec[0]) - 1
+
+    def restart_schedule(self, now_usec: int) -> None:
+        """A replay keeps the recording's own sample times."""
+
+    @property
+    def exhausted(self) -> bool:
+        return self._i >= len(self.recording)
+
+    def next_time_usec(self, config: SensorConfig | None = None) -> int | None:
+        if self.exhausted:
+            return None
+        return int(self.recording.time_usec[self._i])
+
+    def take(self, until_usec: int, config: SensorConfig | None = None) -> Recording | None:
+        if self.exhausted:
+            return None
+        stop = int(np.searchsorted(self.recording.time_usec, until_usec, side="right"))
+        if stop <= self._i:
+            return None
+        block = self.recording[self._i:stop]
+        self._i = stop
+        return block
+
+    def describe(self) -> dict:
+        return {"kind": "replay", "path": self.path, "samples": len(self.recording),
+                "rate_hz": self.recording.rate_hz}

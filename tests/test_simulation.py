@@ -1,0 +1,182 @@
+"""The simulator: inverse kinematics against scipy's rotations, and the MPU-9250 error model's
+statistics against its configured values (white-noise density, bias, Gauss-Markov time constant)."""
+
+import math
+import json
+import subprocess
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from conftest import script
+from firmware_emu.cli import simulate
+from firmware_emu.motion import SCENARIOS, EarthField, kinematics
+from firmware_emu.sensor_model import (MagErrors, SensorConfig, SensorModel, SensorSimulator,
+                                       Thermal, TriadErrors)
+from firmware_emu.sources import SimSource, SourceError
+from protocol import Recording, sensors
+from protocol.recording import MAG_FIELDS
+
+DEG = math.pi / 180
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_gyro_is_the_body_rate_of_the_attitude(name):
+    """Integrating the ideal body rate over one step reproduces the next attitude (scipy)."""
+    t = np.linspace(0.0, 300.0, 3001)
+    kin = kinematics(SCENARIOS[name], t)
+    rot = Rotation.from_quat(kin.q, scalar_first=True)
+    h = 1e-4
+    later = Rotation.from_quat(kinematics(SCENARIOS[name], t + h).q, scalar_first=True)
+    numeric = (rot.inv() * later).as_rotvec() / h  # body-frame increment
+    np.testing.assert_allclose(kin.omega_body, numeric, atol=2e-3 * max(1.0, np.abs(numeric).max()))
+    np.testing.assert_allclose(np.linalg.norm(kin.q, axis=1), 1.0, atol=1e-12)
+    from_euler = Rotation.from_euler("ZYX", kin.euler[:, ::-1])  # euler columns: roll, pitch, yaw
+    np.testing.assert_allclose((from_euler.inv() * rot).magnitude(), 0, atol=1e-9)
+    assert (kin.q[:, 0] >= 0).all()
+
+
+def test_specific_force_and_field_follow_the_conventions():
+    t = np.array([0.0, 10.0])
+    kin = kinematics(SCENARIOS["stationary"], t, EarthField(0.5, 60.0, 0.0))
+    rot = Rotation.from_quat(kin.q, scalar_first=True)
+    # rotated back to NED, the specific force at rest is -g (up) and the field is the Earth's
+    np.testing.assert_allclose(rot.apply(kin.specific_force), [[0, 0, -sensors.STANDARD_GRAVITY]] * 2,
+                               atol=1e-9)
+    np.testing.assert_allclose(rot.apply(kin.field_body), [[0.25, 0, 0.5 * math.sin(math.radians(60))]] * 2,
+                               atol=1e-9)
+    assert kin.specific_force[0, 2] < -9.7  # nearly level: z reads about -g
+    np.testing.assert_allclose(kin.omega_body, 0, atol=1e-9)
+
+
+def test_vehicle_has_linear_acceleration_and_heading_wrap_crosses_180():
+    t = np.linspace(0, 120, 12001)
+    kin = kinematics(SCENARIOS["vehicle"], t)
+    assert np.abs(np.linalg.norm(kin.specific_force, axis=1) - sensors.STANDARD_GRAVITY).max() > 1.0
+    yaw = kinematics(SCENARIOS["heading-wrap"], t).euler[:, 2]
+    jumps = np.abs(np.diff(yaw)) > math.pi
+    assert jumps.sum() >= 4  # heading crosses +-180 repeatedly
+    assert np.abs(kinematics(SCENARIOS["heading-wrap"], t).euler[:, 1]).max() > math.radians(70)
+
+
+def _stationary_model(**gyro):
+    return SensorModel(gyro=TriadErrors(**gyro), accel=TriadErrors(), mag=MagErrors(),
+                       thermal=Thermal(warmup_degc=0, swing_degc=0, noise_degc=0))
+
+
+FINE = SensorConfig(odr_hz=100, gyro_fsr_dps=250, accel_fsr_g=2, dlpf_hz=250, mag_odr_hz=100)
+
+
+def _run(model, n, cfg=FINE, seed=1):
+    sim = SensorSimulator(SCENARIOS["stationary"], model, seed)
+    times = np.arange(1, n + 1, dtype=np.int64) * cfg.period_usec
+    blocks = [sim.sample(times[i:i + 50_000], cfg) for i in range(0, n, 50_000)]
+    return np.concatenate([b.gyro for b in blocks]), blocks
+
+
+def test_white_noise_density_within_3_percent():
+    density = 0.01 * DEG  # rad/s/sqrt(Hz), the datasheet figure
+    gyro, _ = _run(_stationary_model(white_density=density), 200_000)
+    measured = gyro.std(axis=0) / math.sqrt(FINE.odr_hz)
+    np.testing.assert_allclose(measured, density, rtol=0.03)
+    # and the Allan deviation at 1 s (100-sample cluster averages) equals the density
+    clusters = gyro[: 200_000 // 100 * 100].reshape(-1, 100, 3).mean(axis=1)
+    adev1 = np.sqrt(0.5 * np.mean(np.diff(clusters, axis=0) ** 2, axis=0))
+    np.testing.assert_allclose(adev1, density, rtol=0.05)
+
+
+def test_constant_bias_is_the_mean():
+    bias = (0.2 * DEG, 0.4 * DEG, 0.6 * DEG)
+    gyro, _ = _run(_stationary_model(bias=bias, white_density=0.01 * DEG), 50_000)
+    np.testing.assert_allclose(gyro.mean(axis=0), bias, atol=0.01 * DEG)
+
+
+def test_gauss_markov_sigma_and_time_constant():
+    sigma, tau = 0.1 * DEG, 5.0
+    gyro, _ = _run(_stationary_model(gm_sigma=sigma, gm_tau_s=tau), 400_000, seed=7)
+    x = gyro - gyro.mean(axis=0)
+    lag = 100  # 1 s: the AR(1) coefficient at one second is exp(-1 / tau)
+    r = (x[lag:] * x[:-lag]).mean(axis=0) / (x * x).mean(axis=0)
+    np.testing.assert_allclose(-1.0 / np.log(r), tau, rtol=0.15)
+    np.testing.assert_allclose(x.std(axis=0), sigma, rtol=0.15)
+
+
+def test_quantisation_and_saturation_follow_the_full_scale():
+    model = _stationary_model(bias=(300 * DEG, 0.01 * DEG, -300 * DEG))
+    gyro, blocks = _run(model, 100, cfg=SensorConfig(gyro_fsr_dps=250, dlpf_hz=250))
+    scale = sensors.gyro_scale(250)
+    counts = gyro / scale
+    np.testing.assert_allclose(counts, np.rint(counts), atol=1e-3)  # integer counts on the wire
+    assert counts[:, 0].max() == pytest.approx(32767, abs=0.01)  # 300 deg/s saturates +-250
+    assert counts[:, 2].min() == pytest.approx(-32768, abs=0.01)
+
+
+def test_dlpf_lowers_per_sample_noise_but_keeps_the_density():
+    model = _stationary_model(white_density=0.01 * DEG)
+    wide, _ = _run(model, 100_000)
+    narrow, _ = _run(model, 100_000, cfg=SensorConfig(odr_hz=100, gyro_fsr_dps=250, dlpf_hz=5))
+    assert narrow.std() < 0.5 * wide.std()
+    slow = lambda g: g[: 100_000 // 200 * 200].reshape(-1, 200, 3).mean(axis=1).std()
+    assert slow(narrow) == pytest.approx(slow(wide), rel=0.15)
+
+
+def test_magnetometer_runs_at_its_own_rate_and_holds():
+    model = SensorModel.mpu9250()
+    sim = SensorSimulator(SCENARIOS["stationary"], model, 0)
+    cfg = SensorConfig(odr_hz=100, mag_odr_hz=8)
+    block = sim.sample(np.arange(1, 1001, dtype=np.int64) * 10_000, cfg)
+    fresh = block.fresh(MAG_FIELDS)
+    assert fresh.sum() == 81  # 8 Hz from 0.01 s to 10 s: readings 0 to 80
+    held = ~fresh
+    assert (block.mag[1:][held[1:]] == block.mag[:-1][held[1:]]).all()
+
+
+def test_temperature_drifts_and_drives_the_bias():
+    model = SensorModel.mpu9250()
+    sim = SensorSimulator(SCENARIOS["stationary"], model, 0)
+    cfg = SensorConfig(odr_hz=10, gyro_fsr_dps=250, dlpf_hz=250)
+    block = sim.sample(np.arange(1, 72_001, dtype=np.int64) * 100_000, cfg)  # 2 hours
+    assert block.temperature[-100:].mean() - block.temperature[:100].mean() > 2.0
+    minute = lambda x: x.reshape(120, -1).mean(axis=1)
+    # the Gauss-Markov wander (0.005 deg/s) blurs the 0.004 deg/s/degC drift a little
+    assert np.corrcoef(minute(block.temperature), minute(block.gyro[:, 2]))[0, 1] > 0.6
+
+
+def test_simulation_is_reproducible_by_seed():
+    a, _ = simulate("thesis", 20, seed=3)
+    b, _ = simulate("thesis", 20, seed=3)
+    c, _ = simulate("thesis", 20, seed=4)
+    np.testing.assert_array_equal(a.gyro, b.gyro)
+    assert not np.array_equal(a.gyro, c.gyro)
+
+
+def test_thesis_simulation_has_the_thesis_noise():
+    rec, desc = simulate("thesis", 500)
+    assert len(rec) == 50_000 and rec.rate_hz == pytest.approx(100)
+    ideal = kinematics(SCENARIOS["thesis"], rec.t_s).omega_body
+    err = rec.gyro - ideal
+    np.testing.assert_allclose(err.mean(axis=0), np.radians([0.2, 0.4, 0.6]), atol=np.radians(0.02))
+    white = np.diff(err, axis=0).std(axis=0) / math.sqrt(2)  # differencing removes the slow bias
+    np.testing.assert_allclose(white, np.radians(0.05), rtol=0.05)
+    assert desc["params"]["IMU_GYRO_FSR"] == 250
+
+
+def test_unknown_scenario_is_refused():
+    with pytest.raises(SourceError, match="unknown scenario 'loop'"):
+        SimSource("loop")
+
+
+def test_razor_sim_writes_a_self_describing_tlog_with_truth(tmp_path):
+    out = tmp_path / "t.tlog"
+    run = subprocess.run(script("razor-sim") + ["heading-wrap", "--out", str(out),
+                                                "--duration", "30", "--rate", "50", "--seed", "2"],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    rec = Recording.from_tlog(out)
+    assert len(rec) == 1500 and rec.has_truth
+    assert rec.meta["params"]["IMU_ODR_HZ"] == 50
+    assert rec.meta["device"]["autopilot_version"]["vendor_id"] == 0x1B4F
+    manifest = json.loads((tmp_path / "t.json").read_text())
+    assert manifest["emulator"]["source"] == {"kind": "sim", "scenario": "heading-wrap", "seed": 2}
+    assert manifest["samples_received"] == 1500 and manifest["complete"]
