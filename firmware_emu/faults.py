@@ -130,8 +130,7 @@ class FaultInjector:
 
     def __post_init__(self) -> None:
         self.rng = np.random.default_rng([self.seed, 0xFA017])
-        self._stall_k = 0
-        self._unplug_k = 0
+        self._last_window = {"stall": 0, "unplug": 0}
 
     def corrupt(self, data: bytes, frame_ends: np.ndarray) -> tuple[bytes, np.ndarray, np.ndarray]:
         """Apply flips, drops and garbage to concatenated frames ending at ``frame_ends``.
@@ -187,21 +186,21 @@ class FaultInjector:
         return b"".join(pieces), damaged, new_ends + np.cumsum(shift)
 
     def stalled(self, t_usec: int) -> bool:
-        if self.spec.stall is None:
-            return False
-        k = self.spec.stall.index(t_usec)
-        if k and k != self._stall_k:
-            self._stall_k = k
-            self.counts.stalls += 1
-        return bool(k)
+        """Inside a stall window (counted once per window)."""
+        return self._inside("stall", t_usec)
 
     def unplugged(self, t_usec: int) -> bool:
-        if self.spec.unplug is None:
+        """Inside an unplug window (counted once per window)."""
+        return self._inside("unplug", t_usec)
+
+    def _inside(self, kind: str, t_usec: int) -> bool:
+        window = getattr(self.spec, kind)
+        if window is None:
             return False
-        k = self.spec.unplug.index(t_usec)
-        if k and k != self._unplug_k:
-            self._unplug_k = k
-            self.counts.unplugs += 1
+        k = window.index(t_usec)
+        if k and k != self._last_window[kind]:
+            self._last_window[kind] = k
+            setattr(self.counts, kind + "s", getattr(self.counts, kind + "s") + 1)
         return bool(k)
 
     def next_event_usec(self, t_usec: int) -> int | None:

@@ -1,0 +1,272 @@
+"""The emulated board behind a real pty, spoken to by clients we did not write (pymavlink's mavutil,
+pyserial) and by our own decoder: handshake, parameters, stream control, faults that reconcile,
+no hang when nobody reads, garbage from the host."""
+
+import os
+import time
+
+import numpy as np
+import pytest
+import serial
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+from firmware_emu.emulator import emulated_board
+from firmware_emu.firmware import Firmware
+from firmware_emu.sources import ReplaySource, SimSource
+from protocol import Encoder, Recording, StreamDecoder, params, sensors
+from protocol.codec import HOST_COMPONENT, HOST_SYSTEM
+from protocol.recording import unwrap_micros32
+
+
+def connect(emu):
+    conn = mavutil.mavlink_connection(emu.path, baud=115200, dialect="common",
+                                      source_system=HOST_SYSTEM, source_component=HOST_COMPONENT)
+    hb = conn.wait_heartbeat(timeout=5)
+    assert hb is not None, "no HEARTBEAT from the emulator"
+    conn.target_component = hb.get_srcComponent()  # as MAVProxy's --target-component does
+    return conn
+
+
+def recv(conn, kind, timeout=3.0, cond=lambda m: True):
+    end = time.time() + timeout
+    while time.time() < end:
+        msg = conn.recv_match(type=kind, blocking=True, timeout=0.2)
+        if msg is not None and cond(msg):
+            return msg
+    raise AssertionError(f"no {kind} within {timeout} s")
+
+
+def imu_samples(conn, n, timeout=5.0):
+    out = []
+    end = time.time() + timeout
+    while len(out) < n and time.time() < end:
+        msg = conn.recv_match(type="HIGHRES_IMU", blocking=True, timeout=0.2)
+        if msg is not None:
+            out.append(msg)
+    assert len(out) == n, f"got {len(out)} of {n} samples"
+    return out
+
+
+def test_mavutil_gets_heartbeat_parameters_and_stream():
+    with emulated_board(SimSource("stationary"), speed=1.0) as emu:
+        conn = connect(emu)
+        assert conn.target_system == 1 and conn.target_component == mavlink.MAV_COMP_ID_IMU
+        conn.param_fetch_all()
+        got = {}
+        end = time.time() + 5
+        while len(got) < len(params.PARAMS) and time.time() < end:
+            msg = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.2)
+            if msg:
+                got[msg.param_id] = msg.param_value
+        assert got == params.defaults()
+        samples = imu_samples(conn, 50)
+        t = np.array([m.time_usec for m in samples])
+        assert (np.diff(t) == 10_000).all()
+        assert samples[-1].zacc < -9  # level, at rest: z reads about -g
+        conn.close()
+
+
+def test_param_set_takes_effect_and_reads_back():
+    with emulated_board(SimSource("stationary"), speed=1.0) as emu:
+        conn = connect(emu)
+        conn.param_set_send("IMU_GYRO_FSR", 250)
+        echo = recv(conn, "PARAM_VALUE", cond=lambda m: m.param_id == "IMU_GYRO_FSR")
+        assert echo.param_value == 250
+        conn.mav.param_request_read_send(1, 200, b"IMU_GYRO_FSR", -1)
+        assert recv(conn, "PARAM_VALUE", cond=lambda m: m.param_id == "IMU_GYRO_FSR").param_value == 250
+        time.sleep(0.1)
+        conn.recv_match(type="HIGHRES_IMU", blocking=False)
+        later = imu_samples(conn, 30)[-10:]
+        counts = np.array([m.xgyro for m in later]) / sensors.gyro_scale(250)
+        np.testing.assert_allclose(counts, np.rint(counts), atol=1e-3)  # the new quantisation
+        # a value the table does not allow is refused and the old value announced
+        conn.param_set_send("IMU_GYRO_FSR", 300)
+        seen = {}
+        end = time.time() + 3
+        while len(seen) < 2 and time.time() < end:
+            msg = conn.recv_match(type=["PARAM_VALUE", "STATUSTEXT"], blocking=True, timeout=0.2)
+            if msg is not None:
+                seen[msg.get_type()] = msg
+        assert seen["PARAM_VALUE"].param_value == 250
+        assert "IMU_GYRO_FSR = 300 is not allowed" in seen["STATUSTEXT"].text
+        conn.close()
+
+
+def test_rate_changes_are_measured_on_the_stream():
+    with emulated_board(SimSource("stationary"), speed=1.0) as emu:
+        conn = connect(emu)
+        conn.mav.command_long_send(1, 200, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                   mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 50_000, 0, 0, 0, 0, 0)
+        ack = recv(conn, "COMMAND_ACK")
+        assert ack.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and ack.result == mavlink.MAV_RESULT_ACCEPTED
+        samples = imu_samples(conn, 12)
+        assert (np.diff([m.time_usec for m in samples[2:]]) == 50_000).all()
+        conn.mav.command_long_send(1, 200, mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, 0,
+                                   mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 0, 0, 0, 0, 0, 0)
+        assert recv(conn, "MESSAGE_INTERVAL").interval_us == 50_000
+        # the sensor rate itself: 200 Hz, the message interval back to every sample
+        conn.mav.command_long_send(1, 200, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                   mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 0, 0, 0, 0, 0, 0)
+        conn.param_set_send("IMU_ODR_HZ", 200)
+        recv(conn, "PARAM_VALUE", cond=lambda m: m.param_id == "IMU_ODR_HZ" and m.param_value == 200)
+        time.sleep(0.2)
+        samples = imu_samples(conn, 200)
+        assert (np.diff([m.time_usec for m in samples[-100:]]) == 5_000).all()
+        conn.close()
+
+
+def test_commands_are_always_answered():
+    with emulated_board(SimSource("stationary"), speed=1.0) as emu:
+        conn = connect(emu)
+        conn.mav.command_long_send(1, 200, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                                   mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)
+        assert recv(conn, "COMMAND_ACK").result == mavlink.MAV_RESULT_ACCEPTED
+        version = recv(conn, "AUTOPILOT_VERSION")
+        assert version.uid == emu.firmware.describe()["uid"] != 0
+        assert (version.vendor_id, version.product_id) == (0x1B4F, 0x9D0F)
+        conn.mav.command_long_send(1, 200, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 0)
+        ack = recv(conn, "COMMAND_ACK", cond=lambda m: m.command == mavlink.MAV_CMD_NAV_TAKEOFF)
+        assert ack.result == mavlink.MAV_RESULT_UNSUPPORTED
+        conn.mav.timesync_send(0, 123456789)
+        reply = recv(conn, "TIMESYNC", cond=lambda m: m.ts1 == 123456789)
+        assert reply.tc1 > 0
+        conn.close()
+    # the uid is stable: another emulated board of the same make reports the same
+    assert Firmware(SimSource("stationary")).describe()["uid"] == version.uid
+
+
+def test_reboot_restarts_the_device_clock():
+    with emulated_board(SimSource("stationary"), speed=1.0, uptime_s=100.0) as emu:
+        conn = connect(emu)
+        assert imu_samples(conn, 5)[-1].time_usec > 100_000_000
+        conn.mav.command_long_send(1, 200, mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0,
+                                   1, 0, 0, 0, 0, 0, 0)
+        ack = recv(conn, "COMMAND_ACK", cond=lambda m: m.command == mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN)
+        assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+        recv(conn, "HIGHRES_IMU", cond=lambda m: m.time_usec < 5_000_000)
+        assert emu.stats()["reboots"] == 1
+        conn.close()
+
+
+def test_ground_station_chatter_and_garbage_never_stop_the_stream():
+    with emulated_board(SimSource("stationary"), speed=5.0) as emu:
+        conn = connect(emu)
+        rng = np.random.default_rng(0)
+        for _ in range(20):
+            conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            conn.mav.request_data_stream_send(1, 200, mavlink.MAV_DATA_STREAM_ALL, 4, 1)
+            conn.write(rng.integers(0, 256, 500, dtype=np.uint8).tobytes())
+            conn.mav.system_time_send(0, 0)  # a message the board has no use for
+        before = imu_samples(conn, 10)[-1].time_usec
+        after = imu_samples(conn, 200)[-1].time_usec
+        assert after > before
+        received = emu.stats()["host"]["received"]
+        assert received.get("REQUEST_DATA_STREAM", 0) > 0 and received.get("HEARTBEAT", 0) > 0
+        # REQUEST_DATA_STREAM (a ground station's habit) does not change the stream rate
+        tail = imu_samples(conn, 20)
+        assert (np.diff([m.time_usec for m in tail]) == 10_000).all()
+        conn.close()
+
+
+def _drain(emu, port, decoder, seconds):
+    out = []
+    end = time.time() + seconds
+    while time.time() < end:
+        data = port.read(65536)
+        out += decoder.feed(data)
+    return out
+
+
+@pytest.mark.parametrize("faults", ["flip=2e-4,drop=2e-5,garbage=2e-3", "stall=2s/0.5s"])
+def test_fault_counters_reconcile_with_what_the_host_received(faults):
+    with emulated_board(SimSource("stationary"), speed="max", faults=faults, seed=5,
+                        params={"IMU_ODR_HZ": 1000}) as emu:
+        port = serial.serial_for_url(emu.path, timeout=0.05)
+        decoder = StreamDecoder()
+        msgs = _drain(emu, port, decoder, 3.0)
+        stats = emu.halt()  # the device stops; what it wrote is still in the pty
+        msgs += _drain(emu, port, decoder, 0.5)
+        msgs += decoder.finish()
+        port.close()
+    imu = [m for m in msgs if m.get_type() == "HIGHRES_IMU"]
+    assert stats["samples_emitted"] > 5_000
+    dropped = stats["samples_dropped"]["total"]
+    assert stats["samples_emitted"] == (stats["samples_sent"] + stats["samples_damaged"]
+                                        + dropped + stats["samples_pending"])
+    assert len(imu) == stats["samples_sent"]  # every intact frame arrived, no damaged one passed
+    t = np.array([m.time_usec for m in imu])
+    assert (np.diff(t) > 0).all()
+    lost_by_time = int(((t[-1] - t[0]) // 1000 + 1) - t.size)
+    if faults.startswith("flip"):
+        assert stats["faults"]["bits_flipped"] > 0 and stats["faults"]["garbage_bursts"] > 0
+        assert stats["samples_damaged"] > 0 and decoder.stats.crc_errors > 0
+    else:
+        assert stats["faults"]["stalls"] >= 1 and stats["samples_dropped"]["overflow"] > 0
+        assert b"tx buffer full" in b"".join(m.text.encode() for m in msgs if m.get_type() == "STATUSTEXT")
+    # the gaps in device time are samples lost on the way (some may precede the first received)
+    assert 0 < lost_by_time <= stats["samples_damaged"] + dropped
+
+
+def test_nothing_hangs_when_nobody_reads():
+    with emulated_board(SimSource("stationary"), speed=20.0) as emu:
+        time.sleep(1.5)
+        stats = emu.stats()
+        assert emu._thread.is_alive()
+        assert stats["samples_dropped"]["overflow"] > 0  # the device dropped its oldest samples
+        assert stats["heartbeats"] >= 20  # and kept running
+        conn = connect(emu)  # a late host still gets a working board
+        imu_samples(conn, 20)
+        conn.close()
+
+
+def test_unplug_and_replug_repoint_the_link(tmp_path):
+    link = str(tmp_path / "ttyRAZOR")
+    with emulated_board(SimSource("stationary"), speed=1.0, faults="unplug=2s/0.3s", link=link) as emu:
+        first = os.readlink(link)
+        seen_gone = False
+        end = time.time() + 4
+        while time.time() < end:
+            if not os.path.lexists(link):
+                seen_gone = True
+            elif seen_gone:
+                break
+            time.sleep(0.01)
+        assert seen_gone and os.path.islink(link)  # gone, then back (the pty name may repeat)
+        port = serial.serial_for_url(link, timeout=0.05)  # the same path works again
+        msgs = _drain(emu, port, StreamDecoder(), 0.3)
+        port.close()
+        assert any(m.get_type() == "HIGHRES_IMU" for m in msgs)
+        stats = emu.stats()
+        assert stats["faults"]["unplugs"] >= 1
+        assert stats["samples_dropped"]["disconnected"] > 0
+    assert first.startswith("/dev/pts/")
+    assert not os.path.lexists(link)  # removed when the emulator stops
+
+
+def test_naive_firmware_clock_wraps_at_32_bits():
+    start = 2**32 / 1e6 - 2.5  # 2.5 s before micros() wraps
+    with emulated_board(SimSource("stationary"), speed=1.0, faults="naive", uptime_s=start) as emu:
+        conn = connect(emu)
+        t = np.array([m.time_usec for m in imu_samples(conn, 300)])
+        conn.close()
+    assert t.max() < 2**32 and (np.diff(t) < 0).sum() == 1  # one wrap
+    unwrapped, wraps = unwrap_micros32(t)
+    assert wraps == 1 and (np.diff(unwrapped) == 10_000).all()
+
+
+def test_replay_streams_the_recording(tmp_path):
+    from firmware_emu.cli import simulate
+
+    rec, _ = simulate("thesis", 5.0, seed=1)
+    rec.to_tlog(tmp_path / "r.tlog")
+    source = ReplaySource(Recording.from_tlog(tmp_path / "r.tlog"), path=str(tmp_path / "r.tlog"))
+    with emulated_board(source, speed="max") as emu:
+        port = serial.serial_for_url(emu.path, timeout=0.05)
+        decoder = StreamDecoder()
+        msgs = _drain(emu, port, decoder, 1.5)
+        port.close()
+    imu = [m for m in msgs if m.get_type() == "HIGHRES_IMU"]
+    assert len(imu) == len(rec)
+    np.testing.assert_array_equal([m.time_usec for m in imu], rec.time_usec)
+    np.testing.assert_array_equal([m.xgyro for m in imu], rec.gyro[:, 0].astype(np.float32))
