@@ -17,8 +17,10 @@ import time
 import numpy as np
 import serial
 from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
 
-from protocol import StreamDecoder
+from protocol import Encoder, StreamDecoder
+from protocol.codec import HOST_COMPONENT, HOST_SYSTEM
 
 
 def start_emulator(rate):
@@ -28,8 +30,13 @@ def start_emulator(rate):
     return proc, proc.stdout.readline().strip()
 
 
+START_STREAM = Encoder(HOST_SYSTEM, HOST_COMPONENT).encode(mavlink.MAVLink_command_long_message(
+    1, 200, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 0, 0, 0, 0, 0, 0))
+
+
 def read_ours(path, seconds):
     port = serial.serial_for_url(path, timeout=0.05)
+    port.write(START_STREAM)
     dec = StreamDecoder()
     n = 0
     t_first = None
@@ -47,6 +54,7 @@ def read_ours(path, seconds):
 
 def read_pymavlink(path, seconds):
     conn = mavutil.mavlink_connection(path, baud=115200, dialect="common")
+    conn.write(START_STREAM)
     n = 0
     t0 = None
     end = time.perf_counter() + seconds

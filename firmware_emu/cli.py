@@ -71,6 +71,8 @@ def emu_parser() -> argparse.ArgumentParser:
     ap.add_argument("--uptime", type=float, default=0.0, metavar="S",
                     help="device time at start, s (a board that has been running for a while)")
     ap.add_argument("--link", metavar="PATH", help="stable symlink to the port, re-pointed on replug")
+    ap.add_argument("--stream", action="store_true",
+                    help="stream samples from boot (default: off until a host sends SET_MESSAGE_INTERVAL)")
     ap.add_argument("--stats", metavar="FILE", help="write the counters here as JSON (every second and at exit)")
     return ap
 
@@ -87,7 +89,7 @@ def build_emulator(args) -> Emulator:
         raise RazorError(str(exc)) from None
     return Emulator(source, speed=speed, faults=parse_faults(args.faults), seed=args.seed,
                     link=args.link, params=_param_overrides(args), clock_ppm=args.clock_ppm,
-                    uptime_s=args.uptime)
+                    uptime_s=args.uptime, stream_on_boot=getattr(args, "stream", False))
 
 
 def emu_main(argv=None) -> int:

@@ -53,11 +53,12 @@ def parse_speed(speed) -> float:
 class Emulator:
     def __init__(self, source, *, speed=1.0, faults: FaultSpec | str | None = None, seed: int = 0,
                  link: str | None = None, params: dict | None = None, clock_ppm: float = 0.0,
-                 serial: bytes = DEFAULT_SERIAL, uptime_s: float = 0.0):
+                 serial: bytes = DEFAULT_SERIAL, uptime_s: float = 0.0, stream_on_boot: bool = False):
         self.speed = parse_speed(speed)
         self.fault_spec = faults if isinstance(faults, FaultSpec) else parse_faults(faults)
         self.firmware = Firmware(source, params=params, serial=serial,
-                                 naive_clock=self.fault_spec.naive, uptime_usec=int(uptime_s * 1e6))
+                                 naive_clock=self.fault_spec.naive, uptime_usec=int(uptime_s * 1e6),
+                                 stream_on_boot=stream_on_boot)
         self.injector = FaultInjector(self.fault_spec, seed)
         self.port = PtyPort(link)
         self.clock_ppm = clock_ppm
@@ -132,9 +133,11 @@ class Emulator:
     def _loop(self) -> None:
         fw = self.firmware
         self._wall0, self._dev0 = time.monotonic(), fw.now_usec
+        self._last_wall = self._wall0
         while not self._stop.is_set():
             wall = time.monotonic()
             target = self._target(wall)
+            self._last_wall = wall
             self._plug_state(target, wall)
             fw.advance(target)
             if self.port.plugged:
@@ -162,8 +165,9 @@ class Emulator:
                 target = fw.now_usec + MAX_STEP_USEC  # the same for a stall
             else:
                 nxt = fw.next_sample_usec()
-                if nxt is None:  # replay finished: time goes on for the heartbeat
-                    target = fw.now_usec + 10_000
+                if nxt is None or not fw.streaming:
+                    # nothing to stream (off, paused or finished): time goes at real speed
+                    target = fw.now_usec + int((wall - self._last_wall) * 1e6)
                 else:
                     room = fw.capacity // 2 - fw.pending_samples
                     if room <= 0 or self._pending:

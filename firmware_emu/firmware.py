@@ -1,8 +1,12 @@
 """The project's Razor M0 firmware as a state machine: messages in, frames out, no ports or clocks.
 
 What the firmware does (DESIGN.md, wire protocol):
-- HEARTBEAT at 1 Hz of device time; HIGHRES_IMU for every sample at the message interval, with the
-  64-bit device time (or, in naive mode, the 32-bit ``micros()`` that wraps every 71.6 minutes);
+- HEARTBEAT at 1 Hz of device time, its ``custom_mode`` carrying the number of samples emitted
+  since boot (mod 2^32), so a host can count exactly what it did not receive;
+- HIGHRES_IMU for every sample at the message interval, with the 64-bit device time (or, in naive
+  mode, the 32-bit ``micros()`` that wraps every 71.6 minutes). The stream is off at boot (a host
+  starts it with SET_MESSAGE_INTERVAL, interval 0 = every sample), so nothing piles up unread
+  before a host is there, unless ``stream_on_boot``;
 - the parameter protocol over ``protocol.params`` (list, read, set; a set takes effect at once:
   rate, full scales, filter, magnetometer rate, buffer size), values C-cast encoded;
 - COMMAND_LONG / COMMAND_INT: SET_MESSAGE_INTERVAL, GET_MESSAGE_INTERVAL, REQUEST_MESSAGE,
@@ -121,7 +125,7 @@ class FirmwareStats:
 
 class Firmware:
     def __init__(self, source, *, params: dict | None = None, serial: bytes = DEFAULT_SERIAL,
-                 naive_clock: bool = False, uptime_usec: int = 0):
+                 naive_clock: bool = False, uptime_usec: int = 0, stream_on_boot: bool = False):
         self.source = source
         self.params = param_table.defaults()
         # what the source dictates (a replayed recording's own rate may be none the table allows)
@@ -131,6 +135,7 @@ class Firmware:
         self.config = SensorConfig.from_params(self.params)
         self.serial = bytes(serial)
         self.naive_clock = naive_clock
+        self.stream_on_boot = stream_on_boot
         self.stats = FirmwareStats()
         self.connected = True
         self.samples = SampleQueue()
@@ -153,12 +158,15 @@ class Firmware:
         self.decoder = StreamDecoder()
         self.control: deque = deque()
         self.samples = SampleQueue()
-        self.interval_usec: int | None = None  # None: every sample; -1: stream off
+        self.interval_usec: int | None = None if self.stream_on_boot else -1  # None: every sample; -1: off
         self._phase = 0
         self._next_heartbeat = self.now_usec
         self._unreported_drops = 0
         self._last_report_usec = -10**12
         self.reboot_pending = False
+        self.emitted_since_boot = 0
+        if self.interval_usec != -1:
+            self.source.resume(self.now_usec)
 
     @property
     def capacity(self) -> int:
@@ -191,6 +199,7 @@ class Firmware:
         if block is not None and len(block):
             rows = self._stream_rows(block)
             self.stats.samples_emitted += rows.size
+            self.emitted_since_boot += rows.size
             if not self.connected:
                 self.stats.dropped_disconnected += rows.size
             else:
@@ -369,8 +378,10 @@ class Firmware:
     def _set_interval(self, msgid: int, interval_us: float) -> int:
         if msgid != HIGHRES_IMU:
             return mavlink.MAV_RESULT_DENIED
+        was_off = self.interval_usec == -1
         if interval_us == -1:
             self.interval_usec = -1
+            self.source.pause()
         elif interval_us == 0:
             self.interval_usec = None
         elif interval_us > 0:
@@ -378,7 +389,13 @@ class Firmware:
             self._phase = 0
         else:
             return mavlink.MAV_RESULT_DENIED
+        if was_off and self.interval_usec != -1:
+            self.source.resume(self.now_usec)
         return mavlink.MAV_RESULT_ACCEPTED
+
+    @property
+    def streaming(self) -> bool:
+        return self.interval_usec != -1
 
     def stream_interval_usec(self) -> int:
         """The HIGHRES_IMU interval as MESSAGE_INTERVAL reports it (-1 when off)."""
@@ -418,7 +435,7 @@ class Firmware:
     def _heartbeat(self):
         state = mavlink.MAV_STATE_ACTIVE if self.interval_usec != -1 else mavlink.MAV_STATE_STANDBY
         return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GENERIC, mavlink.MAV_AUTOPILOT_GENERIC,
-                                                 0, 0, state, 3)
+                                                 0, self.emitted_since_boot & 0xFFFFFFFF, state, 3)
 
     def _autopilot_version(self):
         major, minor, patch = FIRMWARE_VERSION

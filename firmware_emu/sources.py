@@ -56,6 +56,9 @@ class SimSource:
         self._next = None
         self._start = now_usec
 
+    def resume(self, now_usec: int) -> None:
+        """The stream was switched on: a simulated sensor has been sampling all along."""
+
     @property
     def exhausted(self) -> bool:
         return False
@@ -74,6 +77,9 @@ class SimSource:
         times = first + period * np.arange(n, dtype=np.int64)
         self._next = int(times[-1] + period)
         return self._sim.sample(times, config)
+
+    def pause(self) -> None:
+        """The stream was switched off: the sensor goes on sampling."""
 
     def describe(self) -> dict:
         return {"kind": "sim", "scenario": self.scenario.name, "seed": self.seed}
@@ -97,27 +103,38 @@ class ReplaySource:
         self._i = 0
 
     def restart(self, start_usec: int = 0) -> int:
-        """Back to the first sample; the device clock starts just before it (the recording's
-        own time base)."""
+        """Back to the first sample, paused until the stream starts; the device clock starts just
+        before the recording's first sample (its own time base)."""
         self._i = 0
+        self._offset = None  # device time minus recorded time, once playing
         return int(self.recording.time_usec[0]) - 1
 
     def restart_schedule(self, now_usec: int) -> None:
         """A replay keeps the recording's own sample times."""
+
+    def resume(self, now_usec: int) -> None:
+        """The stream was switched on: play on from where the replay paused, next sample now."""
+        if not self.exhausted:
+            self._offset = now_usec - int(self.recording.time_usec[self._i])
+
+    def pause(self) -> None:
+        self._offset = None
 
     @property
     def exhausted(self) -> bool:
         return self._i >= len(self.recording)
 
     def next_time_usec(self, config: SensorConfig | None = None) -> int | None:
-        if self.exhausted:
+        """Device time of the next sample, or None while paused or finished."""
+        if self.exhausted or self._offset is None:
             return None
-        return int(self.recording.time_usec[self._i])
+        return int(self.recording.time_usec[self._i]) + self._offset
 
     def take(self, until_usec: int, config: SensorConfig | None = None) -> Recording | None:
-        if self.exhausted:
+        """The recorded samples due by device time until_usec, with their recorded times."""
+        if self.exhausted or self._offset is None:
             return None
-        stop = int(np.searchsorted(self.recording.time_usec, until_usec, side="right"))
+        stop = int(np.searchsorted(self.recording.time_usec, until_usec - self._offset, side="right"))
         if stop <= self._i:
             return None
         block = self.recording[self._i:stop]

@@ -26,7 +26,7 @@ def test_help(name):
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_emu_prints_the_port_streams_and_exits_cleanly(tmp_path, sig):
     stats_path = tmp_path / "stats.json"
-    proc = subprocess.Popen(script("razor-emu") + ["--sim", "stationary", "--speed", "5",
+    proc = subprocess.Popen(script("razor-emu") + ["--sim", "stationary", "--speed", "5", "--stream",
                                                    "--stats", str(stats_path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

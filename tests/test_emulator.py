@@ -19,13 +19,28 @@ from protocol.codec import HOST_COMPONENT, HOST_SYSTEM
 from protocol.recording import unwrap_micros32
 
 
-def connect(emu):
+def connect(emu, stream=True):
+    """mavutil on the port; with stream, start HIGHRES_IMU at every sample (off at boot)."""
     conn = mavutil.mavlink_connection(emu.path, baud=115200, dialect="common",
                                       source_system=HOST_SYSTEM, source_component=HOST_COMPONENT)
     hb = conn.wait_heartbeat(timeout=5)
     assert hb is not None, "no HEARTBEAT from the emulator"
     conn.target_component = hb.get_srcComponent()  # as MAVProxy's --target-component does
+    if stream:
+        conn.mav.command_long_send(1, 200, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                   mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 0, 0, 0, 0, 0, 0)
     return conn
+
+
+START_STREAM = Encoder(HOST_SYSTEM, HOST_COMPONENT).encode(mavlink.MAVLink_command_long_message(
+    1, 200, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 0, 0, 0, 0, 0, 0))
+
+
+def open_streaming(path):
+    """pyserial on the port, stream started with a raw COMMAND_LONG frame."""
+    port = serial.serial_for_url(path, timeout=0.05)
+    port.write(START_STREAM)
+    return port
 
 
 def recv(conn, kind, timeout=3.0, cond=lambda m: True):
@@ -50,7 +65,10 @@ def imu_samples(conn, n, timeout=5.0):
 
 def test_mavutil_gets_heartbeat_parameters_and_stream():
     with emulated_board(SimSource("stationary"), speed=1.0) as emu:
-        conn = connect(emu)
+        conn = connect(emu, stream=False)
+        assert conn.recv_match(type="HIGHRES_IMU", blocking=True, timeout=0.5) is None  # off at boot
+        conn.mav.command_long_send(1, 200, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                   mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 0, 0, 0, 0, 0, 0)
         assert conn.target_system == 1 and conn.target_component == mavlink.MAV_COMP_ID_IMU
         conn.param_fetch_all()
         got = {}
@@ -144,6 +162,10 @@ def test_reboot_restarts_the_device_clock():
                                    1, 0, 0, 0, 0, 0, 0)
         ack = recv(conn, "COMMAND_ACK", cond=lambda m: m.command == mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN)
         assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+        hb = recv(conn, "HEARTBEAT", cond=lambda m: m.system_status == mavlink.MAV_STATE_STANDBY)
+        assert hb.custom_mode == 0  # samples emitted since boot: none yet, the stream is off
+        conn.mav.command_long_send(1, 200, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                   mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 0, 0, 0, 0, 0, 0)
         recv(conn, "HIGHRES_IMU", cond=lambda m: m.time_usec < 5_000_000)
         assert emu.stats()["reboots"] == 1
         conn.close()
@@ -182,7 +204,7 @@ def _drain(emu, port, decoder, seconds):
 def test_fault_counters_reconcile_with_what_the_host_received(faults):
     with emulated_board(SimSource("stationary"), speed="max", faults=faults, seed=5,
                         params={"IMU_ODR_HZ": 1000}) as emu:
-        port = serial.serial_for_url(emu.path, timeout=0.05)
+        port = open_streaming(emu.path)
         decoder = StreamDecoder()
         msgs = _drain(emu, port, decoder, 3.0)
         stats = emu.halt()  # the device stops; what it wrote is still in the pty
@@ -209,7 +231,7 @@ def test_fault_counters_reconcile_with_what_the_host_received(faults):
 
 
 def test_nothing_hangs_when_nobody_reads():
-    with emulated_board(SimSource("stationary"), speed=20.0) as emu:
+    with emulated_board(SimSource("stationary"), speed=20.0, stream_on_boot=True) as emu:
         time.sleep(1.5)
         stats = emu.stats()
         assert emu._thread.is_alive()
@@ -222,7 +244,8 @@ def test_nothing_hangs_when_nobody_reads():
 
 def test_unplug_and_replug_repoint_the_link(tmp_path):
     link = str(tmp_path / "ttyRAZOR")
-    with emulated_board(SimSource("stationary"), speed=1.0, faults="unplug=2s/0.3s", link=link) as emu:
+    with emulated_board(SimSource("stationary"), speed=1.0, faults="unplug=2s/0.3s", link=link,
+                        stream_on_boot=True) as emu:
         first = os.readlink(link)
         seen_gone = False
         end = time.time() + 4
@@ -262,7 +285,7 @@ def test_replay_streams_the_recording(tmp_path):
     rec.to_tlog(tmp_path / "r.tlog")
     source = ReplaySource(Recording.from_tlog(tmp_path / "r.tlog"), path=str(tmp_path / "r.tlog"))
     with emulated_board(source, speed="max") as emu:
-        port = serial.serial_for_url(emu.path, timeout=0.05)
+        port = open_streaming(emu.path)
         decoder = StreamDecoder()
         msgs = _drain(emu, port, decoder, 1.5)
         port.close()
