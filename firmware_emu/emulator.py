@@ -28,6 +28,7 @@ import numpy as np
 from firmware_emu.faults import FaultInjector, FaultSpec, parse_faults
 from firmware_emu.firmware import DEFAULT_SERIAL, Firmware
 from firmware_emu.transport import PtyPort
+from protocol import codec
 
 WRITE_CHUNK = 16 * 1024
 MAX_STEP_USEC = 2_000_000  # device time advanced per loop turn at most
@@ -83,8 +84,14 @@ class Emulator:
     def path(self) -> str:
         return self.port.path
 
+    def _warm_up(self) -> None:
+        """Load the compiled frame packer now, not on the first sample (that would stall the
+        device loop for a moment and overflow its buffer)."""
+        codec.pack_records(np.zeros((1, 63), np.uint8), np.array([105]), np.zeros(1), 1, 200)
+
     def start(self) -> "Emulator":
         """Plug in and run in a background thread (the port exists when this returns)."""
+        self._warm_up()
         self.port.plug()
         self._thread = threading.Thread(target=self._run, name="razor-emu", daemon=True)
         self._thread.start()
@@ -107,6 +114,7 @@ class Emulator:
         """Run in this thread until ``stop`` is set (or ``stop()`` is called)."""
         if stop is not None:
             self._stop = stop
+        self._warm_up()
         self.port.plug()
         self._run()
         self.port.close()

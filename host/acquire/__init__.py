@@ -1,0 +1,1 @@
+"""Acquisition: the serial link, the device session, sample accounting and the logger."""

@@ -1,0 +1,163 @@
+"""Sample accounting: every lost sample counted with its cause, from what the host can see.
+
+Pure computation, fed one sample at a time (device time, host time, and the link counters at that
+moment). A gap of k sample periods in device time between two received samples is k - 1 lost
+samples, attributed in this order:
+
+- ``disconnected``: the port was gone (or the logger was not running) between the two;
+- ``crc`` / ``sequence_gap``: frames missing by MAVLink sequence number between the two (the
+  transport lost them): ``crc`` when the decoder saw CRC failures meanwhile, else ``sequence_gap``;
+- ``device_overflow``: the rest, gaps in device time without missing frames: the board dropped
+  them from its transmit buffer (the firmware sequences frames at send time and says so by
+  STATUSTEXT).
+
+The firmware's HEARTBEAT ``custom_mode`` counts samples emitted since boot; ``settle`` uses it at
+the end of a run to make the total exact (the samples lost after the last one received leave no gap
+to see). A 32-bit device clock (naive firmware) is unwrapped on the fly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from protocol.manifest import LOSS_CAUSES
+
+WRAP = 2**32
+MAX_GAP_RECORDS = 10_000
+
+
+@dataclass
+class LinkMarks:
+    """Link counters at one moment: cumulative sequence losses, CRC errors and disconnections."""
+
+    seq_lost: int = 0
+    crc_errors: int = 0
+    disconnects: int = 0
+
+
+@dataclass
+class Accounting:
+    period_usec: int
+    received: int = 0
+    lost: dict = field(default_factory=lambda: {cause: 0 for cause in LOSS_CAUSES})
+    duplicates: int = 0
+    reboots: int = 0
+    time_wraps: int = 0
+    first_usec: int | None = None
+    last_usec: int | None = None
+    gaps: list = field(default_factory=list)
+    _last_raw: int | None = None
+    _wrap_offset: int = 0
+    _marks: LinkMarks = field(default_factory=LinkMarks)
+    _fit: list = field(default_factory=lambda: [0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # n, x0, y0, sx, sy, sxx, sxy
+
+    @property
+    def lost_total(self) -> int:
+        return sum(self.lost.values())
+
+    def unwrap(self, raw_usec: int) -> int:
+        """Device time, with 32-bit wraps undone (a 64-bit clock passes unchanged)."""
+        if (self._last_raw is not None and raw_usec < WRAP and self._last_raw < WRAP
+                and self._last_raw - raw_usec > WRAP // 2):
+            self._wrap_offset += WRAP
+            self.time_wraps += 1
+        self._last_raw = raw_usec
+        return raw_usec + self._wrap_offset
+
+    def add(self, raw_usec: int, host_usec: int, marks: LinkMarks, downtime: bool = False) -> bool:
+        """One received sample; False when it is a duplicate or out of order (not to be logged).
+        downtime: the logger itself was not running before this sample (a resumed recording)."""
+        t = self.unwrap(raw_usec)
+        prev = self.last_usec
+        if prev is not None and t <= prev:
+            if prev - t > 10_000_000:  # device time went back by more than 10 s: a reboot
+                self.reboots += 1
+                self._wrap_offset = 0
+                self._last_raw = raw_usec
+                t = raw_usec
+                self.gaps.append({"host_usec": host_usec, "cause": "device_reboot", "samples": None})
+            else:
+                self.duplicates += 1
+                return False
+        elif prev is not None:
+            missing = int(round((t - prev) / self.period_usec)) - 1
+            if missing > 0:
+                self._attribute(missing, marks, downtime, prev, t, host_usec)
+        if self.first_usec is None:
+            self.first_usec = t
+        self.last_usec = t
+        self._marks = marks
+        self.received += 1
+        self._fit_point(host_usec, t)
+        return True
+
+    def _attribute(self, missing: int, marks: LinkMarks, downtime: bool, prev: int, t: int,
+                   host_usec: int) -> None:
+        before = self._marks
+        if downtime or marks.disconnects > before.disconnects:
+            cause = "disconnected"
+            self.lost[cause] += missing
+        else:
+            transport = min(missing, max(0, marks.seq_lost - before.seq_lost))
+            if transport:
+                self.lost["crc" if marks.crc_errors > before.crc_errors else "sequence_gap"] += transport
+            self.lost["device_overflow"] += missing - transport
+            cause = "device_overflow" if missing > transport else "transport"
+        if (cause != "transport" and (missing >= 10 or cause == "disconnected")
+                and len(self.gaps) < MAX_GAP_RECORDS):
+            self.gaps.append({"start_device_s": prev * 1e-6, "end_device_s": t * 1e-6,
+                              "host_usec": host_usec, "cause": cause, "samples": missing})
+
+    def new_link(self) -> None:
+        """A new link's counters start from zero."""
+        self._marks = LinkMarks()
+
+    def settle(self, emitted: int, marks: LinkMarks) -> int:
+        """Make the total exact with the device's own count of samples emitted; the difference
+        (samples lost after the last received one) goes to the transport causes or overflow.
+        Returns the correction."""
+        extra = emitted - self.received - self.lost_total
+        if extra > 0:
+            before = self._marks
+            transport = min(extra, max(0, marks.seq_lost - before.seq_lost))
+            if transport:
+                self.lost["crc" if marks.crc_errors > before.crc_errors else "sequence_gap"] += transport
+            self.lost["device_overflow"] += extra - transport
+        return extra
+
+    def _fit_point(self, host_usec: int, device_usec: int) -> None:
+        f = self._fit
+        if f[0] == 0:
+            f[1], f[2] = float(host_usec), float(device_usec)
+        x, y = host_usec - f[1], device_usec - f[2]
+        f[0] += 1
+        f[3] += x
+        f[4] += y
+        f[5] += x * x
+        f[6] += x * y
+
+    def clock(self) -> dict:
+        """Device clock rate against the host's (least squares over every sample)."""
+        n, _, _, sx, sy, sxx, sxy = self._fit
+        den = n * sxx - sx * sx
+        if n < 100 or den <= 0 or sxx / max(n, 1) < 1e12:  # under about a second of data
+            return {"device_rate_ppm": None, "samples": n}
+        slope = (n * sxy - sx * sy) / den
+        return {"device_rate_ppm": (slope - 1.0) * 1e6, "samples": n}
+
+    def state(self) -> dict:
+        """What a resumed logger needs to carry on."""
+        return {"period_usec": self.period_usec, "received": self.received, "lost": dict(self.lost),
+                "duplicates": self.duplicates, "reboots": self.reboots, "time_wraps": self.time_wraps,
+                "first_usec": self.first_usec, "last_usec": self.last_usec,
+                "last_raw": self._last_raw, "wrap_offset": self._wrap_offset}
+
+    @classmethod
+    def from_state(cls, state: dict) -> "Accounting":
+        acc = cls(period_usec=int(state["period_usec"]), received=int(state["received"]),
+                  lost=dict(state["lost"]), duplicates=int(state.get("duplicates", 0)),
+                  reboots=int(state.get("reboots", 0)), time_wraps=int(state.get("time_wraps", 0)),
+                  first_usec=state.get("first_usec"), last_usec=state.get("last_usec"))
+        acc._last_raw = state.get("last_raw")
+        acc._wrap_offset = int(state.get("wrap_offset", 0))
+        return acc

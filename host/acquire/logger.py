@@ -1,0 +1,387 @@
+"""Crash-safe acquisition to tlog + manifest.
+
+The reader thread (Link) hands every device message to the logger, which writes it to the tlog at
+once (the writer flushes at least every second and fsyncs on a period), counts samples and their
+losses (``Accounting``) and drops duplicates; the calling thread runs the session (handshake,
+configuration, stream start and stop), rewrites the manifest atomically every few seconds, and
+decides when to stop: the requested duration of device time is logged, a signal, or a write
+error (disk full). After a crash (``kill -9``) the tlog is readable up to its last flushed record and
+``resume=True`` continues the same recording: the truncated tail is cut, the accounting is carried
+on from the manifest and the tlog, and the time the logger was down is a gap.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import os
+import shutil
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from host.acquire.accounting import Accounting, LinkMarks
+from host.acquire.link import Link
+from host.acquire.session import DeviceSession, HandshakeError
+from protocol import RazorError, read_index
+from protocol.manifest import new_manifest, read_manifest, write_manifest
+from protocol.recording import HIGHRES_IMU
+from protocol.tlog import TlogWriter, trim_truncated_tail
+
+RECORD_BYTES = 8 + 12 + 63  # a tlog record of one HIGHRES_IMU, at most
+QUIET_S = 0.3  # no sample for this long: the device's buffer is drained
+DEVICE_TYPES = {"HEARTBEAT", "AUTOPILOT_VERSION", "PARAM_VALUE", "STATUSTEXT", "COMMAND_ACK",
+                "TIMESYNC", "MESSAGE_INTERVAL"}
+
+
+class LoggerError(RazorError):
+    """Output that cannot be written, a recording that cannot be resumed, too little disk."""
+
+
+@dataclass(frozen=True)
+class LogSettings:
+    out_base: str  # PATH: writes PATH.tlog and PATH.json
+    duration_s: float | None = None  # device time to log; None on resume (from the manifest)
+    params: tuple = ()  # (name, value) pairs to set on the board
+    flush_interval_s: float = 1.0
+    fsync_interval_s: float = 5.0
+    manifest_interval_s: float = 2.0
+    handshake_timeout_s: float = 3.0
+    resume: bool = False
+
+    @property
+    def tlog(self) -> str:
+        return self.out_base + ".tlog"
+
+    @property
+    def manifest(self) -> str:
+        return self.out_base + ".json"
+
+
+def utc(t: float | None = None) -> str:
+    return dt.datetime.fromtimestamp(time.time() if t is None else t, dt.timezone.utc).isoformat(
+        timespec="milliseconds").replace("+00:00", "Z")
+
+
+def out_base(path: str) -> str:
+    """PATH, PATH.tlog or PATH.json -> PATH"""
+    base, ext = os.path.splitext(path)
+    return base if ext in (".tlog", ".json") else path
+
+
+class Logger:
+    def __init__(self, url: str, settings: LogSettings, *, resolve=None, emulator=None):
+        self.url = url
+        self.settings = settings
+        self.resolve = resolve
+        self.emulator = emulator  # a callable returning the emulator's counters, or None
+        self.stop_event = threading.Event()
+        self.stop_reason: str | None = None
+        self.error: str | None = None
+        self.writer: TlogWriter | None = None
+        self.link: Link | None = None
+        self.session: DeviceSession | None = None
+        self.acc: Accounting | None = None
+        self.accepting = False
+        self._downtime_pending = False
+        self._lock = threading.Lock()
+        self._last_sample_wall = 0.0
+        self.stale_discarded = 0
+        self.info = None
+        self.manifest: dict = {}
+        self._prior = {"crc_errors": 0, "reconnects": 0, "gaps": [], "sessions": []}
+        self._counter_base: int | None = None
+        self._reconnected = threading.Event()
+        self.started_wall = time.time()
+
+    # --- preparation ----------------------------------------------------------------------
+
+    def _prepare_files(self) -> None:
+        s = self.settings
+        folder = os.path.dirname(os.path.abspath(s.tlog))
+        if not os.path.isdir(folder):
+            raise LoggerError(f"cannot write {s.tlog}: folder {folder} does not exist")
+        if not os.access(folder, os.W_OK):
+            raise LoggerError(f"cannot write {s.tlog}: folder {folder} is not writable")
+        if s.resume:
+            self._load_for_resume()
+            return
+        if os.path.exists(s.tlog):
+            raise LoggerError(f"{s.tlog} exists: continue it with --resume {s.out_base}, or choose "
+                              "another --out")
+        need = s.duration_s * 1000 * RECORD_BYTES * 1.1  # at most 1 kHz; checked again below
+        free = shutil.disk_usage(folder).free
+        if need > free:
+            raise LoggerError(f"not enough disk: {s.duration_s / 3600:.1f} h may need up to "
+                              f"{need / 1e9:.2f} GB, {free / 1e9:.2f} GB free in {folder}")
+
+    def _load_for_resume(self) -> None:
+        s = self.settings
+        if not os.path.exists(s.tlog):
+            raise LoggerError(f"cannot resume: {s.tlog} does not exist")
+        manifest = read_manifest(s.manifest)
+        if manifest["complete"]:
+            raise LoggerError(f"cannot resume: {s.manifest} says the recording is complete")
+        if "accounting" not in manifest or "requested_s" not in manifest:
+            raise LoggerError(f"cannot resume: {s.manifest} was not written by razor-log")
+        trim_truncated_tail(s.tlog)
+        self.manifest = manifest
+        self._prior = {"crc_errors": manifest["crc_errors"], "reconnects": manifest["reconnects"],
+                       "gaps": list(manifest["gaps"]), "sessions": list(manifest.get("sessions", []))}
+        self._counter_base = manifest["accounting"].get("counter_base")
+        self.acc = Accounting.from_state(manifest["accounting"])
+        self._catch_up_from_tlog()
+
+    def _catch_up_from_tlog(self) -> None:
+        """Samples written after the manifest's last rewrite: count them from the tlog itself
+        (sequence gaps from its frames' sequence numbers)."""
+        index = read_index(self.settings.tlog, warn=False)
+        rows = np.flatnonzero(index.msgid == HIGHRES_IMU)
+        if rows.size:
+            step = np.concatenate(([1], np.diff(index.seq.astype(np.int64)) & 0xFF))
+            seq_lost = np.cumsum(np.where(step == 0, 0, step - 1))[rows]
+            raw = index.payloads(rows, HIGHRES_IMU)["time_usec"].astype(np.int64)
+            host = index.host_usec[rows].astype(np.int64)
+            last_raw = self.acc.state()["last_raw"]
+            hits = np.flatnonzero(raw == last_raw) if last_raw is not None else np.array([-1])
+            start = int(hits[-1]) + 1 if hits.size else raw.size
+            base = int(seq_lost[start - 1]) if start > 0 else 0
+            for i in range(start, raw.size):
+                self.acc.add(int(raw[i]), int(host[i]), LinkMarks(seq_lost=int(seq_lost[i]) - base))
+        self.acc.new_link()
+
+    # --- the reader thread's side ---------------------------------------------------------
+
+    def _marks(self) -> LinkMarks:
+        link = self.link
+        return LinkMarks(seq_lost=link.decoder.stats.seq_lost, crc_errors=link.decoder.stats.crc_errors,
+                         disconnects=len(link.counters.gaps))
+
+    def _on_sample(self, msg, host_usec: int) -> None:
+        self._last_sample_wall = time.monotonic()
+        if not self.accepting:
+            self.stale_discarded += 1
+            return
+        with self._lock:
+            downtime, self._downtime_pending = self._downtime_pending, False
+            if self.acc.add(msg.time_usec, host_usec, self._marks(), downtime=downtime):
+                self._write(msg, host_usec)
+
+    def _on_other(self, msg, host_usec: int) -> None:
+        if msg.get_type() in DEVICE_TYPES and msg.get_srcSystem() == self.session.target[0]:
+            with self._lock:
+                self._write(msg, host_usec)
+
+    def _write(self, msg, host_usec: int) -> None:
+        if self.writer is None or self.error:
+            return
+        try:
+            self.writer.write(msg.get_msgbuf(), host_usec)
+        except OSError as exc:
+            self.error = f"cannot write {self.settings.tlog}: {exc.strerror or exc}"
+            self.stop_reason = ("disk full: " if exc.errno in (28, 27) else "write error: ") + str(exc.strerror or exc)
+            self.stop_event.set()
+
+    def _on_state(self, connected: bool, gap) -> None:
+        if connected:
+            self._reconnected.set()
+
+    # --- the run --------------------------------------------------------------------------
+
+    def run(self, progress=None) -> dict:
+        """Log until done, signalled (``stop_event``) or failed. Returns the final manifest.
+        Raises LoggerError, LinkError or HandshakeError before anything is recorded."""
+        s = self.settings
+        self._prepare_files()
+        self.accepting = s.resume  # a resumed recording takes every sample that comes
+        self._downtime_pending = s.resume
+        self.link = Link(self.url, resolve=self.resolve, on_state=self._on_state)
+        self.session = DeviceSession(self.link, on_sample=self._on_sample, on_other=self._on_other)
+        created = not s.resume
+        self.writer = TlogWriter(s.tlog, append=s.resume, flush_interval_s=s.flush_interval_s,
+                                 fsync_interval_s=s.fsync_interval_s)
+        try:
+            self.link.open()
+            self._start_session()
+        except BaseException:
+            self.writer.close()
+            self.link.close()
+            if created and (self.acc is None or self.acc.received == 0):
+                os.unlink(s.tlog)  # nothing was recorded
+            raise
+        self.session_start = utc()
+        self._write_manifest()
+        last_manifest = time.monotonic()
+        try:
+            while not self.stop_event.wait(0.2):
+                if self._done():
+                    self.stop_reason = "finished"
+                    break
+                if self._reconnected.is_set():
+                    self._reconnected.clear()
+                    self._restart_stream()
+                if time.monotonic() - last_manifest >= s.manifest_interval_s:
+                    self._write_manifest()
+                    last_manifest = time.monotonic()
+                if progress is not None:
+                    progress(self.snapshot())
+        finally:
+            self._finish()
+        if progress is not None:
+            progress(self.snapshot(), final=True)
+        return self.manifest
+
+    def _start_session(self) -> None:
+        s, sess = self.settings, self.session
+        self.info = sess.handshake(timeout=s.handshake_timeout_s)
+        if s.resume and self.manifest["device"].get("uid") not in (None, self.info.uid):
+            raise LoggerError(f"{self.url}: this board (uid {self.info.uid}) is not the one "
+                              f"{s.tlog} was recorded from (uid {self.manifest['device']['uid']})")
+        sess.set_stream(-1)
+        self._drain()
+        for name, value in s.params:
+            sess.set_param(name, value)
+        if s.params:
+            self.info.params = sess.fetch_params()
+        self.timesync = sess.timesync()
+        counter = self._emitted_counter()
+        rate = self.info.params.get("IMU_ODR_HZ", 100.0)
+        period = int(round(1e6 / rate))
+        if self.acc is None:
+            self.acc = Accounting(period_usec=period)
+            self._counter_base = counter
+        else:
+            if period != self.acc.period_usec:
+                raise LoggerError(f"cannot resume: the board now runs at {rate:g} Hz, the recording "
+                                  f"at {1e6 / self.acc.period_usec:g} Hz")
+            expected = self.acc.received + self.acc.lost_total
+            if counter is None or self._counter_base is None or (counter - self._counter_base) % 2**32 < expected:
+                self._counter_base = None  # the board restarted meanwhile: no exact total
+        self.accepting = True
+        sess.set_stream(0)
+
+    def _drain(self) -> None:
+        """Wait until the device's buffer is empty (no sample for QUIET_S). What comes meanwhile
+        is logged when accepting (a resumed recording, the end of a run), else discarded as stale
+        (left by whoever streamed before us)."""
+        self._last_sample_wall = time.monotonic()
+        end = time.monotonic() + 10.0
+        while time.monotonic() - self._last_sample_wall < QUIET_S and time.monotonic() < end:
+            time.sleep(0.05)
+
+    def _emitted_counter(self) -> int | None:
+        """Samples emitted since boot, from the next HEARTBEAT (custom_mode)."""
+        hb = self.session.wait_for(lambda m: m.get_type() == "HEARTBEAT"
+                                   and m.get_srcSystem() == self.session.target[0], 2.5)
+        return None if hb is None else int(hb.custom_mode)
+
+    def _restart_stream(self) -> None:
+        """After a reconnect: the board may have restarted; configuration and stream again."""
+        try:
+            for name, value in self.settings.params:
+                self.session.set_param(name, value)
+            self.session.set_stream(0)
+        except HandshakeError:
+            self._reconnected.set()  # try again next turn
+
+    def _done(self) -> bool:
+        acc = self.acc
+        total = self.settings.duration_s if self.settings.duration_s is not None else self.manifest["requested_s"]
+        return (acc.first_usec is not None and acc.last_usec is not None
+                and (acc.last_usec - acc.first_usec) * 1e-6 + acc.period_usec * 1e-6 >= total)
+
+    def _finish(self) -> None:
+        sess = self.session
+        try:
+            if self.link.connected and not self.error:
+                sess.set_stream(-1)
+                self._drain()
+                counter = self._emitted_counter()
+                if counter is not None and self._counter_base is not None:
+                    self.acc.settle((counter - self._counter_base) % 2**32, self._marks())
+        except HandshakeError:
+            pass
+        finally:
+            self.accepting = False
+            self.link.close()
+            with self._lock:
+                try:
+                    self.writer.close()
+                except OSError as exc:
+                    self.error = self.error or f"cannot write {self.settings.tlog}: {exc.strerror}"
+                    self.stop_reason = self.stop_reason or f"write error: {exc.strerror}"
+            trim_truncated_tail(self.settings.tlog)
+            if self.stop_reason is None:
+                self.stop_reason = "stopped"
+            self._write_manifest(final=True)
+
+    # --- reporting ------------------------------------------------------------------------
+
+    def snapshot(self) -> dict:
+        acc, link = self.acc, self.link
+        total = self.settings.duration_s if self.settings.duration_s is not None else self.manifest.get("requested_s", 0)
+        logged = 0.0 if acc.first_usec is None else (acc.last_usec - acc.first_usec) * 1e-6
+        folder = os.path.dirname(os.path.abspath(self.settings.tlog))
+        return {
+            "elapsed_s": time.time() - self.started_wall, "logged_s": logged,
+            "remaining_s": max(0.0, total - logged), "requested_s": total,
+            "samples": acc.received, "lost": acc.lost_total,
+            "rate_hz": 1e6 / acc.period_usec,
+            "crc_errors": link.decoder.stats.crc_errors + self._prior["crc_errors"],
+            "reconnects": link.counters.reconnects + self._prior["reconnects"],
+            "connected": link.connected,
+            "file_bytes": os.path.getsize(self.settings.tlog) if os.path.exists(self.settings.tlog) else 0,
+            "free_bytes": shutil.disk_usage(folder).free,
+        }
+
+    def _write_manifest(self, final: bool = False) -> None:
+        acc, link, s = self.acc, self.link, self.settings
+        requested = s.duration_s if s.duration_s is not None else self.manifest["requested_s"]
+        gaps = list(self._prior["gaps"])
+        for g in link.counters.gaps:
+            gaps.append({"start": utc(g.start), "end": utc(g.end) if g.end else None,
+                         "cause": "disconnected"})
+        for g in acc.gaps:
+            entry = dict(g)
+            entry["start"] = entry["end"] = utc(entry.pop("host_usec") * 1e-6)
+            gaps.append(entry)
+        session = {"start_utc": getattr(self, "session_start", utc()), "stop_utc": utc() if final else None,
+                   "stop_reason": self.stop_reason if final else None, "port": self.url,
+                   "timesync": getattr(self, "timesync", None)}
+        manifest = new_manifest(
+            os.path.basename(s.tlog), self.manifest.get("start_utc", getattr(self, "session_start", utc())),
+            complete=bool(final and self.stop_reason == "finished" and not self.error),
+            stop_reason=self.stop_reason if final else None,
+            stop_utc=utc() if final else None,
+            device=self.info.as_dict() if self.info else self.manifest.get("device", {}),
+            params=self.info.params if self.info else self.manifest.get("params", {}),
+            samples_received=acc.received,
+            samples_lost={"total": acc.lost_total, **acc.lost},
+            crc_errors=link.decoder.stats.crc_errors + self._prior["crc_errors"],
+            reconnects=link.counters.reconnects + self._prior["reconnects"],
+            gaps=gaps,
+            clock={**acc.clock(), "timesync": getattr(self, "timesync", None)},
+            sessions=self._prior["sessions"] + [session],
+        )
+        manifest.update({
+            "requested_s": requested, "rate_hz": 1e6 / acc.period_usec,
+            "logged_s": 0.0 if acc.first_usec is None else (acc.last_usec - acc.first_usec) * 1e-6,
+            "duplicates": acc.duplicates, "time_wraps": acc.time_wraps,
+            "device_reboots": acc.reboots, "stale_discarded": self.stale_discarded,
+            "link": link.decoder.stats.as_dict(),
+            "accounting": {**acc.state(), "counter_base": self._counter_base},
+        })
+        if self.error:
+            manifest["error"] = self.error
+        if self.emulator is not None:
+            emu = self.emulator()
+            if emu is not None:
+                manifest["emulator"] = emu
+        try:
+            write_manifest(s.manifest, manifest)
+        except OSError as exc:  # disk full: the previous manifest stays as it was
+            self.error = self.error or f"cannot write {s.manifest}: {exc.strerror}"
+            return
+        self.manifest = manifest

@@ -1,0 +1,216 @@
+"""The device session: handshake, configuration, stream control and clock sync over a Link.
+
+The session routes what the link delivers: HIGHRES_IMU to the sample sink (the logger), everything
+else to an inbox that the request/response calls below wait on. Each request is retried, since a
+byte error can eat a command or its answer.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from protocol import RazorError, params as param_table
+from protocol.codec import BOARD_COMPONENT
+from protocol.recording import HIGHRES_IMU
+
+RETRIES = 4
+REPLY_TIMEOUT_S = 0.5
+
+
+class HandshakeError(RazorError):
+    """No board answered, or what answered is not a board speaking our protocol."""
+
+
+def describe_heard(link) -> str:
+    """What a port that gave no HEARTBEAT sent, in a few words."""
+    heard = bytes(link.heard)
+    stats = link.decoder.stats
+    if not heard:
+        return "nothing at all (is the board powered and running the project's firmware?)"
+    printable = sum(32 <= b < 127 or b in (9, 10, 13) for b in heard) / len(heard)
+    if stats.messages:
+        return f"{stats.messages} MAVLink messages but no board HEARTBEAT"
+    if printable > 0.9:
+        text = heard[:60].decode("ascii", errors="replace").replace("\r", "\\r").replace("\n", "\\n")
+        return (f"ASCII text, not MAVLink: {text!r} (a board running other firmware, such as the "
+                f"SparkFun Razor AHRS sketch?)")
+    return f"{link.counters.bytes_in} bytes, none of them a MAVLink frame (starts with {heard[:16].hex(' ')})"
+
+
+@dataclass
+class DeviceInfo:
+    system: int
+    component: int
+    heartbeat: dict
+    autopilot_version: dict = field(default_factory=dict)
+    params: dict = field(default_factory=dict)
+
+    @property
+    def uid(self) -> int:
+        return int(self.autopilot_version.get("uid", 0))
+
+    def as_dict(self) -> dict:
+        return {"system": self.system, "component": self.component, "uid": self.uid,
+                "heartbeat": self.heartbeat, "autopilot_version": self.autopilot_version}
+
+
+def _fields(msg) -> dict:
+    d = msg.to_dict()
+    d.pop("mavpackettype", None)
+    return {k: (list(v) if isinstance(v, (list, tuple)) else
+                v.hex() if isinstance(v, (bytes, bytearray)) else v) for k, v in d.items()}
+
+
+class DeviceSession:
+    def __init__(self, link, on_sample=None, on_other=None):
+        self.link = link
+        self.on_sample = on_sample or (lambda msg, host_usec: None)
+        self.on_other = on_other or (lambda msg, host_usec: None)
+        self._inbox: deque = deque(maxlen=4096)
+        self._cond = threading.Condition()
+        self.target = (1, BOARD_COMPONENT)
+        self.last_heartbeat = None
+        link.on_message = self._route
+
+    def _route(self, msg, host_usec: int) -> None:
+        if msg.get_msgId() == HIGHRES_IMU:
+            self.on_sample(msg, host_usec)
+            return
+        if msg.get_type() == "HEARTBEAT" and msg.type != mavlink.MAV_TYPE_GCS:
+            self.last_heartbeat = (msg, host_usec)
+        self.on_other(msg, host_usec)
+        with self._cond:
+            self._inbox.append((msg, host_usec))
+            self._cond.notify_all()
+
+    def wait_for(self, match, timeout: float):
+        """The first message (arriving from now on) for which match(msg) is true, or None."""
+        end = time.monotonic() + timeout
+        with self._cond:
+            self._inbox.clear()
+            while True:
+                while self._inbox:
+                    msg, host_usec = self._inbox.popleft()
+                    if match(msg):
+                        return msg
+                left = end - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+
+    def _request(self, send, match, what: str, timeout: float = REPLY_TIMEOUT_S):
+        for _ in range(RETRIES):
+            with self._cond:
+                self._inbox.clear()
+            send()
+            reply = self._wait_more(match, timeout)
+            if reply is not None:
+                return reply
+        raise HandshakeError(f"{self.link.url}: no answer to {what} after {RETRIES} tries")
+
+    def _wait_more(self, match, timeout):
+        end = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                while self._inbox:
+                    msg, _ = self._inbox.popleft()
+                    if match(msg):
+                        return msg
+                left = end - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+
+    # --- handshake ------------------------------------------------------------------------
+
+    def wait_heartbeat(self, timeout: float = 3.0):
+        def board(m):
+            return m.get_type() == "HEARTBEAT" and m.type not in (mavlink.MAV_TYPE_GCS,)
+        hb = self.wait_for(board, timeout)
+        if hb is None:
+            raise HandshakeError(f"{self.link.url}: no HEARTBEAT within {timeout:g} s; heard "
+                                 f"{describe_heard(self.link)}")
+        self.target = (hb.get_srcSystem(), hb.get_srcComponent())
+        return hb
+
+    def handshake(self, timeout: float = 3.0) -> DeviceInfo:
+        """HEARTBEAT, AUTOPILOT_VERSION and every parameter."""
+        hb = self.wait_heartbeat(timeout)
+        info = DeviceInfo(self.target[0], self.target[1], _fields(hb))
+        av = self._request(
+            lambda: self.command(mavlink.MAV_CMD_REQUEST_MESSAGE,
+                                 mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, wait=False),
+            lambda m: m.get_type() == "AUTOPILOT_VERSION", "REQUEST_MESSAGE(AUTOPILOT_VERSION)")
+        info.autopilot_version = _fields(av)
+        info.params = self.fetch_params()
+        return info
+
+    def fetch_params(self) -> dict:
+        values: dict = {}
+        count = None
+        for _ in range(RETRIES):
+            with self._cond:
+                self._inbox.clear()
+            if count is None:
+                self.link.send(mavlink.MAVLink_param_request_list_message(*self.target))
+            else:
+                for index in sorted(set(range(count)) - set(values)):
+                    self.link.send(mavlink.MAVLink_param_request_read_message(*self.target, b"", index))
+            end = time.monotonic() + REPLY_TIMEOUT_S * 2
+            while time.monotonic() < end and (count is None or len(values) < count):
+                msg = self._wait_more(lambda m: m.get_type() == "PARAM_VALUE", end - time.monotonic())
+                if msg is not None:
+                    count = msg.param_count
+                    values[msg.param_index] = (param_table.decode_param_id(msg.param_id),
+                                               float(msg.param_value))
+            if count is not None and len(values) >= count:
+                return dict(values[i] for i in sorted(values))
+        raise HandshakeError(f"{self.link.url}: parameter list incomplete "
+                             f"({len(values)} of {count if count is not None else '?'})")
+
+    # --- configuration --------------------------------------------------------------------
+
+    def command(self, command: int, *params: float, wait: bool = True) -> int | None:
+        """COMMAND_LONG; with wait, returns the COMMAND_ACK result (retrying until one comes)."""
+        p = list(params) + [0.0] * (7 - len(params))
+        send = lambda: self.link.send(mavlink.MAVLink_command_long_message(*self.target, command, 0, *p))
+        if not wait:
+            send()
+            return None
+        ack = self._request(send, lambda m: m.get_type() == "COMMAND_ACK" and m.command == command,
+                            f"command {command}")
+        return ack.result
+
+    def set_param(self, name: str, value: float) -> float:
+        """PARAM_SET, confirmed by the PARAM_VALUE echo; HandshakeError if the board refuses."""
+        param = param_table.get(name)
+        value = param.validate(value)
+        echo = self._request(
+            lambda: self.link.send(mavlink.MAVLink_param_set_message(
+                *self.target, name.encode(), value, param.type)),
+            lambda m: m.get_type() == "PARAM_VALUE" and param_table.decode_param_id(m.param_id) == name,
+            f"PARAM_SET {name}")
+        if echo.param_value != value:
+            raise HandshakeError(f"{self.link.url}: the board kept {name} = {echo.param_value:g} "
+                                 f"instead of {value:g}")
+        return echo.param_value
+
+    def set_stream(self, interval_usec: int) -> None:
+        """HIGHRES_IMU interval: 0 every sample, -1 off."""
+        result = self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, HIGHRES_IMU, interval_usec)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            raise HandshakeError(f"{self.link.url}: SET_MESSAGE_INTERVAL refused (result {result})")
+
+    def timesync(self) -> dict:
+        """One TIMESYNC exchange: device clock minus host clock (s) and the round trip (s)."""
+        t0 = time.time_ns()
+        reply = self._request(lambda: self.link.send(mavlink.MAVLink_timesync_message(0, t0)),
+                              lambda m: m.get_type() == "TIMESYNC" and m.ts1 == t0 and m.tc1 != 0,
+                              "TIMESYNC")
+        t1 = time.time_ns()
+        return {"offset_s": (reply.tc1 - (t0 + t1) / 2) * 1e-9, "rtt_s": (t1 - t0) * 1e-9}

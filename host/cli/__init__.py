@@ -1,0 +1,1 @@
+"""The command-line programs of the host side: thin layers over the library."""
