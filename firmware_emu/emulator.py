@@ -7,7 +7,8 @@ exactly one counter, so tests can reconcile what the host received:
 
     samples_emitted = samples_sent + samples_damaged + samples_dropped.total + samples_pending
 
-``samples_sent`` counts HIGHRES_IMU frames written whole and undamaged; ``samples_damaged`` those
+``samples_sent`` counts HIGHRES_IMU frames written whole and undamaged (less those still unread in
+the pty when it was unplugged, which count as dropped, disconnected); ``samples_damaged`` those
 hit by an injected byte fault (lost to the host's CRC check or resync); ``samples_dropped`` those
 never written (transmit-buffer overflow, disconnected, reboot); ``samples_pending`` those still
 buffered when the emulator stopped.
@@ -66,6 +67,7 @@ class Emulator:
         self.seed = seed
         self._pending = bytearray()
         self._pending_ends: deque[int] = deque()  # absolute end offsets of intact IMU frames
+        self._sent_ends: deque[int] = deque(maxlen=4096)  # the same, written, maybe unread
         self._written = 0  # bytes written since start (absolute offset of _pending[0])
         self.samples_sent = 0
         self.samples_damaged = 0
@@ -195,6 +197,7 @@ class Emulator:
             return
         out = self.injector.unplugged(t_usec)
         if out and self.port.plugged:
+            self._settle_pty()
             self._cut_pending()
             self.firmware.disconnect()
             self.port.unplug()
@@ -205,8 +208,31 @@ class Emulator:
             self.port.plug()
             self.firmware.reconnect()
 
+    def _settle_pty(self, timeout_s: float = 0.5) -> None:
+        """Before an unplug, give a reading host a moment to take what is in the pty, so that
+        the count of frames lost with it is exact: data in the kernel's flip buffers is invisible
+        to FIONREAD until the line discipline takes it in. A host that does not read leaves
+        FIONREAD's figure, a lower bound."""
+        end = time.monotonic() + timeout_s
+        quiet_since = None
+        while time.monotonic() < end:
+            now = time.monotonic()
+            if self.port.unread():
+                quiet_since = None
+            elif quiet_since is None:
+                quiet_since = now
+            elif now - quiet_since >= 0.02:  # the kernel's flip-buffer work has run by now
+                return
+            time.sleep(0.002)
+
     def _cut_pending(self) -> None:
-        self.samples_cut += len(self._pending_ends)
+        """The port vanishes: frames not written, and frames written but still unread in the
+        pty, never reach the host."""
+        boundary = self._written - self.port.unread()
+        unread = sum(1 for end in self._sent_ends if end > boundary)
+        self.samples_sent -= unread
+        self.samples_cut += unread + len(self._pending_ends)
+        self._sent_ends.clear()
         self._written += len(self._pending)
         self._pending.clear()
         self._pending_ends.clear()
@@ -229,7 +255,7 @@ class Emulator:
                 del self._pending[:n]
                 self._written += n
                 while self._pending_ends and self._pending_ends[0] <= self._written:
-                    self._pending_ends.popleft()
+                    self._sent_ends.append(self._pending_ends.popleft())
                     self.samples_sent += 1
             if self._pending:
                 return  # the port is full

@@ -9,9 +9,11 @@ unplugging closes the pty (the host sees EIO / a hangup) and removes the link un
 
 from __future__ import annotations
 
+import array
 import errno
 import fcntl
 import os
+import termios
 import tty
 
 from protocol import RazorError
@@ -62,6 +64,14 @@ class PtyPort:
             except OSError as exc:
                 self.unplug()
                 raise TransportError(f"cannot create link {self.link}: {exc.strerror}") from None
+
+    def unread(self) -> int:
+        """Bytes written that the host has not read yet (they die with the pty on an unplug)."""
+        if self._slave is None:
+            return 0
+        buf = array.array("i", [0])
+        fcntl.ioctl(self._slave, termios.FIONREAD, buf)
+        return buf[0]
 
     def unplug(self) -> None:
         """The cable is pulled: the link vanishes and the pty closes."""

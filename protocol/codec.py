@@ -112,13 +112,18 @@ class StreamDecoder:
         return len(self._buf) - self._pos
 
     def feed(self, data: bytes) -> list[mavlink.MAVLink_message]:
+        return list(self.feed_iter(data))
+
+    def feed_iter(self, data: bytes) -> Iterator[mavlink.MAVLink_message]:
+        """Like feed, but yields each message as it is decoded, so that ``stats`` read by the
+        consumer are the counters as of that message (a gap is seen at the frame after it)."""
         self.stats.bytes_in += len(data)
         self._buf += data
         return self._parse(final=False)
 
     def finish(self) -> list[mavlink.MAVLink_message]:
         """End of stream: resolve what is pending (an incomplete frame becomes discarded bytes)."""
-        return self._parse(final=True)
+        return list(self._parse(final=True))
 
     def _reject(self, start: int, claimed: int) -> None:
         """The candidate frame at start failed; drop its first byte and rescan after it."""
@@ -140,11 +145,19 @@ class StreamDecoder:
         self.stats.discarded_bytes += 1
         self._pos = start + 1
 
-    def _parse(self, final: bool) -> list[mavlink.MAVLink_message]:
+    def _parse(self, final: bool) -> Iterator[mavlink.MAVLink_message]:
         buf = self._buf
-        out: list[mavlink.MAVLink_message] = []
         stats = self.stats
         n = len(buf)
+        try:
+            yield from self._frames(buf, n, final, stats)
+        finally:
+            if self._pos:
+                del buf[: self._pos]
+                self._base += self._pos
+                self._pos = 0
+
+    def _frames(self, buf, n, final, stats):
         while self._pos < n:
             pos = self._pos
             if buf[pos] in _MAGICS:
@@ -201,12 +214,7 @@ class StreamDecoder:
             stats.messages += 1
             stats.frame_bytes += length
             self._track(msg._header)
-            out.append(msg)
-        if self._pos:
-            del buf[: self._pos]
-            self._base += self._pos
-            self._pos = 0
-        return out
+            yield msg
 
     def _track(self, header) -> None:
         key = (header.srcSystem, header.srcComponent)

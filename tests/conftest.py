@@ -36,3 +36,8 @@ def script(name):
     path = os.path.join(sysconfig.get_path("scripts"), name)
     assert os.path.exists(path), f"{name} is not installed: pip install -e '.[test]'"
     return [path]
+
+
+def pytest_addoption(parser):
+    parser.addoption("--device-port", default=None,
+                     help="run tests/device against a real Razor M0 on this port instead of the emulator")

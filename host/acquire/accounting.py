@@ -113,8 +113,10 @@ class Accounting:
         self._marks = LinkMarks()
 
     def settle(self, emitted: int, marks: LinkMarks) -> int:
-        """Make the total exact with the device's own count of samples emitted; the difference
-        (samples lost after the last received one) goes to the transport causes or overflow.
+        """Make the total exact with the device's own count of samples emitted. A positive
+        difference (samples lost after the last received one leave no gap to see) goes to the
+        transport causes or overflow; a negative one (gap time in which the device emitted
+        nothing, e.g. its stream was off) is taken back from ``disconnected``, then overflow.
         Returns the correction."""
         extra = emitted - self.received - self.lost_total
         if extra > 0:
@@ -123,6 +125,11 @@ class Accounting:
             if transport:
                 self.lost["crc" if marks.crc_errors > before.crc_errors else "sequence_gap"] += transport
             self.lost["device_overflow"] += extra - transport
+        excess = -extra
+        for cause in ("disconnected", "device_overflow", "sequence_gap", "crc"):
+            take = min(max(excess, 0), self.lost[cause])
+            self.lost[cause] -= take
+            excess -= take
         return extra
 
     def _fit_point(self, host_usec: int, device_usec: int) -> None:

@@ -25,6 +25,7 @@ from protocol.codec import HOST_COMPONENT, HOST_SYSTEM
 HEARD_KEEP = 256  # raw bytes kept to say what a port that is not a board is sending
 BACKOFF_S = (0.05, 1.0)
 READ_TIMEOUT_S = 0.02
+READ_CHUNK = 4096  # small reads: a crash of the logger loses at most one chunk it was decoding
 
 
 class LinkError(RazorError):
@@ -32,12 +33,25 @@ class LinkError(RazorError):
 
 
 def open_port(url: str, baud: int = 115200):
-    """Open a port the same way for every kind; LinkError says why it could not be."""
+    """Open a port the same way for every kind; LinkError says why it could not be.
+
+    Unlike pyserial's default, what the kernel already holds for us is kept: after a replug or a
+    crash of the logger it is the continuation of the recording (the logger itself decides what
+    is stale at the start of a run).
+    """
     if baud == 1200:
         raise LinkError("refusing 1200 baud: opening the Razor's port at 1200 baud reboots it "
                         "into its bootloader")
     try:
-        return serial.serial_for_url(url, baudrate=baud, timeout=READ_TIMEOUT_S, write_timeout=1.0)
+        port = serial.serial_for_url(url, baudrate=baud, timeout=READ_TIMEOUT_S, write_timeout=1.0,
+                                     do_not_open=True)
+        if hasattr(port, "_reset_input_buffer"):  # a posix port: its open() flushes the input
+            port._reset_input_buffer = lambda: None
+            port.open()
+            del port._reset_input_buffer
+        else:
+            port.open()
+        return port
     except serial.SerialException as exc:
         cause = exc.__context__ if isinstance(exc.__context__, OSError) else None
         code = getattr(cause, "errno", None) or getattr(exc, "errno", None)
@@ -78,11 +92,13 @@ class Link:
 
     def __init__(self, url: str, *, baud: int = 115200,
                  on_message: Callable | None = None, on_state: Callable | None = None,
-                 resolve: Callable[[], str] | None = None, clock=time.time):
+                 resolve: Callable[[], str] | None = None, clock=time.time,
+                 on_chunk_end: Callable | None = None):
         self.url = url
         self.baud = baud
         self.on_message = on_message or (lambda msg, host_usec: None)
         self.on_state = on_state or (lambda connected, gap: None)
+        self.on_chunk_end = on_chunk_end or (lambda: None)
         self._resolve = resolve
         self._clock = clock
         self.decoder = StreamDecoder()
@@ -150,7 +166,7 @@ class Link:
     def _reader(self) -> None:
         while not self._stop.is_set():
             try:
-                data = self._port.read(65536)
+                data = self._port.read(READ_CHUNK)
             except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
                 self._reconnect(f"port lost: {exc}")
                 continue
@@ -160,8 +176,9 @@ class Link:
             self.counters.bytes_in += len(data)
             if len(self.heard) < HEARD_KEEP:
                 self.heard += data[: HEARD_KEEP - len(self.heard)]
-            for msg in self.decoder.feed(data):
+            for msg in self.decoder.feed_iter(data):
                 self.on_message(msg, host_usec)
+            self.on_chunk_end()
 
     def _reconnect(self, reason: str) -> None:
         self._connected.clear()

@@ -13,6 +13,7 @@ on from the manifest and the tlog, and the time the logger was down is a gap.
 from __future__ import annotations
 
 import datetime as dt
+import errno
 import os
 import shutil
 import threading
@@ -95,6 +96,7 @@ class Logger:
         self._counter_base: int | None = None
         self._reconnected = threading.Event()
         self.started_wall = time.time()
+        self.params_to_set = settings.params
 
     # --- preparation ----------------------------------------------------------------------
 
@@ -131,6 +133,7 @@ class Logger:
         self._prior = {"crc_errors": manifest["crc_errors"], "reconnects": manifest["reconnects"],
                        "gaps": list(manifest["gaps"]), "sessions": list(manifest.get("sessions", []))}
         self._counter_base = manifest["accounting"].get("counter_base")
+        self.params_to_set = tuple(tuple(p) for p in manifest.get("requested_params", ()))
         self.acc = Accounting.from_state(manifest["accounting"])
         self._catch_up_from_tlog()
 
@@ -180,9 +183,24 @@ class Logger:
         try:
             self.writer.write(msg.get_msgbuf(), host_usec)
         except OSError as exc:
-            self.error = f"cannot write {self.settings.tlog}: {exc.strerror or exc}"
-            self.stop_reason = ("disk full: " if exc.errno in (28, 27) else "write error: ") + str(exc.strerror or exc)
-            self.stop_event.set()
+            self._write_failed(exc)
+
+    def _write_failed(self, exc: OSError) -> None:
+        """ENOSPC or EFBIG (a full disk or a file size limit): stop, keeping what was written."""
+        self.error = f"cannot write {self.settings.tlog}: {exc.strerror or exc}"
+        full = exc.errno in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+        self.stop_reason = ("disk full: " if full else "write error: ") + str(exc.strerror or exc)
+        self.stop_event.set()
+
+    def _flush(self) -> None:
+        """After each chunk read from the port: hand the records to the OS, so that a crash of
+        this process loses at most the chunk it was decoding."""
+        with self._lock:
+            if self.writer is not None and not self.error:
+                try:
+                    self.writer.flush()
+                except OSError as exc:
+                    self._write_failed(exc)
 
     def _on_state(self, connected: bool, gap) -> None:
         if connected:
@@ -197,7 +215,8 @@ class Logger:
         self._prepare_files()
         self.accepting = s.resume  # a resumed recording takes every sample that comes
         self._downtime_pending = s.resume
-        self.link = Link(self.url, resolve=self.resolve, on_state=self._on_state)
+        self.link = Link(self.url, resolve=self.resolve, on_state=self._on_state,
+                         on_chunk_end=self._flush)
         self.session = DeviceSession(self.link, on_sample=self._on_sample, on_other=self._on_other)
         created = not s.resume
         self.writer = TlogWriter(s.tlog, append=s.resume, flush_interval_s=s.flush_interval_s,
@@ -239,11 +258,13 @@ class Logger:
         if s.resume and self.manifest["device"].get("uid") not in (None, self.info.uid):
             raise LoggerError(f"{self.url}: this board (uid {self.info.uid}) is not the one "
                               f"{s.tlog} was recorded from (uid {self.manifest['device']['uid']})")
-        sess.set_stream(-1)
-        self._drain()
-        for name, value in s.params:
+        if not s.resume:
+            # whoever streamed before us left samples that belong to no recording: stop, drain
+            sess.set_stream(-1)
+            self._drain()
+        for name, value in self.params_to_set:
             sess.set_param(name, value)
-        if s.params:
+        if self.params_to_set:
             self.info.params = sess.fetch_params()
         self.timesync = sess.timesync()
         counter = self._emitted_counter()
@@ -280,7 +301,7 @@ class Logger:
     def _restart_stream(self) -> None:
         """After a reconnect: the board may have restarted; configuration and stream again."""
         try:
-            for name, value in self.settings.params:
+            for name, value in self.params_to_set:
                 self.session.set_param(name, value)
             self.session.set_stream(0)
         except HandshakeError:
@@ -366,7 +387,8 @@ class Logger:
             sessions=self._prior["sessions"] + [session],
         )
         manifest.update({
-            "requested_s": requested, "rate_hz": 1e6 / acc.period_usec,
+            "requested_s": requested, "requested_params": [list(p) for p in self.params_to_set],
+            "rate_hz": 1e6 / acc.period_usec,
             "logged_s": 0.0 if acc.first_usec is None else (acc.last_usec - acc.first_usec) * 1e-6,
             "duplicates": acc.duplicates, "time_wraps": acc.time_wraps,
             "device_reboots": acc.reboots, "stale_discarded": self.stale_discarded,

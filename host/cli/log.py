@@ -166,9 +166,9 @@ def main(argv=None) -> int:
     try:
         duration = _duration(args)
         if args.resume:
-            if duration is not None:
-                raise RazorError("--resume continues to the duration the recording was started with; "
-                                 "give no --hours/--minutes/--seconds")
+            if duration is not None or args.rate or args.gyro_fsr or args.accel_fsr:
+                raise RazorError("--resume continues with the duration and settings the recording was "
+                                 "started with; give no --hours/--minutes/--seconds/--rate/--*-fsr")
             base = out_base(args.resume)
         else:
             if duration is None:
