@@ -1,41 +1,11 @@
-import numpy as np
 import pytest
 
-from protocol import Recording
-from protocol.recording import IMU_FIELDS, MAG_FIELDS
-
-
-def make_recording(n=500, rate_hz=100.0, truth=True, seed=0, t0_usec=1_000_000, meta=None):
-    """A small synthetic recording (random but finite values) for file round trips."""
-    rng = np.random.default_rng(seed)
-    t = t0_usec + np.round(np.arange(n) * 1e6 / rate_hz).astype(np.int64)
-    fields = np.full(n, IMU_FIELDS, np.uint16)
-    fields[1::2] &= ~np.uint16(MAG_FIELDS)  # magnetometer at half rate
-    q = None
-    if truth:
-        q = rng.normal(size=(n, 4))
-        q /= np.linalg.norm(q, axis=1, keepdims=True)
-        q[n // 3:n // 3 + 5] = np.nan  # a truth dropout
-    return Recording(time_usec=t, gyro=rng.normal(0, 0.1, (n, 3)),
-                     accel=rng.normal(0, 0.1, (n, 3)) + [0, 0, -9.81],
-                     mag=rng.normal(0, 0.01, (n, 3)) + [0.2, 0.0, 0.4],
-                     temperature=25 + rng.normal(0, 0.1, n), fields_updated=fields, truth_q=q,
-                     meta=meta if meta is not None else {"params": {"IMU_ODR_HZ": rate_hz}})
+from helpers import make_recording
 
 
 @pytest.fixture
 def recording():
     return make_recording()
-
-
-def script(name):
-    """The installed console script ``name`` of this environment, as an argv prefix."""
-    import os
-    import sysconfig
-
-    path = os.path.join(sysconfig.get_path("scripts"), name)
-    assert os.path.exists(path), f"{name} is not installed: pip install -e '.[test]'"
-    return [path]
 
 
 def pytest_addoption(parser):

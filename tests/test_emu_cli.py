@@ -9,7 +9,7 @@ import time
 import pytest
 import serial
 
-from conftest import script
+from helpers import script
 from protocol import StreamDecoder
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from conftest import script
+from helpers import script
 from firmware_emu.cli import simulate
 from firmware_emu.motion import SCENARIOS, EarthField, kinematics
 from firmware_emu.sensor_model import (MagErrors, SensorConfig, SensorModel, SensorSimulator,

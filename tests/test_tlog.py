@@ -10,7 +10,7 @@ from hypothesis import given, settings, strategies as st
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega, common as mavlink
 
-from conftest import make_recording
+from helpers import make_recording
 from protocol import Recording, RecordingError, TlogError, TlogWarning, TlogWriter, read_index
 from protocol.codec import Encoder
 from protocol.recording import MAG_FIELDS, unwrap_micros32

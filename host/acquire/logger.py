@@ -16,6 +16,7 @@ import datetime as dt
 import errno
 import os
 import shutil
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -105,8 +106,12 @@ class Logger:
         folder = os.path.dirname(os.path.abspath(s.tlog))
         if not os.path.isdir(folder):
             raise LoggerError(f"cannot write {s.tlog}: folder {folder} does not exist")
-        if not os.access(folder, os.W_OK):
-            raise LoggerError(f"cannot write {s.tlog}: folder {folder} is not writable")
+        try:  # os.access says yes to root even where a file cannot be created: try it
+            probe = tempfile.NamedTemporaryFile(dir=folder, prefix=".razor-log-probe-")
+            probe.close()
+        except OSError as exc:
+            raise LoggerError(f"cannot write {s.tlog}: folder {folder} is not writable "
+                              f"({exc.strerror or exc})") from None
         if s.resume:
             self._load_for_resume()
             return
@@ -219,14 +224,17 @@ class Logger:
                          on_chunk_end=self._flush)
         self.session = DeviceSession(self.link, on_sample=self._on_sample, on_other=self._on_other)
         created = not s.resume
-        self.writer = TlogWriter(s.tlog, append=s.resume, flush_interval_s=s.flush_interval_s,
-                                 fsync_interval_s=s.fsync_interval_s)
+        try:
+            self.writer = TlogWriter(s.tlog, append=s.resume, flush_interval_s=s.flush_interval_s,
+                                     fsync_interval_s=s.fsync_interval_s)
+        except OSError as exc:
+            raise LoggerError(f"cannot write {s.tlog}: {exc.strerror or exc}") from None
         try:
             self.link.open()
             self._start_session()
         except BaseException:
+            self.link.close()  # the reader thread first: it writes to the tlog
             self.writer.close()
-            self.link.close()
             if created and (self.acc is None or self.acc.received == 0):
                 os.unlink(s.tlog)  # nothing was recorded
             raise

@@ -3,15 +3,13 @@ or a real Razor M0 with ``pytest --device-port /dev/ttyACM0``. Tests that need t
 counters or injected faults skip on a real board."""
 
 import json
-import os
 import signal
 import subprocess
-import time
 from dataclasses import dataclass
 
 import pytest
 
-from conftest import script
+from helpers import script
 
 
 @dataclass
@@ -61,25 +59,3 @@ def device_factory(request, tmp_path):
         if dev.proc.poll() is None:
             dev.proc.kill()
             dev.proc.wait()
-
-
-def run_log(argv, timeout=600, **kw):
-    return subprocess.run(script("razor-log") + argv, capture_output=True, text=True,
-                          timeout=timeout, **kw)
-
-
-def wait_for(predicate, timeout, what):
-    end = time.time() + timeout
-    while time.time() < end:
-        if predicate():
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
-def read_json(path):
-    try:
-        with open(path) as f:
-            return json.load(f)
-    except (OSError, ValueError):
-        return None

@@ -1,0 +1,65 @@
+"""Loss accounting, fed by hand: gaps in device time attributed to their causes, the 32-bit clock
+unwrapped, duplicates dropped, the device's own count making the total exact."""
+
+from host.acquire.accounting import Accounting, LinkMarks
+
+
+def feed(acc, times, marks=None):
+    marks = marks or {}
+    return [acc.add(t, 1_000_000 + t, marks.get(i, LinkMarks())) for i, t in enumerate(times)]
+
+
+def test_each_gap_gets_its_cause():
+    acc = Accounting(period_usec=10_000)
+    times = [0, 10_000, 50_000, 60_000, 100_000, 110_000, 200_000]
+    marks = {2: LinkMarks(seq_lost=3, crc_errors=1),      # 3 lost frames, CRC seen: crc
+             3: LinkMarks(seq_lost=3, crc_errors=1),
+             4: LinkMarks(seq_lost=5, crc_errors=1),      # 3 missing, 2 by sequence: 2 seq + 1 overflow
+             5: LinkMarks(seq_lost=5, crc_errors=1),
+             6: LinkMarks(seq_lost=5, crc_errors=1, disconnects=1)}  # 8 missing while unplugged
+    assert all(feed(acc, times, marks))
+    assert acc.lost == {"crc": 3, "sequence_gap": 2, "device_overflow": 1, "disconnected": 8}
+    assert acc.received == 7 and acc.lost_total == 14
+    assert (acc.last_usec - acc.first_usec) // 10_000 + 1 == acc.received + acc.lost_total
+
+
+def test_duplicates_are_dropped_and_a_reboot_is_noticed():
+    acc = Accounting(period_usec=10_000)
+    assert feed(acc, [0, 10_000, 10_000, 5_000, 20_000]) == [True, True, False, False, True]
+    assert acc.duplicates == 2
+    acc.add(30_000_000, 0, LinkMarks())
+    assert acc.add(10_000, 0, LinkMarks())  # back by 30 s: the board restarted
+    assert acc.reboots == 1
+
+
+def test_a_32_bit_clock_is_unwrapped():
+    acc = Accounting(period_usec=10_000)
+    start = 2**32 - 30_000
+    feed(acc, [(start + k * 10_000) % 2**32 for k in range(6)])
+    assert acc.time_wraps == 1 and acc.lost_total == 0 and acc.last_usec == start + 50_000
+
+
+def test_settle_makes_the_total_exact_both_ways():
+    acc = Accounting(period_usec=10_000)
+    feed(acc, [0, 10_000, 20_000])
+    assert acc.settle(5, LinkMarks(seq_lost=2, crc_errors=1)) == 2  # two lost after the last one
+    assert acc.lost == {"crc": 2, "sequence_gap": 0, "device_overflow": 0, "disconnected": 0}
+    acc2 = Accounting(period_usec=10_000)
+    feed(acc2, [0, 100_000], {1: LinkMarks(disconnects=1)})  # 9 'lost', but the stream was off
+    acc2.settle(2, LinkMarks(disconnects=1))
+    assert acc2.lost_total == 0
+
+
+def test_state_round_trip_for_resume():
+    acc = Accounting(period_usec=10_000)
+    feed(acc, [0, 10_000, 40_000])
+    again = Accounting.from_state(acc.state())
+    assert again.state() == acc.state()
+    assert again.add(50_000, 0, LinkMarks()) and again.received == 4
+
+
+def test_clock_rate_from_host_and_device_times():
+    acc = Accounting(period_usec=10_000)
+    for k in range(2000):  # the device clock runs 50 ppm fast
+        acc.add(int(k * 10_000 * (1 + 50e-6)), k * 10_000, LinkMarks())
+    assert abs(acc.clock()["device_rate_ppm"] - 50) < 1
