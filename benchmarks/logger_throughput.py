@@ -36,14 +36,32 @@ def emulator(speed, rate, folder):
     return proc, link
 
 
-def run_timed(argv):
-    """Run a command; its wall time and its own CPU time (user + system)."""
+def _cpu_s(pid):
+    """User + system CPU seconds of a running process, from /proc."""
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def run_timed(argv, tlog):
+    """Run a logger; its CPU over wall time once it is logging (start-up excluded: from its first
+    recorded sample to its last look before exit), and over the whole run."""
     t0 = time.perf_counter()
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    first = last = None
+    while proc.poll() is None:
+        try:
+            reading = (time.perf_counter(), _cpu_s(proc.pid))
+        except (OSError, IndexError):
+            break
+        if first is None and os.path.exists(tlog) and os.path.getsize(tlog) > 20_000:
+            first = reading
+        last = reading
+        time.sleep(0.5)
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t0
     assert os.waitstatus_to_exitcode(status) == 0, proc.stderr.read()
-    return wall, usage.ru_utime + usage.ru_stime
+    steady = (last[1] - first[1]) / (last[0] - first[0]) if first and last and last[0] > first[0] else float("nan")
+    return wall, (usage.ru_utime + usage.ru_stime) / wall, steady
 
 
 def samples_and_rate(tlog):
@@ -87,7 +105,7 @@ def measure(kind, speed, rate, seconds, folder):
                     "--out", out[:-5]]
         else:
             argv = [sys.executable, __file__, "--mavutil-logger", link, str(seconds), out]
-        wall, cpu = run_timed(argv)
+        wall, cpu_all, cpu_steady = run_timed(argv, out)
     finally:
         emu.terminate()
         emu.wait()
@@ -96,7 +114,8 @@ def measure(kind, speed, rate, seconds, folder):
     for f in (out, out[:-5] + ".json"):
         if os.path.exists(f):
             os.unlink(f)
-    return {"samples": n, "rate": rx_rate, "lost": lost, "cpu_fraction": cpu / wall, "wall": wall}
+    return {"samples": n, "rate": rx_rate, "lost": lost, "cpu_all": cpu_all, "cpu_steady": cpu_steady,
+            "wall": wall}
 
 
 def main():
@@ -104,6 +123,7 @@ def main():
     ap.add_argument("--fast-seconds", type=float, default=300)
     ap.add_argument("--cpu-seconds", type=float, default=60)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--skip-fast", action="store_true", help="only the CPU measurement")
     ap.add_argument("--mavutil-logger", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.mavutil_logger:
@@ -111,18 +131,20 @@ def main():
         mavutil_logger(port, float(seconds), out)
         return
     folder = tempfile.mkdtemp(prefix="razor-bench-log-")
-    print(f"1. emulator at --speed max, 1 kHz, {args.fast_seconds:g} s of device time per run, "
-          f"{args.repeat} runs")
-    for kind in ("razor-log", "mavutil"):
+    for kind in ("razor-log", "mavutil") if not args.skip_fast else ():
+        if kind == "razor-log":
+            print(f"1. emulator at --speed max, 1 kHz, {args.fast_seconds:g} s of device time per "
+                  f"run, {args.repeat} runs")
         runs = [measure(kind, "max", 1000, args.fast_seconds, folder) for _ in range(args.repeat)]
         print(f"   {kind:9s}: median {np.median([r['rate'] for r in runs]):,.0f} samples/s, "
               f"lost {[r['lost'] for r in runs]}")
     print(f"2. emulator at --speed 1, 100 Hz, {args.cpu_seconds:g} s per run, {args.repeat} runs")
     for kind in ("razor-log", "mavutil"):
         runs = [measure(kind, 1, 100, args.cpu_seconds, folder) for _ in range(args.repeat)]
-        print(f"   {kind:9s}: median CPU {100 * np.median([r['cpu_fraction'] for r in runs]):.2f} % "
-              f"of one core (wall {np.median([r['wall'] for r in runs]):.1f} s, including start-up), "
-              f"lost {[r['lost'] for r in runs]}")
+        print(f"   {kind:9s}: median CPU while logging {100 * np.median([r['cpu_steady'] for r in runs]):.2f} % "
+              f"of one core; over the whole run with start-up "
+              f"{100 * np.median([r['cpu_all'] for r in runs]):.2f} % "
+              f"(wall {np.median([r['wall'] for r in runs]):.1f} s), lost {[r['lost'] for r in runs]}")
     os.rmdir(folder)
 
 

@@ -201,14 +201,14 @@ class Emulator:
             self._cut_pending()
             self.firmware.disconnect()
             self.port.unplug()
-            self._unplugged_since = wall
+            self._unplugged_since = time.monotonic()
         elif not out and not self.port.plugged:
             if wall - self._unplugged_since < UNPLUG_MIN_WALL_S:
                 return
             self.port.plug()
             self.firmware.reconnect()
 
-    def _settle_pty(self, timeout_s: float = 0.5) -> None:
+    def _settle_pty(self, timeout_s: float = 0.1) -> None:
         """Before an unplug, give a reading host a moment to take what is in the pty, so that
         the count of frames lost with it is exact: data in the kernel's flip buffers is invisible
         to FIONREAD until the line discipline takes it in. A host that does not read leaves

@@ -27,9 +27,14 @@ def connect(emu, stream=True):
     assert hb is not None, "no HEARTBEAT from the emulator"
     conn.target_component = hb.get_srcComponent()  # as MAVProxy's --target-component does
     if stream:
-        conn.mav.command_long_send(1, 200, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                   mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 0, 0, 0, 0, 0, 0)
+        set_interval(conn, 0)
     return conn
+
+
+def set_interval(conn, interval_us):
+    """MAV_CMD_SET_MESSAGE_INTERVAL for HIGHRES_IMU: 0 every sample, -1 off."""
+    conn.mav.command_long_send(1, 200, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                               mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, interval_us, 0, 0, 0, 0, 0)
 
 
 START_STREAM = Encoder(HOST_SYSTEM, HOST_COMPONENT).encode(mavlink.MAVLink_command_long_message(
@@ -67,8 +72,7 @@ def test_mavutil_gets_heartbeat_parameters_and_stream():
     with emulated_board(SimSource("stationary"), speed=1.0) as emu:
         conn = connect(emu, stream=False)
         assert conn.recv_match(type="HIGHRES_IMU", blocking=True, timeout=0.5) is None  # off at boot
-        conn.mav.command_long_send(1, 200, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                   mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 0, 0, 0, 0, 0, 0)
+        set_interval(conn, 0)
         assert conn.target_system == 1 and conn.target_component == mavlink.MAV_COMP_ID_IMU
         conn.param_fetch_all()
         got = {}
@@ -114,8 +118,7 @@ def test_param_set_takes_effect_and_reads_back():
 def test_rate_changes_are_measured_on_the_stream():
     with emulated_board(SimSource("stationary"), speed=1.0) as emu:
         conn = connect(emu)
-        conn.mav.command_long_send(1, 200, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                   mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 50_000, 0, 0, 0, 0, 0)
+        set_interval(conn, 50_000)
         ack = recv(conn, "COMMAND_ACK")
         assert ack.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and ack.result == mavlink.MAV_RESULT_ACCEPTED
         samples = imu_samples(conn, 12)
@@ -124,8 +127,7 @@ def test_rate_changes_are_measured_on_the_stream():
                                    mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 0, 0, 0, 0, 0, 0)
         assert recv(conn, "MESSAGE_INTERVAL").interval_us == 50_000
         # the sensor rate itself: 200 Hz, the message interval back to every sample
-        conn.mav.command_long_send(1, 200, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                   mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 0, 0, 0, 0, 0, 0)
+        set_interval(conn, 0)
         conn.param_set_send("IMU_ODR_HZ", 200)
         recv(conn, "PARAM_VALUE", cond=lambda m: m.param_id == "IMU_ODR_HZ" and m.param_value == 200)
         time.sleep(0.2)
@@ -164,8 +166,7 @@ def test_reboot_restarts_the_device_clock():
         assert ack.result == mavlink.MAV_RESULT_ACCEPTED
         hb = recv(conn, "HEARTBEAT", cond=lambda m: m.system_status == mavlink.MAV_STATE_STANDBY)
         assert hb.custom_mode == 0  # samples emitted since boot: none yet, the stream is off
-        conn.mav.command_long_send(1, 200, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                   mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 0, 0, 0, 0, 0, 0)
+        set_interval(conn, 0)
         recv(conn, "HIGHRES_IMU", cond=lambda m: m.time_usec < 5_000_000)
         assert emu.stats()["reboots"] == 1
         conn.close()

@@ -45,6 +45,7 @@ class Accounting:
     time_wraps: int = 0
     first_usec: int | None = None
     last_usec: int | None = None
+    last_host_usec: int | None = None
     gaps: list = field(default_factory=list)
     _last_raw: int | None = None
     _wrap_offset: int = 0
@@ -86,6 +87,7 @@ class Accounting:
         if self.first_usec is None:
             self.first_usec = t
         self.last_usec = t
+        self.last_host_usec = host_usec
         self._marks = marks
         self.received += 1
         self._fit_point(host_usec, t)
@@ -157,6 +159,7 @@ class Accounting:
         return {"period_usec": self.period_usec, "received": self.received, "lost": dict(self.lost),
                 "duplicates": self.duplicates, "reboots": self.reboots, "time_wraps": self.time_wraps,
                 "first_usec": self.first_usec, "last_usec": self.last_usec,
+                "last_host_usec": self.last_host_usec,
                 "last_raw": self._last_raw, "wrap_offset": self._wrap_offset}
 
     @classmethod
@@ -164,7 +167,8 @@ class Accounting:
         acc = cls(period_usec=int(state["period_usec"]), received=int(state["received"]),
                   lost=dict(state["lost"]), duplicates=int(state.get("duplicates", 0)),
                   reboots=int(state.get("reboots", 0)), time_wraps=int(state.get("time_wraps", 0)),
-                  first_usec=state.get("first_usec"), last_usec=state.get("last_usec"))
+                  first_usec=state.get("first_usec"), last_usec=state.get("last_usec"),
+                  last_host_usec=state.get("last_host_usec"))
         acc._last_raw = state.get("last_raw")
         acc._wrap_offset = int(state.get("wrap_offset", 0))
         return acc

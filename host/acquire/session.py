@@ -89,19 +89,10 @@ class DeviceSession:
             self._cond.notify_all()
 
     def wait_for(self, match, timeout: float):
-        """The first message (arriving from now on) for which match(msg) is true, or None."""
-        end = time.monotonic() + timeout
+        """The first message arriving from now on for which match(msg) is true, or None."""
         with self._cond:
             self._inbox.clear()
-            while True:
-                while self._inbox:
-                    msg, host_usec = self._inbox.popleft()
-                    if match(msg):
-                        return msg
-                left = end - time.monotonic()
-                if left <= 0:
-                    return None
-                self._cond.wait(left)
+        return self._wait_more(match, timeout)
 
     def _request(self, send, match, what: str, timeout: float = REPLY_TIMEOUT_S):
         for _ in range(RETRIES):
@@ -114,6 +105,7 @@ class DeviceSession:
         raise HandshakeError(f"{self.link.url}: no answer to {what} after {RETRIES} tries")
 
     def _wait_more(self, match, timeout):
+        """The first message in the inbox (or arriving within timeout) that matches, or None."""
         end = time.monotonic() + timeout
         with self._cond:
             while True:

@@ -22,6 +22,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import time
 
 import serial.tools.list_ports
 
@@ -29,7 +30,7 @@ from host.acquire.link import LinkError
 from host.acquire.logger import Logger, LoggerError, LogSettings, out_base
 from host.acquire.session import HandshakeError
 from protocol import RazorError, params as param_table
-from protocol.manifest import write_manifest
+from protocol.manifest import read_manifest, write_manifest
 
 RAZOR_VID, RAZOR_PID, BOOTLOADER_PID = 0x1B4F, 0x9D0F, 0x9D0E
 PROG = "razor-log"
@@ -96,12 +97,13 @@ class EmulatorProcess:
     """razor-emu as a child process (the device side is never imported by the host); it dies
     with the logger, and its counters are read from its --stats file."""
 
-    def __init__(self, scenario, speed, faults, seed):
+    def __init__(self, scenario, speed, faults, seed, uptime_s=0.0):
         self.dir = tempfile.mkdtemp(prefix="razor-log-emu-")
         self.link = os.path.join(self.dir, "ttyRAZOR0")
         self.stats_path = os.path.join(self.dir, "stats.json")
         argv = [sys.executable, "-m", "firmware_emu", "--sim", scenario, "--speed", speed or "1",
-                "--seed", str(seed), "--link", self.link, "--stats", self.stats_path]
+                "--seed", str(seed), "--link", self.link, "--stats", self.stats_path,
+                "--uptime", f"{uptime_s:.6f}"]
         if faults:
             argv += ["--faults", faults]
         self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -142,6 +144,19 @@ def _die_with_parent():
         pass
 
 
+def _emulated_uptime(base: str, speed: str | None) -> float:
+    """Resuming with --emulate: the emulated board died with the crashed logger; a new one starts
+    where its clock would be now, as a board that kept running (its samples meanwhile are lost)."""
+    try:
+        acc = read_manifest(base + ".json").get("accounting", {})
+    except RazorError:
+        return 0.0  # the logger's own resume check will say what is wrong
+    if acc.get("last_usec") is None or acc.get("last_host_usec") is None:
+        return 0.0
+    factor = 1.0 if speed in (None, "max") else float(speed)
+    return acc["last_usec"] * 1e-6 + max(0.0, time.time() - acc["last_host_usec"] * 1e-6) * factor
+
+
 def _duration(args) -> float | None:
     for value, unit in ((args.hours, 3600.0), (args.minutes, 60.0), (args.seconds, 1.0)):
         if value is not None:
@@ -180,7 +195,8 @@ def main(argv=None) -> int:
                                fsync_interval_s=args.fsync_interval, resume=bool(args.resume))
         emulator = resolve = None
         if args.emulate:
-            emulator = EmulatorProcess(args.emulate, args.speed, args.faults, args.seed)
+            emulator = EmulatorProcess(args.emulate, args.speed, args.faults, args.seed,
+                                       _emulated_uptime(base, args.speed) if args.resume else 0.0)
             port = emulator.port
         elif args.port:
             port = args.port
@@ -245,7 +261,6 @@ class Progress:
         if self.live is not None:
             self.live.update(self._table(snap))
             return
-        import time
         now = time.monotonic()
         if final or now - self._last >= self.PLAIN_PERIOD_S:
             self._last = now

@@ -58,3 +58,24 @@ def test_seven_emulated_hours_with_faults_and_a_crash(device_factory, tmp_path):
     while (msg := conn.recv_match(type="HIGHRES_IMU")) is not None:
         count += 1
     assert count == len(rec)
+
+
+def test_kill_and_resume_with_the_emulator_in_tow(tmp_path):
+    """razor-log --emulate: the emulated board dies with the killed logger; on --resume a new one
+    starts where the board's clock would be, so device time runs on and the downtime is a gap."""
+    out = str(tmp_path / "emu")
+    first = subprocess.Popen(script("razor-log") + ["--emulate", "stationary", "--speed", "20",
+                                                    "--minutes", "20", "--out", out],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for(lambda: (read_json(out + ".json") or {}).get("samples_received", 0) > 3000, 120, "samples")
+    first.send_signal(signal.SIGKILL)
+    first.wait()
+    resumed = run_log(["--emulate", "stationary", "--speed", "20", "--resume", out], timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    manifest = read_json(out + ".json")
+    rec = Recording.from_tlog(out + ".tlog")
+    assert (np.diff(rec.time_usec) > 0).all()
+    assert manifest["complete"] and manifest["logged_s"] >= 20 * 60 - 0.01
+    assert manifest["samples_lost"]["disconnected"] > 0 and manifest["device_reboots"] == 0
+    assert len(rec) == manifest["samples_received"]
+    assert [s["stop_reason"] for s in manifest["sessions"]] == [None, "finished"]

@@ -55,12 +55,12 @@ def test_a_socket_url_works_like_a_port(device_factory):
     server.bind(("127.0.0.1", 0))
     server.listen(1)
     port = serial.serial_for_url(dev.port, timeout=0.01)
+    done = threading.Event()
 
     def bridge():
         conn, _ = server.accept()
         conn.settimeout(0.01)
-        end = time.time() + 10
-        while time.time() < end:
+        while not done.is_set():
             data = port.read(4096)
             if data:
                 conn.sendall(data)
@@ -72,11 +72,14 @@ def test_a_socket_url_works_like_a_port(device_factory):
                 pass
         conn.close()
 
-    threading.Thread(target=bridge, daemon=True).start()
+    thread = threading.Thread(target=bridge, daemon=True)
+    thread.start()
     link = Link(f"socket://127.0.0.1:{server.getsockname()[1]}")
     with link:
         info = DeviceSession(link).handshake()
     assert info.params["IMU_ODR_HZ"] == 100
+    done.set()
+    thread.join(timeout=5)
     port.close()
     server.close()
 
