@@ -48,18 +48,18 @@ def run_timed(argv, tlog):
     t0 = time.perf_counter()
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     first = last = None
-    while proc.poll() is None:
-        try:
-            reading = (time.perf_counter(), _cpu_s(proc.pid))
-        except (OSError, IndexError):
+    while True:
+        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+        if pid:
             break
+        reading = (time.perf_counter(), _cpu_s(proc.pid))
         if first is None and os.path.exists(tlog) and os.path.getsize(tlog) > 20_000:
             first = reading
         last = reading
         time.sleep(0.5)
-    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
     wall = time.perf_counter() - t0
-    assert os.waitstatus_to_exitcode(status) == 0, proc.stderr.read()
+    assert proc.returncode == 0, proc.stderr.read()
     steady = (last[1] - first[1]) / (last[0] - first[0]) if first and last and last[0] > first[0] else float("nan")
     return wall, (usage.ru_utime + usage.ru_stime) / wall, steady
 

@@ -1,0 +1,171 @@
+"""razor-noise: Allan deviation and Gauss-Markov analysis of a stationary recording.
+
+    razor-noise REC.tlog --out DIR [--taus-per-decade 10]
+
+Writes DIR/noise.json (per sensor and axis), DIR/nominal.toml (the EKF's nominal design point that
+razor-ahrs and razor-tune read), DIR/allan_gyro.png, DIR/allan_accel.png (log-log curves with their
+confidence bands, fitted lines and read-off points), DIR/autocorr.png (the Gauss-Markov fits), and
+prints a summary table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import warnings
+
+import numpy as np
+
+from host.noise.analysis import DEG, NoiseReport, analyse, nominal_point, report_dict
+from host.noise.terms import autocorrelation, gm_avar
+from protocol import RazorError, Recording, TlogWarning
+from protocol.manifest import write_atomic
+
+PROG = "razor-noise"
+
+
+def nominal_toml(nominal: dict, source: str) -> str:
+    """The nominal design point as TOML (parameters by name, units in the names)."""
+    def vec(v):
+        return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
+
+    r = nominal["r_deg"]
+    return (f"# EKF nominal design point from razor-noise, source: {source}\n"
+            "# gyro bias: first-order Gauss-Markov per axis (x, y, z); R: angle standard deviations\n"
+            "[gyro_bias]\n"
+            f"gm_tau_s = {vec(nominal['gm_tau_s'])}\n"
+            f"gm_sigma_deg_s = {vec(nominal['gm_sigma_deg_s'])}\n\n"
+            "[measurement]\n"
+            f"r_roll_deg = {r['roll']:.6g}\n"
+            f"r_pitch_deg = {r['pitch']:.6g}\n"
+            f"r_heading_deg = {r['heading']:.6g}\n\n"
+            "[sensor]\n"
+            f"gyro_white_deg_s_rt_hz = {vec(nominal['gyro_white_deg_s_rt_hz'])}\n")
+
+
+def plot_allan(report: NoiseReport, sensor: str, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scale, unit = (DEG, "deg/s") if sensor == "gyro" else (1.0, "m/s²")
+    fig, ax = plt.subplots(figsize=(8, 5.5))
+    for a, color in zip([a for a in report.axes if a.sensor == sensor], ("C0", "C1", "C2")):
+        al, t = a.allan, a.terms
+        ax.loglog(al.taus_s, al.adev * scale, color=color, label=f"{a.axis}")
+        ax.fill_between(al.taus_s, al.ci_low * scale, al.ci_high * scale, color=color, alpha=0.2)
+        if t.white:
+            ax.loglog(al.taus_s, t.white.at(al.taus_s) * scale, "--", color=color, lw=0.8)
+            ax.plot([1.0], [t.white.value * scale], "o", color=color)
+        if t.bias_instability:
+            ax.plot([t.bias_instability_tau_s], [t.bias_instability * 0.664 * scale], "s", color=color)
+        if t.rate_random_walk:
+            ax.loglog(al.taus_s, t.rate_random_walk.at(al.taus_s) * scale, ":", color=color, lw=0.8)
+            ax.plot([3.0], [t.rate_random_walk.value * scale], "^", color=color)
+        model = np.sqrt(a.gm.white ** 2 / al.taus_s + gm_avar(al.taus_s, a.gm.sigma, a.gm.tau_s))
+        ax.loglog(al.taus_s, model * scale, "-", color=color, lw=0.6, alpha=0.6)
+    ax.set_xlabel("cluster time τ (s)")
+    ax.set_ylabel(f"Allan deviation ({unit})")
+    ax.set_title(f"{sensor}: Allan deviation, {100 * report.axes[0].allan.confidence:.0f} % bands; "
+                 "-- white (● at 1 s), ■ bias-instability floor, : RRW (▲ at 3 s), thin: white+GM fit",
+                 fontsize=8)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_autocorr(report: NoiseReport, rec: Recording, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    lo, hi = report.used
+    gyro = rec.gyro[lo:hi]
+    decimate = max(1, int(round(report.rate_hz)))  # one-second means: the white noise averages out
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    for i, (a, color) in enumerate(zip([a for a in report.axes if a.sensor == "gyro"], ("C0", "C1", "C2"))):
+        raw = autocorrelation(gyro[:, i], 200)
+        axes[0].plot(np.arange(raw.size) / report.rate_hz, raw, color=color, label=f"{a.axis} (raw)")
+        n = gyro.shape[0] // decimate
+        means = gyro[: n * decimate, i].reshape(n, decimate).mean(axis=1)
+        lags = min(n - 1, int(5 * a.gm.tau_s))
+        if lags > 2:
+            r = autocorrelation(means, lags)
+            t = np.arange(r.size) * decimate / report.rate_hz
+            axes[1].plot(t, r, color=color, label=f"{a.axis}, 1 s means")
+            white_var = (a.gm.white or 0.0) ** 2 / (decimate / report.rate_hz)
+            share = a.gm.sigma ** 2 / (a.gm.sigma ** 2 + white_var)
+            axes[1].plot(t[1:], share * np.exp(-t[1:] / a.gm.tau_s), "--", color=color, lw=0.8)
+    axes[0].axhline(1 / math.e, color="k", lw=0.5)
+    axes[0].set_title("raw 100 Hz autocorrelation: white noise takes it to 0 at lag 1\n"
+                      "(the thesis's 1/e method reads tau = one sample)", fontsize=9)
+    axes[0].set_xlabel("lag (s)")
+    axes[1].set_title("1 s means: the Gauss-Markov part, with the Allan fit (--)", fontsize=9)
+    axes[1].set_xlabel("lag (s)")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def summary(report: NoiseReport) -> str:
+    rows = [f"{'axis':8s} {'white':>12s} {'bias inst.':>12s} {'at tau':>8s} {'RRW':>12s} "
+            f"{'GM tau':>9s} {'GM sigma':>11s}"]
+    for a in report.axes:
+        t = a.terms
+        if a.sensor == "gyro":
+            white = f"{t.white.value * DEG * 60:.4f} °/√h" if t.white else "-"
+            bi = f"{t.bias_instability * DEG * 3600:.2f} °/h" if t.bias_instability else "not resolved"
+            rrw = f"{t.rate_random_walk.value * DEG * 3600 * 60:.2f} °/h/√h" if t.rate_random_walk else "not resolved"
+            sigma = f"{a.gm.sigma * DEG:.5f} °/s"
+        else:
+            white = f"{t.white.value * 60:.4f} m/s/√h" if t.white else "-"
+            bi = f"{t.bias_instability * 1e3:.3f} mm/s²" if t.bias_instability else "not resolved"
+            rrw = f"{t.rate_random_walk.value * 1e3:.3f} mm/s²√s" if t.rate_random_walk else "not resolved"
+            sigma = f"{a.gm.sigma * 1e3:.4f} mm/s²"
+        tau = f"{t.bias_instability_tau_s:.0f} s" if t.bias_instability_tau_s else "-"
+        rows.append(f"{a.sensor + ' ' + a.axis:8s} {white:>12s} {bi:>12s} {tau:>8s} {rrw:>12s} "
+                    f"{a.gm.tau_s:>7.0f} s {sigma:>11s}")
+    return "\n".join(rows)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    ap.add_argument("recording", metavar="REC.tlog")
+    ap.add_argument("--out", required=True, metavar="DIR")
+    args = ap.parse_args(argv)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", TlogWarning)
+            rec = Recording.from_tlog(args.recording)
+        for w in caught:
+            print(f"{PROG}: warning: {w.message}", file=sys.stderr)
+        report = analyse(rec)
+        os.makedirs(args.out, exist_ok=True)
+        result = report_dict(report, os.path.abspath(args.recording))
+        write_atomic(os.path.join(args.out, "noise.json"), json.dumps(result, indent=1) + "\n")
+        write_atomic(os.path.join(args.out, "nominal.toml"),
+                     nominal_toml(nominal_point(report), os.path.abspath(args.recording)))
+        for sensor in ("gyro", "accel"):
+            if any(a.sensor == sensor for a in report.axes):
+                plot_allan(report, sensor, os.path.join(args.out, f"allan_{sensor}.png"))
+        plot_autocorr(report, rec, os.path.join(args.out, "autocorr.png"))
+    except (RazorError, OSError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    for note in report.notes:
+        print(f"{PROG}: note: {note}", file=sys.stderr)
+    print(f"{args.recording}: {report.duration_s / 3600:.2f} h at {report.rate_hz:g} Hz, temperature "
+          f"{report.temperature['min_degc']:.1f} to {report.temperature['max_degc']:.1f} °C")
+    print(summary(report))
+    print(f"wrote {args.out}/noise.json, nominal.toml and plots")
+    return 0

@@ -1,0 +1,132 @@
+"""Overlapping Allan deviation of rate samples, with confidence intervals from equivalent degrees
+of freedom.
+
+For rate samples y_i (i = 0..N-1) at interval tau0, the phase x_k = tau0 * sum_{i<k} y_i has N + 1
+points, and the overlapping Allan variance at tau = m tau0 is (NIST SP 1065, eq. 14)
+
+    sigma^2(tau) = sum_{k=0}^{N+1-2m-1} (x_{k+2m} - 2 x_{k+m} + x_k)^2 / (2 m^2 tau0^2 (N + 1 - 2m)).
+
+The confidence interval is chi-squared with the "simple" equivalent degrees of freedom of SP 1065
+table 5 for the noise type that the curve's local slope shows (white FM for angle random walk,
+flicker FM at the bias-instability floor, random-walk FM for rate random walk), not the
+sigma / sqrt(n) of many IMU tools, which is far too narrow at long tau.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+from scipy.stats import chi2
+
+ONE_SIGMA = 0.6826894921370859  # a +-1 sigma interval
+
+
+@dataclass(frozen=True)
+class AllanResult:
+    """taus_s, adev (unit of the samples), m (cluster sizes), n_terms (second differences
+    averaged), alpha (noise type used for the EDF: 2 white PM, 1 flicker PM, 0 white FM,
+    -1 flicker FM, -2 random-walk FM), edf, ci_low / ci_high (the interval's bounds on adev)."""
+
+    taus_s: np.ndarray
+    adev: np.ndarray
+    m: np.ndarray
+    n_terms: np.ndarray
+    alpha: np.ndarray
+    edf: np.ndarray
+    ci_low: np.ndarray
+    ci_high: np.ndarray
+    confidence: float
+    rate_hz: float
+    n_samples: int
+
+    @property
+    def slope(self) -> np.ndarray:
+        return local_slope(self.taus_s, self.adev)
+
+
+def cluster_sizes(n_samples: int, per_decade: int = 10, min_clusters: int = 10) -> np.ndarray:
+    """Log-spaced cluster sizes m from 1 to n / min_clusters (beyond that fewer than about
+    min_clusters independent clusters remain and the estimate means little)."""
+    m_max = max(1, n_samples // min_clusters)
+    decades = math.log10(m_max) if m_max > 1 else 0.0
+    m = np.unique(np.round(np.logspace(0, decades, int(decades * per_decade) + 1)).astype(np.int64))
+    return m[(m >= 1) & (m <= m_max)]
+
+
+@njit(cache=True, parallel=True, nogil=True, fastmath=True)
+def _avar_sums(x, ms):
+    out = np.empty(ms.size)
+    for j in prange(ms.size):
+        m = ms[j]
+        acc = 0.0
+        for k in range(x.size - 2 * m):
+            d = x[k + 2 * m] - 2.0 * x[k + m] + x[k]
+            acc += d * d
+        out[j] = acc
+    return out
+
+
+def local_slope(taus: np.ndarray, dev: np.ndarray, width: int = 2) -> np.ndarray:
+    """d log(dev) / d log(tau), by a least-squares line over +-width neighbouring points."""
+    lt, ld = np.log(taus), np.log(np.maximum(dev, 1e-300))
+    out = np.empty_like(lt)
+    for i in range(lt.size):
+        lo, hi = max(0, i - width), min(lt.size, i + width + 1)
+        if hi - lo < 2:
+            out[i] = np.nan
+            continue
+        out[i] = np.polyfit(lt[lo:hi], ld[lo:hi], 1)[0]
+    return out
+
+
+def edf_simple(n_phase: int, m: int, alpha: int) -> float:
+    """Equivalent degrees of freedom of the overlapping Allan variance (NIST SP 1065 table 5),
+    for n_phase phase points, cluster size m and noise exponent alpha."""
+    n = float(n_phase)
+    if alpha == 2:
+        return (n + 1) * (n - 2 * m) / (2 * (n - m))
+    if alpha == 1:
+        return math.exp(math.sqrt(math.log((n - 1) / (2 * m)) * math.log((2 * m + 1) * (n - 1) / 4)))
+    if alpha == 0:
+        return (3 * (n - 1) / (2 * m) - 2 * (n - 2) / n) * 4 * m * m / (4 * m * m + 5)
+    if alpha == -1:
+        return 2 * (n - 2) ** 2 / (2.3 * n - 4.9) if m == 1 else 5 * n * n / (4 * m * (n + 3 * m))
+    if alpha == -2:
+        return (n - 2) / m * ((n - 1) ** 2 - 3 * m * (n - 1) + 4 * m * m) / (n - 3) ** 2
+    raise ValueError(f"alpha must be -2..2, not {alpha}")
+
+
+def allan_deviation(samples, rate_hz: float, taus_s=None, *,
+                    confidence: float = ONE_SIGMA) -> AllanResult:
+    """Overlapping Allan deviation of one axis of rate samples (shape (N,), any unit; NaN not
+    allowed: split or fill gaps first). taus_s default: about 10 per decade up to N / 10 samples."""
+    y = np.asarray(samples, dtype=np.float64)
+    if y.ndim != 1:
+        raise ValueError(f"samples must be one-dimensional, not shape {y.shape}")
+    if y.size < 3:
+        raise ValueError(f"need at least 3 samples, not {y.size}")
+    if not np.isfinite(y).all():
+        raise ValueError("samples contain NaN or infinity")
+    tau0 = 1.0 / rate_hz
+    if taus_s is None:
+        m = cluster_sizes(y.size)
+    else:
+        m = np.unique(np.round(np.asarray(taus_s, dtype=np.float64) / tau0).astype(np.int64))
+        m = m[(m >= 1) & (m <= (y.size - 1) // 2)]
+    x = np.empty(y.size + 1)
+    x[0] = 0.0
+    np.cumsum((y - y.mean()) * tau0, out=x[1:])  # the mean drops out of every second difference
+    terms = x.size - 2 * m
+    avar = _avar_sums(x, m) / (2.0 * m * m * tau0 * tau0 * terms)
+    adev = np.sqrt(avar)
+    taus = m * tau0
+    slope = local_slope(taus, adev) if taus.size >= 2 else np.full(taus.size, -0.5)
+    alpha = np.clip(np.rint(-2.0 * np.nan_to_num(slope, nan=-0.5) - 1.0), -2, 2).astype(int)
+    edf = np.array([max(1.0, edf_simple(x.size, int(mi), int(a))) for mi, a in zip(m, alpha)])
+    lo_q, hi_q = chi2.ppf((1 + confidence) / 2, edf), chi2.ppf((1 - confidence) / 2, edf)
+    return AllanResult(taus_s=taus, adev=adev, m=m, n_terms=terms, alpha=alpha, edf=edf,
+                       ci_low=adev * np.sqrt(edf / lo_q), ci_high=adev * np.sqrt(edf / hi_q),
+                       confidence=confidence, rate_hz=float(rate_hz), n_samples=int(y.size))

@@ -1,0 +1,209 @@
+"""Noise characterisation of a stationary Recording: Allan deviation, noise terms and Gauss-Markov
+model per gyro and accelerometer axis, the temperature's range and its correlation with the bias,
+and the EKF's nominal design point. Pure computation: a Recording in, dataclasses out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from host.noise.allan import AllanResult, allan_deviation
+from host.noise.terms import (GaussMarkov, NoiseTerms, fit_gauss_markov, gauss_markov_autocorr,
+                              noise_terms)
+from protocol import Recording, RecordingError
+from protocol.recording import ACCEL_FIELDS, GYRO_FIELDS, MAG_FIELDS, MAG_UNITS
+from protocol.sensors import STANDARD_GRAVITY
+
+DEG = 180.0 / math.pi
+AVERAGE_S = 60.0  # window for the bias-temperature correlation
+MOTION_Z = 8.0  # a one-second mean this many robust sigmas off the median is motion
+
+
+@dataclass(frozen=True)
+class AxisNoise:
+    sensor: str  # "gyro" (rad/s) or "accel" (m/s^2)
+    axis: str
+    allan: AllanResult
+    terms: NoiseTerms
+    gm: GaussMarkov
+    gm_thesis: GaussMarkov
+    temp_corr: float | None
+    temp_coeff_per_degc: float | None
+
+
+@dataclass(frozen=True)
+class NoiseReport:
+    rate_hz: float
+    samples: int
+    used: tuple[int, int]  # the sample range analysed
+    duration_s: float
+    axes: tuple[AxisNoise, ...]
+    temperature: dict
+    motion_s: tuple[tuple[float, float], ...]
+    heading_noise_deg: float | None
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    def axis(self, sensor: str, axis: str) -> AxisNoise:
+        return next(a for a in self.axes if a.sensor == sensor and a.axis == axis)
+
+
+def _longest_clean_stretch(rec: Recording, period: float) -> tuple[int, int]:
+    """The longest run of samples without a time gap or a non-finite value."""
+    bad = ~np.isfinite(np.hstack([rec.gyro, rec.accel])).all(axis=1)
+    gap = np.abs(np.diff(rec.time_usec) - period) > 0.5 * period
+    breaks = np.flatnonzero(gap | bad[1:] | bad[:-1]) + 1
+    edges = np.concatenate(([0], breaks, [len(rec)]))
+    k = int(np.argmax(np.diff(edges)))
+    return int(edges[k]), int(edges[k + 1])
+
+
+def detect_motion(t_s: np.ndarray, gyro: np.ndarray, rate_hz: float) -> list[tuple[float, float]]:
+    """Stretches (start, end in s) whose one-second gyro means stand out from the rest."""
+    block = max(1, int(round(rate_hz)))
+    n = gyro.shape[0] // block
+    if n < 10:
+        return []
+    means = gyro[: n * block].reshape(n, block, 3).mean(axis=1)
+    med = np.median(means, axis=0)
+    spread = 1.4826 * np.median(np.abs(means - med), axis=0) + 1e-12
+    moving = (np.abs(means - med) / spread > MOTION_Z).any(axis=1)
+    out = []
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], moving.astype(int), [0]))))
+    for lo, hi in zip(edges[::2], edges[1::2]):
+        out.append((float(t_s[lo * block]), float(t_s[min(hi * block, len(t_s) - 1)])))
+    return out
+
+
+def _temp_relation(temp: np.ndarray, x: np.ndarray, rate_hz: float):
+    w = max(1, int(AVERAGE_S * rate_hz))
+    n = x.size // w
+    if n < 5 or np.ptp(temp) < 0.05:
+        return None, None
+    tm = temp[: n * w].reshape(n, w).mean(axis=1)
+    xm = x[: n * w].reshape(n, w).mean(axis=1)
+    if np.std(tm) == 0 or np.std(xm) == 0:
+        return None, None
+    return float(np.corrcoef(tm, xm)[0, 1]), float(np.polyfit(tm, xm, 1)[0])
+
+
+def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
+    """Characterise every gyro and accelerometer axis of a stationary recording."""
+    notes: list[str] = []
+    if len(rec) < 100:
+        raise RecordingError(f"{len(rec)} samples: far too short for an Allan analysis")
+    period = float(np.median(np.diff(rec.time_usec)))
+    rate = 1e6 / period
+    lo, hi = _longest_clean_stretch(rec, period)
+    if (lo, hi) != (0, len(rec)):
+        notes.append(f"gaps or invalid samples: analysed the longest clean stretch, samples {lo} to "
+                     f"{hi} ({(hi - lo) / rate / 3600:.2f} h of {len(rec) / rate / 3600:.2f} h)")
+    part = rec[lo:hi]
+    n = len(part)
+    motion = detect_motion(part.t_s - part.t_s[0], part.gyro, rate)
+    if motion:
+        where = ", ".join(f"{a:.0f}-{b:.0f} s" for a, b in motion[:5])
+        notes.append(f"not stationary: motion at {where}{' and more' if len(motion) > 5 else ''}; "
+                     "the noise figures include it")
+    sensors = []
+    if (rec.fields_updated & GYRO_FIELDS).any():
+        sensors.append(("gyro", part.gyro))
+    else:
+        notes.append("no gyroscope data")
+    has_accel = bool((rec.fields_updated & ACCEL_FIELDS).any()) and np.abs(part.accel).max() > 0
+    if has_accel:
+        sensors.append(("accel", part.accel))
+    else:
+        notes.append("no accelerometer data: roll and pitch noise fall back to defaults")
+    axes = []
+    for name, data in sensors:
+        for i, axis in enumerate("xyz"):
+            allan = allan_deviation(data[:, i], rate, taus_s)
+            terms = noise_terms(allan)
+            for note in terms.notes:
+                notes.append(f"{name} {axis}: {note}")
+            corr, coeff = _temp_relation(part.temperature, data[:, i], rate)
+            axes.append(AxisNoise(name, axis, allan, terms, fit_gauss_markov(allan, terms),
+                                  gauss_markov_autocorr(data[:, i], rate, max_lag_s=3600.0), corr, coeff))
+    temp = part.temperature
+    temperature = {"min_degc": float(temp.min()), "max_degc": float(temp.max()),
+                   "range_degc": float(np.ptp(temp))}
+    heading = None
+    fresh = part.fresh(MAG_FIELDS)
+    if fresh.sum() > 100:
+        mag = part.mag[fresh] * MAG_UNITS[part.mag_unit]
+        horizontal = float(np.hypot(*mag[:, :2].mean(axis=0)))
+        if horizontal > 0:
+            heading = float(np.degrees(np.sqrt(np.var(mag[:, 0]) + np.var(mag[:, 1])) / horizontal / math.sqrt(2)))
+    else:
+        notes.append("no magnetometer data: heading noise falls back to its default")
+    return NoiseReport(rate_hz=rate, samples=len(rec), used=(lo, hi), duration_s=n / rate,
+                       axes=tuple(axes), temperature=temperature, motion_s=tuple(motion),
+                       heading_noise_deg=heading, notes=tuple(notes))
+
+
+# --- reports in the units people read -----------------------------------------------------------
+
+def _maybe(x, scale=1.0):
+    return None if x is None else float(x) * scale
+
+
+def axis_dict(a: AxisNoise) -> dict:
+    t = a.terms
+    white = t.white.value if t.white else None
+    rrw = t.rate_random_walk.value if t.rate_random_walk else None
+    common = {"bias_instability_tau_s": t.bias_instability_tau_s, "gm_tau_s": a.gm.tau_s,
+              "gm_tau_rel_unc": a.gm.tau_rel_unc, "gm_sigma_rel_unc": a.gm.sigma_rel_unc,
+              "gm_method": a.gm.method, "gm_thesis_tau_s": a.gm_thesis.tau_s,
+              "temp_corr": a.temp_corr,
+              "allan": {"taus_s": a.allan.taus_s.tolist(), "adev": a.allan.adev.tolist(),
+                        "ci_low": a.allan.ci_low.tolist(), "ci_high": a.allan.ci_high.tolist(),
+                        "edf": a.allan.edf.tolist(), "confidence": a.allan.confidence}}
+    if a.sensor == "gyro":
+        return {"arw_deg_rt_h": _maybe(white, DEG * 60), "white_noise_rad_s_rt_hz": white,
+                "bias_instability_deg_h": _maybe(t.bias_instability, DEG * 3600),
+                "rrw_deg_h_rt_h": _maybe(rrw, DEG * 3600 * 60),
+                "quantisation_rad": t.quantisation,
+                "gm_sigma_deg_s": a.gm.sigma * DEG, "gm_thesis_sigma_deg_s": a.gm_thesis.sigma * DEG,
+                "temp_coeff_deg_s_per_degc": _maybe(a.temp_coeff_per_degc, DEG), **common}
+    return {"vrw_m_s_rt_h": _maybe(white, 60.0), "white_noise_m_s2_rt_hz": white,
+            "bias_instability_m_s2": t.bias_instability,
+            "rrw_m_s2_rt_s": rrw, "quantisation_m_s": t.quantisation,
+            "gm_sigma_m_s2": a.gm.sigma, "gm_thesis_sigma_m_s2": a.gm_thesis.sigma,
+            "temp_coeff_m_s2_per_degc": a.temp_coeff_per_degc, **common}
+
+
+def report_dict(report: NoiseReport, source: str) -> dict:
+    out = {"source": source, "samples": report.samples, "rate_hz": report.rate_hz,
+           "used_samples": list(report.used), "duration_s": report.duration_s,
+           "stationary": not report.motion_s, "motion_s": [list(m) for m in report.motion_s],
+           "temperature": report.temperature, "heading_noise_deg": report.heading_noise_deg,
+           "notes": list(report.notes)}
+    for a in report.axes:
+        out.setdefault(a.sensor, {})[a.axis] = axis_dict(a)
+    return out
+
+
+DEFAULT_R_DEG = {"roll": 0.5, "pitch": 0.5, "heading": 2.0}
+
+
+def nominal_point(report: NoiseReport) -> dict:
+    """The EKF's nominal design point: GM time constants and sigmas of the gyro bias (per axis),
+    and the measurement noise of roll, pitch and heading as angle standard deviations (per sample:
+    accelerometer white noise over g; magnetometer noise over the horizontal field)."""
+    gyro = [report.axis("gyro", ax) for ax in "xyz"]
+    nominal = {"gm_tau_s": [a.gm.tau_s for a in gyro],
+               "gm_sigma_deg_s": [a.gm.sigma * DEG for a in gyro],
+               "gyro_white_deg_s_rt_hz": [(a.terms.white.value if a.terms.white else math.nan) * DEG for a in gyro],
+               "r_deg": dict(DEFAULT_R_DEG)}
+    accel = [a for a in report.axes if a.sensor == "accel"]
+    if accel:
+        per_sample = {ax.axis: (ax.terms.white.value if ax.terms.white else math.nan) * math.sqrt(report.rate_hz)
+                      for ax in accel}
+        nominal["r_deg"]["roll"] = float(np.degrees(math.hypot(per_sample["y"], per_sample["z"]) / STANDARD_GRAVITY))
+        nominal["r_deg"]["pitch"] = float(np.degrees(math.hypot(per_sample["x"], per_sample["z"]) / STANDARD_GRAVITY))
+    if report.heading_noise_deg is not None:
+        nominal["r_deg"]["heading"] = report.heading_noise_deg
+    return nominal

@@ -1,0 +1,188 @@
+"""Noise analysis against oracles: NIST SP 1065's published NBS14 deviations, allantools (an
+independent implementation), and simulated records with known noise parameters."""
+
+import math
+import subprocess
+import tomllib
+
+import numpy as np
+import pytest
+
+from firmware_emu.motion import SCENARIOS
+from firmware_emu.sensor_model import MagErrors, SensorConfig, SensorModel, SensorSimulator, Thermal, TriadErrors
+from helpers import script
+from host.noise import allan_deviation
+from host.noise.allan import edf_simple
+from host.noise.analysis import analyse
+from host.noise.terms import BI_FACTOR, first_minimum, gm_avar, noise_terms
+from protocol import Recording
+
+allantools = pytest.importorskip("allantools", reason="the comparison extra: pip install -e '.[test]'")
+DEG = math.pi / 180
+
+
+def nbs14_1000():
+    """NIST SP 1065 section 12.3 (p. 107): the 1000-point NBS14 test set, a Lehmer generator."""
+    n = [1234567890]
+    for _ in range(999):
+        n.append((16807 * n[-1]) % 2147483647)
+    assert n[1:4] == [395529916, 1209410747, 633705974]  # as printed in SP 1065
+    return np.array(n) / 2147483647.0
+
+
+def test_nbs14_published_overlapping_adev():
+    # SP 1065 table (p. 108): overlapping Allan deviation of the 1000-point set at tau 1, 10, 100
+    result = allan_deviation(nbs14_1000(), 1.0, taus_s=[1, 10, 100])
+    np.testing.assert_allclose(result.adev, [2.922319e-01, 9.159953e-02, 3.241343e-02], rtol=1e-5)
+
+
+def test_equals_allantools_on_mixed_noise():
+    rng = np.random.default_rng(4)
+    n = 200_000
+    white = rng.normal(0, 1e-3, n)
+    walk = np.cumsum(rng.normal(0, 2e-6, n))
+    data = white + walk + 1e-3  # an offset changes nothing
+    ours = allan_deviation(data, 100.0)
+    taus, theirs, _, _ = allantools.oadev(data, rate=100.0, data_type="freq", taus=ours.taus_s)
+    np.testing.assert_allclose(taus, ours.taus_s)
+    np.testing.assert_allclose(ours.adev, theirs, rtol=1e-9)
+
+
+@pytest.mark.parametrize("alpha", [2, 1, 0, -1, -2])
+def test_edf_equals_allantools(alpha):
+    for m in (1, 2, 10, 100):
+        if (alpha, m) == (-1, 1):
+            continue  # see below
+        assert edf_simple(10_001, m, alpha) == pytest.approx(allantools.edf_simple(10_001, m, alpha), rel=1e-9)
+
+
+def test_edf_flicker_fm_at_m_1():
+    """SP 1065 table 5 gives 2 (N - 2)^2 / (2.3 N - 4.9) for flicker FM at m = 1; allantools 2024.6
+    drops the square and returns under one degree of freedom for N = 10,001, less than at m = 2,
+    which cannot be: averaging more clusters never adds degrees of freedom."""
+    n = 10_001
+    assert edf_simple(n, 1, -1) == pytest.approx(2 * (n - 2) ** 2 / (2.3 * n - 4.9))
+    assert edf_simple(n, 1, -1) > edf_simple(n, 2, -1) > edf_simple(n, 10, -1)
+    assert allantools.edf_simple(n, 1, -1) < 1 < allantools.edf_simple(n, 2, -1)
+
+
+def test_confidence_intervals_bracket_and_widen():
+    rng = np.random.default_rng(1)
+    result = allan_deviation(rng.normal(size=100_000), 100.0)
+    assert (result.ci_low < result.adev).all() and (result.adev < result.ci_high).all()
+    width = result.ci_high / result.ci_low
+    assert width[-1] > 1.2 * width[0]  # few clusters at long tau: a wider interval
+    # the interval holds the truth (white noise: sigma / sqrt(tau fs)) about 68 % of the time
+    truth = 1.0 / np.sqrt(result.taus_s * 100.0)
+    inside = ((result.ci_low <= truth) & (truth <= result.ci_high)).mean()
+    assert 0.4 < inside <= 1.0
+
+
+def _record(gyro, n, rate=100.0, seed=1, cfg=None, accel=None):
+    model = SensorModel(gyro=gyro, accel=accel or TriadErrors(white_density=300e-6 * 9.80665),
+                        mag=MagErrors(noise_gauss=0.002),
+                        thermal=Thermal(warmup_degc=0, swing_degc=0, noise_degc=0.02))
+    cfg = cfg or SensorConfig(odr_hz=rate, gyro_fsr_dps=250, dlpf_hz=41)
+    sim = SensorSimulator(SCENARIOS["stationary"], model, seed)
+    times = np.arange(1, n + 1, dtype=np.int64) * cfg.period_usec
+    blocks = [sim.sample(times[i:i + 200_000], cfg) for i in range(0, n, 200_000)]
+    return Recording(**{k: np.concatenate([getattr(b, k) for b in blocks])
+                        for k in ("time_usec", "gyro", "accel", "mag", "temperature", "fields_updated")})
+
+
+def test_white_noise_density_within_3_percent():
+    density = 0.01 * DEG
+    rec = _record(TriadErrors(white_density=density), 360_000)  # 1 h, datasheet density, DLPF on
+    report = analyse(rec)
+    for axis in "xyz":
+        white = report.axis("gyro", axis).terms.white
+        assert white.value == pytest.approx(density, rel=0.03)
+    accel = report.axis("accel", "x").terms.white.value
+    assert accel == pytest.approx(300e-6 * 9.80665, rel=0.03)
+
+
+def test_bias_instability_and_gauss_markov_of_a_known_process():
+    white, sigma, tau = 0.01 * DEG, 0.01 * DEG, 100.0
+    rec = _record(TriadErrors(white_density=white, gm_sigma=sigma, gm_tau_s=tau), 1_440_000, seed=7)  # 4 h
+    report = analyse(rec)
+    taus = np.logspace(0, 3.5, 400)
+    model = np.sqrt(white ** 2 / taus + gm_avar(taus, sigma, tau))
+    model_min = model[first_minimum(model)]  # the floor before the Gauss-Markov bump
+    for axis in "xyz":
+        a = report.axis("gyro", axis)
+        assert a.terms.bias_instability == pytest.approx(model_min / BI_FACTOR, rel=0.20)
+        assert a.gm.tau_s == pytest.approx(tau, rel=0.25)
+        assert a.gm.sigma == pytest.approx(sigma, rel=0.25)
+        assert a.gm.tau_rel_unc is not None and a.gm.tau_rel_unc < 0.5
+        # the thesis's 1/e point of the raw autocorrelation reads one sample and the white noise
+        assert a.gm_thesis.tau_s == pytest.approx(0.01)
+        assert a.gm_thesis.sigma > 5 * sigma
+
+
+def test_rate_random_walk_is_read_at_3_s_when_resolved():
+    rng = np.random.default_rng(3)
+    k = 1e-5  # rad/s/sqrt(s)
+    n = 720_000
+    data = rng.normal(0, 1e-4, n) + np.cumsum(rng.normal(0, k * math.sqrt(0.01), n))
+    terms = noise_terms(allan_deviation(data, 100.0))
+    assert terms.rate_random_walk is not None
+    # a +1/2 line of an RRW K has the value K sqrt(tau / 3) (IEEE 952): K at tau = 3 s
+    assert terms.rate_random_walk.value == pytest.approx(k, rel=0.3)
+
+
+def test_short_record_says_which_terms_are_not_resolved():
+    rec = _record(TriadErrors(white_density=0.01 * DEG, gm_sigma=0.005 * DEG, gm_tau_s=500), 6_000)
+    report = analyse(rec)
+    notes = " ".join(report.notes)
+    assert "rate random walk: not resolved" in notes
+    assert report.axis("gyro", "x").terms.rate_random_walk is None
+
+
+def test_motion_gaps_nan_and_missing_sensors_are_reported():
+    rec = _record(TriadErrors(white_density=0.01 * DEG), 100_000)
+    rec.gyro[40_000:40_500, 2] += 0.5  # someone turned it
+    rec.gyro[70_000, 0] = np.nan
+    keep = np.ones(len(rec), bool)
+    keep[90_000:90_010] = False  # a gap
+    rec = rec[keep]
+    rec.accel[:] = 0.0
+    rec.fields_updated &= ~np.uint16(0x0007)
+    report = analyse(rec)
+    notes = " ".join(report.notes)
+    assert "not stationary: motion at" in notes and report.motion_s
+    assert "longest clean stretch" in notes and report.used == (0, 70_000)
+    assert "no accelerometer data" in notes
+    assert {a.sensor for a in report.axes} == {"gyro"}
+
+
+def test_razor_noise_writes_results_plots_and_nominal_point(tmp_path):
+    sim = tmp_path / "still.tlog"
+    subprocess.run(script("razor-sim") + ["stationary", "--duration", "1800", "--out", str(sim)],
+                   check=True, capture_output=True)
+    out = tmp_path / "noise"
+    run = subprocess.run(script("razor-noise") + [str(sim), "--out", str(out)], capture_output=True,
+                         text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert "gyro x" in run.stdout and "°/√h" in run.stdout
+    import json
+    result = json.loads((out / "noise.json").read_text())
+    gyro = result["gyro"]["x"]
+    for key in ("arw_deg_rt_h", "white_noise_rad_s_rt_hz", "bias_instability_deg_h",
+                "bias_instability_tau_s", "rrw_deg_h_rt_h", "gm_tau_s", "gm_sigma_deg_s"):
+        assert key in gyro
+    assert gyro["arw_deg_rt_h"] == pytest.approx(0.01 * 60, rel=0.05)  # datasheet 0.01 deg/s/rt(Hz)
+    for key in ("vrw_m_s_rt_h", "white_noise_m_s2_rt_hz", "bias_instability_m_s2"):
+        assert key in result["accel"]["y"]
+    nominal = tomllib.loads((out / "nominal.toml").read_text())
+    assert len(nominal["gyro_bias"]["gm_tau_s"]) == 3
+    assert set(nominal["measurement"]) == {"r_roll_deg", "r_pitch_deg", "r_heading_deg"}
+    for png in ("allan_gyro.png", "allan_accel.png", "autocorr.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_razor_noise_bad_input(tmp_path):
+    bad = tmp_path / "x.tlog"
+    bad.write_text("not a log\n")
+    run = subprocess.run(script("razor-noise") + [str(bad), "--out", str(tmp_path / "o")],
+                         capture_output=True, text=True)
+    assert run.returncode == 2 and "not a tlog" in run.stderr and "Traceback" not in run.stderr
