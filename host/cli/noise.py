@@ -1,6 +1,6 @@
 """razor-noise: Allan deviation and Gauss-Markov analysis of a stationary recording.
 
-    razor-noise REC.tlog --out DIR [--taus-per-decade 10]
+    razor-noise REC.tlog --out DIR [--gm-method allan-fit|autocorr]
 
 Writes DIR/noise.json (per sensor and axis), DIR/nominal.toml (the EKF's nominal design point that
 razor-ahrs and razor-tune read), DIR/allan_gyro.png, DIR/allan_accel.png (log-log curves with their
@@ -34,7 +34,8 @@ def nominal_toml(nominal: dict, source: str) -> str:
 
     r = nominal["r_deg"]
     return (f"# EKF nominal design point from razor-noise, source: {source}\n"
-            "# gyro bias: first-order Gauss-Markov per axis (x, y, z); R: angle standard deviations\n"
+            f"# gyro bias: first-order Gauss-Markov per axis (x, y, z), by {nominal['gm_method']}; "
+            "R: angle standard deviations\n"
             "[gyro_bias]\n"
             f"gm_tau_s = {vec(nominal['gm_tau_s'])}\n"
             f"gm_sigma_deg_s = {vec(nominal['gm_sigma_deg_s'])}\n\n"
@@ -142,6 +143,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     ap.add_argument("recording", metavar="REC.tlog")
     ap.add_argument("--out", required=True, metavar="DIR")
+    ap.add_argument("--gm-method", choices=("allan-fit", "autocorr"), default="allan-fit",
+                    help="Gauss-Markov model for nominal.toml: a white + GM fit to the Allan curve "
+                         "(default), or the thesis's 1/e point of the raw autocorrelation")
     args = ap.parse_args(argv)
     try:
         with warnings.catch_warnings(record=True) as caught:
@@ -154,7 +158,7 @@ def main(argv=None) -> int:
         result = report_dict(report, os.path.abspath(args.recording))
         write_atomic(os.path.join(args.out, "noise.json"), json.dumps(result, indent=1) + "\n")
         write_atomic(os.path.join(args.out, "nominal.toml"),
-                     nominal_toml(nominal_point(report), os.path.abspath(args.recording)))
+                     nominal_toml(nominal_point(report, args.gm_method), os.path.abspath(args.recording)))
         for sensor in ("gyro", "accel"):
             if any(a.sensor == sensor for a in report.axes):
                 plot_allan(report, sensor, os.path.join(args.out, f"allan_{sensor}.png"))

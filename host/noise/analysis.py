@@ -189,13 +189,15 @@ def report_dict(report: NoiseReport, source: str) -> dict:
 DEFAULT_R_DEG = {"roll": 0.5, "pitch": 0.5, "heading": 2.0}
 
 
-def nominal_point(report: NoiseReport) -> dict:
-    """The EKF's nominal design point: GM time constants and sigmas of the gyro bias (per axis),
+def nominal_point(report: NoiseReport, gm_method: str = "allan-fit") -> dict:
+    """The EKF's nominal design point: GM time constants and sigmas of the gyro bias (per axis;
+    from the Allan fit, or with gm_method="autocorr" the thesis's 1/e autocorrelation point),
     and the measurement noise of roll, pitch and heading as angle standard deviations (per sample:
     accelerometer white noise over g; magnetometer noise over the horizontal field)."""
     gyro = [report.axis("gyro", ax) for ax in "xyz"]
-    nominal = {"gm_tau_s": [a.gm.tau_s for a in gyro],
-               "gm_sigma_deg_s": [a.gm.sigma * DEG for a in gyro],
+    gm = [a.gm if gm_method == "allan-fit" else a.gm_thesis for a in gyro]
+    nominal = {"gm_method": gm[0].method, "gm_tau_s": [g.tau_s for g in gm],
+               "gm_sigma_deg_s": [g.sigma * DEG for g in gm],
                "gyro_white_deg_s_rt_hz": [(a.terms.white.value if a.terms.white else math.nan) * DEG for a in gyro],
                "r_deg": dict(DEFAULT_R_DEG)}
     accel = [a for a in report.axes if a.sensor == "accel"]
