@@ -104,10 +104,6 @@ class Outgoing:
     frame_ends: np.ndarray
     is_imu: np.ndarray
 
-    @property
-    def samples(self) -> int:
-        return int(self.is_imu.sum())
-
 
 @dataclass
 class FirmwareStats:

@@ -46,6 +46,15 @@ def test_round_trip_keeps_samples_truth_gaps_and_metadata(tmp_path, recording):
     assert back.rate_hz == pytest.approx(100.0)
 
 
+def test_index_iterates_messages_through_pymavlink(tmp_path, recording):
+    recording.to_tlog(tmp_path / "m.tlog", start_host_usec=5_000_000)
+    index = read_index(tmp_path / "m.tlog")
+    params = [(stamp, m) for stamp, m in index.messages([mavlink.MAVLINK_MSG_ID_PARAM_VALUE])]
+    assert [m.param_id for _, m in params] == ["IMU_ODR_HZ"] and params[0][0] == 5_000_000
+    kinds = {m.get_type() for _, m in index.messages()}
+    assert kinds == {"HEARTBEAT", "PARAM_VALUE", "HIGHRES_IMU", "ATT_POS_MOCAP"}
+
+
 def test_uT_recording_is_stored_in_gauss(tmp_path, recording):
     rec = make_recording(n=20)
     rec.mag_unit = "uT"

@@ -135,9 +135,6 @@ class Link:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def wait_connected(self, timeout: float) -> bool:
-        return self._connected.wait(timeout)
-
     def send(self, msg) -> bool:
         """Encode with the link's sequence number and write; False when the port is gone."""
         frame = self.encoder.encode(msg)
