@@ -34,7 +34,7 @@ from protocol import codec
 WRITE_CHUNK = 16 * 1024
 MAX_STEP_USEC = 2_000_000  # device time advanced per loop turn at most
 UNPLUG_MIN_WALL_S = 0.1  # an unplug lasts at least this long in wall time, whatever the speed
-TICK_S = (0.0005, 0.02)  # shortest and longest wait of the loop
+TICK_S = (0.004, 0.02)  # shortest and longest wait of the loop (samples go out in small batches)
 
 
 def parse_speed(speed) -> float:
@@ -267,12 +267,16 @@ class Emulator:
             return
         busy = bool(self._pending) or fw.pending_samples > 0 or bool(fw.control)
         if math.isinf(self.speed):
-            timeout = TICK_S[1] if busy else 0.0
+            # as fast as the host reads: wait for room when busy, else generate at once; with the
+            # stream off there is nothing to hurry for
+            timeout = TICK_S[1] if busy or not fw.streaming else 0.0
         else:
             nxt = fw.next_sample_usec()
             due = min(x for x in (nxt, fw._next_heartbeat) if x is not None)
             timeout = (due - self._device_clock(wall)) / (self.speed * 1e6)
-            timeout = min(max(timeout, TICK_S[0]), TICK_S[1])
+            # sleep a few ms to batch samples, but never long enough to fill a quarter of the buffer
+            floor = min(TICK_S[0], fw.capacity / 4 / (fw.config.odr_hz * self.speed))
+            timeout = min(max(timeout, floor), TICK_S[1])
         writers = [self.port.master] if busy and not self.injector.stalled(fw.now_usec) else []
         try:
             select.select([self.port.master], writers, [], timeout)

@@ -321,10 +321,8 @@ class Firmware:
             return
         self.params[name] = value
         if name in SENSOR_PARAMS:
-            old_period = self.config.period_usec
             self.config = SensorConfig.from_params(self.params)
-            if self.config.period_usec != old_period:
-                self.source.restart_schedule(self.now_usec)
+            self.source.restart_schedule(self.now_usec, self.config)
         if name == "IMU_TX_BUF" and len(self.samples) > self.capacity:
             excess = len(self.samples) - self.capacity
             self.samples.pop(excess)

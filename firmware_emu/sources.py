@@ -14,6 +14,12 @@ from firmware_emu.sensor_model import SensorConfig, SensorModel, SensorSimulator
 from protocol import Recording, RazorError
 
 
+def _concat(a: Recording, b: Recording) -> Recording:
+    return Recording(**{k: np.concatenate([getattr(a, k), getattr(b, k)])
+                        for k in ("time_usec", "gyro", "accel", "mag", "temperature",
+                                  "fields_updated", "truth_q")})
+
+
 class SourceError(RazorError):
     """An unknown scenario or an unusable replay recording."""
 
@@ -43,18 +49,27 @@ class SimSource:
         self.default_params = dict(SCENARIO_PARAMS.get(scenario_name, {}))
         self.restart()
 
+    PREFETCH_S = 0.25  # samples are simulated in blocks of at least this much device time
+
     def restart(self, start_usec: int = 0) -> int:
         """Back to boot at device time start_usec: fresh sensor state (as after a power cycle),
         same seed. Returns the device time the clock starts from."""
         self._sim = SensorSimulator(self.scenario, self.model, self.seed)
         self._next = None
         self._start = start_usec
+        self._ahead: Recording | None = None  # simulated, not yet taken
+        self._period = None
         return start_usec
 
-    def restart_schedule(self, now_usec: int) -> None:
-        """The output data rate changed: the next sample is one new period after now."""
-        self._next = None
-        self._start = now_usec
+    def restart_schedule(self, now_usec: int, config: SensorConfig) -> None:
+        """A sensor setting changed: samples simulated ahead are dropped and simulated again with
+        it, at the same times when the rate is the same, else from one new period after now."""
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None and len(ahead) and self._period == config.period_usec:
+            self._next = int(ahead.time_usec[0])
+        else:
+            self._next = None
+            self._start = now_usec
 
     def resume(self, now_usec: int) -> None:
         """The stream was switched on: a simulated sensor has been sampling all along."""
@@ -64,19 +79,33 @@ class SimSource:
         return False
 
     def next_time_usec(self, config: SensorConfig) -> int:
+        if self._ahead is not None and len(self._ahead):
+            return int(self._ahead.time_usec[0])
         if self._next is None:
             self._next = self._start + config.period_usec
         return self._next
 
     def take(self, until_usec: int, config: SensorConfig) -> Recording | None:
+        """The samples due by device time until_usec. Small requests (an emulator pacing in real
+        time) are served from blocks simulated PREFETCH_S ahead: one simulation call per block
+        instead of per sample. A large request is simulated exactly as asked."""
         first = self.next_time_usec(config)
         if until_usec < first:
             return None
-        period = config.period_usec
-        n = (until_usec - first) // period + 1
-        times = first + period * np.arange(n, dtype=np.int64)
-        self._next = int(times[-1] + period)
-        return self._sim.sample(times, config)
+        ahead = self._ahead if self._ahead is not None and len(self._ahead) else None
+        if ahead is None or int(ahead.time_usec[-1]) < until_usec:
+            period = config.period_usec
+            start = self._next if self._next is not None else first
+            end = max(until_usec, start + int(self.PREFETCH_S * 1e6) - period)
+            n = (end - start) // period + 1
+            times = start + period * np.arange(n, dtype=np.int64)
+            self._next = int(times[-1] + period)
+            block = self._sim.sample(times, config)
+            self._period = period
+            ahead = block if ahead is None else _concat(ahead, block)
+        stop = int(np.searchsorted(ahead.time_usec, until_usec, side="right"))
+        out, self._ahead = ahead[:stop], ahead[stop:]
+        return out if len(out) else None
 
     def pause(self) -> None:
         """The stream was switched off: the sensor goes on sampling."""
@@ -109,7 +138,7 @@ class ReplaySource:
         self._offset = None  # device time minus recorded time, once playing
         return int(self.recording.time_usec[0]) - 1
 
-    def restart_schedule(self, now_usec: int) -> None:
+    def restart_schedule(self, now_usec: int, config: SensorConfig | None = None) -> None:
         """A replay keeps the recording's own sample times."""
 
     def resume(self, now_usec: int) -> None:

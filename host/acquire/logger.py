@@ -74,11 +74,13 @@ def out_base(path: str) -> str:
 
 
 class Logger:
-    def __init__(self, url: str, settings: LogSettings, *, resolve=None, emulator=None):
+    def __init__(self, url: str, settings: LogSettings, *, resolve=None, emulator=None,
+                 device_alive=None):
         self.url = url
         self.settings = settings
         self.resolve = resolve
         self.emulator = emulator  # a callable returning the emulator's counters, or None
+        self.device_alive = device_alive  # a callable: True, or why the device is gone for good
         self.stop_event = threading.Event()
         self.stop_reason: str | None = None
         self.error: str | None = None
@@ -245,6 +247,11 @@ class Logger:
             while not self.stop_event.wait(0.2):
                 if self._done():
                     self.stop_reason = "finished"
+                    break
+                alive = True if self.device_alive is None else self.device_alive()
+                if alive is not True:
+                    self.error = str(alive)
+                    self.stop_reason = f"device lost: {alive}"
                     break
                 if self._reconnected.is_set():
                     self._reconnected.clear()

@@ -106,16 +106,28 @@ class EmulatorProcess:
                 "--uptime", f"{uptime_s:.6f}"]
         if faults:
             argv += ["--faults", faults]
-        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                     text=True, preexec_fn=_die_with_parent)
+        self.stderr_path = os.path.join(self.dir, "stderr.txt")
+        with open(self.stderr_path, "w") as err:  # a file, not a pipe nobody drains
+            self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True,
+                                         preexec_fn=_die_with_parent)
         first = self.proc.stdout.readline().strip()
         if not first:
-            err = self.proc.stderr.read().strip().splitlines()
             self.proc.wait()
+            message = self.last_error() or "razor-emu did not start"
             shutil.rmtree(self.dir, ignore_errors=True)
-            message = err[-1] if err else "razor-emu did not start"
-            raise RazorError(message.replace("razor-emu: error: ", ""))
+            raise RazorError(message)
         self.port = first
+
+    def last_error(self) -> str | None:
+        try:
+            lines = open(self.stderr_path).read().strip().splitlines()
+        except OSError:
+            return None
+        chosen = [l for l in lines if "error:" in l] or lines
+        return chosen[-1].replace("razor-emu: error: ", "") if chosen else None
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
 
     def stats(self):
         try:
@@ -206,7 +218,9 @@ def main(argv=None) -> int:
     except RazorError as exc:
         return fail(str(exc))
 
-    logger = Logger(port, settings, resolve=resolve, emulator=emulator.stats if emulator else None)
+    logger = Logger(port, settings, resolve=resolve, emulator=emulator.stats if emulator else None,
+                    device_alive=(lambda: emulator.alive() or f"the emulator stopped: {emulator.last_error()}")
+                    if emulator else None)
     signals = {signal.SIGINT: "interrupted by SIGINT", signal.SIGTERM: "terminated by SIGTERM"}
     got = []
 
