@@ -176,3 +176,20 @@ def test_signals_finish_cleanly(tmp_path, sig, code, reason):
     assert len(rec) == manifest["samples_received"]
     assert "emulator" in manifest and manifest["emulator"]["samples_emitted"] == (
         manifest["samples_received"] + manifest["samples_lost"]["total"])
+
+
+def test_the_logger_stops_when_its_emulator_dies(tmp_path):
+    out = str(tmp_path / "d")
+    proc = subprocess.Popen(script("razor-log") + ["--emulate", "stationary", "--speed", "5",
+                                                   "--hours", "1", "--out", out],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for(lambda: (read_json(out + ".json") or {}).get("samples_received", 0) > 200, 60, "samples")
+    children = open(f"/proc/{proc.pid}/task/{proc.pid}/children").read().split()
+    assert len(children) == 1
+    os.kill(int(children[0]), signal.SIGKILL)  # the emulated board is gone for good
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 1, stderr
+    assert "the emulator stopped" in stderr and "Traceback" not in stderr
+    manifest = read_json(out + ".json")
+    assert manifest["complete"] is False and manifest["stop_reason"].startswith("device lost")
+    assert len(Recording.from_tlog(out + ".tlog")) == manifest["samples_received"]
