@@ -100,6 +100,8 @@ class Logger:
         self._reconnected = threading.Event()
         self.started_wall = time.time()
         self.params_to_set = settings.params
+        self.session_start: str | None = None
+        self.timesync: dict | None = None
 
     # --- preparation ----------------------------------------------------------------------
 
@@ -120,7 +122,7 @@ class Logger:
         if os.path.exists(s.tlog):
             raise LoggerError(f"{s.tlog} exists: continue it with --resume {s.out_base}, or choose "
                               "another --out")
-        need = s.duration_s * 1000 * RECORD_BYTES * 1.1  # at most 1 kHz; checked again below
+        need = s.duration_s * 1000 * RECORD_BYTES * 1.1  # the board's fastest rate, 1 kHz
         free = shutil.disk_usage(folder).free
         if need > free:
             raise LoggerError(f"not enough disk: {s.duration_s / 3600:.1f} h may need up to "
@@ -383,11 +385,11 @@ class Logger:
             entry = dict(g)
             entry["start"] = entry["end"] = utc(entry.pop("host_usec") * 1e-6)
             gaps.append(entry)
-        session = {"start_utc": getattr(self, "session_start", utc()), "stop_utc": utc() if final else None,
+        session = {"start_utc": (self.session_start or utc()), "stop_utc": utc() if final else None,
                    "stop_reason": self.stop_reason if final else None, "port": self.url,
-                   "timesync": getattr(self, "timesync", None)}
+                   "timesync": self.timesync}
         manifest = new_manifest(
-            os.path.basename(s.tlog), self.manifest.get("start_utc", getattr(self, "session_start", utc())),
+            os.path.basename(s.tlog), self.manifest.get("start_utc", (self.session_start or utc())),
             complete=bool(final and self.stop_reason == "finished" and not self.error),
             stop_reason=self.stop_reason if final else None,
             stop_utc=utc() if final else None,
@@ -398,7 +400,7 @@ class Logger:
             crc_errors=link.decoder.stats.crc_errors + self._prior["crc_errors"],
             reconnects=link.counters.reconnects + self._prior["reconnects"],
             gaps=gaps,
-            clock={**acc.clock(), "timesync": getattr(self, "timesync", None)},
+            clock={**acc.clock(), "timesync": self.timesync},
             sessions=self._prior["sessions"] + [session],
         )
         manifest.update({
