@@ -1,0 +1,1 @@
+"""Attitude and heading estimation: quaternion utilities, measurement models, filters, metrics."""

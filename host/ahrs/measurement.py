@@ -1,0 +1,144 @@
+"""The thesis EKF's measurement: roll and pitch from the accelerometer, tilt-compensated heading from
+the magnetometer plus declination, and the three angles as a quaternion (``euler_to_q``).
+
+Body FRD, specific force (level and at rest f = [0, 0, -g]), ZYX angles (DESIGN.md):
+
+    roll  = atan2(-f_y, -f_z)
+    pitch = atan2(f_x, sqrt(f_y^2 + f_z^2))
+
+Tilt compensation levels the field with the measured roll and pitch, m_h = Ry(pitch) Rx(roll) m; since
+m = R^T m_ned and R = Rz(psi) Ry Rx, m_h = Rz(-psi) [m_N, 0, m_D] = [m_N cos psi, -m_N sin psi, m_D],
+so the magnetic heading is atan2(-m_h,y, m_h,x):
+
+    heading = atan2(sin(roll) m_z - cos(roll) m_y,
+                    cos(pitch) m_x + sin(pitch) (sin(roll) m_y + cos(roll) m_z)) + declination
+
+(the thesis's eq. 3.37 is garbled; this is derived here and tested against simulated ideal sensors).
+The quaternion of the angles and its Jacobian with respect to them (``euler_to_q_jacobian``) map the
+angle noise R = diag(r_roll^2, r_pitch^2, r_heading^2) onto the quaternion measurement.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from host.ahrs.quaternion import euler_to_q, euler_to_q_jacobian, to_euler, wrap_pi
+from protocol.recording import MAG_FIELDS, Recording
+
+TILT = 1  # flags: roll and pitch measured (accelerometer usable)
+HEADING = 2  # heading measured (fresh, usable magnetometer)
+MIN_SPECIFIC_FORCE = 0.5  # m/s^2: below it (free fall, a zeroed sample) the tilt is unknown
+MIN_HORIZONTAL_FIELD = 0.02  # of the field's norm: below it the heading is unknown (field vertical)
+
+
+@njit(cache=True)
+def accel_tilt(f):
+    """(roll, pitch) in rad from specific force f (3) m/s^2 in FRD."""
+    return math.atan2(-f[1], -f[2]), math.atan2(f[0], math.sqrt(f[1] * f[1] + f[2] * f[2]))
+
+
+@njit(cache=True)
+def tilt_compensated_heading(m, roll, pitch, declination):
+    """Heading (rad, true north, in [-pi, pi)) from field m (3, any unit) in FRD and roll, pitch;
+    also returns the levelled horizontal field's share of |m| (to judge whether heading is usable)."""
+    sr, cr = math.sin(roll), math.cos(roll)
+    sp, cp = math.sin(pitch), math.cos(pitch)
+    hy = sr * m[2] - cr * m[1]
+    hx = cp * m[0] + sp * (sr * m[1] + cr * m[2])
+    norm = math.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2])
+    share = math.sqrt(hx * hx + hy * hy) / norm if norm > 0.0 else 0.0
+    return wrap_pi(math.atan2(hy, hx) + declination), share
+
+
+@njit(cache=True)
+def measure(accel, mag, mag_fresh, declination):
+    """(flags, roll, pitch, heading) from accel (3) m/s^2 and mag (3) in FRD; flags holds TILT and
+    HEADING for what was measured. Non-finite or degenerate readings give no measurement (flag
+    clear, angle NaN)."""
+    fn = math.sqrt(accel[0] * accel[0] + accel[1] * accel[1] + accel[2] * accel[2])
+    if not (math.isfinite(fn) and fn > MIN_SPECIFIC_FORCE):
+        return 0, np.nan, np.nan, np.nan
+    roll, pitch = accel_tilt(accel)
+    if mag_fresh and math.isfinite(mag[0]) and math.isfinite(mag[1]) and math.isfinite(mag[2]):
+        heading, share = tilt_compensated_heading(mag, roll, pitch, declination)
+        if share > MIN_HORIZONTAL_FIELD:
+            return TILT | HEADING, roll, pitch, heading
+    return TILT, roll, pitch, np.nan
+
+
+@njit(cache=True)
+def _prepare(accel, mag, mag_fresh, declination, flags, angles, z4, jac):
+    for i in range(accel.shape[0]):
+        f, roll, pitch, heading = measure((accel[i, 0], accel[i, 1], accel[i, 2]),
+                                          (mag[i, 0], mag[i, 1], mag[i, 2]), mag_fresh[i], declination)
+        flags[i] = f
+        angles[i, 0], angles[i, 1], angles[i, 2] = roll, pitch, heading
+        if f & HEADING:
+            q = euler_to_q(roll, pitch, heading)
+            J = euler_to_q_jacobian(roll, pitch, heading)
+            for k in range(4):
+                z4[i, k] = q[k]
+            for k in range(12):
+                jac[i, k] = J[k]
+
+
+@dataclass(frozen=True)
+class Measurements:
+    """A recording prepared for the filters: t_s (N,) s; gyro (N, 3) rad/s; flags (N,) uint8 of
+    TILT / HEADING; angles (N, 3) measured roll, pitch, heading (rad, NaN where not measured);
+    z4 (N, 4), jac (N, 12) the quaternion measurement and its Jacobian
+    (``euler_to_q_jacobian``'s order; where HEADING); truth_q
+    (N, 4) body -> NED or None; accel (N, 3), mag (N, 3) for filters that read the raw vectors."""
+
+    t_s: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+    mag: np.ndarray
+    flags: np.ndarray
+    angles: np.ndarray
+    z4: np.ndarray
+    jac: np.ndarray
+    truth_q: np.ndarray | None
+    declination_rad: float
+
+    def __len__(self) -> int:
+        return int(self.t_s.size)
+
+    @property
+    def heading_measured(self) -> bool:
+        """True when some sample has a usable magnetometer heading."""
+        return bool(np.any(self.flags & HEADING))
+
+    @functools.cached_property
+    def truth_euler(self) -> np.ndarray | None:
+        """ZYX Euler angles (N, 3) of truth_q (NaN where there is none)."""
+        return None if self.truth_q is None else to_euler(self.truth_q)
+
+    def counts(self) -> dict:
+        return {"samples": len(self),
+                "no_tilt": int(np.count_nonzero((self.flags & TILT) == 0)),
+                "no_heading": int(np.count_nonzero((self.flags & HEADING) == 0)),
+                "gyro_not_finite": int(np.count_nonzero(~np.isfinite(self.gyro).all(axis=1)))}
+
+
+def prepare(rec: Recording, declination_rad: float = 0.0) -> Measurements:
+    """Measured angles and quaternions for every sample of rec (magnetometer read where its
+    fields_updated bits say it is fresh)."""
+    n = len(rec)
+    accel = np.ascontiguousarray(rec.accel)
+    mag = np.ascontiguousarray(rec.mag)
+    flags = np.zeros(n, np.uint8)
+    angles = np.empty((n, 3))
+    z4 = np.full((n, 4), np.nan)
+    jac = np.zeros((n, 12))
+    _prepare(accel, mag, rec.fresh(MAG_FIELDS), float(declination_rad), flags, angles, z4, jac)
+    truth = None if rec.truth_q is None else np.ascontiguousarray(rec.truth_q)
+    return Measurements(t_s=rec.t_s,
+                        gyro=np.ascontiguousarray(rec.gyro), accel=accel, mag=mag, flags=flags,
+                        angles=angles, z4=z4, jac=jac, truth_q=truth,
+                        declination_rad=float(declination_rad))

@@ -1,0 +1,233 @@
+"""Settings of the thesis EKF: the nine tunable noise parameters by name and unit, and the fixed ones.
+
+Inside the code the values are SI (s, rad, rad/s); the TOML that people edit, that ``razor-noise``
+writes as the nominal design point and that ``razor-tune`` writes as its result, holds degrees, with
+the unit in every key:
+
+    [gyro_bias]                      # first-order Gauss-Markov per axis (x, y, z)
+    gm_tau_s = [100, 100, 100]
+    gm_sigma_deg_s = [0.01, 0.01, 0.01]
+    [measurement]                    # angle noise (standard deviation) of the derived angles
+    r_roll_deg = 0.5
+    r_pitch_deg = 0.5
+    r_heading_deg = 0.5
+    [sensor]
+    gyro_white_deg_s_rt_hz = [0.005, 0.005, 0.005]
+    [filter]                         # optional; defaults below
+    p0_attitude_deg = 5.0
+    p0_bias_deg_s = 1.0
+    declination_deg = 0.0
+    latitude_deg = 45.0              # absent: no Earth-rate compensation
+    gap_s = 0.1
+
+The tuner's genes are ``TUNABLE`` in this order, each named (the thesis's text orders its design
+vector two different ways; nothing here relies on order alone).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from protocol.errors import RazorError
+
+DEG = math.pi / 180.0
+
+
+class SettingsError(RazorError):
+    """A parameter file is unreadable, has an unknown or missing key, or a value out of range."""
+
+
+@dataclass(frozen=True)
+class Tunable:
+    """One tunable parameter: settings field (SI) and axis, TOML section and key, TOML unit scale
+    (TOML value * scale = SI value), and whether the tuner searches it in log space."""
+
+    name: str
+    field: str
+    axis: int | None
+    section: str
+    key: str
+    scale: float
+    unit: str
+
+
+TUNABLE: tuple[Tunable, ...] = tuple(
+    [Tunable(f"gm_tau_{a}_s", "gm_tau_s", i, "gyro_bias", "gm_tau_s", 1.0, "s") for i, a in enumerate("xyz")]
+    + [Tunable(f"gm_sigma_{a}_deg_s", "gm_sigma_rad_s", i, "gyro_bias", "gm_sigma_deg_s", DEG, "deg/s")
+       for i, a in enumerate("xyz")]
+    + [Tunable(f"r_{n}_deg", f"r_{n}_rad", None, "measurement", f"r_{n}_deg", DEG, "deg")
+       for n in ("roll", "pitch", "heading")])
+TUNABLE_NAMES = tuple(t.name for t in TUNABLE)
+
+
+@dataclass(frozen=True)
+class ThesisSettings:
+    """The thesis EKF's settings (SI). Tunable: gm_tau_s (3) s, gm_sigma_rad_s (3) rad/s (the
+    stationary standard deviation of the gyro bias), r_roll_rad, r_pitch_rad, r_heading_rad (angle
+    noise standard deviations). Fixed: gyro_white_rad_s_rt_hz (3) rate white-noise density
+    (rad/s/sqrt(Hz), the angle random walk), p0_attitude_rad and p0_bias_rad_s (initial standard
+    deviations), declination_rad (magnetic north east of true north), latitude_rad (None: no
+    Earth-rate compensation), gap_s (a time step longer than this is a gap, bridged)."""
+
+    gm_tau_s: tuple[float, float, float] = (100.0, 100.0, 100.0)
+    gm_sigma_rad_s: tuple[float, float, float] = (0.01 * DEG,) * 3
+    r_roll_rad: float = 0.5 * DEG
+    r_pitch_rad: float = 0.5 * DEG
+    r_heading_rad: float = 0.5 * DEG
+    gyro_white_rad_s_rt_hz: tuple[float, float, float] = (0.005 * DEG,) * 3
+    p0_attitude_rad: float = 5.0 * DEG
+    p0_bias_rad_s: float = 1.0 * DEG
+    declination_rad: float = 0.0
+    latitude_rad: float | None = None
+    gap_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("gm_tau_s", "gm_sigma_rad_s", "gyro_white_rad_s_rt_hz"):
+            value = tuple(float(v) for v in getattr(self, name))
+            if len(value) != 3:
+                raise SettingsError(f"{name} needs three values (x, y, z), got {len(value)}")
+            object.__setattr__(self, name, value)
+        checks = [("gm_tau_s", self.gm_tau_s), ("gm_sigma_rad_s", self.gm_sigma_rad_s),
+                  ("r_roll_rad", (self.r_roll_rad,)), ("r_pitch_rad", (self.r_pitch_rad,)),
+                  ("r_heading_rad", (self.r_heading_rad,)), ("p0_attitude_rad", (self.p0_attitude_rad,)),
+                  ("p0_bias_rad_s", (self.p0_bias_rad_s,)), ("gap_s", (self.gap_s,))]
+        for name, values in checks:
+            if not all(math.isfinite(v) and v > 0 for v in values):
+                raise SettingsError(f"{name} must be positive and finite, not {list(values)}")
+        if not all(math.isfinite(v) and v >= 0 for v in self.gyro_white_rad_s_rt_hz):
+            raise SettingsError(f"gyro_white_rad_s_rt_hz must be >= 0, not {list(self.gyro_white_rad_s_rt_hz)}")
+        if self.latitude_rad is not None and not abs(self.latitude_rad) <= math.pi / 2:
+            raise SettingsError(f"latitude must be within +-90 degrees, not {math.degrees(self.latitude_rad):g}")
+
+    # --- the tuner's view: nine named genes in SI ------------------------------------------
+
+    def tunable_vector(self) -> np.ndarray:
+        """The nine tunable values (SI) in ``TUNABLE`` order."""
+        out = []
+        for t in TUNABLE:
+            v = getattr(self, t.field)
+            out.append(v[t.axis] if t.axis is not None else v)
+        return np.array(out, dtype=np.float64)
+
+    def with_tunables(self, values) -> "ThesisSettings":
+        """A copy with the nine tunable values (SI, ``TUNABLE`` order, or a dict by name)."""
+        if isinstance(values, dict):
+            unknown = set(values) - set(TUNABLE_NAMES)
+            if unknown:
+                raise SettingsError(f"unknown tunable parameter {sorted(unknown)[0]!r}")
+            vec = self.tunable_vector()
+            for i, name in enumerate(TUNABLE_NAMES):
+                if name in values:
+                    vec[i] = values[name]
+            values = vec
+        values = np.asarray(values, dtype=np.float64)
+        if values.shape != (len(TUNABLE),):
+            raise SettingsError(f"expected {len(TUNABLE)} tunable values, got shape {values.shape}")
+        changes: dict = {}
+        for t, v in zip(TUNABLE, values):
+            if t.axis is None:
+                changes[t.field] = float(v)
+            else:
+                cur = list(changes.get(t.field, getattr(self, t.field)))
+                cur[t.axis] = float(v)
+                changes[t.field] = tuple(cur)
+        return replace(self, **changes)
+
+    def tunables_in_units(self) -> dict:
+        """{name: value in the unit of the name (deg, deg/s, s)} for reports and JSON."""
+        return {t.name: float(v / t.scale) for t, v in zip(TUNABLE, self.tunable_vector())}
+
+    def fixed_vector(self) -> np.ndarray:
+        """The fixed settings as the compiled filter reads them: gyro white density (3),
+        p0 attitude, p0 bias, declination, latitude (NaN: off), gap_s."""
+        lat = math.nan if self.latitude_rad is None else self.latitude_rad
+        return np.array([*self.gyro_white_rad_s_rt_hz, self.p0_attitude_rad, self.p0_bias_rad_s,
+                         self.declination_rad, lat, self.gap_s], dtype=np.float64)
+
+
+# --- TOML -------------------------------------------------------------------------------------
+
+# section -> key -> (settings field, scale to SI, length (3 for per-axis, 1 for scalar), required)
+_SCHEMA: dict[str, dict[str, tuple[str, float, int, bool]]] = {
+    "gyro_bias": {"gm_tau_s": ("gm_tau_s", 1.0, 3, True),
+                  "gm_sigma_deg_s": ("gm_sigma_rad_s", DEG, 3, True)},
+    "measurement": {"r_roll_deg": ("r_roll_rad", DEG, 1, True),
+                    "r_pitch_deg": ("r_pitch_rad", DEG, 1, True),
+                    "r_heading_deg": ("r_heading_rad", DEG, 1, True)},
+    "sensor": {"gyro_white_deg_s_rt_hz": ("gyro_white_rad_s_rt_hz", DEG, 3, True)},
+    "filter": {"p0_attitude_deg": ("p0_attitude_rad", DEG, 1, False),
+               "p0_bias_deg_s": ("p0_bias_rad_s", DEG, 1, False),
+               "declination_deg": ("declination_rad", DEG, 1, False),
+               "latitude_deg": ("latitude_rad", DEG, 1, False),
+               "gap_s": ("gap_s", 1.0, 1, False)},
+}
+
+
+def settings_from_dict(doc: dict, source: str = "parameters") -> ThesisSettings:
+    """Settings from a parsed TOML document; SettingsError names any unknown or missing key."""
+    values: dict = {}
+    for section in doc:
+        if section not in _SCHEMA:
+            raise SettingsError(f"{source}: unknown section [{section}] (known: "
+                                f"{', '.join(_SCHEMA)})")
+        if not isinstance(doc[section], dict):
+            raise SettingsError(f"{source}: {section} must be a [section], not a value")
+        for key in doc[section]:
+            if key not in _SCHEMA[section]:
+                raise SettingsError(f"{source}: unknown key {key!r} in [{section}] (known: "
+                                    f"{', '.join(_SCHEMA[section])})")
+    for section, keys in _SCHEMA.items():
+        for key, (name, scale, length, required) in keys.items():
+            if key not in doc.get(section, {}):
+                if required:
+                    raise SettingsError(f"{source}: missing key {key!r} in [{section}]")
+                continue
+            raw = doc[section][key]
+            items = raw if isinstance(raw, list) else [raw]
+            if len(items) != length or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                               for v in items):
+                shape = f"a list of {length} numbers" if length > 1 else "a number"
+                raise SettingsError(f"{source}: [{section}] {key} must be {shape}, not {raw!r}")
+            if not all(math.isfinite(v) for v in items):
+                raise SettingsError(f"{source}: [{section}] {key} is not a finite number: {raw!r}")
+            si = [float(v) * scale for v in items]
+            values[name] = tuple(si) if length > 1 else si[0]
+    try:
+        return ThesisSettings(**values)
+    except SettingsError as exc:
+        raise SettingsError(f"{source}: {exc}") from None
+
+
+def read_settings(path) -> ThesisSettings:
+    """Settings from a TOML file (razor-noise's nominal.toml, razor-tune's tuned.toml, or by hand)."""
+    try:
+        with open(path, "rb") as f:
+            doc = tomllib.load(f)
+    except OSError as exc:
+        raise SettingsError(f"cannot read {path}: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SettingsError(f"{path}: not valid TOML: {exc}") from None
+    return settings_from_dict(doc, str(path))
+
+
+def settings_toml(settings: ThesisSettings, comment: str = "") -> str:
+    """The settings as TOML in the units of ``read_settings`` (round-trips exactly to 1e-12)."""
+    by_field = {f.name: getattr(settings, f.name) for f in fields(settings)}
+    lines = [f"# {line}" for line in comment.splitlines()] if comment else []
+    for section, keys in _SCHEMA.items():
+        body = []
+        for key, (name, scale, length, _) in keys.items():
+            value = by_field[name]
+            if value is None:
+                continue
+            if length > 1:
+                body.append(f"{key} = [{', '.join(repr(v / scale) for v in value)}]")
+            else:
+                body.append(f"{key} = {value / scale!r}")
+        if body:
+            lines += ["", f"[{section}]"] + body
+    return "\n".join(lines).lstrip("\n") + "\n"
