@@ -32,3 +32,28 @@ def script(name):
     path = os.path.join(sysconfig.get_path("scripts"), name)
     assert os.path.exists(path), f"{name} is not installed: pip install -e '.[test]'"
     return [path]
+
+
+def ideal_recording(scenario="thesis", duration_s=60.0, rate_hz=100.0, field=None, mag=True,
+                    angles=None):
+    """Noise-free sensors (inverse kinematics of a firmware_emu scenario, or of constant angles
+    (roll, pitch, yaw) in rad) with truth: the oracle for the measurement models and filters."""
+    from firmware_emu.motion import SCENARIOS, EarthField, Scenario, kinematics
+
+    field = field or EarthField()
+    if angles is not None:
+        def const(t, a=angles):
+            z = np.zeros_like(t)
+            return z + a[0], z + a[1], z + a[2]
+        sc = Scenario("constant", "constant attitude", const)
+    else:
+        sc = SCENARIOS[scenario]
+    n = int(round(duration_s * rate_hz))
+    t_usec = np.round(np.arange(n) * 1e6 / rate_hz).astype(np.int64)
+    k = kinematics(sc, t_usec * 1e-6, field)
+    fields = np.full(n, IMU_FIELDS, np.uint16)
+    if not mag:
+        fields &= ~np.uint16(MAG_FIELDS)
+    return Recording(time_usec=t_usec, gyro=k.omega_body, accel=k.specific_force,
+                     mag=k.field_body if mag else np.zeros((n, 3)), temperature=np.full(n, 25.0),
+                     fields_updated=fields, truth_q=k.q)

@@ -28,7 +28,7 @@ import numpy as np
 from numba import njit
 
 from host.ahrs.quaternion import euler_to_q, euler_to_q_jacobian, to_euler, wrap_pi
-from protocol.recording import MAG_FIELDS, Recording
+from protocol.recording import MAG_FIELDS, MAG_UNITS, Recording
 
 TILT = 1  # flags: roll and pitch measured (accelerometer usable)
 HEADING = 2  # heading measured (fresh, usable magnetometer)
@@ -93,7 +93,8 @@ class Measurements:
     TILT / HEADING; angles (N, 3) measured roll, pitch, heading (rad, NaN where not measured);
     z4 (N, 4), jac (N, 12) the quaternion measurement and its Jacobian
     (``euler_to_q_jacobian``'s order; where HEADING); truth_q
-    (N, 4) body -> NED or None; accel (N, 3), mag (N, 3) for filters that read the raw vectors."""
+    (N, 4) body -> NED or None; accel (N, 3), mag (N, 3) (less the hard iron, in the recording's
+    unit) for filters that read the raw vectors; the declination and hard iron used."""
 
     t_s: np.ndarray
     gyro: np.ndarray
@@ -105,6 +106,7 @@ class Measurements:
     jac: np.ndarray
     truth_q: np.ndarray | None
     declination_rad: float
+    hard_iron_gauss: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __len__(self) -> int:
         return int(self.t_s.size)
@@ -126,12 +128,14 @@ class Measurements:
                 "gyro_not_finite": int(np.count_nonzero(~np.isfinite(self.gyro).all(axis=1)))}
 
 
-def prepare(rec: Recording, declination_rad: float = 0.0) -> Measurements:
+def prepare(rec: Recording, declination_rad: float = 0.0,
+            hard_iron_gauss=(0.0, 0.0, 0.0)) -> Measurements:
     """Measured angles and quaternions for every sample of rec (magnetometer read where its
-    fields_updated bits say it is fresh)."""
+    fields_updated bits say it is fresh, less the hard-iron offset)."""
     n = len(rec)
     accel = np.ascontiguousarray(rec.accel)
-    mag = np.ascontiguousarray(rec.mag)
+    hard_iron = np.asarray(hard_iron_gauss, dtype=np.float64) / MAG_UNITS[rec.mag_unit]
+    mag = np.ascontiguousarray(rec.mag - hard_iron)
     flags = np.zeros(n, np.uint8)
     angles = np.empty((n, 3))
     z4 = np.full((n, 4), np.nan)
@@ -141,4 +145,5 @@ def prepare(rec: Recording, declination_rad: float = 0.0) -> Measurements:
     return Measurements(t_s=rec.t_s,
                         gyro=np.ascontiguousarray(rec.gyro), accel=accel, mag=mag, flags=flags,
                         angles=angles, z4=z4, jac=jac, truth_q=truth,
-                        declination_rad=float(declination_rad))
+                        declination_rad=float(declination_rad),
+                        hard_iron_gauss=tuple(float(v) for v in hard_iron_gauss))

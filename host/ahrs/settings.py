@@ -16,7 +16,7 @@ the unit in every key:
     [filter]                         # optional; defaults below
     p0_attitude_deg = 5.0
     p0_bias_deg_s = 1.0
-    declination_deg = 0.0
+    declination_deg = 5.0           # absent: 0 (heading is magnetic)
     latitude_deg = 45.0              # absent: no Earth-rate compensation
     gap_s = 0.1
 
@@ -70,8 +70,8 @@ class ThesisSettings:
     stationary standard deviation of the gyro bias), r_roll_rad, r_pitch_rad, r_heading_rad (angle
     noise standard deviations). Fixed: gyro_white_rad_s_rt_hz (3) rate white-noise density
     (rad/s/sqrt(Hz), the angle random walk), p0_attitude_rad and p0_bias_rad_s (initial standard
-    deviations), declination_rad (magnetic north east of true north), latitude_rad (None: no
-    Earth-rate compensation), gap_s (a time step longer than this is a gap, bridged)."""
+    deviations), declination_rad (magnetic north east of true north; None: not given, taken as
+    0, so heading is magnetic), latitude_rad (None: no Earth-rate compensation), gap_s (a time step longer than this is a gap, bridged)."""
 
     gm_tau_s: tuple[float, float, float] = (100.0, 100.0, 100.0)
     gm_sigma_rad_s: tuple[float, float, float] = (0.01 * DEG,) * 3
@@ -81,12 +81,13 @@ class ThesisSettings:
     gyro_white_rad_s_rt_hz: tuple[float, float, float] = (0.005 * DEG,) * 3
     p0_attitude_rad: float = 5.0 * DEG
     p0_bias_rad_s: float = 1.0 * DEG
-    declination_rad: float = 0.0
+    declination_rad: float | None = None
     latitude_rad: float | None = None
     gap_s: float = 0.1
+    mag_hard_iron_gauss: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
-        for name in ("gm_tau_s", "gm_sigma_rad_s", "gyro_white_rad_s_rt_hz"):
+        for name in ("gm_tau_s", "gm_sigma_rad_s", "gyro_white_rad_s_rt_hz", "mag_hard_iron_gauss"):
             value = tuple(float(v) for v in getattr(self, name))
             if len(value) != 3:
                 raise SettingsError(f"{name} needs three values (x, y, z), got {len(value)}")
@@ -100,6 +101,8 @@ class ThesisSettings:
                 raise SettingsError(f"{name} must be positive and finite, not {list(values)}")
         if not all(math.isfinite(v) and v >= 0 for v in self.gyro_white_rad_s_rt_hz):
             raise SettingsError(f"gyro_white_rad_s_rt_hz must be >= 0, not {list(self.gyro_white_rad_s_rt_hz)}")
+        if self.declination_rad is not None and not abs(self.declination_rad) <= math.pi:
+            raise SettingsError(f"declination must be within +-180 degrees, not {math.degrees(self.declination_rad):g}")
         if self.latitude_rad is not None and not abs(self.latitude_rad) <= math.pi / 2:
             raise SettingsError(f"latitude must be within +-90 degrees, not {math.degrees(self.latitude_rad):g}")
 
@@ -143,10 +146,11 @@ class ThesisSettings:
 
     def fixed_vector(self) -> np.ndarray:
         """The fixed settings as the compiled filter reads them: gyro white density (3),
-        p0 attitude, p0 bias, declination, latitude (NaN: off), gap_s."""
+        p0 attitude, p0 bias, declination, latitude (NaN: off), gap_s, hard iron (3, gauss)."""
         lat = math.nan if self.latitude_rad is None else self.latitude_rad
         return np.array([*self.gyro_white_rad_s_rt_hz, self.p0_attitude_rad, self.p0_bias_rad_s,
-                         self.declination_rad, lat, self.gap_s], dtype=np.float64)
+                         self.declination_rad or 0.0, lat, self.gap_s, *self.mag_hard_iron_gauss],
+                        dtype=np.float64)
 
 
 # --- TOML -------------------------------------------------------------------------------------
@@ -164,6 +168,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, float, int, bool]]] = {
                "declination_deg": ("declination_rad", DEG, 1, False),
                "latitude_deg": ("latitude_rad", DEG, 1, False),
                "gap_s": ("gap_s", 1.0, 1, False)},
+    "magnetometer": {"hard_iron_gauss": ("mag_hard_iron_gauss", 1.0, 3, False)},
 }
 
 

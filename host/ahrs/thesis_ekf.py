@@ -72,8 +72,8 @@ COUNTERS = ("samples", "predicted", "updated", "tilt_only_updates", "gyro_not_fi
             "time_not_increasing", "gaps_bridged", "no_tilt", "tilt_only_skipped_near_vertical",
             "chart_changes", "before_initialisation", "update_rejected")
 _N_COUNT = len(COUNTERS)
-_N_COEF = 24  # 20 from the settings, then the cached decay of the last dt (3) and that dt
-_N_AUX = 5  # t_last, initialised, last normal dt, bridged seconds, chart is identity
+_N_COEF = 27  # 0-19 and 24-26 from the settings; 20-23 the cached decay of the last dt and that dt
+_N_AUX = 8  # t_last, initialised, last normal dt, bridged seconds, chart is identity
 N_DIAG = 5  # nis, degrees of freedom, innovation (3)
 
 # Compiled with the cache on disk; divisions are guarded, so numpy's error model (no
@@ -107,6 +107,7 @@ def _coefficients(theta, fixed, coef):
         coef[18] = 1.0
     coef[19] = fixed[7]  # gap_s
     coef[23] = math.nan  # no decay cached yet
+    coef[24], coef[25], coef[26] = fixed[8], fixed[9], fixed[10]  # hard iron, gauss
 
 
 # --- the pieces of one step ---------------------------------------------------------------------
@@ -425,6 +426,7 @@ def _step(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, flags, angles, z,
             _initialise(x, P, chart, aux, coef, angles[0], angles[1],
                         angles[2] if flags & HEADING else 0.0)
             aux[0] = t
+            aux[5], aux[6], aux[7] = gyro[0], gyro[1], gyro[2]
             return INITIALISED
         counts[10] += 1
         return SKIPPED
@@ -442,7 +444,8 @@ def _step(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, flags, angles, z,
         status |= BRIDGED
     else:
         aux[2] = dt
-    w0, w1, w2 = gyro[0], gyro[1], gyro[2]
+    w0, w1, w2 = 0.5 * (gyro[0] + aux[5]), 0.5 * (gyro[1] + aux[6]), 0.5 * (gyro[2] + aux[7])
+    aux[5], aux[6], aux[7] = gyro[0], gyro[1], gyro[2]
     if coef[18] > 0.0:  # the Earth rate, seen in the body frame
         e = q_rotate(q_conj(_state_attitude(x, chart)), (coef[15], coef[16], coef[17]))
         w0, w1, w2 = w0 - e[0], w1 - e[1], w2 - e[2]
@@ -609,7 +612,8 @@ class StepResult:
 @njit(**_JIT)
 def _step_raw(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, accel, mag, mag_fresh):
     """One raw sample through ``measure`` and ``_step`` (the live path)."""
-    f, roll, pitch, heading = measure((accel[0], accel[1], accel[2]), (mag[0], mag[1], mag[2]),
+    f, roll, pitch, heading = measure((accel[0], accel[1], accel[2]),
+                                      (mag[0] - coef[24], mag[1] - coef[25], mag[2] - coef[26]),
                                       mag_fresh, coef[14])
     z = euler_to_q(roll, pitch, heading)
     J = euler_to_q_jacobian(roll, pitch, heading)
@@ -628,8 +632,8 @@ class ThesisEKF:
         self._state = _new_state(self._coef)
 
     def step(self, t_s: float, gyro, accel, mag=None, mag_fresh: bool = True) -> StepResult:
-        """One sample: time t_s (s), gyro (3) rad/s, accel (3) m/s^2 specific force, mag (3) in
-        any unit or None (FRD body frame); mag_fresh False when the magnetometer was not updated."""
+        """One sample: time t_s (s), gyro (3) rad/s, accel (3) m/s^2 specific force, mag (3) gauss
+        or None (FRD body frame); mag_fresh False when the magnetometer was not updated."""
         x, P, chart, aux, counts, T, K, diag = self._state
         fresh = mag is not None and bool(mag_fresh)
         m = np.asarray(mag, dtype=np.float64) if mag is not None else np.zeros(3)
@@ -671,9 +675,22 @@ class Estimate:
     elapsed_s: float
 
 
+def prepare_for(rec: Recording, settings: ThesisSettings) -> Measurements:
+    """The recording's measurements with the settings' declination and hard iron."""
+    return prepare(rec, settings.declination_rad or 0.0, settings.mag_hard_iron_gauss)
+
+
+def _check_prepared(m: Measurements, settings: ThesisSettings) -> None:
+    if not (math.isclose(m.declination_rad, settings.declination_rad or 0.0, abs_tol=1e-12)
+            and np.allclose(m.hard_iron_gauss, settings.mag_hard_iron_gauss, rtol=0, atol=1e-12)):
+        raise ValueError("measurements prepared with another declination or hard iron than the "
+                         "settings have: use prepare_for(recording, settings)")
+
+
 def run(rec: Recording | Measurements, settings: ThesisSettings = ThesisSettings()) -> Estimate:
     """The filter over a whole recording (or its prepared measurements), diagnostics per sample."""
-    m = rec if isinstance(rec, Measurements) else prepare(rec, settings.declination_rad)
+    m = rec if isinstance(rec, Measurements) else prepare_for(rec, settings)
+    _check_prepared(m, settings)
     n = len(m)
     q, bias = np.empty((n, 4)), np.empty((n, 3))
     pdiag, diag = np.empty((n, 6)), np.empty((n, N_DIAG))
@@ -696,6 +713,7 @@ def evaluate(m: Measurements, thetas, settings: ThesisSettings = ThesisSettings(
     errors not asked for are NaN; asking for fewer is faster)."""
     if m.truth_q is None:
         raise ValueError("evaluate needs a recording with ground truth")
+    _check_prepared(m, settings)
     thetas = np.ascontiguousarray(np.atleast_2d(thetas), dtype=np.float64)
     if thetas.shape[1] != len(TUNABLE):
         raise ValueError(f"thetas must have {len(TUNABLE)} columns, got {thetas.shape}")
