@@ -98,14 +98,14 @@ def validate(manifest: dict, where: str = "manifest") -> dict:
     return manifest
 
 
-def _finite(obj):
+def json_finite(obj):
     """JSON has no NaN or infinity: store them as null."""
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
+        return {k: json_finite(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
+        return [json_finite(v) for v in obj]
     return obj
 
 
@@ -136,7 +136,7 @@ def write_atomic(path, text: str) -> None:
 
 def write_manifest(path, manifest: dict) -> None:
     validate(manifest, os.fspath(path))
-    write_atomic(path, json.dumps(_finite(manifest), indent=2, sort_keys=False) + "\n")
+    write_atomic(path, json.dumps(json_finite(manifest), indent=2, sort_keys=False) + "\n")
 
 
 def read_manifest(path) -> dict:

@@ -1,9 +1,13 @@
 """Helpers shared by the tests (a module, not conftest.py, so any test can import it)."""
 
+import os
+
 import numpy as np
 
 from protocol import Recording
 from protocol.recording import IMU_FIELDS, MAG_FIELDS
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def make_recording(n=500, rate_hz=100.0, truth=True, seed=0, t0_usec=1_000_000, meta=None):
@@ -26,7 +30,6 @@ def make_recording(n=500, rate_hz=100.0, truth=True, seed=0, t0_usec=1_000_000, 
 
 def script(name):
     """The installed console script ``name`` of this environment, as an argv prefix."""
-    import os
     import sysconfig
 
     path = os.path.join(sysconfig.get_path("scripts"), name)

@@ -236,8 +236,13 @@ def test_hard_iron_fit_recovers_the_simulated_offset():
     np.testing.assert_allclose(fit.offset_gauss, description["sensor_model"]["mag"]["hard_iron_gauss"],
                                atol=0.003)
     assert fit.radius_gauss == pytest.approx(0.5, rel=0.01) and fit.spread > 0.3
-    with pytest.raises(CalibrationError, match="not turned through enough directions"):
-        fit_hard_iron(ideal_recording("stationary", 60.0))
+    rest, _ = simulate("stationary", 30.0, seed=1)  # noise in every direction, but no turns
+    level_turn = ideal_recording(angles=(0.0, 0.0, 0.0), duration_s=10.0)
+    level_turn.mag = Q.rotate(Q.from_euler(np.column_stack([0 * level_turn.t_s, 0 * level_turn.t_s,
+                                                              level_turn.t_s])), level_turn.mag)
+    for rec in (rest, level_turn):
+        with pytest.raises(CalibrationError, match="not turned through enough directions"):
+            fit_hard_iron(rec)
 
 
 def test_heading_wrap_stays_bounded():

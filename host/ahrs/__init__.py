@@ -1,1 +1,10 @@
-"""Attitude and heading estimation: quaternion utilities, measurement models, filters, metrics."""
+"""Attitude and heading estimation: quaternion utilities, measurement models, filters, metrics.
+
+``FILTERS`` names each filter's module; every one offers the same entry points (``Settings``,
+``read_settings``, ``run``, ``evaluate``, a per-sample class, ``compile_seconds``), which
+razor-ahrs, razor-tune and razor-view select with ``--filter NAME``.
+"""
+
+from host.ahrs import thesis_ekf
+
+FILTERS = {"thesis": thesis_ekf}

@@ -52,7 +52,7 @@ from host.ahrs.metrics import (BOTH, BROAD, N_ERRORS, THESIS, AttitudeErrors, br
                                euler_errors, rms_errors)
 from host.ahrs.quaternion import (euler_to_q, euler_to_q_jacobian, q_conj, q_from_rotvec, q_mul,
                                   q_normalise, q_rotate, q_to_euler)
-from host.ahrs.settings import TUNABLE, ThesisSettings
+from host.ahrs.settings import TUNABLE, ThesisSettings, read_settings, settings_toml
 from protocol.recording import Recording
 
 EARTH_RATE = 7.2921150e-5  # rad/s, WGS-84
@@ -687,10 +687,34 @@ def _check_prepared(m: Measurements, settings: ThesisSettings) -> None:
                          "settings have: use prepare_for(recording, settings)")
 
 
+_COMPILE_S: dict = {}
+
+
+def compile_seconds(kind: str = "run") -> float:
+    """Load (from the on-disk cache) or compile the filter's machine code for ``run`` or
+    ``evaluate``, once per process; returns the seconds that took (0 once done). Timings of the
+    filter exclude it."""
+    if kind in _COMPILE_S:
+        return 0.0
+    start = time.perf_counter()
+    m = Measurements(t_s=np.array([0.0, 0.01]), gyro=np.zeros((2, 3)), accel=np.tile([0.0, 0, -9.8], (2, 1)),
+                     mag=np.tile([0.2, 0, 0.4], (2, 1)), flags=np.full(2, TILT | HEADING, np.uint8),
+                     angles=np.zeros((2, 3)), z4=np.tile([1.0, 0, 0, 0], (2, 1)), jac=np.zeros((2, 12)),
+                     truth_q=np.tile([1.0, 0, 0, 0], (2, 1)), declination_rad=0.0)
+    _COMPILE_S[kind] = math.nan  # taken: the calls below time nothing twice
+    if kind == "run":
+        run(m)
+    else:
+        evaluate(m, ThesisSettings().tunable_vector())
+    _COMPILE_S[kind] = time.perf_counter() - start
+    return _COMPILE_S[kind]
+
+
 def run(rec: Recording | Measurements, settings: ThesisSettings = ThesisSettings()) -> Estimate:
     """The filter over a whole recording (or its prepared measurements), diagnostics per sample."""
     m = rec if isinstance(rec, Measurements) else prepare_for(rec, settings)
     _check_prepared(m, settings)
+    compile_seconds("run")
     n = len(m)
     q, bias = np.empty((n, 4)), np.empty((n, 3))
     pdiag, diag = np.empty((n, 6)), np.empty((n, N_DIAG))
@@ -717,6 +741,7 @@ def evaluate(m: Measurements, thetas, settings: ThesisSettings = ThesisSettings(
     thetas = np.ascontiguousarray(np.atleast_2d(thetas), dtype=np.float64)
     if thetas.shape[1] != len(TUNABLE):
         raise ValueError(f"thetas must have {len(TUNABLE)} columns, got {thetas.shape}")
+    compile_seconds("evaluate")
     counted = np.isfinite(m.truth_q).all(axis=1)
     if mask is not None:
         counted &= np.asarray(mask, bool)
@@ -725,3 +750,9 @@ def evaluate(m: Measurements, thetas, settings: ThesisSettings = ThesisSettings(
               m.truth_q, m.truth_euler, counted, int(which), out)
     asked = int(counted.sum())
     return [rms_errors(row[:N_ERRORS], int(row[N_ERRORS]), asked) for row in out]
+
+
+# the interface every filter module in host.ahrs.FILTERS offers (with read_settings, settings_toml,
+# prepare_for, run, evaluate, compile_seconds above)
+Settings = ThesisSettings
+Filter = ThesisEKF

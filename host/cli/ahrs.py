@@ -1,0 +1,280 @@
+"""razor-ahrs: run an attitude filter over a recording; with ground truth, its error.
+
+    razor-ahrs REC.tlog [--params P.toml] [--filter thesis] [--json OUT.json] [--plots DIR]
+                        [--estimate OUT.csv|OUT.npz] [--declination DEG] [--latitude DEG]
+                        [--fit-hard-iron]
+
+Prints a summary and, when the recording has truth, the error table: the thesis's roll, pitch and
+heading RMSE and their root-sum-square (overall), and BROAD's total, heading and inclination error
+angles, all in degrees. The declination comes from --declination, else the parameter file, else the
+simulator's manifest beside a simulated recording, else 0 (heading is then magnetic).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import warnings
+
+import numpy as np
+
+from host.ahrs import FILTERS
+from host.ahrs.magcal import fit_hard_iron
+from host.ahrs.metrics import attitude_errors
+from host.ahrs.quaternion import to_euler
+from protocol import RazorError, Recording, TlogWarning
+from protocol.manifest import json_finite, manifest_path, write_atomic
+from protocol.recording import MAG_FIELDS, MAG_UNITS
+
+PROG = "razor-ahrs"
+MAX_PLOT_POINTS = 20_000
+
+
+def _note(text: str) -> None:
+    print(f"{PROG}: note: {text}", file=sys.stderr)
+
+
+def simulator_declination_deg(tlog_path) -> float | None:
+    """The declination of the simulated field, from the manifest razor-sim or razor-log wrote beside a
+    simulated recording (None for a real board's recording or without a manifest)."""
+    try:
+        with open(manifest_path(tlog_path), encoding="utf-8") as f:
+            manifest = json.load(f)
+        value = manifest["emulator"]["sensor_model"]["earth_field"]["declination_deg"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return float(value) if isinstance(value, (int, float)) and math.isfinite(value) else None
+
+
+def field_norm_spread(rec: Recording, hard_iron_gauss) -> float | None:
+    """Relative standard deviation of the magnetometer's norm (after the hard iron): a few percent
+    for a calibrated magnetometer that is turned; tens of percent with an uncorrected hard iron."""
+    use = rec.fresh(MAG_FIELDS) & np.isfinite(rec.mag).all(axis=1)
+    if use.sum() < 50:
+        return None
+    norm = np.linalg.norm(rec.mag[use] * MAG_UNITS[rec.mag_unit] - np.asarray(hard_iron_gauss), axis=1)
+    return float(norm.std() / norm.mean()) if norm.mean() > 0 else None
+
+
+def error_table(err) -> str:
+    return (f"{'':14s}{'roll':>9s}{'pitch':>9s}{'heading':>9s}{'overall':>9s}\n"
+            f"{'RMSE (deg)':14s}{err.roll:9.4f}{err.pitch:9.4f}{err.heading:9.4f}{err.overall:9.4f}\n"
+            f"{'':14s}{'total':>9s}{'heading':>9s}{'inclin.':>9s}\n"
+            f"{'BROAD (deg)':14s}{err.total:9.4f}{err.heading_broad:9.4f}{err.inclination:9.4f}")
+
+
+def write_estimate(path: str, est) -> None:
+    """The per-sample estimate as CSV or, for a .npz name, numpy arrays (SI)."""
+    euler = np.degrees(to_euler(est.q))
+    if path.endswith(".npz"):
+        tmp = path + ".tmp.npz"
+        np.savez(tmp, t_s=est.t_s, q=est.q, bias_rad_s=est.bias, p_diag=est.p_diag, nis=est.nis,
+                 nis_dof=est.nis_dof, innovation=est.innovation, status=est.status)
+        os.replace(tmp, path)
+        return
+    header = ("t_s,qw,qx,qy,qz,roll_deg,pitch_deg,heading_deg,bias_x_deg_s,bias_y_deg_s,bias_z_deg_s,"
+              "nis,status")
+    cols = np.column_stack([est.t_s, est.q, euler, np.degrees(est.bias), est.nis, est.status])
+    tmp = path + ".tmp"
+    np.savetxt(tmp, cols, delimiter=",", header=header, comments="",
+               fmt=["%.6f"] + ["%.9f"] * 4 + ["%.5f"] * 3 + ["%.6f"] * 3 + ["%.4g", "%d"])
+    os.replace(tmp, path)
+
+
+def plot(rec: Recording, est, out: str, title: str) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    os.makedirs(out, exist_ok=True)
+    step = max(1, len(rec) // MAX_PLOT_POINTS)
+    t = est.t_s[::step] - est.t_s[0]
+    euler = np.degrees(to_euler(est.q[::step]))
+    truth = np.degrees(to_euler(rec.truth_q[::step])) if rec.has_truth else None
+    names = ("roll", "pitch", "heading")
+    written = []
+
+    fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
+    for i, ax in enumerate(axes):
+        ax.plot(t, euler[:, i], lw=0.8, label="estimate")
+        if truth is not None:
+            ax.plot(t, truth[:, i], lw=0.8, ls="--", label="truth")
+        ax.set_ylabel(f"{names[i]} (deg)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[0].set_title(title, fontsize=9)
+    axes[-1].set_xlabel("time (s)")
+    fig.tight_layout()
+    written.append(os.path.join(out, "attitude.png"))
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+
+    if truth is not None:
+        d = euler - truth
+        d[:, 0] = (d[:, 0] + 180) % 360 - 180
+        d[:, 2] = (d[:, 2] + 180) % 360 - 180
+        fig, axes = plt.subplots(3, 1, figsize=(11, 7), sharex=True)
+        for i, ax in enumerate(axes):
+            ax.plot(t, d[:, i], lw=0.6)
+            ax.set_ylabel(f"{names[i]} error (deg)")
+            ax.grid(alpha=0.3)
+        axes[0].set_title(title + ": estimate minus truth", fontsize=9)
+        axes[-1].set_xlabel("time (s)")
+        fig.tight_layout()
+        written.append(os.path.join(out, "errors.png"))
+        fig.savefig(written[-1], dpi=110)
+        plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(11, 4.5))
+    bias = np.degrees(est.bias[::step])
+    sd = np.degrees(np.sqrt(np.abs(est.p_diag[::step, 3:])))
+    for i, (axis, color) in enumerate(zip("xyz", ("C0", "C1", "C2"))):
+        ax.plot(t, bias[:, i], color=color, lw=0.9, label=f"b_{axis}")
+        ax.fill_between(t, bias[:, i] - sd[:, i], bias[:, i] + sd[:, i], color=color, alpha=0.15)
+    ax.set_ylabel("gyro bias estimate (deg/s), ±1σ")
+    ax.set_xlabel("time (s)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    written.append(os.path.join(out, "bias.png"))
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+    return written
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    ap.add_argument("recording", metavar="REC.tlog")
+    ap.add_argument("--params", metavar="P.toml",
+                    help="filter settings (razor-noise's nominal.toml, razor-tune's tuned.toml); "
+                         "default: the thesis's simulation design point")
+    ap.add_argument("--filter", choices=sorted(FILTERS), default="thesis")
+    ap.add_argument("--json", metavar="OUT.json", help="write the results as JSON")
+    ap.add_argument("--plots", metavar="DIR", help="write attitude.png, errors.png and bias.png")
+    ap.add_argument("--estimate", metavar="OUT", help="write the per-sample estimate (.csv or .npz)")
+    ap.add_argument("--declination", type=float, metavar="DEG",
+                    help="magnetic declination, degrees east of true north")
+    ap.add_argument("--latitude", type=float, metavar="DEG", help="compensate the Earth's rotation")
+    ap.add_argument("--fit-hard-iron", action="store_true",
+                    help="fit the magnetometer's hard-iron offset to this recording's turns")
+    return ap
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    module = FILTERS[args.filter]
+    try:
+        for path, what in ((args.json, "JSON"), (args.estimate, "estimate")):
+            if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
+                raise RazorError(f"cannot write the {what} to {path}: its folder does not exist")
+        if args.estimate and not args.estimate.endswith((".csv", ".npz")):
+            raise RazorError(f"--estimate {args.estimate}: name it .csv or .npz")
+        settings = module.read_settings(args.params) if args.params else module.Settings()
+        if not args.params:
+            _note("no --params: the thesis's simulation design point (GM 0.01 deg/s, 100 s; R 0.5 deg)")
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", TlogWarning)
+            rec = Recording.from_tlog(args.recording)
+        for w in caught:
+            print(f"{PROG}: warning: {w.message}", file=sys.stderr)
+        changes = {}
+        if args.declination is not None:
+            changes["declination_rad"] = math.radians(args.declination)
+        elif settings.declination_rad is None:
+            sim = simulator_declination_deg(args.recording)
+            if sim is not None:
+                changes["declination_rad"] = math.radians(sim)
+                _note(f"declination {sim:g} deg from the simulator's manifest")
+        if args.latitude is not None:
+            changes["latitude_rad"] = math.radians(args.latitude)
+        if args.fit_hard_iron:
+            fit = fit_hard_iron(rec)
+            changes["mag_hard_iron_gauss"] = fit.offset_gauss
+            print(f"hard iron {', '.join(f'{v:+.4f}' for v in fit.offset_gauss)} gauss (field "
+                  f"{fit.radius_gauss:.3f} gauss, residual {fit.residual_gauss * 1e3:.1f} mG, "
+                  f"{fit.samples} samples, spread {fit.spread:.2f})")
+        if changes:
+            settings = dataclasses.replace(settings, **changes)
+        if settings.declination_rad is None:
+            _note("no declination given: heading is magnetic (use --declination)")
+
+        compile_s = module.compile_seconds("run")
+        est = module.run(rec, settings)
+    except (RazorError, OSError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+
+    c = est.counters
+    if not est.heading_measured:
+        _note("no usable magnetometer: tilt only; heading is free (not observable) and drifts with "
+              "the gyro")
+    else:
+        spread = field_norm_spread(rec, settings.mag_hard_iron_gauss)
+        if spread is not None and spread > 0.1:
+            _note(f"the magnetometer's norm varies by {100 * spread:.0f} %: an uncorrected hard iron? "
+                  "(--fit-hard-iron, or [magnetometer] hard_iron_gauss in the parameters)")
+    lost = {k: v for k, v in c.items() if k in ("gyro_not_finite", "time_not_increasing", "gaps_bridged",
+                                                "no_tilt", "tilt_only_skipped_near_vertical",
+                                                "update_rejected", "before_initialisation") and v}
+    if lost:
+        _note("samples not used in full: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in lost.items())
+              + (f" ({est.bridged_s:.2f} s bridged)" if c["gaps_bridged"] else ""))
+    rate = len(rec) / est.elapsed_s if est.elapsed_s > 0 else math.inf
+    print(f"{args.recording}: {len(rec):,} samples, {rec.duration_s:.1f} s; {args.filter} filter in "
+          f"{est.elapsed_s * 1e3:.1f} ms ({rate / 1e6:.1f} M samples/s"
+          + (f"; compiled in {compile_s:.1f} s" if compile_s > 0.5 else "") + ")")
+    final = est.q[np.flatnonzero(np.isfinite(est.q).all(axis=1))[-1]] if np.isfinite(est.q).any() else None
+    if final is not None:
+        r, p, y = np.degrees(to_euler(final))
+        b = np.degrees(est.bias[-1])
+        print(f"final attitude roll {r:.2f}, pitch {p:.2f}, heading {y:.2f} deg; gyro bias "
+              f"{b[0]:+.4f}, {b[1]:+.4f}, {b[2]:+.4f} deg/s")
+    err = None
+    if rec.has_truth:
+        err = attitude_errors(est.q, rec.truth_q)
+        print(error_table(err) + ("" if est.heading_measured else "   (heading free)"))
+        if err.coverage < 0.99:
+            _note(f"errors over {err.samples:,} samples with truth ({100 * err.coverage:.1f} %)")
+    else:
+        _note("no ground truth in the recording: no error table")
+    nis = est.nis[np.isfinite(est.nis)]
+    dof = est.nis_dof[np.isfinite(est.nis)]
+
+    try:
+        if args.estimate:
+            write_estimate(args.estimate, est)
+            print(f"wrote the estimate to {args.estimate}")
+        if args.plots:
+            title = f"{os.path.basename(args.recording)}: {args.filter} filter"
+            if err is not None:
+                title += f", overall RMSE {err.overall:.3f} deg"
+            written = plot(rec, est, args.plots, title)
+            print(f"wrote {', '.join(written)}")
+        if args.json:
+            result = {
+                "filter": args.filter, "recording": os.path.abspath(args.recording),
+                "rmse_deg": err.rmse_deg() if err else None,
+                "error_deg": err.error_deg() if err else None,
+                "samples": len(rec), "samples_scored": err.samples if err else 0,
+                "elapsed_s": est.elapsed_s, "compile_s": compile_s,
+                "heading_measured": est.heading_measured, "counters": c, "bridged_s": est.bridged_s,
+                "nis": {"mean": float(nis.mean()) if nis.size else None,
+                        "expected": float(dof.mean()) if dof.size else None},
+                "final_bias_deg_s": [float(v) for v in np.degrees(est.bias[-1])] if len(rec) else None,
+                "settings": {"tunable": settings.tunables_in_units(),
+                             "declination_deg": math.degrees(settings.declination_rad or 0.0),
+                             "latitude_deg": None if settings.latitude_rad is None else math.degrees(settings.latitude_rad),
+                             "mag_hard_iron_gauss": list(settings.mag_hard_iron_gauss)},
+            }
+            write_atomic(args.json, json.dumps(json_finite(result), indent=1) + "\n")
+            print(f"wrote {args.json}")
+    except (RazorError, OSError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    return 0

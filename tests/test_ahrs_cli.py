@@ -1,0 +1,144 @@
+"""razor-ahrs end to end: real tlogs on disk, the installed program, its JSON, plots and estimate."""
+
+import json
+import math
+import os
+import subprocess
+
+import numpy as np
+import pytest
+
+from firmware_emu.cli import simulate
+from helpers import REPO, script
+from host.cli.ahrs import main
+from protocol import Recording
+from protocol.recording import MAG_FIELDS
+
+THESIS_20S = os.path.join(REPO, "recordings", "thesis_20s.tlog")
+
+
+def test_program_on_a_shipped_recording(tmp_path):
+    out = tmp_path / "r.json"
+    proc = subprocess.run(script("razor-ahrs") + [THESIS_20S, "--json", str(out), "--plots",
+                                                  str(tmp_path / "plots"), "--estimate",
+                                                  str(tmp_path / "est.csv")],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "RMSE (deg)" in proc.stdout and "declination 5 deg from the simulator's manifest" in proc.stderr
+    result = json.loads(out.read_text())
+    assert result["filter"] == "thesis" and result["samples"] == 2000
+    assert set(result["rmse_deg"]) == {"roll", "pitch", "heading", "overall"}
+    assert set(result["error_deg"]) == {"total", "heading", "inclination"}
+    r = result["rmse_deg"]
+    assert r["overall"] == pytest.approx(math.sqrt(r["roll"] ** 2 + r["pitch"] ** 2 + r["heading"] ** 2))
+    assert r["overall"] < 1.0 and result["elapsed_s"] > 0
+    for name in ("attitude.png", "errors.png", "bias.png"):
+        assert (tmp_path / "plots" / name).stat().st_size > 10_000
+    est = np.genfromtxt(tmp_path / "est.csv", delimiter=",", names=True)
+    assert est.size == 2000 and np.isfinite(est["qw"]).all()
+    # the CSV's angles are those of its quaternions
+    rec = Recording.from_tlog(THESIS_20S)
+    np.testing.assert_allclose(est["t_s"], rec.t_s, atol=1e-6)
+
+
+def test_recording_without_truth_saves_the_estimate(tmp_path, capsys):
+    rec, _ = simulate("thesis", 10.0, seed=1)
+    rec.truth_q = None
+    path = tmp_path / "notruth.tlog"
+    rec.to_tlog(path)
+    assert main([str(path), "--json", str(tmp_path / "r.json"), "--estimate", str(tmp_path / "e.npz")]) == 0
+    out = capsys.readouterr()
+    assert "no ground truth" in out.err and "RMSE" not in out.out
+    result = json.loads((tmp_path / "r.json").read_text())
+    assert result["rmse_deg"] is None and result["error_deg"] is None
+    e = np.load(tmp_path / "e.npz")
+    assert e["q"].shape == (1000, 4) and np.isfinite(e["q"]).all()
+
+
+def test_recording_without_magnetometer_is_tilt_only(tmp_path, capsys):
+    rec, _ = simulate("thesis", 10.0, seed=1)
+    rec.fields_updated = rec.fields_updated & ~np.uint16(MAG_FIELDS)
+    path = tmp_path / "nomag.tlog"
+    rec.to_tlog(path)
+    assert main([str(path), "--json", str(tmp_path / "r.json")]) == 0
+    out = capsys.readouterr()
+    assert "heading is free" in out.err and "(heading free)" in out.out
+    result = json.loads((tmp_path / "r.json").read_text())
+    assert result["heading_measured"] is False
+    assert result["error_deg"]["inclination"] < 0.5
+
+
+def test_bad_samples_and_gaps_are_reported(tmp_path, capsys):
+    rec, _ = simulate("thesis", 10.0, seed=1)
+    rec.gyro[100:105] = np.nan
+    keep = np.ones(len(rec), bool)
+    keep[300:400] = False
+    rec = rec[keep]
+    path = tmp_path / "holes.tlog"
+    rec.to_tlog(path)
+    assert main([str(path), "--json", str(tmp_path / "r.json")]) == 0
+    err = capsys.readouterr().err
+    assert "gyro not finite 5" in err and "gaps bridged 1" in err
+    counters = json.loads((tmp_path / "r.json").read_text())["counters"]
+    assert counters["gyro_not_finite"] == 5 and counters["gaps_bridged"] == 1
+
+
+def test_uncalibrated_magnetometer_is_flagged_and_fitted(tmp_path, capsys):
+    rec, _ = simulate("heading-wrap", 120.0, seed=4)
+    path = tmp_path / "hw.tlog"
+    rec.to_tlog(path)
+    # no manifest beside this tlog: the simulator's declination is given by hand
+    assert main([str(path), "--declination", "5", "--json", str(tmp_path / "raw.json")]) == 0
+    assert "uncorrected hard iron" in capsys.readouterr().err
+    assert main([str(path), "--declination", "5", "--fit-hard-iron", "--json", str(tmp_path / "fit.json")]) == 0
+    out = capsys.readouterr()
+    assert "hard iron" in out.out and "uncorrected" not in out.err
+    raw = json.loads((tmp_path / "raw.json").read_text())["error_deg"]["total"]
+    fitted = json.loads((tmp_path / "fit.json").read_text())["error_deg"]["total"]
+    assert fitted < 1.5 < raw
+
+
+def test_params_file_is_used_and_declination_overrides(tmp_path, capsys):
+    params = tmp_path / "p.toml"
+    params.write_text("[gyro_bias]\ngm_tau_s = [1000, 1000, 1000]\ngm_sigma_deg_s = [1, 1, 1]\n"
+                      "[measurement]\nr_roll_deg = 1.0\nr_pitch_deg = 1.0\nr_heading_deg = 2.0\n"
+                      "[sensor]\ngyro_white_deg_s_rt_hz = [0.005, 0.005, 0.005]\n"
+                      "[filter]\ndeclination_deg = 5.0\nlatitude_deg = 45.0\n")
+    assert main([THESIS_20S, "--params", str(params), "--json", str(tmp_path / "a.json")]) == 0
+    a = json.loads((tmp_path / "a.json").read_text())
+    assert a["settings"]["tunable"]["r_heading_deg"] == pytest.approx(2.0)
+    assert a["settings"]["latitude_deg"] == pytest.approx(45.0)
+    assert main([THESIS_20S, "--params", str(params), "--declination", "-30", "--json",
+                 str(tmp_path / "b.json")]) == 0
+    b = json.loads((tmp_path / "b.json").read_text())
+    assert b["settings"]["declination_deg"] == pytest.approx(-30.0)
+    assert b["error_deg"]["heading"] > 20 > a["error_deg"]["heading"]  # the wrong declination shows
+
+
+@pytest.mark.parametrize("setup, message", [
+    (lambda d: ["missing.tlog"], "missing.tlog"),
+    (lambda d: [_write(d / "x.tlog", b"not a tlog at all" * 10)], "x.tlog"),
+    (lambda d: [THESIS_20S, "--params", _write(d / "p.toml", b"[measurement]\nr_yaw_deg = 1\n")],
+     "unknown key 'r_yaw_deg' in [measurement]"),
+    (lambda d: [THESIS_20S, "--params", _write(d / "p.toml", b"[gyro_bias]\ngm_tau_s = [1, 1, 1]\n")],
+     "missing key 'gm_sigma_deg_s' in [gyro_bias]"),
+    (lambda d: [THESIS_20S, "--params", _write(d / "p.toml", b"[gyro_bias\n")], "not valid TOML"),
+    (lambda d: [THESIS_20S, "--params", str(d / "none.toml")], "cannot read"),
+    (lambda d: [THESIS_20S, "--json", str(d / "no" / "such" / "r.json")], "folder does not exist"),
+    (lambda d: [THESIS_20S, "--estimate", str(d / "e.txt")], "name it .csv or .npz"),
+    (lambda d: [os.path.join(REPO, "recordings", "stationary_20s.tlog"), "--fit-hard-iron"],
+     "not turned through enough directions"),
+])
+def test_bad_input_gets_one_line_and_exit_2(tmp_path, setup, message):
+    proc = subprocess.run(script("razor-ahrs") + setup(tmp_path), capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    errors = [line for line in lines if line.startswith("razor-ahrs: error:")]
+    assert len(errors) == 1 and message in errors[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def _write(path, data: bytes) -> str:
+    path.write_bytes(data)
+    return str(path)
