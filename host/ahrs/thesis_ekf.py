@@ -81,7 +81,7 @@ N_DIAG = 5  # nis, degrees of freedom, innovation (3)
 # reference counting (_nrt=False): in the per-sample loop, counting references to shared arrays
 # costs more than the filter's arithmetic, and contends between cores in the parallel kernel.
 _JIT = dict(cache=True, error_model="numpy")
-_STEP = dict(_JIT, _nrt=False)
+_STEP = dict(_JIT, _nrt=False, fastmath={"contract", "reassoc", "nsz", "arcp"})
 
 
 # --- coefficients -------------------------------------------------------------------------------
@@ -106,7 +106,7 @@ def _coefficients(theta, fixed, coef):
         coef[15], coef[16], coef[17] = EARTH_RATE * math.cos(lat), 0.0, -EARTH_RATE * math.sin(lat)
         coef[18] = 1.0
     coef[19] = fixed[7]  # gap_s
-    coef[23] = math.nan  # no decay cached yet
+    coef[23] = -1.0  # no decay cached yet
     coef[24], coef[25], coef[26] = fixed[8], fixed[9], fixed[10]  # hard iron, gauss
 
 
@@ -126,7 +126,9 @@ def _attitude(p1, p2, p3, chart):
 
 
 @njit(**_JIT, inline="always")
-def _state_attitude(x, chart):
+def _state_attitude(x, chart, aux):
+    if aux[4] > 0.0:  # the identity chart: p itself
+        return _p0(x[0], x[1], x[2]), x[0], x[1], x[2]
     return _attitude(x[0], x[1], x[2], (chart[0], chart[1], chart[2], chart[3]))
 
 
@@ -208,8 +210,8 @@ def _predict(x, P, coef, T, w0, w1, w2, dt, dt_mean):
     b00, b01, b02 = -dt * g00, -dt * g01, -dt * g02
     b10, b11, b12 = -dt * g10, -dt * g11, -dt * g12
     b20, b21, b22 = -dt * g20, -dt * g21, -dt * g22
-    if dt != coef[23]:  # exp(-dt / tau), cached for the last dt (the sample period repeats)
-        for i in range(3):
+    if abs(dt - coef[23]) > 1e-9:  # exp(-dt / tau), cached: the sample period repeats (to float
+        for i in range(3):  # rounding of the time stamps; 1 ns changes D by 1e-9 / tau)
             coef[20 + i] = math.exp(-dt * coef[i])
         coef[23] = dt
     D0, D1, D2 = coef[20], coef[21], coef[22]
@@ -258,12 +260,12 @@ def _predict(x, P, coef, T, w0, w1, w2, dt, dt_mean):
     P[4, 4] += coef[4] * (1.0 - D1 * D1)
     P[5, 5] += coef[5] * (1.0 - D2 * D2)
     # the mean: exact rotation over dt_mean, then the bias decay
+    # (a product of unit quaternions: the vector part is all the state keeps, p0 follows from it)
     pq = q_mul((p0, p1, p2, p3), q_from_rotvec(w0 * dt_mean, w1 * dt_mean, w2 * dt_mean))
-    n = 1.0 / math.sqrt(pq[0] * pq[0] + pq[1] * pq[1] + pq[2] * pq[2] + pq[3] * pq[3])
-    if pq[0] < 0.0:
-        n = -n
-    x[0], x[1], x[2] = n * pq[1], n * pq[2], n * pq[3]
-    if n < 0.0:  # the same rotation as -p: the cross-covariance changes sign
+    if pq[0] >= 0.0:
+        x[0], x[1], x[2] = pq[1], pq[2], pq[3]
+    else:  # the same rotation as -p: the cross-covariance changes sign
+        x[0], x[1], x[2] = -pq[1], -pq[2], -pq[3]
         _flip_cross(P)
     x[3] *= D0
     x[4] *= D1
@@ -394,14 +396,14 @@ def _keep_chart(x, P, chart, aux, T):
     """Move the chart before p0 gets small; return to the identity chart when it can. True if moved."""
     p0 = _p0(x[0], x[1], x[2])
     if p0 < 0.5:  # rotation angle in the chart beyond 120 degrees: centre the chart on p
-        q = _state_attitude(x, chart)
+        q = _state_attitude(x, chart, aux)
         _rechart(x, P, T, (p0, -x[0], -x[1], -x[2]))
         chart[0], chart[1], chart[2], chart[3] = q[0], q[1], q[2], q[3]
         x[0] = x[1] = x[2] = 0.0
         aux[4] = 0.0
         return True
     if aux[4] == 0.0:
-        q = _state_attitude(x, chart)
+        q = _state_attitude(x, chart, aux)
         if q[0] > 0.7071067811865476:  # within 90 degrees of the identity: back to the thesis's form
             _rechart(x, P, T, (chart[0], chart[1], chart[2], chart[3]))
             chart[0], chart[1], chart[2], chart[3] = 1.0, 0.0, 0.0, 0.0
@@ -447,7 +449,7 @@ def _step(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, flags, angles, z,
     w0, w1, w2 = 0.5 * (gyro[0] + aux[5]), 0.5 * (gyro[1] + aux[6]), 0.5 * (gyro[2] + aux[7])
     aux[5], aux[6], aux[7] = gyro[0], gyro[1], gyro[2]
     if coef[18] > 0.0:  # the Earth rate, seen in the body frame
-        e = q_rotate(q_conj(_state_attitude(x, chart)), (coef[15], coef[16], coef[17]))
+        e = q_rotate(q_conj(_state_attitude(x, chart, aux)), (coef[15], coef[16], coef[17]))
         w0, w1, w2 = w0 - e[0], w1 - e[1], w2 - e[2]
     _predict(x, P, coef, T, w0, w1, w2, dt, dt_mean)
     counts[1] += 1
@@ -465,7 +467,7 @@ def _step(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, flags, angles, z,
         if abs(angles[1]) > TILT_ONLY_MAX_PITCH:
             counts[8] += 1
             return status
-        heading = q_to_euler(_state_attitude(x, chart))[2]
+        heading = q_to_euler(_state_attitude(x, chart, aux))[2]
         z = euler_to_q(angles[0], angles[1], heading)
         J = euler_to_q_jacobian(angles[0], angles[1], heading)
     p = (_p0(x[0], x[1], x[2]), x[0], x[1], x[2])
@@ -522,7 +524,7 @@ def _run_loop(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, flags, angles
             for k in range(6):
                 pdiag_out[i, k] = np.nan
             continue
-        q = _state_attitude(x, chart)
+        q = _state_attitude(x, chart, aux)
         for k in range(4):
             q_out[i, k] = q[k]
         for k in range(3):
@@ -549,7 +551,7 @@ def _score(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, flags, angles, z
         ti, g, f, a, z, J = _sample(i, t, gyro, flags, angles, z4, jac)
         _step(x, P, chart, aux, counts, coef, T, K, diag, ti, g, f, a, z, J)
         if mask[i] and aux[1] != 0.0:
-            q = _state_attitude(x, chart)
+            q = _state_attitude(x, chart, aux)
             if which & THESIS:
                 e = euler_errors(q, (euler_ref[i, 0], euler_ref[i, 1], euler_ref[i, 2]))
                 sums[0] += e[0] * e[0]
