@@ -10,8 +10,9 @@ attitude, and b the gyro bias (rad/s). Model (derived here; the thesis's eq. 3.5
     d p_v'/d p_v = 1/2 (-w p_v^T / p0 - [w x]),   d p_v'/d b = -1/2 (p0 I + [p_v x])
     b' = -b / tau + sqrt(2 sigma^2 / tau) n            (per axis)
 
-Discrete: the mean by the exact rotation p <- p (x) exp(w dt / 2) and b <- exp(-dt / tau) b; the
-covariance P <- Phi P Phi^T + Q with Phi = I + F dt in the attitude rows and exp(-dt / tau) for the
+Discrete: the mean by the exact rotation p <- p (x) exp(w dt / 2) with the trapezoidal rate (the
+mean of the step's two gyro samples: second order, where the thesis's Euler step is first) and
+b <- exp(-dt / tau) b; the covariance P <- Phi P Phi^T + Q with Phi = I + F dt in the attitude rows and exp(-dt / tau) for the
 bias, Q_att = G diag(n_g^2) G^T dt (G = 1/2 (p0 I + [p_v x]), n_g the gyro white-noise density) and
 Q_bias = sigma^2 (1 - exp(-2 dt / tau)), the exact Gauss-Markov increment.
 
@@ -36,6 +37,7 @@ case is counted.
 Three entry points share these compiled functions: ``ThesisEKF.step`` (one sample, live use),
 ``run`` (a whole recording, diagnostics per sample) and ``evaluate`` (many parameter sets over one
 recording in parallel, returning their errors against truth: the tuner's fitness).
+``tests/test_ahrs.py`` shows that they agree.
 """
 
 from __future__ import annotations
@@ -73,7 +75,7 @@ COUNTERS = ("samples", "predicted", "updated", "tilt_only_updates", "gyro_not_fi
             "chart_changes", "before_initialisation", "update_rejected")
 _N_COUNT = len(COUNTERS)
 _N_COEF = 27  # 0-19 and 24-26 from the settings; 20-23 the cached decay of the last dt and that dt
-_N_AUX = 8  # t_last, initialised, last normal dt, bridged seconds, chart is identity
+_N_AUX = 8  # t_last, initialised, last normal dt, bridged seconds, chart is identity, last gyro (3)
 N_DIAG = 5  # nis, degrees of freedom, innovation (3)
 
 # Compiled with the cache on disk; divisions are guarded, so numpy's error model (no
@@ -392,8 +394,9 @@ def _rechart(x, P, T, D):
 
 
 @njit(**_JIT, inline="always")
-def _keep_chart(x, P, chart, aux, T):
-    """Move the chart before p0 gets small; return to the identity chart when it can. True if moved."""
+def _keep_chart(x, P, chart, aux, counts, T):
+    """Move the chart before p0 gets small; return to the identity chart when it can. Returns
+    RECHARTED (counted) if it moved, else 0."""
     p0 = _p0(x[0], x[1], x[2])
     if p0 < 0.5:  # rotation angle in the chart beyond 120 degrees: centre the chart on p
         q = _state_attitude(x, chart, aux)
@@ -401,7 +404,8 @@ def _keep_chart(x, P, chart, aux, T):
         chart[0], chart[1], chart[2], chart[3] = q[0], q[1], q[2], q[3]
         x[0] = x[1] = x[2] = 0.0
         aux[4] = 0.0
-        return True
+        counts[9] += 1
+        return RECHARTED
     if aux[4] == 0.0:
         q = _state_attitude(x, chart, aux)
         if q[0] > 0.7071067811865476:  # within 90 degrees of the identity: back to the thesis's form
@@ -409,81 +413,104 @@ def _keep_chart(x, P, chart, aux, T):
             chart[0], chart[1], chart[2], chart[3] = 1.0, 0.0, 0.0, 0.0
             x[0], x[1], x[2] = q[1], q[2], q[3]
             aux[4] = 1.0
-            return True
-    return False
+            counts[9] += 1
+            return RECHARTED
+    return 0
+
+
+@njit(**_STEP, inline="always")
+def _start(x, P, chart, aux, counts, coef, t, gyro, flags, angles):
+    """Initialise from the first sample with a usable tilt; before it, samples are skipped."""
+    if not flags & TILT:
+        counts[10] += 1
+        return SKIPPED
+    _initialise(x, P, chart, aux, coef, angles[0], angles[1], angles[2] if flags & HEADING else 0.0)
+    aux[0] = t
+    aux[5], aux[6], aux[7] = gyro[0], gyro[1], gyro[2]
+    return INITIALISED
+
+
+@njit(**_STEP, inline="always")
+def _time_step(aux, counts, coef, t):
+    """(dt, dt for the mean, status): SKIPPED for a step <= 0, BRIDGED for a gap longer than gap_s
+    (the mean then moves by the last normal step only)."""
+    dt = t - aux[0]
+    if not dt > 0.0:
+        counts[5] += 1
+        return 0.0, 0.0, SKIPPED
+    aux[0] = t
+    if dt > coef[19]:
+        counts[6] += 1
+        aux[3] += dt
+        return dt, aux[2], PREDICTED | BRIDGED
+    aux[2] = dt
+    return dt, dt, PREDICTED
+
+
+@njit(**_STEP, inline="always")
+def _body_rate(x, chart, aux, coef, gyro):
+    """The trapezoidal gyro rate over the step, less the Earth rate seen in the body frame."""
+    w0, w1, w2 = 0.5 * (gyro[0] + aux[5]), 0.5 * (gyro[1] + aux[6]), 0.5 * (gyro[2] + aux[7])
+    aux[5], aux[6], aux[7] = gyro[0], gyro[1], gyro[2]
+    if coef[18] > 0.0:
+        e = q_rotate(q_conj(_state_attitude(x, chart, aux)), (coef[15], coef[16], coef[17]))
+        w0, w1, w2 = w0 - e[0], w1 - e[1], w2 - e[2]
+    return w0, w1, w2
+
+
+@njit(**_STEP, inline="always")
+def _measurement(x, chart, aux, counts, flags, angles, z, J):
+    """The measurement to use in the chart: (usable, tilt only, z_c, Jv). Without a heading the
+    estimate's own heading completes the angles and the update leaves it free; near vertical the
+    accelerometer's roll is unusable and there is no update."""
+    tilt_only = not flags & HEADING
+    if tilt_only:
+        if abs(angles[1]) > TILT_ONLY_MAX_PITCH:
+            counts[8] += 1
+            return False, True, z, (0.0,) * 9
+        heading = q_to_euler(_state_attitude(x, chart, aux))[2]
+        z = euler_to_q(angles[0], angles[1], heading)
+        J = euler_to_q_jacobian(angles[0], angles[1], heading)
+    p = (_p0(x[0], x[1], x[2]), x[0], x[1], x[2])
+    zc, Jv = _chart_measurement(z, J, (chart[0], chart[1], chart[2], chart[3]), aux[4] > 0.0, p)
+    return True, tilt_only, zc, Jv
 
 
 @njit(**_STEP, inline="always")
 def _step(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, flags, angles, z, J):
     """One sample through the filter: t (s), gyro (3-tuple, rad/s), the measurement flags, angles
     (3-tuple) and, where HEADING, z (4-tuple) and J (12-tuple) from ``measurement``. Returns the
-    status bits."""
+    status bits; every sample not used in full is counted."""
     counts[0] += 1
     diag[0] = diag[1] = np.nan
     if not (math.isfinite(gyro[0]) and math.isfinite(gyro[1]) and math.isfinite(gyro[2])):
         counts[4] += 1
         return SKIPPED
     if aux[1] == 0.0:
-        if flags & TILT:
-            _initialise(x, P, chart, aux, coef, angles[0], angles[1],
-                        angles[2] if flags & HEADING else 0.0)
-            aux[0] = t
-            aux[5], aux[6], aux[7] = gyro[0], gyro[1], gyro[2]
-            return INITIALISED
-        counts[10] += 1
-        return SKIPPED
-    dt = t - aux[0]
-    if not dt > 0.0:
-        counts[5] += 1
-        return SKIPPED
-    aux[0] = t
-    status = PREDICTED
-    dt_mean = dt
-    if dt > coef[19]:  # a gap: bridge it
-        counts[6] += 1
-        aux[3] += dt
-        dt_mean = aux[2]
-        status |= BRIDGED
-    else:
-        aux[2] = dt
-    w0, w1, w2 = 0.5 * (gyro[0] + aux[5]), 0.5 * (gyro[1] + aux[6]), 0.5 * (gyro[2] + aux[7])
-    aux[5], aux[6], aux[7] = gyro[0], gyro[1], gyro[2]
-    if coef[18] > 0.0:  # the Earth rate, seen in the body frame
-        e = q_rotate(q_conj(_state_attitude(x, chart, aux)), (coef[15], coef[16], coef[17]))
-        w0, w1, w2 = w0 - e[0], w1 - e[1], w2 - e[2]
+        return _start(x, P, chart, aux, counts, coef, t, gyro, flags, angles)
+    dt, dt_mean, status = _time_step(aux, counts, coef, t)
+    if status & SKIPPED:
+        return status
+    w0, w1, w2 = _body_rate(x, chart, aux, coef, gyro)
     _predict(x, P, coef, T, w0, w1, w2, dt, dt_mean)
     counts[1] += 1
-    if status & BRIDGED:
+    if status & BRIDGED:  # unknown motion in the gap: the attitude is as uncertain as at the start
         for i in range(3):
             P[i, i] += coef[12]
-    if _keep_chart(x, P, chart, aux, T):
-        counts[9] += 1
-        status |= RECHARTED
+    status |= _keep_chart(x, P, chart, aux, counts, T)
     if not flags & TILT:
         counts[7] += 1
         return status
-    tilt_only = not flags & HEADING
-    if tilt_only:  # the estimate's own heading completes the angles; the update leaves it free
-        if abs(angles[1]) > TILT_ONLY_MAX_PITCH:
-            counts[8] += 1
-            return status
-        heading = q_to_euler(_state_attitude(x, chart, aux))[2]
-        z = euler_to_q(angles[0], angles[1], heading)
-        J = euler_to_q_jacobian(angles[0], angles[1], heading)
-    p = (_p0(x[0], x[1], x[2]), x[0], x[1], x[2])
-    zc, Jv = _chart_measurement(z, J, (chart[0], chart[1], chart[2], chart[3]), aux[4] > 0.0, p)
+    usable, tilt_only, zc, Jv = _measurement(x, chart, aux, counts, flags, angles, z, J)
+    if not usable:
+        return status
     if not _update(x, P, coef, K, zc, Jv, tilt_only, diag):
         counts[11] += 1
         return status
     counts[2] += 1
-    status |= UPDATED
-    if tilt_only:
-        counts[3] += 1
-        status |= TILT_ONLY
-    if _keep_chart(x, P, chart, aux, T):
-        counts[9] += 1
-        status |= RECHARTED
-    return status
+    counts[3] += tilt_only
+    status |= UPDATED | (TILT_ONLY if tilt_only else 0)
+    return status | _keep_chart(x, P, chart, aux, counts, T)
 
 
 @njit(**_JIT)
