@@ -455,3 +455,18 @@ def test_broad_angles_do_not_depend_on_enu_or_ned():
     b = attitude_errors(Q.enu_to_ned(est), Q.enu_to_ned(ref))
     assert a.total == pytest.approx(b.total) and a.heading_broad == pytest.approx(b.heading_broad)
     assert a.inclination == pytest.approx(b.inclination)
+
+
+def test_kernel_likelihood_equals_the_batch_diagnostics():
+    rec, _ = simulate("thesis", 30.0, seed=8)
+    m = te.prepare_for(rec, NOMINAL)
+    est = te.run(m, NOMINAL)
+    sums = te.kernel_sums(m, NOMINAL.tunable_vector(), NOMINAL, which=te.LIKELIHOOD)[0]
+    upd = np.isfinite(est.nis)
+    assert sums[8] == upd.sum() == est.counters["updated"]
+    assert sums[7] == pytest.approx(np.sum(est.nis[upd] + est.log_det_s[upd]), rel=1e-10)
+    assert np.isnan(sums[:6]).all()
+    rec.truth_q = None  # the likelihood needs no truth
+    sums2 = te.kernel_sums(te.prepare_for(rec, NOMINAL), NOMINAL.tunable_vector(), NOMINAL,
+                           which=te.LIKELIHOOD)[0]
+    assert sums2[7] == pytest.approx(sums[7], rel=1e-12)

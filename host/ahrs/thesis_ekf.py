@@ -76,7 +76,9 @@ COUNTERS = ("samples", "predicted", "updated", "tilt_only_updates", "gyro_not_fi
 _N_COUNT = len(COUNTERS)
 _N_COEF = 27  # 0-19 and 24-26 from the settings; 20-23 the cached decay of the last dt and that dt
 _N_AUX = 8  # t_last, initialised, last normal dt, bridged seconds, chart is identity, last gyro (3)
-N_DIAG = 5  # nis, degrees of freedom, innovation (3)
+N_DIAG = 6  # nis, degrees of freedom, innovation (3), log det S
+LIKELIHOOD = 4  # which (with THESIS, BROAD): also sum the innovations' NIS + log det S
+N_SUMS = N_ERRORS + 3  # the kernel's sums: 6 squared errors, samples counted, NIS + log det S, updates
 
 # Compiled with the cache on disk; divisions are guarded, so numpy's error model (no
 # ZeroDivisionError checks). Functions that only index arrays they are given are compiled without
@@ -136,17 +138,18 @@ def _state_attitude(x, chart, aux):
 
 @njit(**_JIT)
 def _inv3(s00, s01, s02, s10, s11, s12, s20, s21, s22):
-    """The inverse of a 3x3 matrix by cofactors, row by row (9-tuple), and whether it exists."""
+    """The inverse of a 3x3 matrix by cofactors, row by row (9-tuple), and its determinant (0 when
+    the matrix is not invertible)."""
     c00 = s11 * s22 - s12 * s21
     c01 = s12 * s20 - s10 * s22
     c02 = s10 * s21 - s11 * s20
     det = s00 * c00 + s01 * c01 + s02 * c02
     if not (math.isfinite(det) and abs(det) > 1e-300):
-        return (0.0,) * 9, False
+        return (0.0,) * 9, 0.0
     d = 1.0 / det
     return ((c00 * d, (s02 * s21 - s01 * s22) * d, (s01 * s12 - s02 * s11) * d,
              c01 * d, (s00 * s22 - s02 * s20) * d, (s02 * s10 - s00 * s12) * d,
-             c02 * d, (s01 * s20 - s00 * s21) * d, (s00 * s11 - s01 * s10) * d), True)
+             c02 * d, (s01 * s20 - s00 * s21) * d, (s00 * s11 - s01 * s10) * d), det)
 
 
 @njit(**_JIT, inline="always")
@@ -295,14 +298,14 @@ def _chart_measurement(z, J, chart, identity, p):
 def _update(x, P, coef, K, z, Jv, tilt_only, diag):
     """The quaternion measurement update, H = [I3 0], R = Jv diag(r^2) Jv^T; tilt only: the
     innovation mapped to roll and pitch by the first two rows of Jv^-1. z (4-tuple) and Jv (9-tuple)
-    in the chart and the estimate's hemisphere. Writes NIS, its degrees of freedom and the
-    innovation into diag; returns False if rejected (a singular S)."""
+    in the chart and the estimate's hemisphere. Writes NIS, its degrees of freedom, the
+    innovation and log det S into diag; returns False if rejected (S not positive definite)."""
     nu0, nu1, nu2 = z[1] - x[0], z[2] - x[1], z[3] - x[2]
     j00, j01, j02, j10, j11, j12, j20, j21, j22 = Jv
     rr, rp, rh = coef[6], coef[7], coef[8]
     if tilt_only:  # y = H nu with H the roll and pitch rows of Jv^-1 (the third row zero)
-        H, ok = _inv3(j00, j01, j02, j10, j11, j12, j20, j21, j22)
-        if not ok:
+        H, det_j = _inv3(j00, j01, j02, j10, j11, j12, j20, j21, j22)
+        if det_j == 0.0:
             return False
         h00, h01, h02, h10, h11, h12 = H[0], H[1], H[2], H[3], H[4], H[5]
         h20 = h21 = h22 = 0.0
@@ -333,8 +336,8 @@ def _update(x, P, coef, K, z, Jv, tilt_only, diag):
     s11 = K[1, 0] * h10 + K[1, 1] * h11 + K[1, 2] * h12 + r11
     s12 = K[1, 0] * h20 + K[1, 1] * h21 + K[1, 2] * h22 + r12
     s22 = K[2, 0] * h20 + K[2, 1] * h21 + K[2, 2] * h22 + r22
-    Si, ok = _inv3(s00, s01, s02, s01, s11, s12, s02, s12, s22)
-    if not ok:
+    Si, det_s = _inv3(s00, s01, s02, s01, s11, s12, s02, s12, s22)
+    if not det_s > 0.0:
         return False
     i00, i01, i02, i10, i11, i12, i20, i21, i22 = Si
     for j in range(6):  # gain K^T = S^-1 U in rows 3-5
@@ -360,6 +363,7 @@ def _update(x, P, coef, K, z, Jv, tilt_only, diag):
                + y2 * (i20 * y0 + i21 * y1 + i22 * y2))
     diag[1] = 2.0 if tilt_only else 3.0
     diag[2], diag[3], diag[4] = nu0, nu1, nu2
+    diag[5] = math.log(det_s)  # with the NIS: the innovation's negative log-likelihood, less constants
     return True
 
 
@@ -482,7 +486,7 @@ def _step(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, flags, angles, z,
     (3-tuple) and, where HEADING, z (4-tuple) and J (12-tuple) from ``measurement``. Returns the
     status bits; every sample not used in full is counted."""
     counts[0] += 1
-    diag[0] = diag[1] = np.nan
+    diag[0] = diag[1] = diag[5] = np.nan
     if not (math.isfinite(gyro[0]) and math.isfinite(gyro[1]) and math.isfinite(gyro[2])):
         counts[4] += 1
         return SKIPPED
@@ -571,13 +575,15 @@ def _run(coef, t, gyro, flags, angles, z4, jac, q_out, bias_out, pdiag_out, diag
 @njit(**_STEP)
 def _score(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, flags, angles, z4, jac, q_ref,
            euler_ref, mask, which, sums):
-    """One filter over the samples, the squared errors summed into sums (N_ERRORS); returns how
-    many samples counted."""
-    n = 0
+    """One filter over the samples, accumulating into sums (N_SUMS): the squared errors of the
+    counted samples and their number, and the innovations' NIS + log det S and the updates."""
     for i in range(t.size):
         ti, g, f, a, z, J = _sample(i, t, gyro, flags, angles, z4, jac)
         _step(x, P, chart, aux, counts, coef, T, K, diag, ti, g, f, a, z, J)
-        if mask[i] and aux[1] != 0.0:
+        if which & LIKELIHOOD and diag[0] == diag[0]:  # an update happened (NIS not NaN)
+            sums[7] += diag[0] + diag[5]
+            sums[8] += 1.0
+        if mask[i] and aux[1] != 0.0 and which & BOTH:
             q = _state_attitude(x, chart, aux)
             if which & THESIS:
                 e = euler_errors(q, (euler_ref[i, 0], euler_ref[i, 1], euler_ref[i, 2]))
@@ -589,29 +595,26 @@ def _score(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, flags, angles, z
                 sums[3] += e[0] * e[0]
                 sums[4] += e[1] * e[1]
                 sums[5] += e[2] * e[2]
-            n += 1
-    return n
+            sums[6] += 1.0
 
 
 @njit(**_JIT, parallel=True)
 def _evaluate(thetas, fixed, t, gyro, flags, angles, z4, jac, q_ref, euler_ref, mask, which, out):
-    """For each parameter set (row of thetas): the sums of squared per-sample errors over the
-    counted samples (the thesis's three if which & THESIS, BROAD's three if which & BROAD, else
-    NaN), then their number, into out (K, N_ERRORS + 1)."""
+    """For each parameter set (row of thetas), the sums of ``_score`` into out (K, N_SUMS); the
+    errors not asked for (which) are NaN."""
     for k in prange(thetas.shape[0]):
         coef = np.empty(_N_COEF)
         _coefficients(thetas[k], fixed, coef)
         x, P, chart, aux, counts, T, K, diag = _new_state(coef)
-        sums = np.zeros(N_ERRORS)
-        n = _score(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, flags, angles, z4, jac,
-                   q_ref, euler_ref, mask, which, sums)
-        for e in range(N_ERRORS):
+        sums = np.zeros(N_SUMS)
+        _score(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, flags, angles, z4, jac,
+               q_ref, euler_ref, mask, which, sums)
+        for e in range(N_SUMS):
             out[k, e] = sums[e]
         if not which & THESIS:
             out[k, 0] = out[k, 1] = out[k, 2] = np.nan
         if not which & BROAD:
             out[k, 3] = out[k, 4] = out[k, 5] = np.nan
-        out[k, N_ERRORS] = n
 
 
 # --- the Python API -----------------------------------------------------------------------------
@@ -686,7 +689,8 @@ class ThesisEKF:
 class Estimate:
     """A filter run over a recording: t_s (N,) s; q (N, 4) body -> NED (NaN before the filter
     starts); bias (N, 3) rad/s; p_diag (N, 6) state covariance diagonal; nis (N,), nis_dof (N,)
-    (NaN where no update); innovation (N, 3); status (N,) bits; counters; bridged_s (time spent in
+    (NaN where no update); innovation (N, 3); log_det_s (N,) log det of the innovation covariance;
+    status (N,) bits; counters; bridged_s (time spent in
     bridged gaps); heading_measured (False: no usable magnetometer, heading is free); elapsed_s."""
 
     filter: str
@@ -697,6 +701,7 @@ class Estimate:
     nis: np.ndarray
     nis_dof: np.ndarray
     innovation: np.ndarray
+    log_det_s: np.ndarray
     status: np.ndarray
     counters: dict
     bridged_s: float
@@ -734,7 +739,7 @@ def compile_seconds(kind: str = "run") -> float:
     if kind == "run":
         run(m)
     else:
-        evaluate(m, ThesisSettings().tunable_vector())
+        kernel_sums(m, ThesisSettings().tunable_vector(), which=BOTH | LIKELIHOOD)
     _COMPILE_S[kind] = time.perf_counter() - start
     return _COMPILE_S[kind]
 
@@ -753,32 +758,49 @@ def run(rec: Recording | Measurements, settings: ThesisSettings = ThesisSettings
                            q, bias, pdiag, diag, status)
     elapsed = time.perf_counter() - start
     return Estimate(filter=ThesisEKF.name, t_s=m.t_s, q=q, bias=bias, p_diag=pdiag, nis=diag[:, 0],
-                    nis_dof=diag[:, 1], innovation=diag[:, 2:5], status=status,
+                    nis_dof=diag[:, 1], innovation=diag[:, 2:5], log_det_s=diag[:, 5], status=status,
                     counters=dict(zip(COUNTERS, (int(c) for c in counts))), bridged_s=float(bridged),
                     heading_measured=m.heading_measured, elapsed_s=elapsed)
 
 
-def evaluate(m: Measurements, thetas, settings: ThesisSettings = ThesisSettings(), mask=None,
-             which: int = BOTH) -> list[AttitudeErrors]:
-    """Errors against m.truth_q of the filter with each row of thetas (K, 9): the tunables in SI,
-    TUNABLE order (the other settings from ``settings``); in parallel over the cores. Samples
-    count where truth is finite and ``mask`` (N,) is true. which: THESIS, BROAD or BOTH (the
-    errors not asked for are NaN; asking for fewer is faster)."""
-    if m.truth_q is None:
-        raise ValueError("evaluate needs a recording with ground truth")
-    _check_prepared(m, settings)
+def kernel_sums(m: Measurements, thetas, settings: ThesisSettings = ThesisSettings(), mask=None,
+                which: int = BOTH) -> np.ndarray:
+    """The filter with each row of thetas (K, 9: the tunables in SI, TUNABLE order; the other
+    settings from ``settings``) over m, in parallel over the cores: (K, N_SUMS) sums of squared
+    errors against m.truth_q (the thesis's three if which & THESIS, BROAD's three if which & BROAD,
+    else NaN), the samples counted (truth finite and ``mask`` true), and with which & LIKELIHOOD
+    the sum of NIS + log det S over the updates and their number (needs no truth)."""
     thetas = np.ascontiguousarray(np.atleast_2d(thetas), dtype=np.float64)
     if thetas.shape[1] != len(TUNABLE):
         raise ValueError(f"thetas must have {len(TUNABLE)} columns, got {thetas.shape}")
+    _check_prepared(m, settings)
+    if which & BOTH and m.truth_q is None:
+        raise ValueError("errors against truth need a recording with ground truth")
     compile_seconds("evaluate")
-    counted = np.isfinite(m.truth_q).all(axis=1)
+    n = len(m)
+    if m.truth_q is None:
+        q_ref, euler_ref, counted = np.zeros((n, 4)), np.zeros((n, 3)), np.zeros(n, bool)
+    else:
+        q_ref, euler_ref = m.truth_q, m.truth_euler
+        counted = np.isfinite(m.truth_q).all(axis=1)
     if mask is not None:
         counted &= np.asarray(mask, bool)
-    out = np.empty((thetas.shape[0], N_ERRORS + 1))
+    out = np.empty((thetas.shape[0], N_SUMS))
     _evaluate(thetas, settings.fixed_vector(), m.t_s, m.gyro, m.flags, m.angles, m.z4, m.jac,
-              m.truth_q, m.truth_euler, counted, int(which), out)
+              q_ref, euler_ref, counted, int(which), out)
+    return out
+
+
+def evaluate(m: Measurements, thetas, settings: ThesisSettings = ThesisSettings(), mask=None,
+             which: int = BOTH) -> list[AttitudeErrors]:
+    """``kernel_sums`` as one AttitudeErrors per parameter set."""
+    if m.truth_q is None:
+        raise ValueError("evaluate needs a recording with ground truth")
+    counted = np.isfinite(m.truth_q).all(axis=1) if mask is None else \
+        np.isfinite(m.truth_q).all(axis=1) & np.asarray(mask, bool)
     asked = int(counted.sum())
-    return [rms_errors(row[:N_ERRORS], int(row[N_ERRORS]), asked) for row in out]
+    return [rms_errors(row[:N_ERRORS], int(row[N_ERRORS]), asked)
+            for row in kernel_sums(m, thetas, settings, mask, which)]
 
 
 # the interface every filter module in host.ahrs.FILTERS offers (with read_settings, settings_toml,
