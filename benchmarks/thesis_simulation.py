@@ -39,7 +39,7 @@ def main():
     table = np.array([[e.roll, e.pitch, e.heading, e.overall] for e in errs])
     print("| test | roll | pitch | heading | overall |\n|---|---|---|---|---|")
     print(row("thesis, table 5-2, nominal", THESIS_NOMINAL))
-    print(row(f"ours, nominal, seed 1", table[0]))
+    print(row("ours, nominal, seed 1", table[0]))
     print(row(f"ours, nominal, mean of {args.seeds} seeds", table.mean(axis=0)))
     print(row(f"ours, nominal, sd over {args.seeds} seeds", table.std(axis=0, ddof=1)))
     print(f"\nBROAD angles, mean over seeds: total {np.mean([e.total for e in errs]):.4f}, heading "

@@ -121,12 +121,6 @@ class Measurements:
         """ZYX Euler angles (N, 3) of truth_q (NaN where there is none)."""
         return None if self.truth_q is None else to_euler(self.truth_q)
 
-    def counts(self) -> dict:
-        return {"samples": len(self),
-                "no_tilt": int(np.count_nonzero((self.flags & TILT) == 0)),
-                "no_heading": int(np.count_nonzero((self.flags & HEADING) == 0)),
-                "gyro_not_finite": int(np.count_nonzero(~np.isfinite(self.gyro).all(axis=1)))}
-
 
 def prepare(rec: Recording, declination_rad: float = 0.0,
             hard_iron_gauss=(0.0, 0.0, 0.0)) -> Measurements:

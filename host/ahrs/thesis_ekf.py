@@ -54,7 +54,7 @@ from host.ahrs.metrics import (BOTH, BROAD, N_ERRORS, THESIS, AttitudeErrors, br
                                euler_errors, rms_errors)
 from host.ahrs.quaternion import (euler_to_q, euler_to_q_jacobian, q_conj, q_from_rotvec, q_mul,
                                   q_normalise, q_rotate, q_to_euler)
-from host.ahrs.settings import TUNABLE, ThesisSettings, read_settings, settings_toml
+from host.ahrs.settings import TUNABLE, ThesisSettings, read_settings  # noqa: F401 (the interface)
 from protocol.recording import Recording
 
 EARTH_RATE = 7.2921150e-5  # rad/s, WGS-84
@@ -803,7 +803,6 @@ def evaluate(m: Measurements, thetas, settings: ThesisSettings = ThesisSettings(
             for row in kernel_sums(m, thetas, settings, mask, which)]
 
 
-# the interface every filter module in host.ahrs.FILTERS offers (with read_settings, settings_toml,
-# prepare_for, run, evaluate, compile_seconds above)
+# the interface every filter module in host.ahrs.FILTERS offers (with read_settings, prepare_for,
+# run, kernel_sums, evaluate, compile_seconds above)
 Settings = ThesisSettings
-Filter = ThesisEKF
