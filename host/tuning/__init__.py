@@ -1,0 +1,1 @@
+"""Tuning of a filter's noise parameters: DoE screening, genetic algorithm, fitness, references."""

@@ -1,0 +1,112 @@
+"""Two-level screening of the nine noise parameters (the thesis's design of experiments, section 4.1).
+
+Designs (pyDOE3): by default the 32-run resolution-IV fractional factorial of nine factors (main
+effects free of two-factor interactions), or the full 2^9 = 512-run factorial. Levels are
+multiplicative around the nominal point, value = nominal * factor^coded with coded = -1 or +1 (the
+parameters are positive scales). The main effect of a factor is, as the thesis defines it, the mean
+error at +1 minus the mean error at -1. Which effects stand out from noise is judged by Lenth's
+pseudo standard error (Lenth 1989, Technometrics 31:469), the usual test for unreplicated two-level
+designs: margin of error ME = t(0.975, m/3) * PSE over the m effects.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pyDOE3 import ff2n, fracfact_by_res
+from scipy.stats import t as student_t
+
+from host.ahrs.settings import TUNABLE
+from host.tuning.space import TuningError
+
+DESIGNS = ("fractional", "full")
+DEFAULT_FACTOR = 2.0
+
+
+def design(kind: str = "fractional", n_factors: int = len(TUNABLE)) -> np.ndarray:
+    """Coded design (runs, n_factors) of -1 and +1."""
+    if kind == "fractional":
+        return fracfact_by_res(n_factors, 4).astype(np.float64)
+    if kind == "full":
+        return ff2n(n_factors).astype(np.float64)
+    raise TuningError(f"unknown design {kind!r}; choose one of {', '.join(DESIGNS)}")
+
+
+def main_effects(coded: np.ndarray, response: np.ndarray) -> np.ndarray:
+    """Mean response at +1 minus mean response at -1, per factor."""
+    return np.array([response[coded[:, j] > 0].mean() - response[coded[:, j] < 0].mean()
+                     for j in range(coded.shape[1])])
+
+
+def lenth(effects: np.ndarray, confidence: float = 0.95) -> tuple[float, float]:
+    """Lenth's pseudo standard error and margin of error of unreplicated effects."""
+    a = np.abs(np.asarray(effects, dtype=np.float64))
+    s0 = 1.5 * np.median(a)
+    trimmed = a[a < 2.5 * s0]
+    pse = 1.5 * float(np.median(trimmed)) if trimmed.size else float(s0)
+    me = float(student_t.ppf(0.5 + confidence / 2, a.size / 3.0)) * pse
+    return pse, me
+
+
+@dataclass(frozen=True)
+class Screening:
+    """kind; factor (level ratio); coded (runs, 9); thetas (runs, 9) SI; response (runs,) fitness;
+    effects (9,) main effects in the fitness's unit; pse, margin (Lenth); significant (9,) bool."""
+
+    kind: str
+    factor: float
+    coded: np.ndarray
+    thetas: np.ndarray
+    response: np.ndarray
+    effects: np.ndarray
+    pse: float
+    margin: float
+    significant: np.ndarray
+
+    def as_dict(self) -> dict:
+        order = np.argsort(-np.abs(self.effects))
+        return {"design": self.kind, "runs": int(self.coded.shape[0]), "level_factor": self.factor,
+                "effects": {TUNABLE[i].name: float(self.effects[i]) for i in order},
+                "lenth_pse": self.pse, "margin_of_error": self.margin,
+                "significant": [TUNABLE[i].name for i in order if self.significant[i]]}
+
+
+def screen(fitness, nominal, kind: str = "fractional", factor: float = DEFAULT_FACTOR) -> Screening:
+    """Run the design through ``fitness`` (a callable on (K, 9) SI arrays) around ``nominal``."""
+    if not factor > 1:
+        raise TuningError(f"the DoE level factor must be more than 1, not {factor:g}")
+    coded = design(kind)
+    thetas = np.asarray(nominal, dtype=np.float64) * factor ** coded
+    response = np.asarray(fitness(thetas), dtype=np.float64)
+    effects = main_effects(coded, response)
+    pse, margin = lenth(effects)
+    return Screening(kind, float(factor), coded, thetas, response, effects, pse, margin,
+                     np.abs(effects) > margin)
+
+
+def pareto_chart(s: Screening, path: str, unit: str = "deg") -> None:
+    """Bars of |main effect| in descending order (colour: sign), with Lenth's margin of error."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    order = np.argsort(-np.abs(s.effects))
+    names = [TUNABLE[i].name for i in order]
+    values = np.abs(s.effects[order])
+    colors = ["C3" if s.effects[i] > 0 else "C0" for i in order]
+    fig, ax = plt.subplots(figsize=(9, 4.8))
+    ax.bar(range(len(names)), values, color=colors)
+    ax.plot(range(len(names)), np.cumsum(values) / values.sum() * values.max(), "k.-", lw=0.8,
+            label="cumulative share (scaled)")
+    ax.axhline(s.margin, color="k", ls="--", lw=0.8, label=f"Lenth margin of error {s.margin:.3g}")
+    ax.set_xticks(range(len(names)))
+    ax.set_xticklabels(names, rotation=40, ha="right", fontsize=8)
+    ax.set_ylabel(f"|main effect| ({unit})")
+    ax.set_title(f"DoE screening, {s.kind} design, {s.coded.shape[0]} runs, levels nominal x/÷ "
+                 f"{s.factor:g} (red: error grows with the parameter)", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,113 @@
+"""The tuner's search space: the filter's nine tunables by name, each positive, searched in log space.
+
+A gene is ln(value in SI). Bounds are per parameter, lower <= nominal <= upper:
+
+- without screening: nominal x/÷ ``span`` for every parameter (default 10);
+- from a DoE screening, the thesis's rule "nominal +- S * C" (S the factor's main effect, C a
+  constant) in its multiplicative form: parameter i ranges over nominal x/÷ span^(C |S_i| / max |S|),
+  so the factor with the largest effect gets the full span and the others proportionally less, down
+  to a floor of span^MIN_SHARE for the factors the screening found without effect (they still move,
+  less). C (default 1) widens or narrows all of them. (The thesis adds S * C in the parameter's own unit; with nine
+  parameters in three units and errors in degrees, a factor relative to the largest effect is the
+  form that carries from one recording to another.)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from host.ahrs.settings import TUNABLE, SettingsError
+
+DEFAULT_SPAN = 10.0
+MIN_SHARE = 0.25
+
+
+class TuningError(SettingsError):
+    """A tuning request that makes no sense (bounds, population, generations, references)."""
+
+
+@dataclass(frozen=True)
+class SearchSpace:
+    """nominal, lower, upper: (9,) SI values in TUNABLE order."""
+
+    nominal: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name in ("nominal", "lower", "upper"):
+            value = np.asarray(getattr(self, name), dtype=np.float64)
+            if value.shape != (len(TUNABLE),) or not np.all(np.isfinite(value)) or np.any(value <= 0):
+                raise TuningError(f"{name} must be {len(TUNABLE)} positive numbers")
+            object.__setattr__(self, name, value)
+        outside = [t.name for t, lo, x, hi in zip(TUNABLE, self.lower, self.nominal, self.upper)
+                   if not lo * (1 - 1e-12) <= x <= hi * (1 + 1e-12)]
+        if outside:
+            t = next(t for t in TUNABLE if t.name == outside[0])
+            i = TUNABLE.index(t)
+            raise TuningError(f"the bounds of {t.name} [{self.lower[i] / t.scale:g}, {self.upper[i] / t.scale:g}] "
+                              f"{t.unit} exclude the nominal point {self.nominal[i] / t.scale:g} {t.unit}")
+
+    @property
+    def gene_lower(self) -> np.ndarray:
+        return np.log(self.lower)
+
+    @property
+    def gene_upper(self) -> np.ndarray:
+        return np.log(self.upper)
+
+    @staticmethod
+    def to_genes(theta) -> np.ndarray:
+        return np.log(np.asarray(theta, dtype=np.float64))
+
+    @staticmethod
+    def from_genes(genes) -> np.ndarray:
+        return np.exp(np.asarray(genes, dtype=np.float64))
+
+    @classmethod
+    def around(cls, nominal, span: float = DEFAULT_SPAN) -> "SearchSpace":
+        if not span > 1:
+            raise TuningError(f"the span must be more than 1, not {span:g}")
+        nominal = np.asarray(nominal, dtype=np.float64)
+        return cls(nominal, nominal / span, nominal * span)
+
+    @classmethod
+    def from_effects(cls, nominal, effects, span: float = DEFAULT_SPAN, c: float = 1.0) -> "SearchSpace":
+        """The thesis's bounds rule (module docstring) from the main effects (9,) of a screening."""
+        if not c > 0:
+            raise TuningError(f"the bounds constant C must be positive, not {c:g}")
+        if not span > 1:
+            raise TuningError(f"the span must be more than 1, not {span:g}")
+        effects = np.abs(np.asarray(effects, dtype=np.float64))
+        largest = effects.max() if np.isfinite(effects).all() and effects.max() > 0 else 1.0
+        width = np.maximum(MIN_SHARE, c * effects / largest) * math.log(span)
+        nominal = np.asarray(nominal, dtype=np.float64)
+        return cls(nominal, nominal * np.exp(-width), nominal * np.exp(width))
+
+    def with_bounds(self, bounds: dict) -> "SearchSpace":
+        """These bounds replaced by {name: (low, high)} in the name's unit (deg, deg/s, s)."""
+        lower, upper = self.lower.copy(), self.upper.copy()
+        by_name = {t.name: i for i, t in enumerate(TUNABLE)}
+        for name, pair in bounds.items():
+            if name not in by_name:
+                raise TuningError(f"unknown parameter {name!r} in the bounds (known: {', '.join(by_name)})")
+            if (not isinstance(pair, (list, tuple)) or len(pair) != 2
+                    or not all(isinstance(v, (int, float)) and v > 0 for v in pair) or pair[0] > pair[1]):
+                raise TuningError(f"the bounds of {name} must be [low, high] with 0 < low <= high, not {pair!r}")
+            i = by_name[name]
+            lower[i], upper[i] = pair[0] * TUNABLE[i].scale, pair[1] * TUNABLE[i].scale
+        return SearchSpace(self.nominal, lower, upper)
+
+    def in_units(self) -> dict:
+        """{name: [low, high]} in the name's unit, for reports."""
+        return {t.name: [float(lo / t.scale), float(hi / t.scale)]
+                for t, lo, hi in zip(TUNABLE, self.lower, self.upper)}
+
+
+def params_in_units(theta) -> dict:
+    """{name: value in the name's unit} of a tunable vector (SI)."""
+    return {t.name: float(v / t.scale) for t, v in zip(TUNABLE, theta)}
+
