@@ -481,6 +481,23 @@ def _measurement(x, chart, aux, counts, flags, angles, z, J):
 
 
 @njit(**_STEP, inline="always")
+def _correct(x, P, chart, aux, counts, coef, K, diag, flags, angles, z, J):
+    """The measurement update if the sample has one; returns UPDATED (| TILT_ONLY) or 0."""
+    if not flags & TILT:
+        counts[7] += 1
+        return 0
+    usable, tilt_only, zc, Jv = _measurement(x, chart, aux, counts, flags, angles, z, J)
+    if not usable:
+        return 0
+    if not _update(x, P, coef, K, zc, Jv, tilt_only, diag):
+        counts[11] += 1
+        return 0
+    counts[2] += 1
+    counts[3] += tilt_only
+    return UPDATED | (TILT_ONLY if tilt_only else 0)
+
+
+@njit(**_STEP, inline="always")
 def _step(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, flags, angles, z, J):
     """One sample through the filter: t (s), gyro (3-tuple, rad/s), the measurement flags, angles
     (3-tuple) and, where HEADING, z (4-tuple) and J (12-tuple) from ``measurement``. Returns the
@@ -501,19 +518,8 @@ def _step(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, flags, angles, z,
     if status & BRIDGED:  # unknown motion in the gap: the attitude is as uncertain as at the start
         for i in range(3):
             P[i, i] += coef[12]
-    status |= _keep_chart(x, P, chart, aux, counts, T)
-    if not flags & TILT:
-        counts[7] += 1
-        return status
-    usable, tilt_only, zc, Jv = _measurement(x, chart, aux, counts, flags, angles, z, J)
-    if not usable:
-        return status
-    if not _update(x, P, coef, K, zc, Jv, tilt_only, diag):
-        counts[11] += 1
-        return status
-    counts[2] += 1
-    counts[3] += tilt_only
-    status |= UPDATED | (TILT_ONLY if tilt_only else 0)
+    status |= _correct(x, P, chart, aux, counts, coef, K, diag, flags, angles, z, J)
+    # (one step turns p by |w| dt / 2 at most, so p0 stays well away from 0 until this check)
     return status | _keep_chart(x, P, chart, aux, counts, T)
 
 

@@ -1,0 +1,68 @@
+"""The thesis-sized tuning run: 50,000 samples (the thesis's simulation test), population 50, 20
+generations, 1,000 filter runs, with the compile cache warm; beside it in the same run, the same
+population evaluated one filter run at a time (``run`` per individual, what a per-run tuner does),
+timed over one generation and scaled to the run's 1,000 evaluations.
+
+    python benchmarks/tune_speed.py [--repeat 3]
+
+Goal (issue 7): <= 10 s of wall time on this 2-core machine. The thesis reports 90.41 min in MATLAB
+R2018a on a dual-core 2.4 GHz laptop for the same size of run.
+"""
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import math  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from firmware_emu.cli import simulate  # noqa: E402
+from host.ahrs import thesis_ekf as te  # noqa: E402
+from host.ahrs.metrics import attitude_errors  # noqa: E402
+from host.ahrs.settings import ThesisSettings  # noqa: E402
+from host.tuning.fitness import Fitness  # noqa: E402
+from host.tuning.ga import run_ga  # noqa: E402
+from host.tuning.space import SearchSpace  # noqa: E402
+
+THESIS_MINUTES = 90.41
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args()
+    rec, _ = simulate("thesis", 500.0, seed=1)
+    settings = ThesisSettings(declination_rad=math.radians(5.0))
+    m = te.prepare_for(rec, settings)
+    te.compile_seconds("run")
+    te.compile_seconds("evaluate")
+    fitness = Fitness([m], settings)
+    space = SearchSpace.around(settings.tunable_vector())
+    times, results = [], []
+    for seed in range(args.repeat):
+        t0 = time.perf_counter()
+        results.append(run_ga(fitness, space, pop=50, gens=20, seed=seed))
+        times.append(time.perf_counter() - t0)
+    evaluations = results[0].evaluations
+
+    population = space.from_genes(np.random.default_rng(0).uniform(space.gene_lower, space.gene_upper, (50, 9)))
+    t0 = time.perf_counter()
+    for theta in population:
+        attitude_errors(te.run(m, settings.with_tunables(theta)).q, rec.truth_q)
+    per_run = (time.perf_counter() - t0) / len(population)
+
+    nominal = fitness(settings.tunable_vector())[0]
+    print(f"thesis-sized run: {len(m):,} samples, population 50, 20 generations, {evaluations} filter runs")
+    print(f"  GA with the parallel kernel: median {np.median(times):.2f} s "
+          f"(runs {', '.join(f'{t:.2f}' for t in times)}); overall error {nominal:.3f} -> "
+          f"{np.median([r.best_fitness for r in results]):.3f} deg (median over seeds)")
+    print(f"  one filter run at a time: {per_run * 1e3:.1f} ms per run, {per_run * evaluations:.1f} s for "
+          f"{evaluations} runs: {per_run * evaluations / np.median(times):.1f}x slower")
+    print(f"  the thesis (MATLAB): {THESIS_MINUTES} min = {THESIS_MINUTES * 60 / np.median(times):.0f}x our time")
+
+
+if __name__ == "__main__":
+    main()
