@@ -17,7 +17,7 @@ from host.tuning.doe import design, lenth, main_effects, screen
 from host.tuning.fitness import Fitness
 from host.tuning.ga import run_ga
 from host.tuning.reference import smoothed_reference
-from host.tuning.space import MIN_SHARE, SearchSpace, TuningError
+from host.tuning.space import SearchSpace, TuningError
 
 SETTINGS = ThesisSettings(declination_rad=math.radians(5.0))
 NOMINAL = SETTINGS.tunable_vector()
@@ -79,9 +79,9 @@ def test_bounds_rule_and_bad_bounds():
     effects = np.array([4.0, 2.0, 0, 0, 0, 0, 0, 0, 1.0])
     s = SearchSpace.from_effects(NOMINAL, effects, span=10.0, c=1.0)
     width = np.log(s.upper / NOMINAL) / math.log(10.0)
-    np.testing.assert_allclose(width, [1.0, 0.5] + [MIN_SHARE] * 6 + [0.25])
+    np.testing.assert_allclose(width, [2.0, 1.5] + [1.0] * 6 + [1.25])  # widened by the effects
     s2 = SearchSpace.from_effects(NOMINAL, effects, span=10.0, c=2.0)
-    assert np.log(s2.upper[1] / NOMINAL[1]) == pytest.approx(math.log(10.0))
+    assert np.log(s2.upper[1] / NOMINAL[1]) == pytest.approx(2 * math.log(10.0))
     with pytest.raises(TuningError, match="exclude the nominal point"):
         space.with_bounds({"r_roll_deg": [1.0, 2.0]})  # nominal is 0.5 deg
     with pytest.raises(TuningError, match="unknown parameter 'r_yaw_deg'"):

@@ -28,6 +28,7 @@ import numpy as np
 from host.ahrs import thesis_ekf as te
 from host.ahrs.measurement import Measurements
 from host.ahrs.metrics import N_ERRORS
+from host.tuning.space import TuningError
 
 OBJECTIVES = ("rmse", "broad", "nis")
 DIVERGED = 1e6
@@ -59,9 +60,14 @@ class DaskEvaluator:
     """Spreads each population over a Dask cluster's workers (the recordings scattered once)."""
 
     def __init__(self, address: str, recordings: list[Measurements], masks: list):
-        from dask.distributed import Client
-
-        self.client = Client(address, timeout="20s")
+        try:
+            from dask.distributed import Client
+        except ImportError:
+            raise TuningError("--dask needs Dask: pip install 'razor-toolkit[cluster]'") from None
+        try:
+            self.client = Client(address, timeout="20s")
+        except (OSError, TimeoutError) as exc:
+            raise TuningError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
         self.workers = max(1, len(self.client.scheduler_info()["workers"]))
         self._data = [self.client.scatter(m, broadcast=True) for m in recordings]
         self._masks = [None if mk is None else self.client.scatter(mk, broadcast=True) for mk in masks]

@@ -4,12 +4,12 @@ A gene is ln(value in SI). Bounds are per parameter, lower <= nominal <= upper:
 
 - without screening: nominal x/÷ ``span`` for every parameter (default 10);
 - from a DoE screening, the thesis's rule "nominal +- S * C" (S the factor's main effect, C a
-  constant) in its multiplicative form: parameter i ranges over nominal x/÷ span^(C |S_i| / max |S|),
-  so the factor with the largest effect gets the full span and the others proportionally less, down
-  to a floor of span^MIN_SHARE for the factors the screening found without effect (they still move,
-  less). C (default 1) widens or narrows all of them. (The thesis adds S * C in the parameter's own unit; with nine
-  parameters in three units and errors in degrees, a factor relative to the largest effect is the
-  form that carries from one recording to another.)
+  constant), which widens the bounds of the factors with an effect: in its multiplicative form,
+  parameter i ranges over nominal x/÷ span^(1 + C |S_i| / max |S|), so a factor without effect keeps
+  the default span and the one with the largest effect gets span^(1 + C). C (default 1) sets how much
+  wider. (The thesis adds S * C in the parameter's own unit; with nine parameters in three units
+  and errors in degrees, a share of the largest effect is the form that carries from one recording
+  to another.)
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ import numpy as np
 from host.ahrs.settings import TUNABLE, SettingsError
 
 DEFAULT_SPAN = 10.0
-MIN_SHARE = 0.25
 
 
 class TuningError(SettingsError):
@@ -83,7 +82,7 @@ class SearchSpace:
             raise TuningError(f"the span must be more than 1, not {span:g}")
         effects = np.abs(np.asarray(effects, dtype=np.float64))
         largest = effects.max() if np.isfinite(effects).all() and effects.max() > 0 else 1.0
-        width = np.maximum(MIN_SHARE, c * effects / largest) * math.log(span)
+        width = (1.0 + c * effects / largest) * math.log(span)
         nominal = np.asarray(nominal, dtype=np.float64)
         return cls(nominal, nominal * np.exp(-width), nominal * np.exp(width))
 
