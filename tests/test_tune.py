@@ -184,7 +184,7 @@ def test_smoothed_reference_follows_slow_turns():
 def sims(tmp_path_factory):
     d = tmp_path_factory.mktemp("tune")
     paths = []
-    for seed in (21, 22):
+    for seed in (21, 22, 23):
         p = d / f"t{seed}.tlog"
         subprocess.run(script("razor-sim") + ["thesis", "--duration", "60", "--seed", str(seed),
                                               "--out", str(p)], check=True, capture_output=True)
@@ -193,19 +193,21 @@ def sims(tmp_path_factory):
 
 
 def test_razor_tune_end_to_end(sims):
-    d, (train, other) = sims
+    d, (train, more, other) = sims
     out = d / "out"
-    proc = subprocess.run(script("razor-tune") + [train, "--doe", "--pop", "10", "--gens", "4", "--seed", "5",
-                                                  "--validate", other, "--out", str(out)],
+    proc = subprocess.run(script("razor-tune") + [train, "--train", more, "--doe", "--pop", "10", "--gens", "4",
+                                                  "--seed", "5", "--validate", other, "--out", str(out)],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     assert "GA with DoE" in proc.stdout and "nominal" in proc.stdout
+    assert "2 training recording(s)" in proc.stdout
     result = json.loads((out / "tune.json").read_text())
+    assert len(result["train"]) == 2
     for key in ("nominal", "best", "history", "doe", "validation", "evaluations", "elapsed_s"):
         assert key in result
     assert set(result["best"]["params"]) == {t.name for t in TUNABLE}
     assert len(result["history"]) == 4 and set(result["history"][0]) == {"generation", "best", "mean", "worst"}
-    assert result["evaluations"] == 1 + 10 * 4 + 32 + 10 * 4
+    assert result["evaluations"] == 2 * (1 + 10 * 4 + 32 + 10 * 4)  # runs on each training recording
     assert result["best"]["rmse_deg"]["overall"] <= result["nominal"]["rmse_deg"]["overall"]
     v = result["validation"][0]
     assert v["tuned"]["rmse_deg"]["overall"] < v["nominal"]["rmse_deg"]["overall"]
@@ -223,7 +225,7 @@ def test_razor_tune_end_to_end(sims):
 def test_razor_tune_without_truth_smoothed_and_nis(sims, tmp_path):
     from protocol import Recording
 
-    _, (train, _) = sims
+    _, (train, _, _) = sims
     rec = Recording.from_tlog(train)
     rec.truth_q = None
     bare = tmp_path / "bare.tlog"
@@ -247,7 +249,7 @@ def test_razor_tune_without_truth_smoothed_and_nis(sims, tmp_path):
     (["--bounds", "{bad_bounds}"], "exclude the nominal point"),
 ])
 def test_razor_tune_bad_input(sims, tmp_path, args, message):
-    _, (train, _) = sims
+    _, (train, _, _) = sims
     bad_nominal = tmp_path / "n.toml"
     bad_nominal.write_text("[measurement]\nr_yaw_deg = 1\n")
     bad_bounds = tmp_path / "b.toml"
