@@ -76,14 +76,15 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
-def load(path: str, settings, args, module, need_reference: bool):
-    """(Measurements with the chosen reference as truth, description) of one recording."""
+def load(path: str, settings, args, module, need_reference: bool, prefer_truth: bool = False):
+    """Measurements of one recording with the chosen reference as its truth (prefer_truth: the
+    recording's own truth where it has one, as for validation)."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", TlogWarning)
         rec = Recording.from_tlog(path)
     for w in caught:
         print(f"{PROG}: warning: {w.message}", file=sys.stderr)
-    if args.reference == "smoothed":
+    if args.reference == "smoothed" and not (prefer_truth and rec.has_truth):
         rec.truth_q = smoothed_reference(rec, settings.declination_rad or 0.0,
                                          settings.mag_hard_iron_gauss, args.smooth_hz)
     elif need_reference and not rec.has_truth:
@@ -156,7 +157,7 @@ def main(argv=None) -> int:
         need_reference = args.fitness != "nis"
         train_paths = [args.recording] + args.train
         train = [load(p, settings, args, module, need_reference) for p in train_paths]
-        validate = [load(p, settings, args, module, True) for p in args.validate]
+        validate = [load(p, settings, args, module, True, prefer_truth=True) for p in args.validate]
         fitness = Fitness(train, settings, args.fitness, dask_address=args.dask)
         module.compile_seconds("evaluate")
         unit = "deg" if args.fitness != "nis" else "NLL per update"
@@ -174,7 +175,7 @@ def main(argv=None) -> int:
             pareto_chart(doe, os.path.join(args.out, "pareto.png"), unit)
             doe_space = SearchSpace.from_effects(nominal, doe.effects, args.span, args.bounds_c)
             runs["GA with DoE"] = run_ga(fitness, doe_space, args.pop, args.gens, args.seed)
-        best_label = min(runs, key=lambda k: runs[k].best_fitness) if not args.doe else "GA with DoE"
+        best_label = min(runs, key=lambda k: runs[k].best_fitness)  # with --doe, the better of the two
         best = runs[best_label]
         tuned = settings.with_tunables(best.best)
         plot_convergence(runs, os.path.join(args.out, "convergence.png"), unit)
