@@ -207,16 +207,20 @@ def settings_from_dict(doc: dict, source: str = "parameters") -> ThesisSettings:
         raise SettingsError(f"{source}: {exc}") from None
 
 
-def read_settings(path) -> ThesisSettings:
-    """Settings from a TOML file (razor-noise's nominal.toml, razor-tune's tuned.toml, or by hand)."""
+def read_toml(path) -> dict:
+    """A TOML file as a dict; SettingsError with one line for a missing or malformed file."""
     try:
         with open(path, "rb") as f:
-            doc = tomllib.load(f)
+            return tomllib.load(f)
     except OSError as exc:
         raise SettingsError(f"cannot read {path}: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise SettingsError(f"{path}: not valid TOML: {exc}") from None
-    return settings_from_dict(doc, str(path))
+
+
+def read_settings(path) -> ThesisSettings:
+    """Settings from a TOML file (razor-noise's nominal.toml, razor-tune's tuned.toml, or by hand)."""
+    return settings_from_dict(read_toml(path), str(path))
 
 
 def settings_toml(settings: ThesisSettings, comment: str = "") -> str:

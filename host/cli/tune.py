@@ -17,13 +17,12 @@ import math
 import os
 import sys
 import time
-import tomllib
 import warnings
 
 import numpy as np
 
 from host.ahrs import FILTERS
-from host.ahrs.settings import settings_toml
+from host.ahrs.settings import read_toml, settings_toml
 from host.cli.ahrs import simulator_declination_deg
 from host.tuning.doe import DEFAULT_FACTOR, DESIGNS, pareto_chart, screen
 from host.tuning.fitness import OBJECTIVES, Fitness, rmse_report
@@ -144,13 +143,7 @@ def main(argv=None) -> int:
         nominal = settings.tunable_vector()
         space = SearchSpace.around(nominal, args.span)
         if args.bounds:
-            try:
-                with open(args.bounds, "rb") as f:
-                    doc = tomllib.load(f)
-            except OSError as exc:
-                raise RazorError(f"cannot read {args.bounds}: {exc.strerror}") from None
-            except tomllib.TOMLDecodeError as exc:
-                raise RazorError(f"{args.bounds}: not valid TOML: {exc}") from None
+            doc = read_toml(args.bounds)
             if set(doc) != {"bounds"}:
                 raise TuningError(f"{args.bounds}: expected only a [bounds] section")
             space = space.with_bounds(doc["bounds"])

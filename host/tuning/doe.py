@@ -98,9 +98,12 @@ def pareto_chart(s: Screening, path: str, unit: str = "deg") -> None:
     colors = ["C3" if s.effects[i] > 0 else "C0" for i in order]
     fig, ax = plt.subplots(figsize=(9, 4.8))
     ax.bar(range(len(names)), values, color=colors)
-    ax.plot(range(len(names)), np.cumsum(values) / values.sum() * values.max(), "k.-", lw=0.8,
-            label="cumulative share (scaled)")
     ax.axhline(s.margin, color="k", ls="--", lw=0.8, label=f"Lenth margin of error {s.margin:.3g}")
+    share = ax.twinx()
+    total = values.sum() if values.sum() > 0 else 1.0
+    share.plot(range(len(names)), 100 * np.cumsum(values) / total, "k.-", lw=0.8)
+    share.set_ylim(0, 105)
+    share.set_ylabel("cumulative share of |effects| (%)")
     ax.set_xticks(range(len(names)))
     ax.set_xticklabels(names, rotation=40, ha="right", fontsize=8)
     ax.set_ylabel(f"|main effect| ({unit})")
