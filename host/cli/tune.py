@@ -28,7 +28,7 @@ from host.tuning.doe import DEFAULT_FACTOR, DESIGNS, pareto_chart, screen
 from host.tuning.fitness import OBJECTIVES, Fitness, rmse_report
 from host.tuning.ga import run_ga
 from host.tuning.reference import DEFAULT_CUTOFF_HZ, smoothed_reference
-from host.tuning.space import DEFAULT_SPAN, SearchSpace, TuningError, params_in_units
+from host.tuning.space import DEFAULT_SPAN, SearchSpace, TuningError
 from protocol import RazorError, Recording, TlogWarning
 from protocol.manifest import json_finite, write_atomic
 
@@ -177,7 +177,8 @@ def main(argv=None) -> int:
                    f"{args.reference}, seed {args.seed}) on {', '.join(os.path.basename(p) for p in train_paths)}"))
 
         def entry(theta, f_value, result=None):
-            e = {"params": params_in_units(theta), "fitness": f_value, "rmse_deg": None, "error_deg": None}
+            e = {"params": settings.with_tunables(theta).tunables_in_units(), "fitness": f_value,
+                 "rmse_deg": None, "error_deg": None}
             r = report(theta, train)
             if r:
                 e.update(r)

@@ -20,7 +20,6 @@ cluster's workers, the recordings sent to each worker once.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -127,8 +126,3 @@ def rmse_report(m: Measurements, theta, settings, mask=None) -> dict:
     """{"rmse_deg": {...}, "error_deg": {...}} of one parameter set on one recording (degrees)."""
     err = te.evaluate(m, theta, settings, mask=mask)[0]
     return {"rmse_deg": err.rmse_deg(), "error_deg": err.error_deg(), "samples": err.samples}
-
-
-def overall(report: dict) -> float:
-    value = report["rmse_deg"]["overall"]
-    return value if math.isfinite(value) else math.nan

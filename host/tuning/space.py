@@ -104,9 +104,3 @@ class SearchSpace:
         """{name: [low, high]} in the name's unit, for reports."""
         return {t.name: [float(lo / t.scale), float(hi / t.scale)]
                 for t, lo, hi in zip(TUNABLE, self.lower, self.upper)}
-
-
-def params_in_units(theta) -> dict:
-    """{name: value in the name's unit} of a tunable vector (SI)."""
-    return {t.name: float(v / t.scale) for t, v in zip(TUNABLE, theta)}
-
