@@ -181,6 +181,18 @@ def _flip_cross(P):
 
 
 @njit(**_JIT)
+def _sandwich(M, d0, d1, d2):
+    """M diag(d) M^T for a 3x3 M (rows, 9-tuple): its upper triangle 00, 01, 02, 11, 12, 22."""
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = M
+    return (m00 * m00 * d0 + m01 * m01 * d1 + m02 * m02 * d2,
+            m00 * m10 * d0 + m01 * m11 * d1 + m02 * m12 * d2,
+            m00 * m20 * d0 + m01 * m21 * d1 + m02 * m22 * d2,
+            m10 * m10 * d0 + m11 * m11 * d1 + m12 * m12 * d2,
+            m10 * m20 * d0 + m11 * m21 * d1 + m12 * m22 * d2,
+            m20 * m20 * d0 + m21 * m21 * d1 + m22 * m22 * d2)
+
+
+@njit(**_JIT)
 def attitude_rate(p0, p1, p2, p3, w0, w1, w2):
     """d p_v / dt = 1/2 (p0 w + p_v x w) for body rate w (rad/s): the vector part of 1/2 p (x) w."""
     return (0.5 * (p0 * w0 + p2 * w2 - p3 * w1), 0.5 * (p0 * w1 + p3 * w0 - p1 * w2),
@@ -245,13 +257,7 @@ def _predict(x, P, coef, T, w0, w1, w2, dt, dt_mean):
         for j in range(i):
             P[i, j] = P[j, i]
     # Q: G diag(n_g^2) G^T dt for the attitude, the exact Gauss-Markov increment for the bias
-    n0, n1, n2 = coef[9] * dt, coef[10] * dt, coef[11] * dt
-    q00 = g00 * g00 * n0 + g01 * g01 * n1 + g02 * g02 * n2
-    q01 = g00 * g10 * n0 + g01 * g11 * n1 + g02 * g12 * n2
-    q02 = g00 * g20 * n0 + g01 * g21 * n1 + g02 * g22 * n2
-    q11 = g10 * g10 * n0 + g11 * g11 * n1 + g12 * g12 * n2
-    q12 = g10 * g20 * n0 + g11 * g21 * n1 + g12 * g22 * n2
-    q22 = g20 * g20 * n0 + g21 * g21 * n1 + g22 * g22 * n2
+    q00, q01, q02, q11, q12, q22 = _sandwich(G, coef[9] * dt, coef[10] * dt, coef[11] * dt)
     P[0, 0] += q00
     P[1, 1] += q11
     P[2, 2] += q22
@@ -312,12 +318,7 @@ def _update(x, P, coef, K, z, Jv, tilt_only, diag):
         r00, r01, r02, r11, r12, r22 = rr, 0.0, 0.0, rp, 0.0, 1.0
     else:
         h00, h01, h02, h10, h11, h12, h20, h21, h22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
-        r00 = j00 * j00 * rr + j01 * j01 * rp + j02 * j02 * rh
-        r01 = j00 * j10 * rr + j01 * j11 * rp + j02 * j12 * rh
-        r02 = j00 * j20 * rr + j01 * j21 * rp + j02 * j22 * rh
-        r11 = j10 * j10 * rr + j11 * j11 * rp + j12 * j12 * rh
-        r12 = j10 * j20 * rr + j11 * j21 * rp + j12 * j22 * rh
-        r22 = j20 * j20 * rr + j21 * j21 * rp + j22 * j22 * rh
+        r00, r01, r02, r11, r12, r22 = _sandwich(Jv, rr, rp, rh)
     y0 = h00 * nu0 + h01 * nu1 + h02 * nu2
     y1 = h10 * nu0 + h11 * nu1 + h12 * nu2
     y2 = h20 * nu0 + h21 * nu1 + h22 * nu2
