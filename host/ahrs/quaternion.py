@@ -147,27 +147,24 @@ def _from_euler_rows(e, out):
         out[i] = euler_to_q(e[i, 0], e[i, 1], e[i, 2])
 
 
-def _rows(a, width: int) -> np.ndarray:
-    a = np.ascontiguousarray(a, dtype=np.float64)
-    if a.shape[-1] != width:
-        raise ValueError(f"expected rows of {width}, got shape {a.shape}")
-    return a.reshape(-1, width)
-
-
-def _broadcast(a, b, wa: int, wb: int):
-    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    lead = np.broadcast_shapes(a.shape[:-1], b.shape[:-1])
-    a = np.broadcast_to(a, lead + (wa,))
-    b = np.broadcast_to(b, lead + (wb,))
-    return _rows(a, wa), _rows(b, wb), lead
+def _apply(kernel, width_out: int, *inputs) -> np.ndarray:
+    """kernel(rows..., out) over inputs given as (array, row width), their leading dimensions
+    broadcast; returns (..., width_out)."""
+    arrays = [np.asarray(a, dtype=np.float64) for a, _ in inputs]
+    for a, (_, width) in zip(arrays, inputs):
+        if a.ndim == 0 or a.shape[-1] != width:
+            raise ValueError(f"expected rows of {width}, got shape {a.shape}")
+    lead = np.broadcast_shapes(*(a.shape[:-1] for a in arrays))
+    rows = [np.ascontiguousarray(np.broadcast_to(a, lead + (w,))).reshape(-1, w)
+            for a, (_, w) in zip(arrays, inputs)]
+    out = np.empty((rows[0].shape[0], width_out))
+    kernel(*rows, out)
+    return out.reshape(lead + (width_out,))
 
 
 def multiply(a, b) -> np.ndarray:
     """Hamilton products of quaternion rows (..., 4), broadcasting."""
-    a2, b2, lead = _broadcast(a, b, 4, 4)
-    out = np.empty((a2.shape[0], 4))
-    _mul_rows(a2, b2, out)
-    return out.reshape(lead + (4,))
+    return _apply(_mul_rows, 4, (a, 4), (b, 4))
 
 
 def conjugate(q) -> np.ndarray:
@@ -178,28 +175,17 @@ def conjugate(q) -> np.ndarray:
 
 def rotate(q, v) -> np.ndarray:
     """Vectors v (..., 3) rotated by unit quaternions q (..., 4): body -> NED for our attitudes."""
-    q2, v2, lead = _broadcast(q, v, 4, 3)
-    out = np.empty((q2.shape[0], 3))
-    _rotate_rows(q2, v2, out)
-    return out.reshape(lead + (3,))
+    return _apply(_rotate_rows, 3, (q, 4), (v, 3))
 
 
 def to_euler(q) -> np.ndarray:
     """ZYX Euler angles (..., 3) = roll, pitch, yaw (rad) of unit quaternions (..., 4)."""
-    q = np.asarray(q, dtype=np.float64)
-    q2 = _rows(q, 4)
-    out = np.empty((q2.shape[0], 3))
-    _to_euler_rows(q2, out)
-    return out.reshape(q.shape[:-1] + (3,))
+    return _apply(_to_euler_rows, 3, (q, 4))
 
 
 def from_euler(euler) -> np.ndarray:
     """Unit quaternions (..., 4) from ZYX Euler angles (..., 3) = roll, pitch, yaw (rad)."""
-    e = np.asarray(euler, dtype=np.float64)
-    e2 = _rows(e, 3)
-    out = np.empty((e2.shape[0], 4))
-    _from_euler_rows(e2, out)
-    return out.reshape(e.shape[:-1] + (4,))
+    return _apply(_from_euler_rows, 4, (euler, 3))
 
 
 def enu_to_ned(q_enu) -> np.ndarray:
