@@ -117,6 +117,7 @@ def emu_main(argv=None) -> int:
         emu.start()
     except RazorError as exc:
         return _fail("razor-emu", str(exc))
+    write_stats()  # before the port is announced: a host that reads it finds it there
     print(emu.path, flush=True)
     print(f"razor-emu: {emu.firmware.source.describe()} at speed {args.speed}, "
           f"faults: {args.faults or 'none'}", file=sys.stderr)

@@ -16,6 +16,7 @@ buffered when the emulator stopped.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import select
 import threading
@@ -65,6 +66,8 @@ class Emulator:
         self.port = PtyPort(link)
         self.clock_ppm = clock_ppm
         self.seed = seed
+        model = getattr(source, "model", None)  # a simulation's sensor model (its field, its errors)
+        self._sensor_model = {"sensor_model": dataclasses.asdict(model)} if model is not None else {}
         self._pending = bytearray()
         self._pending_ends: deque[int] = deque()  # absolute end offsets of intact IMU frames
         self._sent_ends: deque[int] = deque(maxlen=4096)  # the same, written, maybe unread
@@ -305,6 +308,7 @@ class Emulator:
             "speed": "max" if math.isinf(self.speed) else self.speed,
             "seed": self.seed,
             "source": fw.source.describe(),
+            **self._sensor_model,
             "params": dict(fw.params),
             "device": fw.describe(),
             "heartbeats": s.heartbeats,

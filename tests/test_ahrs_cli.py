@@ -24,7 +24,7 @@ def test_program_on_a_shipped_recording(tmp_path):
                                                   str(tmp_path / "est.csv")],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    assert "RMSE (deg)" in proc.stdout and "declination 5 deg from the simulator's manifest" in proc.stderr
+    assert "RMSE (deg)" in proc.stdout and "declination 5 deg from the simulated field" in proc.stderr
     result = json.loads(out.read_text())
     assert result["filter"] == "thesis" and result["samples"] == 2000
     assert set(result["rmse_deg"]) == {"roll", "pitch", "heading", "overall"}

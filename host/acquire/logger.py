@@ -22,11 +22,11 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
 from host.acquire.accounting import Accounting, LinkMarks
 from host.acquire.link import Link
 from host.acquire.session import DeviceSession, HandshakeError
+from host.acquire.stream import link_health
 from protocol import RazorError, read_index
 from protocol.manifest import new_manifest, read_manifest, write_manifest
 from protocol.recording import HIGHRES_IMU
@@ -75,8 +75,9 @@ def out_base(path: str) -> str:
 
 class Logger:
     def __init__(self, url: str, settings: LogSettings, *, resolve=None, emulator=None,
-                 device_alive=None):
+                 device_alive=None, observer=None):
         self.url = url
+        self.observer = observer  # sees each sample written and each link event (razor-log --view)
         self.settings = settings
         self.resolve = resolve
         self.emulator = emulator  # a callable returning the emulator's counters, or None
@@ -93,6 +94,7 @@ class Logger:
         self._lock = threading.Lock()
         self._last_sample_wall = 0.0
         self.stale_discarded = 0
+        self.observer_errors = 0
         self.info = None
         self.manifest: dict = {}
         self._prior = {"crc_errors": 0, "reconnects": 0, "gaps": [], "sessions": []}
@@ -178,8 +180,20 @@ class Logger:
             return
         with self._lock:
             downtime, self._downtime_pending = self._downtime_pending, False
-            if self.acc.add(msg.time_usec, host_usec, self._marks(), downtime=downtime):
+            new = self.acc.add(msg.time_usec, host_usec, self._marks(), downtime=downtime)
+            if new:
                 self._write(msg, host_usec)
+        if new:
+            self._notify("sample", msg, host_usec)
+
+    def _notify(self, what: str, *args) -> None:
+        """Tell the observer, whose failures never touch the recording."""
+        if self.observer is None:
+            return
+        try:
+            getattr(self.observer, what)(*args)
+        except Exception:
+            self.observer_errors += 1
 
     def _on_other(self, msg, host_usec: int) -> None:
         if msg.get_type() in DEVICE_TYPES and msg.get_srcSystem() == self.session.target[0]:
@@ -214,6 +228,7 @@ class Logger:
     def _on_state(self, connected: bool, gap) -> None:
         if connected:
             self._reconnected.set()
+        self._notify("link_state", connected)
 
     # --- the run --------------------------------------------------------------------------
 
@@ -317,11 +332,7 @@ class Logger:
 
     def _restart_stream(self) -> None:
         """After a reconnect: the board may have restarted; configuration and stream again."""
-        try:
-            for name, value in self.params_to_set:
-                self.session.set_param(name, value)
-            self.session.set_stream(0)
-        except HandshakeError:
+        if not self.session.restream(self.params_to_set):
             self._reconnected.set()  # try again next turn
 
     def _done(self) -> bool:
@@ -373,6 +384,10 @@ class Logger:
             "file_bytes": os.path.getsize(self.settings.tlog) if os.path.exists(self.settings.tlog) else 0,
             "free_bytes": shutil.disk_usage(folder).free,
         }
+
+    def health(self) -> dict:
+        """The link's health in the live viewer's terms."""
+        return link_health(self.acc, self.link, self._prior["crc_errors"], self._prior["reconnects"])
 
     def _write_manifest(self, final: bool = False) -> None:
         acc, link, s = self.acc, self.link, self.settings

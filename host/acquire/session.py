@@ -198,6 +198,17 @@ class DeviceSession:
         if result != mavlink.MAV_RESULT_ACCEPTED:
             raise HandshakeError(f"{self.link.url}: SET_MESSAGE_INTERVAL refused (result {result})")
 
+    def restream(self, params) -> bool:
+        """After a reconnect (the board may have restarted): set params ((name, value) pairs) and
+        start the stream again; False when the board did not answer (try again later)."""
+        try:
+            for name, value in params:
+                self.set_param(name, value)
+            self.set_stream(0)
+            return True
+        except HandshakeError:
+            return False
+
     def timesync(self) -> dict:
         """One TIMESYNC exchange: device clock minus host clock (s) and the round trip (s)."""
         t0 = time.time_ns()

@@ -1,7 +1,8 @@
 """Attitude and heading estimation: quaternion utilities, measurement models, filters, metrics.
 
 ``FILTERS`` names each filter's module; every one offers the same entry points (``Settings``,
-``read_settings``, ``prepare_for``, ``run``, ``kernel_sums``, ``evaluate``, ``compile_seconds``), which
+``read_settings``, ``prepare_for``, ``run``, ``kernel_sums``, ``evaluate``, ``compile_seconds``, and
+``Online(settings).step`` for one sample at a time), which
 razor-ahrs, razor-tune and razor-view select with ``--filter NAME``.
 """
 

@@ -692,6 +692,9 @@ class ThesisEKF:
         return dict(zip(COUNTERS, (int(c) for c in self._state[4])))
 
 
+Online = ThesisEKF  # the filter interface's per-sample entry point (razor-view)
+
+
 @dataclass(frozen=True)
 class Estimate:
     """A filter run over a recording: t_s (N,) s; q (N, 4) body -> NED (NaN before the filter
@@ -732,8 +735,8 @@ _COMPILE_S: dict = {}
 
 
 def compile_seconds(kind: str = "run") -> float:
-    """Load (from the on-disk cache) or compile the filter's machine code for ``run`` or
-    ``evaluate``, once per process; returns the seconds that took (0 once done). Timings of the
+    """Load (from the on-disk cache) or compile the filter's machine code for ``run``,
+    ``evaluate`` or ``step`` (``Online``), once per process; returns the seconds that took (0 once done). Timings of the
     filter exclude it."""
     if kind in _COMPILE_S:
         return 0.0
@@ -745,6 +748,8 @@ def compile_seconds(kind: str = "run") -> float:
     _COMPILE_S[kind] = math.nan  # taken: the calls below time nothing twice
     if kind == "run":
         run(m)
+    elif kind == "step":
+        Online().step(0.0, m.gyro[0], m.accel[0], m.mag[0], True)
     else:
         kernel_sums(m, ThesisSettings().tunable_vector(), which=BOTH | LIKELIHOOD)
     _COMPILE_S[kind] = time.perf_counter() - start

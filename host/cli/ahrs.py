@@ -32,6 +32,7 @@ from protocol.recording import MAG_FIELDS, MAG_UNITS
 
 PROG = "razor-ahrs"
 MAX_PLOT_POINTS = 20_000
+NO_PARAMS = "no --params: the thesis's simulation design point (GM 0.01 deg/s, 100 s; R 0.5 deg)"
 
 
 def _note(text: str) -> None:
@@ -43,11 +44,41 @@ def simulator_declination_deg(tlog_path) -> float | None:
     simulated recording (None for a real board's recording or without a manifest)."""
     try:
         with open(manifest_path(tlog_path), encoding="utf-8") as f:
-            manifest = json.load(f)
-        value = manifest["emulator"]["sensor_model"]["earth_field"]["declination_deg"]
-    except (OSError, ValueError, KeyError, TypeError):
+            return emulator_declination_deg(json.load(f).get("emulator"))
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def emulator_declination_deg(stats) -> float | None:
+    """The declination of the emulator's simulated field, from its counters (--stats)."""
+    try:
+        value = stats["sensor_model"]["earth_field"]["declination_deg"]
+    except (KeyError, TypeError):
         return None
     return float(value) if isinstance(value, (int, float)) and math.isfinite(value) else None
+
+
+def load_recording(path: str, prog: str) -> Recording:
+    """A tlog as a Recording, its loader's warnings printed as one line each."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", TlogWarning)
+        rec = Recording.from_tlog(path)
+    for w in caught:
+        print(f"{prog}: warning: {w.message}", file=sys.stderr)
+    return rec
+
+
+def filter_settings(module, params_path: str | None, declination_deg: float | None,
+                    sim_declination_deg: float | None, note):
+    """The filter's settings: the parameter file, else the default design point; the declination
+    from the command line, else the file, else the simulator's (still None: not given)."""
+    settings = module.read_settings(params_path) if params_path else module.Settings()
+    if declination_deg is not None:
+        settings = dataclasses.replace(settings, declination_rad=math.radians(declination_deg))
+    elif settings.declination_rad is None and sim_declination_deg is not None:
+        settings = dataclasses.replace(settings, declination_rad=math.radians(sim_declination_deg))
+        note(f"declination {sim_declination_deg:g} deg from the simulated field")
+    return settings
 
 
 def field_norm_spread(rec: Recording, hard_iron_gauss) -> float | None:
@@ -175,22 +206,12 @@ def main(argv=None) -> int:
                 raise RazorError(f"cannot write the {what} to {path}: its folder does not exist")
         if args.estimate and not args.estimate.endswith((".csv", ".npz")):
             raise RazorError(f"--estimate {args.estimate}: name it .csv or .npz")
-        settings = module.read_settings(args.params) if args.params else module.Settings()
+        rec = load_recording(args.recording, PROG)
         if not args.params:
-            _note("no --params: the thesis's simulation design point (GM 0.01 deg/s, 100 s; R 0.5 deg)")
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", TlogWarning)
-            rec = Recording.from_tlog(args.recording)
-        for w in caught:
-            print(f"{PROG}: warning: {w.message}", file=sys.stderr)
+            _note(NO_PARAMS)
+        settings = filter_settings(module, args.params, args.declination,
+                                   simulator_declination_deg(args.recording), _note)
         changes = {}
-        if args.declination is not None:
-            changes["declination_rad"] = math.radians(args.declination)
-        elif settings.declination_rad is None:
-            sim = simulator_declination_deg(args.recording)
-            if sim is not None:
-                changes["declination_rad"] = math.radians(sim)
-                _note(f"declination {sim:g} deg from the simulator's manifest")
         if args.latitude is not None:
             changes["latitude_rad"] = math.radians(args.latitude)
         if args.fit_hard_iron:

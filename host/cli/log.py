@@ -2,9 +2,11 @@
 
     razor-log [--port PORT | --emulate SCENARIO] (--hours H | --minutes M | --seconds S)
               [--rate HZ] [--gyro-fsr DPS] [--accel-fsr G] [--speed X] [--faults SPEC]
-              [--out PATH] [--resume PATH]
+              [--out PATH] [--resume PATH] [--view [--params P.toml] [--filter NAME]]
 
-Durations are of device time (with ``--emulate --speed 100``, seven hours of data take 4.2
+With --view the samples also go to the rerun viewer (razor-view's live display, the filter on every
+sample; without a display, to PATH.rrd); the recording never waits for the viewer and does not
+depend on it. Durations are of device time (with ``--emulate --speed 100``, seven hours of data take 4.2
 minutes). Exit codes: 0 finished, 1 stopped by an error during the run (the manifest says why; all
 data written is intact), 2 bad input (one line, nothing recorded), 130 / 143 stopped by SIGINT /
 SIGTERM (the recording is kept, ``complete`` false).
@@ -13,57 +15,26 @@ SIGTERM (the recording is kept, ``complete`` false).
 from __future__ import annotations
 
 import argparse
-import ctypes
 import datetime as dt
-import json
 import os
-import shutil
 import signal
-import subprocess
 import sys
-import tempfile
 import time
 
-import serial.tools.list_ports
-
+from host.acquire.board import find_razor, resolver
+from host.acquire.emulated import EmulatorProcess
 from host.acquire.link import LinkError
 from host.acquire.logger import Logger, LoggerError, LogSettings, out_base
 from host.acquire.session import HandshakeError
 from protocol import RazorError, params as param_table
 from protocol.manifest import read_manifest, write_manifest
 
-RAZOR_VID, RAZOR_PID, BOOTLOADER_PID = 0x1B4F, 0x9D0F, 0x9D0E
 PROG = "razor-log"
 
 
 def fail(message: str, code: int = 2) -> int:
     print(f"{PROG}: error: {message}", file=sys.stderr)
     return code
-
-
-def find_razor() -> tuple[str, str | None]:
-    """The port of the Razor on USB (VID:PID 1B4F:9D0F) and its serial number."""
-    ports = list(serial.tools.list_ports.comports())
-    boards = [p for p in ports if (p.vid, p.pid) == (RAZOR_VID, RAZOR_PID)]
-    if boards:
-        return boards[0].device, boards[0].serial_number
-    loader = [p for p in ports if (p.vid, p.pid) == (RAZOR_VID, BOOTLOADER_PID)]
-    if loader:
-        raise RazorError(f"a Razor is in its bootloader on {loader[0].device} (1B4F:9D0E): "
-                         "press reset once (or flash the firmware), then try again")
-    raise RazorError("no Razor found on USB (1B4F:9D0F); connect one, give --port PORT, "
-                     "or try --emulate stationary")
-
-
-def resolver(serial_number: str | None):
-    """Re-find the board by its USB serial number after a replug (its port name may change)."""
-    def resolve():
-        for p in serial.tools.list_ports.comports():
-            if (p.vid, p.pid) == (RAZOR_VID, RAZOR_PID) and (serial_number is None
-                                                              or p.serial_number == serial_number):
-                return p.device
-        return None
-    return resolve
 
 
 def parser() -> argparse.ArgumentParser:
@@ -88,72 +59,13 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", metavar="PATH", help="writes PATH.tlog and PATH.json "
                                                   "(default razor-YYYYMMDD-HHMMSS here)")
     ap.add_argument("--resume", metavar="PATH", help="continue the recording PATH after a crash")
+    ap.add_argument("--view", action="store_true",
+                    help="also stream to the rerun viewer while logging (as razor-view does)")
+    ap.add_argument("--params", metavar="P.toml", help="with --view: the filter's settings")
+    ap.add_argument("--filter", default="thesis", help="with --view: the filter (default thesis)")
     ap.add_argument("--fsync-interval", type=float, default=5.0, metavar="S",
                     help="force data to disk at least this often (default 5 s)")
     return ap
-
-
-class EmulatorProcess:
-    """razor-emu as a child process (the device side is never imported by the host); it dies
-    with the logger, and its counters are read from its --stats file."""
-
-    def __init__(self, scenario, speed, faults, seed, uptime_s=0.0):
-        self.dir = tempfile.mkdtemp(prefix="razor-log-emu-")
-        self.link = os.path.join(self.dir, "ttyRAZOR0")
-        self.stats_path = os.path.join(self.dir, "stats.json")
-        argv = [sys.executable, "-m", "firmware_emu", "--sim", scenario, "--speed", speed or "1",
-                "--seed", str(seed), "--link", self.link, "--stats", self.stats_path,
-                "--uptime", f"{uptime_s:.6f}"]
-        if faults:
-            argv += ["--faults", faults]
-        self.stderr_path = os.path.join(self.dir, "stderr.txt")
-        with open(self.stderr_path, "w") as err:  # a file, not a pipe nobody drains
-            self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True,
-                                         preexec_fn=_die_with_parent)
-        first = self.proc.stdout.readline().strip()
-        if not first:
-            self.proc.wait()
-            message = self.last_error() or "razor-emu did not start"
-            shutil.rmtree(self.dir, ignore_errors=True)
-            raise RazorError(message)
-        self.port = first
-
-    def last_error(self) -> str | None:
-        try:
-            lines = open(self.stderr_path).read().strip().splitlines()
-        except OSError:
-            return None
-        chosen = [l for l in lines if "error:" in l] or lines
-        return chosen[-1].replace("razor-emu: error: ", "") if chosen else None
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stats(self):
-        try:
-            with open(self.stats_path) as f:
-                return json.load(f)
-        except (OSError, ValueError):
-            return None
-
-    def stop(self):
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-        stats = self.stats()
-        shutil.rmtree(self.dir, ignore_errors=True)
-        return stats
-
-
-def _die_with_parent():
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
 
 
 def _emulated_uptime(base: str, speed: str | None) -> float:
@@ -187,9 +99,32 @@ def _params(args) -> tuple:
     return tuple(pairs)
 
 
+def start_view(args, base: str, emulator):
+    """razor-view's live display as the logger's observer (imported only with --view)."""
+    from host.ahrs import FILTERS
+    from host.cli.ahrs import emulator_declination_deg, filter_settings
+    from host.view import scene
+    from host.view.live import LiveView
+    from host.view.sink import open_sink
+
+    if args.filter not in FILTERS:
+        raise RazorError(f"--filter {args.filter}: not one of {', '.join(sorted(FILTERS))}")
+    module = FILTERS[args.filter]
+    note = lambda text: print(f"{PROG}: note: {text}", file=sys.stderr)
+    fs = filter_settings(module, args.params, None,
+                         emulator_declination_deg(emulator.stats()) if emulator else None, note)
+    module.compile_seconds("step")
+    sink = open_sink("spawn", None, base + ".rrd", live=True, recording_name=os.path.basename(base))
+    if sink.note:
+        print(f"{PROG}: {sink.note}", file=sys.stderr)
+    scene.setup(sink.stream, truth=False)
+    return LiveView(sink.stream, lambda: module.Online(fs)).start()
+
+
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a file size limit is an error, not a kill
+    emulator = view = None
     try:
         duration = _duration(args)
         if args.resume:
@@ -205,7 +140,7 @@ def main(argv=None) -> int:
             raise RazorError("--speed and --faults are for --emulate")
         settings = LogSettings(out_base=base, duration_s=duration, params=_params(args),
                                fsync_interval_s=args.fsync_interval, resume=bool(args.resume))
-        emulator = resolve = None
+        resolve = None
         if args.emulate:
             emulator = EmulatorProcess(args.emulate, args.speed, args.faults, args.seed,
                                        _emulated_uptime(base, args.speed) if args.resume else 0.0)
@@ -215,12 +150,19 @@ def main(argv=None) -> int:
         else:
             port, serial_number = find_razor()
             resolve = resolver(serial_number)
+        if (args.params or args.filter != "thesis") and not args.view:
+            raise RazorError("--params and --filter are for --view")
+        view = start_view(args, base, emulator) if args.view else None
     except RazorError as exc:
+        if emulator is not None:
+            emulator.stop()
         return fail(str(exc))
 
     logger = Logger(port, settings, resolve=resolve, emulator=emulator.stats if emulator else None,
                     device_alive=(lambda: emulator.alive() or f"the emulator stopped: {emulator.last_error()}")
-                    if emulator else None)
+                    if emulator else None, observer=view)
+    if view is not None:
+        view.health = logger.health
     signals = {signal.SIGINT: "interrupted by SIGINT", signal.SIGTERM: "terminated by SIGTERM"}
     got = []
 
@@ -239,6 +181,9 @@ def main(argv=None) -> int:
         return fail(str(exc))
     finally:
         progress.close()
+        if view is not None:
+            view.stop()
+            view.stream.flush()
         if emulator is not None:
             stats = emulator.stop()
             if stats is not None and logger.manifest:

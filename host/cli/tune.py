@@ -11,25 +11,23 @@ DIR/pareto.png; prints the thesis's table: nominal, GA, and GA with DoE.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import os
 import sys
 import time
-import warnings
 
 import numpy as np
 
 from host.ahrs import FILTERS
 from host.ahrs.settings import read_toml, settings_toml
-from host.cli.ahrs import simulator_declination_deg
+from host.cli.ahrs import filter_settings, load_recording, simulator_declination_deg
 from host.tuning.doe import DEFAULT_FACTOR, DESIGNS, pareto_chart, screen
 from host.tuning.fitness import OBJECTIVES, Fitness, rmse_report
 from host.tuning.ga import run_ga
 from host.tuning.reference import DEFAULT_CUTOFF_HZ, smoothed_reference
 from host.tuning.space import DEFAULT_SPAN, SearchSpace, TuningError
-from protocol import RazorError, Recording, TlogWarning
+from protocol import RazorError
 from protocol.manifest import json_finite, write_atomic
 
 PROG = "razor-tune"
@@ -78,11 +76,7 @@ def parser() -> argparse.ArgumentParser:
 def load(path: str, settings, args, module, need_reference: bool, prefer_truth: bool = False):
     """Measurements of one recording with the chosen reference as its truth (prefer_truth: the
     recording's own truth where it has one, as for validation)."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", TlogWarning)
-        rec = Recording.from_tlog(path)
-    for w in caught:
-        print(f"{PROG}: warning: {w.message}", file=sys.stderr)
+    rec = load_recording(path, PROG)
     if args.reference == "smoothed" and not (prefer_truth and rec.has_truth):
         rec.truth_q = smoothed_reference(rec, settings.declination_rad or 0.0,
                                          settings.mag_hard_iron_gauss, args.smooth_hz)
@@ -132,14 +126,8 @@ def main(argv=None) -> int:
             raise TuningError(f"--pop {args.pop} --gens {args.gens} makes no sense: use a population "
                               "of at least 4 and at least 1 generation")
         os.makedirs(args.out, exist_ok=True)
-        settings = module.read_settings(args.nominal) if args.nominal else module.Settings()
-        if args.declination is not None:
-            settings = dataclasses.replace(settings, declination_rad=math.radians(args.declination))
-        elif settings.declination_rad is None:
-            sim = simulator_declination_deg(args.recording)
-            if sim is not None:
-                settings = dataclasses.replace(settings, declination_rad=math.radians(sim))
-                _note(f"declination {sim:g} deg from the simulator's manifest")
+        settings = filter_settings(module, args.nominal, args.declination,
+                                   simulator_declination_deg(args.recording), _note)
         nominal = settings.tunable_vector()
         space = SearchSpace.around(nominal, args.span)
         if args.bounds:
