@@ -12,6 +12,8 @@ import math
 import os
 import secrets
 
+import numpy as np
+
 from protocol.errors import ManifestError
 
 SCHEMA_VERSION = 1
@@ -38,6 +40,8 @@ SCHEMA: dict[str, tuple[tuple[type, ...], bool]] = {
     "clock": ((dict,), False),
     "emulator": ((dict,), False),
     "sessions": ((list,), False),
+    "provenance": ((dict,), False),  # imported recordings: dataset, source, licence, citation
+    "score_mask": ((dict,), False),  # the samples that count in the error: segments of device time
 }
 
 
@@ -96,6 +100,18 @@ def validate(manifest: dict, where: str = "manifest") -> dict:
         if not isinstance(gap, dict) or not {"start", "end", "cause"} <= set(gap):
             raise ManifestError(f"{where}: gaps[{i}] needs start, end and cause")
     return manifest
+
+
+def score_mask(manifest: dict | None, time_usec: np.ndarray) -> np.ndarray | None:
+    """The manifest's ``score_mask`` (``segments_usec``: [first, last] device times) as a boolean
+    array over the samples at time_usec; None when the manifest has none."""
+    spec = (manifest or {}).get("score_mask")
+    if not spec:
+        return None
+    mask = np.zeros(len(time_usec), dtype=bool)
+    for first, last in spec.get("segments_usec", []):
+        mask[np.searchsorted(time_usec, first):np.searchsorted(time_usec, last, side="right")] = True
+    return mask
 
 
 def json_finite(obj):

@@ -27,7 +27,7 @@ from host.ahrs.magcal import fit_hard_iron
 from host.ahrs.metrics import attitude_errors
 from host.ahrs.quaternion import to_euler
 from protocol import RazorError, Recording, TlogWarning
-from protocol.manifest import json_finite, manifest_path, write_atomic
+from protocol.manifest import json_finite, manifest_path, read_manifest, score_mask, write_atomic
 from protocol.recording import MAG_FIELDS, MAG_UNITS
 
 PROG = "razor-ahrs"
@@ -79,6 +79,16 @@ def filter_settings(module, params_path: str | None, declination_deg: float | No
         settings = dataclasses.replace(settings, declination_rad=math.radians(sim_declination_deg))
         note(f"declination {sim_declination_deg:g} deg from the simulated field")
     return settings
+
+
+def recording_score_mask(tlog_path: str, rec: Recording):
+    """The samples that count in the error, from the manifest beside the tlog (an imported
+    dataset's ``score_mask``, such as BROAD's movement phase); None: all of them."""
+    try:
+        manifest = read_manifest(manifest_path(tlog_path))
+    except RazorError:
+        return None
+    return score_mask(manifest, rec.time_usec)
 
 
 def field_norm_spread(rec: Recording, hard_iron_gauss) -> float | None:
@@ -258,7 +268,10 @@ def main(argv=None) -> int:
               f"{b[0]:+.4f}, {b[1]:+.4f}, {b[2]:+.4f} deg/s")
     err = None
     if rec.has_truth:
-        err = attitude_errors(est.q, rec.truth_q)
+        mask = recording_score_mask(args.recording, rec)
+        err = attitude_errors(est.q, rec.truth_q, mask)
+        if mask is not None:
+            _note(f"errors over the manifest's score mask ({int(mask.sum()):,} of {len(rec):,} samples)")
         print(error_table(err) + ("" if est.heading_measured else "   (heading free)"))
         if err.coverage < 0.99:
             _note(f"errors over {err.samples:,} samples with truth ({100 * err.coverage:.1f} %)")

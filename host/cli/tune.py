@@ -21,7 +21,7 @@ import numpy as np
 
 from host.ahrs import FILTERS
 from host.ahrs.settings import read_toml, settings_toml
-from host.cli.ahrs import filter_settings, load_recording, simulator_declination_deg
+from host.cli.ahrs import filter_settings, load_recording, recording_score_mask, simulator_declination_deg
 from host.tuning.doe import DEFAULT_FACTOR, DESIGNS, pareto_chart, screen
 from host.tuning.fitness import OBJECTIVES, Fitness, rmse_report
 from host.tuning.ga import run_ga
@@ -75,7 +75,8 @@ def parser() -> argparse.ArgumentParser:
 
 def load(path: str, settings, args, module, need_reference: bool, prefer_truth: bool = False):
     """Measurements of one recording with the chosen reference as its truth (prefer_truth: the
-    recording's own truth where it has one, as for validation)."""
+    recording's own truth where it has one, as for validation), and the samples that count (the
+    manifest's score mask, or None for all)."""
     rec = load_recording(path, PROG)
     if args.reference == "smoothed" and not (prefer_truth and rec.has_truth):
         rec.truth_q = smoothed_reference(rec, settings.declination_rad or 0.0,
@@ -83,7 +84,7 @@ def load(path: str, settings, args, module, need_reference: bool, prefer_truth: 
     elif need_reference and not rec.has_truth:
         raise RazorError(f"{path} has no ground truth: tuning against truth needs it "
                          "(or --reference smoothed, or --fitness nis)")
-    return module.prepare_for(rec, settings)
+    return module.prepare_for(rec, settings), recording_score_mask(path, rec)
 
 
 def plot_convergence(runs: dict, path: str, unit: str) -> None:
@@ -137,16 +138,17 @@ def main(argv=None) -> int:
             space = space.with_bounds(doc["bounds"])
         need_reference = args.fitness != "nis"
         train_paths = [args.recording] + args.train
-        train = [load(p, settings, args, module, need_reference) for p in train_paths]
+        train, train_masks = zip(*[load(p, settings, args, module, need_reference) for p in train_paths])
         validate = [load(p, settings, args, module, True, prefer_truth=True) for p in args.validate]
-        fitness = Fitness(train, settings, args.fitness, dask_address=args.dask)
+        fitness = Fitness(list(train), settings, args.fitness, masks=list(train_masks),
+                          dask_address=args.dask)
         module.compile_seconds("evaluate")
         unit = "deg" if args.fitness != "nis" else "NLL per update"
 
         def report(theta, recordings):
-            if not all(m.truth_q is not None for m in recordings):
+            if not all(m.truth_q is not None for m, _ in recordings):
                 return None
-            return mean_report([rmse_report(m, theta, settings) for m in recordings])
+            return mean_report([rmse_report(m, theta, settings, mask) for m, mask in recordings])
 
         nominal_f = float(fitness(nominal)[0])
         runs = {"GA": run_ga(fitness, space, args.pop, args.gens, args.seed)}
@@ -167,7 +169,7 @@ def main(argv=None) -> int:
         def entry(theta, f_value, result=None):
             e = {"params": settings.with_tunables(theta).tunables_in_units(), "fitness": f_value,
                  "rmse_deg": None, "error_deg": None}
-            r = report(theta, train)
+            r = report(theta, list(zip(train, train_masks)))
             if r:
                 e.update(r)
             if result is not None:
@@ -189,9 +191,9 @@ def main(argv=None) -> int:
             "bounds": {"GA": space.in_units(),
                        **({"GA with DoE": doe_space.in_units()} if doe else {})},
             "validation": [{"recording": os.path.abspath(p),
-                            "nominal": rmse_report(m, nominal, settings),
-                            "tuned": rmse_report(m, best.best, settings)}
-                           for p, m in zip(args.validate, validate)],
+                            "nominal": rmse_report(m, nominal, settings, mask),
+                            "tuned": rmse_report(m, best.best, settings, mask)}
+                           for p, (m, mask) in zip(args.validate, validate)],
             "evaluations": fitness.evaluations,
         }
         result["elapsed_s"] = time.perf_counter() - start

@@ -1,0 +1,118 @@
+"""razor-import: public datasets as toolkit recordings (tlog + manifest).
+
+    razor-import broad TRIAL.mat [MORE.mat ...] --out REC.tlog
+    razor-import broad FOLDER|TRIAL.mat ... --out DIR [--force]
+
+Each BROAD trial becomes REC.tlog (HIGHRES_IMU at the trial's rate, truth as ATT_POS_MOCAP body ->
+NED where the optical tracking had it) and REC.json (the movement mask as ``score_mask``, the
+trial's provenance and licence, its truth coverage). With several trials or a folder, --out is a
+folder and each trial keeps its name. Existing files are not replaced without --force. Exit codes:
+0 all imported, 2 bad input (one line per file that could not be imported; the others are).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import glob
+import os
+import sys
+
+from host.datasets import broad
+from protocol import RazorError
+from protocol.manifest import manifest_path, new_manifest, write_manifest
+
+PROG = "razor-import"
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog=__doc__.split("\n\n", 2)[2])
+    ap.add_argument("dataset", choices=["broad"])
+    ap.add_argument("inputs", nargs="+", metavar="TRIAL.mat|FOLDER")
+    ap.add_argument("--out", required=True, metavar="REC.tlog|DIR")
+    ap.add_argument("--force", action="store_true", help="replace existing recordings")
+    return ap
+
+
+def _inputs(paths) -> list[str]:
+    files = []
+    for p in paths:
+        if os.path.isdir(p):
+            found = sorted(glob.glob(os.path.join(p, "*.mat")))
+            if not found:
+                raise RazorError(f"{p}: no .mat files in this folder")
+            files += found
+        else:
+            files.append(p)
+    return files
+
+
+def _targets(files, out) -> list[str]:
+    if out.endswith(".tlog"):
+        if len(files) > 1:
+            raise RazorError(f"--out {out}: several trials need a folder, not one .tlog")
+        folder = os.path.dirname(os.path.abspath(out))
+        if not os.path.isdir(folder):
+            raise RazorError(f"cannot write {out}: folder {folder} does not exist")
+        return [out]
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise RazorError(f"--out {out}: not a folder (name a single recording REC.tlog)")
+    parent = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(parent):
+        raise RazorError(f"cannot write into {out}: folder {parent} does not exist")
+    os.makedirs(out, exist_ok=True)
+    return [os.path.join(out, os.path.splitext(os.path.basename(f))[0] + ".tlog") for f in files]
+
+
+def import_broad(path: str, target: str, force: bool) -> str:
+    """One trial to target (tlog + manifest); returns the summary line."""
+    if not force and (os.path.exists(target) or os.path.exists(manifest_path(target))):
+        raise RazorError(f"{target} exists: give --force to replace it")
+    trial = broad.read_trial(path)
+    rec, extra = broad.to_recording(trial)
+    now = dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    part = target + ".part"
+    try:
+        rec.to_tlog(part, start_host_usec=0)
+        os.replace(part, target)
+    except BaseException:
+        if os.path.exists(part):
+            os.unlink(part)
+        raise
+    manifest = new_manifest(os.path.basename(target), now, complete=True, stop_reason="imported",
+                            stop_utc=now, params={"IMU_ODR_HZ": trial.rate_hz},
+                            samples_received=len(rec), **extra)
+    write_manifest(manifest_path(target), manifest)
+    cov = extra["provenance"]["truth_coverage"]
+    line = (f"{trial.name}: {len(rec):,} samples, {rec.duration_s:.1f} s at {trial.rate_hz:.3f} Hz; "
+            f"truth {100 * cov['all']:.1f} % (movement samples {100 * cov['movement']:.1f} %), "
+            f"longest dropout {cov['longest_dropout_s']:.2f} s ({cov['longest_movement_dropout_s']:.2f} s "
+            f"while moving); movement "
+            f"{100 * trial.movement.mean():.0f} % -> {target}")
+    if cov["longest_movement_dropout_s"] > broad.LONG_DROPOUT_S or cov["movement"] < 0.95:
+        print(f"{PROG}: warning: {trial.name}: the truth drops out while the samples count (the longest "
+              f"{cov['longest_movement_dropout_s']:.1f} s; {100 * cov['movement']:.1f} % of the movement "
+              "samples covered): errors count only where there is truth", file=sys.stderr)
+    return line
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        files = _inputs(args.inputs)
+        targets = _targets(files, args.out)
+    except (RazorError, OSError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    failed = 0
+    for path, target in zip(files, targets):
+        try:
+            print(import_broad(path, target, args.force), flush=True)
+        except (RazorError, OSError) as exc:
+            failed += 1
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
+    if failed and len(files) > 1:
+        print(f"{PROG}: {len(files) - failed} of {len(files)} trials imported", file=sys.stderr)
+    return 2 if failed else 0
