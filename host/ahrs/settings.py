@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass, fields, replace
+from typing import ClassVar
 
 import numpy as np
 
@@ -64,14 +65,64 @@ TUNABLE: tuple[Tunable, ...] = tuple(
 TUNABLE_NAMES = tuple(t.name for t in TUNABLE)
 
 
+class FilterSettings:
+    """What every filter's settings (a frozen dataclass, SI inside) share: the tunables by name
+    (``TUNABLE``), the TOML layout (``SCHEMA``: section -> key -> (field, scale to SI, length,
+    required)) and the filter's name in ``host.ahrs.FILTERS`` (``FILTER``)."""
+
+    TUNABLE: ClassVar[tuple[Tunable, ...]] = ()
+    SCHEMA: ClassVar[dict] = {}
+    FILTER: ClassVar[str] = ""
+
+
+    def tunable_vector(self) -> np.ndarray:
+        """The tunable values (SI) in ``TUNABLE`` order."""
+        out = []
+        for t in self.TUNABLE:
+            v = getattr(self, t.field)
+            out.append(v[t.axis] if t.axis is not None else v)
+        return np.array(out, dtype=np.float64)
+
+    def with_tunables(self, values):
+        """A copy with the tunable values (SI, ``TUNABLE`` order, or a dict by name)."""
+        if isinstance(values, dict):
+            unknown = set(values) - {t.name for t in self.TUNABLE}
+            if unknown:
+                raise SettingsError(f"unknown tunable parameter {sorted(unknown)[0]!r}")
+            vec = self.tunable_vector()
+            for i, name in enumerate(t.name for t in self.TUNABLE):
+                if name in values:
+                    vec[i] = values[name]
+            values = vec
+        values = np.asarray(values, dtype=np.float64)
+        if values.shape != (len(self.TUNABLE),):
+            raise SettingsError(f"expected {len(self.TUNABLE)} tunable values, got shape {values.shape}")
+        changes: dict = {}
+        for t, v in zip(self.TUNABLE, values):
+            if t.axis is None:
+                changes[t.field] = float(v)
+            else:
+                cur = list(changes.get(t.field, getattr(self, t.field)))
+                cur[t.axis] = float(v)
+                changes[t.field] = tuple(cur)
+        return replace(self, **changes)
+
+    def tunables_in_units(self) -> dict:
+        """{name: value in the unit of the name (deg, deg/s, s)} for reports and JSON."""
+        return {t.name: float(v / t.scale) for t, v in zip(self.TUNABLE, self.tunable_vector())}
+
+
 @dataclass(frozen=True)
-class ThesisSettings:
+class ThesisSettings(FilterSettings):
     """The thesis EKF's settings (SI). Tunable: gm_tau_s (3) s, gm_sigma_rad_s (3) rad/s (the
     stationary standard deviation of the gyro bias), r_roll_rad, r_pitch_rad, r_heading_rad (angle
     noise standard deviations). Fixed: gyro_white_rad_s_rt_hz (3) rate white-noise density
     (rad/s/sqrt(Hz), the angle random walk), p0_attitude_rad and p0_bias_rad_s (initial standard
     deviations), declination_rad (magnetic north east of true north; None: not given, taken as
     0, so heading is magnetic), latitude_rad (None: no Earth-rate compensation), gap_s (a time step longer than this is a gap, bridged)."""
+
+    TUNABLE: ClassVar[tuple[Tunable, ...]] = TUNABLE
+    FILTER: ClassVar[str] = "thesis"
 
     gm_tau_s: tuple[float, float, float] = (100.0, 100.0, 100.0)
     gm_sigma_rad_s: tuple[float, float, float] = (0.01 * DEG,) * 3
@@ -106,44 +157,6 @@ class ThesisSettings:
         if self.latitude_rad is not None and not abs(self.latitude_rad) <= math.pi / 2:
             raise SettingsError(f"latitude must be within +-90 degrees, not {math.degrees(self.latitude_rad):g}")
 
-    # --- the tuner's view: nine named genes in SI ------------------------------------------
-
-    def tunable_vector(self) -> np.ndarray:
-        """The nine tunable values (SI) in ``TUNABLE`` order."""
-        out = []
-        for t in TUNABLE:
-            v = getattr(self, t.field)
-            out.append(v[t.axis] if t.axis is not None else v)
-        return np.array(out, dtype=np.float64)
-
-    def with_tunables(self, values) -> "ThesisSettings":
-        """A copy with the nine tunable values (SI, ``TUNABLE`` order, or a dict by name)."""
-        if isinstance(values, dict):
-            unknown = set(values) - set(TUNABLE_NAMES)
-            if unknown:
-                raise SettingsError(f"unknown tunable parameter {sorted(unknown)[0]!r}")
-            vec = self.tunable_vector()
-            for i, name in enumerate(TUNABLE_NAMES):
-                if name in values:
-                    vec[i] = values[name]
-            values = vec
-        values = np.asarray(values, dtype=np.float64)
-        if values.shape != (len(TUNABLE),):
-            raise SettingsError(f"expected {len(TUNABLE)} tunable values, got shape {values.shape}")
-        changes: dict = {}
-        for t, v in zip(TUNABLE, values):
-            if t.axis is None:
-                changes[t.field] = float(v)
-            else:
-                cur = list(changes.get(t.field, getattr(self, t.field)))
-                cur[t.axis] = float(v)
-                changes[t.field] = tuple(cur)
-        return replace(self, **changes)
-
-    def tunables_in_units(self) -> dict:
-        """{name: value in the unit of the name (deg, deg/s, s)} for reports and JSON."""
-        return {t.name: float(v / t.scale) for t, v in zip(TUNABLE, self.tunable_vector())}
-
     def fixed_vector(self) -> np.ndarray:
         """The fixed settings as the compiled filter reads them: gyro white density (3),
         p0 attitude, p0 bias, declination, latitude (NaN: off), gap_s, hard iron (3, gauss)."""
@@ -172,8 +185,14 @@ _SCHEMA: dict[str, dict[str, tuple[str, float, int, bool]]] = {
 }
 
 
-def settings_from_dict(doc: dict, source: str = "parameters") -> ThesisSettings:
-    """Settings from a parsed TOML document; SettingsError names any unknown or missing key."""
+ThesisSettings.SCHEMA = _SCHEMA
+
+
+def settings_from_dict(doc: dict, source: str = "parameters", cls=None) -> FilterSettings:
+    """Settings (of cls, default ThesisSettings) from a parsed TOML document; SettingsError names
+    any unknown or missing key."""
+    cls = cls or ThesisSettings
+    _SCHEMA = cls.SCHEMA
     values: dict = {}
     for section in doc:
         if section not in _SCHEMA:
@@ -202,7 +221,7 @@ def settings_from_dict(doc: dict, source: str = "parameters") -> ThesisSettings:
             si = [float(v) * scale for v in items]
             values[name] = tuple(si) if length > 1 else si[0]
     try:
-        return ThesisSettings(**values)
+        return cls(**values)
     except SettingsError as exc:
         raise SettingsError(f"{source}: {exc}") from None
 
@@ -218,13 +237,15 @@ def read_toml(path) -> dict:
         raise SettingsError(f"{path}: not valid TOML: {exc}") from None
 
 
-def read_settings(path) -> ThesisSettings:
-    """Settings from a TOML file (razor-noise's nominal.toml, razor-tune's tuned.toml, or by hand)."""
-    return settings_from_dict(read_toml(path), str(path))
+def read_settings(path, cls=None) -> FilterSettings:
+    """Settings (of cls, default ThesisSettings) from a TOML file (razor-noise's nominal.toml,
+    razor-tune's tuned.toml, or by hand)."""
+    return settings_from_dict(read_toml(path), str(path), cls)
 
 
-def settings_toml(settings: ThesisSettings, comment: str = "") -> str:
+def settings_toml(settings: FilterSettings, comment: str = "") -> str:
     """The settings as TOML in the units of ``read_settings`` (round-trips exactly to 1e-12)."""
+    _SCHEMA = type(settings).SCHEMA
     by_field = {f.name: getattr(settings, f.name) for f in fields(settings)}
     lines = [f"# {line}" for line in comment.splitlines()] if comment else []
     for section, keys in _SCHEMA.items():
@@ -240,3 +261,92 @@ def settings_toml(settings: ThesisSettings, comment: str = "") -> str:
         if body:
             lines += ["", f"[{section}]"] + body
     return "\n".join(lines).lstrip("\n") + "\n"
+
+
+# --- the MEKF (host/ahrs/mekf.py) -------------------------------------------------------------
+
+MEKF_TUNABLE: tuple[Tunable, ...] = (
+    Tunable("gyro_noise_deg_s_rt_hz", "gyro_noise_rad_s_rt_hz", None, "sensor", "gyro_noise_deg_s_rt_hz", DEG, "deg/s/rtHz"),
+    Tunable("bias_sigma_deg_s", "bias_sigma_rad_s", None, "gyro_bias", "sigma_deg_s", DEG, "deg/s"),
+    Tunable("bias_tau_s", "bias_tau_s", None, "gyro_bias", "tau_s", 1.0, "s"),
+    Tunable("accel_sigma_deg", "accel_sigma_rad", None, "accelerometer", "sigma_deg", DEG, "deg"),
+    Tunable("accel_gate", "accel_gate", None, "accelerometer", "gate", 1.0, "of g"),
+    Tunable("mag_sigma_deg", "mag_sigma_rad", None, "magnetometer", "sigma_deg", DEG, "deg"),
+    Tunable("mag_norm_gate", "mag_norm_gate", None, "magnetometer", "norm_gate", 1.0, "of the norm"),
+    Tunable("mag_dip_gate_deg", "mag_dip_gate_rad", None, "magnetometer", "dip_gate_deg", DEG, "deg"),
+    Tunable("rest_gyro_deg_s", "rest_gyro_rad_s", None, "rest", "gyro_deg_s", DEG, "deg/s"),
+    Tunable("rest_accel", "rest_accel", None, "rest", "accel", 1.0, "of g"),
+)
+
+
+@dataclass(frozen=True)
+class MekfSettings(FilterSettings):
+    """The MEKF's settings (SI). Tunable: gyro_noise_rad_s_rt_hz (rate white-noise density),
+    bias_sigma_rad_s and bias_tau_s (the bias's Gauss-Markov model), accel_sigma_rad (direction
+    noise of the unit specific force) and accel_gate (relative deviation of |f| from g beyond which
+    the accelerometer is skipped), mag_sigma_rad (heading noise of a horizontal field), mag_norm_gate
+    and mag_dip_gate_rad (departures of the field's norm, relative, and dip from the reference that
+    reject a sample), rest_gyro_rad_s and rest_accel (rest thresholds). Fixed: p0_attitude_rad,
+    p0_bias_rad_s, declination_rad (None: 0, heading magnetic), gap_s, rest_time_s (rest this long
+    before the bias is measured), mag_recover_s (rejections this long adopt the current field),
+    mag_hard_iron_gauss."""
+
+    TUNABLE: ClassVar[tuple[Tunable, ...]] = MEKF_TUNABLE
+    FILTER: ClassVar[str] = "mekf"
+
+    gyro_noise_rad_s_rt_hz: float = 0.01 * DEG
+    bias_sigma_rad_s: float = 0.05 * DEG
+    bias_tau_s: float = 300.0
+    accel_sigma_rad: float = 1.0 * DEG
+    accel_gate: float = 0.1
+    mag_sigma_rad: float = 2.0 * DEG
+    mag_norm_gate: float = 0.1
+    mag_dip_gate_rad: float = 5.0 * DEG
+    rest_gyro_rad_s: float = 2.0 * DEG
+    rest_accel: float = 0.03
+    p0_attitude_rad: float = 5.0 * DEG
+    p0_bias_rad_s: float = 1.0 * DEG
+    declination_rad: float | None = None
+    gap_s: float = 0.1
+    rest_time_s: float = 1.5
+    mag_recover_s: float = 20.0
+    mag_hard_iron_gauss: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        value = tuple(float(v) for v in self.mag_hard_iron_gauss)
+        if len(value) != 3:
+            raise SettingsError(f"mag_hard_iron_gauss needs three values (x, y, z), got {len(value)}")
+        object.__setattr__(self, "mag_hard_iron_gauss", value)
+        for name in [t.field for t in MEKF_TUNABLE] + ["p0_attitude_rad", "p0_bias_rad_s", "gap_s",
+                                                       "rest_time_s", "mag_recover_s"]:
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise SettingsError(f"{name} must be positive and finite, not {v}")
+        if self.declination_rad is not None and not abs(self.declination_rad) <= math.pi:
+            raise SettingsError(f"declination must be within +-180 degrees, not {math.degrees(self.declination_rad):g}")
+
+    def fixed_vector(self) -> np.ndarray:
+        """p0 attitude, p0 bias, declination, gap_s, rest_time_s, mag_recover_s, hard iron (3)."""
+        return np.array([self.p0_attitude_rad, self.p0_bias_rad_s, self.declination_rad or 0.0, self.gap_s,
+                         self.rest_time_s, self.mag_recover_s, *self.mag_hard_iron_gauss], dtype=np.float64)
+
+
+MekfSettings.SCHEMA = {
+    "sensor": {"gyro_noise_deg_s_rt_hz": ("gyro_noise_rad_s_rt_hz", DEG, 1, True)},
+    "gyro_bias": {"sigma_deg_s": ("bias_sigma_rad_s", DEG, 1, True), "tau_s": ("bias_tau_s", 1.0, 1, True)},
+    "accelerometer": {"sigma_deg": ("accel_sigma_rad", DEG, 1, True), "gate": ("accel_gate", 1.0, 1, True)},
+    "magnetometer": {"sigma_deg": ("mag_sigma_rad", DEG, 1, True), "norm_gate": ("mag_norm_gate", 1.0, 1, True),
+                     "dip_gate_deg": ("mag_dip_gate_rad", DEG, 1, True),
+                     "hard_iron_gauss": ("mag_hard_iron_gauss", 1.0, 3, False)},
+    "rest": {"gyro_deg_s": ("rest_gyro_rad_s", DEG, 1, True), "accel": ("rest_accel", 1.0, 1, True),
+             "time_s": ("rest_time_s", 1.0, 1, False)},
+    "filter": {"p0_attitude_deg": ("p0_attitude_rad", DEG, 1, False),
+               "p0_bias_deg_s": ("p0_bias_rad_s", DEG, 1, False),
+               "declination_deg": ("declination_rad", DEG, 1, False),
+               "gap_s": ("gap_s", 1.0, 1, False), "mag_recover_s": ("mag_recover_s", 1.0, 1, False)},
+}
+
+
+def read_mekf_settings(path) -> MekfSettings:
+    """MEKF settings from a TOML file (razor-tune --filter mekf writes one)."""
+    return read_settings(path, MekfSettings)

@@ -1,0 +1,158 @@
+"""Our filters against the open estimators on BROAD's real trials (Laidig, Caruso, Cereatti, Seel,
+"BROAD - A Benchmark for Robust Inertial Orientation Estimation", Data 6(7):72, 2021; CC BY 4.0).
+
+    python benchmarks/broad_comparison.py [--broad ../shared/datasets/broad] [--pop 50] [--gens 20]
+                                          [--filters thesis,...] [--json OUT.json]
+
+Every trial is imported with ``razor-import broad`` and scored with BROAD's metric: the RMSE of
+the total, heading and inclination error angles over the movement samples (NaN truth ignored),
+averaged over the trials. Run time is per 10,000 samples (our filters: compiled code, the compile
+excluded; the others: as their packages run them).
+
+Rows: each of our filters at its nominal point (the thesis's simulation design point) and tuned by
+``razor-tune --fitness broad`` with two-fold cross-validation: the trials are split in two halves
+(alternate trials within the undisturbed and within the disturbed group), one parameter set is
+tuned on each half and scores only the other half's trials, so no trial is scored by parameters
+that saw it. Then VQF (9D, default parameters), x-io Fusion (package defaults, and its README's
+settings) and Madgwick (``ahrs``, default gain).
+"""
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import sysconfig  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from host.ahrs import FILTERS  # noqa: E402
+from host.ahrs.metrics import attitude_errors  # noqa: E402
+from host.cli.ahrs import recording_score_mask  # noqa: E402
+from protocol import Recording  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import others  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+DEFAULT_BROAD = os.path.join(os.path.dirname(os.path.dirname(HERE)), "shared", "datasets", "broad")
+
+
+def tool(name):
+    return os.path.join(sysconfig.get_path("scripts"), name)
+
+
+def folds(names, groups):
+    """Two halves: alternate trials within each group."""
+    a, b = [], []
+    for g in ("undisturbed", "disturbed"):
+        members = [n for n in names if groups[n] == g]
+        a += members[0::2]
+        b += members[1::2]
+    return a, b
+
+
+def tune(module_name, train_paths, out, pop, gens, seed):
+    argv = [tool("razor-tune"), train_paths[0], "--train", *train_paths[1:], "--filter", module_name,
+            "--fitness", "broad", "--declination", "0", "--pop", str(pop), "--gens", str(gens),
+            "--seed", str(seed), "--out", out]
+    t0 = time.perf_counter()
+    proc = subprocess.run(argv, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"razor-tune failed: {proc.stderr.strip().splitlines()[-1]}")
+    return os.path.join(out, "tuned.toml"), time.perf_counter() - t0
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--broad", default=DEFAULT_BROAD)
+    ap.add_argument("--pop", type=int, default=50)
+    ap.add_argument("--gens", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--filters", default=",".join(FILTERS))
+    ap.add_argument("--json", metavar="OUT.json")
+    args = ap.parse_args()
+    if not os.path.isdir(args.broad):
+        raise SystemExit(f"no BROAD data at {args.broad} (give --broad DIR)")
+    meta = json.load(open(os.path.join(args.broad, "trials.json")))["trials"]
+
+    with tempfile.TemporaryDirectory() as tmp:
+        proc = subprocess.run([tool("razor-import"), "broad", args.broad, "--out", tmp],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise SystemExit(proc.stderr)
+        names = sorted(f[:-5] for f in os.listdir(tmp) if f.endswith(".tlog"))
+        paths = {n: os.path.join(tmp, n + ".tlog") for n in names}
+        groups = {n: "disturbed" if "disturbed" in meta[n]["groups"] else "undisturbed" for n in names}
+        recs = {n: Recording.from_tlog(paths[n]) for n in names}
+        masks = {n: recording_score_mask(paths[n], recs[n]) for n in names}
+        total_samples = sum(len(r) for r in recs.values())
+        fold_a, fold_b = folds(names, groups)
+        print(f"{len(names)} BROAD trials ({sum(g == 'undisturbed' for g in groups.values())} undisturbed, "
+              f"{sum(g == 'disturbed' for g in groups.values())} disturbed), {total_samples:,} samples; "
+              f"folds: A = {', '.join(n[:2] for n in fold_a)}; B = {', '.join(n[:2] for n in fold_b)}",
+              flush=True)
+
+        results = {}  # row -> {"trials": {name: errors}, "s_per_10k": float}
+
+        def score(row, name, q, seconds):
+            e = attitude_errors(q, recs[name].truth_q, masks[name])
+            entry = results.setdefault(row, {"trials": {}, "seconds": 0.0, "samples": 0})
+            entry["trials"][name] = {"total": e.total, "heading": e.heading_broad, "inclination": e.inclination}
+            entry["seconds"] += seconds
+            entry["samples"] += len(recs[name])
+
+        tuned_info = {}
+        for fname in args.filters.split(","):
+            module = FILTERS[fname]
+            module.compile_seconds("run")
+            nominal = module.Settings(declination_rad=0.0)  # BROAD's heading is magnetic
+            for n in names:
+                est = module.run(recs[n], nominal)
+                score(f"{fname} EKF, nominal", n, est.q, est.elapsed_s)
+            for label, train, test in (("A", fold_a, fold_b), ("B", fold_b, fold_a)):
+                toml, took = tune(fname, [paths[n] for n in train], os.path.join(tmp, f"tune-{fname}-{label}"),
+                                  args.pop, args.gens, args.seed)
+                tuned = module.read_settings(toml)
+                tuned_info[f"{fname} fold {label}"] = {"trained_on": train, "scored_on": test,
+                                                       "tuning_s": took, "params": tuned.tunables_in_units()}
+                print(f"  {fname}: tuned on fold {label} in {took:.0f} s", flush=True)
+                for n in test:
+                    est = module.run(recs[n], tuned)
+                    score(f"{fname} EKF, tuned (cross-validated)", n, est.q, est.elapsed_s)
+        for row, fn in others.ESTIMATORS.items():
+            for n in names:
+                t0 = time.perf_counter()
+                q = fn(recs[n])
+                score(row, n, q, time.perf_counter() - t0)
+            print(f"  {row}: done", flush=True)
+
+    def mean(row, key, group=None):
+        vals = [v[key] for n, v in results[row]["trials"].items() if group in (None, groups[n])]
+        return float(np.mean(vals))
+
+    print("\n| estimator | total | heading | inclination | undisturbed total | disturbed total | ms per 10,000 samples |")
+    print("|---|---|---|---|---|---|---|")
+    for row, r in results.items():
+        ms = r["seconds"] / r["samples"] * 1e4 * 1e3
+        print(f"| {row} | {mean(row, 'total'):.2f} | {mean(row, 'heading'):.2f} | {mean(row, 'inclination'):.2f} | "
+              f"{mean(row, 'total', 'undisturbed'):.2f} | {mean(row, 'total', 'disturbed'):.2f} | {ms:.1f} |")
+    print("\nper trial, total error RMSE (deg):\n")
+    rows = list(results)
+    print("| trial | " + " | ".join(rows) + " |")
+    print("|---" * (len(rows) + 1) + "|")
+    for n in names:
+        print(f"| {n} | " + " | ".join(f"{results[r]['trials'][n]['total']:.2f}" for r in rows) + " |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"trials": names, "groups": groups, "folds": {"A": fold_a, "B": fold_b},
+                       "results": results, "tuning": tuned_info}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,569 @@
+"""A tightly coupled, disturbance-robust multiplicative EKF (the thesis's own next step).
+
+State: the attitude q (body FRD -> NED) and the gyro bias b, with a 6-vector error state
+x = [dtheta, db]: dtheta a small rotation in the navigation frame (q_true = exp(dtheta / 2) q),
+db the bias error. No Euler angles anywhere, so no attitude is singular.
+
+Propagation, with w = the trapezoidal gyro rate (the mean of the step's two samples) minus b:
+q <- q exp(w dt / 2); b <- e b with e = exp(-dt / tau) (first-order Gauss-Markov); the error
+dynamics dtheta' = -R db - R n_g, db' = -db / tau + n_b give
+
+    P_aa <- P_aa - dt (R P_ba + P_ab R^T) + dt^2 R P_bb R^T + N_g^2 dt I
+    P_ab <- (P_ab - dt R P_bb) e,   P_bb <- e^2 P_bb + sigma_b^2 (1 - e^2) I
+
+(N_g the rate white-noise density, sigma_b the bias's stationary standard deviation).
+
+Measurements, each a scalar update on the 6 x 6 covariance:
+
+- **gravity direction**: the unit specific force turned into NED, a = R f / |f|, should be
+  u = [0, 0, -1]; a = u + u x dtheta gives a_x = dtheta_y and a_y = -dtheta_x (heading untouched).
+  Its noise grows with the relative deviation of |f| from g, r = sigma_a^2 (1 + (d / gate)^2), and
+  the update is skipped while d > gate (linear acceleration: the board is being pushed around).
+- **magnetic heading**: the field turned into NED, m = R m_b; its heading atan2(m_E, m_N) should
+  be the declination; the residual is dtheta_z, with noise sigma_m / cos(dip) (a steep field gives
+  a poor heading). The gain is restricted to heading and bias (its tilt rows are zeroed, the
+  covariance updated in Joseph form), so a disturbed field can never tilt the estimate. A sample is
+  rejected when the field's norm or dip departs from the reference ones (learned while the field
+  is accepted) by more than their gates, or when its innovation is beyond 3 sigma; after
+  ``mag_recover_s`` of rejections the current field becomes the reference (a lasting change, such
+  as a new environment, is adopted rather than rejected forever).
+- **rest**: while the low-passed gyro norm stays under ``rest_gyro_rad_s`` and the specific force
+  under ``rest_accel`` (relative) of g for ``rest_time_s``, the low-passed gyro is a measurement
+  of the bias (three scalar updates), which sharpens the bias estimate at every pause.
+
+After the updates the error state is folded into q and b. A non-finite gyro sample is skipped; a
+time step <= 0 is skipped; a step longer than gap_s is bridged (no integration, the attitude
+covariance grows by the initial one). Everything is counted.
+
+The entry points are those of every filter in ``host.ahrs.FILTERS``: ``Online(settings).step``,
+``run``, ``kernel_sums`` / ``evaluate`` (the tuner's parallel kernel) and ``compile_seconds``;
+``tests/test_mekf.py`` shows that they agree.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from host.ahrs.measurement import HEADING, TILT, Measurements, measure, prepare
+from host.ahrs.metrics import BOTH, BROAD, N_ERRORS, THESIS, AttitudeErrors, broad_errors, euler_errors, rms_errors
+from host.ahrs.quaternion import euler_to_q, q_from_rotvec, q_mul, q_normalise, wrap_pi
+from host.ahrs.settings import MEKF_TUNABLE as TUNABLE, MekfSettings, read_mekf_settings as read_settings  # noqa: F401
+from protocol.recording import Recording
+
+G = 9.80665
+LIKELIHOOD = 4
+N_SUMS = N_ERRORS + 3
+N_DIAG = 6  # nis, degrees of freedom, innovation (accel x, accel y, heading), log det S
+INITIALISED, PREDICTED, ACCEL_UPDATE, MAG_UPDATE, REST, BRIDGED, SKIPPED, MAG_REJECTED = 1, 2, 4, 8, 16, 32, 64, 128
+COUNTERS = ("samples", "predicted", "accel_updates", "accel_skipped_motion", "mag_updates",
+            "mag_rejected_norm", "mag_rejected_dip", "mag_rejected_innovation", "mag_references_reset",
+            "rest_updates", "gyro_not_finite", "time_not_increasing", "gaps_bridged", "before_initialisation")
+_N_COUNT = len(COUNTERS)
+_N_COEF = 19
+REF_TAU_S = 30.0  # the reference field's norm and dip follow accepted samples this slowly
+REST_LP_S = 0.5  # low-pass time constant of the rest detector's gyro and accelerometer
+MAG_GATE_SIGMA = 3.0
+
+_JIT = dict(cache=True, error_model="numpy")
+_STEP = dict(_JIT, _nrt=False, fastmath={"contract", "reassoc", "nsz", "arcp"})
+
+
+@njit(**_JIT)
+def _coefficients(theta, fixed, coef):
+    """coef: 0 N_g, 1 sigma_b, 2 tau_b, 3 sigma_a, 4 accel gate, 5 sigma_m, 6 norm gate, 7 dip gate,
+    8 rest gyro, 9 rest accel (the tunables); 10 p0 attitude, 11 p0 bias, 12 declination, 13 gap,
+    14 rest time, 15 mag recover, 16-18 hard iron."""
+    for i in range(10):
+        coef[i] = theta[i]
+    for i in range(9):
+        coef[10 + i] = fixed[i]
+
+
+@njit(**_STEP, inline="always")
+def _rot(q):
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+
+
+@njit(**_STEP)
+def _initialise(q, P, aux, coef, accel, mag, use_mag):
+    """Attitude from the first usable specific force (and field); P from the initial deviations."""
+    fn = math.sqrt(accel[0] ** 2 + accel[1] ** 2 + accel[2] ** 2)
+    roll, pitch = math.atan2(-accel[1], -accel[2]), math.asin(max(-1.0, min(1.0, accel[0] / fn)))
+    heading = 0.0
+    if use_mag:
+        sr, cr, sp, cp = math.sin(roll), math.cos(roll), math.sin(pitch), math.cos(pitch)
+        hy = sr * mag[2] - cr * mag[1]
+        hx = cp * mag[0] + sp * (sr * mag[1] + cr * mag[2])
+        heading = math.atan2(hy, hx) + coef[12]
+    e = euler_to_q(roll, pitch, heading)
+    for k in range(4):
+        q[k] = e[k]
+    for i in range(6):
+        for j in range(6):
+            P[i, j] = 0.0
+    for i in range(3):
+        P[i, i] = coef[10] ** 2
+        P[3 + i, 3 + i] = coef[11] ** 2
+    aux[1] = 1.0
+
+
+@njit(**_STEP)
+def _predict(q, b, P, S, coef, w0, w1, w2, dt):
+    dq = q_from_rotvec(w0 * dt, w1 * dt, w2 * dt)
+    n = q_normalise(q_mul((q[0], q[1], q[2], q[3]), dq))
+    for k in range(4):
+        q[k] = n[k]
+    R = _rot(q)
+    e = math.exp(-dt / coef[2])
+    # A = R P_bb (S[0:3, 0:3]), C = R P_ba (S[3:6, 0:3])
+    for i in range(3):
+        for j in range(3):
+            S[i, j] = R[i][0] * P[3, 3 + j] + R[i][1] * P[4, 3 + j] + R[i][2] * P[5, 3 + j]
+            S[3 + i, j] = R[i][0] * P[3, j] + R[i][1] * P[4, j] + R[i][2] * P[5, j]
+    qa = coef[0] * coef[0] * dt
+    for i in range(3):
+        for j in range(i, 3):
+            rpr = S[i, 0] * R[j][0] + S[i, 1] * R[j][1] + S[i, 2] * R[j][2]
+            v = P[i, j] - dt * (S[3 + i, j] + S[3 + j, i]) + dt * dt * rpr
+            if i == j:
+                v += qa
+            P[i, j] = v
+            P[j, i] = v
+    for i in range(3):
+        for j in range(3):
+            v = (P[i, 3 + j] - dt * S[i, j]) * e
+            P[i, 3 + j] = v
+            P[3 + j, i] = v
+    qb = coef[1] * coef[1] * (1.0 - e * e)
+    for i in range(3):
+        for j in range(3):
+            P[3 + i, 3 + j] *= e * e
+        P[3 + i, 3 + i] += qb
+        b[i] *= e
+
+
+@njit(**_STEP)
+def _scalar_update(x, P, S, idx, sign, y, r, heading_only, diag):
+    """Measurement y of sign * x[idx] with variance r (a unit row of H): x and P updated (Joseph
+    form; heading_only zeroes the gain's tilt rows). Adds to NIS and log det S in diag."""
+    s = P[idx, idx] + r
+    innov = y - sign * x[idx]
+    for i in range(6):  # S[6]: the gain, S[7]: the row H P
+        S[6, i] = sign * P[i, idx] / s
+        S[7, i] = sign * P[idx, i]
+    if heading_only:
+        S[6, 0] = 0.0
+        S[6, 1] = 0.0
+    for i in range(6):
+        x[i] += S[6, i] * innov
+    for i in range(6):
+        for j in range(i, 6):
+            v = P[i, j] - S[6, i] * S[7, j] - S[7, i] * S[6, j] + s * S[6, i] * S[6, j]
+            P[i, j] = v
+            P[j, i] = v
+    diag[0] += innov * innov / s
+    diag[1] += 1.0
+    diag[5] += math.log(s)
+    return innov
+
+
+@njit(**_STEP)
+def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, mag_ok):
+    """One sample. aux: 0 t_last, 1 initialised, 2-4 last gyro, 5 |m| reference, 6 dip reference
+    (NaN: none yet), 7 disturbed seconds, 8-10 low-passed gyro, 11 low-passed |f|, 12 rest seconds."""
+    counts[0] += 1
+    for k in range(N_DIAG):
+        diag[k] = 0.0
+    status = 0
+    if not (math.isfinite(gyro[0]) and math.isfinite(gyro[1]) and math.isfinite(gyro[2])):
+        counts[10] += 1
+        diag[0] = np.nan
+        return SKIPPED
+    if aux[1] == 0.0:
+        if not tilt_ok:
+            counts[13] += 1
+            diag[0] = np.nan
+            return 0
+        _initialise(q, P, aux, coef, accel, mag, mag_ok)
+        aux[0] = t
+        aux[2], aux[3], aux[4] = gyro[0], gyro[1], gyro[2]
+        aux[8], aux[9], aux[10] = gyro[0], gyro[1], gyro[2]
+        aux[11] = math.sqrt(accel[0] ** 2 + accel[1] ** 2 + accel[2] ** 2)
+        diag[0] = np.nan
+        return INITIALISED
+    dt = t - aux[0]
+    if not dt > 0.0:
+        counts[11] += 1
+        diag[0] = np.nan
+        return SKIPPED
+    aux[0] = t
+    if dt > coef[13]:  # a gap: no integration over the unknown interval
+        counts[12] += 1
+        for i in range(3):
+            P[i, i] += coef[10] ** 2
+        aux[12] = 0.0
+        _predict(q, b, P, S, coef, 0.0, 0.0, 0.0, dt)
+        status |= BRIDGED
+    else:
+        w0 = 0.5 * (gyro[0] + aux[2]) - b[0]
+        w1 = 0.5 * (gyro[1] + aux[3]) - b[1]
+        w2 = 0.5 * (gyro[2] + aux[4]) - b[2]
+        _predict(q, b, P, S, coef, w0, w1, w2, dt)
+    aux[2], aux[3], aux[4] = gyro[0], gyro[1], gyro[2]
+    counts[1] += 1
+    status |= PREDICTED
+    for i in range(6):
+        x[i] = 0.0
+    R = _rot(q)
+
+    # rest detection: low-passed gyro and specific force
+    a_lp = min(1.0, dt / REST_LP_S)
+    for i in range(3):
+        aux[8 + i] += a_lp * (gyro[i] - aux[8 + i])
+    fn = G
+    if tilt_ok:
+        fn = math.sqrt(accel[0] ** 2 + accel[1] ** 2 + accel[2] ** 2)
+        aux[11] += a_lp * (fn - aux[11])
+    lp_norm = math.sqrt(aux[8] ** 2 + aux[9] ** 2 + aux[10] ** 2)
+    if tilt_ok and lp_norm < coef[8] and abs(fn / G - 1.0) < coef[9] and abs(aux[11] / G - 1.0) < coef[9]:
+        aux[12] += dt
+    else:
+        aux[12] = 0.0
+
+    if tilt_ok:
+        d = abs(fn / G - 1.0)
+        if d <= coef[4]:
+            ax = (R[0][0] * accel[0] + R[0][1] * accel[1] + R[0][2] * accel[2]) / fn
+            ay = (R[1][0] * accel[0] + R[1][1] * accel[1] + R[1][2] * accel[2]) / fn
+            r = coef[3] * coef[3] * (1.0 + (d / coef[4]) ** 2)
+            diag[2] = _scalar_update(x, P, S, 1, 1.0, ax, r, False, diag)
+            diag[3] = _scalar_update(x, P, S, 0, -1.0, ay, r, False, diag)
+            counts[2] += 1
+            status |= ACCEL_UPDATE
+        else:
+            counts[3] += 1
+
+    if mag_ok:
+        mx = R[0][0] * mag[0] + R[0][1] * mag[1] + R[0][2] * mag[2]
+        my = R[1][0] * mag[0] + R[1][1] * mag[1] + R[1][2] * mag[2]
+        mz = R[2][0] * mag[0] + R[2][1] * mag[1] + R[2][2] * mag[2]
+        h = math.sqrt(mx * mx + my * my)
+        norm = math.sqrt(h * h + mz * mz)
+        dip = math.atan2(mz, h)
+        if not aux[5] == aux[5]:  # no reference yet
+            aux[5], aux[6] = norm, dip
+        rejected = 0
+        if abs(norm / aux[5] - 1.0) > coef[6]:
+            rejected = 1
+            counts[5] += 1
+        elif abs(dip - aux[6]) > coef[7]:
+            rejected = 1
+            counts[6] += 1
+        if rejected:
+            aux[7] += dt
+            if aux[7] > coef[15]:  # a lasting change of the field: adopt it
+                aux[5], aux[6], aux[7] = norm, dip, 0.0
+                counts[8] += 1
+                rejected = 0
+        if rejected:
+            status |= MAG_REJECTED
+        elif h > 1e-3 * norm:
+            y = wrap_pi(coef[12] - math.atan2(my, mx))
+            r = (coef[5] * norm / h) ** 2
+            if y * y > MAG_GATE_SIGMA ** 2 * (P[2, 2] + r) and aux[7] <= coef[15]:
+                counts[7] += 1
+                aux[7] += dt
+                status |= MAG_REJECTED
+            else:
+                diag[4] = _scalar_update(x, P, S, 2, 1.0, y, r, True, diag)
+                counts[4] += 1
+                status |= MAG_UPDATE
+                aux[7] = 0.0
+                f = min(1.0, dt / REF_TAU_S)
+                aux[5] += f * (norm - aux[5])
+                aux[6] += f * (dip - aux[6])
+
+    if aux[12] >= coef[14]:
+        r = coef[0] * coef[0] / (2.0 * REST_LP_S)
+        for i in range(3):
+            _scalar_update(x, P, S, 3 + i, 1.0, aux[8 + i] - b[i], r, False, diag)
+        counts[9] += 1
+        status |= REST
+
+    if diag[1] > 0.0:
+        dq = q_from_rotvec(x[0], x[1], x[2])
+        n = q_normalise(q_mul(dq, (q[0], q[1], q[2], q[3])))
+        for k in range(4):
+            q[k] = n[k]
+        for i in range(3):
+            b[i] += x[3 + i]
+    else:
+        diag[0] = np.nan
+    return status
+
+
+@njit(**_JIT)
+def _new_state():
+    """q, b, P, x (error state), S (scratch), aux, counts, diag of one filter."""
+    aux = np.zeros(13)
+    aux[5] = np.nan
+    aux[6] = np.nan
+    return (np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), np.zeros((6, 6)), np.zeros(6),
+            np.zeros((8, 6)), aux, np.zeros(_N_COUNT, np.int64), np.zeros(N_DIAG))
+
+
+@njit(**_STEP, inline="always")
+def _sample(i, t, gyro, accel, mag, flags):
+    return (t[i], (gyro[i, 0], gyro[i, 1], gyro[i, 2]), (accel[i, 0], accel[i, 1], accel[i, 2]),
+            (mag[i, 0], mag[i, 1], mag[i, 2]), (flags[i] & TILT) != 0, (flags[i] & HEADING) != 0)
+
+
+@njit(**_STEP)
+def _run_loop(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, flags, q_out, bias_out,
+              pdiag_out, diag_out, status_out):
+    for i in range(t.size):
+        ti, g, a, m, tilt, head = _sample(i, t, gyro, accel, mag, flags)
+        status_out[i] = _step(q, b, P, x, S, aux, counts, coef, diag, ti, g, a, m, tilt, head)
+        for k in range(N_DIAG):
+            diag_out[i, k] = diag[k]
+        for k in range(4):
+            q_out[i, k] = q[k] if aux[1] != 0.0 else np.nan
+        for k in range(3):
+            bias_out[i, k] = b[k] if aux[1] != 0.0 else np.nan
+        for k in range(6):
+            pdiag_out[i, k] = P[k, k] if aux[1] != 0.0 else np.nan
+
+
+@njit(**_JIT)
+def _run(coef, t, gyro, accel, mag, flags, q_out, bias_out, pdiag_out, diag_out, status_out):
+    q, b, P, x, S, aux, counts, diag = _new_state()
+    _run_loop(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, flags, q_out, bias_out,
+              pdiag_out, diag_out, status_out)
+    return counts
+
+
+@njit(**_STEP)
+def _score(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, flags, q_ref, euler_ref, mask,
+           which, sums):
+    for i in range(t.size):
+        ti, g, a, m, tilt, head = _sample(i, t, gyro, accel, mag, flags)
+        _step(q, b, P, x, S, aux, counts, coef, diag, ti, g, a, m, tilt, head)
+        if which & LIKELIHOOD and diag[0] == diag[0]:
+            sums[7] += diag[0] + diag[5]
+            sums[8] += diag[1]
+        if mask[i] and aux[1] != 0.0 and which & BOTH:
+            qq = (q[0], q[1], q[2], q[3])
+            if which & THESIS:
+                e = euler_errors(qq, (euler_ref[i, 0], euler_ref[i, 1], euler_ref[i, 2]))
+                sums[0] += e[0] * e[0]
+                sums[1] += e[1] * e[1]
+                sums[2] += e[2] * e[2]
+            if which & BROAD:
+                e = broad_errors(qq, (q_ref[i, 0], q_ref[i, 1], q_ref[i, 2], q_ref[i, 3]))
+                sums[3] += e[0] * e[0]
+                sums[4] += e[1] * e[1]
+                sums[5] += e[2] * e[2]
+            sums[6] += 1.0
+
+
+@njit(**_JIT, parallel=True)
+def _evaluate(thetas, fixed, t, gyro, accel, mag, flags, q_ref, euler_ref, mask, which, out):
+    for k in prange(thetas.shape[0]):
+        coef = np.empty(_N_COEF)
+        _coefficients(thetas[k], fixed, coef)
+        q, b, P, x, S, aux, counts, diag = _new_state()
+        sums = np.zeros(N_SUMS)
+        _score(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, flags, q_ref, euler_ref, mask,
+               which, sums)
+        for e in range(N_SUMS):
+            out[k, e] = sums[e]
+        if not which & THESIS:
+            out[k, 0] = out[k, 1] = out[k, 2] = np.nan
+        if not which & BROAD:
+            out[k, 3] = out[k, 4] = out[k, 5] = np.nan
+
+
+@njit(**_JIT)
+def _step_raw(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, mag_fresh):
+    """One raw sample (the live path): usability as ``measure`` judges it, less the hard iron."""
+    m = (mag[0] - coef[16], mag[1] - coef[17], mag[2] - coef[18])
+    f, _, _, _ = measure((accel[0], accel[1], accel[2]), m, mag_fresh, 0.0)
+    return _step(q, b, P, x, S, aux, counts, coef, diag, t, (gyro[0], gyro[1], gyro[2]),
+                 (accel[0], accel[1], accel[2]), m, (f & TILT) != 0, (f & HEADING) != 0)
+
+
+# --- the Python API -----------------------------------------------------------------------------
+
+
+def coefficients(settings: MekfSettings) -> np.ndarray:
+    coef = np.empty(_N_COEF)
+    _coefficients(settings.tunable_vector(), settings.fixed_vector(), coef)
+    return coef
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """One step: q (4) body -> NED, bias (3) rad/s, p_diag (6), nis and its degrees of freedom
+    (NaN without an update), innovation (3: gravity x, y, heading), status bits."""
+
+    q: np.ndarray
+    bias: np.ndarray
+    p_diag: np.ndarray
+    nis: float
+    nis_dof: float
+    innovation: np.ndarray
+    status: int
+
+
+class Online:
+    """The MEKF one sample at a time (live use). Same compiled maths as ``run``."""
+
+    name = "mekf"
+
+    def __init__(self, settings: MekfSettings = MekfSettings()):
+        self.settings = settings
+        self._coef = coefficients(settings)
+        self._state = _new_state()
+
+    def step(self, t_s: float, gyro, accel, mag=None, mag_fresh: bool = True) -> StepResult:
+        """t_s (s), gyro (3) rad/s, accel (3) m/s^2 specific force, mag (3) gauss or None (FRD)."""
+        q, b, P, x, S, aux, counts, diag = self._state
+        fresh = mag is not None and bool(mag_fresh)
+        m = np.asarray(mag, dtype=np.float64) if mag is not None else np.zeros(3)
+        status = _step_raw(q, b, P, x, S, aux, counts, self._coef, diag, float(t_s),
+                           np.asarray(gyro, dtype=np.float64), np.asarray(accel, dtype=np.float64), m, fresh)
+        if aux[1] == 0.0:
+            nan3 = np.full(3, np.nan)
+            return StepResult(np.full(4, np.nan), nan3, np.full(6, np.nan), math.nan, math.nan, nan3, int(status))
+        return StepResult(q=q.copy(), bias=b.copy(), p_diag=np.diag(P).copy(), nis=float(diag[0]),
+                          nis_dof=float(diag[1]) if diag[0] == diag[0] else math.nan,
+                          innovation=diag[2:5].copy(), status=int(status))
+
+    @property
+    def counters(self) -> dict:
+        return dict(zip(COUNTERS, (int(c) for c in self._state[6])))
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A run over a recording (the fields of thesis_ekf.Estimate)."""
+
+    filter: str
+    t_s: np.ndarray
+    q: np.ndarray
+    bias: np.ndarray
+    p_diag: np.ndarray
+    nis: np.ndarray
+    nis_dof: np.ndarray
+    innovation: np.ndarray
+    log_det_s: np.ndarray
+    status: np.ndarray
+    counters: dict
+    bridged_s: float
+    heading_measured: bool
+    elapsed_s: float
+
+
+def prepare_for(rec: Recording, settings: MekfSettings) -> Measurements:
+    """The recording's measurements with the settings' hard iron (the declination is applied
+    inside the filter, but kept with the measurements to check they match)."""
+    return prepare(rec, settings.declination_rad or 0.0, settings.mag_hard_iron_gauss)
+
+
+def _check_prepared(m: Measurements, settings: MekfSettings) -> None:
+    if not np.allclose(m.hard_iron_gauss, settings.mag_hard_iron_gauss, rtol=0, atol=1e-12):
+        raise ValueError("measurements prepared with another hard iron than the settings have: use "
+                         "prepare_for(recording, settings)")
+
+
+_COMPILE_S: dict = {}
+
+
+def compile_seconds(kind: str = "run") -> float:
+    """Load or compile the machine code for ``run``, ``evaluate`` or ``step``, once per process;
+    the seconds it took (0 once done)."""
+    if kind in _COMPILE_S:
+        return 0.0
+    start = time.perf_counter()
+    n = 3
+    m = Measurements(t_s=np.arange(n) * 0.01, gyro=np.zeros((n, 3)), accel=np.tile([0.0, 0, -9.8], (n, 1)),
+                     mag=np.tile([0.2, 0, 0.4], (n, 1)), flags=np.full(n, TILT | HEADING, np.uint8),
+                     angles=np.zeros((n, 3)), z4=np.zeros((n, 4)), jac=np.zeros((n, 12)),
+                     truth_q=np.tile([1.0, 0, 0, 0], (n, 1)), declination_rad=0.0)
+    _COMPILE_S[kind] = math.nan
+    if kind == "run":
+        run(m)
+    elif kind == "step":
+        Online().step(0.0, m.gyro[0], m.accel[0], m.mag[0], True)
+    else:
+        kernel_sums(m, MekfSettings().tunable_vector(), which=BOTH | LIKELIHOOD)
+    _COMPILE_S[kind] = time.perf_counter() - start
+    return _COMPILE_S[kind]
+
+
+def run(rec: Recording | Measurements, settings: MekfSettings = MekfSettings()) -> Estimate:
+    """The filter over a whole recording (or its prepared measurements), diagnostics per sample."""
+    m = rec if isinstance(rec, Measurements) else prepare_for(rec, settings)
+    _check_prepared(m, settings)
+    compile_seconds("run")
+    n = len(m)
+    q, bias = np.empty((n, 4)), np.empty((n, 3))
+    pdiag, diag = np.empty((n, 6)), np.empty((n, N_DIAG))
+    status = np.zeros(n, np.uint8)
+    coef = coefficients(settings)
+    start = time.perf_counter()
+    counts = _run(coef, m.t_s, m.gyro, m.accel, m.mag, m.flags, q, bias, pdiag, diag, status)
+    elapsed = time.perf_counter() - start
+    dof = np.where(np.isfinite(diag[:, 0]), diag[:, 1], np.nan)
+    return Estimate(filter=Online.name, t_s=m.t_s, q=q, bias=bias, p_diag=pdiag, nis=diag[:, 0],
+                    nis_dof=dof, innovation=diag[:, 2:5], log_det_s=diag[:, 5], status=status,
+                    counters=dict(zip(COUNTERS, (int(c) for c in counts))),
+                    bridged_s=0.0, heading_measured=m.heading_measured, elapsed_s=elapsed)
+
+
+def kernel_sums(m: Measurements, thetas, settings: MekfSettings = MekfSettings(), mask=None,
+                which: int = BOTH) -> np.ndarray:
+    """Each row of thetas (K, 10: the tunables in SI, TUNABLE order) over m in parallel: (K, N_SUMS)
+    as thesis_ekf.kernel_sums (squared errors, samples counted, NIS + log det S, updates)."""
+    thetas = np.ascontiguousarray(np.atleast_2d(thetas), dtype=np.float64)
+    if thetas.shape[1] != len(TUNABLE):
+        raise ValueError(f"thetas must have {len(TUNABLE)} columns, got {thetas.shape}")
+    _check_prepared(m, settings)
+    if which & BOTH and m.truth_q is None:
+        raise ValueError("errors against truth need a recording with ground truth")
+    compile_seconds("evaluate")
+    n = len(m)
+    if m.truth_q is None:
+        q_ref, euler_ref, counted = np.zeros((n, 4)), np.zeros((n, 3)), np.zeros(n, bool)
+    else:
+        q_ref, euler_ref = m.truth_q, m.truth_euler
+        counted = np.isfinite(m.truth_q).all(axis=1)
+    if mask is not None:
+        counted &= np.asarray(mask, bool)
+    out = np.empty((thetas.shape[0], N_SUMS))
+    _evaluate(thetas, settings.fixed_vector(), m.t_s, m.gyro, m.accel, m.mag, m.flags, q_ref, euler_ref,
+              counted, int(which), out)
+    return out
+
+
+def evaluate(m: Measurements, thetas, settings: MekfSettings = MekfSettings(), mask=None,
+             which: int = BOTH) -> list[AttitudeErrors]:
+    """``kernel_sums`` as one AttitudeErrors per parameter set."""
+    if m.truth_q is None:
+        raise ValueError("evaluate needs a recording with ground truth")
+    counted = np.isfinite(m.truth_q).all(axis=1)
+    if mask is not None:
+        counted &= np.asarray(mask, bool)
+    return [rms_errors(row[:N_ERRORS], int(row[N_ERRORS]), int(counted.sum()))
+            for row in kernel_sums(m, thetas, settings, mask, which)]
+
+
+Settings = MekfSettings
