@@ -108,23 +108,24 @@ def main():
             entry["samples"] += len(recs[name])
 
         tuned_info = {}
+        label = {"thesis": "thesis EKF", "mekf": "MEKF"}
         for fname in args.filters.split(","):
             module = FILTERS[fname]
             module.compile_seconds("run")
             nominal = module.Settings(declination_rad=0.0)  # BROAD's heading is magnetic
             for n in names:
                 est = module.run(recs[n], nominal)
-                score(f"{fname} EKF, nominal", n, est.q, est.elapsed_s)
-            for label, train, test in (("A", fold_a, fold_b), ("B", fold_b, fold_a)):
-                toml, took = tune(fname, [paths[n] for n in train], os.path.join(tmp, f"tune-{fname}-{label}"),
+                score(f"{label.get(fname, fname)}, nominal", n, est.q, est.elapsed_s)
+            for fold, train, test in (("A", fold_a, fold_b), ("B", fold_b, fold_a)):
+                toml, took = tune(fname, [paths[n] for n in train], os.path.join(tmp, f"tune-{fname}-{fold}"),
                                   args.pop, args.gens, args.seed)
                 tuned = module.read_settings(toml)
-                tuned_info[f"{fname} fold {label}"] = {"trained_on": train, "scored_on": test,
-                                                       "tuning_s": took, "params": tuned.tunables_in_units()}
-                print(f"  {fname}: tuned on fold {label} in {took:.0f} s", flush=True)
+                tuned_info[f"{fname} fold {fold}"] = {"trained_on": train, "scored_on": test,
+                                                      "tuning_s": took, "params": tuned.tunables_in_units()}
+                print(f"  {fname}: tuned on fold {fold} in {took:.0f} s", flush=True)
                 for n in test:
                     est = module.run(recs[n], tuned)
-                    score(f"{fname} EKF, tuned (cross-validated)", n, est.q, est.elapsed_s)
+                    score(f"{label.get(fname, fname)}, tuned (cross-validated)", n, est.q, est.elapsed_s)
         for row, fn in others.ESTIMATORS.items():
             for n in names:
                 t0 = time.perf_counter()
@@ -148,6 +149,15 @@ def main():
     print("|---" * (len(rows) + 1) + "|")
     for n in names:
         print(f"| {n} | " + " | ".join(f"{results[r]['trials'][n]['total']:.2f}" for r in rows) + " |")
+    vqf = "VQF 9D (defaults)"
+    print("\none parameter set tuned on one fold, scored on the other fold's trials only (mean total, deg):\n")
+    for fname in args.filters.split(","):
+        row = f"{label.get(fname, fname)}, tuned (cross-validated)"
+        for train, test, name in (("A", fold_b, "B"), ("B", fold_a, "A")):
+            ours = np.mean([results[row]["trials"][n]["total"] for n in test])
+            theirs = np.mean([results[vqf]["trials"][n]["total"] for n in test])
+            print(f"- {label.get(fname, fname)} tuned on fold {train}, scored on fold {name}: {ours:.2f}; "
+                  f"VQF on the same trials: {theirs:.2f}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"trials": names, "groups": groups, "folds": {"A": fold_a, "B": fold_b},

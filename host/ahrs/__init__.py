@@ -6,6 +6,6 @@
 razor-ahrs, razor-tune and razor-view select with ``--filter NAME``.
 """
 
-from host.ahrs import thesis_ekf
+from host.ahrs import mekf, thesis_ekf
 
-FILTERS = {"thesis": thesis_ekf}
+FILTERS = {"thesis": thesis_ekf, "mekf": mekf}

@@ -15,23 +15,31 @@ dynamics dtheta' = -R db - R n_g, db' = -db / tau + n_b give
 
 Measurements, each a scalar update on the 6 x 6 covariance:
 
-- **gravity direction**: the unit specific force turned into NED, a = R f / |f|, should be
-  u = [0, 0, -1]; a = u + u x dtheta gives a_x = dtheta_y and a_y = -dtheta_x (heading untouched).
-  Its noise grows with the relative deviation of |f| from g, r = sigma_a^2 (1 + (d / gate)^2), and
-  the update is skipped while d > gate (linear acceleration: the board is being pushed around).
+- **gravity direction**: the specific force turned into NED, R f, is low-passed there with the
+  time constant ``accel_tau_s`` (as VQF does: over a few seconds the linear accelerations of a
+  hand-held or pushed board average out, gravity does not; the low-passed vector turns with each
+  correction of the frame). Its direction a should be u = [0, 0, -1]; a = u + u x dtheta gives
+  a_x = dtheta_y and a_y = -dtheta_x (heading untouched). The noise grows with the relative
+  deviation d of its norm from g, r = sigma_a^2 (1 + (d / gate)^2), and the update is skipped while
+  d > gate (a sustained acceleration).
 - **magnetic heading**: the field turned into NED, m = R m_b; its heading atan2(m_E, m_N) should
   be the declination; the residual is dtheta_z, with noise sigma_m / cos(dip) (a steep field gives
-  a poor heading). The gain is restricted to heading and bias (its tilt rows are zeroed, the
-  covariance updated in Joseph form), so a disturbed field can never tilt the estimate. A sample is
+  a poor heading), growing as the field's norm and dip depart from the reference ones,
+  sigma_m^2 (1 + (dn / norm_gate)^2 + (dd / dip_gate)^2). The gain is restricted to the heading (its other rows are zeroed, the
+  covariance updated in Joseph form): the magnetometer moves the heading and nothing else, so a
+  disturbed field can never tilt the estimate, directly or through the bias. A sample is
   rejected when the field's norm or dip departs from the reference ones (learned while the field
-  is accepted) by more than their gates, or when its innovation is beyond 3 sigma; after
+  is accepted) by more than their gates; an innovation beyond 3 sigma is clipped there; after
   ``mag_recover_s`` of rejections the current field becomes the reference (a lasting change, such
   as a new environment, is adopted rather than rejected forever).
 - **rest**: while the low-passed gyro norm stays under ``rest_gyro_rad_s`` and the specific force
   under ``rest_accel`` (relative) of g for ``rest_time_s``, the low-passed gyro is a measurement
   of the bias (three scalar updates), which sharpens the bias estimate at every pause.
 
-After the updates the error state is folded into q and b. A non-finite gyro sample is skipped; a
+The propagation runs on every sample; the updates at most every ``update_period_s`` (every sample
+at 100 Hz, every third of BROAD's 285 Hz: successive low-passed measurements carry little new
+information, and the filter runs about twice as fast). After the updates the error state is
+folded into q and b. A non-finite gyro sample is skipped; a
 time step <= 0 is skipped; a step longer than gap_s is bridged (no integration, the attitude
 covariance grows by the initial one). Everything is counted.
 
@@ -44,30 +52,30 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 
 import numpy as np
 from numba import njit, prange
 
+from host.ahrs.estimate import Estimate, StepResult, errors_from_sums, reference
 from host.ahrs.measurement import HEADING, TILT, Measurements, measure, prepare
-from host.ahrs.metrics import BOTH, BROAD, N_ERRORS, THESIS, AttitudeErrors, broad_errors, euler_errors, rms_errors
-from host.ahrs.quaternion import euler_to_q, q_from_rotvec, q_mul, q_normalise, wrap_pi
-from host.ahrs.settings import MEKF_TUNABLE as TUNABLE, MekfSettings, read_mekf_settings as read_settings  # noqa: F401
+from host.ahrs.metrics import (BOTH, BROAD, LIKELIHOOD, N_ERRORS, THESIS, AttitudeErrors, broad_errors,
+                               euler_errors)
+from host.ahrs.quaternion import euler_to_q, q_from_rotvec, q_mul, q_normalise, q_rotate, wrap_pi
+from host.ahrs.settings import MEKF_TUNABLE as TUNABLE, MekfSettings, read_mekf_settings as read_settings  # noqa: F401 (the interface)
 from protocol.recording import Recording
 
 G = 9.80665
-LIKELIHOOD = 4
 N_SUMS = N_ERRORS + 3
 N_DIAG = 6  # nis, degrees of freedom, innovation (accel x, accel y, heading), log det S
 INITIALISED, PREDICTED, ACCEL_UPDATE, MAG_UPDATE, REST, BRIDGED, SKIPPED, MAG_REJECTED = 1, 2, 4, 8, 16, 32, 64, 128
 COUNTERS = ("samples", "predicted", "accel_updates", "accel_skipped_motion", "mag_updates",
-            "mag_rejected_norm", "mag_rejected_dip", "mag_rejected_innovation", "mag_references_reset",
+            "mag_rejected_norm", "mag_rejected_dip", "mag_innovation_clipped", "mag_references_reset",
             "rest_updates", "gyro_not_finite", "time_not_increasing", "gaps_bridged", "before_initialisation")
 _N_COUNT = len(COUNTERS)
-_N_COEF = 19
+_N_COEF = 21
 REF_TAU_S = 30.0  # the reference field's norm and dip follow accepted samples this slowly
 REST_LP_S = 0.5  # low-pass time constant of the rest detector's gyro and accelerometer
-MAG_GATE_SIGMA = 3.0
+CLIP_SIGMA = 3.0  # innovations are clipped at this many standard deviations
 
 _JIT = dict(cache=True, error_model="numpy")
 _STEP = dict(_JIT, _nrt=False, fastmath={"contract", "reassoc", "nsz", "arcp"})
@@ -76,12 +84,12 @@ _STEP = dict(_JIT, _nrt=False, fastmath={"contract", "reassoc", "nsz", "arcp"})
 @njit(**_JIT)
 def _coefficients(theta, fixed, coef):
     """coef: 0 N_g, 1 sigma_b, 2 tau_b, 3 sigma_a, 4 accel gate, 5 sigma_m, 6 norm gate, 7 dip gate,
-    8 rest gyro, 9 rest accel (the tunables); 10 p0 attitude, 11 p0 bias, 12 declination, 13 gap,
-    14 rest time, 15 mag recover, 16-18 hard iron."""
-    for i in range(10):
+    8 rest gyro, 9 rest accel, 10 tau_a (the tunables); 11 p0 attitude, 12 p0 bias, 13 declination,
+    14 gap, 15 rest time, 16 mag recover, 17-19 hard iron, 20 update period."""
+    for i in range(11):
         coef[i] = theta[i]
-    for i in range(9):
-        coef[10 + i] = fixed[i]
+    for i in range(10):
+        coef[11 + i] = fixed[i]
 
 
 @njit(**_STEP, inline="always")
@@ -102,7 +110,7 @@ def _initialise(q, P, aux, coef, accel, mag, use_mag):
         sr, cr, sp, cp = math.sin(roll), math.cos(roll), math.sin(pitch), math.cos(pitch)
         hy = sr * mag[2] - cr * mag[1]
         hx = cp * mag[0] + sp * (sr * mag[1] + cr * mag[2])
-        heading = math.atan2(hy, hx) + coef[12]
+        heading = math.atan2(hy, hx) + coef[13]
     e = euler_to_q(roll, pitch, heading)
     for k in range(4):
         q[k] = e[k]
@@ -110,8 +118,8 @@ def _initialise(q, P, aux, coef, accel, mag, use_mag):
         for j in range(6):
             P[i, j] = 0.0
     for i in range(3):
-        P[i, i] = coef[10] ** 2
-        P[3 + i, 3 + i] = coef[11] ** 2
+        P[i, i] = coef[11] ** 2
+        P[3 + i, 3 + i] = coef[12] ** 2
     aux[1] = 1.0
 
 
@@ -152,23 +160,37 @@ def _predict(q, b, P, S, coef, w0, w1, w2, dt):
 
 @njit(**_STEP)
 def _scalar_update(x, P, S, idx, sign, y, r, heading_only, diag):
-    """Measurement y of sign * x[idx] with variance r (a unit row of H): x and P updated (Joseph
-    form; heading_only zeroes the gain's tilt rows). Adds to NIS and log det S in diag."""
+    """Measurement y of sign * x[idx] with variance r (a unit row of H): x and P updated.
+    heading_only keeps only the gain's heading row (Joseph form, since that gain is not the
+    optimal one): the magnetometer can then move nothing but the heading, neither the tilt nor the
+    bias (a bias learned from a disturbed field would tilt the estimate later). The innovation is clipped at CLIP_SIGMA of its
+    standard deviation (a Huber-like bound: an outlier moves the estimate by a bounded step, a
+    lasting offset is still corrected). Adds to NIS and log det S in diag."""
     s = P[idx, idx] + r
     innov = y - sign * x[idx]
+    bound = CLIP_SIGMA * math.sqrt(s)
+    innov = max(-bound, min(bound, innov))
     for i in range(6):  # S[6]: the gain, S[7]: the row H P
         S[6, i] = sign * P[i, idx] / s
         S[7, i] = sign * P[idx, i]
     if heading_only:
-        S[6, 0] = 0.0
-        S[6, 1] = 0.0
+        for i in range(6):
+            if i != 2:
+                S[6, i] = 0.0
     for i in range(6):
         x[i] += S[6, i] * innov
-    for i in range(6):
-        for j in range(i, 6):
-            v = P[i, j] - S[6, i] * S[7, j] - S[7, i] * S[6, j] + s * S[6, i] * S[6, j]
-            P[i, j] = v
-            P[j, i] = v
+    if heading_only:  # Joseph form: the gain is not the optimal one
+        for i in range(6):
+            for j in range(i, 6):
+                v = P[i, j] - S[6, i] * S[7, j] - S[7, i] * S[6, j] + s * S[6, i] * S[6, j]
+                P[i, j] = v
+                P[j, i] = v
+    else:  # the optimal gain: P - k (h P)
+        for i in range(6):
+            for j in range(i, 6):
+                v = P[i, j] - S[6, i] * S[7, j]
+                P[i, j] = v
+                P[j, i] = v
     diag[0] += innov * innov / s
     diag[1] += 1.0
     diag[5] += math.log(s)
@@ -178,7 +200,8 @@ def _scalar_update(x, P, S, idx, sign, y, r, heading_only, diag):
 @njit(**_STEP)
 def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, mag_ok):
     """One sample. aux: 0 t_last, 1 initialised, 2-4 last gyro, 5 |m| reference, 6 dip reference
-    (NaN: none yet), 7 disturbed seconds, 8-10 low-passed gyro, 11 low-passed |f|, 12 rest seconds."""
+    (NaN: none yet), 7 disturbed seconds, 8-10 low-passed gyro, 11 low-passed |f|, 12 rest seconds,
+    13-15 the specific force in NED, low-passed with tau_a, 16 seconds since the last update."""
     counts[0] += 1
     for k in range(N_DIAG):
         diag[k] = 0.0
@@ -197,6 +220,9 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
         aux[2], aux[3], aux[4] = gyro[0], gyro[1], gyro[2]
         aux[8], aux[9], aux[10] = gyro[0], gyro[1], gyro[2]
         aux[11] = math.sqrt(accel[0] ** 2 + accel[1] ** 2 + accel[2] ** 2)
+        R0 = _rot(q)
+        for i in range(3):
+            aux[13 + i] = R0[i][0] * accel[0] + R0[i][1] * accel[1] + R0[i][2] * accel[2]
         diag[0] = np.nan
         return INITIALISED
     dt = t - aux[0]
@@ -205,10 +231,10 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
         diag[0] = np.nan
         return SKIPPED
     aux[0] = t
-    if dt > coef[13]:  # a gap: no integration over the unknown interval
+    if dt > coef[14]:  # a gap: no integration over the unknown interval
         counts[12] += 1
         for i in range(3):
-            P[i, i] += coef[10] ** 2
+            P[i, i] += coef[11] ** 2
         aux[12] = 0.0
         _predict(q, b, P, S, coef, 0.0, 0.0, 0.0, dt)
         status |= BRIDGED
@@ -238,11 +264,24 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
     else:
         aux[12] = 0.0
 
+    if tilt_ok:  # the specific force in NED, low-passed: linear accelerations average out
+        a_f = min(1.0, dt / coef[10])
+        for i in range(3):
+            aux[13 + i] += a_f * (R[i][0] * accel[0] + R[i][1] * accel[1] + R[i][2] * accel[2] - aux[13 + i])
+
+    # the measurement updates, at most every update_period_s (the propagation runs on every sample)
+    aux[16] += dt
+    if aux[16] < coef[20]:
+        diag[0] = np.nan
+        return status
+    du = aux[16]
+    aux[16] = 0.0
+
     if tilt_ok:
-        d = abs(fn / G - 1.0)
-        if d <= coef[4]:
-            ax = (R[0][0] * accel[0] + R[0][1] * accel[1] + R[0][2] * accel[2]) / fn
-            ay = (R[1][0] * accel[0] + R[1][1] * accel[1] + R[1][2] * accel[2]) / fn
+        ln = math.sqrt(aux[13] ** 2 + aux[14] ** 2 + aux[15] ** 2)
+        d = abs(ln / G - 1.0)
+        if d <= coef[4] and ln > 0.0:
+            ax, ay = aux[13] / ln, aux[14] / ln
             r = coef[3] * coef[3] * (1.0 + (d / coef[4]) ** 2)
             diag[2] = _scalar_update(x, P, S, 1, 1.0, ax, r, False, diag)
             diag[3] = _scalar_update(x, P, S, 0, -1.0, ay, r, False, diag)
@@ -261,37 +300,36 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
         if not aux[5] == aux[5]:  # no reference yet
             aux[5], aux[6] = norm, dip
         rejected = 0
-        if abs(norm / aux[5] - 1.0) > coef[6]:
+        dn = abs(norm / aux[5] - 1.0) / coef[6]
+        dd = abs(dip - aux[6]) / coef[7]
+        if dn > 1.0:
             rejected = 1
             counts[5] += 1
-        elif abs(dip - aux[6]) > coef[7]:
+        elif dd > 1.0:
             rejected = 1
             counts[6] += 1
         if rejected:
-            aux[7] += dt
-            if aux[7] > coef[15]:  # a lasting change of the field: adopt it
+            aux[7] += du
+            if aux[7] > coef[16]:  # a lasting change of the field: adopt it
                 aux[5], aux[6], aux[7] = norm, dip, 0.0
                 counts[8] += 1
                 rejected = 0
         if rejected:
             status |= MAG_REJECTED
         elif h > 1e-3 * norm:
-            y = wrap_pi(coef[12] - math.atan2(my, mx))
-            r = (coef[5] * norm / h) ** 2
-            if y * y > MAG_GATE_SIGMA ** 2 * (P[2, 2] + r) and aux[7] <= coef[15]:
-                counts[7] += 1
-                aux[7] += dt
-                status |= MAG_REJECTED
-            else:
-                diag[4] = _scalar_update(x, P, S, 2, 1.0, y, r, True, diag)
-                counts[4] += 1
-                status |= MAG_UPDATE
-                aux[7] = 0.0
-                f = min(1.0, dt / REF_TAU_S)
-                aux[5] += f * (norm - aux[5])
-                aux[6] += f * (dip - aux[6])
+            y = wrap_pi(coef[13] - math.atan2(my, mx))
+            r = (coef[5] * norm / h) ** 2 * (1.0 + dn * dn + dd * dd)  # less weight as it departs
+            if y * y > CLIP_SIGMA ** 2 * (P[2, 2] + r):
+                counts[7] += 1  # an outlier: clipped
+            diag[4] = _scalar_update(x, P, S, 2, 1.0, y, r, True, diag)
+            counts[4] += 1
+            status |= MAG_UPDATE
+            aux[7] = 0.0
+            f = min(1.0, du / REF_TAU_S)
+            aux[5] += f * (norm - aux[5])
+            aux[6] += f * (dip - aux[6])
 
-    if aux[12] >= coef[14]:
+    if aux[12] >= coef[15]:
         r = coef[0] * coef[0] / (2.0 * REST_LP_S)
         for i in range(3):
             _scalar_update(x, P, S, 3 + i, 1.0, aux[8 + i] - b[i], r, False, diag)
@@ -303,6 +341,8 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
         n = q_normalise(q_mul(dq, (q[0], q[1], q[2], q[3])))
         for k in range(4):
             q[k] = n[k]
+        lp = q_rotate(dq, (aux[13], aux[14], aux[15]))  # the low-passed force turns with the frame
+        aux[13], aux[14], aux[15] = lp[0], lp[1], lp[2]
         for i in range(3):
             b[i] += x[3 + i]
     else:
@@ -313,7 +353,7 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
 @njit(**_JIT)
 def _new_state():
     """q, b, P, x (error state), S (scratch), aux, counts, diag of one filter."""
-    aux = np.zeros(13)
+    aux = np.zeros(17)
     aux[5] = np.nan
     aux[6] = np.nan
     return (np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), np.zeros((6, 6)), np.zeros(6),
@@ -394,7 +434,7 @@ def _evaluate(thetas, fixed, t, gyro, accel, mag, flags, q_ref, euler_ref, mask,
 @njit(**_JIT)
 def _step_raw(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, mag_fresh):
     """One raw sample (the live path): usability as ``measure`` judges it, less the hard iron."""
-    m = (mag[0] - coef[16], mag[1] - coef[17], mag[2] - coef[18])
+    m = (mag[0] - coef[17], mag[1] - coef[18], mag[2] - coef[19])
     f, _, _, _ = measure((accel[0], accel[1], accel[2]), m, mag_fresh, 0.0)
     return _step(q, b, P, x, S, aux, counts, coef, diag, t, (gyro[0], gyro[1], gyro[2]),
                  (accel[0], accel[1], accel[2]), m, (f & TILT) != 0, (f & HEADING) != 0)
@@ -407,20 +447,6 @@ def coefficients(settings: MekfSettings) -> np.ndarray:
     coef = np.empty(_N_COEF)
     _coefficients(settings.tunable_vector(), settings.fixed_vector(), coef)
     return coef
-
-
-@dataclass(frozen=True)
-class StepResult:
-    """One step: q (4) body -> NED, bias (3) rad/s, p_diag (6), nis and its degrees of freedom
-    (NaN without an update), innovation (3: gravity x, y, heading), status bits."""
-
-    q: np.ndarray
-    bias: np.ndarray
-    p_diag: np.ndarray
-    nis: float
-    nis_dof: float
-    innovation: np.ndarray
-    status: int
 
 
 class Online:
@@ -450,26 +476,6 @@ class Online:
     @property
     def counters(self) -> dict:
         return dict(zip(COUNTERS, (int(c) for c in self._state[6])))
-
-
-@dataclass(frozen=True)
-class Estimate:
-    """A run over a recording (the fields of thesis_ekf.Estimate)."""
-
-    filter: str
-    t_s: np.ndarray
-    q: np.ndarray
-    bias: np.ndarray
-    p_diag: np.ndarray
-    nis: np.ndarray
-    nis_dof: np.ndarray
-    innovation: np.ndarray
-    log_det_s: np.ndarray
-    status: np.ndarray
-    counters: dict
-    bridged_s: float
-    heading_measured: bool
-    elapsed_s: float
 
 
 def prepare_for(rec: Recording, settings: MekfSettings) -> Measurements:
@@ -540,14 +546,7 @@ def kernel_sums(m: Measurements, thetas, settings: MekfSettings = MekfSettings()
     if which & BOTH and m.truth_q is None:
         raise ValueError("errors against truth need a recording with ground truth")
     compile_seconds("evaluate")
-    n = len(m)
-    if m.truth_q is None:
-        q_ref, euler_ref, counted = np.zeros((n, 4)), np.zeros((n, 3)), np.zeros(n, bool)
-    else:
-        q_ref, euler_ref = m.truth_q, m.truth_euler
-        counted = np.isfinite(m.truth_q).all(axis=1)
-    if mask is not None:
-        counted &= np.asarray(mask, bool)
+    q_ref, euler_ref, counted = reference(m, mask)
     out = np.empty((thetas.shape[0], N_SUMS))
     _evaluate(thetas, settings.fixed_vector(), m.t_s, m.gyro, m.accel, m.mag, m.flags, q_ref, euler_ref,
               counted, int(which), out)
@@ -557,13 +556,7 @@ def kernel_sums(m: Measurements, thetas, settings: MekfSettings = MekfSettings()
 def evaluate(m: Measurements, thetas, settings: MekfSettings = MekfSettings(), mask=None,
              which: int = BOTH) -> list[AttitudeErrors]:
     """``kernel_sums`` as one AttitudeErrors per parameter set."""
-    if m.truth_q is None:
-        raise ValueError("evaluate needs a recording with ground truth")
-    counted = np.isfinite(m.truth_q).all(axis=1)
-    if mask is not None:
-        counted &= np.asarray(mask, bool)
-    return [rms_errors(row[:N_ERRORS], int(row[N_ERRORS]), int(counted.sum()))
-            for row in kernel_sums(m, thetas, settings, mask, which)]
+    return errors_from_sums(kernel_sums(m, thetas, settings, mask, which), m, mask)
 
 
 Settings = MekfSettings

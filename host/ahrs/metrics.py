@@ -29,6 +29,7 @@ from host.ahrs.quaternion import q_conj, q_mul, q_to_euler
 
 N_ERRORS = 6  # roll, pitch, heading (thesis), total, heading, inclination (BROAD)
 THESIS, BROAD, BOTH = 1, 2, 3  # which errors a compiled kernel accumulates
+LIKELIHOOD = 4  # ... and the innovations' NIS + log det S (needs no truth)
 
 
 @njit(cache=True)

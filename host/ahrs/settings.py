@@ -73,6 +73,7 @@ class FilterSettings:
     TUNABLE: ClassVar[tuple[Tunable, ...]] = ()
     SCHEMA: ClassVar[dict] = {}
     FILTER: ClassVar[str] = ""
+    DEFAULTS: ClassVar[str] = ""  # what the default settings are, in a few words
 
 
     def tunable_vector(self) -> np.ndarray:
@@ -123,6 +124,7 @@ class ThesisSettings(FilterSettings):
 
     TUNABLE: ClassVar[tuple[Tunable, ...]] = TUNABLE
     FILTER: ClassVar[str] = "thesis"
+    DEFAULTS: ClassVar[str] = "the thesis's simulation design point (GM 0.01 deg/s, 100 s; R 0.5 deg)"
 
     gm_tau_s: tuple[float, float, float] = (100.0, 100.0, 100.0)
     gm_sigma_rad_s: tuple[float, float, float] = (0.01 * DEG,) * 3
@@ -276,6 +278,7 @@ MEKF_TUNABLE: tuple[Tunable, ...] = (
     Tunable("mag_dip_gate_deg", "mag_dip_gate_rad", None, "magnetometer", "dip_gate_deg", DEG, "deg"),
     Tunable("rest_gyro_deg_s", "rest_gyro_rad_s", None, "rest", "gyro_deg_s", DEG, "deg/s"),
     Tunable("rest_accel", "rest_accel", None, "rest", "accel", 1.0, "of g"),
+    Tunable("accel_tau_s", "accel_tau_s", None, "accelerometer", "tau_s", 1.0, "s"),
 )
 
 
@@ -283,16 +286,20 @@ MEKF_TUNABLE: tuple[Tunable, ...] = (
 class MekfSettings(FilterSettings):
     """The MEKF's settings (SI). Tunable: gyro_noise_rad_s_rt_hz (rate white-noise density),
     bias_sigma_rad_s and bias_tau_s (the bias's Gauss-Markov model), accel_sigma_rad (direction
-    noise of the unit specific force) and accel_gate (relative deviation of |f| from g beyond which
-    the accelerometer is skipped), mag_sigma_rad (heading noise of a horizontal field), mag_norm_gate
+    noise of the direction of the specific force), accel_tau_s (the force is low-passed in NED with
+    this time constant, so that linear accelerations average out) and accel_gate (relative
+    deviation of its norm from g beyond which the accelerometer is skipped), mag_sigma_rad (heading noise of a horizontal field), mag_norm_gate
     and mag_dip_gate_rad (departures of the field's norm, relative, and dip from the reference that
     reject a sample), rest_gyro_rad_s and rest_accel (rest thresholds). Fixed: p0_attitude_rad,
     p0_bias_rad_s, declination_rad (None: 0, heading magnetic), gap_s, rest_time_s (rest this long
     before the bias is measured), mag_recover_s (rejections this long adopt the current field),
-    mag_hard_iron_gauss."""
+    mag_hard_iron_gauss, update_period_s (the measurement updates run at most this often; the
+    propagation on every sample: 100 Hz data is updated at every sample, BROAD's 285 Hz at every
+    third)."""
 
     TUNABLE: ClassVar[tuple[Tunable, ...]] = MEKF_TUNABLE
     FILTER: ClassVar[str] = "mekf"
+    DEFAULTS: ClassVar[str] = "the MEKF's defaults (gyro 0.01 deg/s/rtHz, accelerometer 1 deg, magnetometer 2 deg)"
 
     gyro_noise_rad_s_rt_hz: float = 0.01 * DEG
     bias_sigma_rad_s: float = 0.05 * DEG
@@ -304,13 +311,15 @@ class MekfSettings(FilterSettings):
     mag_dip_gate_rad: float = 5.0 * DEG
     rest_gyro_rad_s: float = 2.0 * DEG
     rest_accel: float = 0.03
+    accel_tau_s: float = 1.0
     p0_attitude_rad: float = 5.0 * DEG
     p0_bias_rad_s: float = 1.0 * DEG
     declination_rad: float | None = None
     gap_s: float = 0.1
     rest_time_s: float = 1.5
-    mag_recover_s: float = 20.0
+    mag_recover_s: float = 60.0
     mag_hard_iron_gauss: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    update_period_s: float = 0.009
 
     def __post_init__(self) -> None:
         value = tuple(float(v) for v in self.mag_hard_iron_gauss)
@@ -318,7 +327,7 @@ class MekfSettings(FilterSettings):
             raise SettingsError(f"mag_hard_iron_gauss needs three values (x, y, z), got {len(value)}")
         object.__setattr__(self, "mag_hard_iron_gauss", value)
         for name in [t.field for t in MEKF_TUNABLE] + ["p0_attitude_rad", "p0_bias_rad_s", "gap_s",
-                                                       "rest_time_s", "mag_recover_s"]:
+                                                       "rest_time_s", "mag_recover_s", "update_period_s"]:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise SettingsError(f"{name} must be positive and finite, not {v}")
@@ -326,15 +335,18 @@ class MekfSettings(FilterSettings):
             raise SettingsError(f"declination must be within +-180 degrees, not {math.degrees(self.declination_rad):g}")
 
     def fixed_vector(self) -> np.ndarray:
-        """p0 attitude, p0 bias, declination, gap_s, rest_time_s, mag_recover_s, hard iron (3)."""
+        """p0 attitude, p0 bias, declination, gap_s, rest_time_s, mag_recover_s, hard iron (3),
+        update_period_s."""
         return np.array([self.p0_attitude_rad, self.p0_bias_rad_s, self.declination_rad or 0.0, self.gap_s,
-                         self.rest_time_s, self.mag_recover_s, *self.mag_hard_iron_gauss], dtype=np.float64)
+                         self.rest_time_s, self.mag_recover_s, *self.mag_hard_iron_gauss,
+                         self.update_period_s], dtype=np.float64)
 
 
 MekfSettings.SCHEMA = {
     "sensor": {"gyro_noise_deg_s_rt_hz": ("gyro_noise_rad_s_rt_hz", DEG, 1, True)},
     "gyro_bias": {"sigma_deg_s": ("bias_sigma_rad_s", DEG, 1, True), "tau_s": ("bias_tau_s", 1.0, 1, True)},
-    "accelerometer": {"sigma_deg": ("accel_sigma_rad", DEG, 1, True), "gate": ("accel_gate", 1.0, 1, True)},
+    "accelerometer": {"sigma_deg": ("accel_sigma_rad", DEG, 1, True), "gate": ("accel_gate", 1.0, 1, True),
+                      "tau_s": ("accel_tau_s", 1.0, 1, True)},
     "magnetometer": {"sigma_deg": ("mag_sigma_rad", DEG, 1, True), "norm_gate": ("mag_norm_gate", 1.0, 1, True),
                      "dip_gate_deg": ("mag_dip_gate_rad", DEG, 1, True),
                      "hard_iron_gauss": ("mag_hard_iron_gauss", 1.0, 3, False)},
@@ -343,7 +355,8 @@ MekfSettings.SCHEMA = {
     "filter": {"p0_attitude_deg": ("p0_attitude_rad", DEG, 1, False),
                "p0_bias_deg_s": ("p0_bias_rad_s", DEG, 1, False),
                "declination_deg": ("declination_rad", DEG, 1, False),
-               "gap_s": ("gap_s", 1.0, 1, False), "mag_recover_s": ("mag_recover_s", 1.0, 1, False)},
+               "gap_s": ("gap_s", 1.0, 1, False), "mag_recover_s": ("mag_recover_s", 1.0, 1, False),
+               "update_period_s": ("update_period_s", 1.0, 1, False)},
 }
 
 

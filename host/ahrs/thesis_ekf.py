@@ -44,14 +44,14 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 
 import numpy as np
 from numba import njit, prange
 
+from host.ahrs.estimate import Estimate, StepResult, errors_from_sums, reference
 from host.ahrs.measurement import HEADING, TILT, Measurements, measure, prepare
-from host.ahrs.metrics import (BOTH, BROAD, N_ERRORS, THESIS, AttitudeErrors, broad_errors,
-                               euler_errors, rms_errors)
+from host.ahrs.metrics import (BOTH, BROAD, LIKELIHOOD, N_ERRORS, THESIS, AttitudeErrors, broad_errors,
+                               euler_errors)
 from host.ahrs.quaternion import (euler_to_q, euler_to_q_jacobian, q_conj, q_from_rotvec, q_mul,
                                   q_normalise, q_rotate, q_to_euler)
 from host.ahrs.settings import TUNABLE, ThesisSettings, read_settings  # noqa: F401 (the interface)
@@ -77,7 +77,6 @@ _N_COUNT = len(COUNTERS)
 _N_COEF = 27  # 0-19 and 24-26 from the settings; 20-23 the cached decay of the last dt and that dt
 _N_AUX = 8  # t_last, initialised, last normal dt, bridged seconds, chart is identity, last gyro (3)
 N_DIAG = 6  # nis, degrees of freedom, innovation (3), log det S
-LIKELIHOOD = 4  # which (with THESIS, BROAD): also sum the innovations' NIS + log det S
 N_SUMS = N_ERRORS + 3  # the kernel's sums: 6 squared errors, samples counted, NIS + log det S, updates
 
 # Compiled with the cache on disk; divisions are guarded, so numpy's error model (no
@@ -633,21 +632,6 @@ def coefficients(settings: ThesisSettings) -> np.ndarray:
     return coef
 
 
-@dataclass(frozen=True)
-class StepResult:
-    """One step's output: q (4) body -> NED; bias (3) rad/s; p_diag (6) covariance diagonal of the
-    state (chart vector part, bias); nis and its degrees of freedom (NaN without an update);
-    innovation (3) quaternion vector part; status bits (INITIALISED, PREDICTED, UPDATED, ...)."""
-
-    q: np.ndarray
-    bias: np.ndarray
-    p_diag: np.ndarray
-    nis: float
-    nis_dof: float
-    innovation: np.ndarray
-    status: int
-
-
 @njit(**_JIT)
 def _step_raw(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, accel, mag, mag_fresh):
     """One raw sample through ``measure`` and ``_step`` (the live path)."""
@@ -693,30 +677,6 @@ class ThesisEKF:
 
 
 Online = ThesisEKF  # the filter interface's per-sample entry point (razor-view)
-
-
-@dataclass(frozen=True)
-class Estimate:
-    """A filter run over a recording: t_s (N,) s; q (N, 4) body -> NED (NaN before the filter
-    starts); bias (N, 3) rad/s; p_diag (N, 6) state covariance diagonal; nis (N,), nis_dof (N,)
-    (NaN where no update); innovation (N, 3); log_det_s (N,) log det of the innovation covariance;
-    status (N,) bits; counters; bridged_s (time spent in
-    bridged gaps); heading_measured (False: no usable magnetometer, heading is free); elapsed_s."""
-
-    filter: str
-    t_s: np.ndarray
-    q: np.ndarray
-    bias: np.ndarray
-    p_diag: np.ndarray
-    nis: np.ndarray
-    nis_dof: np.ndarray
-    innovation: np.ndarray
-    log_det_s: np.ndarray
-    status: np.ndarray
-    counters: dict
-    bridged_s: float
-    heading_measured: bool
-    elapsed_s: float
 
 
 def prepare_for(rec: Recording, settings: ThesisSettings) -> Measurements:
@@ -789,14 +749,7 @@ def kernel_sums(m: Measurements, thetas, settings: ThesisSettings = ThesisSettin
     if which & BOTH and m.truth_q is None:
         raise ValueError("errors against truth need a recording with ground truth")
     compile_seconds("evaluate")
-    n = len(m)
-    if m.truth_q is None:
-        q_ref, euler_ref, counted = np.zeros((n, 4)), np.zeros((n, 3)), np.zeros(n, bool)
-    else:
-        q_ref, euler_ref = m.truth_q, m.truth_euler
-        counted = np.isfinite(m.truth_q).all(axis=1)
-    if mask is not None:
-        counted &= np.asarray(mask, bool)
+    q_ref, euler_ref, counted = reference(m, mask)
     out = np.empty((thetas.shape[0], N_SUMS))
     _evaluate(thetas, settings.fixed_vector(), m.t_s, m.gyro, m.flags, m.angles, m.z4, m.jac,
               q_ref, euler_ref, counted, int(which), out)
@@ -806,13 +759,7 @@ def kernel_sums(m: Measurements, thetas, settings: ThesisSettings = ThesisSettin
 def evaluate(m: Measurements, thetas, settings: ThesisSettings = ThesisSettings(), mask=None,
              which: int = BOTH) -> list[AttitudeErrors]:
     """``kernel_sums`` as one AttitudeErrors per parameter set."""
-    if m.truth_q is None:
-        raise ValueError("evaluate needs a recording with ground truth")
-    counted = np.isfinite(m.truth_q).all(axis=1) if mask is None else \
-        np.isfinite(m.truth_q).all(axis=1) & np.asarray(mask, bool)
-    asked = int(counted.sum())
-    return [rms_errors(row[:N_ERRORS], int(row[N_ERRORS]), asked)
-            for row in kernel_sums(m, thetas, settings, mask, which)]
+    return errors_from_sums(kernel_sums(m, thetas, settings, mask, which), m, mask)
 
 
 # the interface every filter module in host.ahrs.FILTERS offers (with read_settings, prepare_for,

@@ -32,7 +32,6 @@ from protocol.recording import MAG_FIELDS, MAG_UNITS
 
 PROG = "razor-ahrs"
 MAX_PLOT_POINTS = 20_000
-NO_PARAMS = "no --params: the thesis's simulation design point (GM 0.01 deg/s, 100 s; R 0.5 deg)"
 
 
 def _note(text: str) -> None:
@@ -218,11 +217,13 @@ def main(argv=None) -> int:
             raise RazorError(f"--estimate {args.estimate}: name it .csv or .npz")
         rec = load_recording(args.recording, PROG)
         if not args.params:
-            _note(NO_PARAMS)
+            _note(f"no --params: {module.Settings.DEFAULTS}")
         settings = filter_settings(module, args.params, args.declination,
                                    simulator_declination_deg(args.recording), _note)
         changes = {}
         if args.latitude is not None:
+            if not hasattr(settings, "latitude_rad"):
+                raise RazorError(f"--latitude: the {args.filter} filter has no Earth-rate compensation")
             changes["latitude_rad"] = math.radians(args.latitude)
         if args.fit_hard_iron:
             fit = fit_hard_iron(rec)
@@ -303,7 +304,8 @@ def main(argv=None) -> int:
                 "final_bias_deg_s": [float(v) for v in np.degrees(est.bias[-1])] if len(rec) else None,
                 "settings": {"tunable": settings.tunables_in_units(),
                              "declination_deg": math.degrees(settings.declination_rad or 0.0),
-                             "latitude_deg": None if settings.latitude_rad is None else math.degrees(settings.latitude_rad),
+                             "latitude_deg": None if getattr(settings, "latitude_rad", None) is None
+                             else math.degrees(settings.latitude_rad),
                              "mag_hard_iron_gauss": list(settings.mag_hard_iron_gauss)},
             }
             write_atomic(args.json, json.dumps(json_finite(result), indent=1) + "\n")

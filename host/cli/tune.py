@@ -130,7 +130,7 @@ def main(argv=None) -> int:
         settings = filter_settings(module, args.nominal, args.declination,
                                    simulator_declination_deg(args.recording), _note)
         nominal = settings.tunable_vector()
-        space = SearchSpace.around(nominal, args.span)
+        space = SearchSpace.around(nominal, args.span, settings.TUNABLE)
         if args.bounds:
             doc = read_toml(args.bounds)
             if set(doc) != {"bounds"}:
@@ -156,7 +156,7 @@ def main(argv=None) -> int:
         if args.doe:
             doe = screen(fitness, nominal, args.doe, args.doe_factor)
             pareto_chart(doe, os.path.join(args.out, "pareto.png"), unit)
-            doe_space = SearchSpace.from_effects(nominal, doe.effects, args.span, args.bounds_c)
+            doe_space = SearchSpace.from_effects(nominal, doe.effects, args.span, args.bounds_c, settings.TUNABLE)
             runs["GA with DoE"] = run_ga(fitness, doe_space, args.pop, args.gens, args.seed)
         best_label = min(runs, key=lambda k: runs[k].best_fitness)  # with --doe, the better of the two
         best = runs[best_label]

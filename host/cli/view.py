@@ -33,7 +33,7 @@ from host.acquire.link import LinkError
 from host.acquire.session import HandshakeError
 from host.acquire.stream import LiveStream
 from host.ahrs import FILTERS
-from host.cli.ahrs import NO_PARAMS, emulator_declination_deg, filter_settings, load_recording, simulator_declination_deg
+from host.cli.ahrs import emulator_declination_deg, filter_settings, load_recording, simulator_declination_deg
 from host.view import scene
 from host.view.live import LiveView
 from host.view.sink import check_writable, open_sink
@@ -288,7 +288,7 @@ def main(argv=None) -> int:
     try:
         _check_args(args)
         if not args.params:
-            _note(NO_PARAMS)
+            _note(f"no --params: {module.Settings.DEFAULTS}")
         sim = simulator_declination_deg(args.recording) if args.recording else None
         settings = filter_settings(module, args.params, args.declination, sim, _note)
         return play(args, module, settings) if args.recording else live(args, module, settings)

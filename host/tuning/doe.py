@@ -51,11 +51,12 @@ def lenth(effects: np.ndarray, confidence: float = 0.95) -> tuple[float, float]:
 
 @dataclass(frozen=True)
 class Screening:
-    """kind; factor (level ratio); coded (runs, 9); thetas (runs, 9) SI; response (runs,) fitness;
+    """kind; factor (level ratio); names of the factors; coded (runs, n); thetas (runs, n) SI; response (runs,) fitness;
     effects (9,) main effects in the fitness's unit; pse, margin (Lenth); significant (9,) bool."""
 
     kind: str
     factor: float
+    names: tuple
     coded: np.ndarray
     thetas: np.ndarray
     response: np.ndarray
@@ -67,21 +68,25 @@ class Screening:
     def as_dict(self) -> dict:
         order = np.argsort(-np.abs(self.effects))
         return {"design": self.kind, "runs": int(self.coded.shape[0]), "level_factor": self.factor,
-                "effects": {TUNABLE[i].name: float(self.effects[i]) for i in order},
+                "effects": {self.names[i]: float(self.effects[i]) for i in order},
                 "lenth_pse": self.pse, "margin_of_error": self.margin,
-                "significant": [TUNABLE[i].name for i in order if self.significant[i]]}
+                "significant": [self.names[i] for i in order if self.significant[i]]}
 
 
-def screen(fitness, nominal, kind: str = "fractional", factor: float = DEFAULT_FACTOR) -> Screening:
-    """Run the design through ``fitness`` (a callable on (K, 9) SI arrays) around ``nominal``."""
+def screen(fitness, nominal, kind: str = "fractional", factor: float = DEFAULT_FACTOR,
+           names: tuple | None = None) -> Screening:
+    """Run the design through ``fitness`` (a callable on (K, n) SI arrays) around ``nominal``; the
+    factors' names default to those of the fitness's settings (``Fitness.settings.TUNABLE``)."""
     if not factor > 1:
         raise TuningError(f"the DoE level factor must be more than 1, not {factor:g}")
-    coded = design(kind)
+    if names is None:
+        names = tuple(t.name for t in getattr(getattr(fitness, "settings", None), "TUNABLE", TUNABLE))
+    coded = design(kind, len(names))
     thetas = np.asarray(nominal, dtype=np.float64) * factor ** coded
     response = np.asarray(fitness(thetas), dtype=np.float64)
     effects = main_effects(coded, response)
     pse, margin = lenth(effects)
-    return Screening(kind, float(factor), coded, thetas, response, effects, pse, margin,
+    return Screening(kind, float(factor), tuple(names), coded, thetas, response, effects, pse, margin,
                      np.abs(effects) > margin)
 
 
@@ -93,7 +98,7 @@ def pareto_chart(s: Screening, path: str, unit: str = "deg") -> None:
     import matplotlib.pyplot as plt
 
     order = np.argsort(-np.abs(s.effects))
-    names = [TUNABLE[i].name for i in order]
+    names = [s.names[i] for i in order]
     values = np.abs(s.effects[order])
     colors = ["C3" if s.effects[i] > 0 else "C0" for i in order]
     fig, ax = plt.subplots(figsize=(9, 4.8))

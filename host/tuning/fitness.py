@@ -24,9 +24,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from host.ahrs import thesis_ekf as te
+from host.ahrs import FILTERS
 from host.ahrs.measurement import Measurements
-from host.ahrs.metrics import N_ERRORS
+from host.ahrs.metrics import BROAD, LIKELIHOOD, N_ERRORS, THESIS
 from host.tuning.space import TuningError
 
 OBJECTIVES = ("rmse", "broad", "nis")
@@ -47,12 +47,17 @@ def fitness_from_sums(sums: np.ndarray, objective: str) -> np.ndarray:
 
 
 def which_for(objective: str) -> int:
-    return {"rmse": te.THESIS, "broad": te.BROAD, "nis": te.LIKELIHOOD}[objective]
+    return {"rmse": THESIS, "broad": BROAD, "nis": LIKELIHOOD}[objective]
+
+
+def module_for(settings):
+    """The filter module (host.ahrs.FILTERS) whose settings these are."""
+    return FILTERS[settings.FILTER]
 
 
 def _remote_sums(m, thetas, settings, mask, which):
     """On a Dask worker: the kernel over one chunk of the population."""
-    return te.kernel_sums(m, thetas, settings, mask, which)
+    return module_for(settings).kernel_sums(m, thetas, settings, mask, which)
 
 
 class DaskEvaluator:
@@ -88,7 +93,7 @@ class Fitness:
     ``evaluations`` counts filter runs."""
 
     recordings: list[Measurements]
-    settings: te.ThesisSettings
+    settings: object  # a filter's settings (its type names the filter)
     objective: str = "rmse"
     masks: list | None = None
     dask_address: str | None = None
@@ -108,7 +113,8 @@ class Fitness:
         self.evaluations += thetas.shape[0]
         if self._dask is not None:
             return self._dask.sums(index, thetas, self.settings, which)
-        return te.kernel_sums(self.recordings[index], thetas, self.settings, self.masks[index], which)
+        return module_for(self.settings).kernel_sums(self.recordings[index], thetas, self.settings,
+                                                     self.masks[index], which)
 
     def __call__(self, thetas) -> np.ndarray:
         which = which_for(self.objective)
@@ -124,5 +130,5 @@ class Fitness:
 
 def rmse_report(m: Measurements, theta, settings, mask=None) -> dict:
     """{"rmse_deg": {...}, "error_deg": {...}} of one parameter set on one recording (degrees)."""
-    err = te.evaluate(m, theta, settings, mask=mask)[0]
+    err = module_for(settings).evaluate(m, theta, settings, mask=mask)[0]
     return {"rmse_deg": err.rmse_deg(), "error_deg": err.error_deg(), "samples": err.samples}

@@ -1,4 +1,4 @@
-"""The tuner's search space: the filter's nine tunables by name, each positive, searched in log space.
+"""The tuner's search space: the filter's tunables by name, each positive, searched in log space.
 
 A gene is ln(value in SI). Bounds are per parameter, lower <= nominal <= upper:
 
@@ -30,13 +30,16 @@ class TuningError(SettingsError):
 
 @dataclass(frozen=True)
 class SearchSpace:
-    """nominal, lower, upper: (9,) SI values in TUNABLE order."""
+    """nominal, lower, upper: SI values in the order of tunables (a filter's settings' TUNABLE;
+    the thesis EKF's nine by default)."""
 
     nominal: np.ndarray
     lower: np.ndarray
     upper: np.ndarray
+    tunables: tuple = TUNABLE
 
     def __post_init__(self) -> None:
+        TUNABLE = self.tunables
         for name in ("nominal", "lower", "upper"):
             value = np.asarray(getattr(self, name), dtype=np.float64)
             if value.shape != (len(TUNABLE),) or not np.all(np.isfinite(value)) or np.any(value <= 0):
@@ -67,14 +70,15 @@ class SearchSpace:
         return np.exp(np.asarray(genes, dtype=np.float64))
 
     @classmethod
-    def around(cls, nominal, span: float = DEFAULT_SPAN) -> "SearchSpace":
+    def around(cls, nominal, span: float = DEFAULT_SPAN, tunables: tuple = TUNABLE) -> "SearchSpace":
         if not span > 1:
             raise TuningError(f"the span must be more than 1, not {span:g}")
         nominal = np.asarray(nominal, dtype=np.float64)
-        return cls(nominal, nominal / span, nominal * span)
+        return cls(nominal, nominal / span, nominal * span, tunables)
 
     @classmethod
-    def from_effects(cls, nominal, effects, span: float = DEFAULT_SPAN, c: float = 1.0) -> "SearchSpace":
+    def from_effects(cls, nominal, effects, span: float = DEFAULT_SPAN, c: float = 1.0,
+                     tunables: tuple = TUNABLE) -> "SearchSpace":
         """The thesis's bounds rule (module docstring) from the main effects (9,) of a screening."""
         if not c > 0:
             raise TuningError(f"the bounds constant C must be positive, not {c:g}")
@@ -84,11 +88,12 @@ class SearchSpace:
         largest = effects.max() if np.isfinite(effects).all() and effects.max() > 0 else 1.0
         width = (1.0 + c * effects / largest) * math.log(span)
         nominal = np.asarray(nominal, dtype=np.float64)
-        return cls(nominal, nominal * np.exp(-width), nominal * np.exp(width))
+        return cls(nominal, nominal * np.exp(-width), nominal * np.exp(width), tunables)
 
     def with_bounds(self, bounds: dict) -> "SearchSpace":
         """These bounds replaced by {name: (low, high)} in the name's unit (deg, deg/s, s)."""
         lower, upper = self.lower.copy(), self.upper.copy()
+        TUNABLE = self.tunables
         by_name = {t.name: i for i, t in enumerate(TUNABLE)}
         for name, pair in bounds.items():
             if name not in by_name:
@@ -98,9 +103,9 @@ class SearchSpace:
                 raise TuningError(f"the bounds of {name} must be [low, high] with 0 < low <= high, not {pair!r}")
             i = by_name[name]
             lower[i], upper[i] = pair[0] * TUNABLE[i].scale, pair[1] * TUNABLE[i].scale
-        return SearchSpace(self.nominal, lower, upper)
+        return SearchSpace(self.nominal, lower, upper, self.tunables)
 
     def in_units(self) -> dict:
         """{name: [low, high]} in the name's unit, for reports."""
         return {t.name: [float(lo / t.scale), float(hi / t.scale)]
-                for t, lo, hi in zip(TUNABLE, self.lower, self.upper)}
+                for t, lo, hi in zip(self.tunables, self.lower, self.upper)}

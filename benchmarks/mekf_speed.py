@@ -1,0 +1,103 @@
+"""The MEKF's speed on real data (BROAD, 285.7 Hz), beside VQF's compiled batch update and the
+thesis EKF in the same run: one filter over a trial, the parallel kernel, and a whole tuning run
+(population 50, 20 generations) over five trials.
+
+    python benchmarks/mekf_speed.py [--broad ../shared/datasets/broad] [--repeat 21] [--seeds 3]
+
+Goals (issue 10): one filter >= 1 M samples/s; the population-50, 20-generation tuning over five
+BROAD trials in under a minute on this machine (2 cores). Compile time is reported apart.
+"""
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import sysconfig  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from host.ahrs import mekf, thesis_ekf  # noqa: E402
+from host.cli.ahrs import recording_score_mask  # noqa: E402
+from host.tuning.fitness import Fitness  # noqa: E402
+from host.tuning.ga import run_ga  # noqa: E402
+from host.tuning.space import SearchSpace  # noqa: E402
+from protocol import Recording  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import others  # noqa: E402
+from broad_comparison import DEFAULT_BROAD  # noqa: E402
+
+FIVE = ("01_undisturbed_slow_rotation_A", "06_undisturbed_fast_rotation_A",
+        "15_undisturbed_fast_translation_A", "28_disturbed_stationary_magnet_A",
+        "32_disturbed_attached_magnet_1cm")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--broad", default=DEFAULT_BROAD)
+    ap.add_argument("--repeat", type=int, default=21)
+    ap.add_argument("--seeds", type=int, default=3)
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    compile_s = {k: mekf.compile_seconds(k) for k in ("run", "evaluate", "step")}
+    thesis_ekf.compile_seconds("run")
+    print(f"MEKF compile (or load from the disk cache): " +
+          ", ".join(f"{k} {v:.1f} s" for k, v in compile_s.items()) +
+          f"; all in {time.perf_counter() - t0:.1f} s")
+    with tempfile.TemporaryDirectory() as tmp:
+        argv = [os.path.join(sysconfig.get_path("scripts"), "razor-import"), "broad"]
+        argv += [os.path.join(args.broad, n + ".mat") for n in FIVE] + ["--out", tmp]
+        subprocess.run(argv, check=True, capture_output=True)
+        paths = [os.path.join(tmp, n + ".tlog") for n in FIVE]
+        recs = [Recording.from_tlog(p) for p in paths]
+        masks = [recording_score_mask(p, r) for p, r in zip(paths, recs)]
+    settings = mekf.MekfSettings(declination_rad=0.0)
+    rec = recs[0]
+    n = len(rec)
+    m = mekf.prepare_for(rec, settings)
+    runs = [mekf.run(m, settings).elapsed_s for _ in range(args.repeat)]
+    tm = thesis_ekf.prepare_for(rec, thesis_ekf.Settings(declination_rad=0.0))
+    runs_t = [thesis_ekf.run(tm, thesis_ekf.Settings(declination_rad=0.0)).elapsed_s for _ in range(args.repeat)]
+    runs_v = []
+    for _ in range(max(3, args.repeat // 3)):
+        s = time.perf_counter()
+        others.vqf_9d(rec)
+        runs_v.append(time.perf_counter() - s)
+    one = float(np.median(runs))
+    print(f"one filter over {FIVE[0]} ({n:,} samples), median of {args.repeat}:")
+    print(f"  MEKF       {one * 1e3:7.2f} ms  {n / one / 1e6:5.2f} M samples/s")
+    print(f"  thesis EKF {np.median(runs_t) * 1e3:7.2f} ms  {n / np.median(runs_t) / 1e6:5.2f} M samples/s")
+    print(f"  VQF (C++ batch, updateBatch) {np.median(runs_v) * 1e3:7.2f} ms  "
+          f"{n / np.median(runs_v) / 1e6:5.2f} M samples/s; MEKF / VQF: {np.median(runs_v) / one:.1f}x")
+
+    rng = np.random.default_rng(0)
+    thetas = settings.tunable_vector() * np.exp(rng.normal(0, 0.5, (50, len(settings.TUNABLE))))
+    k = []
+    for _ in range(5):
+        s = time.perf_counter()
+        mekf.kernel_sums(m, thetas, settings, masks[0], mekf.BROAD)
+        k.append(time.perf_counter() - s)
+    print(f"parallel kernel, 50 parameter sets over the trial: {50 * n / np.median(k) / 1e6:.2f} M filter-samples/s "
+          f"(2 cores, median of 5)")
+
+    prepared = [mekf.prepare_for(r, settings) for r in recs]
+    total = sum(len(r) for r in recs)
+    times = []
+    for seed in range(1, args.seeds + 1):
+        f = Fitness(prepared, settings, "broad", masks=masks)
+        space = SearchSpace.around(settings.tunable_vector(), 10.0, settings.TUNABLE)
+        result = run_ga(f, space, 50, 20, seed)
+        times.append(result.elapsed_s)
+        print(f"  tuning, seed {seed}: {result.elapsed_s:.1f} s, {f.evaluations} filter runs, best "
+              f"{result.best_fitness:.3f} deg (nominal {float(f(settings.tunable_vector())[0]):.3f})", flush=True)
+    print(f"tuning over five BROAD trials ({total:,} samples), population 50, 20 generations: "
+          f"median {np.median(times):.1f} s (range {min(times):.1f}-{max(times):.1f}) over {args.seeds} seeds")
+
+
+if __name__ == "__main__":
+    main()

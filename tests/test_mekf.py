@@ -1,0 +1,213 @@
+"""The MEKF (host/ahrs/mekf.py): its entry points agree, noise-free sensors as the oracle, no
+singular attitude, disturbances handled, and its settings; the tools select it with --filter."""
+
+import json
+import math
+import os
+import subprocess
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from firmware_emu.cli import simulate
+from firmware_emu.motion import EarthField
+from helpers import REPO, ideal_recording, script
+from host.ahrs import FILTERS, mekf
+from host.ahrs.magcal import fit_hard_iron
+from host.ahrs.metrics import attitude_errors
+from host.ahrs.quaternion import rotate
+from host.ahrs.settings import MekfSettings, SettingsError, read_mekf_settings, settings_from_dict, settings_toml
+from protocol.recording import MAG_FIELDS
+
+DEG = math.pi / 180
+NO_DECL = EarthField(declination_deg=0.0)
+S0 = MekfSettings(declination_rad=0.0)
+
+
+def settled(rec, after=0.3):
+    return np.arange(len(rec)) > after * len(rec)
+
+
+def test_step_batch_and_kernel_agree():
+    rec, _ = simulate("heading-wrap", 40.0, seed=5)
+    rec.gyro[500:503] = np.nan  # skipped
+    rec.fields_updated[1000:1400:2] &= ~np.uint16(MAG_FIELDS)
+    keep = np.ones(len(rec), bool)
+    keep[2000:2050] = False  # a 0.5 s gap, bridged
+    rec = rec[keep]
+    settings = replace(MekfSettings(declination_rad=5 * DEG), mag_hard_iron_gauss=fit_hard_iron(rec).offset_gauss)
+    est = mekf.run(rec, settings)
+    f = mekf.Online(settings)
+    fresh = rec.fresh(MAG_FIELDS)
+    steps = [f.step(t, g, a, m, fr) for t, g, a, m, fr in zip(rec.t_s, rec.gyro, rec.accel, rec.mag, fresh)]
+    np.testing.assert_allclose(np.array([s.q for s in steps]), est.q, atol=1e-12)
+    np.testing.assert_allclose(np.array([s.bias for s in steps]), est.bias, atol=1e-12)
+    np.testing.assert_array_equal(np.array([s.status for s in steps]), est.status)
+    assert f.counters == est.counters
+    assert est.counters["gyro_not_finite"] == 3 and est.counters["gaps_bridged"] == 1
+    m = mekf.prepare_for(rec, settings)
+    thetas = np.stack([settings.tunable_vector(), settings.tunable_vector() * 1.5])
+    kernel = mekf.evaluate(m, thetas, settings)
+    direct = attitude_errors(est.q, rec.truth_q)
+    for a, b in zip(kernel[0].error_deg().values(), direct.error_deg().values()):
+        assert a == pytest.approx(b, rel=1e-9)
+    for a, b in zip(kernel[0].rmse_deg().values(), direct.rmse_deg().values()):
+        assert a == pytest.approx(b, rel=1e-9)
+    other = mekf.run(rec, settings.with_tunables(thetas[1]))
+    assert kernel[1].total == pytest.approx(attitude_errors(other.q, rec.truth_q).total, rel=1e-9)
+    # the likelihood sums equal the batch diagnostics
+    sums = mekf.kernel_sums(m, thetas[0], settings, which=mekf.LIKELIHOOD)[0]
+    upd = np.isfinite(est.nis)
+    assert sums[mekf.N_ERRORS + 1] == pytest.approx(np.sum(est.nis[upd] + est.log_det_s[upd]), rel=1e-9)
+    assert sums[mekf.N_ERRORS + 2] == pytest.approx(np.sum(est.nis_dof[upd]), rel=1e-12)
+    assert mekf.compile_seconds("run") == 0.0  # compiled once per process
+
+
+@pytest.mark.parametrize("scenario", ["thesis", "heading-wrap"])
+def test_noise_free_sensors_give_the_truth(scenario):
+    rec = ideal_recording(scenario, duration_s=120.0, field=NO_DECL)
+    est = mekf.run(rec, S0)
+    e = attitude_errors(est.q, rec.truth_q, settled(rec, 0.05))
+    assert e.total < 0.01, e
+    np.testing.assert_allclose(est.bias[-1], 0.0, atol=1e-4)
+
+
+def test_a_constant_gyro_bias_is_estimated():
+    rec = ideal_recording("heading-wrap", duration_s=300.0, field=NO_DECL)
+    bias = np.radians([0.3, -0.2, 0.5])
+    rec.gyro = rec.gyro + bias
+    est = mekf.run(rec, S0)
+    np.testing.assert_allclose(np.degrees(est.bias[-3000:].mean(axis=0)), np.degrees(bias), atol=0.03)
+    assert attitude_errors(est.q, rec.truth_q, settled(rec)).total < 0.3
+
+
+@pytest.mark.parametrize("angles_deg", [(0, 90, 0), (0, -90, 40), (180, 0, 180), (179.9, 89.9, -179.9),
+                                        (-120, 60, 90)])
+def test_no_attitude_is_singular(angles_deg):
+    rec = ideal_recording(angles=tuple(np.radians(angles_deg)), duration_s=20.0, field=NO_DECL)
+    est = mekf.run(rec, S0)
+    assert np.isfinite(est.q).all()
+    assert attitude_errors(est.q, rec.truth_q).total < 0.01
+
+
+def test_tumbling_through_every_attitude():
+    """Fast turns about all three axes, through pitch +-90 and roll 180 again and again."""
+    from firmware_emu.motion import Scenario, kinematics
+    from protocol import Recording
+    from protocol.recording import IMU_FIELDS
+
+    def tumble(t):
+        return 2.0 * np.sin(0.7 * t), 1.6 * np.sin(0.45 * t + 0.3), 3.0 * np.sin(0.33 * t)
+    n = 6000
+    t_usec = np.round(np.arange(n) * 1e4).astype(np.int64)
+    k = kinematics(Scenario("tumble", "tumbling", tumble), t_usec * 1e-6, NO_DECL)
+    rec = Recording(time_usec=t_usec, gyro=k.omega_body, accel=k.specific_force, mag=k.field_body,
+                    temperature=np.full(n, 25.0), fields_updated=np.full(n, IMU_FIELDS, np.uint16),
+                    truth_q=k.q)
+    est = mekf.run(rec, S0)
+    assert attitude_errors(est.q, rec.truth_q).total < 0.05
+
+
+def _with_magnet(rec, start_s, stop_s, field_ned_gauss):
+    """A magnet beside the board between start and stop: a field offset fixed in NED."""
+    out = rec[np.arange(len(rec))]
+    t = out.t_s
+    near = (t >= start_s) & (t < stop_s)
+    from host.ahrs.quaternion import conjugate
+    out.mag[near] += rotate(conjugate(out.truth_q[near]), np.tile(field_ned_gauss, (near.sum(), 1)))
+    return out, near
+
+
+def test_a_magnetic_disturbance_cannot_tilt_the_estimate_and_is_rejected():
+    rec = ideal_recording("heading-wrap", duration_s=120.0, field=NO_DECL)
+    rec.gyro = rec.gyro + np.radians([0.0, 0.0, 0.05])
+    disturbed, near = _with_magnet(rec, 40.0, 55.0, [0.0, 0.25, 0.1])
+    est = mekf.run(disturbed, S0)
+    e = attitude_errors(est.q, rec.truth_q, near)
+    assert e.inclination < 0.05  # tilt untouched by the magnet
+    assert e.heading_broad < 1.0 and est.counters["mag_rejected_norm"] + est.counters["mag_rejected_dip"] > 1000
+    gullible = mekf.run(disturbed, replace(S0, mag_norm_gate=10.0, mag_dip_gate_rad=3.0))
+    g = attitude_errors(gullible.q, rec.truth_q, near)
+    assert g.heading_broad > 5 * e.heading_broad
+    assert g.inclination < 0.05  # even a filter that takes the disturbed field is not tilted by it
+    after = (rec.t_s > 70.0)
+    assert attitude_errors(est.q, rec.truth_q, after).total < 0.1  # recovered
+
+
+def test_linear_acceleration_is_averaged_out_of_the_tilt():
+    """Hard pushes back and forth (8 and 6 m/s^2, about 1 Hz) on a level board whose gyro bias
+    steps when they start: the raw specific force is far from g most of the time (a gate on it
+    leaves the tilt to the biased gyro), its low-passed version in NED is not."""
+    rec = ideal_recording(angles=(0.0, 0.0, 0.3), duration_s=60.0, field=NO_DECL)
+    t = rec.t_s
+    push = np.zeros((len(rec), 3))
+    push[:, 0] = 8.0 * np.sin(2 * np.pi * t) * (t > 10)
+    push[:, 1] = 6.0 * np.sin(2 * np.pi * 0.7 * t) * (t > 10)
+    from host.ahrs.quaternion import conjugate
+    rec.accel = rec.accel + rotate(conjugate(rec.truth_q), push)  # f = R^T (a - g)
+    rec.gyro = rec.gyro + np.radians([0.3, -0.3, 0.0]) * (t[:, None] > 10)
+    est = mekf.run(rec, S0)
+    raw = mekf.run(rec, replace(S0, accel_tau_s=1e-3))  # the force taken as it comes
+    e, e_raw = (attitude_errors(x.q, rec.truth_q, t > 15) for x in (est, raw))
+    assert raw.counters["accel_skipped_motion"] > 2000 and est.counters["accel_skipped_motion"] == 0
+    assert e.inclination < 0.5 * e_raw.inclination
+
+
+def test_rest_sharpens_the_bias():
+    """A board at rest with a gyro bias and noise: the rest detector measures the bias within
+    0.02 deg/s in 10 s; without it (threshold 0) the heading axis's bias is not learned at all
+    (the magnetometer only turns the heading, by design)."""
+    rec = ideal_recording(angles=(0.2, -0.1, 1.0), duration_s=30.0, field=NO_DECL)
+    rng = np.random.default_rng(2)
+    bias = np.radians([0.3, -0.2, 0.5])
+    rec.gyro = rec.gyro + bias + rng.normal(0, 0.05 * DEG, rec.gyro.shape)
+    rec.accel = rec.accel + rng.normal(0, 0.02, rec.accel.shape)
+    est = mekf.run(rec, S0)
+    lazy = mekf.run(rec, replace(S0, rest_gyro_rad_s=1e-9))
+    assert est.counters["rest_updates"] > 2500 and lazy.counters["rest_updates"] == 0
+    np.testing.assert_allclose(np.degrees(est.bias[1000:]), np.degrees(np.tile(bias, (2000, 1))), atol=0.02)
+    assert abs(np.degrees(lazy.bias[-1, 2] - bias[2])) > 0.1
+
+
+def test_settings_round_trip_and_bad_keys(tmp_path):
+    s = MekfSettings(accel_sigma_rad=0.7 * DEG, mag_hard_iron_gauss=(0.1, -0.2, 0.05), declination_rad=3 * DEG)
+    path = tmp_path / "m.toml"
+    path.write_text(settings_toml(s, "a comment"))
+    back = read_mekf_settings(path)
+    np.testing.assert_allclose(back.tunable_vector(), s.tunable_vector(), rtol=1e-12)
+    assert back == s
+    assert set(s.tunables_in_units()) == {t.name for t in mekf.TUNABLE} and len(mekf.TUNABLE) == 11
+    with pytest.raises(SettingsError, match="unknown key 'r_roll_deg'"):
+        settings_from_dict({"accelerometer": {"r_roll_deg": 1.0}}, "m.toml", MekfSettings)
+    with pytest.raises(SettingsError, match="accel_gate must be positive"):
+        MekfSettings(accel_gate=0.0)
+    assert FILTERS["mekf"] is mekf and mekf.Settings is MekfSettings
+
+
+def test_the_tools_select_it(tmp_path):
+    rec20 = os.path.join(REPO, "recordings", "thesis_20s.tlog")
+    proc = subprocess.run(script("razor-ahrs") + [rec20, "--filter", "mekf", "--json", str(tmp_path / "a.json")],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    r = json.load(open(tmp_path / "a.json"))
+    assert r["filter"] == "mekf" and r["error_deg"]["total"] < 2.0
+    proc = subprocess.run(script("razor-tune") + [rec20, "--filter", "mekf", "--fitness", "broad", "--doe",
+                                                  "--pop", "8", "--gens", "2", "--out", str(tmp_path / "t")],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    tuned = read_mekf_settings(tmp_path / "t" / "tuned.toml")
+    t = json.load(open(tmp_path / "t" / "tune.json"))
+    assert t["filter"] == "mekf" and set(t["doe"]["effects"]) == {x.name for x in mekf.TUNABLE}
+    assert t["best"]["fitness"] <= t["nominal"]["fitness"] + 1e-9
+    assert tuned.tunables_in_units() == pytest.approx(t["best"]["params"])
+    proc = subprocess.run(script("razor-view") + [rec20, "--filter", "mekf", "--save", str(tmp_path / "v.rrd")],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and (tmp_path / "v.rrd").stat().st_size > 100_000, proc.stderr
+    proc = subprocess.run(script("razor-ahrs") + [rec20, "--filter", "mekf", "--latitude", "45"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "no Earth-rate compensation" in proc.stderr
+    proc = subprocess.run(script("razor-ahrs") + [rec20, "--filter", "mekf", "--params",
+                                                  os.path.join(REPO, "recordings", "thesis_20s.json")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
