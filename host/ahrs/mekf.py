@@ -36,9 +36,10 @@ Measurements, each a scalar update on the 6 x 6 covariance:
   under ``rest_accel`` (relative) of g for ``rest_time_s``, the low-passed gyro is a measurement
   of the bias (three scalar updates), which sharpens the bias estimate at every pause.
 
-The propagation runs on every sample; the updates at most every ``update_period_s`` (every sample
-at 100 Hz, every third of BROAD's 285 Hz: successive low-passed measurements carry little new
-information, and the filter runs about twice as fast). After the updates the error state is
+The mean is propagated on every sample; the covariance (over the whole interval, with the
+attitude at its end) and the updates at most every ``update_period_s`` (every sample at 100 Hz,
+every third of BROAD's 285 Hz: successive low-passed measurements carry little new information,
+and the filter runs two to three times as fast). After the updates the error state is
 folded into q and b. A non-finite gyro sample is skipped; a
 time step <= 0 is skipped; a step longer than gap_s is bridged (no integration, the attitude
 covariance grows by the initial one). Everything is counted.
@@ -124,12 +125,21 @@ def _initialise(q, P, aux, coef, accel, mag, use_mag):
 
 
 @njit(**_STEP)
-def _predict(q, b, P, S, coef, w0, w1, w2, dt):
+def _predict(q, b, coef, w0, w1, w2, dt):
+    """The mean over one sample: the exact rotation, the bias's decay."""
     dq = q_from_rotvec(w0 * dt, w1 * dt, w2 * dt)
     n = q_normalise(q_mul((q[0], q[1], q[2], q[3]), dq))
     for k in range(4):
         q[k] = n[k]
-    R = _rot(q)
+    e = math.exp(-dt / coef[2])
+    for i in range(3):
+        b[i] *= e
+
+
+@njit(**_STEP)
+def _propagate(P, S, R, coef, dt):
+    """The covariance over dt, the time since its last propagation (the update period), with the
+    attitude R at its end."""
     e = math.exp(-dt / coef[2])
     # A = R P_bb (S[0:3, 0:3]), C = R P_ba (S[3:6, 0:3])
     for i in range(3):
@@ -155,7 +165,6 @@ def _predict(q, b, P, S, coef, w0, w1, w2, dt):
         for j in range(3):
             P[3 + i, 3 + j] *= e * e
         P[3 + i, 3 + i] += qb
-        b[i] *= e
 
 
 @njit(**_STEP)
@@ -236,13 +245,13 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
         for i in range(3):
             P[i, i] += coef[11] ** 2
         aux[12] = 0.0
-        _predict(q, b, P, S, coef, 0.0, 0.0, 0.0, dt)
+        _predict(q, b, coef, 0.0, 0.0, 0.0, dt)
         status |= BRIDGED
     else:
         w0 = 0.5 * (gyro[0] + aux[2]) - b[0]
         w1 = 0.5 * (gyro[1] + aux[3]) - b[1]
         w2 = 0.5 * (gyro[2] + aux[4]) - b[2]
-        _predict(q, b, P, S, coef, w0, w1, w2, dt)
+        _predict(q, b, coef, w0, w1, w2, dt)
     aux[2], aux[3], aux[4] = gyro[0], gyro[1], gyro[2]
     counts[1] += 1
     status |= PREDICTED
@@ -276,6 +285,7 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
         return status
     du = aux[16]
     aux[16] = 0.0
+    _propagate(P, S, R, coef, du)
 
     if tilt_ok:
         ln = math.sqrt(aux[13] ** 2 + aux[14] ** 2 + aux[15] ** 2)
