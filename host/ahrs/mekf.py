@@ -58,7 +58,8 @@ import numpy as np
 from numba import njit, prange
 
 from host.ahrs.estimate import Estimate, StepResult, errors_from_sums, reference
-from host.ahrs.measurement import HEADING, TILT, Measurements, measure, prepare
+from host.ahrs.measurement import (HEADING, TILT, Measurements, accel_tilt, measure, prepare,
+                                   tilt_compensated_heading)
 from host.ahrs.metrics import (BOTH, BROAD, LIKELIHOOD, N_ERRORS, THESIS, AttitudeErrors, broad_errors,
                                euler_errors)
 from host.ahrs.quaternion import euler_to_q, q_from_rotvec, q_mul, q_normalise, q_rotate, wrap_pi
@@ -104,14 +105,8 @@ def _rot(q):
 @njit(**_STEP)
 def _initialise(q, P, aux, coef, accel, mag, use_mag):
     """Attitude from the first usable specific force (and field); P from the initial deviations."""
-    fn = math.sqrt(accel[0] ** 2 + accel[1] ** 2 + accel[2] ** 2)
-    roll, pitch = math.atan2(-accel[1], -accel[2]), math.asin(max(-1.0, min(1.0, accel[0] / fn)))
-    heading = 0.0
-    if use_mag:
-        sr, cr, sp, cp = math.sin(roll), math.cos(roll), math.sin(pitch), math.cos(pitch)
-        hy = sr * mag[2] - cr * mag[1]
-        hx = cp * mag[0] + sp * (sr * mag[1] + cr * mag[2])
-        heading = math.atan2(hy, hx) + coef[13]
+    roll, pitch = accel_tilt(accel)
+    heading = tilt_compensated_heading(mag, roll, pitch, coef[13])[0] if use_mag else 0.0
     e = euler_to_q(roll, pitch, heading)
     for k in range(4):
         q[k] = e[k]
