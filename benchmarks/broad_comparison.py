@@ -1,7 +1,7 @@
 """Our filters against the open estimators on BROAD's real trials (Laidig, Caruso, Cereatti, Seel,
 "BROAD - A Benchmark for Robust Inertial Orientation Estimation", Data 6(7):72, 2021; CC BY 4.0).
 
-    python benchmarks/broad_comparison.py [--broad ../shared/datasets/broad] [--pop 50] [--gens 20]
+    python benchmarks/broad_comparison.py [--broad ../shared/datasets/broad] [--pop 50] [--gens 40]
                                           [--filters thesis,...] [--json OUT.json]
 
 Every trial is imported with ``razor-import broad`` and scored with BROAD's metric: the RMSE of
@@ -10,7 +10,7 @@ averaged over the trials. Run time is per 10,000 samples (our filters: compiled 
 excluded; the others: as their packages run them).
 
 Rows: each of our filters at its nominal point (the thesis's simulation design point) and tuned by
-``razor-tune --fitness broad`` with two-fold cross-validation: the trials are split in two halves
+``razor-tune --fitness broad`` (population 50, 40 generations) with two-fold cross-validation: the trials are split in two halves
 (alternate trials within the undisturbed and within the disturbed group), one parameter set is
 tuned on each half and scores only the other half's trials, so no trial is scored by parameters
 that saw it. Then VQF (9D, default parameters), x-io Fusion (package defaults, and its README's
@@ -72,7 +72,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--broad", default=DEFAULT_BROAD)
     ap.add_argument("--pop", type=int, default=50)
-    ap.add_argument("--gens", type=int, default=20)
+    ap.add_argument("--gens", type=int, default=40)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--filters", default=",".join(FILTERS))
     ap.add_argument("--json", metavar="OUT.json")

@@ -46,6 +46,7 @@ def test_step_batch_and_kernel_agree():
     np.testing.assert_array_equal(np.array([s.status for s in steps]), est.status)
     assert f.counters == est.counters
     assert est.counters["gyro_not_finite"] == 3 and est.counters["gaps_bridged"] == 1
+    assert est.bridged_s == pytest.approx(0.51, abs=0.005)
     m = mekf.prepare_for(rec, settings)
     thetas = np.stack([settings.tunable_vector(), settings.tunable_vector() * 1.5])
     kernel = mekf.evaluate(m, thetas, settings)

@@ -205,7 +205,8 @@ def _scalar_update(x, P, S, idx, sign, y, r, heading_only, diag):
 def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, mag_ok):
     """One sample. aux: 0 t_last, 1 initialised, 2-4 last gyro, 5 |m| reference, 6 dip reference
     (NaN: none yet), 7 disturbed seconds, 8-10 low-passed gyro, 11 low-passed |f|, 12 rest seconds,
-    13-15 the specific force in NED, low-passed with tau_a, 16 seconds since the last update."""
+    13-15 the specific force in NED, low-passed with tau_a, 16 seconds since the last update,
+    17 seconds bridged."""
     counts[0] += 1
     for k in range(N_DIAG):
         diag[k] = 0.0
@@ -237,6 +238,7 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
     aux[0] = t
     if dt > coef[14]:  # a gap: no integration over the unknown interval
         counts[12] += 1
+        aux[17] += dt
         for i in range(3):
             P[i, i] += coef[11] ** 2
         aux[12] = 0.0
@@ -358,7 +360,7 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
 @njit(**_JIT)
 def _new_state():
     """q, b, P, x (error state), S (scratch), aux, counts, diag of one filter."""
-    aux = np.zeros(17)
+    aux = np.zeros(18)
     aux[5] = np.nan
     aux[6] = np.nan
     return (np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), np.zeros((6, 6)), np.zeros(6),
@@ -392,7 +394,7 @@ def _run(coef, t, gyro, accel, mag, flags, q_out, bias_out, pdiag_out, diag_out,
     q, b, P, x, S, aux, counts, diag = _new_state()
     _run_loop(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, flags, q_out, bias_out,
               pdiag_out, diag_out, status_out)
-    return counts
+    return counts, aux[17]
 
 
 @njit(**_STEP)
@@ -531,13 +533,13 @@ def run(rec: Recording | Measurements, settings: MekfSettings = MekfSettings()) 
     status = np.zeros(n, np.uint8)
     coef = coefficients(settings)
     start = time.perf_counter()
-    counts = _run(coef, m.t_s, m.gyro, m.accel, m.mag, m.flags, q, bias, pdiag, diag, status)
+    counts, bridged = _run(coef, m.t_s, m.gyro, m.accel, m.mag, m.flags, q, bias, pdiag, diag, status)
     elapsed = time.perf_counter() - start
     dof = np.where(np.isfinite(diag[:, 0]), diag[:, 1], np.nan)
     return Estimate(filter=Online.name, t_s=m.t_s, q=q, bias=bias, p_diag=pdiag, nis=diag[:, 0],
                     nis_dof=dof, innovation=diag[:, 2:5], log_det_s=diag[:, 5], status=status,
                     counters=dict(zip(COUNTERS, (int(c) for c in counts))),
-                    bridged_s=0.0, heading_measured=m.heading_measured, elapsed_s=elapsed)
+                    bridged_s=float(bridged), heading_measured=m.heading_measured, elapsed_s=elapsed)
 
 
 def kernel_sums(m: Measurements, thetas, settings: MekfSettings = MekfSettings(), mask=None,
