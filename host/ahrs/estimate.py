@@ -1,14 +1,17 @@
 """What every filter in ``host.ahrs.FILTERS`` returns (``StepResult`` per sample, ``Estimate`` per
-run) and the arrays its compiled kernel scores against (``reference``, ``errors_from_sums``)."""
+run), the arrays its compiled kernel scores against (``reference``, ``errors_from_sums``), and its
+one-off compile (``compile_once``)."""
 
 from __future__ import annotations
 
+import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from host.ahrs.measurement import Measurements
-from host.ahrs.metrics import N_ERRORS, AttitudeErrors, rms_errors
+from host.ahrs.measurement import HEADING, TILT, Measurements
+from host.ahrs.metrics import BOTH, LIKELIHOOD, N_ERRORS, AttitudeErrors, rms_errors
 
 
 @dataclass(frozen=True)
@@ -68,3 +71,26 @@ def errors_from_sums(sums: np.ndarray, m: Measurements, mask=None) -> list[Attit
         raise ValueError("errors need a recording with ground truth")
     asked = int(reference(m, mask)[2].sum())
     return [rms_errors(row[:N_ERRORS], int(row[N_ERRORS]), asked) for row in sums]
+
+
+def compile_once(module, kind: str, done: dict) -> float:
+    """Load (from the on-disk cache) or compile a filter module's machine code for ``run``,
+    ``evaluate`` or ``step`` (``Online``) on a tiny input, once per process (``done`` remembers);
+    returns the seconds it took (0 once done), so that the filter's timings can exclude it."""
+    if kind in done:
+        return 0.0
+    start = time.perf_counter()
+    n = 3
+    m = Measurements(t_s=np.arange(n) * 0.01, gyro=np.zeros((n, 3)), accel=np.tile([0.0, 0, -9.8], (n, 1)),
+                     mag=np.tile([0.2, 0, 0.4], (n, 1)), flags=np.full(n, TILT | HEADING, np.uint8),
+                     angles=np.zeros((n, 3)), z4=np.tile([1.0, 0, 0, 0], (n, 1)), jac=np.zeros((n, 12)),
+                     truth_q=np.tile([1.0, 0, 0, 0], (n, 1)), declination_rad=0.0)
+    done[kind] = math.nan  # taken: the calls below time nothing twice
+    if kind == "run":
+        module.run(m)
+    elif kind == "step":
+        module.Online().step(0.0, m.gyro[0], m.accel[0], m.mag[0], True)
+    else:
+        module.kernel_sums(m, module.Settings().tunable_vector(), which=BOTH | LIKELIHOOD)
+    done[kind] = time.perf_counter() - start
+    return done[kind]

@@ -52,12 +52,13 @@ The entry points are those of every filter in ``host.ahrs.FILTERS``: ``Online(se
 from __future__ import annotations
 
 import math
+import sys
 import time
 
 import numpy as np
 from numba import njit, prange
 
-from host.ahrs.estimate import Estimate, StepResult, errors_from_sums, reference
+from host.ahrs.estimate import Estimate, StepResult, compile_once, errors_from_sums, reference
 from host.ahrs.measurement import (HEADING, TILT, Measurements, accel_tilt, measure, prepare,
                                    tilt_compensated_heading)
 from host.ahrs.metrics import (BOTH, BROAD, LIKELIHOOD, N_ERRORS, THESIS, AttitudeErrors, broad_errors,
@@ -501,25 +502,9 @@ _COMPILE_S: dict = {}
 
 
 def compile_seconds(kind: str = "run") -> float:
-    """Load or compile the machine code for ``run``, ``evaluate`` or ``step``, once per process;
-    the seconds it took (0 once done)."""
-    if kind in _COMPILE_S:
-        return 0.0
-    start = time.perf_counter()
-    n = 3
-    m = Measurements(t_s=np.arange(n) * 0.01, gyro=np.zeros((n, 3)), accel=np.tile([0.0, 0, -9.8], (n, 1)),
-                     mag=np.tile([0.2, 0, 0.4], (n, 1)), flags=np.full(n, TILT | HEADING, np.uint8),
-                     angles=np.zeros((n, 3)), z4=np.zeros((n, 4)), jac=np.zeros((n, 12)),
-                     truth_q=np.tile([1.0, 0, 0, 0], (n, 1)), declination_rad=0.0)
-    _COMPILE_S[kind] = math.nan
-    if kind == "run":
-        run(m)
-    elif kind == "step":
-        Online().step(0.0, m.gyro[0], m.accel[0], m.mag[0], True)
-    else:
-        kernel_sums(m, MekfSettings().tunable_vector(), which=BOTH | LIKELIHOOD)
-    _COMPILE_S[kind] = time.perf_counter() - start
-    return _COMPILE_S[kind]
+    """Load or compile the filter's machine code for ``run``, ``evaluate`` or ``step`` once per
+    process; the seconds it took (0 once done). Timings of the filter exclude it."""
+    return compile_once(sys.modules[__name__], kind, _COMPILE_S)
 
 
 def run(rec: Recording | Measurements, settings: MekfSettings = MekfSettings()) -> Estimate:

@@ -43,12 +43,13 @@ recording in parallel, returning their errors against truth: the tuner's fitness
 from __future__ import annotations
 
 import math
+import sys
 import time
 
 import numpy as np
 from numba import njit, prange
 
-from host.ahrs.estimate import Estimate, StepResult, errors_from_sums, reference
+from host.ahrs.estimate import Estimate, StepResult, compile_once, errors_from_sums, reference
 from host.ahrs.measurement import HEADING, TILT, Measurements, measure, prepare
 from host.ahrs.metrics import (BOTH, BROAD, LIKELIHOOD, N_ERRORS, THESIS, AttitudeErrors, broad_errors,
                                euler_errors)
@@ -695,25 +696,9 @@ _COMPILE_S: dict = {}
 
 
 def compile_seconds(kind: str = "run") -> float:
-    """Load (from the on-disk cache) or compile the filter's machine code for ``run``,
-    ``evaluate`` or ``step`` (``Online``), once per process; returns the seconds that took (0 once done). Timings of the
-    filter exclude it."""
-    if kind in _COMPILE_S:
-        return 0.0
-    start = time.perf_counter()
-    m = Measurements(t_s=np.array([0.0, 0.01]), gyro=np.zeros((2, 3)), accel=np.tile([0.0, 0, -9.8], (2, 1)),
-                     mag=np.tile([0.2, 0, 0.4], (2, 1)), flags=np.full(2, TILT | HEADING, np.uint8),
-                     angles=np.zeros((2, 3)), z4=np.tile([1.0, 0, 0, 0], (2, 1)), jac=np.zeros((2, 12)),
-                     truth_q=np.tile([1.0, 0, 0, 0], (2, 1)), declination_rad=0.0)
-    _COMPILE_S[kind] = math.nan  # taken: the calls below time nothing twice
-    if kind == "run":
-        run(m)
-    elif kind == "step":
-        Online().step(0.0, m.gyro[0], m.accel[0], m.mag[0], True)
-    else:
-        kernel_sums(m, ThesisSettings().tunable_vector(), which=BOTH | LIKELIHOOD)
-    _COMPILE_S[kind] = time.perf_counter() - start
-    return _COMPILE_S[kind]
+    """Load or compile the filter's machine code for ``run``, ``evaluate`` or ``step`` once per
+    process; the seconds it took (0 once done). Timings of the filter exclude it."""
+    return compile_once(sys.modules[__name__], kind, _COMPILE_S)
 
 
 def run(rec: Recording | Measurements, settings: ThesisSettings = ThesisSettings()) -> Estimate:
