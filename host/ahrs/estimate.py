@@ -65,6 +65,24 @@ def reference(m: Measurements, mask=None) -> tuple[np.ndarray, np.ndarray, np.nd
     return m.truth_q, m.truth_euler, counted
 
 
+def run_outputs(n: int, n_diag: int):
+    """The per-sample arrays a filter's batch run fills: q (n, 4), bias (n, 3), p_diag (n, 6),
+    diag (n, n_diag), status (n,)."""
+    return (np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 6)), np.empty((n, n_diag)),
+            np.zeros(n, np.uint8))
+
+
+def kernel_thetas(thetas, tunables, m: Measurements, which: int) -> np.ndarray:
+    """Parameter sets for a kernel as a (K, len(tunables)) C array; ValueError for the wrong width,
+    or for errors asked of a recording without truth."""
+    thetas = np.ascontiguousarray(np.atleast_2d(thetas), dtype=np.float64)
+    if thetas.shape[1] != len(tunables):
+        raise ValueError(f"thetas must have {len(tunables)} columns, got {thetas.shape}")
+    if which & BOTH and m.truth_q is None:
+        raise ValueError("errors against truth need a recording with ground truth")
+    return thetas
+
+
 def errors_from_sums(sums: np.ndarray, m: Measurements, mask=None) -> list[AttitudeErrors]:
     """A kernel's sums (K, N_SUMS) as one AttitudeErrors per parameter set."""
     if m.truth_q is None:

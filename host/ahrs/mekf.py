@@ -58,7 +58,8 @@ import time
 import numpy as np
 from numba import njit, prange
 
-from host.ahrs.estimate import Estimate, StepResult, compile_once, errors_from_sums, reference
+from host.ahrs.estimate import (Estimate, StepResult, compile_once, errors_from_sums, kernel_thetas,
+                                reference, run_outputs)
 from host.ahrs.measurement import (HEADING, TILT, Measurements, accel_tilt, measure, prepare,
                                    tilt_compensated_heading)
 from host.ahrs.metrics import (BOTH, BROAD, LIKELIHOOD, N_ERRORS, THESIS, AttitudeErrors, broad_errors,
@@ -512,10 +513,7 @@ def run(rec: Recording | Measurements, settings: MekfSettings = MekfSettings()) 
     m = rec if isinstance(rec, Measurements) else prepare_for(rec, settings)
     _check_prepared(m, settings)
     compile_seconds("run")
-    n = len(m)
-    q, bias = np.empty((n, 4)), np.empty((n, 3))
-    pdiag, diag = np.empty((n, 6)), np.empty((n, N_DIAG))
-    status = np.zeros(n, np.uint8)
+    q, bias, pdiag, diag, status = run_outputs(len(m), N_DIAG)
     coef = coefficients(settings)
     start = time.perf_counter()
     counts, bridged = _run(coef, m.t_s, m.gyro, m.accel, m.mag, m.flags, q, bias, pdiag, diag, status)
@@ -531,12 +529,8 @@ def kernel_sums(m: Measurements, thetas, settings: MekfSettings = MekfSettings()
                 which: int = BOTH) -> np.ndarray:
     """Each row of thetas (K, 10: the tunables in SI, TUNABLE order) over m in parallel: (K, N_SUMS)
     as thesis_ekf.kernel_sums (squared errors, samples counted, NIS + log det S, updates)."""
-    thetas = np.ascontiguousarray(np.atleast_2d(thetas), dtype=np.float64)
-    if thetas.shape[1] != len(TUNABLE):
-        raise ValueError(f"thetas must have {len(TUNABLE)} columns, got {thetas.shape}")
+    thetas = kernel_thetas(thetas, TUNABLE, m, which)
     _check_prepared(m, settings)
-    if which & BOTH and m.truth_q is None:
-        raise ValueError("errors against truth need a recording with ground truth")
     compile_seconds("evaluate")
     q_ref, euler_ref, counted = reference(m, mask)
     out = np.empty((thetas.shape[0], N_SUMS))
