@@ -9,12 +9,15 @@ the total, heading and inclination error angles over the movement samples (NaN t
 averaged over the trials. Run time is per 10,000 samples (our filters: compiled code, the compile
 excluded; the others: as their packages run them).
 
-Rows: each of our filters at its nominal point (the thesis's simulation design point) and tuned by
-``razor-tune --fitness broad`` (population 50, 40 generations) with two-fold cross-validation: the trials are split in two halves
-(alternate trials within the undisturbed and within the disturbed group), one parameter set is
-tuned on each half and scores only the other half's trials, so no trial is scored by parameters
-that saw it. Then VQF (9D, default parameters), x-io Fusion (package defaults, and its README's
-settings) and Madgwick (``ahrs``, default gain).
+Rows: each of our filters at its nominal point (its default settings) and tuned by ``razor-tune
+--fitness broad`` (population 50, 40 generations, the robust fitness and the physical limits) with
+two-fold cross-validation: the trials are split in two halves (alternate trials within the
+undisturbed and within the disturbed group), one parameter set is tuned on each half and scores
+only the other half's trials, so no trial is scored by parameters that saw it. Then VQF (9D,
+default parameters), x-io Fusion (package defaults, and its README's settings) and Madgwick
+(``ahrs``, default gain). Beside them, for each filter, the set tuned on all twenty trials against
+the nominal point per trial (a training figure: those trials are the ones it was tuned on) and the
+wall time of that twenty-trial razor-tune run.
 """
 
 import os
@@ -57,10 +60,9 @@ def folds(names, groups):
     return a, b
 
 
-def tune(module_name, train_paths, out, pop, gens, seed):
+def tune(module_name, train_paths, out, pop, gens, seed, *extra):
     argv = [tool("razor-tune"), train_paths[0], "--train", *train_paths[1:], "--filter", module_name,
-            "--fitness", "broad", "--declination", "0", "--pop", str(pop), "--gens", str(gens),
-            "--seed", str(seed), "--out", out]
+            "--fitness", "broad", "--pop", str(pop), "--gens", str(gens), "--seed", str(seed), "--out", out, *extra]
     t0 = time.perf_counter()
     proc = subprocess.run(argv, capture_output=True, text=True)
     if proc.returncode != 0:
@@ -126,6 +128,19 @@ def main():
                 for n in test:
                     est = module.run(recs[n], tuned)
                     score(f"{label.get(fname, fname)}, tuned (cross-validated)", n, est.q, est.elapsed_s)
+            toml, took = tune(fname, [paths[n] for n in names], os.path.join(tmp, f"tune-{fname}-all"),
+                              args.pop, args.gens, args.seed, "--cv", "2")
+            report = json.load(open(os.path.join(tmp, f"tune-{fname}-all", "tune.json")))
+            tuned = module.read_settings(os.path.join(tmp, f"tune-{fname}-all", "candidate.toml"))
+            everything = {}
+            for n in names:
+                est = module.run(recs[n], tuned)
+                everything[n] = attitude_errors(est.q, recs[n].truth_q, masks[n]).total
+            tuned_info[f"{fname} all"] = {"trained_on": names, "tuning_s": took, "ga_s": report["ga"]["elapsed_s"],
+                                          "params": tuned.tunables_in_units(), "total": everything,
+                                          "cv": report["cv"], "recommendation": report["recommendation"]}
+            print(f"  {fname}: tuned on all twenty in {took:.0f} s (its search {report['ga']['elapsed_s']:.0f} s)",
+                  flush=True)
         for row, fn in others.ESTIMATORS.items():
             for n in names:
                 t0 = time.perf_counter()
@@ -151,13 +166,41 @@ def main():
         print(f"| {n} | " + " | ".join(f"{results[r]['trials'][n]['total']:.2f}" for r in rows) + " |")
     vqf = "VQF 9D (defaults)"
     print("\none parameter set tuned on one fold, scored on the other fold's trials only (mean total, deg):\n")
+    print("| filter | tuned on | scored on | nominal | tuned | tuned better on | VQF (defaults), same trials |")
+    print("|---|---|---|---|---|---|---|")
     for fname in args.filters.split(","):
         row = f"{label.get(fname, fname)}, tuned (cross-validated)"
+        nominal_row = f"{label.get(fname, fname)}, nominal"
         for train, test, name in (("A", fold_b, "B"), ("B", fold_a, "A")):
-            ours = np.mean([results[row]["trials"][n]["total"] for n in test])
+            ours = [results[row]["trials"][n]["total"] for n in test]
+            nominal = [results[nominal_row]["trials"][n]["total"] for n in test]
             theirs = np.mean([results[vqf]["trials"][n]["total"] for n in test])
-            print(f"- {label.get(fname, fname)} tuned on fold {train}, scored on fold {name}: {ours:.2f}; "
-                  f"VQF on the same trials: {theirs:.2f}")
+            better = sum(o < m for o, m in zip(ours, nominal))
+            print(f"| {label.get(fname, fname)} | fold {train} | fold {name} | {np.mean(nominal):.2f} | "
+                  f"{np.mean(ours):.2f} | {better} of {len(test)} | {theirs:.2f} |")
+    print("\nthe set tuned on all twenty trials (training figures: it saw every one), total error (deg):\n")
+    fnames = args.filters.split(",")
+    print("| trial | " + " | ".join(f"{label.get(f, f)} nominal | {label.get(f, f)} tuned on all" for f in fnames) + " |")
+    print("|---" * (1 + 2 * len(fnames)) + "|")
+    for n in names:
+        cells = []
+        for f in fnames:
+            cells += [f"{results[f'{label.get(f, f)}, nominal']['trials'][n]['total']:.2f}",
+                      f"{tuned_info[f'{f} all']['total'][n]:.2f}"]
+        print(f"| {n} | " + " | ".join(cells) + " |")
+    cells = []
+    for f in fnames:
+        nominal = [results[f"{label.get(f, f)}, nominal"]["trials"][n]["total"] for n in names]
+        tuned = [tuned_info[f"{f} all"]["total"][n] for n in names]
+        cells += [f"{np.mean(nominal):.2f}", f"{np.mean(tuned):.2f} (better on {sum(t < m for t, m in zip(tuned, nominal))})"]
+    print("| mean | " + " | ".join(cells) + " |")
+    for f in fnames:
+        info = tuned_info[f"{f} all"]
+        cv = info["cv"]
+        print(f"- {label.get(f, f)}: `razor-tune --cv 2` over the twenty trials: {info['tuning_s']:.0f} s in all, "
+              f"the search over all twenty {info['ga_s']:.0f} s (population {args.pop}, {args.gens} generations); "
+              f"its own cross-validation: nominal {cv['nominal_mean']:.2f}, tuned {cv['tuned_mean']:.2f} deg, "
+              f"tuned better on {cv['better']} of {cv['recordings']}; its recommendation: {info['recommendation']}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"trials": names, "groups": groups, "folds": {"A": fold_a, "B": fold_b},

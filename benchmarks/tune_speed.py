@@ -39,7 +39,7 @@ def main():
     m = te.prepare_for(rec, settings)
     te.compile_seconds("run")
     te.compile_seconds("evaluate")
-    fitness = Fitness([m], settings)
+    fitness = Fitness([m], settings, worst_share=None)  # the thesis's fitness: degrees
     space = SearchSpace.around(settings.tunable_vector())
     times, results = [], []
     for seed in range(args.repeat):

@@ -49,7 +49,7 @@ def main():
     for seed in range(1, args.seeds + 1):
         train = te.prepare_for(simulate("thesis", 500.0, seed=seed)[0], settings)
         other = te.prepare_for(simulate("thesis", 500.0, seed=seed + 1000)[0], settings)
-        f = Fitness([train], settings)
+        f = Fitness([train], settings, worst_share=None)  # the thesis's fitness: degrees
         ga = run_ga(f, SearchSpace.around(nominal), args.pop, args.gens, seed)
         doe = screen(f, nominal)
         ga_doe = run_ga(f, SearchSpace.from_effects(nominal, doe.effects), args.pop, args.gens, seed)
@@ -84,7 +84,8 @@ def main():
     for label, m, objective in (("true truth", truth, "rmse"),
                                 ("smoothed reference (--reference smoothed)", te.prepare_for(smoothed, settings), "rmse"),
                                 ("innovation likelihood (--fitness nis)", te.prepare_for(bare, settings), "nis")):
-        result = run_ga(Fitness([m], settings, objective), SearchSpace.around(nominal), args.pop, args.gens, 1)
+        result = run_ga(Fitness([m], settings, objective, worst_share=None), SearchSpace.around(nominal),
+                        args.pop, args.gens, 1)
         print(f"  {label:45s} validation overall {overall(other, result.best, settings):.4f} deg "
               f"(nominal {overall(other, nominal, settings):.4f})")
 

@@ -10,6 +10,7 @@ import argparse
 import dataclasses
 import datetime as dt
 import json
+import math
 import os
 import shutil
 import signal
@@ -25,10 +26,12 @@ from firmware_emu.board import Board
 from firmware_emu.emulator import Emulator, parse_speed
 from firmware_emu.faults import parse_faults
 from firmware_emu.motion import SCENARIOS, kinematics
-from firmware_emu.sources import ReplaySource, SimSource
+from firmware_emu.sensor_model import SensorModel
+from firmware_emu.sources import SENSORS, ReplaySource, SimSource, default_sensor, sensor_by_name
 from protocol import Encoder, RazorError, Recording, codec, decode_all, params as param_table
 from protocol.codec import BOARD_COMPONENT, BOARD_SYSTEM, HOST_COMPONENT, HOST_SYSTEM
 from protocol.manifest import manifest_path, new_manifest, write_atomic, write_manifest
+from protocol.noise_model import read_noise_model
 from protocol.outputs import check_outputs, inputs_of
 from protocol.recording import HIGHRES_IMU
 
@@ -49,6 +52,8 @@ def _param_overrides(args) -> dict:
         out["IMU_GYRO_FSR"] = args.gyro_fsr
     if getattr(args, "accel_fsr", None) is not None:
         out["IMU_ACCEL_FSR"] = args.accel_fsr
+    if getattr(args, "dlpf", None) is not None:
+        out["IMU_DLPF_HZ"] = args.dlpf
     return out
 
 
@@ -56,7 +61,39 @@ def _add_sensor_options(ap) -> None:
     ap.add_argument("--rate", type=float, help="output data rate, Hz (default 100)")
     ap.add_argument("--gyro-fsr", type=float, metavar="DPS", help="gyro full scale, deg/s")
     ap.add_argument("--accel-fsr", type=float, metavar="G", help="accelerometer full scale, g")
+    ap.add_argument("--dlpf", type=float, metavar="HZ", help="the gyro's low-pass filter bandwidth, Hz (default 41)")
     ap.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    ap.add_argument("--sensor", choices=SENSORS,
+                    help="the sensor model: mpu9250 (a typical board) or thesis (the thesis's simulated "
+                         "sensor, table 5-1); default: thesis for the thesis scenario, else mpu9250")
+    ap.add_argument("--noise", metavar="noise.json",
+                    help="the gyro's and accelerometer's white noise and bias wander from this noise "
+                         "model (razor-noise's noise.json) instead of the scenario's")
+    ap.add_argument("--turn-on-bias", type=float, metavar="DEG_S",
+                    help="a fresh gyro turn-on bias for this power-on, each axis drawn from N(0, DEG_S) "
+                         "with --seed (default: the model's own fixed bias)")
+    ap.add_argument("--declination", type=float, metavar="DEG",
+                    help="the simulated place's magnetic declination (default 5)")
+
+
+def sensor_model(args, scenario_name: str) -> SensorModel:
+    """The sensor model --sensor, --noise, --turn-on-bias and --declination ask for."""
+    noise, bias, declination = (getattr(args, k, None) for k in ("noise", "turn_on_bias", "declination"))
+    model = sensor_by_name(getattr(args, "sensor", None) or default_sensor(scenario_name))
+    if noise is not None:
+        try:
+            model = model.with_noise(read_noise_model(noise), noise)
+        except ValueError as exc:
+            raise RazorError(str(exc)) from None
+    if bias is not None:
+        if not (math.isfinite(bias) and 0 <= bias <= 50):
+            raise RazorError(f"--turn-on-bias {bias:g}: give a standard deviation of 0-50 deg/s")
+        model = model.with_turn_on_bias(math.radians(bias), getattr(args, "seed", 0))
+    if declination is not None:
+        if not (math.isfinite(declination) and abs(declination) <= 180):
+            raise RazorError(f"--declination {declination:g}: give -180 to 180 degrees")
+        model = model.with_declination(declination)
+    return model
 
 
 # --- razor-emu ----------------------------------------------------------------------------------
@@ -99,7 +136,10 @@ def build_emulator(args) -> Emulator:
     if getattr(args, "replay", None):
         source = ReplaySource(Recording.from_tlog(args.replay), path=args.replay)
     else:
-        source = SimSource(args.sim, seed=args.seed)
+        if args.sim not in SCENARIOS:
+            raise RazorError(f"unknown scenario {args.sim!r}; choose one of {', '.join(SCENARIOS)}")
+        source = SimSource(args.sim, model=sensor_model(args, args.sim), seed=args.seed,
+                           sensor=getattr(args, "sensor", None))
     try:
         speed = parse_speed(args.speed)
     except ValueError as exc:
@@ -173,11 +213,12 @@ def sim_parser() -> argparse.ArgumentParser:
 
 
 def simulate(scenario: str, duration_s: float | None = None, *, seed: int = 0,
-             params: dict | None = None) -> tuple[Recording, dict]:
+             params: dict | None = None, model: SensorModel | None = None,
+             sensor: str | None = None) -> tuple[Recording, dict]:
     """A simulated Recording (with truth and device metadata) and its description: what the
     emulated board's firmware sends, read straight from its USB side (no pty), the stream on from
     boot; the device's HEARTBEAT, AUTOPILOT_VERSION and parameters are its own answers."""
-    source = SimSource(scenario, seed=seed)
+    source = SimSource(scenario, model=model, seed=seed, sensor=sensor)
     duration_s = source.scenario.default_duration_s if duration_s is None else duration_s
     if not duration_s > 0:
         raise RazorError(f"duration must be positive, not {duration_s:g}")
@@ -234,18 +275,21 @@ def sim_main(argv=None) -> int:
         for path in (out, manifest_path(out)):
             if os.path.exists(path) and not args.force:
                 raise RazorError(f"{path} exists: give --force to replace the recording, or choose another --out")
-        check_outputs([out, manifest_path(out)], replace_recordings=args.force)
+        check_outputs([out, manifest_path(out)], inputs_of(args.noise), replace_recordings=args.force)
         if args.scenario not in SCENARIOS:
             raise RazorError(f"unknown scenario {args.scenario!r}; choose one of {', '.join(SCENARIOS)}")
         start = dt.datetime.now(dt.timezone.utc)
         rec, description = simulate(args.scenario, args.duration, seed=args.seed,
-                                    params=_param_overrides(args))
+                                    params=_param_overrides(args), model=sensor_model(args, args.scenario),
+                                    sensor=args.sensor)
         rec.to_tlog(out, start_host_usec=int(start.timestamp() * 1e6))
         stop = dt.datetime.now(dt.timezone.utc)
         manifest = new_manifest(
             os.path.basename(out), start.isoformat(), complete=True, stop_reason="finished",
             stop_utc=stop.isoformat(), device=description["device"], params=description["params"],
-            samples_received=len(rec), emulator=description)
+            samples_received=len(rec), emulator=description,
+            site={"declination_deg": description["sensor_model"]["earth_field"]["declination_deg"],
+                  "hard_iron_gauss": list(description["sensor_model"]["mag"]["hard_iron_gauss"])})
         write_manifest(manifest_path(out), manifest)
     except (RazorError, OSError) as exc:
         return _fail("razor-sim", str(exc))

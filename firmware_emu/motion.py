@@ -123,6 +123,37 @@ def _vehicle(t):
     return roll, pitch, yaw
 
 
+def _paused_time(t, period_s: float):
+    """A time that stands still for about a fifth of every period: tau(t) with tau' =
+    (1 - cos(2 pi t / P))^3 / (5/2), whose mean is 1 and which stays below 0.5 % of its mean for
+    about 6 s of a 30 s period (the board rests there, as a hand puts it down). The integral is
+    closed-form: (1 - cos x)^3 = 5/2 - 15/4 cos x + 3/2 cos 2x - 1/4 cos 3x."""
+    x = 2 * np.pi * t / period_s
+    integral = 2.5 * x - 3.75 * np.sin(x) + 0.75 * np.sin(2 * x) - np.sin(3 * x) / 12.0
+    return integral * period_s / (2 * np.pi) / 2.5
+
+
+def handheld(seed: int) -> Scenario:
+    """A board turned by hand, different for every seed: roll up to about 50 deg and pitch up to
+    40, heading over the whole circle and back, rates up to about 150 deg/s, and a rest of about
+    6 s in every 20-40 s (put down, picked up again)."""
+    rng = np.random.default_rng([seed, 0x4A4E])
+    period = float(rng.uniform(20.0, 40.0))
+    pick = lambda amps, lo, hi: [(float(a), float(rng.uniform(lo, hi)), float(rng.uniform(0, 2 * np.pi)))  # noqa: E731
+                                 for a in amps]
+    roll_terms = pick(rng.uniform(5, 20, 3), 3.0, 25.0)
+    pitch_terms = pick(rng.uniform(4, 15, 3), 3.0, 25.0)
+    yaw_terms = pick(rng.uniform(20, 90, 3), 8.0, 60.0)
+    yaw0 = float(rng.uniform(-np.pi, np.pi))
+
+    def angles(t):
+        tau = _paused_time(np.asarray(t, dtype=np.float64), period)
+        return _sines(tau, roll_terms), _sines(tau, pitch_terms), yaw0 + _sines(tau, yaw_terms)
+
+    return Scenario("handheld", f"a board turned by hand, with rests (seed {seed})", angles,
+                    default_duration_s=300.0)
+
+
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
     Scenario("stationary", "the board at rest on a bench, slightly tilted", _stationary,
              default_duration_s=3600.0),
@@ -132,7 +163,14 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
              _heading_wrap, default_duration_s=300.0),
     Scenario("vehicle", "a car turning, accelerating and braking", _vehicle, _vehicle_velocity,
              default_duration_s=600.0),
+    handheld(0),
 )}
+SEEDED = {"handheld": handheld}  # scenarios whose motion is drawn from the run's seed
+
+
+def scenario_for(name: str, seed: int = 0) -> Scenario:
+    """The scenario by name (KeyError if unknown); a seeded one drawn for this seed."""
+    return SEEDED[name](seed) if name in SEEDED else SCENARIOS[name]
 
 
 def euler_to_quat(roll, pitch, yaw) -> np.ndarray:

@@ -17,7 +17,7 @@ distribution. Settings are frozen dataclasses in SI units; state lives in ``Sens
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.signal import lfilter
@@ -103,6 +103,45 @@ class SensorModel:
             mag=MagErrors(misalignment_deg=(0.5 / math.sqrt(3),) * 3),
             thermal=Thermal(warmup_degc=0.0, swing_degc=0.0),
         )
+
+
+    def with_noise(self, doc: dict, source: str = "noise.json") -> "SensorModel":
+        """This model with the gyro's and accelerometer's white noise and Gauss-Markov bias, and the
+        magnetometer's noise, taken from a measured noise model (razor-noise's noise.json: per axis,
+        the mean of the three axes; the magnetometer's from its heading noise over this field's
+        horizontal part); the rest (turn-on biases, temperature, hard iron) kept. ValueError names
+        what is missing."""
+        def triad(errors: TriadErrors, sensor: str, white_key: str, sigma_key: str, sigma_scale: float):
+            try:
+                axes = [doc[sensor][a] for a in "xyz"]
+                white = [float(a[white_key]) for a in axes]
+                sigma = [float(a[sigma_key]) * sigma_scale for a in axes]
+                tau = [float(a["gm_tau_s"]) for a in axes]
+            except (KeyError, TypeError, ValueError):
+                raise ValueError(f"{source}: not razor-noise's noise.json (needs {sensor} x, y, z with "
+                                 f"{white_key}, {sigma_key} and gm_tau_s)") from None
+            if not all(math.isfinite(v) and v > 0 for v in white + sigma + tau):
+                raise ValueError(f"{source}: the {sensor}'s noise figures must be positive numbers")
+            return replace(errors, white_density=float(np.mean(white)), gm_sigma=float(np.mean(sigma)),
+                           gm_tau_s=float(np.mean(tau)))
+
+        gyro = triad(self.gyro, "gyro", "white_noise_rad_s_rt_hz", "gm_sigma_deg_s", DEG)
+        accel = triad(self.accel, "accel", "white_noise_m_s2_rt_hz", "gm_sigma_m_s2", 1.0) if "accel" in doc else self.accel
+        mag = self.mag
+        heading = doc.get("heading_noise_deg")
+        if isinstance(heading, (int, float)) and math.isfinite(heading) and 0 <= heading < 90:
+            horizontal = self.earth_field.intensity_gauss * math.cos(math.radians(self.earth_field.inclination_deg))
+            mag = replace(mag, noise_gauss=math.radians(heading) * horizontal)
+        return replace(self, gyro=gyro, accel=accel, mag=mag)
+
+    def with_turn_on_bias(self, sigma_rad_s: float, seed: int) -> "SensorModel":
+        """This model with a gyro turn-on bias drawn per axis from N(0, sigma) for this power-on
+        (seed): what an MPU-9250 does every time it is switched on (up to several deg/s)."""
+        rng = np.random.default_rng([seed, 0x0B1A5])
+        return replace(self, gyro=replace(self.gyro, bias=tuple(float(v) for v in rng.normal(0.0, sigma_rad_s, 3))))
+
+    def with_declination(self, declination_deg: float) -> "SensorModel":
+        return replace(self, earth_field=replace(self.earth_field, declination_deg=float(declination_deg)))
 
 
 @dataclass(frozen=True)

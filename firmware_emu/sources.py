@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from firmware_emu.motion import SCENARIOS, Scenario
+from firmware_emu.motion import SCENARIOS, Scenario, scenario_for
 from firmware_emu.native import IMU_INPUT, MAG_INPUT, OWED_IMU, OWED_MAG, ChipConfig, NativeBoard
 from firmware_emu.sensor_model import SensorConfig, SensorModel, SensorSimulator
 from protocol import Recording, RazorError, params as param_table, sensors
@@ -26,18 +26,27 @@ class SourceError(RazorError):
     """An unknown scenario or an unusable replay recording."""
 
 
-def scenario(name: str) -> Scenario:
+def scenario(name: str, seed: int = 0) -> Scenario:
     try:
-        return SCENARIOS[name]
+        return scenario_for(name, seed)
     except KeyError:
         raise SourceError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}") from None
 
 
-# Board settings a scenario needs unless the user says otherwise. The thesis test uses a gyro
-# range whose quantisation (0.0076 deg/s at 250 deg/s) stays far below its 0.05 deg/s noise, and the
-# widest filter (184 Hz, above the 50 Hz Nyquist frequency of 100 Hz: no filtering, as its noise
-# figures are per sample).
-SCENARIO_PARAMS = {"thesis": {"IMU_GYRO_FSR": 250.0, "IMU_DLPF_HZ": 184.0}}
+# Board settings a sensor model needs unless the user says otherwise. The thesis's sensor (its
+# section 5.1 test) uses a gyro range whose quantisation (0.0076 deg/s at 250 deg/s) stays far below
+# its 0.05 deg/s noise, and the widest filter (184 Hz, above the 50 Hz Nyquist frequency of 100 Hz:
+# no filtering, as its noise figures are per sample).
+SENSOR_PARAMS = {"thesis": {"IMU_GYRO_FSR": 250.0, "IMU_DLPF_HZ": 184.0}}
+SENSORS = ("mpu9250", "thesis")  # the sensor models by name; the thesis scenario's is "thesis"
+
+
+def default_sensor(scenario_name: str) -> str:
+    return "thesis" if scenario_name == "thesis" else "mpu9250"
+
+
+def sensor_by_name(name: str) -> SensorModel:
+    return SensorModel.thesis() if name == "thesis" else SensorModel.mpu9250()
 
 
 def _times(native: NativeBoard, which: int, period: int, t0: int, count: int) -> np.ndarray:
@@ -78,11 +87,15 @@ class SimSource:
 
     kind = "sim"
 
-    def __init__(self, scenario_name: str, model: SensorModel | None = None, seed: int = 0):
-        self.scenario = scenario(scenario_name)
-        self.model = model or (SensorModel.thesis() if scenario_name == "thesis" else SensorModel.mpu9250())
+    def __init__(self, scenario_name: str, model: SensorModel | None = None, seed: int = 0,
+                 sensor: str | None = None):
+        """sensor: the name of the model's kind (SENSORS), which sets the board's defaults;
+        model: that model, changed (default: the named one)."""
+        self.scenario = scenario(scenario_name, seed)
+        sensor = sensor or default_sensor(scenario_name)
+        self.model = model or sensor_by_name(sensor)
         self.seed = seed
-        self.default_params = dict(SCENARIO_PARAMS.get(scenario_name, {}))
+        self.default_params = dict(SENSOR_PARAMS.get(sensor, {}))
         self._sim = SensorSimulator(self.scenario, self.model, seed)
 
     def attach(self, native: NativeBoard) -> None:

@@ -42,6 +42,7 @@ SCHEMA: dict[str, tuple[tuple[type, ...], bool]] = {
     "sessions": ((list,), False),
     "provenance": ((dict,), False),  # imported recordings: dataset, source, licence, citation
     "score_mask": ((dict,), False),  # the samples that count in the error: segments of device time
+    "site": ((dict,), False),  # where it was recorded: declination_deg (magnetic north east of true)
 }
 
 

@@ -24,7 +24,7 @@ def test_program_on_a_shipped_recording(tmp_path):
                                                   str(tmp_path / "est.csv")],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    assert "RMSE (deg)" in proc.stdout and "declination 5 deg from the simulated field" in proc.stderr
+    assert "RMSE (deg)" in proc.stdout and "declination 5 deg from the recording" in proc.stderr
     result = json.loads(out.read_text())
     assert result["filter"] == "thesis" and result["samples"] == 2000
     assert set(result["rmse_deg"]) == {"roll", "pitch", "heading", "overall"}
@@ -142,3 +142,37 @@ def test_bad_input_gets_one_line_and_exit_2(tmp_path, setup, message):
 def _write(path, data: bytes) -> str:
     path.write_bytes(data)
     return str(path)
+
+
+def test_a_place_s_declination_comes_with_the_recording(tmp_path):
+    """A parameter file's declination does not override the recording's own (its manifest's site);
+    the command line does; each choice that overrides or assumes one says so in one line."""
+    rec_path = tmp_path / "r.tlog"
+    subprocess.run(script("razor-sim") + ["heading-wrap", "--duration", "30", "--declination", "0", "--seed", "3",
+                                          "--out", str(rec_path)], check=True, capture_output=True)
+    params = tmp_path / "p.toml"
+    params.write_text("[gyro_bias]\ngm_tau_s = [100, 100, 100]\ngm_sigma_deg_s = [0.01, 0.01, 0.01]\n"
+                      "[measurement]\nr_roll_deg = 0.5\nr_pitch_deg = 0.5\nr_heading_deg = 0.5\n"
+                      "[sensor]\ngyro_white_deg_s_rt_hz = [0.005, 0.005, 0.005]\n[filter]\ndeclination_deg = 5.0\n")
+
+    def run(*args):
+        out = tmp_path / "o.json"
+        proc = subprocess.run(script("razor-ahrs") + [str(rec_path), "--json", str(out), *args],
+                              capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        notes = [line for line in proc.stderr.splitlines() if "declination" in line]
+        return json.loads(out.read_text()), notes
+
+    own, notes = run("--params", str(params))
+    assert own["settings"]["declination_deg"] == 0.0
+    assert notes == [f"razor-ahrs: note: declination 0 deg from the recording, not the 5 deg of {params} "
+                     "(a place's declination comes with its recording)"]
+    given, notes = run("--params", str(params), "--declination", "3")
+    assert given["settings"]["declination_deg"] == pytest.approx(3.0)
+    assert notes == ["razor-ahrs: note: the recording says declination 0 deg; using the 3 deg given by --declination"]
+    os.unlink(tmp_path / "r.json")  # a recording from elsewhere: nothing says where it was made
+    assumed, notes = run("--params", str(params))
+    assert assumed["settings"]["declination_deg"] == pytest.approx(5.0)
+    assert notes == [f"razor-ahrs: note: the recording does not say its declination: assuming the 5 deg of "
+                     f"{params} (give --declination DEG for this place)"]
+    assert own["error_deg"]["total"] < assumed["error_deg"]["total"]

@@ -77,6 +77,7 @@ def test_import_round_trips_truth_frames_and_mask(tmp_path):
     assert prov["licence"] == "CC BY 4.0" and "Laidig" in prov["citation"]
     assert prov["truth_coverage"]["all"] == pytest.approx(1940 / 2000)
     assert prov["truth_coverage"]["longest_dropout_s"] == pytest.approx(60 / 285.714, rel=1e-3)
+    assert manifest["site"] == {"declination_deg": 0.0}  # the truth's heading is magnetic
 
 
 def test_import_reports_long_truth_dropouts_while_moving(tmp_path):

@@ -157,7 +157,8 @@ def test_linear_acceleration_is_averaged_out_of_the_tilt():
 
 def test_rest_sharpens_the_bias():
     """A board at rest with a gyro bias and noise: the rest detector measures the bias within
-    0.02 deg/s in 10 s; without it (threshold 0) the heading axis's bias is not learned at all
+    0.02 deg/s in 10 s; without it (an accelerometer threshold of 0: never at rest; the gyro's
+    threshold alone is widened by the bias's own uncertainty) the heading axis's bias is not learned at all
     (the magnetometer only turns the heading, by design)."""
     rec = ideal_recording(angles=(0.2, -0.1, 1.0), duration_s=30.0, field=NO_DECL)
     rng = np.random.default_rng(2)
@@ -165,7 +166,7 @@ def test_rest_sharpens_the_bias():
     rec.gyro = rec.gyro + bias + rng.normal(0, 0.05 * DEG, rec.gyro.shape)
     rec.accel = rec.accel + rng.normal(0, 0.02, rec.accel.shape)
     est = mekf.run(rec, S0)
-    lazy = mekf.run(rec, replace(S0, rest_gyro_rad_s=1e-9))
+    lazy = mekf.run(rec, replace(S0, rest_accel=1e-9))
     assert est.counters["rest_updates"] > 2500 and lazy.counters["rest_updates"] == 0
     np.testing.assert_allclose(np.degrees(est.bias[1000:]), np.degrees(np.tile(bias, (2000, 1))), atol=0.02)
     assert abs(np.degrees(lazy.bias[-1, 2] - bias[2])) > 0.1
@@ -178,7 +179,7 @@ def test_settings_round_trip_and_bad_keys(tmp_path):
     back = read_mekf_settings(path)
     np.testing.assert_allclose(back.tunable_vector(), s.tunable_vector(), rtol=1e-12)
     assert back == s
-    assert set(s.tunables_in_units()) == {t.name for t in mekf.TUNABLE} and len(mekf.TUNABLE) == 11
+    assert set(s.tunables_in_units()) == {t.name for t in mekf.TUNABLE} and len(mekf.TUNABLE) == 12
     with pytest.raises(SettingsError, match="unknown key 'r_roll_deg'"):
         settings_from_dict({"accelerometer": {"r_roll_deg": 1.0}}, "m.toml", MekfSettings)
     with pytest.raises(SettingsError, match="accel_gate must be positive"):
@@ -212,3 +213,31 @@ def test_the_tools_select_it(tmp_path):
                                                   os.path.join(REPO, "recordings", "thesis_20s.json")],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
+
+
+def test_a_turning_board_is_never_at_rest():
+    """A board turning steadily at 2.5 deg/s, quiet sensors, a 1 deg/s turn-on bias not yet known: with the
+    rest threshold at its upper limit (1 deg/s) no sample is taken for rest, so the turn never becomes
+    "bias"; at 0.2 deg/s the board on the bench next to it is at rest within seconds."""
+    def yaw(t):
+        z = np.zeros_like(t)
+        return z + 0.1, z - 0.05, np.radians(2.5) * t
+
+    from firmware_emu.motion import Scenario, kinematics
+
+    t = np.arange(0, 60.0, 0.01)
+    k = kinematics(Scenario("turn", "a slow steady turn", yaw), t, NO_DECL)
+    rng = np.random.default_rng(3)
+    fields = np.full(len(t), 0xFFFF, np.uint16)
+    from protocol import Recording
+
+    limit = next(x for x in mekf.TUNABLE if x.name == "rest_gyro_deg_s").limits[1]
+    s = replace(S0, rest_gyro_rad_s=math.radians(limit))
+    turning = Recording(time_usec=np.round(t * 1e6).astype(np.int64),
+                        gyro=k.omega_body + np.radians([0.6, -0.5, 0.55]) + rng.normal(0, 0.01 * DEG, (len(t), 3)),
+                        accel=k.specific_force, mag=k.field_body, temperature=np.full(len(t), 25.0),
+                        fields_updated=fields, truth_q=k.q)
+    assert mekf.run(turning, s).counters["rest_updates"] == 0
+    still = ideal_recording(angles=(0.1, -0.05, 0.0), duration_s=60.0, field=NO_DECL)
+    still.gyro = still.gyro + np.radians([0.6, -0.5, 0.55])
+    assert mekf.run(still, s).counters["rest_updates"] > 3000

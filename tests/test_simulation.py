@@ -171,3 +171,57 @@ def test_razor_sim_writes_a_self_describing_tlog_with_truth(tmp_path):
     manifest = json.loads((tmp_path / "t.json").read_text())
     assert manifest["emulator"]["source"] == {"kind": "sim", "scenario": "heading-wrap", "seed": 2}
     assert manifest["samples_received"] == 1500 and manifest["complete"]
+
+
+def test_handheld_is_drawn_from_the_seed_and_rests():
+    """A new motion for every seed, with rests where the board is still (rate below 0.3 deg/s for
+    about a fifth of the time) and turns up to 100-200 deg/s in between."""
+    from firmware_emu.motion import scenario_for
+
+    t = np.arange(0.0, 300.0, 0.01)
+    runs = [kinematics(scenario_for("handheld", seed), t) for seed in (1, 2)]
+    assert not np.allclose(runs[0].q, runs[1].q)
+    np.testing.assert_array_equal(kinematics(scenario_for("handheld", 1), t).q, runs[0].q)  # reproducible
+    for k in runs:
+        rate = np.degrees(np.linalg.norm(k.omega_body, axis=1))
+        assert 0.15 < np.mean(rate < 0.3) < 0.45 and 80 < rate.max() < 250
+
+
+def test_razor_sim_noise_model_turn_on_bias_and_declination(tmp_path):
+    """--noise sets the gyro's and accelerometer's white noise and bias wander (the mean of the axes)
+    and the magnetometer's noise from the heading noise; --turn-on-bias draws a new gyro bias per
+    seed; --declination is the simulated field's and the manifest's site."""
+    noise = tmp_path / "noise.json"
+    gyro = {"white_noise_rad_s_rt_hz": math.radians(0.02), "gm_sigma_deg_s": 0.03, "gm_tau_s": 200.0}
+    acc = {"white_noise_m_s2_rt_hz": 0.001, "gm_sigma_m_s2": 0.002, "gm_tau_s": 400.0}
+    noise.write_text(json.dumps({"gyro": {a: gyro for a in "xyz"}, "accel": {a: acc for a in "xyz"},
+                                 "heading_noise_deg": 0.5}))
+    biases = []
+    for seed in (1, 2):
+        out = tmp_path / f"s{seed}.tlog"
+        run = subprocess.run(script("razor-sim") + ["handheld", "--out", str(out), "--duration", "20", "--seed",
+                                                    str(seed), "--noise", str(noise), "--turn-on-bias", "2",
+                                                    "--declination", "-12.5"],
+                             capture_output=True, text=True, timeout=120)
+        assert run.returncode == 0, run.stderr
+        manifest = json.loads((tmp_path / f"s{seed}.json").read_text())
+        model = manifest["emulator"]["sensor_model"]
+        assert model["gyro"]["white_density"] == pytest.approx(math.radians(0.02))
+        assert model["gyro"]["gm_sigma"] == pytest.approx(math.radians(0.03)) and model["gyro"]["gm_tau_s"] == 200.0
+        assert model["accel"]["white_density"] == pytest.approx(0.001) and model["accel"]["gm_tau_s"] == 400.0
+        horizontal = 0.5 * math.cos(math.radians(60.0))
+        assert model["mag"]["noise_gauss"] == pytest.approx(math.radians(0.5) * horizontal)
+        assert manifest["site"]["declination_deg"] == -12.5 and model["earth_field"]["declination_deg"] == -12.5
+        assert manifest["site"]["hard_iron_gauss"] == model["mag"]["hard_iron_gauss"]
+        biases.append(model["gyro"]["bias"])
+    assert biases[0] != biases[1] and max(abs(np.degrees(biases[0]))) < 10
+    bad = noise.with_name("bad.json")
+    bad.write_text('{"gyro": {"x": {}}}')
+    for args, message in ((["--noise", str(bad)], "not razor-noise's noise.json"),
+                          (["--noise", str(tmp_path / "none.json")], "cannot read"),
+                          (["--turn-on-bias", "-1"], "--turn-on-bias -1"),
+                          (["--declination", "200"], "--declination 200")):
+        run = subprocess.run(script("razor-sim") + ["thesis", "--out", str(tmp_path / "x.tlog"), "--duration", "5",
+                                                    *args], capture_output=True, text=True, timeout=120)
+        assert run.returncode == 2 and message in run.stderr and "Traceback" not in run.stderr
+        assert not (tmp_path / "x.tlog").exists()

@@ -3,6 +3,7 @@ cluster the test starts), the smoothed reference, and razor-tune end to end."""
 
 import json
 import math
+import os
 import subprocess
 
 import numpy as np
@@ -12,12 +13,12 @@ from firmware_emu.cli import simulate
 from helpers import ideal_recording, script
 from host.ahrs import thesis_ekf as te
 from host.ahrs.metrics import attitude_errors
-from host.ahrs.settings import TUNABLE, ThesisSettings, read_settings
+from host.ahrs.settings import TUNABLE, MekfSettings, ThesisSettings, read_settings
 from host.tuning.doe import design, lenth, main_effects, screen
 from host.tuning.fitness import Fitness
 from host.tuning.ga import run_ga
 from host.tuning.reference import smoothed_reference
-from host.tuning.space import SearchSpace, TuningError
+from host.tuning.space import SearchSpace, TuningError, noise_floor
 
 SETTINGS = ThesisSettings(declination_rad=math.radians(5.0))
 NOMINAL = SETTINGS.tunable_vector()
@@ -63,7 +64,7 @@ def test_lenth_flags_the_one_large_effect():
 
 
 def test_screening_runs_the_design_around_the_nominal_point(short_sim):
-    f = Fitness([short_sim], SETTINGS)
+    f = Fitness([short_sim], SETTINGS, worst_share=None)
     s = screen(f, NOMINAL, "fractional", 2.0)
     assert s.thetas.shape == (32, 9) and f.evaluations == 32
     np.testing.assert_allclose(s.thetas / NOMINAL, 2.0 ** s.coded)
@@ -92,6 +93,44 @@ def test_bounds_rule_and_bad_bounds():
     assert narrowed.in_units()["r_roll_deg"] == pytest.approx([0.4, 0.6])
 
 
+def test_no_search_leaves_the_physical_limits():
+    """The MEKF's rest detector: at most 1 deg/s and 5 % of g however wide the span, and a GA whose
+    optimum lies beyond stops at the limit; a nominal point outside the limits stays searchable."""
+    s = MekfSettings()
+    space = SearchSpace.around(s.tunable_vector(), 100.0, s.TUNABLE)
+    bounds = space.in_units()
+    assert bounds["rest_gyro_deg_s"][1] == pytest.approx(1.0) and bounds["rest_accel"][1] == pytest.approx(0.05)
+    assert all(t.limits[0] <= bounds[t.name][0] and bounds[t.name][1] <= t.limits[1] for t in s.TUNABLE)
+    i = [t.name for t in s.TUNABLE].index("rest_gyro_deg_s")
+    seen = []
+
+    def wants_it_large(thetas):
+        seen.append(thetas[:, i].copy())
+        return -thetas[:, i]
+
+    result = run_ga(wants_it_large, space, pop=12, gens=15, seed=0)
+    assert 0.95 < math.degrees(result.best[i]) <= 1.0 + 1e-9
+    assert math.degrees(np.concatenate(seen).max()) <= 1.0 + 1e-9  # no member ever beyond
+    odd = s.tunable_vector()
+    odd[i] = math.radians(3.0)  # a user's nominal point beyond the limit
+    assert SearchSpace.around(odd, 10.0, s.TUNABLE).in_units()["rest_gyro_deg_s"] == pytest.approx([0.3, 3.0])
+
+
+def test_the_noise_model_is_a_floor():
+    doc = {"gyro": {a: {"white_noise_rad_s_rt_hz": math.radians(w), "gm_sigma_deg_s": g}
+                    for a, w, g in zip("xyz", (0.004, 0.006, 0.005), (0.02, 0.001, 0.005))}}
+    thesis = noise_floor(doc, TUNABLE)
+    assert thesis == pytest.approx({"gm_sigma_x_deg_s": 0.02, "gm_sigma_y_deg_s": 0.001, "gm_sigma_z_deg_s": 0.005})
+    mekf_floor = noise_floor(doc, MekfSettings.TUNABLE)
+    assert mekf_floor == pytest.approx({"gyro_noise_deg_s_rt_hz": 0.004, "bias_sigma_deg_s": 0.001})
+    space = SearchSpace.around(NOMINAL, 10.0).with_floor(thesis)
+    units = space.in_units()
+    assert units["gm_sigma_x_deg_s"][0] == pytest.approx(0.02)  # above the nominal 0.01: nominal raised
+    assert space.nominal[3] == pytest.approx(math.radians(0.02)) and units["gm_sigma_y_deg_s"][0] == pytest.approx(0.001)
+    with pytest.raises(TuningError, match="not a noise model"):
+        noise_floor({"accel": {}}, TUNABLE)
+
+
 def test_ga_finds_the_minimum_of_a_known_function_and_is_reproducible():
     target = NOMINAL * np.array([3.0, 0.5, 2.0, 1.5, 0.3, 4.0, 0.7, 1.2, 2.5])
 
@@ -113,7 +152,7 @@ def test_ga_finds_the_minimum_of_a_known_function_and_is_reproducible():
 
 
 def test_ga_beats_the_nominal_point_on_the_thesis_simulation(short_sim):
-    f = Fitness([short_sim], SETTINGS)
+    f = Fitness([short_sim], SETTINGS, worst_share=None)
     result = run_ga(f, SearchSpace.around(NOMINAL), pop=12, gens=6, seed=1)
     nominal = f(NOMINAL)[0]
     assert result.best_fitness < 0.8 * nominal
@@ -129,22 +168,54 @@ def test_fitness_is_the_mean_over_recordings_and_nis_needs_no_truth(short_sim):
     rec2, _ = simulate("thesis", 60.0, seed=12)
     m2 = te.prepare_for(rec2, SETTINGS)
     thetas = np.stack([NOMINAL, NOMINAL * 2])
-    both = Fitness([short_sim, m2], SETTINGS)(thetas)
-    one, two = Fitness([short_sim], SETTINGS)(thetas), Fitness([m2], SETTINGS)(thetas)
+    both = Fitness([short_sim, m2], SETTINGS, worst_share=None)(thetas)
+    one, two = (Fitness([m], SETTINGS, worst_share=None)(thetas) for m in (short_sim, m2))
     np.testing.assert_allclose(both, (one + two) / 2, rtol=1e-12)
-    broad = Fitness([short_sim], SETTINGS, "broad")(thetas)
+    broad = Fitness([short_sim], SETTINGS, "broad", worst_share=None)(thetas)
     expected = [attitude_errors(te.run(short_sim, SETTINGS.with_tunables(t)).q, short_sim.truth_q).total
                 for t in thetas]
     np.testing.assert_allclose(broad, expected, rtol=1e-9)
     rec2.truth_q = None
-    nis = Fitness([te.prepare_for(rec2, SETTINGS)], SETTINGS, "nis")(thetas)
+    nis = Fitness([te.prepare_for(rec2, SETTINGS)], SETTINGS, "nis", worst_share=None)(thetas)
     assert np.all(np.isfinite(nis))
+
+
+def test_robust_fitness_is_the_log_ratio_mean_plus_a_share_of_the_worst(short_sim):
+    """Oracle: each recording's error from a plain filter run, then mean(ln(f / f_nominal)) + W max(...)."""
+    rec2, _ = simulate("heading-wrap", 60.0, seed=13)
+    s2 = ThesisSettings(declination_rad=math.radians(5.0))
+    recs = [short_sim, te.prepare_for(rec2, s2)]
+    thetas = np.stack([NOMINAL, NOMINAL * 0.5, NOMINAL * np.r_[np.ones(6) * 3, np.ones(3) * 0.3]])
+
+    def error(m, theta):
+        return attitude_errors(te.run(m, SETTINGS.with_tunables(theta)).q, m.truth_q).total
+
+    f0 = np.array([error(m, NOMINAL) for m in recs])
+    per = np.array([[error(m, t) for t in thetas] for m in recs])
+    rel = np.log(per / f0[:, None])
+    for share in (0.0, 0.5, 2.0):
+        got = Fitness(recs, SETTINGS, "broad", worst_share=share)(thetas)
+        np.testing.assert_allclose(got, rel.mean(axis=0) + share * rel.max(axis=0), rtol=1e-9, atol=1e-12)
+    assert Fitness(recs, SETTINGS, "broad")(NOMINAL)[0] == pytest.approx(0.0, abs=1e-12)  # nominal: 0
+    with pytest.raises(TuningError, match="share"):
+        Fitness(recs, SETTINGS, worst_share=-1.0)
+
+
+def test_each_recording_is_scored_with_its_own_site(short_sim):
+    """A recording made at declination -10 deg, scored with its own site, is the plain filter run with
+    that declination, whatever the shared settings say."""
+    rec, _ = simulate("heading-wrap", 60.0, seed=14)
+    site = ThesisSettings(declination_rad=math.radians(-10.0))
+    m = te.prepare_for(rec, site)
+    got = Fitness([m], ThesisSettings(), "broad", worst_share=None, per_recording=[site])(NOMINAL)[0]
+    expected = attitude_errors(te.run(rec, site).q, rec.truth_q).total
+    assert got == pytest.approx(expected, rel=1e-9)
 
 
 def test_a_diverging_parameter_set_gets_a_large_fitness(short_sim):
     bad = NOMINAL.copy()
     bad[6:] = 1e-12  # R of a trillionth of a radian: the update blows up
-    value = Fitness([short_sim], SETTINGS)(bad)[0]
+    value = Fitness([short_sim], SETTINGS, worst_share=None)(bad)[0]
     assert np.isfinite(value)
 
 
@@ -154,12 +225,12 @@ def test_dask_cluster_gives_the_local_result(short_sim):
                                        dashboard_address=None)
     try:
         thetas = NOMINAL * np.exp(np.random.default_rng(0).uniform(-1, 1, (6, 9)))
-        remote = Fitness([short_sim], SETTINGS, dask_address=cluster.scheduler_address)
+        remote = Fitness([short_sim], SETTINGS, dask_address=cluster.scheduler_address, worst_share=None)
         try:
             got = remote(thetas)
         finally:
             remote.close()
-        np.testing.assert_allclose(got, Fitness([short_sim], SETTINGS)(thetas), rtol=1e-12)
+        np.testing.assert_allclose(got, Fitness([short_sim], SETTINGS, worst_share=None)(thetas), rtol=1e-12)
     finally:
         cluster.close()
 
@@ -200,26 +271,86 @@ def test_razor_tune_end_to_end(sims):
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     assert "GA with DoE" in proc.stdout and "nominal" in proc.stdout
-    assert "2 training recording(s)" in proc.stdout
+    assert "2 training recording(s)" in proc.stdout and "held out (validation)" in proc.stdout
     result = json.loads((out / "tune.json").read_text())
     assert len(result["train"]) == 2
-    for key in ("nominal", "best", "history", "doe", "validation", "evaluations", "elapsed_s"):
+    for key in ("nominal", "best", "history", "doe", "validation", "evaluations", "elapsed_s", "recommendation"):
         assert key in result
     assert set(result["best"]["params"]) == {t.name for t in TUNABLE}
     assert len(result["history"]) == 4 and set(result["history"][0]) == {"generation", "best", "mean", "worst"}
-    assert result["evaluations"] == 2 * (1 + 10 * 4 + 32 + 10 * 4)  # runs on each training recording
+    # runs on each training recording: the nominal point once for the ratios, then the fitness calls
+    assert result["evaluations"] == 2 * (1 + 1 + 10 * 4 + 32 + 10 * 4)
+    assert result["nominal"]["fitness"] == 0.0 and result["best"]["fitness"] < 0
     assert result["best"]["rmse_deg"]["overall"] <= result["nominal"]["rmse_deg"]["overall"]
     v = result["validation"][0]
-    assert v["tuned"]["rmse_deg"]["overall"] < v["nominal"]["rmse_deg"]["overall"]
+    assert v["tuned"] == pytest.approx(v["tuned_report"]["rmse_deg"]["overall"], rel=1e-9)
+    assert v["tuned"] < v["nominal"] and result["recommendation"] == "tuned"
     for name in ("convergence.png", "pareto.png"):
         assert (out / name).stat().st_size > 10_000
     tuned = read_settings(out / "tuned.toml")  # razor-ahrs --params reads it
+    assert tuned == read_settings(out / "candidate.toml")
     np.testing.assert_allclose(tuned.tunables_in_units()["r_roll_deg"], result["best"]["params"]["r_roll_deg"])
+    text = (out / "tuned.toml").read_text()
+    assert "declination_deg" not in text and "hard_iron" not in text  # a place's constants are not tuning
     ahrs = subprocess.run(script("razor-ahrs") + [other, "--params", str(out / "tuned.toml"), "--json",
                                                   str(d / "v.json")], capture_output=True, text=True, timeout=300)
     assert ahrs.returncode == 0, ahrs.stderr
-    assert json.loads((d / "v.json").read_text())["rmse_deg"]["overall"] == pytest.approx(
-        v["tuned"]["rmse_deg"]["overall"], rel=1e-9)
+    assert "declination 5 deg from the recording" in ahrs.stderr
+    assert json.loads((d / "v.json").read_text())["rmse_deg"]["overall"] == pytest.approx(v["tuned"], rel=1e-9)
+
+
+def test_the_nominal_point_is_recommended_when_tuning_does_not_hold():
+    from host.cli.tune import failed_checks
+
+    better = {"nominal_mean": 1.0, "tuned_mean": 0.8}
+    assert failed_checks([("cross-validation", better), ("validation", better)]) == []
+    assert failed_checks([("cross-validation", better), ("validation", {"nominal_mean": 1.0, "tuned_mean": 1.0})]) \
+        == ["validation"]
+    assert failed_checks([("cross-validation", {"nominal_mean": 1.0, "tuned_mean": 1.3})]) == ["cross-validation"]
+
+
+def test_razor_tune_cross_validation_and_simulated_training(sims, tmp_path):
+    """--cv 3 over three recordings plus two simulated runs (a noise model, a new turn-on bias and
+    declination each): every recording scored by a set tuned without it, and the recommendation the
+    rule applied to the figures it prints."""
+    d, paths = sims
+    noise = tmp_path / "noise.json"
+    axis = {"white_noise_rad_s_rt_hz": math.radians(0.006), "gm_sigma_deg_s": 0.012, "gm_tau_s": 150.0}
+    acc = {"white_noise_m_s2_rt_hz": 0.0005, "gm_sigma_m_s2": 0.0004, "gm_tau_s": 300.0}
+    noise.write_text(json.dumps({"gyro": {a: axis for a in "xyz"}, "accel": {a: acc for a in "xyz"}}))
+    out = tmp_path / "cv"
+    proc = subprocess.run(script("razor-tune") + [paths[0], "--train", *paths[1:], "--cv", "3", "--simulate", "2",
+                                                  "--noise", str(noise), "--pop", "6", "--gens", "2",
+                                                  "--fitness", "broad", "--out", str(out)],
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads((out / "tune.json").read_text())
+    cv = result["cv"]
+    assert cv["k"] == 3 and len(cv["folds"]) == 3
+    held = [os.path.basename(r["recording"]) for f in cv["folds"] for r in f["held_out"]]
+    assert sorted(held) == sorted(os.path.basename(p) for p in paths)
+    for fold in cv["folds"]:  # no fold was tuned on what it is scored on
+        assert not {r["recording"] for r in fold["held_out"]} & set(fold["train"])
+        assert len([p for p in fold["train"] if "simulated" in p]) == 2
+    rows = [r for f in cv["folds"] for r in f["held_out"]]
+    assert cv["nominal_mean"] == pytest.approx(np.mean([r["nominal"] for r in rows]))
+    assert result["recommendation"] == ("tuned" if cv["tuned_mean"] < cv["nominal_mean"] else "nominal")
+    assert "held out (cross-validation)" in proc.stdout
+    for row in rows:
+        assert f"{row['nominal']:8.4f}" in proc.stdout
+    recommended = read_settings(out / "tuned.toml")
+    expected = ThesisSettings().with_tunables({t.name: result["recommended"][t.name] * t.scale for t in TUNABLE})
+    np.testing.assert_allclose(recommended.tunable_vector(), expected.tunable_vector(), rtol=1e-9)
+    # the noise model is a floor: no bias sigma below its 0.012 deg/s
+    assert min(result["bounds"]["GA"][f"gm_sigma_{a}_deg_s"][0] for a in "xyz") == pytest.approx(0.012)
+    assert all(v >= 0.012 * (1 - 1e-9) for k, v in result["recommended"].items() if k.startswith("gm_sigma"))
+    sims_made = result["simulated"]
+    assert len(sims_made) == 2 and all(os.path.exists(p) for p in sims_made)
+    sites = [result["sites"][os.path.basename(p)]["declination_deg"] for p in sims_made]
+    biases = [json.loads(open(p[:-5] + ".json").read())["emulator"]["sensor_model"]["gyro"]["bias"] for p in sims_made]
+    assert sites[0] != sites[1] and biases[0] != biases[1]
+    gyro = json.loads(open(sims_made[0][:-5] + ".json").read())["emulator"]["sensor_model"]["gyro"]
+    assert gyro["white_density"] == pytest.approx(math.radians(0.006)) and gyro["gm_tau_s"] == pytest.approx(150.0)
 
 
 def test_razor_tune_without_truth_smoothed_and_nis(sims, tmp_path):
@@ -247,6 +378,9 @@ def test_razor_tune_without_truth_smoothed_and_nis(sims, tmp_path):
     (["--gens", "0"], "makes no sense"),
     (["--nominal", "{bad_nominal}"], "unknown key 'r_yaw_deg' in [measurement]"),
     (["--bounds", "{bad_bounds}"], "exclude the nominal point"),
+    (["--cv", "2"], "cross-validation needs 2 to 1 folds"),
+    (["--noise", "{bad_noise}"], "not a noise model of razor-noise"),
+    (["--simulate", "-1"], "give 0 to 100 runs"),
 ])
 def test_razor_tune_bad_input(sims, tmp_path, args, message):
     _, (train, _, _) = sims
@@ -254,7 +388,9 @@ def test_razor_tune_bad_input(sims, tmp_path, args, message):
     bad_nominal.write_text("[measurement]\nr_yaw_deg = 1\n")
     bad_bounds = tmp_path / "b.toml"
     bad_bounds.write_text("[bounds]\nr_roll_deg = [1.0, 2.0]\n")
-    args = [a.format(bad_nominal=bad_nominal, bad_bounds=bad_bounds) for a in args]
+    bad_noise = tmp_path / "noise.json"
+    bad_noise.write_text('{"gyro": {"x": {}}}')
+    args = [a.format(bad_nominal=bad_nominal, bad_bounds=bad_bounds, bad_noise=bad_noise) for a in args]
     proc = subprocess.run(script("razor-tune") + [train, "--out", str(tmp_path / "o")] + args,
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2

@@ -5,13 +5,19 @@ x = [dtheta, db]: dtheta a small rotation in the navigation frame (q_true = exp(
 db the bias error. No Euler angles anywhere, so no attitude is singular.
 
 Propagation, with w = the trapezoidal gyro rate (the mean of the step's two samples) minus b:
-q <- q exp(w dt / 2); b <- e b with e = exp(-dt / tau) (first-order Gauss-Markov); the error
-dynamics dtheta' = -R db - R n_g, db' = -db / tau + n_b give
+q <- q exp(w dt / 2); b is held (a gyro's bias is its turn-on value, a random constant, plus a
+slow wander: its best prediction is the estimate itself; decaying the estimate towards zero, as a
+zero-mean Gauss-Markov model would, pulls a 1 deg/s turn-on bias away from where the
+measurements put it). The error dynamics dtheta' = -R db - R n_g, db' = -db / tau + n_b (the
+wander, first-order Gauss-Markov, e = exp(-dt / tau)) give
 
-    P_aa <- P_aa - dt (R P_ba + P_ab R^T) + dt^2 R P_bb R^T + N_g^2 dt I
+    P_aa <- P_aa - dt (R P_ba + P_ab R^T) + dt^2 R P_bb R^T + (N_g^2 dt + K^2 int |w|^2 dt) I
     P_ab <- (P_ab - dt R P_bb) e,   P_bb <- e^2 P_bb + sigma_b^2 (1 - e^2) I
 
-(N_g the rate white-noise density, sigma_b the bias's stationary standard deviation).
+(N_g the rate white-noise density; K, ``gyro_rate_noise_rt_s``, the share of the rate that is
+noise too: a gyro's scale-factor and cross-axis errors, a few tenths of a percent to 3 % on an
+MPU-9250, grow with the rate, so a fast turn is trusted less than a slow one; sigma_b the
+wander's stationary standard deviation).
 
 Measurements, each a scalar update on the 6 x 6 covariance:
 
@@ -32,9 +38,12 @@ Measurements, each a scalar update on the 6 x 6 covariance:
   is accepted) by more than their gates; an innovation beyond 3 sigma is clipped there; after
   ``mag_recover_s`` of rejections the current field becomes the reference (a lasting change, such
   as a new environment, is adopted rather than rejected forever).
-- **rest**: while the low-passed gyro norm stays under ``rest_gyro_rad_s`` and the specific force
-  under ``rest_accel`` (relative) of g for ``rest_time_s``, the low-passed gyro is a measurement
-  of the bias (three scalar updates), which sharpens the bias estimate at every pause.
+- **rest**: while the low-passed gyro less the bias stays under ``rest_gyro_rad_s`` (plus twice the
+  bias's standard deviation, at most twice the threshold: at turn-on the bias is not known yet) and
+  the specific force stays within ``rest_accel`` of g in size and of its own low-passed value (no vibration, no tilting),
+  for ``rest_time_s``, the low-passed gyro is a measurement of the bias (three scalar updates),
+  which sharpens the bias estimate at every pause. A board turning faster than twice the threshold
+  (at most 1 deg/s in a search: ``MEKF_TUNABLE``'s limits) is never at rest, whatever its bias.
 
 The mean is propagated on every sample; the covariance (over the whole interval, with the
 attitude at its end) and the updates at most every ``update_period_s`` (every sample at 100 Hz,
@@ -76,7 +85,7 @@ COUNTERS = ("samples", "predicted", "accel_updates", "accel_skipped_motion", "ma
             "mag_rejected_norm", "mag_rejected_dip", "mag_innovation_clipped", "mag_references_reset",
             "rest_updates", "gyro_not_finite", "time_not_increasing", "gaps_bridged", "before_initialisation")
 _N_COUNT = len(COUNTERS)
-_N_COEF = 21
+_N_COEF = 22
 REF_TAU_S = 30.0  # the reference field's norm and dip follow accepted samples this slowly
 REST_LP_S = 0.5  # low-pass time constant of the rest detector's gyro and accelerometer
 CLIP_SIGMA = 3.0  # innovations are clipped at this many standard deviations
@@ -89,9 +98,11 @@ _STEP = dict(_JIT, _nrt=False, fastmath={"contract", "reassoc", "nsz", "arcp"})
 def _coefficients(theta, fixed, coef):
     """coef: 0 N_g, 1 sigma_b, 2 tau_b, 3 sigma_a, 4 accel gate, 5 sigma_m, 6 norm gate, 7 dip gate,
     8 rest gyro, 9 rest accel, 10 tau_a (the tunables); 11 p0 attitude, 12 p0 bias, 13 declination,
-    14 gap, 15 rest time, 16 mag recover, 17-19 hard iron, 20 update period."""
+    14 gap, 15 rest time, 16 mag recover, 17-19 hard iron, 20 update period; 21 the rate-proportional
+    rate noise (the twelfth tunable)."""
     for i in range(11):
         coef[i] = theta[i]
+    coef[21] = theta[11]
     for i in range(10):
         coef[11 + i] = fixed[i]
 
@@ -122,28 +133,27 @@ def _initialise(q, P, aux, coef, accel, mag, use_mag):
 
 
 @njit(**_STEP)
-def _predict(q, b, coef, w0, w1, w2, dt):
-    """The mean over one sample: the exact rotation, the bias's decay."""
+def _predict(q, w0, w1, w2, dt):
+    """The mean over one sample: the exact rotation (the bias is held)."""
     dq = q_from_rotvec(w0 * dt, w1 * dt, w2 * dt)
     n = q_normalise(q_mul((q[0], q[1], q[2], q[3]), dq))
     for k in range(4):
         q[k] = n[k]
-    e = math.exp(-dt / coef[2])
-    for i in range(3):
-        b[i] *= e
+
 
 
 @njit(**_STEP)
-def _propagate(P, S, R, coef, dt):
+def _propagate(P, S, R, coef, dt, w2dt):
     """The covariance over dt, the time since its last propagation (the update period), with the
-    attitude R at its end."""
+    attitude R at its end; w2dt: the integral of |w|^2 over dt, for the rate's share of the noise
+    (the gyro's scale factor and cross-axis errors grow with the rate)."""
     e = math.exp(-dt / coef[2])
     # A = R P_bb (S[0:3, 0:3]), C = R P_ba (S[3:6, 0:3])
     for i in range(3):
         for j in range(3):
             S[i, j] = R[i][0] * P[3, 3 + j] + R[i][1] * P[4, 3 + j] + R[i][2] * P[5, 3 + j]
             S[3 + i, j] = R[i][0] * P[3, j] + R[i][1] * P[4, j] + R[i][2] * P[5, j]
-    qa = coef[0] * coef[0] * dt
+    qa = coef[0] * coef[0] * dt + coef[21] * coef[21] * w2dt
     for i in range(3):
         for j in range(i, 3):
             rpr = S[i, 0] * R[j][0] + S[i, 1] * R[j][1] + S[i, 2] * R[j][2]
@@ -206,9 +216,9 @@ def _scalar_update(x, P, S, idx, sign, y, r, heading_only, diag):
 @njit(**_STEP)
 def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, mag_ok):
     """One sample. aux: 0 t_last, 1 initialised, 2-4 last gyro, 5 |m| reference, 6 dip reference
-    (NaN: none yet), 7 disturbed seconds, 8-10 low-passed gyro, 11 low-passed |f|, 12 rest seconds,
+    (NaN: none yet), 7 disturbed seconds, 8-10 low-passed gyro, 11 unused, 12 rest seconds,
     13-15 the specific force in NED, low-passed with tau_a, 16 seconds since the last update,
-    17 seconds bridged."""
+    17 seconds bridged, 18-20 the specific force in the body frame, low-passed for the rest test."""
     counts[0] += 1
     for k in range(N_DIAG):
         diag[k] = 0.0
@@ -226,7 +236,7 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
         aux[0] = t
         aux[2], aux[3], aux[4] = gyro[0], gyro[1], gyro[2]
         aux[8], aux[9], aux[10] = gyro[0], gyro[1], gyro[2]
-        aux[11] = math.sqrt(accel[0] ** 2 + accel[1] ** 2 + accel[2] ** 2)
+        aux[18], aux[19], aux[20] = accel[0], accel[1], accel[2]
         R0 = _rot(q)
         for i in range(3):
             aux[13 + i] = R0[i][0] * accel[0] + R0[i][1] * accel[1] + R0[i][2] * accel[2]
@@ -244,13 +254,14 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
         for i in range(3):
             P[i, i] += coef[11] ** 2
         aux[12] = 0.0
-        _predict(q, b, coef, 0.0, 0.0, 0.0, dt)
+        _predict(q, 0.0, 0.0, 0.0, dt)
         status |= BRIDGED
     else:
         w0 = 0.5 * (gyro[0] + aux[2]) - b[0]
         w1 = 0.5 * (gyro[1] + aux[3]) - b[1]
         w2 = 0.5 * (gyro[2] + aux[4]) - b[2]
-        _predict(q, b, coef, w0, w1, w2, dt)
+        _predict(q, w0, w1, w2, dt)
+        aux[21] += (w0 * w0 + w1 * w1 + w2 * w2) * dt  # the rate squared over time, for its noise
     aux[2], aux[3], aux[4] = gyro[0], gyro[1], gyro[2]
     counts[1] += 1
     status |= PREDICTED
@@ -258,16 +269,24 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
         x[i] = 0.0
     R = _rot(q)
 
-    # rest detection: low-passed gyro and specific force
+    # rest detection: the low-passed gyro less the bias (within the threshold widened by twice the
+    # bias's own uncertainty, at most doubled: a turning board is never at rest), and a
+    # specific force of g's size that stays with its low-passed value (no vibration, no tilting)
     a_lp = min(1.0, dt / REST_LP_S)
     for i in range(3):
         aux[8 + i] += a_lp * (gyro[i] - aux[8 + i])
-    fn = G
+    rest = False
     if tilt_ok:
-        fn = math.sqrt(accel[0] ** 2 + accel[1] ** 2 + accel[2] ** 2)
-        aux[11] += a_lp * (fn - aux[11])
-    lp_norm = math.sqrt(aux[8] ** 2 + aux[9] ** 2 + aux[10] ** 2)
-    if tilt_ok and lp_norm < coef[8] and abs(fn / G - 1.0) < coef[9] and abs(aux[11] / G - 1.0) < coef[9]:
+        dev = 0.0
+        for i in range(3):
+            aux[18 + i] += a_lp * (accel[i] - aux[18 + i])
+            dev += (accel[i] - aux[18 + i]) ** 2
+        fn = math.sqrt(aux[18] ** 2 + aux[19] ** 2 + aux[20] ** 2)
+        w = math.sqrt((aux[8] - b[0]) ** 2 + (aux[9] - b[1]) ** 2 + (aux[10] - b[2]) ** 2)
+        widen = min(2.0 * math.sqrt(max(P[3, 3], P[4, 4], P[5, 5])), coef[8])
+        rest = (w < coef[8] + widen and math.sqrt(dev) < coef[9] * G
+                and abs(fn / G - 1.0) < coef[9])
+    if rest:
         aux[12] += dt
     else:
         aux[12] = 0.0
@@ -284,7 +303,8 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
         return status
     du = aux[16]
     aux[16] = 0.0
-    _propagate(P, S, R, coef, du)
+    _propagate(P, S, R, coef, du, aux[21])
+    aux[21] = 0.0
 
     if tilt_ok:
         ln = math.sqrt(aux[13] ** 2 + aux[14] ** 2 + aux[15] ** 2)
@@ -362,7 +382,7 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
 @njit(**_JIT)
 def _new_state():
     """q, b, P, x (error state), S (scratch), aux, counts, diag of one filter."""
-    aux = np.zeros(18)
+    aux = np.zeros(22)
     aux[5] = np.nan
     aux[6] = np.nan
     return (np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), np.zeros((6, 6)), np.zeros(6),

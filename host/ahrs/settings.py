@@ -45,7 +45,10 @@ class SettingsError(RazorError):
 @dataclass(frozen=True)
 class Tunable:
     """One tunable parameter: settings field (SI) and axis, TOML section and key, TOML unit scale
-    (TOML value * scale = SI value), and whether the tuner searches it in log space."""
+    (TOML value * scale = SI value), its unit, and ``limits``: the range (in that unit) where the
+    filter still means what it says, which no search may leave (a rest threshold of several deg/s
+    calls a turning board at rest; a measurement noise of 0.001 deg trusts an accelerometer
+    that shakes)."""
 
     name: str
     field: str
@@ -54,13 +57,19 @@ class Tunable:
     key: str
     scale: float
     unit: str
+    limits: tuple[float, float] = (0.0, math.inf)
 
 
+# Limits: a bias correlation time between 1 s and about 3 h (beyond, a seven-hour log cannot tell
+# it from a random walk); a bias instability of 0.0001-1 deg/s (an MPU-9250's is 0.003-0.03); an
+# angle noise of 0.02-10 deg (an accelerometer's tilt noise per sample is 0.02-0.1 deg, a
+# magnetometer's heading a few tenths; beyond 10 deg the sensor is ignored).
 TUNABLE: tuple[Tunable, ...] = tuple(
-    [Tunable(f"gm_tau_{a}_s", "gm_tau_s", i, "gyro_bias", "gm_tau_s", 1.0, "s") for i, a in enumerate("xyz")]
-    + [Tunable(f"gm_sigma_{a}_deg_s", "gm_sigma_rad_s", i, "gyro_bias", "gm_sigma_deg_s", DEG, "deg/s")
-       for i, a in enumerate("xyz")]
-    + [Tunable(f"r_{n}_deg", f"r_{n}_rad", None, "measurement", f"r_{n}_deg", DEG, "deg")
+    [Tunable(f"gm_tau_{a}_s", "gm_tau_s", i, "gyro_bias", "gm_tau_s", 1.0, "s", (1.0, 1e4))
+     for i, a in enumerate("xyz")]
+    + [Tunable(f"gm_sigma_{a}_deg_s", "gm_sigma_rad_s", i, "gyro_bias", "gm_sigma_deg_s", DEG, "deg/s",
+               (1e-4, 1.0)) for i, a in enumerate("xyz")]
+    + [Tunable(f"r_{n}_deg", f"r_{n}_rad", None, "measurement", f"r_{n}_deg", DEG, "deg", (0.02, 10.0))
        for n in ("roll", "pitch", "heading")])
 TUNABLE_NAMES = tuple(t.name for t in TUNABLE)
 
@@ -254,8 +263,8 @@ def settings_toml(settings: FilterSettings, comment: str = "") -> str:
         body = []
         for key, (name, scale, length, _) in keys.items():
             value = by_field[name]
-            if value is None:
-                continue
+            if value is None or (name == "mag_hard_iron_gauss" and not any(value)):
+                continue  # not given (a zero hard iron is the default)
             if length > 1:
                 body.append(f"{key} = [{', '.join(repr(v / scale) for v in value)}]")
             else:
@@ -267,18 +276,29 @@ def settings_toml(settings: FilterSettings, comment: str = "") -> str:
 
 # --- the MEKF (host/ahrs/mekf.py) -------------------------------------------------------------
 
+# Limits: a rate noise density from a tactical gyro's 0.001 to ten times a consumer MEMS gyro's;
+# a bias sigma and correlation time as for the thesis EKF; accelerometer and magnetometer direction
+# noise of 0.05-20 and 0.1-30 deg; gates of 2-50 % (the norm) and 1-30 deg (the dip); the rest
+# detector at most 1 deg/s and 5 % of g (a board turning faster, or shaking more, is not at rest:
+# above these the bias is "measured" while the board moves, which a training set can reward and
+# every other recording punishes); the force's low-pass 0.05-10 s; the rate-proportional rate noise
+# (the gyro's scale-factor and cross-axis errors, which grow with the rate) 1e-5-3e-3 per sqrt(Hz):
+# at 3e-3 a 200 deg/s turn would triple a consumer gyro's noise.
 MEKF_TUNABLE: tuple[Tunable, ...] = (
-    Tunable("gyro_noise_deg_s_rt_hz", "gyro_noise_rad_s_rt_hz", None, "sensor", "gyro_noise_deg_s_rt_hz", DEG, "deg/s/rtHz"),
-    Tunable("bias_sigma_deg_s", "bias_sigma_rad_s", None, "gyro_bias", "sigma_deg_s", DEG, "deg/s"),
-    Tunable("bias_tau_s", "bias_tau_s", None, "gyro_bias", "tau_s", 1.0, "s"),
-    Tunable("accel_sigma_deg", "accel_sigma_rad", None, "accelerometer", "sigma_deg", DEG, "deg"),
-    Tunable("accel_gate", "accel_gate", None, "accelerometer", "gate", 1.0, "of g"),
-    Tunable("mag_sigma_deg", "mag_sigma_rad", None, "magnetometer", "sigma_deg", DEG, "deg"),
-    Tunable("mag_norm_gate", "mag_norm_gate", None, "magnetometer", "norm_gate", 1.0, "of the norm"),
-    Tunable("mag_dip_gate_deg", "mag_dip_gate_rad", None, "magnetometer", "dip_gate_deg", DEG, "deg"),
-    Tunable("rest_gyro_deg_s", "rest_gyro_rad_s", None, "rest", "gyro_deg_s", DEG, "deg/s"),
-    Tunable("rest_accel", "rest_accel", None, "rest", "accel", 1.0, "of g"),
-    Tunable("accel_tau_s", "accel_tau_s", None, "accelerometer", "tau_s", 1.0, "s"),
+    Tunable("gyro_noise_deg_s_rt_hz", "gyro_noise_rad_s_rt_hz", None, "sensor", "gyro_noise_deg_s_rt_hz", DEG,
+            "deg/s/rtHz", (1e-3, 0.1)),
+    Tunable("bias_sigma_deg_s", "bias_sigma_rad_s", None, "gyro_bias", "sigma_deg_s", DEG, "deg/s", (1e-4, 1.0)),
+    Tunable("bias_tau_s", "bias_tau_s", None, "gyro_bias", "tau_s", 1.0, "s", (10.0, 1e5)),
+    Tunable("accel_sigma_deg", "accel_sigma_rad", None, "accelerometer", "sigma_deg", DEG, "deg", (0.05, 20.0)),
+    Tunable("accel_gate", "accel_gate", None, "accelerometer", "gate", 1.0, "of g", (0.02, 0.5)),
+    Tunable("mag_sigma_deg", "mag_sigma_rad", None, "magnetometer", "sigma_deg", DEG, "deg", (0.1, 30.0)),
+    Tunable("mag_norm_gate", "mag_norm_gate", None, "magnetometer", "norm_gate", 1.0, "of the norm", (0.02, 0.5)),
+    Tunable("mag_dip_gate_deg", "mag_dip_gate_rad", None, "magnetometer", "dip_gate_deg", DEG, "deg", (1.0, 30.0)),
+    Tunable("rest_gyro_deg_s", "rest_gyro_rad_s", None, "rest", "gyro_deg_s", DEG, "deg/s", (0.05, 1.0)),
+    Tunable("rest_accel", "rest_accel", None, "rest", "accel", 1.0, "of g", (0.002, 0.05)),
+    Tunable("accel_tau_s", "accel_tau_s", None, "accelerometer", "tau_s", 1.0, "s", (0.05, 10.0)),
+    Tunable("gyro_rate_noise_rt_s", "gyro_rate_noise_rt_s", None, "sensor", "rate_noise_rt_s", 1.0,
+            "rad/s/rtHz per rad/s", (1e-5, 3e-3)),
 )
 
 
@@ -290,7 +310,9 @@ class MekfSettings(FilterSettings):
     this time constant, so that linear accelerations average out) and accel_gate (relative
     deviation of its norm from g beyond which the accelerometer is skipped), mag_sigma_rad (heading noise of a horizontal field), mag_norm_gate
     and mag_dip_gate_rad (departures of the field's norm, relative, and dip from the reference that
-    reject a sample), rest_gyro_rad_s and rest_accel (rest thresholds). Fixed: p0_attitude_rad,
+    reject a sample), rest_gyro_rad_s and rest_accel (rest thresholds), gyro_rate_noise_rt_s (the
+    rate noise that grows with the rate: density gyro_rate_noise_rt_s * |w| in rad/s/sqrt(Hz), for
+    the scale-factor and cross-axis errors a fast turn brings out). Fixed: p0_attitude_rad,
     p0_bias_rad_s, declination_rad (None: 0, heading magnetic), gap_s, rest_time_s (rest this long
     before the bias is measured), mag_recover_s (rejections this long adopt the current field),
     mag_hard_iron_gauss, update_period_s (the measurement updates run at most this often; the
@@ -309,7 +331,7 @@ class MekfSettings(FilterSettings):
     mag_sigma_rad: float = 2.0 * DEG
     mag_norm_gate: float = 0.1
     mag_dip_gate_rad: float = 5.0 * DEG
-    rest_gyro_rad_s: float = 2.0 * DEG
+    rest_gyro_rad_s: float = 0.5 * DEG
     rest_accel: float = 0.03
     accel_tau_s: float = 1.0
     p0_attitude_rad: float = 5.0 * DEG
@@ -320,6 +342,7 @@ class MekfSettings(FilterSettings):
     mag_recover_s: float = 60.0
     mag_hard_iron_gauss: tuple[float, float, float] = (0.0, 0.0, 0.0)
     update_period_s: float = 0.009
+    gyro_rate_noise_rt_s: float = 0.0002
 
     def __post_init__(self) -> None:
         value = tuple(float(v) for v in self.mag_hard_iron_gauss)
@@ -343,7 +366,8 @@ class MekfSettings(FilterSettings):
 
 
 MekfSettings.SCHEMA = {
-    "sensor": {"gyro_noise_deg_s_rt_hz": ("gyro_noise_rad_s_rt_hz", DEG, 1, True)},
+    "sensor": {"gyro_noise_deg_s_rt_hz": ("gyro_noise_rad_s_rt_hz", DEG, 1, True),
+               "rate_noise_rt_s": ("gyro_rate_noise_rt_s", 1.0, 1, False)},
     "gyro_bias": {"sigma_deg_s": ("bias_sigma_rad_s", DEG, 1, True), "tau_s": ("bias_tau_s", 1.0, 1, True)},
     "accelerometer": {"sigma_deg": ("accel_sigma_rad", DEG, 1, True), "gate": ("accel_gate", 1.0, 1, True),
                       "tau_s": ("accel_tau_s", 1.0, 1, True)},

@@ -6,8 +6,9 @@
 
 Prints a summary and, when the recording has truth, the error table: the thesis's roll, pitch and
 heading RMSE and their root-sum-square (overall), and BROAD's total, heading and inclination error
-angles, all in degrees. The declination comes from --declination, else the parameter file, else the
-simulator's manifest beside a simulated recording, else 0 (heading is then magnetic).
+angles, all in degrees. The declination, a constant of the place, comes from --declination, else the
+recording's manifest (``site``, or a simulated recording's field), else the parameter file (with a
+note), else 0 (heading is then magnetic).
 """
 
 from __future__ import annotations
@@ -39,23 +40,59 @@ def _note(text: str) -> None:
     print(f"{PROG}: note: {text}", file=sys.stderr)
 
 
-def simulator_declination_deg(tlog_path) -> float | None:
-    """The declination of the simulated field, from the manifest razor-sim or razor-log wrote beside a
-    simulated recording (None for a real board's recording or without a manifest)."""
+@dataclasses.dataclass(frozen=True)
+class Site:
+    """A place's and a board's constants, which come with a recording, never from tuned
+    parameters: the declination (deg, magnetic north east of true north) and the magnetometer's
+    hard iron (gauss); None: the recording does not say."""
+
+    declination_deg: float | None = None
+    hard_iron_gauss: tuple[float, float, float] | None = None
+
+
+def recording_site(tlog_path) -> Site:
+    """What the manifest beside a tlog says of its site (``site``: razor-sim and razor-import write
+    it; for an emulated recording without one, the simulated field's). A real board's log does not
+    know its place: --declination gives it."""
     try:
         with open(manifest_path(tlog_path), encoding="utf-8") as f:
-            return emulator_declination_deg(json.load(f).get("emulator"))
-    except (OSError, ValueError, AttributeError):
-        return None
+            manifest = json.load(f)
+    except (OSError, ValueError):
+        return Site()
+    if not isinstance(manifest, dict):
+        return Site()
+    emulated = emulator_site(manifest.get("emulator"))
+    site = manifest.get("site") if isinstance(manifest.get("site"), dict) else {}
+    declination = float(site["declination_deg"]) if _finite(site.get("declination_deg")) else emulated.declination_deg
+    return Site(declination, _triad(site.get("hard_iron_gauss")) or emulated.hard_iron_gauss)
 
 
-def emulator_declination_deg(stats) -> float | None:
-    """The declination of the emulator's simulated field, from its counters (--stats)."""
+def _finite(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _triad(value) -> tuple[float, float, float] | None:
+    if isinstance(value, (list, tuple)) and len(value) == 3 and all(_finite(v) for v in value):
+        return tuple(float(v) for v in value)
+    return None
+
+
+def emulator_site(stats) -> Site:
+    """The emulated board's site, from its counters (--stats) or a manifest's ``emulator``: its
+    simulated field's declination and its simulated magnetometer's hard iron."""
     try:
-        value = stats["sensor_model"]["earth_field"]["declination_deg"]
+        model = stats["sensor_model"]
     except (KeyError, TypeError):
-        return None
-    return float(value) if isinstance(value, (int, float)) and math.isfinite(value) else None
+        return Site()
+    try:
+        declination = model["earth_field"]["declination_deg"]
+    except (KeyError, TypeError):
+        declination = None
+    try:
+        hard_iron = _triad(model["mag"]["hard_iron_gauss"])
+    except (KeyError, TypeError):
+        hard_iron = None
+    return Site(float(declination) if _finite(declination) else None, hard_iron)
 
 
 def load_recording(path: str, prog: str) -> Recording:
@@ -69,16 +106,45 @@ def load_recording(path: str, prog: str) -> Recording:
 
 
 def filter_settings(module, params_path: str | None, declination_deg: float | None,
-                    sim_declination_deg: float | None, note):
-    """The filter's settings: the parameter file, else the default design point; the declination
-    from the command line, else the file, else the simulator's (still None: not given)."""
+                    site: Site, note, where: str = "the recording"):
+    """The filter's settings: the parameter file, else the default design point. The declination
+    and the hard iron, constants of a place and a board and not of the filter: the command line's
+    declination, else the recording's own (its ``site``), else the parameter file's; each choice
+    that overrides or assumes one says so in one line (declination still None: not given, heading
+    magnetic)."""
     settings = module.read_settings(params_path) if params_path else module.Settings()
+    return with_site(settings, params_path, declination_deg, site, note, where)
+
+
+def with_site(settings, params_path: str | None, declination_deg: float | None, site: Site, note,
+              where: str = "the recording"):
+    """settings (read from params_path, or None) with the site's constants, as ``filter_settings``
+    chooses them."""
+    in_file = None if settings.declination_rad is None else math.degrees(settings.declination_rad)
+    chosen = in_file
     if declination_deg is not None:
-        settings = dataclasses.replace(settings, declination_rad=math.radians(declination_deg))
-    elif settings.declination_rad is None and sim_declination_deg is not None:
-        settings = dataclasses.replace(settings, declination_rad=math.radians(sim_declination_deg))
-        note(f"declination {sim_declination_deg:g} deg from the simulated field")
-    return settings
+        chosen = declination_deg
+        if site.declination_deg is not None and abs(site.declination_deg - declination_deg) > 0.05:
+            note(f"{where} says declination {site.declination_deg:g} deg; using the {declination_deg:g} deg "
+                 "given by --declination")
+    elif site.declination_deg is not None:
+        chosen = site.declination_deg
+        if in_file is not None and abs(in_file - site.declination_deg) > 0.05:
+            note(f"declination {site.declination_deg:g} deg from {where}, not the {in_file:g} deg of "
+                 f"{params_path} (a place's declination comes with its recording)")
+        elif in_file is None:
+            note(f"declination {site.declination_deg:g} deg from {where}")
+    elif in_file is not None:
+        note(f"{where} does not say its declination: assuming the {in_file:g} deg of {params_path} "
+             "(give --declination DEG for this place)")
+    changes = {}
+    if chosen != in_file:
+        changes["declination_rad"] = math.radians(chosen)
+    if site.hard_iron_gauss is not None and tuple(site.hard_iron_gauss) != tuple(settings.mag_hard_iron_gauss):
+        if any(settings.mag_hard_iron_gauss):
+            note(f"hard iron from {where}, not the one of {params_path}")
+        changes["mag_hard_iron_gauss"] = tuple(site.hard_iron_gauss)
+    return dataclasses.replace(settings, **changes) if changes else settings
 
 
 def recording_score_mask(tlog_path: str, rec: Recording):
@@ -227,7 +293,7 @@ def main(argv=None) -> int:
         if not args.params:
             _note(f"no --params: {module.Settings.DEFAULTS}")
         settings = filter_settings(module, args.params, args.declination,
-                                   simulator_declination_deg(args.recording), _note)
+                                   recording_site(args.recording), _note)
         changes = {}
         if args.latitude is not None:
             if not hasattr(settings, "latitude_rad"):

@@ -110,7 +110,7 @@ def _params(args) -> tuple:
 def start_view(args, base: str, emulator):
     """razor-view's live display as the logger's observer (imported only with --view)."""
     from host.ahrs import FILTERS
-    from host.cli.ahrs import emulator_declination_deg, filter_settings
+    from host.cli.ahrs import Site, emulator_site, filter_settings
     from host.view import scene
     from host.view.live import LiveView
     from host.view.sink import open_sink
@@ -120,7 +120,8 @@ def start_view(args, base: str, emulator):
     module = FILTERS[args.filter]
     note = lambda text: print(f"{PROG}: note: {text}", file=sys.stderr)
     fs = filter_settings(module, args.params, None,
-                         emulator_declination_deg(emulator.stats()) if emulator else None, note)
+                         emulator_site(emulator.stats()) if emulator else Site(), note,
+                         "the emulated board")
     module.compile_seconds("step")
     sink = open_sink("spawn", None, base + ".rrd", live=True, recording_name=os.path.basename(base))
     if sink.note:

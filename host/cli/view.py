@@ -15,10 +15,8 @@ it returns. Exit codes: 0 done (also after Ctrl-C), 1 the device was lost for go
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import datetime as dt
 import json
-import math
 import os
 import signal
 import sys
@@ -33,7 +31,7 @@ from host.acquire.link import LinkError
 from host.acquire.session import HandshakeError
 from host.acquire.stream import LiveStream
 from host.ahrs import FILTERS
-from host.cli.ahrs import emulator_declination_deg, filter_settings, load_recording, simulator_declination_deg
+from host.cli.ahrs import Site, emulator_site, filter_settings, load_recording, recording_site
 from host.view import scene
 from host.view.live import LiveView
 from host.view.sink import check_writable, open_sink
@@ -207,11 +205,8 @@ def live(args, module, settings) -> int:
     if args.emulate:
         emulator = EmulatorProcess(args.emulate, args.speed, args.faults, args.seed)
         port = emulator.port
-        if args.declination is None and settings.declination_rad is None:
-            sim = emulator_declination_deg(emulator.stats())
-            if sim is not None:
-                settings = dataclasses.replace(settings, declination_rad=math.radians(sim))
-                _note(f"declination {sim:g} deg from the simulated field")
+        settings = filter_settings(module, args.params, args.declination,
+                                   emulator_site(emulator.stats()), _note, "the emulated board")
     elif args.port:
         port = args.port
     else:
@@ -293,8 +288,12 @@ def main(argv=None) -> int:
         _check_args(args)
         if not args.params:
             _note(f"no --params: {module.Settings.DEFAULTS}")
-        sim = simulator_declination_deg(args.recording) if args.recording else None
-        settings = filter_settings(module, args.params, args.declination, sim, _note)
+        settings = None  # live from the emulator: once the emulated board tells its field
+        if args.emulate and args.params:
+            module.read_settings(args.params)  # a bad file stops here, before the emulator starts
+        if not args.emulate:
+            sim = recording_site(args.recording) if args.recording else Site()
+            settings = filter_settings(module, args.params, args.declination, sim, _note)
         return play(args, module, settings) if args.recording else live(args, module, settings)
     except (RazorError, LinkError, HandshakeError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)

@@ -171,5 +171,7 @@ def to_recording(trial: Trial) -> tuple[Recording, dict]:
                        "info": trial.info, "truth_coverage": cov.as_dict(), "rate_hz": trial.rate_hz},
         "score_mask": {"name": "movement", "samples": int(trial.movement.sum()),
                        "segments_usec": segments(trial.movement, time_usec)},
+        # the truth's heading is magnetic: its "declination" is 0 (BROAD's magnetometer is calibrated)
+        "site": {"declination_deg": 0.0},
     }
     return rec, extra

@@ -10,9 +10,19 @@ Objectives (``OBJECTIVES``):
   innovations; NIS alone near its expected value does not pin the noise levels down (scaling Q and R
   together leaves it unchanged), the log-determinant does.
 
-With several recordings the fitness is the mean over them (an overfitting guard: parameters that
-only fit one noise realisation do worse on the others). A parameter set whose filter diverges gets
-``DIVERGED`` rather than NaN, so the search moves away from it.
+Over several recordings the fitness is robust (``Fitness.worst_share``): each recording's objective
+is taken relative to the nominal point's on that recording, as the log ratio ln(f / f_nominal)
+(for ``nis``, a log-likelihood already, the difference), and the fitness is the mean of these plus
+``worst_share`` (default 0.5) times the largest. 0 is the nominal point, -0.1 about 10 % better.
+The ratio weighs every recording alike, whatever its own error (a plain mean of degrees is ruled by
+the one hard trial and will trade three easy ones for it); the share of the worst makes a set that
+is much worse on one recording lose, even when it wins on average: what does not hold everywhere
+does not hold on the next recording. ``worst_share=None`` is the plain mean of the objective in its
+own unit (the thesis's fitness). A parameter set whose filter diverges gets ``DIVERGED`` rather than
+NaN, so the search moves away from it.
+
+Each recording may carry its own fixed settings (``per_recording``: the place's declination and
+hard iron come with the recording, never from the tuned parameters).
 
 Evaluation runs on the local cores; given a Dask scheduler address the population is split over the
 cluster's workers, the recordings sent to each worker once.
@@ -20,6 +30,7 @@ cluster's workers, the recordings sent to each worker once.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,6 +42,7 @@ from host.tuning.space import TuningError
 
 OBJECTIVES = ("rmse", "broad", "nis")
 DIVERGED = 1e6
+DEFAULT_WORST_SHARE = 0.5
 
 
 def fitness_from_sums(sums: np.ndarray, objective: str) -> np.ndarray:
@@ -97,30 +109,69 @@ class Fitness:
     objective: str = "rmse"
     masks: list | None = None
     dask_address: str | None = None
+    worst_share: float | None = DEFAULT_WORST_SHARE
+    per_recording: list | None = None  # each recording's settings (its site); default: settings
+    shrink: float = 0.0  # penalty per unit of mean squared ln(theta / nominal) over the parameters
     evaluations: int = 0
     _dask: DaskEvaluator | None = field(default=None, repr=False)
+    _nominal: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}")
+        if self.worst_share is not None and not (math.isfinite(self.worst_share) and self.worst_share >= 0):
+            raise TuningError(f"the worst recording's share must be a number >= 0, not {self.worst_share:g}")
         if self.masks is None:
             self.masks = [None] * len(self.recordings)
+        if self.per_recording is None:
+            self.per_recording = [self.settings] * len(self.recordings)
         if self.dask_address:
             self._dask = DaskEvaluator(self.dask_address, self.recordings, self.masks)
+
+    @property
+    def unit(self) -> str:
+        if self.worst_share is not None:
+            return "vs nominal, ln ratio" if self.objective != "nis" else "vs nominal, NLL difference"
+        return "deg" if self.objective != "nis" else "NLL per update"
 
     def sums(self, index: int, thetas, which: int) -> np.ndarray:
         thetas = np.ascontiguousarray(np.atleast_2d(thetas), dtype=np.float64)
         self.evaluations += thetas.shape[0]
+        settings = self.per_recording[index]
         if self._dask is not None:
-            return self._dask.sums(index, thetas, self.settings, which)
-        return module_for(self.settings).kernel_sums(self.recordings[index], thetas, self.settings,
-                                                     self.masks[index], which)
+            return self._dask.sums(index, thetas, settings, which)
+        return module_for(settings).kernel_sums(self.recordings[index], thetas, settings,
+                                                self.masks[index], which)
+
+    def per(self, thetas) -> np.ndarray:
+        """(recordings, K): each recording's objective, in its own unit."""
+        which = which_for(self.objective)
+        return np.array([fitness_from_sums(self.sums(i, thetas, which), self.objective)
+                         for i in range(len(self.recordings))])
+
+    def nominal_per(self) -> np.ndarray:
+        """(recordings,): the objective of the nominal point (the settings' own), once."""
+        if self._nominal is None:
+            self._nominal = self.per(self.settings.tunable_vector())[:, 0]
+        return self._nominal
+
+    def aggregate(self, per: np.ndarray) -> np.ndarray:
+        """(K,) fitness from the per-recording objectives (recordings, K) (module docstring)."""
+        if self.worst_share is None:
+            return per.mean(axis=0)
+        nominal = self.nominal_per()[:, None]
+        if self.objective == "nis":
+            rel = per - nominal
+        else:
+            rel = np.log(np.maximum(per, 1e-12) / np.maximum(nominal, 1e-12))
+        return rel.mean(axis=0) + self.worst_share * rel.max(axis=0)
 
     def __call__(self, thetas) -> np.ndarray:
-        which = which_for(self.objective)
-        per = [fitness_from_sums(self.sums(i, thetas, which), self.objective)
-               for i in range(len(self.recordings))]
-        return np.mean(per, axis=0)
+        f = self.aggregate(self.per(thetas))
+        if self.shrink:
+            ln = np.log(np.atleast_2d(thetas) / self.settings.tunable_vector())
+            f = f + self.shrink * np.mean(ln ** 2, axis=1)
+        return f
 
     def close(self) -> None:
         if self._dask is not None:

@@ -1,6 +1,9 @@
 """The tuner's search space: the filter's tunables by name, each positive, searched in log space.
 
-A gene is ln(value in SI). Bounds are per parameter, lower <= nominal <= upper:
+A gene is ln(value in SI). Bounds are per parameter, lower <= nominal <= upper, and never leave the
+parameter's physical limits (``Tunable.limits``: the range where the filter means what it says),
+nor, given the sensor's own noise model (``razor-noise``'s noise.json), go below what that model
+measured for the rate noise and the bias instability (``noise_floor``):
 
 - without screening: nominal x/÷ ``span`` for every parameter (default 10);
 - from a DoE screening, the thesis's rule "nominal +- S * C" (S the factor's main effect, C a
@@ -70,15 +73,26 @@ class SearchSpace:
         return np.exp(np.asarray(genes, dtype=np.float64))
 
     @classmethod
-    def around(cls, nominal, span: float = DEFAULT_SPAN, tunables: tuple = TUNABLE) -> "SearchSpace":
+    def within_limits(cls, nominal, lower, upper, tunables: tuple) -> SearchSpace:
+        """lower and upper clipped to each tunable's physical limits (kept around the nominal point
+        where a user's nominal lies outside them)."""
+        nominal = np.asarray(nominal, dtype=np.float64)
+        lo = np.array([t.limits[0] * t.scale for t in tunables])
+        hi = np.array([t.limits[1] * t.scale for t in tunables])
+        lower = np.minimum(np.maximum(lower, lo), nominal)
+        upper = np.maximum(np.minimum(upper, hi), nominal)
+        return cls(nominal, lower, upper, tunables)
+
+    @classmethod
+    def around(cls, nominal, span: float = DEFAULT_SPAN, tunables: tuple = TUNABLE) -> SearchSpace:
         if not span > 1:
             raise TuningError(f"the span must be more than 1, not {span:g}")
         nominal = np.asarray(nominal, dtype=np.float64)
-        return cls(nominal, nominal / span, nominal * span, tunables)
+        return cls.within_limits(nominal, nominal / span, nominal * span, tunables)
 
     @classmethod
     def from_effects(cls, nominal, effects, span: float = DEFAULT_SPAN, c: float = 1.0,
-                     tunables: tuple = TUNABLE) -> "SearchSpace":
+                     tunables: tuple = TUNABLE) -> SearchSpace:
         """The thesis's bounds rule (module docstring) from the main effects (9,) of a screening."""
         if not c > 0:
             raise TuningError(f"the bounds constant C must be positive, not {c:g}")
@@ -88,9 +102,9 @@ class SearchSpace:
         largest = effects.max() if np.isfinite(effects).all() and effects.max() > 0 else 1.0
         width = (1.0 + c * effects / largest) * math.log(span)
         nominal = np.asarray(nominal, dtype=np.float64)
-        return cls(nominal, nominal * np.exp(-width), nominal * np.exp(width), tunables)
+        return cls.within_limits(nominal, nominal * np.exp(-width), nominal * np.exp(width), tunables)
 
-    def with_bounds(self, bounds: dict) -> "SearchSpace":
+    def with_bounds(self, bounds: dict) -> SearchSpace:
         """These bounds replaced by {name: (low, high)} in the name's unit (deg, deg/s, s)."""
         lower, upper = self.lower.copy(), self.upper.copy()
         TUNABLE = self.tunables
@@ -109,3 +123,41 @@ class SearchSpace:
         """{name: [low, high]} in the name's unit, for reports."""
         return {t.name: [float(lo / t.scale), float(hi / t.scale)]
                 for t, lo, hi in zip(self.tunables, self.lower, self.upper)}
+
+    def with_floor(self, floor: dict) -> SearchSpace:
+        """Lower bounds raised to {name: value in the name's unit} (``noise_floor``); the nominal
+        point and the upper bound move up with them where they lie below."""
+        lower, upper, nominal = self.lower.copy(), self.upper.copy(), self.nominal.copy()
+        for i, t in enumerate(self.tunables):
+            if t.name in floor:
+                value = floor[t.name] * t.scale
+                lower[i] = max(lower[i], value)
+                nominal[i] = max(nominal[i], value)
+                upper[i] = max(upper[i], value)
+        return SearchSpace(nominal, lower, upper, self.tunables)
+
+
+def noise_floor(doc: dict, tunables: tuple, source: str = "noise.json") -> dict:
+    """What this sensor's noise model (razor-noise's noise.json) says the filter cannot assume
+    less of, {tunable name: value in its unit}: the gyro's white-noise density (rate noise) and
+    its Gauss-Markov bias sigma (the bias process), per axis where the filter has axes, else the
+    smallest of the three axes (a filter that assumes one axis quieter than the quietest axis
+    measured is fitting a trajectory, not this sensor)."""
+    try:
+        gyro = doc["gyro"]
+        white = {a: float(gyro[a]["white_noise_rad_s_rt_hz"]) * 180.0 / math.pi for a in "xyz"}
+        sigma = {a: float(gyro[a]["gm_sigma_deg_s"]) for a in "xyz"}
+    except (KeyError, TypeError, ValueError):
+        raise TuningError(f"{source}: not a noise model of razor-noise (no gyro x, y, z with "
+                          "white_noise_rad_s_rt_hz and gm_sigma_deg_s)") from None
+    if not all(math.isfinite(v) and v > 0 for v in [*white.values(), *sigma.values()]):
+        raise TuningError(f"{source}: the gyro's white noise and bias sigma must be positive numbers")
+    floor = {}
+    for t in tunables:
+        if t.name in ("gyro_noise_deg_s_rt_hz",):
+            floor[t.name] = min(white.values())
+        elif t.name == "bias_sigma_deg_s":
+            floor[t.name] = min(sigma.values())
+        elif t.name.startswith("gm_sigma_") and t.name[9] in "xyz":
+            floor[t.name] = sigma[t.name[9]]
+    return floor
