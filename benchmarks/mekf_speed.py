@@ -94,7 +94,7 @@ def main():
         result = run_ga(f, space, 50, 20, seed)
         times.append(result.elapsed_s)
         print(f"  tuning, seed {seed}: {result.elapsed_s:.1f} s, {f.evaluations} filter runs, best "
-              f"{result.best_fitness:.3f} deg (nominal {float(f(settings.tunable_vector())[0]):.3f})", flush=True)
+              f"{result.best_fitness:.3f} (nominal {float(f(settings.tunable_vector())[0]):.3f}; {f.unit})", flush=True)
     print(f"tuning over five BROAD trials ({total:,} samples), population 50, 20 generations: "
           f"median {np.median(times):.1f} s (range {min(times):.1f}-{max(times):.1f}) over {args.seeds} seeds")
 

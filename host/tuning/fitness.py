@@ -111,7 +111,6 @@ class Fitness:
     dask_address: str | None = None
     worst_share: float | None = DEFAULT_WORST_SHARE
     per_recording: list | None = None  # each recording's settings (its site); default: settings
-    shrink: float = 0.0  # penalty per unit of mean squared ln(theta / nominal) over the parameters
     evaluations: int = 0
     _dask: DaskEvaluator | None = field(default=None, repr=False)
     _nominal: np.ndarray | None = field(default=None, repr=False)
@@ -167,11 +166,7 @@ class Fitness:
         return rel.mean(axis=0) + self.worst_share * rel.max(axis=0)
 
     def __call__(self, thetas) -> np.ndarray:
-        f = self.aggregate(self.per(thetas))
-        if self.shrink:
-            ln = np.log(np.atleast_2d(thetas) / self.settings.tunable_vector())
-            f = f + self.shrink * np.mean(ln ** 2, axis=1)
-        return f
+        return self.aggregate(self.per(thetas))
 
     def close(self) -> None:
         if self._dask is not None:
