@@ -156,11 +156,13 @@ def test_a_disk_that_fills_while_logging(small_disk, when):
 
 
 def test_a_disk_that_fills_at_the_last_record(tmp_path):
-    """A file size limit (ulimit -f) a few records short of what a run writes."""
+    """A file size limit (ulimit -f) a few records short of what a run writes (1,000 bytes, about
+    twelve samples: a run at real time on a loaded machine may record a heartbeat or two more or
+    less than the reference run)."""
     reference = str(tmp_path / "reference")
     argv = ["--emulate", "stationary", "--seconds", "5"]
     assert run_log(argv + ["--out", reference]).returncode == 0
-    limit = os.path.getsize(reference + ".tlog") - 100
+    limit = os.path.getsize(reference + ".tlog") - 1000
 
     def limited():
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
@@ -169,7 +171,7 @@ def test_a_disk_that_fills_at_the_last_record(tmp_path):
     result = run_log(argv + ["--out", out], preexec_fn=limited)
     rec = assert_stopped_at_the_full_disk(result, out, "disk full (file size limit)")
     whole = len(Recording.from_tlog(reference + ".tlog"))  # 500, and what came as the stream stopped
-    assert whole - 10 <= len(rec) <= whole and os.path.getsize(out + ".tlog") <= limit
+    assert whole - 30 <= len(rec) < whole and os.path.getsize(out + ".tlog") <= limit
 
 
 def test_a_file_size_limit_midway(tmp_path):
