@@ -58,6 +58,18 @@ def recv(conn, kind, timeout=3.0, cond=lambda m: True):
     raise AssertionError(f"no {kind} within {timeout} s")
 
 
+def fetch_all_params(conn, timeout_s=5.0) -> dict:
+    """Every PARAM_VALUE the board answers a PARAM_REQUEST_LIST with, by name (pymavlink's way)."""
+    conn.param_fetch_all()
+    got = {}
+    end = time.time() + timeout_s
+    while len(got) < len(params.PARAMS) and time.time() < end:
+        msg = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.2)
+        if msg:
+            got[msg.param_id] = msg.param_value
+    return got
+
+
 def imu_samples(conn, n, timeout=5.0):
     out = []
     end = time.time() + timeout
@@ -75,14 +87,7 @@ def test_mavutil_gets_heartbeat_parameters_and_stream():
         assert conn.recv_match(type="HIGHRES_IMU", blocking=True, timeout=0.5) is None  # off at boot
         set_interval(conn, 0)
         assert conn.target_system == 1 and conn.target_component == mavlink.MAV_COMP_ID_IMU
-        conn.param_fetch_all()
-        got = {}
-        end = time.time() + 5
-        while len(got) < len(params.PARAMS) and time.time() < end:
-            msg = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.2)
-            if msg:
-                got[msg.param_id] = msg.param_value
-        assert got == params.defaults()
+        assert fetch_all_params(conn) == params.defaults()
         samples = imu_samples(conn, 50)
         t = np.array([m.time_usec for m in samples])
         assert (np.diff(t) == 10_000).all()
@@ -320,14 +325,7 @@ def test_a_ground_station_that_never_asks_gets_the_stream_with_razor_emu_stream(
         assert hb is not None and conn.target_system == 1
         conn.target_component = hb.get_srcComponent()
         conn.mav.request_data_stream_send(1, 200, mavlink.MAV_DATA_STREAM_ALL, 4, 1)
-        conn.param_fetch_all()
-        got = {}
-        end = time.time() + 5
-        while len(got) < len(params.PARAMS) and time.time() < end:
-            msg = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.2)
-            if msg:
-                got[msg.param_id] = msg.param_value
-        assert got == params.defaults()
+        assert fetch_all_params(conn) == params.defaults()
         samples = imu_samples(conn, 100)
         assert (np.diff([m.time_usec for m in samples]) == 10_000).all()  # not throttled to 4 Hz
         status = recv(conn, "SYS_STATUS")
