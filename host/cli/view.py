@@ -31,7 +31,7 @@ from host.acquire.link import LinkError
 from host.acquire.session import HandshakeError
 from host.acquire.stream import LiveStream
 from host.ahrs import FILTERS
-from host.cli.ahrs import Site, emulator_site, filter_settings, load_recording, recording_site
+from host.cli.ahrs import Site, emulator_site, filter_settings, load_recording, recording_site, with_site
 from host.view import scene
 from host.view.live import LiveView
 from host.view.sink import check_writable, open_sink
@@ -205,8 +205,8 @@ def live(args, module, settings) -> int:
     if args.emulate:
         emulator = EmulatorProcess(args.emulate, args.speed, args.faults, args.seed)
         port = emulator.port
-        settings = filter_settings(module, args.params, args.declination,
-                                   emulator_site(emulator.stats()), _note, "the emulated board")
+        settings = with_site(settings, args.params, args.declination, emulator_site(emulator.stats()),
+                             _note, "the emulated board")
     elif args.port:
         port = args.port
     else:
@@ -288,10 +288,9 @@ def main(argv=None) -> int:
         _check_args(args)
         if not args.params:
             _note(f"no --params: {module.Settings.DEFAULTS}")
-        settings = None  # live from the emulator: once the emulated board tells its field
-        if args.emulate and args.params:
-            module.read_settings(args.params)  # a bad file stops here, before the emulator starts
-        if not args.emulate:
+        if args.emulate:  # read now (a bad file stops before the emulator starts); the site once it runs
+            settings = module.read_settings(args.params) if args.params else module.Settings()
+        else:
             sim = recording_site(args.recording) if args.recording else Site()
             settings = filter_settings(module, args.params, args.declination, sim, _note)
         return play(args, module, settings) if args.recording else live(args, module, settings)
