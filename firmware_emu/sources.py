@@ -20,6 +20,7 @@ from protocol.recording import MAG_FIELDS
 FILL_S = 2.0  # device time given per fill, at least FILL_MIN and at most FILL_MAX samples (the
 FILL_MIN, FILL_MAX = 64, 1024  # chips' queues hold 4096 and 1024; a new configuration voids the rest)
 UT_PER_GAUSS = 100.0
+MAG_WAIT_USEC = 300_000  # as long as the firmware holds its stream back for the AK8963 at boot
 
 
 class SourceError(RazorError):
@@ -169,6 +170,7 @@ class ReplaySource:
         self._i = 0  # the next recorded sample to play
         self._playing = False
         self._offset: int | None = None  # device time minus recorded time while playing
+        self._ready_wait_from: int | None = None  # device time the stream began waiting for the AK8963
 
     @property
     def exhausted(self) -> bool:
@@ -179,9 +181,11 @@ class ReplaySource:
 
     def sync(self, native: NativeBoard) -> None:
         if (native.streaming and not self._playing and not self.exhausted
-                and native.chip_config().fifo_enabled):  # the firmware reads the chip
+                and native.chip_config().fifo_enabled and self._mag_ready(native)):  # the firmware reads the chip
             self._playing = True
+            self._ready_wait_from = None
             native.pause_source(False)
+            self._mag_before_play(native)
         elif not native.streaming and self._playing:
             self._playing = False
             self._offset = None  # on again later: the next sample is played at once
@@ -204,19 +208,55 @@ class ReplaySource:
                                          rec.temperature[index]))
                 self._i = int(index[-1]) + 1
             if not keep.all():
+                # the recording is over: the magnetometer measures up to its last sample too,
+                # whichever chip the board asked first, then both wait
+                if chip.mag_measuring:
+                    self._fill_mag(native, chip, until=int(times[keep][-1]) if keep.any() else native.now_usec)
                 self._i = len(rec)
                 self._playing = False
-                native.pause_source(True)  # the recording is over
+                native.pause_source(True)
         if owed & OWED_MAG:
-            times = _times(native, OWED_MAG, chip.mag_period_usec, chip.mag_t0_usec,
-                           _count(chip.mag_period_usec))
-            if self._mag_t.size:
-                index = np.clip(np.searchsorted(self._mag_t, times - self._offset, side="right") - 1,
-                                0, self._mag_t.size - 1)
-                field = self._mag[index]
-            else:
-                field = np.zeros((times.size, 3))
-            native.push_mag(mag_rows(times, field))
+            self._fill_mag(native, chip)
+
+    def _mag_ready(self, native: NativeBoard) -> bool:
+        """A recording with magnetometer readings starts once the AK8963 has measured (its first
+        sample then carries a reading), or when the firmware stops waiting for it (it is missing)."""
+        chip = native.chip_config()
+        if not self._mag_t.size or (chip.mag_measuring and native.now_usec >= chip.mag_t0_usec + chip.mag_period_usec):
+            return True
+        if self._ready_wait_from is None:
+            self._ready_wait_from = native.now_usec
+        return native.now_usec - self._ready_wait_from >= MAG_WAIT_USEC
+
+    def _mag_before_play(self, native: NativeBoard) -> None:
+        """While the replay waited the AK8963 went on measuring: its latest measurement (the
+        recording's first field), so that the stream starts with a reading, as on a board at rest."""
+        chip = native.chip_config()
+        period, now = chip.mag_period_usec, native.now_usec
+        if not chip.mag_measuring or not period or now < chip.mag_t0_usec:
+            return
+        last = chip.mag_t0_usec + (now - chip.mag_t0_usec) // period * period
+        field = self._mag[:1] if self._mag_t.size else np.zeros((1, 3))
+        native.push_mag(mag_rows(np.array([last], dtype=np.int64), field))
+
+    def _fill_mag(self, native: NativeBoard, chip: ChipConfig, until: int | None = None) -> None:
+        """The next block of AK8963 measurements (those up to device time `until`, if given): on
+        its own grid, each the latest recorded reading."""
+        period = chip.mag_period_usec
+        count = _count(period)
+        if until is not None:
+            first = int(_times(native, OWED_MAG, period, chip.mag_t0_usec, 1)[0])
+            count = int(np.clip((until - first) // period + 1, 0, FILL_MAX))
+        times = _times(native, OWED_MAG, period, chip.mag_t0_usec, count)
+        if not times.size:
+            return
+        if self._mag_t.size:
+            index = np.clip(np.searchsorted(self._mag_t, times - self._offset, side="right") - 1,
+                            0, self._mag_t.size - 1)
+            field = self._mag[index]
+        else:
+            field = np.zeros((times.size, 3))
+        native.push_mag(mag_rows(times, field))
 
     def describe(self) -> dict:
         return {"kind": "replay", "path": self.path, "samples": len(self.recording),

@@ -285,13 +285,18 @@ def test_naive_firmware_clock_wraps_at_32_bits():
     assert wraps == 1 and (np.diff(unwrapped) == 10_000).all()
 
 
-def test_replay_streams_the_recording(tmp_path):
+@pytest.mark.parametrize("start_after_s", [0.0, 0.1, 1.5])
+def test_replay_streams_the_recording(tmp_path, start_after_s):
+    """Whenever the host starts the stream (as the board boots, with the AK8963 not yet measuring
+    at 0.1 s, or later, with the two chips' grids in another phase), every recorded sample plays,
+    each recorded magnetometer reading with it."""
     from firmware_emu.cli import simulate
 
     rec, _ = simulate("thesis", 5.0, seed=1)
     rec.to_tlog(tmp_path / "r.tlog")
     source = ReplaySource(Recording.from_tlog(tmp_path / "r.tlog"), path=str(tmp_path / "r.tlog"))
     with emulated_board(source, speed="max") as emu:
+        time.sleep(start_after_s)
         port = open_streaming(emu.path)
         decoder = StreamDecoder()
         msgs = _drain(emu, port, decoder, 1.5)
