@@ -14,6 +14,7 @@ from firmware_emu.cli import simulate
 from firmware_emu.motion import EarthField
 from helpers import REPO, ideal_recording, script
 from host.ahrs import FILTERS, mekf
+from host.ahrs.estimate import ACCEL_UPDATE, INITIALISED, MAG_REJECTED, MAG_UPDATE, PREDICTED, STATUS
 from host.ahrs.magcal import fit_hard_iron
 from host.ahrs.metrics import attitude_errors
 from host.ahrs.quaternion import rotate
@@ -134,6 +135,25 @@ def test_a_magnetic_disturbance_cannot_tilt_the_estimate_and_is_rejected():
     assert g.inclination < 0.05  # even a filter that takes the disturbed field is not tilted by it
     after = (rec.t_s > 70.0)
     assert attitude_errors(est.q, rec.truth_q, after).total < 0.1  # recovered
+    # the status bits say the same, sample by sample: rejected within the magnet's interval only
+    rejected = (est.status & MAG_REJECTED) != 0
+    assert rejected[near].mean() > 0.5 and not rejected[~near & (rec.t_s < 40.0)].any()
+    assert not (est.status[rejected] & MAG_UPDATE).any()
+
+
+def test_one_status_table_for_both_filters():
+    bits = list(STATUS.values())
+    assert len(set(bits)) == len(bits) and all(b > 0 and b & (b - 1) == 0 for b in bits)
+    rec = ideal_recording("heading-wrap", duration_s=20.0, field=NO_DECL)
+    every = 0
+    for name, module in FILTERS.items():
+        est = module.run(rec, module.Settings())
+        used = np.bitwise_or.reduce(est.status.astype(np.int64))
+        assert used & ~sum(bits) == 0, name  # no bit outside the table
+        assert est.status[0] == INITIALISED and (est.status[1:] & PREDICTED).all()
+        assert ((est.status & (ACCEL_UPDATE | MAG_UPDATE)) != 0).sum() > len(rec) / 10, name
+        every |= used
+    assert every & ACCEL_UPDATE and every & MAG_UPDATE
 
 
 def test_linear_acceleration_is_averaged_out_of_the_tilt():
@@ -194,6 +214,10 @@ def test_the_tools_select_it(tmp_path):
     assert proc.returncode == 0, proc.stderr
     r = json.load(open(tmp_path / "a.json"))
     assert r["filter"] == "mekf" and r["error_deg"]["total"] < 2.0
+    c = r["counters"]  # the MEKF's own counters, in a line as in the JSON
+    assert (f"updates: accelerometer {c['accel_updates']:,} ({c['accel_skipped_motion']:,} skipped in motion), "
+            f"magnetometer {c['mag_updates']:,} (rejected {c['mag_rejected_norm']:,} by norm") in proc.stdout
+    assert c["accel_updates"] > 1000 and f"rest {c['rest_updates']:,}" in proc.stdout
     proc = subprocess.run(script("razor-tune") + [rec20, "--filter", "mekf", "--fitness", "broad", "--doe",
                                                   "--pop", "8", "--gens", "2", "--out", str(tmp_path / "t")],
                           capture_output=True, text=True, timeout=600)

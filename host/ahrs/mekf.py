@@ -62,17 +62,16 @@ from __future__ import annotations
 
 import math
 import sys
-import time
 
 import numpy as np
 from numba import njit, prange
 
-from host.ahrs.estimate import (Estimate, StepResult, compile_once, errors_from_sums, kernel_thetas,
-                                reference, run_outputs)
+from host.ahrs.estimate import (ACCEL_UPDATE, BRIDGED, INITIALISED, MAG_REJECTED, MAG_UPDATE, PREDICTED, REST,
+                                SKIPPED, Estimate, OnlineFilter, compile_once, errors_from_sums, kernel_thetas,
+                                reference, run_filter)
 from host.ahrs.measurement import (HEADING, TILT, Measurements, accel_tilt, measure, prepare,
                                    tilt_compensated_heading)
-from host.ahrs.metrics import (BOTH, BROAD, LIKELIHOOD, N_ERRORS, THESIS, AttitudeErrors, broad_errors,
-                               euler_errors)
+from host.ahrs.metrics import BOTH, BROAD, LIKELIHOOD, N_ERRORS, THESIS, AttitudeErrors, accumulate_errors
 from host.ahrs.quaternion import euler_to_q, q_from_rotvec, q_mul, q_normalise, q_rotate, wrap_pi
 from host.ahrs.settings import MEKF_TUNABLE as TUNABLE, MekfSettings, read_mekf_settings as read_settings  # noqa: F401 (the interface)
 from protocol.recording import Recording
@@ -80,12 +79,36 @@ from protocol.recording import Recording
 G = 9.80665
 N_SUMS = N_ERRORS + 3
 N_DIAG = 6  # nis, degrees of freedom, innovation (accel x, accel y, heading), log det S
-INITIALISED, PREDICTED, ACCEL_UPDATE, MAG_UPDATE, REST, BRIDGED, SKIPPED, MAG_REJECTED = 1, 2, 4, 8, 16, 32, 64, 128
 COUNTERS = ("samples", "predicted", "accel_updates", "accel_skipped_motion", "mag_updates",
             "mag_rejected_norm", "mag_rejected_dip", "mag_innovation_clipped", "mag_references_reset",
             "rest_updates", "gyro_not_finite", "time_not_increasing", "gaps_bridged", "before_initialisation")
 _N_COUNT = len(COUNTERS)
+(C_SAMPLES, C_PREDICTED, C_ACCEL_UPDATES, C_ACCEL_SKIPPED, C_MAG_UPDATES, C_MAG_REJECTED_NORM,
+ C_MAG_REJECTED_DIP, C_MAG_CLIPPED, C_MAG_REFERENCE_RESET, C_REST_UPDATES, C_GYRO_NOT_FINITE,
+ C_TIME_NOT_INCREASING, C_GAPS_BRIDGED, C_BEFORE_INITIALISATION) = range(_N_COUNT)  # COUNTERS, by name
+
+# The coefficients (coef), by name: the tunables, then the fixed settings (``_coefficients``).
+(K_GYRO_NOISE, K_BIAS_SIGMA, K_BIAS_TAU, K_ACCEL_SIGMA, K_ACCEL_GATE, K_MAG_SIGMA, K_MAG_NORM_GATE,
+ K_MAG_DIP_GATE, K_REST_GYRO, K_REST_ACCEL, K_ACCEL_TAU, K_P0_ATTITUDE, K_P0_BIAS, K_DECLINATION, K_GAP,
+ K_REST_TIME, K_MAG_RECOVER, K_HARD_IRON, _, _, K_UPDATE_PERIOD, K_RATE_NOISE) = range(22)
 _N_COEF = 22
+
+# The auxiliary state (aux), by name; a name with a 3 after it is a vector of three slots.
+A_T_LAST = 0  # the last sample's time
+A_INITIALISED = 1  # 1 once the attitude is initialised
+A_GYRO3 = 2  # the last gyro sample (the trapezoid's first end)
+A_MAG_NORM = 5  # the accepted field's norm and dip (NaN: none yet)
+A_MAG_DIP = 6
+A_MAG_DISTURBED_S = 7  # seconds the field has been rejected
+A_GYRO_LP3 = 8  # the gyro, low-passed for the rest test
+A_REST_S = 11  # seconds at rest
+A_FORCE_NED3 = 12  # the specific force in NED, low-passed with tau_a
+A_SINCE_UPDATE_S = 15  # seconds since the last measurement update
+A_BRIDGED_S = 16  # seconds bridged over gaps
+A_FORCE_LP3 = 17  # the specific force in the body frame, low-passed for the rest test
+A_RATE2_DT = 20  # the integral of |w|^2 dt since the last covariance propagation
+_N_AUX = 21
+
 REF_TAU_S = 30.0  # the reference field's norm and dip follow accepted samples this slowly
 REST_LP_S = 0.5  # low-pass time constant of the rest detector's gyro and accelerometer
 CLIP_SIGMA = 3.0  # innovations are clipped at this many standard deviations
@@ -96,15 +119,13 @@ _STEP = dict(_JIT, _nrt=False, fastmath={"contract", "reassoc", "nsz", "arcp"})
 
 @njit(**_JIT)
 def _coefficients(theta, fixed, coef):
-    """coef: 0 N_g, 1 sigma_b, 2 tau_b, 3 sigma_a, 4 accel gate, 5 sigma_m, 6 norm gate, 7 dip gate,
-    8 rest gyro, 9 rest accel, 10 tau_a (the tunables); 11 p0 attitude, 12 p0 bias, 13 declination,
-    14 gap, 15 rest time, 16 mag recover, 17-19 hard iron, 20 update period; 21 the rate-proportional
-    rate noise (the twelfth tunable)."""
+    """coef from the tunables (theta, TUNABLE order: the first eleven, then the rate noise) and the
+    fixed settings (``MekfSettings.fixed_vector``), at the K_ names."""
     for i in range(11):
         coef[i] = theta[i]
-    coef[21] = theta[11]
+    coef[K_RATE_NOISE] = theta[11]
     for i in range(10):
-        coef[11 + i] = fixed[i]
+        coef[K_P0_ATTITUDE + i] = fixed[i]
 
 
 @njit(**_STEP, inline="always")
@@ -115,11 +136,19 @@ def _rot(q):
             (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
 
 
+@njit(**_STEP, inline="always")
+def _apply(R, v):
+    return (R[0][0] * v[0] + R[0][1] * v[1] + R[0][2] * v[2],
+            R[1][0] * v[0] + R[1][1] * v[1] + R[1][2] * v[2],
+            R[2][0] * v[0] + R[2][1] * v[1] + R[2][2] * v[2])
+
+
 @njit(**_STEP)
-def _initialise(q, P, aux, coef, accel, mag, use_mag):
-    """Attitude from the first usable specific force (and field); P from the initial deviations."""
+def _initialise(q, P, aux, coef, gyro, accel, mag, use_mag):
+    """Attitude from the first usable specific force (and field); P from the initial deviations;
+    the low-pass filters start at this sample."""
     roll, pitch = accel_tilt(accel)
-    heading = tilt_compensated_heading(mag, roll, pitch, coef[13])[0] if use_mag else 0.0
+    heading = tilt_compensated_heading(mag, roll, pitch, coef[K_DECLINATION])[0] if use_mag else 0.0
     e = euler_to_q(roll, pitch, heading)
     for k in range(4):
         q[k] = e[k]
@@ -127,9 +156,15 @@ def _initialise(q, P, aux, coef, accel, mag, use_mag):
         for j in range(6):
             P[i, j] = 0.0
     for i in range(3):
-        P[i, i] = coef[11] ** 2
-        P[3 + i, 3 + i] = coef[12] ** 2
-    aux[1] = 1.0
+        P[i, i] = coef[K_P0_ATTITUDE] ** 2
+        P[3 + i, 3 + i] = coef[K_P0_BIAS] ** 2
+    aux[A_INITIALISED] = 1.0
+    f = _apply(_rot(q), accel)
+    for i in range(3):
+        aux[A_GYRO3 + i] = gyro[i]
+        aux[A_GYRO_LP3 + i] = gyro[i]
+        aux[A_FORCE_LP3 + i] = accel[i]
+        aux[A_FORCE_NED3 + i] = f[i]
 
 
 @njit(**_STEP)
@@ -141,19 +176,18 @@ def _predict(q, w0, w1, w2, dt):
         q[k] = n[k]
 
 
-
 @njit(**_STEP)
 def _propagate(P, S, R, coef, dt, w2dt):
     """The covariance over dt, the time since its last propagation (the update period), with the
     attitude R at its end; w2dt: the integral of |w|^2 over dt, for the rate's share of the noise
     (the gyro's scale factor and cross-axis errors grow with the rate)."""
-    e = math.exp(-dt / coef[2])
+    e = math.exp(-dt / coef[K_BIAS_TAU])
     # A = R P_bb (S[0:3, 0:3]), C = R P_ba (S[3:6, 0:3])
     for i in range(3):
         for j in range(3):
             S[i, j] = R[i][0] * P[3, 3 + j] + R[i][1] * P[4, 3 + j] + R[i][2] * P[5, 3 + j]
             S[3 + i, j] = R[i][0] * P[3, j] + R[i][1] * P[4, j] + R[i][2] * P[5, j]
-    qa = coef[0] * coef[0] * dt + coef[21] * coef[21] * w2dt
+    qa = coef[K_GYRO_NOISE] * coef[K_GYRO_NOISE] * dt + coef[K_RATE_NOISE] * coef[K_RATE_NOISE] * w2dt
     for i in range(3):
         for j in range(i, 3):
             rpr = S[i, 0] * R[j][0] + S[i, 1] * R[j][1] + S[i, 2] * R[j][2]
@@ -167,7 +201,7 @@ def _propagate(P, S, R, coef, dt, w2dt):
             v = (P[i, 3 + j] - dt * S[i, j]) * e
             P[i, 3 + j] = v
             P[3 + j, i] = v
-    qb = coef[1] * coef[1] * (1.0 - e * e)
+    qb = coef[K_BIAS_SIGMA] * coef[K_BIAS_SIGMA] * (1.0 - e * e)
     for i in range(3):
         for j in range(3):
             P[3 + i, 3 + j] *= e * e
@@ -213,167 +247,204 @@ def _scalar_update(x, P, S, idx, sign, y, r, heading_only, diag):
     return innov
 
 
-@njit(**_STEP)
-def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, mag_ok):
-    """One sample. aux: 0 t_last, 1 initialised, 2-4 last gyro, 5 |m| reference, 6 dip reference
-    (NaN: none yet), 7 disturbed seconds, 8-10 low-passed gyro, 11 unused, 12 rest seconds,
-    13-15 the specific force in NED, low-passed with tau_a, 16 seconds since the last update,
-    17 seconds bridged, 18-20 the specific force in the body frame, low-passed for the rest test."""
-    counts[0] += 1
-    for k in range(N_DIAG):
-        diag[k] = 0.0
-    status = 0
-    if not (math.isfinite(gyro[0]) and math.isfinite(gyro[1]) and math.isfinite(gyro[2])):
-        counts[10] += 1
-        diag[0] = np.nan
-        return SKIPPED
-    if aux[1] == 0.0:
-        if not tilt_ok:
-            counts[13] += 1
-            diag[0] = np.nan
-            return 0
-        _initialise(q, P, aux, coef, accel, mag, mag_ok)
-        aux[0] = t
-        aux[2], aux[3], aux[4] = gyro[0], gyro[1], gyro[2]
-        aux[8], aux[9], aux[10] = gyro[0], gyro[1], gyro[2]
-        aux[18], aux[19], aux[20] = accel[0], accel[1], accel[2]
-        R0 = _rot(q)
-        for i in range(3):
-            aux[13 + i] = R0[i][0] * accel[0] + R0[i][1] * accel[1] + R0[i][2] * accel[2]
-        diag[0] = np.nan
-        return INITIALISED
-    dt = t - aux[0]
-    if not dt > 0.0:
-        counts[11] += 1
-        diag[0] = np.nan
-        return SKIPPED
-    aux[0] = t
-    if dt > coef[14]:  # a gap: no integration over the unknown interval
-        counts[12] += 1
-        aux[17] += dt
-        for i in range(3):
-            P[i, i] += coef[11] ** 2
-        aux[12] = 0.0
-        _predict(q, 0.0, 0.0, 0.0, dt)
-        status |= BRIDGED
-    else:
-        w0 = 0.5 * (gyro[0] + aux[2]) - b[0]
-        w1 = 0.5 * (gyro[1] + aux[3]) - b[1]
-        w2 = 0.5 * (gyro[2] + aux[4]) - b[2]
-        _predict(q, w0, w1, w2, dt)
-        aux[21] += (w0 * w0 + w1 * w1 + w2 * w2) * dt  # the rate squared over time, for its noise
-    aux[2], aux[3], aux[4] = gyro[0], gyro[1], gyro[2]
-    counts[1] += 1
-    status |= PREDICTED
-    for i in range(6):
-        x[i] = 0.0
-    R = _rot(q)
+# --- one sample, in named parts ------------------------------------------------------------------
 
-    # rest detection: the low-passed gyro less the bias (within the threshold widened by twice the
-    # bias's own uncertainty, at most doubled: a turning board is never at rest), and a
-    # specific force of g's size that stays with its low-passed value (no vibration, no tilting)
+@njit(**_STEP, inline="always")
+def _time_step(P, aux, counts, coef, t):
+    """The interval since the last sample, or -1 (a time that does not increase: the sample is
+    skipped); a gap longer than gap_s is bridged (the caller integrates no rate over it)."""
+    dt = t - aux[A_T_LAST]
+    if not dt > 0.0:
+        counts[C_TIME_NOT_INCREASING] += 1
+        return -1.0, False
+    aux[A_T_LAST] = t
+    if dt > coef[K_GAP]:  # a gap: no integration over the unknown interval
+        counts[C_GAPS_BRIDGED] += 1
+        aux[A_BRIDGED_S] += dt
+        for i in range(3):
+            P[i, i] += coef[K_P0_ATTITUDE] ** 2
+        aux[A_REST_S] = 0.0
+        return dt, True
+    return dt, False
+
+
+@njit(**_STEP, inline="always")
+def _mean_propagation(q, b, aux, gyro, dt, bridged):
+    """The attitude over dt with the trapezoidal rate less the bias (none over a gap)."""
+    if bridged:
+        _predict(q, 0.0, 0.0, 0.0, dt)
+    else:
+        w0 = 0.5 * (gyro[0] + aux[A_GYRO3]) - b[0]
+        w1 = 0.5 * (gyro[1] + aux[A_GYRO3 + 1]) - b[1]
+        w2 = 0.5 * (gyro[2] + aux[A_GYRO3 + 2]) - b[2]
+        _predict(q, w0, w1, w2, dt)
+        aux[A_RATE2_DT] += (w0 * w0 + w1 * w1 + w2 * w2) * dt  # the rate squared over time, for its noise
+    for i in range(3):
+        aux[A_GYRO3 + i] = gyro[i]
+
+
+@njit(**_STEP, inline="always")
+def _rest_detection(b, P, aux, coef, dt, gyro, accel, tilt_ok):
+    """The rest clock: the low-passed gyro less the bias within the threshold (widened by twice the
+    bias's own uncertainty, at most doubled: a turning board is never at rest), and a specific
+    force of g's size that stays with its low-passed value (no vibration, no tilting)."""
     a_lp = min(1.0, dt / REST_LP_S)
     for i in range(3):
-        aux[8 + i] += a_lp * (gyro[i] - aux[8 + i])
+        aux[A_GYRO_LP3 + i] += a_lp * (gyro[i] - aux[A_GYRO_LP3 + i])
     rest = False
     if tilt_ok:
         dev = 0.0
         for i in range(3):
-            aux[18 + i] += a_lp * (accel[i] - aux[18 + i])
-            dev += (accel[i] - aux[18 + i]) ** 2
-        fn = math.sqrt(aux[18] ** 2 + aux[19] ** 2 + aux[20] ** 2)
-        w = math.sqrt((aux[8] - b[0]) ** 2 + (aux[9] - b[1]) ** 2 + (aux[10] - b[2]) ** 2)
-        widen = min(2.0 * math.sqrt(max(P[3, 3], P[4, 4], P[5, 5])), coef[8])
-        rest = (w < coef[8] + widen and math.sqrt(dev) < coef[9] * G
-                and abs(fn / G - 1.0) < coef[9])
+            aux[A_FORCE_LP3 + i] += a_lp * (accel[i] - aux[A_FORCE_LP3 + i])
+            dev += (accel[i] - aux[A_FORCE_LP3 + i]) ** 2
+        fn = math.sqrt(aux[A_FORCE_LP3] ** 2 + aux[A_FORCE_LP3 + 1] ** 2 + aux[A_FORCE_LP3 + 2] ** 2)
+        w = math.sqrt((aux[A_GYRO_LP3] - b[0]) ** 2 + (aux[A_GYRO_LP3 + 1] - b[1]) ** 2
+                      + (aux[A_GYRO_LP3 + 2] - b[2]) ** 2)
+        widen = min(2.0 * math.sqrt(max(P[3, 3], P[4, 4], P[5, 5])), coef[K_REST_GYRO])
+        rest = (w < coef[K_REST_GYRO] + widen and math.sqrt(dev) < coef[K_REST_ACCEL] * G
+                and abs(fn / G - 1.0) < coef[K_REST_ACCEL])
     if rest:
-        aux[12] += dt
+        aux[A_REST_S] += dt
     else:
-        aux[12] = 0.0
+        aux[A_REST_S] = 0.0
 
+
+@njit(**_STEP, inline="always")
+def _gravity_update(x, P, S, aux, counts, coef, diag):
+    """The direction of the low-passed specific force in NED as gravity's (two scalar updates):
+    noisier as its norm departs from g, skipped beyond the gate (a sustained acceleration)."""
+    ln = math.sqrt(aux[A_FORCE_NED3] ** 2 + aux[A_FORCE_NED3 + 1] ** 2 + aux[A_FORCE_NED3 + 2] ** 2)
+    d = abs(ln / G - 1.0)
+    if d <= coef[K_ACCEL_GATE] and ln > 0.0:
+        ax, ay = aux[A_FORCE_NED3] / ln, aux[A_FORCE_NED3 + 1] / ln
+        r = coef[K_ACCEL_SIGMA] * coef[K_ACCEL_SIGMA] * (1.0 + (d / coef[K_ACCEL_GATE]) ** 2)
+        diag[2] = _scalar_update(x, P, S, 1, 1.0, ax, r, False, diag)
+        diag[3] = _scalar_update(x, P, S, 0, -1.0, ay, r, False, diag)
+        counts[C_ACCEL_UPDATES] += 1
+        return ACCEL_UPDATE
+    counts[C_ACCEL_SKIPPED] += 1
+    return 0
+
+
+@njit(**_STEP, inline="always")
+def _heading_update(x, P, S, aux, counts, coef, diag, R, mag, du):
+    """The field's heading in NED against the declination (heading-only gain), unless its norm or
+    dip departs from the reference ones beyond their gates; after mag_recover_s of rejections the
+    current field becomes the reference."""
+    mx, my, mz = _apply(R, mag)
+    h = math.sqrt(mx * mx + my * my)
+    norm = math.sqrt(h * h + mz * mz)
+    dip = math.atan2(mz, h)
+    if not aux[A_MAG_NORM] == aux[A_MAG_NORM]:  # no reference yet
+        aux[A_MAG_NORM], aux[A_MAG_DIP] = norm, dip
+    rejected = False
+    dn = abs(norm / aux[A_MAG_NORM] - 1.0) / coef[K_MAG_NORM_GATE]
+    dd = abs(dip - aux[A_MAG_DIP]) / coef[K_MAG_DIP_GATE]
+    if dn > 1.0:
+        rejected = True
+        counts[C_MAG_REJECTED_NORM] += 1
+    elif dd > 1.0:
+        rejected = True
+        counts[C_MAG_REJECTED_DIP] += 1
+    if rejected:
+        aux[A_MAG_DISTURBED_S] += du
+        if aux[A_MAG_DISTURBED_S] > coef[K_MAG_RECOVER]:  # a lasting change of the field: adopt it
+            aux[A_MAG_NORM], aux[A_MAG_DIP], aux[A_MAG_DISTURBED_S] = norm, dip, 0.0
+            counts[C_MAG_REFERENCE_RESET] += 1
+            rejected = False
+    if rejected:
+        return MAG_REJECTED
+    if not h > 1e-3 * norm:
+        return 0
+    y = wrap_pi(coef[K_DECLINATION] - math.atan2(my, mx))
+    r = (coef[K_MAG_SIGMA] * norm / h) ** 2 * (1.0 + dn * dn + dd * dd)  # less weight as it departs
+    if y * y > CLIP_SIGMA ** 2 * (P[2, 2] + r):
+        counts[C_MAG_CLIPPED] += 1  # an outlier: clipped
+    diag[4] = _scalar_update(x, P, S, 2, 1.0, y, r, True, diag)
+    counts[C_MAG_UPDATES] += 1
+    aux[A_MAG_DISTURBED_S] = 0.0
+    f = min(1.0, du / REF_TAU_S)
+    aux[A_MAG_NORM] += f * (norm - aux[A_MAG_NORM])
+    aux[A_MAG_DIP] += f * (dip - aux[A_MAG_DIP])
+    return MAG_UPDATE
+
+
+@njit(**_STEP, inline="always")
+def _rest_update(x, b, P, S, aux, counts, coef, diag):
+    """After rest_time_s at rest, the low-passed gyro as a measurement of the bias (three scalar
+    updates)."""
+    if aux[A_REST_S] < coef[K_REST_TIME]:
+        return 0
+    r = coef[K_GYRO_NOISE] * coef[K_GYRO_NOISE] / (2.0 * REST_LP_S)
+    for i in range(3):
+        _scalar_update(x, P, S, 3 + i, 1.0, aux[A_GYRO_LP3 + i] - b[i], r, False, diag)
+    counts[C_REST_UPDATES] += 1
+    return REST
+
+
+@njit(**_STEP, inline="always")
+def _fold(q, b, x, aux):
+    """The error state into q and b (the low-passed force turns with the frame)."""
+    dq = q_from_rotvec(x[0], x[1], x[2])
+    n = q_normalise(q_mul(dq, (q[0], q[1], q[2], q[3])))
+    for k in range(4):
+        q[k] = n[k]
+    lp = q_rotate(dq, (aux[A_FORCE_NED3], aux[A_FORCE_NED3 + 1], aux[A_FORCE_NED3 + 2]))
+    for i in range(3):
+        aux[A_FORCE_NED3 + i] = lp[i]
+        b[i] += x[3 + i]
+
+
+@njit(**_STEP)
+def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, mag_ok):
+    """One sample: the time step, the mean's propagation and the rest test on every sample; at most
+    every update_period_s the covariance's propagation and the gravity, heading and rest updates,
+    then the error state folded in. Returns the status bits (host.ahrs.estimate)."""
+    counts[C_SAMPLES] += 1
+    for k in range(N_DIAG):
+        diag[k] = 0.0
+    diag[0] = np.nan  # no update (yet)
+    if not (math.isfinite(gyro[0]) and math.isfinite(gyro[1]) and math.isfinite(gyro[2])):
+        counts[C_GYRO_NOT_FINITE] += 1
+        return SKIPPED
+    if aux[A_INITIALISED] == 0.0:
+        if not tilt_ok:
+            counts[C_BEFORE_INITIALISATION] += 1
+            return 0
+        _initialise(q, P, aux, coef, gyro, accel, mag, mag_ok)
+        aux[A_T_LAST] = t
+        return INITIALISED
+    dt, bridged = _time_step(P, aux, counts, coef, t)
+    if dt < 0.0:
+        return SKIPPED
+    _mean_propagation(q, b, aux, gyro, dt, bridged)
+    counts[C_PREDICTED] += 1
+    status = PREDICTED | (BRIDGED if bridged else 0)
+    for i in range(6):
+        x[i] = 0.0
+    R = _rot(q)
+    _rest_detection(b, P, aux, coef, dt, gyro, accel, tilt_ok)
     if tilt_ok:  # the specific force in NED, low-passed: linear accelerations average out
-        a_f = min(1.0, dt / coef[10])
+        a_f = min(1.0, dt / coef[K_ACCEL_TAU])
+        f = _apply(R, accel)
         for i in range(3):
-            aux[13 + i] += a_f * (R[i][0] * accel[0] + R[i][1] * accel[1] + R[i][2] * accel[2] - aux[13 + i])
+            aux[A_FORCE_NED3 + i] += a_f * (f[i] - aux[A_FORCE_NED3 + i])
 
-    # the measurement updates, at most every update_period_s (the propagation runs on every sample)
-    aux[16] += dt
-    if aux[16] < coef[20]:
-        diag[0] = np.nan
+    aux[A_SINCE_UPDATE_S] += dt  # the updates at most every update_period_s
+    if aux[A_SINCE_UPDATE_S] < coef[K_UPDATE_PERIOD]:
         return status
-    du = aux[16]
-    aux[16] = 0.0
-    _propagate(P, S, R, coef, du, aux[21])
-    aux[21] = 0.0
-
+    du = aux[A_SINCE_UPDATE_S]
+    aux[A_SINCE_UPDATE_S] = 0.0
+    _propagate(P, S, R, coef, du, aux[A_RATE2_DT])
+    aux[A_RATE2_DT] = 0.0
+    diag[0] = 0.0
     if tilt_ok:
-        ln = math.sqrt(aux[13] ** 2 + aux[14] ** 2 + aux[15] ** 2)
-        d = abs(ln / G - 1.0)
-        if d <= coef[4] and ln > 0.0:
-            ax, ay = aux[13] / ln, aux[14] / ln
-            r = coef[3] * coef[3] * (1.0 + (d / coef[4]) ** 2)
-            diag[2] = _scalar_update(x, P, S, 1, 1.0, ax, r, False, diag)
-            diag[3] = _scalar_update(x, P, S, 0, -1.0, ay, r, False, diag)
-            counts[2] += 1
-            status |= ACCEL_UPDATE
-        else:
-            counts[3] += 1
-
+        status |= _gravity_update(x, P, S, aux, counts, coef, diag)
     if mag_ok:
-        mx = R[0][0] * mag[0] + R[0][1] * mag[1] + R[0][2] * mag[2]
-        my = R[1][0] * mag[0] + R[1][1] * mag[1] + R[1][2] * mag[2]
-        mz = R[2][0] * mag[0] + R[2][1] * mag[1] + R[2][2] * mag[2]
-        h = math.sqrt(mx * mx + my * my)
-        norm = math.sqrt(h * h + mz * mz)
-        dip = math.atan2(mz, h)
-        if not aux[5] == aux[5]:  # no reference yet
-            aux[5], aux[6] = norm, dip
-        rejected = 0
-        dn = abs(norm / aux[5] - 1.0) / coef[6]
-        dd = abs(dip - aux[6]) / coef[7]
-        if dn > 1.0:
-            rejected = 1
-            counts[5] += 1
-        elif dd > 1.0:
-            rejected = 1
-            counts[6] += 1
-        if rejected:
-            aux[7] += du
-            if aux[7] > coef[16]:  # a lasting change of the field: adopt it
-                aux[5], aux[6], aux[7] = norm, dip, 0.0
-                counts[8] += 1
-                rejected = 0
-        if rejected:
-            status |= MAG_REJECTED
-        elif h > 1e-3 * norm:
-            y = wrap_pi(coef[13] - math.atan2(my, mx))
-            r = (coef[5] * norm / h) ** 2 * (1.0 + dn * dn + dd * dd)  # less weight as it departs
-            if y * y > CLIP_SIGMA ** 2 * (P[2, 2] + r):
-                counts[7] += 1  # an outlier: clipped
-            diag[4] = _scalar_update(x, P, S, 2, 1.0, y, r, True, diag)
-            counts[4] += 1
-            status |= MAG_UPDATE
-            aux[7] = 0.0
-            f = min(1.0, du / REF_TAU_S)
-            aux[5] += f * (norm - aux[5])
-            aux[6] += f * (dip - aux[6])
-
-    if aux[12] >= coef[15]:
-        r = coef[0] * coef[0] / (2.0 * REST_LP_S)
-        for i in range(3):
-            _scalar_update(x, P, S, 3 + i, 1.0, aux[8 + i] - b[i], r, False, diag)
-        counts[9] += 1
-        status |= REST
-
+        status |= _heading_update(x, P, S, aux, counts, coef, diag, R, mag, du)
+    status |= _rest_update(x, b, P, S, aux, counts, coef, diag)
     if diag[1] > 0.0:
-        dq = q_from_rotvec(x[0], x[1], x[2])
-        n = q_normalise(q_mul(dq, (q[0], q[1], q[2], q[3])))
-        for k in range(4):
-            q[k] = n[k]
-        lp = q_rotate(dq, (aux[13], aux[14], aux[15]))  # the low-passed force turns with the frame
-        aux[13], aux[14], aux[15] = lp[0], lp[1], lp[2]
-        for i in range(3):
-            b[i] += x[3 + i]
+        _fold(q, b, x, aux)
     else:
         diag[0] = np.nan
     return status
@@ -382,9 +453,9 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
 @njit(**_JIT)
 def _new_state():
     """q, b, P, x (error state), S (scratch), aux, counts, diag of one filter."""
-    aux = np.zeros(22)
-    aux[5] = np.nan
-    aux[6] = np.nan
+    aux = np.zeros(_N_AUX)
+    aux[A_MAG_NORM] = np.nan
+    aux[A_MAG_DIP] = np.nan
     return (np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), np.zeros((6, 6)), np.zeros(6),
             np.zeros((8, 6)), aux, np.zeros(_N_COUNT, np.int64), np.zeros(N_DIAG))
 
@@ -404,11 +475,11 @@ def _run_loop(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, flags
         for k in range(N_DIAG):
             diag_out[i, k] = diag[k]
         for k in range(4):
-            q_out[i, k] = q[k] if aux[1] != 0.0 else np.nan
+            q_out[i, k] = q[k] if aux[A_INITIALISED] != 0.0 else np.nan
         for k in range(3):
-            bias_out[i, k] = b[k] if aux[1] != 0.0 else np.nan
+            bias_out[i, k] = b[k] if aux[A_INITIALISED] != 0.0 else np.nan
         for k in range(6):
-            pdiag_out[i, k] = P[k, k] if aux[1] != 0.0 else np.nan
+            pdiag_out[i, k] = P[k, k] if aux[A_INITIALISED] != 0.0 else np.nan
 
 
 @njit(**_JIT)
@@ -416,7 +487,7 @@ def _run(coef, t, gyro, accel, mag, flags, q_out, bias_out, pdiag_out, diag_out,
     q, b, P, x, S, aux, counts, diag = _new_state()
     _run_loop(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, flags, q_out, bias_out,
               pdiag_out, diag_out, status_out)
-    return counts, aux[17]
+    return counts, aux[A_BRIDGED_S]
 
 
 @njit(**_STEP)
@@ -428,19 +499,8 @@ def _score(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, flags, q
         if which & LIKELIHOOD and diag[0] == diag[0]:
             sums[7] += diag[0] + diag[5]
             sums[8] += diag[1]
-        if mask[i] and aux[1] != 0.0 and which & BOTH:
-            qq = (q[0], q[1], q[2], q[3])
-            if which & THESIS:
-                e = euler_errors(qq, (euler_ref[i, 0], euler_ref[i, 1], euler_ref[i, 2]))
-                sums[0] += e[0] * e[0]
-                sums[1] += e[1] * e[1]
-                sums[2] += e[2] * e[2]
-            if which & BROAD:
-                e = broad_errors(qq, (q_ref[i, 0], q_ref[i, 1], q_ref[i, 2], q_ref[i, 3]))
-                sums[3] += e[0] * e[0]
-                sums[4] += e[1] * e[1]
-                sums[5] += e[2] * e[2]
-            sums[6] += 1.0
+        if mask[i] and aux[A_INITIALISED] != 0.0 and which & BOTH:
+            accumulate_errors(sums, (q[0], q[1], q[2], q[3]), i, q_ref, euler_ref, which)
 
 
 @njit(**_JIT, parallel=True)
@@ -463,7 +523,7 @@ def _evaluate(thetas, fixed, t, gyro, accel, mag, flags, q_ref, euler_ref, mask,
 @njit(**_JIT)
 def _step_raw(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, mag_fresh):
     """One raw sample (the live path): usability as ``measure`` judges it, less the hard iron."""
-    m = (mag[0] - coef[17], mag[1] - coef[18], mag[2] - coef[19])
+    m = (mag[0] - coef[K_HARD_IRON], mag[1] - coef[K_HARD_IRON + 1], mag[2] - coef[K_HARD_IRON + 2])
     f, _, _, _ = measure((accel[0], accel[1], accel[2]), m, mag_fresh, 0.0)
     return _step(q, b, P, x, S, aux, counts, coef, diag, t, (gyro[0], gyro[1], gyro[2]),
                  (accel[0], accel[1], accel[2]), m, (f & TILT) != 0, (f & HEADING) != 0)
@@ -478,33 +538,38 @@ def coefficients(settings: MekfSettings) -> np.ndarray:
     return coef
 
 
-class Online:
+class Online(OnlineFilter):
     """The MEKF one sample at a time (live use). Same compiled maths as ``run``."""
 
     name = "mekf"
+    COUNTERS = COUNTERS
 
     def __init__(self, settings: MekfSettings = MekfSettings()):
         self.settings = settings
         self._coef = coefficients(settings)
         self._state = _new_state()
 
-    def step(self, t_s: float, gyro, accel, mag=None, mag_fresh: bool = True) -> StepResult:
-        """t_s (s), gyro (3) rad/s, accel (3) m/s^2 specific force, mag (3) gauss or None (FRD)."""
+    def _raw(self, t, gyro, accel, mag, fresh):
         q, b, P, x, S, aux, counts, diag = self._state
-        fresh = mag is not None and bool(mag_fresh)
-        m = np.asarray(mag, dtype=np.float64) if mag is not None else np.zeros(3)
-        status = _step_raw(q, b, P, x, S, aux, counts, self._coef, diag, float(t_s),
-                           np.asarray(gyro, dtype=np.float64), np.asarray(accel, dtype=np.float64), m, fresh)
-        if aux[1] == 0.0:
-            nan3 = np.full(3, np.nan)
-            return StepResult(np.full(4, np.nan), nan3, np.full(6, np.nan), math.nan, math.nan, nan3, int(status))
-        return StepResult(q=q.copy(), bias=b.copy(), p_diag=np.diag(P).copy(), nis=float(diag[0]),
-                          nis_dof=float(diag[1]) if diag[0] == diag[0] else math.nan,
-                          innovation=diag[2:5].copy(), status=int(status))
+        return _step_raw(q, b, P, x, S, aux, counts, self._coef, diag, t, gyro, accel, mag, fresh)
 
-    @property
-    def counters(self) -> dict:
-        return dict(zip(COUNTERS, (int(c) for c in self._state[6])))
+    def _initialised(self) -> bool:
+        return self._state[5][A_INITIALISED] != 0.0
+
+    def _now(self):
+        q, b, P, _, _, _, _, diag = self._state
+        return q, b, P, diag
+
+    def _counts(self):
+        return self._state[6]
+
+
+def updates_line(c: dict) -> str:
+    """What the filter made of the measurements, from its counters (razor-ahrs prints it)."""
+    return (f"accelerometer {c['accel_updates']:,} ({c['accel_skipped_motion']:,} skipped in motion), "
+            f"magnetometer {c['mag_updates']:,} (rejected {c['mag_rejected_norm']:,} by norm and "
+            f"{c['mag_rejected_dip']:,} by dip, {c['mag_innovation_clipped']:,} clipped, reference adopted "
+            f"{c['mag_references_reset']:,} times), rest {c['rest_updates']:,}")
 
 
 def prepare_for(rec: Recording, settings: MekfSettings) -> Measurements:
@@ -533,16 +598,12 @@ def run(rec: Recording | Measurements, settings: MekfSettings = MekfSettings()) 
     m = rec if isinstance(rec, Measurements) else prepare_for(rec, settings)
     _check_prepared(m, settings)
     compile_seconds("run")
-    q, bias, pdiag, diag, status = run_outputs(len(m), N_DIAG)
     coef = coefficients(settings)
-    start = time.perf_counter()
-    counts, bridged = _run(coef, m.t_s, m.gyro, m.accel, m.mag, m.flags, q, bias, pdiag, diag, status)
-    elapsed = time.perf_counter() - start
-    dof = np.where(np.isfinite(diag[:, 0]), diag[:, 1], np.nan)
-    return Estimate(filter=Online.name, t_s=m.t_s, q=q, bias=bias, p_diag=pdiag, nis=diag[:, 0],
-                    nis_dof=dof, innovation=diag[:, 2:5], log_det_s=diag[:, 5], status=status,
-                    counters=dict(zip(COUNTERS, (int(c) for c in counts))),
-                    bridged_s=float(bridged), heading_measured=m.heading_measured, elapsed_s=elapsed)
+
+    def kernel(*out):
+        return _run(coef, m.t_s, m.gyro, m.accel, m.mag, m.flags, *out)
+
+    return run_filter(Online.name, COUNTERS, m, N_DIAG, kernel)
 
 
 def kernel_sums(m: Measurements, thetas, settings: MekfSettings = MekfSettings(), mask=None,

@@ -61,6 +61,25 @@ def broad_errors(q_est, q_ref):
             2.0 * math.acos(min(1.0, math.sqrt(w * w + z * z))))
 
 
+@njit(cache=True, inline="always")
+def accumulate_errors(sums, q_est, i, q_ref, euler_ref, which):
+    """A compiled kernel's error sums for sample i of the references (its counted samples): the
+    thesis's squared roll, pitch and heading errors into sums[0:3] (which & THESIS), BROAD's total,
+    heading and inclination into sums[3:6] (which & BROAD), and the sample counted in sums[6]. Every
+    filter's kernel adds its errors here."""
+    if which & THESIS:
+        e = euler_errors(q_est, (euler_ref[i, 0], euler_ref[i, 1], euler_ref[i, 2]))
+        sums[0] += e[0] * e[0]
+        sums[1] += e[1] * e[1]
+        sums[2] += e[2] * e[2]
+    if which & BROAD:
+        e = broad_errors(q_est, (q_ref[i, 0], q_ref[i, 1], q_ref[i, 2], q_ref[i, 3]))
+        sums[3] += e[0] * e[0]
+        sums[4] += e[1] * e[1]
+        sums[5] += e[2] * e[2]
+    sums[6] += 1.0
+
+
 @njit(cache=True)
 def sample_errors(q_est, q_ref):
     """The six per-sample error angles (rad): ``euler_errors`` then ``broad_errors``."""

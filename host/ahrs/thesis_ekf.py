@@ -44,16 +44,15 @@ from __future__ import annotations
 
 import math
 import sys
-import time
 
 import numpy as np
 from numba import njit, prange
 
-from host.ahrs.estimate import (Estimate, StepResult, compile_once, errors_from_sums, kernel_thetas,
-                                reference, run_outputs)
+from host.ahrs.estimate import (ACCEL_UPDATE, BRIDGED, INITIALISED, MAG_UPDATE, PREDICTED, RECHARTED, SKIPPED,
+                                TILT_ONLY, Estimate, OnlineFilter, compile_once, errors_from_sums, kernel_thetas,
+                                reference, run_filter)
 from host.ahrs.measurement import HEADING, TILT, Measurements, measure, prepare
-from host.ahrs.metrics import (BOTH, BROAD, LIKELIHOOD, N_ERRORS, THESIS, AttitudeErrors, broad_errors,
-                               euler_errors)
+from host.ahrs.metrics import BOTH, BROAD, LIKELIHOOD, N_ERRORS, THESIS, AttitudeErrors, accumulate_errors
 from host.ahrs.quaternion import (euler_to_q, euler_to_q_jacobian, q_conj, q_from_rotvec, q_mul,
                                   q_normalise, q_rotate, q_to_euler)
 from host.ahrs.settings import TUNABLE, ThesisSettings, read_settings  # noqa: F401 (the interface)
@@ -61,15 +60,6 @@ from protocol.recording import Recording
 
 EARTH_RATE = 7.2921150e-5  # rad/s, WGS-84
 TILT_ONLY_MAX_PITCH = math.radians(80.0)  # beyond this, roll from the accelerometer is unusable
-
-# status bits of one step
-INITIALISED = 1
-PREDICTED = 2
-UPDATED = 4
-TILT_ONLY = 8
-BRIDGED = 16
-SKIPPED = 32
-RECHARTED = 64
 
 # counters (ThesisEKF.counters and Estimate.counters)
 COUNTERS = ("samples", "predicted", "updated", "tilt_only_updates", "gyro_not_finite",
@@ -484,7 +474,8 @@ def _measurement(x, chart, aux, counts, flags, angles, z, J):
 
 @njit(**_STEP, inline="always")
 def _correct(x, P, chart, aux, counts, coef, K, diag, flags, angles, z, J):
-    """The measurement update if the sample has one; returns UPDATED (| TILT_ONLY) or 0."""
+    """The measurement update if the sample has one; returns its status bits (ACCEL_UPDATE with
+    MAG_UPDATE, or with TILT_ONLY) or 0."""
     if not flags & TILT:
         counts[7] += 1
         return 0
@@ -496,7 +487,7 @@ def _correct(x, P, chart, aux, counts, coef, K, diag, flags, angles, z, J):
         return 0
     counts[2] += 1
     counts[3] += tilt_only
-    return UPDATED | (TILT_ONLY if tilt_only else 0)
+    return ACCEL_UPDATE | (TILT_ONLY if tilt_only else MAG_UPDATE)
 
 
 @njit(**_STEP, inline="always")
@@ -592,18 +583,7 @@ def _score(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, flags, angles, z
             sums[7] += diag[0] + diag[5]
             sums[8] += 1.0
         if mask[i] and aux[1] != 0.0 and which & BOTH:
-            q = _state_attitude(x, chart, aux)
-            if which & THESIS:
-                e = euler_errors(q, (euler_ref[i, 0], euler_ref[i, 1], euler_ref[i, 2]))
-                sums[0] += e[0] * e[0]
-                sums[1] += e[1] * e[1]
-                sums[2] += e[2] * e[2]
-            if which & BROAD:
-                e = broad_errors(q, (q_ref[i, 0], q_ref[i, 1], q_ref[i, 2], q_ref[i, 3]))
-                sums[3] += e[0] * e[0]
-                sums[4] += e[1] * e[1]
-                sums[5] += e[2] * e[2]
-            sums[6] += 1.0
+            accumulate_errors(sums, _state_attitude(x, chart, aux), i, q_ref, euler_ref, which)
 
 
 @njit(**_JIT, parallel=True)
@@ -646,39 +626,39 @@ def _step_raw(x, P, chart, aux, counts, coef, T, K, diag, t, gyro, accel, mag, m
                  (roll, pitch, heading), z, J)
 
 
-class ThesisEKF:
+class ThesisEKF(OnlineFilter):
     """The thesis EKF one sample at a time (live use). Same compiled maths as ``run``."""
 
     name = "thesis"
+    COUNTERS = COUNTERS
 
     def __init__(self, settings: ThesisSettings = ThesisSettings()):
         self.settings = settings
         self._coef = coefficients(settings)
         self._state = _new_state(self._coef)
 
-    def step(self, t_s: float, gyro, accel, mag=None, mag_fresh: bool = True) -> StepResult:
-        """One sample: time t_s (s), gyro (3) rad/s, accel (3) m/s^2 specific force, mag (3) gauss
-        or None (FRD body frame); mag_fresh False when the magnetometer was not updated."""
+    def _raw(self, t, gyro, accel, mag, fresh):
         x, P, chart, aux, counts, T, K, diag = self._state
-        fresh = mag is not None and bool(mag_fresh)
-        m = np.asarray(mag, dtype=np.float64) if mag is not None else np.zeros(3)
-        status = _step_raw(x, P, chart, aux, counts, self._coef, T, K, diag, float(t_s),
-                           np.asarray(gyro, dtype=np.float64), np.asarray(accel, dtype=np.float64),
-                           m, fresh)
-        if aux[1] == 0.0:
-            nan3 = np.full(3, np.nan)
-            return StepResult(np.full(4, np.nan), nan3, np.full(6, np.nan), math.nan, math.nan,
-                              nan3, int(status))
-        return StepResult(q=np.array(_attitude(x[0], x[1], x[2], (chart[0], chart[1], chart[2], chart[3]))),
-                          bias=x[3:].copy(), p_diag=np.diag(P).copy(), nis=float(diag[0]),
-                          nis_dof=float(diag[1]), innovation=diag[2:5].copy(), status=int(status))
+        return _step_raw(x, P, chart, aux, counts, self._coef, T, K, diag, t, gyro, accel, mag, fresh)
 
-    @property
-    def counters(self) -> dict:
-        return dict(zip(COUNTERS, (int(c) for c in self._state[4])))
+    def _initialised(self) -> bool:
+        return self._state[3][1] != 0.0
+
+    def _now(self):
+        x, P, chart, _, _, _, _, diag = self._state
+        return _attitude(x[0], x[1], x[2], (chart[0], chart[1], chart[2], chart[3])), x[3:], P, diag
+
+    def _counts(self):
+        return self._state[4]
 
 
 Online = ThesisEKF  # the filter interface's per-sample entry point (razor-view)
+
+
+def updates_line(c: dict) -> str:
+    """What the filter made of the measurements, from its counters (razor-ahrs prints it)."""
+    return (f"{c['updated']:,} ({c['tilt_only_updates']:,} tilt only), {c['update_rejected']:,} rejected, "
+            f"{c['chart_changes']:,} chart changes")
 
 
 def prepare_for(rec: Recording, settings: ThesisSettings) -> Measurements:
@@ -707,15 +687,12 @@ def run(rec: Recording | Measurements, settings: ThesisSettings = ThesisSettings
     m = rec if isinstance(rec, Measurements) else prepare_for(rec, settings)
     _check_prepared(m, settings)
     compile_seconds("run")
-    q, bias, pdiag, diag, status = run_outputs(len(m), N_DIAG)
-    start = time.perf_counter()
-    counts, bridged = _run(coefficients(settings), m.t_s, m.gyro, m.flags, m.angles, m.z4, m.jac,
-                           q, bias, pdiag, diag, status)
-    elapsed = time.perf_counter() - start
-    return Estimate(filter=ThesisEKF.name, t_s=m.t_s, q=q, bias=bias, p_diag=pdiag, nis=diag[:, 0],
-                    nis_dof=diag[:, 1], innovation=diag[:, 2:5], log_det_s=diag[:, 5], status=status,
-                    counters=dict(zip(COUNTERS, (int(c) for c in counts))), bridged_s=float(bridged),
-                    heading_measured=m.heading_measured, elapsed_s=elapsed)
+    coef = coefficients(settings)
+
+    def kernel(*out):
+        return _run(coef, m.t_s, m.gyro, m.flags, m.angles, m.z4, m.jac, *out)
+
+    return run_filter(ThesisEKF.name, COUNTERS, m, N_DIAG, kernel)
 
 
 def kernel_sums(m: Measurements, thetas, settings: ThesisSettings = ThesisSettings(), mask=None,

@@ -335,6 +335,7 @@ def main(argv=None) -> int:
     print(f"{args.recording}: {len(rec):,} samples, {rec.duration_s:.1f} s; {args.filter} filter in "
           f"{est.elapsed_s * 1e3:.1f} ms ({rate / 1e6:.1f} M samples/s"
           + (f"; compiled in {compile_s:.1f} s" if compile_s > 0.5 else "") + ")")
+    print(f"updates: {module.updates_line(c)}")
     final = est.q[np.flatnonzero(np.isfinite(est.q).all(axis=1))[-1]] if np.isfinite(est.q).any() else None
     if final is not None:
         r, p, y = np.degrees(to_euler(final))
