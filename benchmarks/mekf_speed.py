@@ -3,6 +3,10 @@ thesis EKF in the same run: one filter over a trial, the parallel kernel, and a 
 (population 50, 20 generations) over five trials.
 
     python benchmarks/mekf_speed.py [--broad ../shared/datasets/broad] [--repeat 21] [--seeds 3]
+                                    [--against REV]
+
+--against REV: the MEKF of an earlier git revision (its host/ahrs/mekf.py), loaded beside today's
+and run interleaved with it over the same trial: the before-and-after of a change, in one run.
 
 Goals (issue 10): one filter >= 1 M samples/s; the population-50, 20-generation tuning over five
 BROAD trials in under a minute on this machine (2 cores). Compile time is reported apart.
@@ -37,11 +41,56 @@ FIVE = ("01_undisturbed_slow_rotation_A", "06_undisturbed_fast_rotation_A",
         "32_disturbed_attached_magnet_1cm")
 
 
+def _revision_module(rev: str):
+    """host/ahrs/mekf.py as it was at git revision rev, imported beside today's."""
+    import importlib.util
+
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    source = subprocess.run(["git", "-C", repo, "show", f"{rev}:host/ahrs/mekf.py"], capture_output=True, text=True)
+    if source.returncode != 0:
+        raise SystemExit(f"--against {rev}: {source.stderr.strip()}")
+    folder = tempfile.mkdtemp()
+    path = os.path.join(folder, "mekf_before.py")
+    with open(path, "w") as f:
+        f.write(source.stdout)
+    spec = importlib.util.spec_from_file_location("host.ahrs.mekf_before", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def against(rev: str, rec, mask, repeat: int) -> None:
+    """Today's MEKF and revision rev's, interleaved: one filter, and the kernel with 8 sets."""
+    before = _revision_module(rev)
+    times = {"before": [], "now": [], "kernel before": [], "kernel now": []}
+    pair = {"before": before, "now": mekf}
+    prepared = {}
+    for k, module in pair.items():
+        st = module.Settings(declination_rad=0.0)
+        prepared[k] = (st, module.prepare_for(rec, st), np.tile(st.tunable_vector(), (8, 1)))
+        module.run(prepared[k][1], st)
+        module.kernel_sums(prepared[k][1], prepared[k][2], st, mask, mekf.BROAD)
+    for _ in range(repeat):
+        for k, module in pair.items():
+            st, m, thetas = prepared[k]
+            times[k].append(module.run(m, st).elapsed_s)
+            s = time.perf_counter()
+            module.kernel_sums(m, thetas, st, mask, mekf.BROAD)
+            times["kernel " + k].append(time.perf_counter() - s)
+    ratio = np.median(np.array(times["before"]) / np.array(times["now"]))
+    kratio = np.median(np.array(times["kernel before"]) / np.array(times["kernel now"]))
+    print(f"against {rev} (interleaved, median of {repeat}): one filter {len(rec) / np.median(times['before']) / 1e6:.2f} "
+          f"then, {len(rec) / np.median(times['now']) / 1e6:.2f} M samples/s now ({ratio:.2f}x); the kernel "
+          f"{kratio:.2f}x")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--broad", default=DEFAULT_BROAD)
     ap.add_argument("--repeat", type=int, default=21)
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--against", metavar="REV", help="time an earlier revision's MEKF beside today's")
     args = ap.parse_args()
     t0 = time.perf_counter()
     compile_s = {k: mekf.compile_seconds(k) for k in ("run", "evaluate", "step")}
@@ -74,6 +123,9 @@ def main():
     print(f"  thesis EKF {np.median(runs_t) * 1e3:7.2f} ms  {n / np.median(runs_t) / 1e6:5.2f} M samples/s")
     print(f"  VQF (C++ batch, updateBatch) {np.median(runs_v) * 1e3:7.2f} ms  "
           f"{n / np.median(runs_v) / 1e6:5.2f} M samples/s; MEKF / VQF: {np.median(runs_v) / one:.1f}x")
+
+    if args.against:
+        against(args.against, rec, masks[0], args.repeat)
 
     rng = np.random.default_rng(0)
     thetas = settings.tunable_vector() * np.exp(rng.normal(0, 0.5, (50, len(settings.TUNABLE))))

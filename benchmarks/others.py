@@ -2,7 +2,8 @@
 Recording (FRD body, SI) and returns body -> NED quaternions [w, x, y, z], with its frame
 conventions handled here and checked in tests/test_others.py against noise-free data:
 
-- VQF (PyPI ``vqf``, 9D, default parameters): output relative to ENU;
+- VQF (PyPI ``vqf``, 9D, default parameters), online and offline (``offlineVQF``): output
+  relative to ENU;
 - x-io Fusion (PyPI ``imufusion``): gyro in deg/s, accelerometer in g; the frame is the
   ``convention`` setting, which ``AhrsSettings(convention=...)`` ignores in its constructor, so
   it is set on the object after construction (NED here);
@@ -32,6 +33,16 @@ def vqf_9d(rec) -> np.ndarray:
 
     out = VQF(1.0 / rec.rate_hz).updateBatch(np.ascontiguousarray(rec.gyro), np.ascontiguousarray(rec.accel),
                                               np.ascontiguousarray(_mag_ut(rec)))
+    return multiply(np.array(ENU_TO_NED), out["quat9D"])
+
+
+def vqf_offline_9d(rec) -> np.ndarray:
+    """VQF's offline variant (``vqf.offlineVQF``: forward and backward over the whole recording,
+    default parameters), the comparison for razor-ahrs --smooth."""
+    from vqf import offlineVQF
+
+    out = offlineVQF(np.ascontiguousarray(rec.gyro), np.ascontiguousarray(rec.accel),
+                     np.ascontiguousarray(_mag_ut(rec)), 1.0 / rec.rate_hz)
     return multiply(np.array(ENU_TO_NED), out["quat9D"])
 
 

@@ -364,13 +364,24 @@ def test_razor_tune_without_truth_smoothed_and_nis(sims, tmp_path):
     proc = subprocess.run(script("razor-tune") + [str(bare), "--out", str(tmp_path / "a")],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2 and "has no ground truth" in proc.stderr and "Traceback" not in proc.stderr
-    for extra in (["--reference", "smoothed"], ["--fitness", "nis"]):
+    for extra in (["--reference", "smoothed"], ["--reference", "smoother"], ["--fitness", "nis"]):
         out = tmp_path / extra[1]
         proc = subprocess.run(script("razor-tune") + [str(bare), "--declination", "5", "--pop", "6",
                                                       "--gens", "2", "--out", str(out)] + extra,
                               capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr
         assert json.loads((out / "tune.json").read_text())["reference"] == extra[1] or extra[0] == "--fitness"
+    # the smoother's reference is the smoother's estimate (razor-ahrs --smooth), the reference's error small
+    from host.ahrs import mekf
+    from host.tuning.reference import smoother_reference
+    from protocol.errors import RecordingError
+
+    truth = Recording.from_tlog(train)
+    ref = smoother_reference(truth, np.radians(5.0), mekf.Settings().mag_hard_iron_gauss)
+    np.testing.assert_array_equal(ref, mekf.run(truth, mekf.Settings(declination_rad=np.radians(5.0)), smooth=True).q)
+    rec.mag[:] = np.nan
+    with pytest.raises(RecordingError, match="needs magnetometer"):
+        smoother_reference(rec)
 
 
 @pytest.mark.parametrize("args, message", [

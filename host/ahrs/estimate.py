@@ -168,6 +168,8 @@ def compile_once(module, kind: str, done: dict) -> float:
     done[kind] = math.nan  # taken: the calls below time nothing twice
     if kind == "run":
         module.run(m)
+    elif kind == "smooth":
+        module.run(m, smooth=True)
     elif kind == "step":
         module.Online().step(0.0, m.gyro[0], m.accel[0], m.mag[0], True)
     else:

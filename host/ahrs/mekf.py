@@ -250,6 +250,21 @@ def _scalar_update(x, P, S, idx, sign, y, r, heading_only, diag):
 # --- one sample, in named parts ------------------------------------------------------------------
 
 @njit(**_STEP, inline="always")
+def _record_update(S, P, R, du, coef):
+    """For the smoother, in S's rows 8-15: the predicted covariance (8-13), the attitude's rotation
+    matrix at the update (row 14: its first two rows, row 15: its third), the interval since the
+    last update and the bias's decay over it (row 15, columns 3 and 4)."""
+    for i in range(6):
+        for j in range(6):
+            S[8 + i, j] = P[i, j]
+    for i in range(3):
+        for j in range(3):
+            S[14 + i // 2, 3 * (i % 2) + j] = R[i][j]
+    S[15, 3] = du
+    S[15, 4] = math.exp(-du / coef[K_BIAS_TAU])
+
+
+@njit(**_STEP, inline="always")
 def _time_step(P, aux, counts, coef, t):
     """The interval since the last sample, or -1 (a time that does not increase: the sample is
     skipped); a gap longer than gap_s is bridged (the caller integrates no rate over it)."""
@@ -396,10 +411,11 @@ def _fold(q, b, x, aux):
 
 
 @njit(**_STEP)
-def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, mag_ok):
+def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, mag_ok, record=False):
     """One sample: the time step, the mean's propagation and the rest test on every sample; at most
     every update_period_s the covariance's propagation and the gravity, heading and rest updates,
-    then the error state folded in. Returns the status bits (host.ahrs.estimate)."""
+    then the error state folded in (x keeps it). Returns the status bits (host.ahrs.estimate).
+    record: keep what the smoother needs of an update in S (``_record_update``)."""
     counts[C_SAMPLES] += 1
     for k in range(N_DIAG):
         diag[k] = 0.0
@@ -437,6 +453,8 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
     aux[A_SINCE_UPDATE_S] = 0.0
     _propagate(P, S, R, coef, du, aux[A_RATE2_DT])
     aux[A_RATE2_DT] = 0.0
+    if record:
+        _record_update(S, P, R, du, coef)
     diag[0] = 0.0
     if tilt_ok:
         status |= _gravity_update(x, P, S, aux, counts, coef, diag)
@@ -452,12 +470,13 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
 
 @njit(**_JIT)
 def _new_state():
-    """q, b, P, x (error state), S (scratch), aux, counts, diag of one filter."""
+    """q, b, P, x (error state), S (scratch, and the smoother's record), aux, counts, diag of one
+    filter."""
     aux = np.zeros(_N_AUX)
     aux[A_MAG_NORM] = np.nan
     aux[A_MAG_DIP] = np.nan
     return (np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), np.zeros((6, 6)), np.zeros(6),
-            np.zeros((8, 6)), aux, np.zeros(_N_COUNT, np.int64), np.zeros(N_DIAG))
+            np.zeros((16, 6)), aux, np.zeros(_N_COUNT, np.int64), np.zeros(N_DIAG))
 
 
 @njit(**_STEP, inline="always")
@@ -487,6 +506,143 @@ def _run(coef, t, gyro, accel, mag, flags, q_out, bias_out, pdiag_out, diag_out,
     q, b, P, x, S, aux, counts, diag = _new_state()
     _run_loop(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, flags, q_out, bias_out,
               pdiag_out, diag_out, status_out)
+    return counts, aux[A_BRIDGED_S]
+
+
+@njit(**_STEP)
+def _rts_gain(pf, pp, R, du, dec, W):
+    """The smoother's gain C = P_j F^T P_{j+1|j}^-1 into W[1] (W: four 6 x 6 work matrices),
+    with F = [[I, -du R], [0, dec I]] and P_{j+1|j} by its Cholesky factor (positive definite)."""
+    FP, C, L = W[0], W[1], W[2]
+    for r in range(3):
+        for c in range(6):
+            FP[r, c] = pf[r, c] - du * (R[r, 0] * pf[3, c] + R[r, 1] * pf[4, c] + R[r, 2] * pf[5, c])
+            FP[3 + r, c] = dec * pf[3 + r, c]
+    for r in range(6):  # L L^T = pp
+        for c in range(r + 1):
+            acc = pp[r, c]
+            for m in range(c):
+                acc -= L[r, m] * L[c, m]
+            if r == c:
+                L[r, r] = math.sqrt(max(acc, 1e-300))
+            else:
+                L[r, c] = acc / L[c, c]
+    for col in range(6):  # pp X = FP, column by column; C = X^T
+        for r in range(6):
+            acc = FP[r, col]
+            for m in range(r):
+                acc -= L[r, m] * C[col, m]
+            C[col, r] = acc / L[r, r]
+        for r in range(5, -1, -1):
+            acc = C[col, r]
+            for m in range(r + 1, 6):
+                acc -= L[m, r] * C[col, m]
+            C[col, r] = acc / L[r, r]
+
+
+@njit(**_JIT)
+def _smooth(coef, t, gyro, accel, mag, flags, q_out, bias_out, pdiag_out, diag_out, status_out):
+    """The filter forward over the samples (as ``_run``), each update recorded, then the
+    Rauch-Tung-Striebel pass backward over the updates: the smoothed error state at update j is
+    C_j (e_{j+1} + d_{j+1}), with C_j = P_j F_{j+1}^T P_{j+1|j}^-1, d the correction the filter
+    made at an update and F the error state's transition between updates ([[I, -du R], [0, e I]]);
+    the covariance P^s_j = P_j + C_j (P^s_{j+1} - P_{j+1|j}) C_j^T. Each sample's filtered
+    attitude and bias then take the correction of the update before it, carried to the sample
+    (the attitude error grows by -dt R db). pdiag_out: the smoothed covariance's diagonal."""
+    n = t.size
+    q, b, P, x, S, aux, counts, diag = _new_state()
+    # each update takes update_period_s of the recording at least: 0.6 KB of record per update
+    most = min(n, int((np.max(t) - np.min(t)) / coef[K_UPDATE_PERIOD]) + 2) if n else 0
+    at = np.empty(most, np.int64)  # the sample of each update
+    p_pred = np.empty((most, 6, 6))
+    p_filt = np.empty((most, 6, 6))
+    rot = np.empty((most, 3, 3))
+    interval = np.empty((most, 2))  # du, the bias's decay
+    made = np.empty((most, 6))  # the correction folded in
+    k = 0
+    for i in range(n):
+        ti, g, a, m, tilt, head = _sample(i, t, gyro, accel, mag, flags)
+        status = _step(q, b, P, x, S, aux, counts, coef, diag, ti, g, a, m, tilt, head, True)
+        status_out[i] = status
+        for c in range(N_DIAG):
+            diag_out[i, c] = diag[c]
+        ok = aux[A_INITIALISED] != 0.0
+        for c in range(4):
+            q_out[i, c] = q[c] if ok else np.nan
+        for c in range(3):
+            bias_out[i, c] = b[c] if ok else np.nan
+        for c in range(6):
+            pdiag_out[i, c] = P[c, c] if ok else np.nan
+        if status & PREDICTED and aux[A_SINCE_UPDATE_S] == 0.0 and k < most:  # propagated: the record
+            at[k] = i
+            for r in range(6):
+                for c in range(6):
+                    p_pred[k, r, c] = S[8 + r, c]
+                    p_filt[k, r, c] = P[r, c]
+                made[k, r] = x[r]
+            for r in range(3):
+                for c in range(3):
+                    rot[k, r, c] = S[14 + r // 2, 3 * (r % 2) + c]
+            interval[k, 0] = S[15, 3]
+            interval[k, 1] = S[15, 4]
+            k += 1
+    if k == 0:
+        return counts, aux[A_BRIDGED_S]
+    e = np.zeros(6)
+    v = np.zeros(6)
+    ps = p_filt[k - 1].copy()
+    corr = np.zeros((k, 6))
+    sdiag = np.empty((k, 6))
+    for c in range(6):
+        sdiag[k - 1, c] = ps[c, c]
+    W = np.empty((4, 6, 6))  # F P_j, then C (C^T solved in place), L, C D
+    for j in range(k - 2, -1, -1):
+        _rts_gain(p_filt[j], p_pred[j + 1], rot[j + 1], interval[j + 1, 0], interval[j + 1, 1], W)
+        C = W[1]
+        for r in range(6):
+            v[r] = e[r] + made[j + 1, r]
+        for r in range(6):
+            acc = 0.0
+            for c in range(6):
+                acc += C[r, c] * v[c]
+            e[r] = acc
+        # P^s_j = P_j + C (P^s_{j+1} - P_{j+1|j}) C^T
+        CD = W[3]
+        for r in range(6):
+            for c in range(6):
+                acc = 0.0
+                for m_ in range(6):
+                    acc += C[r, m_] * (ps[m_, c] - p_pred[j + 1, m_, c])
+                CD[r, c] = acc
+        for r in range(6):
+            for c in range(r, 6):
+                acc = p_filt[j, r, c]
+                for m_ in range(6):
+                    acc += CD[r, m_] * C[c, m_]
+                ps[r, c] = acc
+                ps[c, r] = acc
+        for c in range(6):
+            corr[j, c] = e[c]
+            sdiag[j, c] = ps[c, c]
+    j = -1
+    for i in range(n):
+        while j + 1 < k and at[j + 1] <= i:
+            j += 1
+        if j < 0 or not q_out[i, 0] == q_out[i, 0]:
+            continue
+        qi = (q_out[i, 0], q_out[i, 1], q_out[i, 2], q_out[i, 3])
+        R = _rot(qi)
+        dt = t[i] - t[at[j]]
+        db = (corr[j, 3], corr[j, 4], corr[j, 5])
+        rdb = _apply(R, db)
+        dq = q_from_rotvec(corr[j, 0] - dt * rdb[0], corr[j, 1] - dt * rdb[1], corr[j, 2] - dt * rdb[2])
+        qs = q_normalise(q_mul(dq, qi))
+        for c in range(4):
+            q_out[i, c] = qs[c]
+        for c in range(3):
+            bias_out[i, c] += db[c]
+        for c in range(6):
+            pdiag_out[i, c] = sdiag[j, c]
     return counts, aux[A_BRIDGED_S]
 
 
@@ -593,17 +749,21 @@ def compile_seconds(kind: str = "run") -> float:
     return compile_once(sys.modules[__name__], kind, _COMPILE_S)
 
 
-def run(rec: Recording | Measurements, settings: MekfSettings = MekfSettings()) -> Estimate:
-    """The filter over a whole recording (or its prepared measurements), diagnostics per sample."""
+def run(rec: Recording | Measurements, settings: MekfSettings = MekfSettings(), smooth: bool = False) -> Estimate:
+    """The filter over a whole recording (or its prepared measurements), diagnostics per sample;
+    smooth: forward and then backward (``_smooth``, a Rauch-Tung-Striebel smoother: each attitude
+    from every sample of the recording, for analysis after the fact; the NIS, innovations and
+    status are the forward pass's, p_diag the smoothed covariance's)."""
     m = rec if isinstance(rec, Measurements) else prepare_for(rec, settings)
     _check_prepared(m, settings)
-    compile_seconds("run")
+    compile_seconds("smooth" if smooth else "run")
     coef = coefficients(settings)
+    pass_ = _smooth if smooth else _run
 
     def kernel(*out):
-        return _run(coef, m.t_s, m.gyro, m.accel, m.mag, m.flags, *out)
+        return pass_(coef, m.t_s, m.gyro, m.accel, m.mag, m.flags, *out)
 
-    return run_filter(Online.name, COUNTERS, m, N_DIAG, kernel)
+    return run_filter(Online.name + (" smoother" if smooth else ""), COUNTERS, m, N_DIAG, kernel)
 
 
 def kernel_sums(m: Measurements, thetas, settings: MekfSettings = MekfSettings(), mask=None,

@@ -2,7 +2,7 @@
 
     razor-ahrs REC.tlog [--params P.toml] [--filter thesis] [--json OUT.json] [--plots DIR]
                         [--estimate OUT.csv|OUT.npz] [--declination DEG] [--latitude DEG]
-                        [--fit-hard-iron]
+                        [--fit-hard-iron] [--smooth]
 
 Prints a summary and, when the recording has truth, the error table: the thesis's roll, pitch and
 heading RMSE and their root-sum-square (overall), and BROAD's total, heading and inclination error
@@ -273,6 +273,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--latitude", type=float, metavar="DEG", help="compensate the Earth's rotation")
     ap.add_argument("--fit-hard-iron", action="store_true",
                     help="fit the magnetometer's hard-iron offset to this recording's turns")
+    ap.add_argument("--smooth", action="store_true",
+                    help="the MEKF forward, then backward over the whole recording (a Rauch-Tung-Striebel "
+                         "smoother): every attitude from all of the data, for analysis after the fact "
+                         "(with --filter mekf)")
     return ap
 
 
@@ -280,6 +284,9 @@ def main(argv=None) -> int:
     args = parser().parse_args(argv)
     module = FILTERS[args.filter]
     try:
+        if args.smooth and args.filter != "mekf":
+            raise RazorError(f"--smooth: the smoother is the MEKF's, not the {args.filter} filter's; "
+                             "add --filter mekf")
         for path, what in ((args.json, "JSON"), (args.estimate, "estimate")):
             if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
                 raise RazorError(f"cannot write the {what} to {path}: its folder does not exist")
@@ -310,8 +317,12 @@ def main(argv=None) -> int:
         if settings.declination_rad is None:
             _note("no declination given: heading is magnetic (use --declination)")
 
-        compile_s = module.compile_seconds("run")
-        est = module.run(rec, settings)
+        if args.smooth:
+            compile_s = module.compile_seconds("smooth")
+            est = module.run(rec, settings, smooth=True)
+        else:
+            compile_s = module.compile_seconds("run")
+            est = module.run(rec, settings)
     except (RazorError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
@@ -332,7 +343,7 @@ def main(argv=None) -> int:
         _note("samples not used in full: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in lost.items())
               + (f" ({est.bridged_s:.2f} s bridged)" if c["gaps_bridged"] else ""))
     rate = len(rec) / est.elapsed_s if est.elapsed_s > 0 else math.inf
-    print(f"{args.recording}: {len(rec):,} samples, {rec.duration_s:.1f} s; {args.filter} filter in "
+    print(f"{args.recording}: {len(rec):,} samples, {rec.duration_s:.1f} s; {est.filter} filter in "
           f"{est.elapsed_s * 1e3:.1f} ms ({rate / 1e6:.1f} M samples/s"
           + (f"; compiled in {compile_s:.1f} s" if compile_s > 0.5 else "") + ")")
     print(f"updates: {module.updates_line(c)}")
@@ -361,14 +372,14 @@ def main(argv=None) -> int:
             write_estimate(args.estimate, est)
             print(f"wrote the estimate to {args.estimate}")
         if args.plots:
-            title = f"{os.path.basename(args.recording)}: {args.filter} filter"
+            title = f"{os.path.basename(args.recording)}: {est.filter} filter"
             if err is not None:
                 title += f", overall RMSE {err.overall:.3f} deg"
             written = plot(rec, est, args.plots, title)
             print(f"wrote {', '.join(written)}")
         if args.json:
             result = {
-                "filter": args.filter, "recording": os.path.abspath(args.recording),
+                "filter": args.filter, "smoothed": args.smooth, "recording": os.path.abspath(args.recording),
                 "rmse_deg": err.rmse_deg() if err else None,
                 "error_deg": err.error_deg() if err else None,
                 "samples": len(rec), "samples_scored": err.samples if err else 0,

@@ -4,7 +4,7 @@ data the search never saw.
     razor-tune REC.tlog [--train MORE.tlog ...] [--nominal nominal.toml] [--noise noise.json]
                [--simulate [N]] [--cv K] [--validate OTHER.tlog ...] [--doe [fractional|full]]
                [--pop 50] [--gens 20] [--seed N] [--filter thesis] [--fitness rmse|broad|nis]
-               [--reference truth|smoothed] [--worst-share 0.5] --out DIR
+               [--reference truth|smoothed|smoother] [--worst-share 0.5] --out DIR
 
 Writes DIR/tuned.toml, the recommendation for razor-ahrs --params (the tuned set when it beats the
 nominal point on the recordings it was not tuned on, else the nominal point), DIR/candidate.toml (the
@@ -33,7 +33,7 @@ from host.cli.ahrs import load_recording, recording_score_mask, recording_site, 
 from host.tuning.doe import DEFAULT_FACTOR, DESIGNS, pareto_chart, screen
 from host.tuning.fitness import DEFAULT_WORST_SHARE, OBJECTIVES, Fitness, rmse_report
 from host.tuning.ga import run_ga
-from host.tuning.reference import DEFAULT_CUTOFF_HZ, smoothed_reference
+from host.tuning.reference import DEFAULT_CUTOFF_HZ, smoothed_reference, smoother_reference
 from host.tuning.space import DEFAULT_SPAN, SearchSpace, TuningError, noise_floor
 from protocol import RazorError, params as param_table
 from protocol.manifest import json_finite, write_atomic
@@ -91,9 +91,10 @@ def parser() -> argparse.ArgumentParser:
                     help="fitness: the mean over the recordings of the error's log ratio to the nominal "
                          f"point's, plus W times the worst recording's (default {DEFAULT_WORST_SHARE:g}); "
                          "a negative W: the thesis's plain mean")
-    ap.add_argument("--reference", choices=("truth", "smoothed"), default="truth",
+    ap.add_argument("--reference", choices=("truth", "smoothed", "smoother"), default="truth",
                     help="truth: the recording's ground truth; smoothed: the thesis's zero-speed "
-                         "method (smoothed accelerometer and magnetometer angles)")
+                         "method (smoothed accelerometer and magnetometer angles); smoother: the MEKF's "
+                         "forward-backward smoother at its defaults (razor-ahrs --smooth)")
     ap.add_argument("--smooth-hz", type=float, default=DEFAULT_CUTOFF_HZ, help="cutoff of --reference smoothed")
     ap.add_argument("--span", type=float, default=DEFAULT_SPAN,
                     help="GA bounds: nominal x/÷ span (default 10), within each parameter's physical limits")
@@ -135,12 +136,14 @@ def load(path: str, base, args, module, need_reference: bool, prefer_truth: bool
     if settings.declination_rad is None:
         settings = replace(settings, declination_rad=0.0)
     rec = load_recording(path, PROG)
-    if args.reference == "smoothed" and not (prefer_truth and rec.has_truth):
+    if args.reference == "smoother" and not (prefer_truth and rec.has_truth):
+        rec.truth_q = smoother_reference(rec, settings.declination_rad, settings.mag_hard_iron_gauss)
+    elif args.reference == "smoothed" and not (prefer_truth and rec.has_truth):
         rec.truth_q = smoothed_reference(rec, settings.declination_rad, settings.mag_hard_iron_gauss,
                                          args.smooth_hz)
     elif need_reference and not rec.has_truth:
         raise RazorError(f"{path} has no ground truth: tuning against truth needs it "
-                         "(or --reference smoothed, or --fitness nis)")
+                         "(or --reference smoothed or smoother, or --fitness nis)")
     return Trial(path, module.prepare_for(rec, settings), recording_score_mask(path, rec), settings, simulated,
                  dict((rec.meta or {}).get("params") or {}))
 

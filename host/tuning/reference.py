@@ -1,6 +1,10 @@
-"""A reference attitude without motion capture: the thesis's zero-speed method (section 5.2). The board
-is turned by hand while it stays in place (no linear acceleration), and the reference is the attitude
-from the accelerometer and magnetometer, smoothed after the fact.
+"""A reference attitude without motion capture: the thesis's zero-speed method (section 5.2), or the
+MEKF's smoother (``smoother_reference``, razor-tune --reference smoother: every sample's attitude from
+the whole recording, forward and backward, at the MEKF's default settings and the recording's site;
+good in fast motion too, and independent of the filter being tuned unless that filter is the MEKF,
+whose tuning it then pulls towards its defaults). For the zero-speed method the board is turned by
+hand while it stays in place (no linear acceleration), and the reference is the attitude from the
+accelerometer and magnetometer, smoothed after the fact.
 
 Here the specific force and field vectors are smoothed by a zero-phase Butterworth low-pass
 (``scipy.signal.filtfilt``, so the reference does not lag), then turned into roll, pitch and heading by
@@ -14,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.signal import butter, filtfilt
 
+from host.ahrs import mekf
 from host.ahrs.measurement import HEADING, prepare
 from protocol.errors import RecordingError
 from protocol.recording import MAG_FIELDS, Recording
@@ -51,3 +56,13 @@ def smoothed_reference(rec: Recording, declination_rad: float = 0.0, hard_iron_g
     q = m.z4.copy()
     q[(m.flags & HEADING) == 0] = np.nan
     return q
+
+
+def smoother_reference(rec: Recording, declination_rad: float = 0.0, hard_iron_gauss=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Reference attitudes (N, 4) body -> NED from the MEKF's smoother at its default settings
+    (NaN before it starts)."""
+    settings = mekf.Settings(declination_rad=declination_rad, mag_hard_iron_gauss=tuple(hard_iron_gauss))
+    est = mekf.run(rec, settings, smooth=True)
+    if not est.heading_measured:
+        raise RecordingError("a smoother reference needs magnetometer samples (its heading is free without)")
+    return est.q
