@@ -50,6 +50,18 @@ def tool(name):
     return os.path.join(sysconfig.get_path("scripts"), name)
 
 
+def import_trials(broad_dir, folder):
+    """Every trial through ``razor-import broad`` into folder: its tlog path, Recording and score
+    mask (the movement samples), by trial name."""
+    proc = subprocess.run([tool("razor-import"), "broad", broad_dir, "--out", folder], capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(proc.stderr)
+    names = sorted(f[:-5] for f in os.listdir(folder) if f.endswith(".tlog"))
+    paths = {n: os.path.join(folder, n + ".tlog") for n in names}
+    recs = {n: Recording.from_tlog(paths[n]) for n in names}
+    return paths, recs, {n: recording_score_mask(paths[n], recs[n]) for n in names}
+
+
 def folds(names, groups):
     """Two halves: alternate trials within each group."""
     a, b = [], []
@@ -84,15 +96,9 @@ def main():
     meta = json.load(open(os.path.join(args.broad, "trials.json")))["trials"]
 
     with tempfile.TemporaryDirectory() as tmp:
-        proc = subprocess.run([tool("razor-import"), "broad", args.broad, "--out", tmp],
-                              capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise SystemExit(proc.stderr)
-        names = sorted(f[:-5] for f in os.listdir(tmp) if f.endswith(".tlog"))
-        paths = {n: os.path.join(tmp, n + ".tlog") for n in names}
+        paths, recs, masks = import_trials(args.broad, tmp)
+        names = sorted(paths)
         groups = {n: "disturbed" if "disturbed" in meta[n]["groups"] else "undisturbed" for n in names}
-        recs = {n: Recording.from_tlog(paths[n]) for n in names}
-        masks = {n: recording_score_mask(paths[n], recs[n]) for n in names}
         total_samples = sum(len(r) for r in recs.values())
         fold_a, fold_b = folds(names, groups)
         print(f"{len(names)} BROAD trials ({sum(g == 'undisturbed' for g in groups.values())} undisturbed, "

@@ -18,7 +18,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -27,16 +26,14 @@ import numpy as np  # noqa: E402
 
 from host.ahrs import FILTERS, mekf  # noqa: E402
 from host.ahrs.metrics import attitude_errors  # noqa: E402
-from host.cli.ahrs import recording_score_mask  # noqa: E402
 from host.tuning.fitness import Fitness  # noqa: E402
 from host.tuning.ga import run_ga  # noqa: E402
 from host.tuning.reference import smoothed_reference  # noqa: E402
 from host.tuning.space import SearchSpace  # noqa: E402
-from protocol import Recording  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import others  # noqa: E402
-from broad_comparison import DEFAULT_BROAD, tool  # noqa: E402
+from broad_comparison import DEFAULT_BROAD, import_trials  # noqa: E402
 
 SETTINGS = mekf.Settings(declination_rad=0.0)
 
@@ -101,12 +98,8 @@ def main():
     meta = json.load(open(os.path.join(args.broad, "trials.json")))["trials"]
     compile_s = mekf.compile_seconds("run") + mekf.compile_seconds("smooth")
     with tempfile.TemporaryDirectory() as tmp:
-        proc = subprocess.run([tool("razor-import"), "broad", args.broad, "--out", tmp], capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise SystemExit(proc.stderr)
-        names = sorted(f[:-5] for f in os.listdir(tmp) if f.endswith(".tlog"))
-        recs = {n: Recording.from_tlog(os.path.join(tmp, n + ".tlog")) for n in names}
-        masks = {n: recording_score_mask(os.path.join(tmp, n + ".tlog"), recs[n]) for n in names}
+        _, recs, masks = import_trials(args.broad, tmp)
+    names = sorted(recs)
     disturbed = {n: "disturbed" in meta[n]["groups"] for n in names}
     total = {row: {} for row in ROWS}
     rate = {row: [] for row in ROWS}

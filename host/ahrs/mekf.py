@@ -485,20 +485,27 @@ def _sample(i, t, gyro, accel, mag, flags):
             (mag[i, 0], mag[i, 1], mag[i, 2]), (flags[i] & TILT) != 0, (flags[i] & HEADING) != 0)
 
 
+@njit(**_STEP, inline="always")
+def _outputs(i, q, b, P, aux, diag, q_out, bias_out, pdiag_out, diag_out):
+    """Sample i's row of a batch run's outputs (NaN before the filter starts)."""
+    ok = aux[A_INITIALISED] != 0.0
+    for k in range(N_DIAG):
+        diag_out[i, k] = diag[k]
+    for k in range(4):
+        q_out[i, k] = q[k] if ok else np.nan
+    for k in range(3):
+        bias_out[i, k] = b[k] if ok else np.nan
+    for k in range(6):
+        pdiag_out[i, k] = P[k, k] if ok else np.nan
+
+
 @njit(**_STEP)
 def _run_loop(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, flags, q_out, bias_out,
               pdiag_out, diag_out, status_out):
     for i in range(t.size):
         ti, g, a, m, tilt, head = _sample(i, t, gyro, accel, mag, flags)
         status_out[i] = _step(q, b, P, x, S, aux, counts, coef, diag, ti, g, a, m, tilt, head)
-        for k in range(N_DIAG):
-            diag_out[i, k] = diag[k]
-        for k in range(4):
-            q_out[i, k] = q[k] if aux[A_INITIALISED] != 0.0 else np.nan
-        for k in range(3):
-            bias_out[i, k] = b[k] if aux[A_INITIALISED] != 0.0 else np.nan
-        for k in range(6):
-            pdiag_out[i, k] = P[k, k] if aux[A_INITIALISED] != 0.0 else np.nan
+        _outputs(i, q, b, P, aux, diag, q_out, bias_out, pdiag_out, diag_out)
 
 
 @njit(**_JIT)
@@ -564,15 +571,7 @@ def _smooth(coef, t, gyro, accel, mag, flags, q_out, bias_out, pdiag_out, diag_o
         ti, g, a, m, tilt, head = _sample(i, t, gyro, accel, mag, flags)
         status = _step(q, b, P, x, S, aux, counts, coef, diag, ti, g, a, m, tilt, head, True)
         status_out[i] = status
-        for c in range(N_DIAG):
-            diag_out[i, c] = diag[c]
-        ok = aux[A_INITIALISED] != 0.0
-        for c in range(4):
-            q_out[i, c] = q[c] if ok else np.nan
-        for c in range(3):
-            bias_out[i, c] = b[c] if ok else np.nan
-        for c in range(6):
-            pdiag_out[i, c] = P[c, c] if ok else np.nan
+        _outputs(i, q, b, P, aux, diag, q_out, bias_out, pdiag_out, diag_out)
         if status & PREDICTED and aux[A_SINCE_UPDATE_S] == 0.0 and k < most:  # propagated: the record
             at[k] = i
             for r in range(6):
