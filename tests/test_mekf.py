@@ -141,6 +141,25 @@ def test_a_magnetic_disturbance_cannot_tilt_the_estimate_and_is_rejected():
     assert not (est.status[rejected] & MAG_UPDATE).any()
 
 
+def test_after_a_gap_the_attitude_is_taken_anew():
+    """A 3 s gap (a USB hiccup, a logger stall) while the hand-held board turns: the attitude after
+    it comes from the sensors, not from where it was before the gap (which was 159 degrees off and
+    took a minute to recover at 3 sigma per update)."""
+    rec, desc = simulate("handheld", 60.0, seed=2)
+    keep = np.ones(len(rec), bool)
+    keep[2000:2300] = False
+    gap = rec[np.flatnonzero(keep)]
+    model = desc["sensor_model"]
+    settings = replace(S0, declination_rad=math.radians(model["earth_field"]["declination_deg"]),
+                       mag_hard_iron_gauss=tuple(model["mag"]["hard_iron_gauss"]))
+    est = mekf.run(gap, settings)
+    assert est.counters["gaps_bridged"] == 1
+    after = (gap.t_s > gap.t_s[2000]) & (gap.t_s < gap.t_s[2000] + 1.0)
+    assert attitude_errors(est.q, gap.truth_q, after).total < 3.0
+    whole = attitude_errors(mekf.run(rec, settings).q, rec.truth_q).total
+    assert attitude_errors(est.q, gap.truth_q).total < 1.5 * whole
+
+
 def test_one_status_table_for_both_filters():
     bits = list(STATUS.values())
     assert len(set(bits)) == len(bits) and all(b > 0 and b & (b - 1) == 0 for b in bits)

@@ -50,8 +50,9 @@ attitude at its end) and the updates at most every ``update_period_s`` (every sa
 every third of BROAD's 285 Hz: successive low-passed measurements carry little new information,
 and the filter runs two to three times as fast). After the updates the error state is
 folded into q and b. A non-finite gyro sample is skipped; a
-time step <= 0 is skipped; a step longer than gap_s is bridged (no integration, the attitude
-covariance grows by the initial one). Everything is counted.
+time step <= 0 is skipped; a step longer than gap_s is bridged: no integration over it, and since
+the board may have turned meanwhile, the attitude is taken anew from the first usable specific
+force and field after it (the bias and its covariance kept). Everything is counted.
 
 The entry points are those of every filter in ``host.ahrs.FILTERS``: ``Online(settings).step``,
 ``run``, ``kernel_sums`` / ``evaluate`` (the tuner's parallel kernel) and ``compile_seconds``;
@@ -72,7 +73,7 @@ from host.ahrs.estimate import (ACCEL_UPDATE, BRIDGED, INITIALISED, MAG_REJECTED
 from host.ahrs.measurement import (HEADING, TILT, Measurements, accel_tilt, measure, prepare,
                                    tilt_compensated_heading)
 from host.ahrs.metrics import BOTH, BROAD, LIKELIHOOD, N_ERRORS, THESIS, AttitudeErrors, accumulate_errors
-from host.ahrs.quaternion import euler_to_q, q_from_rotvec, q_mul, q_normalise, q_rotate, wrap_pi
+from host.ahrs.quaternion import euler_to_q, q_from_rotvec, q_mul, q_normalise, q_rotate, q_to_euler, wrap_pi
 from host.ahrs.settings import MEKF_TUNABLE as TUNABLE, MekfSettings, read_mekf_settings as read_settings  # noqa: F401 (the interface)
 from protocol.recording import Recording
 
@@ -107,7 +108,8 @@ A_SINCE_UPDATE_S = 15  # seconds since the last measurement update
 A_BRIDGED_S = 16  # seconds bridged over gaps
 A_FORCE_LP3 = 17  # the specific force in the body frame, low-passed for the rest test
 A_RATE2_DT = 20  # the integral of |w|^2 dt since the last covariance propagation
-_N_AUX = 21
+A_REACQUIRE = 21  # 1 after a gap until the attitude is taken anew from the sensors
+_N_AUX = 22
 
 REF_TAU_S = 30.0  # the reference field's norm and dip follow accepted samples this slowly
 REST_LP_S = 0.5  # low-pass time constant of the rest detector's gyro and accelerometer
@@ -165,6 +167,31 @@ def _initialise(q, P, aux, coef, gyro, accel, mag, use_mag):
         aux[A_GYRO_LP3 + i] = gyro[i]
         aux[A_FORCE_LP3 + i] = accel[i]
         aux[A_FORCE_NED3 + i] = f[i]
+
+
+@njit(**_STEP)
+def _reacquire(q, P, aux, coef, accel, mag, use_mag):
+    """After a gap (the board may have turned unseen): the attitude anew from this sample's specific
+    force and field (without a field, the heading held), its covariance the initial one and no
+    longer correlated with the bias; the bias and its covariance kept."""
+    roll, pitch = accel_tilt(accel)
+    if use_mag:
+        heading = tilt_compensated_heading(mag, roll, pitch, coef[K_DECLINATION])[0]
+    else:
+        heading = q_to_euler((q[0], q[1], q[2], q[3]))[2]
+    e = euler_to_q(roll, pitch, heading)
+    for k in range(4):
+        q[k] = e[k]
+    for i in range(3):
+        for j in range(6):
+            P[i, j] = 0.0
+            P[j, i] = 0.0
+        P[i, i] = coef[K_P0_ATTITUDE] ** 2
+    f = _apply(_rot(q), accel)
+    for i in range(3):
+        aux[A_FORCE_LP3 + i] = accel[i]
+        aux[A_FORCE_NED3 + i] = f[i]
+    aux[A_REACQUIRE] = 0.0
 
 
 @njit(**_STEP)
@@ -267,7 +294,8 @@ def _record_update(S, P, R, du, coef):
 @njit(**_STEP, inline="always")
 def _time_step(P, aux, counts, coef, t):
     """The interval since the last sample, or -1 (a time that does not increase: the sample is
-    skipped); a gap longer than gap_s is bridged (the caller integrates no rate over it)."""
+    skipped); a gap longer than gap_s is bridged (the caller integrates no rate over it, and the
+    attitude is taken anew from the sensors at the first usable sample after it)."""
     dt = t - aux[A_T_LAST]
     if not dt > 0.0:
         counts[C_TIME_NOT_INCREASING] += 1
@@ -279,6 +307,7 @@ def _time_step(P, aux, counts, coef, t):
         for i in range(3):
             P[i, i] += coef[K_P0_ATTITUDE] ** 2
         aux[A_REST_S] = 0.0
+        aux[A_REACQUIRE] = 1.0
         return dt, True
     return dt, False
 
@@ -434,6 +463,8 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
     if dt < 0.0:
         return SKIPPED
     _mean_propagation(q, b, aux, gyro, dt, bridged)
+    if aux[A_REACQUIRE] != 0.0 and tilt_ok:
+        _reacquire(q, P, aux, coef, accel, mag, mag_ok)
     counts[C_PREDICTED] += 1
     status = PREDICTED | (BRIDGED if bridged else 0)
     for i in range(6):
