@@ -146,34 +146,10 @@ def _apply(R, v):
 
 
 @njit(**_STEP)
-def _initialise(q, P, aux, coef, gyro, accel, mag, use_mag):
-    """Attitude from the first usable specific force (and field); P from the initial deviations;
-    the low-pass filters start at this sample."""
-    roll, pitch = accel_tilt(accel)
-    heading = tilt_compensated_heading(mag, roll, pitch, coef[K_DECLINATION])[0] if use_mag else 0.0
-    e = euler_to_q(roll, pitch, heading)
-    for k in range(4):
-        q[k] = e[k]
-    for i in range(6):
-        for j in range(6):
-            P[i, j] = 0.0
-    for i in range(3):
-        P[i, i] = coef[K_P0_ATTITUDE] ** 2
-        P[3 + i, 3 + i] = coef[K_P0_BIAS] ** 2
-    aux[A_INITIALISED] = 1.0
-    f = _apply(_rot(q), accel)
-    for i in range(3):
-        aux[A_GYRO3 + i] = gyro[i]
-        aux[A_GYRO_LP3 + i] = gyro[i]
-        aux[A_FORCE_LP3 + i] = accel[i]
-        aux[A_FORCE_NED3 + i] = f[i]
-
-
-@njit(**_STEP)
-def _reacquire(q, P, aux, coef, accel, mag, use_mag):
-    """After a gap (the board may have turned unseen): the attitude anew from this sample's specific
-    force and field (without a field, the heading held), its covariance the initial one and no
-    longer correlated with the bias; the bias and its covariance kept."""
+def _acquire(q, P, aux, coef, accel, mag, use_mag):
+    """The attitude from this sample's specific force and field (without a field, the heading
+    held), its covariance the initial one and not correlated with the bias (the bias's own block
+    left as it is); the force's low-pass filters start at this sample."""
     roll, pitch = accel_tilt(accel)
     if use_mag:
         heading = tilt_compensated_heading(mag, roll, pitch, coef[K_DECLINATION])[0]
@@ -192,6 +168,20 @@ def _reacquire(q, P, aux, coef, accel, mag, use_mag):
         aux[A_FORCE_LP3 + i] = accel[i]
         aux[A_FORCE_NED3 + i] = f[i]
     aux[A_REACQUIRE] = 0.0
+
+
+@njit(**_STEP)
+def _initialise(q, P, aux, coef, gyro, accel, mag, use_mag):
+    """The first usable sample: the attitude (``_acquire``; heading 0 without a field), the bias's
+    covariance the initial one, the gyro's low-pass filter started."""
+    for i in range(3):
+        for j in range(3):
+            P[3 + i, 3 + j] = 0.0
+        P[3 + i, 3 + i] = coef[K_P0_BIAS] ** 2
+        aux[A_GYRO3 + i] = gyro[i]
+        aux[A_GYRO_LP3 + i] = gyro[i]
+    _acquire(q, P, aux, coef, accel, mag, use_mag)
+    aux[A_INITIALISED] = 1.0
 
 
 @njit(**_STEP)
@@ -464,7 +454,7 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
         return SKIPPED
     _mean_propagation(q, b, aux, gyro, dt, bridged)
     if aux[A_REACQUIRE] != 0.0 and tilt_ok:
-        _reacquire(q, P, aux, coef, accel, mag, mag_ok)
+        _acquire(q, P, aux, coef, accel, mag, mag_ok)  # after a gap: the board may have turned unseen
     counts[C_PREDICTED] += 1
     status = PREDICTED | (BRIDGED if bridged else 0)
     for i in range(6):
