@@ -107,10 +107,15 @@ def emu_parser() -> argparse.ArgumentParser:
     src.add_argument("--sim", metavar="SCENARIO", help=f"simulate: {', '.join(SCENARIOS)}")
     src.add_argument("--replay", metavar="FILE", help="replay a recording (any tlog)")
     _add_sensor_options(ap)
-    ap.add_argument("--speed", default="1", help="time factor, or 'max' for as fast as the host reads")
+    ap.add_argument("--speed", default="1",
+                    help="time factor, or 'max' for as fast as the host reads (default %(default)s, real time)")
     ap.add_argument("--faults", default="", metavar="SPEC",
-                    help="e.g. flip=1e-5,drop=1e-6,garbage=1e-4,stall=300s/3s,unplug=600s/2s,naive")
-    ap.add_argument("--clock-ppm", type=float, default=0.0, help="device crystal error, ppm")
+                    help="faults on the line (flip=P, drop=P, garbage=P, stall=EVERY/FOR, "
+                         "unplug=EVERY/FOR), in the chips (imu=absent|wrong, mag=absent|wrong, i2c=P, "
+                         "hofl=P) and naive (the 32-bit time), comma-separated, e.g. "
+                         "flip=1e-5,i2c=1e-4,unplug=600s/2s")
+    ap.add_argument("--clock-ppm", type=float, default=0.0, metavar="PPM",
+                    help="device crystal error, ppm (default %(default)g)")
     ap.add_argument("--uptime", type=float, default=0.0, metavar="S",
                     help="device time at start, s (a board that has been running for a while)")
     ap.add_argument("--link", metavar="PATH", help="stable symlink to the port, re-pointed on replug")
@@ -167,15 +172,27 @@ def emu_main(argv=None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
 
+    stats_failed = []
+
     def write_stats():
+        """The counters to --stats; a failed write (a full disk) is said once and the board goes on."""
         if args.stats:
-            write_atomic(args.stats, json.dumps(emu.stats(), indent=2) + "\n")
+            try:
+                write_atomic(args.stats, json.dumps(emu.stats(), indent=2) + "\n")
+            except OSError as exc:
+                if not stats_failed:
+                    print(f"razor-emu: warning: cannot write {args.stats}: {exc.strerror or exc}; "
+                          "the board goes on without its counters", file=sys.stderr)
+                stats_failed.append(exc)
 
     try:
         emu.start()
     except RazorError as exc:
         return _fail("razor-emu", str(exc))
     write_stats()  # before the port is announced: a host that reads it finds it there
+    if stats_failed:
+        emu.stop()
+        return _fail("razor-emu", f"cannot write {args.stats}: {stats_failed[0].strerror or stats_failed[0]}")
     print(emu.path, flush=True)
     print(f"razor-emu: {emu.source.describe()} at speed {args.speed}, "
           f"faults: {args.faults or 'none'}", file=sys.stderr)
@@ -204,7 +221,8 @@ def sim_parser() -> argparse.ArgumentParser:
         description="Write a simulated recording with ground truth (ATT_POS_MOCAP) straight to a "
                     "tlog, with its manifest (NAME.json) describing the simulation.")
     ap.add_argument("scenario", help=f"one of {', '.join(SCENARIOS)}")
-    ap.add_argument("--out", required=True, metavar="FILE.tlog")
+    ap.add_argument("--out", required=True, metavar="FILE.tlog",
+                    help="the recording to write (its manifest beside it, FILE.json)")
     ap.add_argument("--force", action="store_true", help="replace the recording at --out if there is one")
     ap.add_argument("--duration", type=float, metavar="S",
                     help="seconds (default: the scenario's, 500 s for thesis)")

@@ -311,6 +311,12 @@ class Emulator:
 
     # --- counters -------------------------------------------------------------------------
 
+    def fault_counts(self) -> dict:
+        """Every fault injected so far: the line's (flips, drops, ...) and the emulated chips' (I2C
+        errors, magnetometer overflows), beside each other."""
+        hw = self.native.hw_counters()  # (a stock board has no emulated chips to fault)
+        return {**self.injector.counts.as_dict(), **{k: hw[k] for k in ("i2c_errors", "mag_overflows") if k in hw}}
+
     def stats(self) -> dict:
         fw = self.native.counters()
         unplugged = self.overflow_unplugged
@@ -328,7 +334,7 @@ class Emulator:
             "samples_dropped": dropped,
             "samples_pending": (self.native.pending + self.native.usb_held_frames(HIGHRES_IMU)
                                 + len(self._pending_ends)),
-            "faults": self.injector.counts.as_dict(),
+            "faults": self.fault_counts(),
             "fault_spec": _spec_dict(self.fault_spec),
             "bytes_written": self._written,
             "device_time_s": self.board.now_usec * 1e-6,

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol import RazorError, params as param_table
+from protocol import RazorError, firmware_tables, params as param_table
 
 # struct emu_imu_input / emu_mag_input (emu_hw.h), as numpy records
 IMU_INPUT = np.dtype([("time_usec", "<i8"), ("accel", "<f8", 3), ("gyro", "<f8", 3), ("temp_c", "<f8")])
@@ -143,6 +143,9 @@ def library(naive: bool = False) -> ctypes.CDLL:
         raise RazorError("the emulated board's firmware is not built: run pip install -e . in the "
                          "project folder (it needs a C compiler)")
     lib = ctypes.CDLL(spec.origin)
+    if (ctypes.c_char * 65).in_dll(lib, "RAZOR_TABLES_DIGEST").value.decode() != firmware_tables.digest():
+        raise RazorError("the emulated board's firmware was built from other tables than protocol/ "
+                         "now has (parameters, scales, axes edited since): run pip install -e . again")
     for fn, (args, result) in _SIGNATURES.items():
         getattr(lib, fn).argtypes = args
         getattr(lib, fn).restype = result

@@ -108,22 +108,24 @@ class SensorModel:
     def with_noise(self, doc: dict, source: str = "noise.json") -> "SensorModel":
         """This model with the gyro's and accelerometer's white noise and Gauss-Markov bias, and the
         magnetometer's noise, taken from a measured noise model (razor-noise's noise.json: per axis,
-        the mean of the three axes; the magnetometer's from its heading noise over this field's
-        horizontal part); the rest (turn-on biases, temperature, hard iron) kept. ValueError names
-        what is missing."""
+        the mean of the three axes, for the Gauss-Markov bias of those that have one (null: the
+        record did not support it; on none: this model's own is kept); the magnetometer's from its
+        heading noise over this field's horizontal part); the rest (turn-on biases, temperature,
+        hard iron) kept. ValueError names what is missing."""
         def triad(errors: TriadErrors, sensor: str, white_key: str, sigma_key: str, sigma_scale: float):
             try:
                 axes = [doc[sensor][a] for a in "xyz"]
                 white = [float(a[white_key]) for a in axes]
-                sigma = [float(a[sigma_key]) * sigma_scale for a in axes]
-                tau = [float(a["gm_tau_s"]) for a in axes]
+                measured = [a for a in axes if a[sigma_key] is not None]
+                sigma = [float(a[sigma_key]) * sigma_scale for a in measured]
+                tau = [float(a["gm_tau_s"]) for a in measured]
             except (KeyError, TypeError, ValueError):
                 raise ValueError(f"{source}: not razor-noise's noise.json (needs {sensor} x, y, z with "
                                  f"{white_key}, {sigma_key} and gm_tau_s)") from None
             if not all(math.isfinite(v) and v > 0 for v in white + sigma + tau):
                 raise ValueError(f"{source}: the {sensor}'s noise figures must be positive numbers")
-            return replace(errors, white_density=float(np.mean(white)), gm_sigma=float(np.mean(sigma)),
-                           gm_tau_s=float(np.mean(tau)))
+            gm = {"gm_sigma": float(np.mean(sigma)), "gm_tau_s": float(np.mean(tau))} if measured else {}
+            return replace(errors, white_density=float(np.mean(white)), **gm)
 
         gyro = triad(self.gyro, "gyro", "white_noise_rad_s_rt_hz", "gm_sigma_deg_s", DEG)
         accel = triad(self.accel, "accel", "white_noise_m_s2_rt_hz", "gm_sigma_m_s2", 1.0) if "accel" in doc else self.accel

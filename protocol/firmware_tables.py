@@ -6,7 +6,7 @@ the board's USB identity (``protocol.device``).
 headers, by pymavlink's mavgen from the ``common.xml`` pymavlink ships, into folder: build output,
 never committed. The host build (``setup.py``), the ARM image (``firmware_emu.arm``) and the
 Arduino sketch use it; for the sketch, ``python -m protocol.firmware_tables FOLDER`` makes FOLDER an
-Arduino library (``firmware/README.md``). Doubles are written with ``repr``, the shortest text that
+Arduino library (``docs/firmware.md``). Doubles are written with ``repr``, the shortest text that
 reads back as the same double (and float32 scales as the same float), so C and Python convert
 counts to SI units identically.
 """
@@ -14,6 +14,7 @@ counts to SI units identically.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import os
 
@@ -115,6 +116,7 @@ extern const float RAZOR_ACCEL_DLPF_HZ[8];    /* by A_DLPFCFG */
 /* body FRD axis i = sign * chip axis k, as {{k, sign}} */
 extern const int8_t RAZOR_IMU_AXES[3][2];
 extern const int8_t RAZOR_MAG_AXES[3][2];
+extern const char RAZOR_TABLES_DIGEST[65]; /* sha-256 in hex of these tables as generated */
 
 #endif /* RAZOR_TABLES_H */
 """
@@ -135,7 +137,7 @@ def _axes(axes) -> str:
     return ", ".join(f"{{{k}, {sign}}}" for k, sign in axes)
 
 
-def source() -> str:
+def _tables() -> str:
     gyro_fsr = sorted(sensors.GYRO_LSB_PER_DPS)
     accel_fsr = sorted(sensors.ACCEL_LSB_PER_G)
     dlpf = sorted(sensors.DLPF_CONFIG.items(), reverse=True)
@@ -160,6 +162,19 @@ const float RAZOR_ACCEL_DLPF_HZ[8] = {{{', '.join(_f(sensors.ACCEL_DLPF[i]) for 
 
 const int8_t RAZOR_IMU_AXES[3][2] = {{{_axes(sensors.IMU_AXES)}}};
 const int8_t RAZOR_MAG_AXES[3][2] = {{{_axes(sensors.MAG_AXES)}}};
+"""
+
+
+def digest() -> str:
+    """A digest of the tables as generated now: the emulator compares it with the one its built
+    firmware carries (RAZOR_TABLES_DIGEST), so that a table edited since the build is noticed."""
+    return hashlib.sha256((header() + _tables()).encode()).hexdigest()
+
+
+def source() -> str:
+    return f"""{_tables()}
+/* the digest of the tables above and of {HEADER}, for the emulator's check against protocol */
+const char RAZOR_TABLES_DIGEST[65] = "{digest()}";
 """
 
 

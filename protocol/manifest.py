@@ -40,6 +40,7 @@ SCHEMA: dict[str, tuple[tuple[type, ...], bool]] = {
     "clock": ((dict,), False),
     "emulator": ((dict,), False),
     "sessions": ((list,), False),
+    "source": ((dict, type(None)), False),  # razor-log's device: a board, or the emulator and its options
     "provenance": ((dict,), False),  # imported recordings: dataset, source, licence, citation
     "score_mask": ((dict,), False),  # the samples that count in the error: segments of device time
     "site": ((dict,), False),  # where it was recorded: declination_deg (magnetic north east of true)
@@ -151,9 +152,10 @@ def write_atomic(path, text: str) -> None:
         os.close(dir_fd)
 
 
-def write_manifest(path, manifest: dict) -> None:
+def write_manifest(path, manifest: dict, indent: int | None = 2) -> None:
+    """indent None: on one line, where little room is left."""
     validate(manifest, os.fspath(path))
-    write_atomic(path, json.dumps(json_finite(manifest), indent=2, sort_keys=False) + "\n")
+    write_atomic(path, json.dumps(json_finite(manifest), indent=indent, sort_keys=False) + "\n")
 
 
 def read_manifest(path) -> dict:

@@ -132,7 +132,7 @@ def decode_param_id(param_id) -> str:
 
 
 def markdown_table() -> str:
-    """The table as Markdown for the README; a test keeps the README's copy identical."""
+    """The table as Markdown for docs/protocol.md; a test keeps the page's copy identical."""
     rows = ["| name | type | default | allowed | unit | description |", "|---|---|---|---|---|---|"]
     type_names = {mavlink.MAV_PARAM_TYPE_UINT8: "uint8", mavlink.MAV_PARAM_TYPE_UINT16: "uint16",
                   mavlink.MAV_PARAM_TYPE_INT32: "int32", mavlink.MAV_PARAM_TYPE_REAL32: "float"}

@@ -12,14 +12,16 @@ metadata messages (HEARTBEAT, AUTOPILOT_VERSION, PARAM_VALUE, STATUSTEXT) go thr
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from protocol import codec, params as params_table
-from protocol.errors import RecordingError
-from protocol.tlog import TlogWriter, host_now_usec, read_index
+from protocol.errors import ManifestError, RecordingError, TlogWarning
+from protocol.manifest import manifest_path, read_manifest
+from protocol.tlog import STAMP_BACK_TOLERANCE_US, TlogWriter, host_now_usec, offsets_text, read_index
 
 HIGHRES_IMU = mavlink.MAVLINK_MSG_ID_HIGHRES_IMU
 ATT_POS_MOCAP = mavlink.MAVLINK_MSG_ID_ATT_POS_MOCAP
@@ -33,6 +35,7 @@ IMU_FIELDS = ACCEL_FIELDS | GYRO_FIELDS | MAG_FIELDS | TEMP_FIELD
 MAG_UNITS = {"gauss": 1.0, "uT": 0.01}  # factor to gauss, the unit HIGHRES_IMU carries
 
 WRAP_32 = 2**32
+DEVICE_BACK_TOLERANCE_US = 1_000_000  # samples out of order by less are no restart of the clock
 
 
 def unwrap_micros32(time_usec: np.ndarray) -> tuple[np.ndarray, int]:
@@ -156,8 +159,10 @@ class Recording:
         """Load a tlog written by this toolkit or by any MAVLink tool.
 
         Corrupt records are skipped and a truncated last record ignored, with a TlogWarning naming
-        the file and byte offsets (``meta["load"]`` keeps the details). Raises TlogError for a file
-        that is not a tlog, RecordingError for one without HIGHRES_IMU samples.
+        the file and byte offsets (``meta["load"]`` keeps the details); device time going back is
+        warned about too, unless the manifest beside the tlog explains it (``_device_time_back``).
+        Raises TlogError for a file that is not a tlog, RecordingError for one without HIGHRES_IMU
+        samples.
         """
         index = read_index(path, warn=warn)
         is_imu = index.msgid == HIGHRES_IMU
@@ -172,6 +177,9 @@ class Recording:
         rows = np.flatnonzero(is_imu & (source_key == main))
         p = index.payloads(rows, HIGHRES_IMU)
         time_usec, wraps = unwrap_micros32(p["time_usec"])
+        if warn:
+            for line in _device_time_back(index, rows, time_usec):
+                warnings.warn(TlogWarning(line), stacklevel=2)
 
         meta = {
             "source": os.path.abspath(index.path),
@@ -188,14 +196,15 @@ class Recording:
         }
         meta.update(_metadata(index, int(main // 256), int(main % 256)))
         truth = _truth(index, time_usec)
+        host_usec = index.host_usec[rows].astype(np.int64)
+        del index  # the file's bytes, gone before the payloads become float64 arrays (a 7-hour log: 200 MB)
         return cls(time_usec=time_usec,
                    gyro=_vec3(p, ("xgyro", "ygyro", "zgyro")),
                    accel=_vec3(p, ("xacc", "yacc", "zacc")),
                    mag=_vec3(p, ("xmag", "ymag", "zmag")),
                    temperature=p["temperature"].astype(np.float64),
-                   fields_updated=p["fields_updated"],
-                   truth_q=truth, host_usec=index.host_usec[rows].astype(np.int64),
-                   mag_unit="gauss", meta=meta)
+                   fields_updated=p["fields_updated"].copy(),  # a view would keep every payload
+                   truth_q=truth, host_usec=host_usec, mag_unit="gauss", meta=meta)
 
     def to_tlog(self, path, *, system: int = codec.BOARD_SYSTEM,
                 component: int = codec.BOARD_COMPONENT, start_host_usec: int | None = None,
@@ -255,6 +264,31 @@ class Recording:
         stamps[imu_at] = host[lo:hi]
         stamps[imu_at[has] + 1] = host[lo:hi][has]
         return rows, msgids, stamps
+
+
+def _device_time_back(index, rows: np.ndarray, time_usec: np.ndarray) -> list[str]:
+    """The load warning (none, or one line) naming where the device time of the samples (at
+    records rows) goes back: the board restarted, or logs were joined end to end. Not where the
+    host time goes back too (read_index says so), nor when the manifest beside the tlog counts as
+    many reboots of the board (razor-log goes on through a reboot, and counts it)."""
+    step = np.diff(time_usec)
+    host_step = np.diff(index.host_usec[rows].astype(np.int64))
+    back = np.flatnonzero((step < -DEVICE_BACK_TOLERANCE_US) & (host_step >= -STAMP_BACK_TOLERANCE_US))
+    if back.size == 0 or back.size <= _reboots_recorded(index.path):
+        return []
+    return [f"{index.path}: device time goes back {back.size} time(s), by up to "
+            f"{-step[back].min() * 1e-6:.3g} s (a board reboot, or logs joined end to end?), at byte offset "
+            f"{offsets_text(index.offset[rows[back + 1]])}"]
+
+
+def _reboots_recorded(tlog_path) -> int:
+    """The reboots of the board that the manifest beside the tlog counts (razor-log's
+    ``device_reboots``); 0 without a readable one."""
+    try:
+        reboots = read_manifest(manifest_path(tlog_path)).get("device_reboots")
+    except ManifestError:
+        return 0
+    return reboots if isinstance(reboots, int) else 0
 
 
 def _truth(index, time_usec: np.ndarray) -> np.ndarray | None:

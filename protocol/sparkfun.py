@@ -75,10 +75,21 @@ def parse_line(line: str) -> list[float] | None:
     return values
 
 
-def looks_like(data: bytes, lines_needed: int = 2) -> bool:
-    """Whether what a port sent is this firmware's output: whole lines of numbers, ", " apart, of
-    one length that some column set gives."""
+NAMES = {"t": "time", "a": "accelerometer", "g": "gyro", "m": "magnetometer", "q": "quaternion",
+         "e": "Euler angles", "h": "heading"}
+
+
+def heard_layouts(data: bytes, lines_needed: int = 2) -> list[str]:
+    """The column sets that what a port sent could be this firmware's output with: whole lines of
+    numbers, ", " apart, of one length that some column set gives ([] if it is not that output)."""
     text = data.decode("ascii", errors="replace")
     complete = text.split("\n")[1:-1]  # the first may have started mid-line, the last is not done
     counts = [len(v) for v in map(parse_line, complete) if v is not None]
-    return len(counts) >= lines_needed and len(set(counts[-lines_needed:])) == 1 and bool(layouts(counts[-1]))
+    if len(counts) < lines_needed or len(set(counts[-lines_needed:])) != 1:
+        return []
+    return layouts(counts[-1])
+
+
+def describe(layout_options: list[str]) -> str:
+    """The columns of heard_layouts in words ("time, accelerometer, gyro, magnetometer")."""
+    return " or ".join(", ".join(NAMES[c] for c in columns) for columns in layout_options)

@@ -168,30 +168,38 @@ class TlogIndex:
         if self.truncated:
             lines.append(f"{self.path}: last record truncated at byte offset {self.truncated[0]} "
                          f"({self.truncated[1]} bytes ignored)")
-        odd, back = self.stamp_anomalies()
-        if odd.size:
-            lines.append(f"{self.path}: {odd.size} host timestamp(s) no clock can give (a flipped bit?), "
-                         f"at byte offset {_offsets(self.offset[odd])}; kept as they are")
+        damaged, back, by = self.stamp_anomalies()
+        if damaged.size:
+            lines.append(f"{self.path}: {damaged.size} host timestamp(s) no clock can give (a flipped bit?), "
+                         f"at byte offset {offsets_text(self.offset[damaged])}; kept as they are")
         if back.size:
-            step = np.diff(self.host_usec.astype(np.int64))[back - 1]
             lines.append(f"{self.path}: host time goes back {back.size} time(s), by up to "
-                         f"{-step.min() * 1e-6:.3g} s (logs joined end to end?), at byte offset "
-                         f"{_offsets(self.offset[back])}")
+                         f"{by.max() * 1e-6:.3g} s (logs joined end to end?), at byte offset "
+                         f"{offsets_text(self.offset[back])}")
         return lines
 
-    def stamp_anomalies(self) -> tuple[np.ndarray, np.ndarray]:
-        """Records whose host stamp no clock can give (beyond the year 2100 or negative as a
-        signed number: a flipped high bit), and records whose stamp is more than
-        STAMP_BACK_TOLERANCE_US before the one before them (other than those)."""
+    def stamp_anomalies(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Records whose host stamp is damage; records whose stamp is more than
+        STAMP_BACK_TOLERANCE_US before the undamaged one before them, and by how much (us).
+
+        Damage is a stamp no clock can give: beyond the year 2100 or negative as a signed number
+        (a flipped high bit), or a spike: a stamp out of line (ahead or behind by more than the
+        tolerance) with the records either side of it, which are in line with each other (a
+        flipped lower bit)."""
         stamps = self.host_usec
-        odd = np.flatnonzero(stamps > MAX_PLAUSIBLE_USEC)
-        signed = stamps.astype(np.int64)
-        fine = stamps <= MAX_PLAUSIBLE_USEC
-        back = np.flatnonzero((np.diff(signed) < -STAMP_BACK_TOLERANCE_US) & fine[1:] & fine[:-1]) + 1
-        return odd, back
+        fine = np.flatnonzero(stamps <= MAX_PLAUSIBLE_USEC)
+        t = stamps[fine].astype(np.int64)
+        step = np.diff(t)
+        back = step < -STAMP_BACK_TOLERANCE_US
+        spike = np.zeros(t.size, bool)
+        spike[1:-1] = (back[:-1] | back[1:]) & (t[2:] - t[:-2] >= -STAMP_BACK_TOLERANCE_US)
+        damaged = np.union1d(np.flatnonzero(stamps > MAX_PLAUSIBLE_USEC), fine[spike])
+        back &= ~spike[:-1] & ~spike[1:]
+        return damaged, fine[1:][back], -step[back]
 
 
-def _offsets(offsets: np.ndarray, shown: int = 5) -> str:
+def offsets_text(offsets: np.ndarray, shown: int = 5) -> str:
+    """The first few byte offsets, as the load warnings list them."""
     more = f" and {offsets.size - shown} more" if offsets.size > shown else ""
     return ", ".join(str(int(o)) for o in offsets[:shown]) + more
 

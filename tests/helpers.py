@@ -115,5 +115,40 @@ class Bench:
         return acks[0], msgs
 
 
+def received_messages(n: int) -> dict:
+    """What a board is sent, to measure what it costs: name -> (bytes, how many): n parameter reads,
+    n commands, and garbage (with no 0xFD or 0xFE to start a frame), 100 bytes per n."""
+    from pymavlink.dialects.v20 import common as mavlink
+    from protocol import Encoder
+    from protocol.codec import HOST_COMPONENT, HOST_SYSTEM
+
+    enc = Encoder(HOST_SYSTEM, HOST_COMPONENT)
+    reads = b"".join(enc.encode(mavlink.MAVLink_param_request_read_message(1, 200, b"", k % 7)) for k in range(n))
+    commands = b"".join(enc.encode(mavlink.MAVLink_command_long_message(
+        1, 200, mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, 0, 105, 0, 0, 0, 0, 0, 0)) for _ in range(n))
+    garbage = bytes((k * 37 + 11) % 256 for k in range(100 * n)).replace(b"\xfd", b"\0").replace(b"\xfe", b"\0")
+    return {"PARAM_REQUEST_READ answered by PARAM_VALUE": (reads, n),
+            "COMMAND_LONG answered by COMMAND_ACK + MESSAGE_INTERVAL": (commands, n),
+            "a byte of garbage": (garbage, len(garbage))}
+
+
+def arm_message_cost(image, data: bytes, seconds: float = 0.5):
+    """What the bytes `data` (messages, garbage) cost the ARM image: its cycles and instructions
+    over `seconds` with them, less the same time without them (the stream off)."""
+    from firmware_emu import arm
+
+    def run(with_data):
+        bench = Bench()
+        cpu = arm.ArmCpu(image, bench.native)
+        bench.run(0.5)
+        cpu.counting(True)
+        if with_data:
+            bench.give(data)
+        bench.run(seconds)
+        return cpu.cost
+    base, loaded = run(False), run(True)
+    return loaded.cycles - base.cycles, loaded.instructions - base.instructions
+
+
 def of_type(msgs, kind):
     return [m for m in msgs if m.get_type() == kind]

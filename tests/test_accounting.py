@@ -1,5 +1,8 @@
 """Loss accounting, fed by hand: gaps in device time attributed to their causes, the 32-bit clock
-unwrapped, duplicates dropped, the device's own count making the total exact."""
+unwrapped, duplicates dropped, the device's own count making the total exact, the recording ending
+at its duration."""
+
+import pytest
 
 from host.acquire.accounting import MAX_GAP_RECORDS, Accounting, LinkMarks
 
@@ -41,8 +44,7 @@ def test_every_gap_is_listed_from_the_last_sample_before_to_the_first_after():
 def test_gaps_beyond_the_list_are_counted():
     acc = Accounting(period_usec=10_000)
     feed(acc, [k * 20_000 for k in range(MAX_GAP_RECORDS + 6)])  # one sample lost every other
-    assert len(acc.gaps) == MAX_GAP_RECORDS and acc.gaps_unlisted == 5
-    assert Accounting.from_state(acc.state()).gaps_unlisted == 5
+    assert len(acc.gaps) == MAX_GAP_RECORDS and acc.gaps_unlisted == 5  # the manifest carries them on
 
 
 def test_duplicates_are_dropped_and_a_reboot_is_noticed():
@@ -100,3 +102,26 @@ def test_the_boards_own_count_names_the_samples_its_sensor_skipped():
     again = Accounting.from_state(acc.state())
     again.board_status(4)
     assert again.lost == acc.lost and acc.lost_total == 8
+
+
+def test_a_recording_ends_at_its_duration_and_what_comes_after_is_neither_recorded_nor_lost():
+    acc = Accounting(period_usec=10_000, duration_usec=50_000)  # device time below first + 50 ms
+    assert acc.length == 5
+    assert feed(acc, [0, 10_000, 20_000, 50_000, 60_000, 60_000, 80_000]) == [True] * 3 + [False] * 4
+    # 30 and 40 ms lost before the end; 50, 60 (twice: counted once) and 80 ms past it
+    assert acc.received == 3 and acc.lost["device_overflow"] == 2 and acc.lost_total == 2
+    assert acc.after_end == 3 and acc.ended and acc.logged_s == pytest.approx(0.03)
+    assert acc.gaps[-1]["samples"] == 2 and acc.gaps[-1]["end_device_s"] == pytest.approx(0.05)
+    assert acc.settle(10, LinkMarks()) == 2  # 70 and 90 ms emitted too: past the end, not lost
+    assert acc.lost_total == 2 and acc.after_end == 5
+    again = Accounting.from_state(acc.state(), duration_usec=50_000)
+    assert again.ended and not again.add(100_000, 0, LinkMarks()) and again.lost_total == 2
+
+
+def test_a_recording_ends_with_its_last_sample():
+    acc = Accounting(period_usec=10_000, duration_usec=25_000)  # 0, 10 and 20 ms
+    feed(acc, [0, 10_000])
+    assert not acc.ended
+    feed(acc, [20_000])
+    assert acc.ended and acc.received == 3 and acc.after_end == 0
+    assert acc.settle(3 + 4, LinkMarks(seq_lost=4)) == 4 and acc.after_end == 4 and acc.lost_total == 0

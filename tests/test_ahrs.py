@@ -186,7 +186,7 @@ def test_ideal_sensors_give_near_exact_attitude():
 
 def test_thesis_simulation_nominal_point(thesis_sim):
     """Table 5-2 of the thesis, nominal design point: 0.1763 / 0.2912 / 0.6731 / 0.7543 deg. Ours on
-    this trajectory and noise realisation is of the same size (the README has the table)."""
+    this trajectory and noise realisation is of the same size (docs/filters.md has the table)."""
     est = te.run(thesis_sim, NOMINAL)
     err = attitude_errors(est.q, thesis_sim.truth_q)
     assert err.samples == len(thesis_sim)

@@ -4,16 +4,17 @@ hardware as the host build, sending the very bytes the host build sends."""
 
 import os
 import shutil
+import subprocess
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_emu import arm
-from helpers import Bench
+from helpers import Bench, arm_message_cost, received_messages
 from protocol import decode_all, params
 
 # Budgets (the SAMD21G18: 256 KB of flash less the 8 KB bootloader, 32 KB of RAM). The sketch adds
-# the Arduino SAMD core (its USB CDC, Wire, start-up: about 15 KB of flash and 3 KB of RAM) to the
+# the Arduino SAMD core (its USB CDC, Wire, start-up: about 11 KB of flash and 3 KB of RAM) to the
 # core's image, and the stack needs room beside the static RAM.
 FLASH_BUDGET = 64 * 1024  # the core's image: a quarter of the flash, the rest free for the Arduino core
 STATIC_RAM_BUDGET = 18 * 1024  # the core's .data and .bss (the 14 KB transmit ring in it), stack apart
@@ -23,10 +24,13 @@ STACK_BUDGET = 2 * 1024  # the deepest the stack goes in the loop, of the 4 KB t
 
 @pytest.fixture(scope="module")
 def image(tmp_path_factory):
-    if shutil.which(arm.ARM_GCC) is None:
+    gcc = shutil.which(arm.ARM_GCC)
+    newlib = gcc and os.path.isabs(subprocess.run([gcc, "-print-file-name=nano.specs"], capture_output=True,
+                                                  text=True).stdout.strip())
+    if not newlib:
         if os.environ.get("RAZOR_REQUIRE_ARM"):
             pytest.fail(f"{arm.ARM_GCC} is required here (RAZOR_REQUIRE_ARM)")
-        pytest.skip(f"{arm.ARM_GCC} is not installed (apt-get install gcc-arm-none-eabi "
+        pytest.skip(f"{arm.ARM_GCC} or its newlib is not installed (apt-get install gcc-arm-none-eabi "
                     "libnewlib-arm-none-eabi); CI installs it")
     return arm.build_image(str(tmp_path_factory.mktemp("arm")))
 
@@ -103,3 +107,15 @@ def test_a_sample_costs_the_arm_firmware_under_a_third_of_the_cpu_at_1_khz(image
     samples = bench.native.counters()["samples_sent"] - before
     load = cpu.cost.cycles / 48e6  # one second at 48 MHz
     assert samples == 1000 and 0.0 < load < 0.30, (cpu.cost, samples)
+
+
+def test_what_a_received_message_costs_the_arm_firmware(image):
+    """Counted instructions (deterministic) and their M0+ cycles per message received: a
+    parameter read answered, a command acknowledged, a byte of garbage skipped. Budgets: each
+    answered message under 0.5 ms of the CPU (24,000 cycles), a garbage byte under 500 cycles,
+    so that a ground station's chatter, or 1 MB/s of noise, cannot starve the stream."""
+    budgets = {"a byte of garbage": 500}
+    for name, (data, count) in received_messages(10).items():
+        budget = budgets.get(name, 24_000)
+        cycles, instructions = arm_message_cost(image, data)
+        assert 0 < instructions <= cycles <= budget * count, (cycles, instructions, count)

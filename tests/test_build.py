@@ -53,3 +53,15 @@ def test_a_failing_mavgen_stops_the_build_with_one_line(tmp_path, monkeypatch):
         setup.generate(str(tmp_path))  # the build's one line
     assert str(exc.value).startswith("razor-toolkit: mavgen could not generate the MAVLink C headers")
     assert str(exc.value).endswith("no space left on device")
+
+
+def test_a_firmware_built_from_other_tables_is_refused(monkeypatch):
+    """An editable install whose protocol tables were edited since the build: one line, rebuild."""
+    from firmware_emu import native
+    from protocol import RazorError
+
+    native.library()  # the built one agrees with the tables as they are
+    monkeypatch.setattr(native, "_LIBRARIES", {})
+    monkeypatch.setattr(firmware_tables, "digest", lambda: "0" * 64)
+    with pytest.raises(RazorError, match="built from other tables.*pip install -e . again"):
+        native.library()

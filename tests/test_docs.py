@@ -3,15 +3,23 @@
 import pathlib
 import re
 
+import pytest
+
+from firmware_emu.cli import emu_parser, sim_parser
+from host.cli import ahrs, imports, log, noise, tune, view
+from host.cli.helptext import doc_parser
 from protocol import params
+
+PARSERS = {"razor-log": log.parser, "razor-ahrs": ahrs.parser, "razor-import": imports.parser, "razor-noise": noise.parser,
+           "razor-tune": tune.parser, "razor-view": view.parser, "razor-emu": emu_parser, "razor-sim": sim_parser}
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-def test_readme_parameter_table_is_the_generated_one():
-    readme = (ROOT / "README.md").read_text()
-    block = re.search(r"<!-- params table:.*?-->\n(.*?)\n<!-- end params table -->", readme, re.S)
-    assert block, "README lost its parameter table markers"
+def test_the_parameter_table_of_the_protocol_page_is_the_generated_one():
+    page = (ROOT / "docs" / "protocol.md").read_text()
+    block = re.search(r"<!-- params table:.*?-->\n(.*?)\n<!-- end params table -->", page, re.S)
+    assert block, "docs/protocol.md lost its parameter table markers"
     assert block.group(1).strip() == params.markdown_table()
 
 
@@ -19,3 +27,33 @@ def test_ci_runs_the_readme_test_command():
     ci = (ROOT / ".ci" / "run").read_text()
     line = next(l for l in ci.splitlines() if "pytest" in l)
     assert line.strip() in (ROOT / "README.md").read_text()
+
+
+def test_every_page_is_linked_from_the_readme_and_every_link_resolves():
+    readme = (ROOT / "README.md").read_text()
+    pages = sorted((ROOT / "docs").glob("*.md"))
+    assert pages
+    for page in pages:
+        assert f"docs/{page.name}" in readme, f"README does not link docs/{page.name}"
+    for doc in [ROOT / "README.md", *pages]:
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", doc.read_text()):
+            if "://" in target:
+                continue
+            assert (doc.parent / target).exists(), f"{doc.name} links {target}, which is not there"
+
+
+@pytest.mark.parametrize("name", sorted(PARSERS))
+def test_every_option_and_argument_has_help_and_no_help_shows_markup(name):
+    ap = PARSERS[name]()
+    assert [a.dest for a in ap._actions if not a.help] == []
+    assert "``" not in ap.format_help()
+
+
+def test_help_wraps_between_words_keeping_literals_and_hyphenated_names_whole(monkeypatch):
+    monkeypatch.setenv("COLUMNS", "40")
+    doc = ("prog: one line.\n\n    prog ARGS\n\n"
+           + " ".join(f"w{i} ``--emulate --speed 100`` razor-view" for i in range(30)) + "\n\nAnother paragraph.\n")
+    text = doc_parser("prog", doc).format_help()
+    assert "``" not in text and max(map(len, text.splitlines())) <= 40
+    assert text.count("--emulate --speed 100") == text.count("razor-view") == 30
+    assert "razor-view\n\nAnother paragraph." in text

@@ -201,10 +201,34 @@ def test_reboot_restarts_the_clock_and_the_boot_values():
 
 # --- the parser -----------------------------------------------------------------------------
 
-@settings(max_examples=40, deadline=None)
+@st.composite
+def random_frames(draw):
+    """Well-formed frames whose CRC passes: MAVLink 2 or 1, to us or to anyone, with any message id
+    (one the dialect knows, its CRC_EXTRA used, or none), any length and payload."""
+    from protocol._kernels import CRC_TABLE, crc16
+    from protocol.codec import CRC_EXTRA
+
+    v2 = draw(st.booleans())
+    msgid = draw(st.one_of(st.sampled_from([m for m in sorted(mavlink.mavlink_map) if v2 or m < 256]),
+                           st.integers(0, 2**24 - 1 if v2 else 255)))
+    payload = draw(st.binary(min_size=0 if v2 else 1, max_size=255))
+    seq, system, component = draw(st.integers(0, 255)), draw(st.integers(0, 255)), draw(st.integers(0, 255))
+    if v2:
+        head = bytes([0xFD, len(payload), 0, 0, seq, system, component]) + msgid.to_bytes(3, "little")
+    else:
+        head = bytes([0xFE, len(payload), seq, system, component, msgid])
+    body = head + payload
+    known = msgid < len(CRC_EXTRA) and CRC_EXTRA[msgid] >= 0
+    extra = int(CRC_EXTRA[msgid]) if known else draw(st.integers(0, 255))
+    crc = crc16(np.frombuffer(body, np.uint8), 1, len(body), extra, CRC_TABLE)
+    return body + bytes([crc & 0xFF, crc >> 8])
+
+
+@settings(max_examples=60, deadline=None)
 @given(chunks=st.lists(st.one_of(st.binary(min_size=1, max_size=300),
                                  st.binary(min_size=1, max_size=40).map(lambda b: b"\xfd" + b),
-                                 st.binary(min_size=1, max_size=40).map(lambda b: b"\xfe" + b)),
+                                 st.binary(min_size=1, max_size=40).map(lambda b: b"\xfe" + b),
+                                 random_frames()),
                        min_size=1, max_size=12),
        index=st.integers(0, len(params.PARAMS) - 1))
 def test_garbage_and_random_frames_never_stop_the_parser(chunks, index):

@@ -29,6 +29,7 @@ def test_nan_is_stored_as_null(tmp_path):
     (lambda m: m.pop("samples_received"), "missing key 'samples_received'"),
     (lambda m: m.update(complete="yes"), "key 'complete' should be bool"),
     (lambda m: m.update(crc_errors=True), "key 'crc_errors' should be int"),
+    (lambda m: m.update(source="stationary"), "key 'source' should be dict or null"),
     (lambda m: m["samples_lost"].update(crc=2), "total 0 != sum of causes 2"),
     (lambda m: m["gaps"].append({"start": 1}), r"gaps\[0\] needs start, end and cause"),
 ])

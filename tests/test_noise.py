@@ -14,8 +14,9 @@ from helpers import script
 from host.noise import allan_deviation
 from host.noise.allan import edf_simple
 from host.noise.analysis import analyse
-from host.noise.terms import BI_FACTOR, first_minimum, gm_avar, noise_terms
-from protocol import Recording
+from host.noise.terms import (BI_FACTOR, GaussMarkov, NoiseTerms, autocorrelation, first_minimum, gm_avar,
+                              gm_left_out, noise_terms)
+from protocol import Recording, RecordingError
 
 allantools = pytest.importorskip("allantools", reason="the comparison extra: pip install -e '.[test]'")
 DEG = math.pi / 180
@@ -155,15 +156,24 @@ def test_motion_gaps_nan_and_missing_sensors_are_reported():
     assert {a.sensor for a in report.axes} == {"gyro"}
 
 
+@pytest.mark.parametrize("n, max_lag", [(1000, 10), (1000, 999), (1025, 512), (2, 1)])
+def test_autocorrelation_is_the_direct_sum_at_every_lag(n, max_lag):
+    x = np.random.default_rng(n).normal(size=n).cumsum()
+    centred = x - x.mean()
+    direct = np.array([centred[: n - k] @ centred[k:] for k in range(max_lag + 1)])
+    np.testing.assert_allclose(autocorrelation(x, max_lag), direct / direct[0], rtol=0, atol=1e-12)
+
+
 def test_razor_noise_writes_results_plots_and_nominal_point(tmp_path):
     sim = tmp_path / "still.tlog"
     subprocess.run(script("razor-sim") + ["stationary", "--duration", "1800", "--out", str(sim)],
                    check=True, capture_output=True)
     out = tmp_path / "noise"
-    run = subprocess.run(script("razor-noise") + [str(sim), "--out", str(out)], capture_output=True,
+    run = subprocess.run(script("razor-noise") + [str(sim), "--out", f"{out}/"], capture_output=True,
                          text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     assert "gyro x" in run.stdout and "°/√h" in run.stdout
+    assert f"wrote {out / 'noise.json'}, " in run.stdout  # one slash, whatever --out ends with
     import json
     result = json.loads((out / "noise.json").read_text())
     gyro = result["gyro"]["x"]
@@ -174,7 +184,8 @@ def test_razor_noise_writes_results_plots_and_nominal_point(tmp_path):
     for key in ("vrw_m_s_rt_h", "white_noise_m_s2_rt_hz", "bias_instability_m_s2"):
         assert key in result["accel"]["y"]
     nominal = tomllib.loads((out / "nominal.toml").read_text())
-    assert len(nominal["gyro_bias"]["gm_tau_s"]) == 3
+    # half an hour of a bias wandering with 500 s: too short for its Gauss-Markov term (5000 s)
+    assert gyro["gm_tau_s"] is None and "gyro_bias" not in nominal
     assert set(nominal["measurement"]) == {"r_roll_deg", "r_pitch_deg", "r_heading_deg"}
     for png in ("allan_gyro.png", "allan_accel.png", "autocorr.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -204,6 +215,66 @@ def test_a_stretch_too_short_for_the_terms_is_refused(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+def test_a_recording_under_a_minute_is_refused_naming_it():
+    rec = _record(TriadErrors(white_density=0.01 * DEG), 5_900)
+    with pytest.raises(RecordingError, match=r"^the recording is 59 s: .* at least 60 s .* Gauss-Markov term 10 "):
+        analyse(rec)
+
+
+def test_a_gauss_markov_term_needs_ten_time_constants_a_floor_before_it_and_a_determined_fit():
+    allan = allan_deviation(np.random.default_rng(2).normal(size=6_000), 100.0)  # 60 s: taus 0.01-6 s
+    floor_at_1_s = NoiseTerms(None, 1e-3, 1.0, None, None)
+
+    def why(tau, unc=0.2, terms=floor_at_1_s):
+        return gm_left_out(GaussMarkov(1e-3, tau, unc, unc, 1e-2, "allan-fit"), allan, terms)
+
+    assert why(1.0) is None and why(6.0) is None
+    assert why(198.0) == ("its time constant of 198 s needs a clean stretch of 10 times as long, 33 min "
+                          "(this one is 60 s)")
+    assert why(0.005) == "its time constant of 0.005 s is outside the Allan curve's cluster times (0.01 to 6 s)"
+    no_floor = "the Allan curve has no floor before the term's peak (1.89 times its time constant of "
+    assert why(0.3).startswith(no_floor + "0.3 s)")  # the floor at 1 s comes after the peak at 0.57 s
+    assert why(1.0, terms=NoiseTerms(None, None, None, None, None)).startswith(no_floor)
+    assert why(1.0, math.inf).startswith("the fit does not determine its sigma and time constant")
+    assert why(1.0, 1.0).startswith("the fit does not determine")
+
+
+@pytest.mark.parametrize("seconds", [61, 90])
+def test_a_short_clean_log_leaves_out_the_gauss_markov_terms_it_cannot_support(tmp_path, seconds):
+    """A minute or so of a gyro whose bias wanders with a 500 s time constant (and an accelerometer,
+    300 s): no Gauss-Markov term in the table, noise.json or nominal.toml (the fit reads 70 to 900 s,
+    or a wiggle at a fraction of a second), one note per term saying what it needs; nominal.toml
+    without it reads as the filter's defaults, and noise.json still serves razor-tune's floor and
+    razor-sim's model (which keeps its own bias wander)."""
+    import json
+
+    from host.ahrs.settings import ThesisSettings, read_settings
+    from host.tuning.space import noise_floor
+
+    rec = _record(TriadErrors(white_density=0.01 * DEG, gm_sigma=0.005 * DEG, gm_tau_s=500.0), seconds * 100,
+                  accel=TriadErrors(white_density=300e-6 * 9.80665, gm_sigma=50e-6 * 9.80665, gm_tau_s=300.0))
+    rec.to_tlog(tmp_path / "short.tlog")
+    out = tmp_path / "noise"
+    run = subprocess.run(script("razor-noise") + [str(tmp_path / "short.tlog"), "--out", str(out)],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    result = json.loads((out / "noise.json").read_text())
+    for sensor, sigma_key in (("gyro", "gm_sigma_deg_s"), ("accel", "gm_sigma_m_s2")):
+        for axis in "xyz":
+            assert result[sensor][axis]["gm_tau_s"] is None and result[sensor][axis][sigma_key] is None
+            assert f"note: {sensor} {axis}: Gauss-Markov term left out: " in run.stderr
+    assert "needs a clean stretch of 10 times as long" in run.stderr
+    assert all(row.split()[-2:] == ["-", "-"] for row in run.stdout.splitlines()[2:8]), run.stdout
+    nominal = tomllib.loads((out / "nominal.toml").read_text())
+    assert "gyro_bias" not in nominal and "no gyro bias Gauss-Markov term" in run.stderr
+    settings = read_settings(out / "nominal.toml")
+    assert settings.gm_tau_s == ThesisSettings.gm_tau_s and settings.gm_sigma_rad_s == ThesisSettings.gm_sigma_rad_s
+    assert noise_floor(result, ThesisSettings.TUNABLE) == {}
+    model = SensorModel.mpu9250().with_noise(result)
+    assert model.gyro.white_density == pytest.approx(0.01 * DEG, rel=0.1)
+    assert model.gyro.gm_tau_s == SensorModel.mpu9250().gyro.gm_tau_s
+
+
 def test_plots_without_matplotlib_warnings(tmp_path):
     """A Gauss-Markov time too short for the 1 s means' plot leaves that panel empty: a note in
     it, and no "No artists with labels found" from matplotlib."""
@@ -214,8 +285,8 @@ def test_plots_without_matplotlib_warnings(tmp_path):
 
     rec = _record(TriadErrors(white_density=0.01 * DEG), 7_000)
     report = analyse(rec)
-    report = dataclasses.replace(report, axes=tuple(
-        dataclasses.replace(a, gm=dataclasses.replace(a.gm, tau_s=0.2)) for a in report.axes))
+    short = GaussMarkov(0.001 * DEG, 0.2, 0.1, 0.1, 0.01 * DEG, "allan-fit")
+    report = dataclasses.replace(report, axes=tuple(dataclasses.replace(a, gm=short) for a in report.axes))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         plot_autocorr(report, rec, str(tmp_path / "autocorr.png"))

@@ -94,3 +94,33 @@ def test_razor_log_never_takes_a_manifest_that_is_there(tmp_path):
     assert done.returncode == 2 and "L.json exists" in done.stderr
     assert (tmp_path / "L.json").read_text() == '{"something": "else"}\n'
     assert not (tmp_path / "L.tlog").exists()
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["razor-import", "broad", "R.tlog", "--out", "R.tlog", "--force"], "R.tlog is a recording"),
+    (["razor-import", "sparkfun", "R.json", "--out", "R.tlog", "--force"],
+     "R.json is the manifest of the recording R.tlog"),
+])
+def test_razor_import_never_writes_over_its_input_even_with_force(recording, argv, says):
+    assert says in refused(script(argv[0]) + argv[1:], recording)
+
+
+STOCK_LINES = "".join(f"{10 * k}, 0.00, 0.00, 1.00, 0.10, 0.00, 0.00, 20.00, 5.00, -40.00\r\n" for k in range(50))
+
+
+@pytest.mark.parametrize("force", [[], ["--force"]])
+def test_razor_import_names_its_input_when_the_manifest_would_replace_it(tmp_path, force):
+    (tmp_path / "X.json").write_text(STOCK_LINES)  # a stock log, saved under a manifest's name
+    line = refused(script("razor-import") + ["sparkfun", "X.json", "--out", "X.tlog", *force], tmp_path)
+    assert "X.json is an input of this run" in line
+
+
+def test_razor_import_names_the_file_that_exists_and_force_replaces_an_earlier_output(tmp_path):
+    (tmp_path / "LOG0.TXT").write_text(STOCK_LINES)
+    (tmp_path / "X.json").write_text('{"an": "earlier output"}\n')
+    argv = script("razor-import") + ["sparkfun", "LOG0.TXT", "--out", "X.tlog"]
+    assert "X.json exists: give --force" in refused(argv, tmp_path)
+    done = subprocess.run(argv + ["--force"], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert json.loads((tmp_path / "X.json").read_text())["tlog"] == "X.tlog"
+    assert (tmp_path / "LOG0.TXT").read_bytes() == STOCK_LINES.encode()

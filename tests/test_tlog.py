@@ -14,6 +14,7 @@ from pymavlink.generator.mavcrc import x25crc
 from helpers import make_recording
 from protocol import Recording, RecordingError, TlogError, TlogWarning, TlogWriter, read_index
 from protocol.codec import Encoder
+from protocol.manifest import new_manifest, write_manifest
 from protocol.recording import MAG_FIELDS, unwrap_micros32
 from protocol.tlog import trim_truncated_tail
 
@@ -45,6 +46,8 @@ def test_round_trip_keeps_samples_truth_gaps_and_metadata(tmp_path, recording):
     assert back.host_usec[0] == 1_700_000_000_000_000
     assert back.fresh(MAG_FIELDS).sum() == (len(recording) + 1) // 2
     assert back.rate_hz == pytest.approx(100.0)
+    for name in ("time_usec", "gyro", "accel", "mag", "temperature", "fields_updated", "truth_q", "host_usec"):
+        assert getattr(back, name).base is None, name  # no view keeps the file's payloads alive
 
 
 def test_index_iterates_messages_through_pymavlink(tmp_path, recording):
@@ -302,22 +305,24 @@ def test_a_chance_frame_of_impossible_length_costs_no_record(tmp_path):
     assert_same_recording(rec, back)
 
 
-@pytest.mark.parametrize("bit", [63, 40])
+@pytest.mark.parametrize("bit", [63, 56, 40, 50])
 def test_a_flipped_bit_in_a_host_stamp_is_named_by_its_byte_offset(tmp_path, bit):
+    """Past the year 2100 (bits 63, 56), or out of line with the records either side of it, which
+    agree with each other (bit 40: 12.7 days ahead; bit 50: 36 years behind): the damaged record
+    itself is named, and time going back to its neighbours is not a join."""
     rec = make_recording(n=300, truth=False)
     path = tmp_path / "f.tlog"
-    rec.to_tlog(path)
+    rec.to_tlog(path, start_host_usec=1_700_000_000_000_000)  # bit 50 set: its flip goes back
     index = read_index(path)
     off = int(index.offset[150])
     data = bytearray(open(path, "rb").read())
     data[off + 7 - bit // 8] ^= 1 << (bit % 8)  # the stamp is big-endian
     open(path, "wb").write(bytes(data))
-    if bit == 63:  # no clock gives that: the record itself is named
-        match = rf"1 host timestamp\(s\) no clock can give .* byte offset {off}; kept"
-    else:  # 12.7 days ahead, then back: where time goes back is named
-        match = rf"host time goes back 1 time\(s\), by up to 1.1e\+06 s .* byte offset {int(index.offset[151])}"
-    with pytest.warns(TlogWarning, match=match):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", TlogWarning)
         back = Recording.from_tlog(path)
+    assert [str(w.message) for w in caught] == [
+        f"{path}: 1 host timestamp(s) no clock can give (a flipped bit?), at byte offset {off}; kept as they are"]
     assert len(back) == len(rec)
 
 
@@ -332,3 +337,33 @@ def test_logs_joined_end_to_end_warn_that_time_goes_back(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error", TlogWarning)
         read_index(one)  # an intact log says nothing
+
+
+def load_warnings(path) -> list[str]:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", TlogWarning)
+        Recording.from_tlog(path)
+    return [str(w.message) for w in caught]
+
+
+def test_logs_joined_in_time_order_warn_where_device_time_goes_back(tmp_path):
+    """G.tlog then a later K.tlog: host time runs on, the device's clock starts again (70.0 s to
+    5.25 s): one line names where, unless the recording's manifest counts a reboot of the board
+    there (razor-log records through one). G.tlog twice is named by its host time alone."""
+    g, k = tmp_path / "G.tlog", tmp_path / "K.tlog"
+    make_recording(n=300, truth=False, t0_usec=70_000_000 - 299 * 10_000).to_tlog(g, start_host_usec=10**15)
+    make_recording(n=300, truth=False, t0_usec=5_250_000).to_tlog(k, start_host_usec=10**15 + 10**8)
+    k_index = read_index(k)
+    first_imu = int(k_index.offset[k_index.msgid == 105][0])
+    joined = tmp_path / "GK.tlog"
+    joined.write_bytes(g.read_bytes() + k.read_bytes())
+    assert load_warnings(joined) == [
+        f"{joined}: device time goes back 1 time(s), by up to 64.8 s (a board reboot, or logs joined end "
+        f"to end?), at byte offset {g.stat().st_size + first_imu}"]
+    write_manifest(tmp_path / "GK.json", new_manifest("GK.tlog", "2001-09-09T01:46:40Z", device_reboots=1))
+    assert load_warnings(joined) == []  # razor-log went on through a reboot, and counted it
+    back = tmp_path / "GG.tlog"
+    back.write_bytes(g.read_bytes() * 2)
+    (line,) = load_warnings(back)
+    assert "host time goes back 1 time(s)" in line
+    assert load_warnings(g) == load_warnings(k) == []

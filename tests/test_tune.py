@@ -14,6 +14,7 @@ from helpers import ideal_recording, script
 from host.ahrs import thesis_ekf as te
 from host.ahrs.metrics import attitude_errors
 from host.ahrs.settings import TUNABLE, MekfSettings, ThesisSettings, read_settings
+from host.cli.tune import main as tune_main, parser as tune_parser
 from host.tuning.doe import design, lenth, main_effects, screen
 from host.tuning.fitness import Fitness
 from host.tuning.ga import run_ga
@@ -382,6 +383,18 @@ def test_razor_tune_without_truth_smoothed_and_nis(sims, tmp_path):
     rec.mag[:] = np.nan
     with pytest.raises(RecordingError, match="needs magnetometer"):
         smoother_reference(rec)
+
+
+def test_razor_tune_lists_take_every_recording_after_them(capsys):
+    args = tune_parser().parse_args(["rec.tlog", "--train", "a.tlog", "--validate", "b.tlog", "c.tlog",
+                                     "--train", "d.tlog", "--out", "o"])
+    assert (args.recording, args.train, args.validate) == ("rec.tlog", ["a.tlog", "d.tlog"], ["b.tlog", "c.tlog"])
+    with pytest.raises(SystemExit) as stop:  # REC.tlog after a list: what the list took, said in one line
+        tune_main(["--validate", "other.tlog", "thesis.tlog", "--out", "o"])
+    assert stop.value.code == 2
+    errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("razor-tune: error:")]
+    assert errors == ["razor-tune: error: REC.tlog is missing: --validate took other.tlog thesis.tlog (a list "
+                      "takes every recording after it): give REC.tlog before --train and --validate"]
 
 
 @pytest.mark.parametrize("args, message", [

@@ -219,6 +219,7 @@ def test_logger_recording_does_not_depend_on_its_observer(tmp_path):
 
 @pytest.mark.parametrize("argv, message", [
     (["missing.tlog", "--save", "x.rrd"], "missing.tlog"),
+    (["NOTES", "--save", "x.rrd"], "not a tlog"),
     (["--port", "/dev/razor-nonexistent", "--save", "x.rrd"], "no such port"),
     (["THESIS", "--save", "no-such-folder/x.rrd"], "does not exist"),
     (["THESIS", "--save", "x.txt"], ".rrd"),
@@ -227,9 +228,10 @@ def test_logger_recording_does_not_depend_on_its_observer(tmp_path):
     (["--emulate", "nowhere", "--save", "x.rrd"], "nowhere"),
 ])
 def test_bad_input_gets_one_line(argv, message, thesis_rec, tmp_path):
-    argv = [str(thesis_rec) if a == "THESIS" else a for a in argv]
+    """The error, first and alone: no note of what would have been (no --params, the declination)."""
+    (tmp_path / "notes.txt").write_text("not a recording\n")
+    argv = [{"THESIS": str(thesis_rec), "NOTES": "notes.txt"}.get(a, a) for a in argv]
     proc = run(script("razor-view") + argv, cwd=tmp_path, timeout=60)
     assert proc.returncode == 2, proc.stderr
-    lines = [l for l in proc.stderr.splitlines() if "error" in l]
-    assert len(lines) == 1 and message in lines[0], proc.stderr
-    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("razor-view: error:") and message in lines[0], proc.stderr

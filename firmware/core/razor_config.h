@@ -3,7 +3,7 @@
  *
  * RAM on the SAMD21G18: 32 KB. The largest user is the transmit ring (RAZOR_RING_SAMPLES samples
  * of 28 bytes: 14 KB); the MAVLink buffers take about 0.9 KB, the control queue 1 KB; the stack
- * and the Arduino core keep the rest (firmware/README.md has the measured budget).
+ * and the Arduino core keep the rest (docs/firmware.md has the measured budget).
  */
 #ifndef RAZOR_CONFIG_H
 #define RAZOR_CONFIG_H

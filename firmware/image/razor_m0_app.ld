@@ -5,7 +5,7 @@ MEMORY
     RAM   (rwx) : ORIGIN = 0x20000000, LENGTH = 0x00008000
 }
 
-STACK_SIZE = 0x1000; /* 4 KB: the measured high-water mark is in firmware/README.md */
+STACK_SIZE = 0x1000; /* 4 KB: the measured high-water mark is in docs/firmware.md */
 
 SECTIONS
 {

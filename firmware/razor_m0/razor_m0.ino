@@ -3,9 +3,14 @@
 // The firmware is its core, firmware/core, which arduino-cli compiles as a library beside the
 // generated sources (MAVLink, the tables); this sketch is only the board layer: board.c owns the
 // firmware's state and runs its main loop, hal_arduino.cpp implements hal.h on the Arduino SAMD
-// core. How to build and upload it: firmware/README.md.
+// core. How to build and upload it: docs/firmware.md.
 
 #include <Wire.h>
+
+// Named here so that arduino-cli's library discovery, which finds a library only by a header at
+// its top level, adds the generated folder (--library build/razor-generated) to the include path
+// before board.c, through razor.h, asks for "common/mavlink.h", a header inside that folder.
+#include "razor_tables.h"
 
 #include "board.h"
 

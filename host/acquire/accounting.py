@@ -17,6 +17,11 @@ samples, attributed in this order:
 The firmware's HEARTBEAT ``custom_mode`` counts samples emitted since boot; ``settle`` uses it at
 the end of a run to make the total exact (the samples lost after the last one received leave no gap
 to see). A 32-bit device clock (naive firmware) is unwrapped on the fly.
+
+A recording of ``duration_usec`` holds ``ceil(duration x rate)`` samples, received or lost, from
+its first: the sample periods of device time below the first's plus that duration. The samples the
+board emits past that end (while the stream stops) are neither recorded nor lost: ``after_end``
+counts them.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from dataclasses import dataclass, field
 from protocol.manifest import LOSS_CAUSES
 
 WRAP = 2**32
-MAX_GAP_RECORDS = 1_000  # gaps listed one by one in the manifest; any beyond are counted
+MAX_GAP_RECORDS = 1_000  # gaps listed one by one in the manifest, all sessions together; any beyond are counted
 
 
 @dataclass
@@ -41,6 +46,8 @@ class LinkMarks:
 @dataclass
 class Accounting:
     period_usec: int
+    duration_usec: int | None = None  # device time to record from the first sample (None: no end)
+    length: int | None = field(init=False)  # the samples the recording is to hold (received or lost)
     received: int = 0
     lost: dict = field(default_factory=lambda: {cause: 0 for cause in LOSS_CAUSES})
     duplicates: int = 0
@@ -50,18 +57,39 @@ class Accounting:
     last_usec: int | None = None
     last_host_usec: int | None = None
     gaps: list = field(default_factory=list)
-    gaps_unlisted: int = 0  # gaps beyond MAX_GAP_RECORDS: counted, not listed
+    gaps_unlisted: int = 0  # this session's gaps beyond MAX_GAP_RECORDS: counted, not kept
     board_skipped: int = 0  # the board's count of stream samples its sensor skipped, unwrapped
     sensor_assigned: int = 0  # how many of them were moved to device_sensor
+    after_end: int = 0  # samples the board emitted past the recording's end: not recorded, not lost
+    _after_usec: int | None = None  # the last of them received (device time)
     _skipped_raw: int | None = None  # its last SYS_STATUS errors_count2 (16 bits)
     _last_raw: int | None = None
     _wrap_offset: int = 0
     _marks: LinkMarks = field(default_factory=LinkMarks)
     _fit: list = field(default_factory=lambda: [0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # n, x0, y0, sx, sy, sxx, sxy
 
+    def __post_init__(self):
+        self.length = None if self.duration_usec is None else -(-self.duration_usec // self.period_usec)
+
     @property
     def lost_total(self) -> int:
         return sum(self.lost.values())
+
+    @property
+    def ended(self) -> bool:
+        """Every sample of the recording is received or counted lost: its last was received, or
+        one past its end."""
+        return (self.length is not None and self.last_usec is not None
+                and (self.after_end > 0 or self._slot(self.last_usec) >= self.length - 1))
+
+    @property
+    def logged_s(self) -> float:
+        """Device time the samples span, the last one's period included: N samples, N periods."""
+        return 0.0 if self.first_usec is None else (self.last_usec - self.first_usec + self.period_usec) * 1e-6
+
+    def _slot(self, t: int) -> int:
+        """The sample at device time t: how many periods after the first."""
+        return round((t - self.first_usec) / self.period_usec)
 
     def unwrap(self, raw_usec: int) -> int:
         """Device time, with 32-bit wraps undone (a 64-bit clock passes unchanged)."""
@@ -77,6 +105,9 @@ class Accounting:
         downtime: the logger itself was not running before this sample (a resumed recording)."""
         t = self.unwrap(raw_usec)
         prev = self.last_usec
+        if prev is not None and self.length is not None and self._slot(t) >= self.length:
+            self._past_end(t, host_usec, marks, downtime)
+            return False
         if prev is not None and t <= prev:
             if prev - t > 10_000_000:  # device time went back by more than 10 s: a reboot
                 self.reboots += 1
@@ -102,6 +133,17 @@ class Accounting:
         self._fit_point(host_usec, t)
         return True
 
+    def _past_end(self, t: int, host_usec: int, marks: LinkMarks, downtime: bool) -> None:
+        """A sample past the recording's end: the recording's own samples missing before the first
+        of them are lost as in any gap; it and the rest are counted in after_end (once each)."""
+        if not self.after_end:
+            missing = self.length - 1 - self._slot(self.last_usec)
+            if missing > 0:
+                self._attribute(missing, marks, downtime, self.last_usec, t, host_usec)
+        if self._after_usec is None or t > self._after_usec:
+            self._after_usec = t
+            self.after_end += 1
+
     def _attribute(self, missing: int, marks: LinkMarks, downtime: bool, prev: int, t: int,
                    host_usec: int) -> None:
         before = self._marks
@@ -122,7 +164,8 @@ class Accounting:
 
     def _list_gap(self, gap: dict) -> None:
         """Every gap in the samples goes into the manifest: from the last sample before it to the
-        first after it; beyond MAX_GAP_RECORDS they are counted only."""
+        first after it; beyond MAX_GAP_RECORDS they are counted only (the logger lists that many in
+        all, with the earlier sessions' and the link's own)."""
         if len(self.gaps) < MAX_GAP_RECORDS:
             self.gaps.append(gap)
         else:
@@ -152,9 +195,12 @@ class Accounting:
         difference (samples lost after the last received one leave no gap to see) goes to the
         transport causes or overflow; a negative one (gap time in which the device emitted
         nothing, e.g. its stream was off) is taken back from ``disconnected``, then overflow.
+        Once the recording is whole (``ended``), a positive difference came past its end: after_end.
         Returns the correction."""
-        extra = emitted - self.received - self.lost_total
-        if extra > 0:
+        extra = emitted - self.received - self.lost_total - self.after_end
+        if extra > 0 and self.ended:
+            self.after_end += extra
+        elif extra > 0:
             before = self._marks
             transport = min(extra, max(0, marks.seq_lost - before.seq_lost))
             if transport:
@@ -196,16 +242,16 @@ class Accounting:
                 "last_host_usec": self.last_host_usec,
                 "last_raw": self._last_raw, "wrap_offset": self._wrap_offset,
                 "board_skipped": self.board_skipped, "sensor_assigned": self.sensor_assigned,
-                "skipped_raw": self._skipped_raw, "gaps_unlisted": self.gaps_unlisted}
+                "skipped_raw": self._skipped_raw, "after_end": self.after_end}
 
     @classmethod
-    def from_state(cls, state: dict) -> "Accounting":
+    def from_state(cls, state: dict, duration_usec: int | None = None) -> "Accounting":
         lost = {cause: 0 for cause in LOSS_CAUSES}
         lost.update(state["lost"])
-        acc = cls(period_usec=int(state["period_usec"]), received=int(state["received"]),
+        acc = cls(period_usec=int(state["period_usec"]), duration_usec=duration_usec,
+                  received=int(state["received"]), after_end=int(state.get("after_end", 0)),
                   lost=lost, duplicates=int(state.get("duplicates", 0)),
                   board_skipped=int(state.get("board_skipped", 0)),
-                  gaps_unlisted=int(state.get("gaps_unlisted", 0)),
                   sensor_assigned=int(state.get("sensor_assigned", 0)),
                   reboots=int(state.get("reboots", 0)), time_wraps=int(state.get("time_wraps", 0)),
                   first_usec=state.get("first_usec"), last_usec=state.get("last_usec"),

@@ -22,7 +22,8 @@ import serial
 from protocol import Encoder, RazorError, StreamDecoder
 from protocol.codec import HOST_COMPONENT, HOST_SYSTEM
 
-HEARD_KEEP = 256  # raw bytes kept to say what a port that is not a board is sending
+HEARD_KEEP = 1024  # raw bytes kept to say what a port that is not a board is sending: three of
+# the stock firmware's longest lines (every column on, about 190 characters) with room to spare
 BACKOFF_S = (0.05, 1.0)
 READ_TIMEOUT_S = 0.02
 READ_CHUNK = 4096  # small reads: a crash of the logger loses at most one chunk it was decoding

@@ -7,14 +7,24 @@ configuration, stream start and stop), rewrites the manifest atomically every fe
 decides when to stop: the requested duration of device time is logged, a signal, or a write
 error. The manifest is written before the tlog is created, so a recording always has one.
 
+The requested duration is the duration logged: ``ceil(duration x rate)`` samples, received or lost,
+from the first (the sample periods of device time below the first's plus the duration), on any
+board at any speed; what the board sends past that end while its stream stops is discarded, neither
+written nor lost (``after_end_discarded``).
+An emulated board at a speed other than 1 has a clock not comparable with the host's: the
+manifest's ``clock`` has no rate or TIMESYNC for it, and a ``note`` says why.
+
 A full disk (or a file size limit) stops the run at the first write that fails: the tlog is cut to
 its last whole record, the samples received but not written are counted (``not_written``), and
 the final manifest, which says so in ``stop_reason``, goes into the space a reserve file set
 aside at the start (``.NAME.json.reserve``, removed at the end): its counts are what the tlog
-holds. After a crash (``kill -9``) the tlog is readable up to its last flushed record and
-``resume=True`` continues the same recording: the truncated tail is cut, the accounting is carried
-on from the manifest and the tlog (or rebuilt from the tlog alone), and the time the logger was
-down is a gap.
+holds. Where a file size limit leaves less room than the manifest needs, it is written abridged
+(no gap list, no emulator counters); where even that cannot be written, the previous manifest
+stays as it was and ``manifest_error`` says why. After a crash (``kill -9``) the tlog is readable
+up to its last flushed record and ``resume=True`` continues the same recording: the truncated
+tail is cut, the accounting is carried on from the manifest and the tlog (or rebuilt from the tlog
+alone), and the time the logger was down is a gap; a recording killed before its tlog was created
+starts it.
 """
 
 from __future__ import annotations
@@ -31,7 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from host.acquire.accounting import Accounting, LinkMarks
+from host.acquire.accounting import MAX_GAP_RECORDS, Accounting, LinkMarks
 from host.acquire.link import Link
 from host.acquire.session import DeviceSession, HandshakeError
 from host.acquire.stream import link_health
@@ -87,10 +97,38 @@ def out_base(path: str) -> str:
     return base if ext in (".tlog", ".json") else path
 
 
+def abridged(manifest: dict, why: str) -> dict:
+    """A manifest for the little room a file size limit leaves: its gaps counted in gaps_unlisted
+    (the tlog's times show them again), the emulator's counters left out."""
+    short = {key: value for key, value in manifest.items() if key != "emulator"}
+    short.update(gaps=[], gaps_unlisted=manifest["gaps_unlisted"] + len(manifest["gaps"]),
+                 abridged=f"without its gap list and the emulator's counters: the whole manifest "
+                          f"could not be written ({why})")
+    return short
+
+
+def clock_note(source: dict | None) -> str | None:
+    """Why the device clock is not comparable with the host's, or None: an emulated board at any
+    speed but 1 runs that many times faster than real time, or as fast as the host reads."""
+    if source is not None and source["kind"] == "emulator" and source["speed"] != "1":
+        return f"emulated time at speed {source['speed']}: not comparable with the host clock"
+    return None
+
+
+def _size(n_bytes: float) -> str:
+    return f"{n_bytes / 1e9:.2f} GB" if n_bytes >= 1e9 else f"{n_bytes / 1e6:.1f} MB"
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds:g} s"
+
+
 class Logger:
     def __init__(self, url: str, settings: LogSettings, *, resolve=None, emulator=None,
-                 device_alive=None, observer=None, notice=None, announce=None):
+                 device_alive=None, observer=None, notice=None, announce=None, source=None):
         self.url = url
+        self.source = source  # what the manifest says the device is (razor-log's --resume reads it)
+        self.clock_note = clock_note(source)
         self.notice = notice or (lambda text: None)  # one-line warnings for the user
         self.announce = announce or (lambda text: None)  # what was found, once
         self.observer = observer  # sees each sample written and each link event (razor-log --view)
@@ -112,8 +150,9 @@ class Logger:
         self.stale_discarded = 0
         self.observer_errors = 0
         self.info = None
-        self.manifest: dict = {}
-        self._prior = {"crc_errors": 0, "reconnects": 0, "gaps": [], "sessions": []}
+        self.manifest: dict = {}  # the manifest on disk, as last written (or read to resume)
+        self.manifest_error: str | None = None  # why the final manifest could not be written
+        self._prior = {"crc_errors": 0, "reconnects": 0, "gaps": [], "gaps_unlisted": 0, "sessions": []}
         self._counter_base: int | None = None
         self._reconnected = threading.Event()
         self.started_wall = time.time()
@@ -141,14 +180,17 @@ class Logger:
             if os.path.exists(s.tlog):
                 raise LoggerError(f"{s.tlog} exists: continue it with --resume {s.out_base}, or choose "
                                   "another --out")
+            if self._not_started():
+                raise LoggerError(f"{s.manifest} exists, of a recording stopped before its tlog was "
+                                  f"created: start it with --resume {s.out_base}, or choose another --out")
             if os.path.exists(s.manifest):
                 raise LoggerError(f"{s.manifest} exists (and would be the new recording's manifest): "
                                   "choose another --out")
             need = s.duration_s * 1000 * RECORD_BYTES * 1.1 + RESERVE_BYTES  # at 1 kHz, the fastest
             free = shutil.disk_usage(folder).free
             if need > free:
-                raise LoggerError(f"not enough disk: {s.duration_s / 3600:.1f} h may need up to "
-                                  f"{need / 1e9:.2f} GB, {free / 1e9:.2f} GB free in {folder}")
+                raise LoggerError(f"not enough disk: {_duration(s.duration_s)} may need up to "
+                                  f"{_size(need)}, {_size(free)} free in {folder}")
         limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]  # each file's own: a smaller reserve
         reserve = RESERVE_BYTES if limit == resource.RLIM_INFINITY else min(RESERVE_BYTES, limit)
         try:  # room for the final manifest, whatever happens to the disk meanwhile
@@ -165,9 +207,21 @@ class Logger:
         except FileNotFoundError:
             pass
 
+    def _not_started(self) -> bool:
+        """Killed between the first manifest and the tlog's creation: a manifest of razor-log's
+        that counted nothing (no accounting yet), and no tlog."""
+        s = self.settings
+        if os.path.exists(s.tlog) or not os.path.exists(s.manifest):
+            return False
+        try:
+            manifest = read_manifest(s.manifest)
+        except RazorError:
+            return False
+        return {"accounting", "requested_s"} <= manifest.keys() and manifest["accounting"] is None
+
     def _load_for_resume(self) -> None:
         s = self.settings
-        if not os.path.exists(s.tlog):
+        if not os.path.exists(s.tlog) and not self._not_started():  # else the tlog starts now
             raise LoggerError(f"cannot resume: {s.tlog} does not exist")
         if not os.path.exists(s.manifest):
             # killed before it was written (an older razor-log), or lost: the tlog says the rest
@@ -186,11 +240,12 @@ class Logger:
         trim_truncated_tail(s.tlog)
         self.manifest = manifest
         self._prior = {"crc_errors": manifest["crc_errors"], "reconnects": manifest["reconnects"],
-                       "gaps": list(manifest["gaps"]), "sessions": list(manifest.get("sessions", []))}
+                       "gaps": list(manifest["gaps"]), "gaps_unlisted": manifest.get("gaps_unlisted", 0),
+                       "sessions": list(manifest.get("sessions", []))}
         self.params_to_set = tuple(tuple(p) for p in manifest.get("requested_params", ()))
         if manifest["accounting"] is not None:
             self._counter_base = manifest["accounting"].get("counter_base")
-            self.acc = Accounting.from_state(manifest["accounting"])
+            self.acc = Accounting.from_state(manifest["accounting"], round(self.requested_s * 1e6))
             self._catch_up_from_tlog()
         # else: killed before its first sample was counted: the accounting is made from the tlog
         # once the board has said its rate (_start_session)
@@ -233,7 +288,7 @@ class Logger:
 
     def _on_sample(self, msg, host_usec: int) -> None:
         self._last_sample_wall = time.monotonic()
-        if not self.accepting:
+        if not self.accepting or self.acc is None:  # no accounting before a resumed one knows the rate
             self.stale_discarded += 1
             return
         if self.error:
@@ -243,9 +298,9 @@ class Logger:
             new = self.acc.add(msg.time_usec, host_usec, self._marks(), downtime=downtime)
             if new:
                 self._write(msg, host_usec)
+        if not self.stop_event.is_set() and self.acc.ended:
+            self.stop_event.set()  # at once: what comes while the stream stops is past the end
         if new:
-            if not self.stop_event.is_set() and self._done():
-                self.stop_event.set()  # at once: what comes while the stream stops is kept too
             self._notify("sample", msg, host_usec)
 
     def _notify(self, what: str, *args) -> None:
@@ -273,14 +328,15 @@ class Logger:
             self._write_failed(exc)
 
     def _write_failed(self, exc: OSError, path: str | None = None) -> None:
-        """A write failed (a full disk, a file size limit): stop at once, keeping what was written."""
+        """A write failed (a full disk, a file size limit): stop at once, keeping what was written;
+        what the tlog holds is then what was recorded (_settle_to_file)."""
+        self.write_failed = True
         if self.error:
             return
         what = {errno.ENOSPC: "disk full", errno.EDQUOT: "disk full (quota)",
                 errno.EFBIG: "disk full (file size limit)"}.get(exc.errno, "write error")
         self.stop_reason = f"{what}: {exc.strerror or exc}"
         self.error = f"{what}: cannot write {path or self.settings.tlog}: {exc.strerror or exc}"
-        self.write_failed = True
         self.stop_event.set()
 
     def _flush(self) -> None:
@@ -313,7 +369,9 @@ class Logger:
         created = not s.resume
         try:
             if not os.path.exists(s.manifest):  # before the tlog: never a tlog without a manifest
-                write_manifest(s.manifest, self._first_manifest())
+                first = self.manifest or self._first_manifest()  # (or the one rebuilt to resume)
+                write_manifest(s.manifest, first)
+                self.manifest = first
             self.writer = TlogWriter(s.tlog, append=s.resume, flush_interval_s=s.flush_interval_s,
                                      fsync_interval_s=s.fsync_interval_s)
         except OSError as exc:
@@ -350,7 +408,7 @@ class Logger:
                     last_manifest = time.monotonic()
                 if progress is not None:
                     progress(self.snapshot())
-            if self.stop_reason is None and self._done():
+            if self.stop_reason is None and self.acc.ended:
                 self.stop_reason = "finished"
         finally:
             self._finish()
@@ -363,6 +421,7 @@ class Logger:
         s = self.settings
         return new_manifest(os.path.basename(s.tlog), utc(), requested_s=s.duration_s,
                             requested_params=[list(p) for p in self.params_to_set], accounting=None,
+                            source=self.source,
                             sessions=[{"start_utc": utc(), "stop_utc": None, "stop_reason": None,
                                        "port": self.url, "timesync": None}])
 
@@ -383,13 +442,13 @@ class Logger:
         if self.params_to_set:
             self.info.params = sess.fetch_params()
         self.announce(f"{self.url}: {self.info.firmware()}, board uid {self.info.uid:016x}, "
-                      f"{self.info.params.get('IMU_ODR_HZ', 0):g} Hz")
-        self.timesync = sess.timesync()
+                      f"{self.info.params.get('IMU_ODR_HZ', 0):g} Hz; logging to {s.tlog}")
+        self.timesync = None if self.clock_note else sess.timesync()
         counter = self._emitted_counter()
         rate = self.info.params.get("IMU_ODR_HZ", 100.0)
         period = int(round(1e6 / rate))
         if self.acc is None:
-            self.acc = Accounting(period_usec=period)
+            self.acc = Accounting(period_usec=period, duration_usec=round(self.requested_s * 1e6))
             self._counter_base = counter
             if s.resume:
                 self._counter_base = None  # what the board emitted before is not known
@@ -407,8 +466,8 @@ class Logger:
 
     def _drain(self) -> None:
         """Wait until the device's buffer is empty (no sample for QUIET_S). What comes meanwhile
-        is logged when accepting (a resumed recording, the end of a run), else discarded as stale
-        (left by whoever streamed before us)."""
+        is logged when accepting (a resumed recording, the end of a run: up to the recording's
+        end), else discarded as stale (left by whoever streamed before us)."""
         self._last_sample_wall = time.monotonic()
         end = time.monotonic() + 10.0
         while time.monotonic() - self._last_sample_wall < QUIET_S and time.monotonic() < end:
@@ -425,11 +484,10 @@ class Logger:
         if not self.session.restream(self.params_to_set):
             self._reconnected.set()  # try again next turn
 
-    def _done(self) -> bool:
-        acc = self.acc
-        total = self.settings.duration_s if self.settings.duration_s is not None else self.manifest["requested_s"]
-        return (acc.first_usec is not None and acc.last_usec is not None
-                and (acc.last_usec - acc.first_usec) * 1e-6 + acc.period_usec * 1e-6 >= total)
+    @property
+    def requested_s(self) -> float:
+        """Device time to log: as given, else (resuming) as the recording was started with."""
+        return self.settings.duration_s if self.settings.duration_s is not None else self.manifest["requested_s"]
 
     def _finish(self) -> None:
         sess = self.session
@@ -452,8 +510,7 @@ class Logger:
                 try:
                     self.writer.close()
                 except OSError as exc:
-                    self.error = self.error or f"cannot write {self.settings.tlog}: {exc.strerror}"
-                    self.stop_reason = self.stop_reason or f"write error: {exc.strerror}"
+                    self._write_failed(exc)
             try:
                 trim_truncated_tail(self.settings.tlog)
             except OSError:
@@ -479,6 +536,7 @@ class Logger:
         if lost > 0:
             acc.lost["not_written"] += lost
             acc.received = rows.size
+        acc.first_usec = acc.last_usec = None
         if rows.size:
             t, _ = unwrap_micros32(index.payloads(rows, HIGHRES_IMU)["time_usec"].astype(np.int64))
             acc.first_usec, acc.last_usec = int(t[0]), int(t[-1])
@@ -487,12 +545,10 @@ class Logger:
 
     def snapshot(self) -> dict:
         acc, link = self.acc, self.link
-        total = self.settings.duration_s if self.settings.duration_s is not None else self.manifest.get("requested_s", 0)
-        logged = 0.0 if acc.first_usec is None else (acc.last_usec - acc.first_usec) * 1e-6
         folder = os.path.dirname(os.path.abspath(self.settings.tlog))
         return {
-            "elapsed_s": time.time() - self.started_wall, "logged_s": logged,
-            "remaining_s": max(0.0, total - logged), "requested_s": total,
+            "elapsed_s": time.time() - self.started_wall, "logged_s": acc.logged_s,
+            "remaining_s": max(0.0, self.requested_s - acc.logged_s), "requested_s": self.requested_s,
             "samples": acc.received, "lost": acc.lost_total,
             "rate_hz": 1e6 / acc.period_usec,
             "crc_errors": link.decoder.stats.crc_errors + self._prior["crc_errors"],
@@ -507,8 +563,38 @@ class Logger:
         return link_health(self.acc, self.link, self._prior["crc_errors"], self._prior["reconnects"])
 
     def _write_manifest(self, final: bool = False) -> None:
+        """A failure stops the run, the previous manifest staying as it was; the final manifest
+        that cannot be written whole is written abridged, or not at all (``manifest_error``)."""
+        path = self.settings.manifest
+        manifest = self._manifest(final)
+        try:
+            write_manifest(path, manifest)
+        except OSError as exc:
+            self._write_failed(exc, path)
+            if not final:
+                return
+            manifest = abridged(self._manifest(final), exc.strerror or str(exc))  # anew: with the error
+            try:
+                write_manifest(path, manifest, indent=None)
+            except OSError as again:
+                self.manifest_error = again.strerror or str(again)
+                return
+        self.manifest = manifest
+
+    def amend_manifest(self, **fields) -> None:
+        """Add what is known only after the run (the emulator's last counters) to the manifest
+        written at its end, where that was written whole; else, or where this cannot be
+        written, the manifest stays as it is."""
+        if self.manifest_error or "abridged" in self.manifest:
+            return
+        try:
+            write_manifest(self.settings.manifest, {**self.manifest, **fields})
+        except OSError:
+            return
+        self.manifest.update(fields)
+
+    def _manifest(self, final: bool) -> dict:
         acc, link, s = self.acc, self.link, self.settings
-        requested = s.duration_s if s.duration_s is not None else self.manifest["requested_s"]
         gaps = list(self._prior["gaps"])
         for g in link.counters.gaps:
             gaps.append({"start": utc(g.start), "end": utc(g.end) if g.end else None,
@@ -519,6 +605,7 @@ class Logger:
             entry["start"] = utc(start * 1e-6) if start is not None else None
             entry["end"] = utc(end * 1e-6)
             gaps.append(entry)
+        unlisted = self._prior["gaps_unlisted"] + acc.gaps_unlisted + max(0, len(gaps) - MAX_GAP_RECORDS)
         session = {"start_utc": (self.session_start or utc()), "stop_utc": utc() if final else None,
                    "stop_reason": self.stop_reason if final else None, "port": self.url,
                    "timesync": self.timesync}
@@ -533,17 +620,20 @@ class Logger:
             samples_lost={"total": acc.lost_total, **acc.lost},
             crc_errors=link.decoder.stats.crc_errors + self._prior["crc_errors"],
             reconnects=link.counters.reconnects + self._prior["reconnects"],
-            gaps=gaps,
+            gaps=gaps[:MAX_GAP_RECORDS],
             clock={**acc.clock(), "timesync": self.timesync},
-            sessions=self._prior["sessions"] + [session],
+            source=self.source, sessions=self._prior["sessions"] + [session],
         )
+        if self.clock_note:
+            manifest["clock"].update(device_rate_ppm=None, note=self.clock_note)
         manifest.update({
-            "requested_s": requested, "requested_params": [list(p) for p in self.params_to_set],
+            "requested_s": self.requested_s, "requested_params": [list(p) for p in self.params_to_set],
             "rate_hz": 1e6 / acc.period_usec,
-            "logged_s": 0.0 if acc.first_usec is None else (acc.last_usec - acc.first_usec) * 1e-6,
-            "gaps_unlisted": acc.gaps_unlisted,
+            "logged_s": acc.logged_s,
+            "gaps_unlisted": unlisted,
             "duplicates": acc.duplicates, "time_wraps": acc.time_wraps,
             "device_reboots": acc.reboots, "stale_discarded": self.stale_discarded,
+            "after_end_discarded": acc.after_end,
             "link": link.decoder.stats.as_dict(),
             "accounting": {**acc.state(), "counter_base": self._counter_base},
         })
@@ -553,9 +643,4 @@ class Logger:
             emu = self.emulator()
             if emu is not None:
                 manifest["emulator"] = emu
-        try:
-            write_manifest(s.manifest, manifest)
-        except OSError as exc:  # the previous manifest stays as it was; the run stops
-            self._write_failed(exc, s.manifest)
-            return
-        self.manifest = manifest
+        return manifest

@@ -162,12 +162,13 @@ class DeviceSession:
         hb = None
         while hb is None and time.monotonic() < end:
             hb = self._wait_more(board, min(STOCK_LOOK_S, end - time.monotonic()))
-            if hb is None and sparkfun.looks_like(bytes(self.link.heard)):
+            stock = [] if hb is not None else sparkfun.heard_layouts(bytes(self.link.heard))
+            if stock:
                 raise StockFirmwareError(
-                    f"{self.link.url}: this board runs SparkFun's stock firmware (lines of text: time, "
-                    "accelerometer, gyro, magnetometer), and nothing was sent to it (each character "
+                    f"{self.link.url}: this board runs SparkFun's stock firmware (lines of text: "
+                    f"{sparkfun.describe(stock)}), and nothing was sent to it (each character "
                     "would change one of its saved settings); flash the project's firmware "
-                    "(firmware/README.md), or save its output and convert it with razor-import sparkfun")
+                    "(docs/firmware.md), or save its output and convert it with razor-import sparkfun")
         if hb is not None and hb.system_status == mavlink.MAV_STATE_BOOT:
             hb = self._wait_more(board, BOOT_WAIT_S) or hb
         if hb is None:

@@ -4,8 +4,8 @@ Inside the code the values are SI (s, rad, rad/s); the TOML that people edit, th
 writes as the nominal design point and that ``razor-tune`` writes as its result, holds degrees, with
 the unit in every key:
 
-    [gyro_bias]                      # first-order Gauss-Markov per axis (x, y, z)
-    gm_tau_s = [100, 100, 100]
+    [gyro_bias]                      # first-order Gauss-Markov per axis (x, y, z); absent (as
+    gm_tau_s = [100, 100, 100]       # razor-noise leaves it from a short record): these defaults
     gm_sigma_deg_s = [0.01, 0.01, 0.01]
     [measurement]                    # angle noise (standard deviation) of the derived angles
     r_roll_deg = 0.5
@@ -181,8 +181,8 @@ class ThesisSettings(FilterSettings):
 
 # section -> key -> (settings field, scale to SI, length (3 for per-axis, 1 for scalar), required)
 _SCHEMA: dict[str, dict[str, tuple[str, float, int, bool]]] = {
-    "gyro_bias": {"gm_tau_s": ("gm_tau_s", 1.0, 3, True),
-                  "gm_sigma_deg_s": ("gm_sigma_rad_s", DEG, 3, True)},
+    "gyro_bias": {"gm_tau_s": ("gm_tau_s", 1.0, 3, False),
+                  "gm_sigma_deg_s": ("gm_sigma_rad_s", DEG, 3, False)},
     "measurement": {"r_roll_deg": ("r_roll_rad", DEG, 1, True),
                     "r_pitch_deg": ("r_pitch_rad", DEG, 1, True),
                     "r_heading_deg": ("r_heading_rad", DEG, 1, True)},

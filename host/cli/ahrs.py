@@ -27,6 +27,7 @@ from host.ahrs import FILTERS
 from host.ahrs.magcal import fit_hard_iron
 from host.ahrs.metrics import attitude_errors
 from host.ahrs.quaternion import to_euler
+from host.cli.helptext import doc_parser
 from protocol import RazorError, Recording, TlogWarning
 from protocol.manifest import json_finite, manifest_path, read_manifest, score_mask, write_atomic
 from protocol.outputs import check_folder, check_outputs, inputs_of
@@ -193,6 +194,14 @@ def write_estimate(path: str, est) -> None:
 
 
 PLOTS = ("attitude.png", "errors.png", "bias.png")  # what --plots writes
+BIAS_SETTLE_S = 30.0  # bias.png's y range is the estimate's from then on: the start-up transient is clipped
+
+
+def wrap_breaks(t: np.ndarray, angle_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """t and an angle (deg) with a NaN between the samples where it wraps (a step of more than
+    180 deg), so that a line through them breaks there instead of crossing the plot."""
+    at = np.flatnonzero(np.abs(np.diff(angle_deg)) > 180) + 1
+    return np.insert(t, at, np.nan), np.insert(angle_deg, at, np.nan)
 
 
 def plot(rec: Recording, est, out: str, title: str) -> list[str]:
@@ -211,9 +220,9 @@ def plot(rec: Recording, est, out: str, title: str) -> list[str]:
 
     fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
     for i, ax in enumerate(axes):
-        ax.plot(t, euler[:, i], lw=0.8, label="estimate")
+        ax.plot(*wrap_breaks(t, euler[:, i]), lw=0.8, label="estimate")
         if truth is not None:
-            ax.plot(t, truth[:, i], lw=0.8, ls="--", label="truth")
+            ax.plot(*wrap_breaks(t, truth[:, i]), lw=0.8, ls="--", label="truth")
         ax.set_ylabel(f"{names[i]} (deg)")
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8)
@@ -243,14 +252,24 @@ def plot(rec: Recording, est, out: str, title: str) -> list[str]:
     fig, ax = plt.subplots(figsize=(11, 4.5))
     bias = np.degrees(est.bias[::step])
     sd = np.degrees(np.sqrt(np.abs(est.p_diag[::step, 3:])))
+    low, high = bias - sd, bias + sd
     for i, (axis, color) in enumerate(zip("xyz", ("C0", "C1", "C2"))):
         ax.plot(t, bias[:, i], color=color, lw=0.9, label=f"b_{axis}")
-        ax.fill_between(t, bias[:, i] - sd[:, i], bias[:, i] + sd[:, i], color=color, alpha=0.15)
+        ax.fill_between(t, low[:, i], high[:, i], color=color, alpha=0.15)
+    bias_title = title + ": gyro bias estimate and its ±1σ band"
+    settled = t >= BIAS_SETTLE_S
+    if t[-1] >= 2 * BIAS_SETTLE_S:  # the scale from the settled estimate, robust to a few outliers
+        lo, hi = np.nanpercentile(low[settled], 0.5), np.nanpercentile(high[settled], 99.5)
+        lo, hi = lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo)
+        if hi > lo:
+            ax.set_ylim(lo, hi)
+            if ((low[~settled] < lo) | (high[~settled] > hi)).any():
+                bias_title += f"\n(the scale is that of t ≥ {BIAS_SETTLE_S:g} s: the start-up transient is clipped)"
     ax.set_ylabel("gyro bias estimate (deg/s), ±1σ")
     ax.set_xlabel("time (s)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8, ncol=3)
+    ax.set_title(bias_title, fontsize=9)
     fig.tight_layout()
     written.append(os.path.join(out, PLOTS[2]))
     fig.savefig(written[-1], dpi=110)
@@ -258,13 +277,17 @@ def plot(rec: Recording, est, out: str, title: str) -> list[str]:
     return written
 
 
+FILTER_HELP = ("the attitude filter: thesis (the thesis's EKF) or mekf (a disturbance-robust multiplicative "
+               "EKF); default %(default)s")  # razor-ahrs, razor-tune and razor-view --filter
+
+
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
-    ap.add_argument("recording", metavar="REC.tlog")
+    ap = doc_parser(PROG, __doc__)
+    ap.add_argument("recording", metavar="REC.tlog", help="the recording to run the filter over")
     ap.add_argument("--params", metavar="P.toml",
                     help="filter settings (razor-noise's nominal.toml, razor-tune's tuned.toml); "
                          "default: the thesis's simulation design point")
-    ap.add_argument("--filter", choices=sorted(FILTERS), default="thesis")
+    ap.add_argument("--filter", choices=sorted(FILTERS), default="thesis", help=FILTER_HELP)
     ap.add_argument("--json", metavar="OUT.json", help="write the results as JSON")
     ap.add_argument("--plots", metavar="DIR", help="write attitude.png, errors.png and bias.png")
     ap.add_argument("--estimate", metavar="OUT", help="write the per-sample estimate (.csv or .npz)")

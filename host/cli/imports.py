@@ -15,8 +15,8 @@ two printed decimals cost and every skipped line counted in the manifest's prove
 are told from the number of values a line has; give --columns (letters of tagmqeh, time first)
 when that is not enough.
 
-Existing files are not replaced without --force. Exit codes: 0 all imported, 2 bad input (one
-line per file that could not be imported; the others are).
+Existing files are not replaced without --force, and an input of the run never is. Exit codes:
+0 all imported, 2 bad input (one line per file that could not be imported; the others are).
 """
 
 from __future__ import annotations
@@ -27,21 +27,23 @@ import glob
 import os
 import sys
 
+from host.cli.helptext import doc_parser
 from host.datasets import broad, sparkfun
 from protocol import RazorError
 from protocol.manifest import manifest_path, new_manifest, write_manifest
+from protocol.outputs import check_outputs, inputs_of
 
 PROG = "razor-import"
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog=__doc__.split("\n\n", 2)[2])
-    ap.add_argument("dataset", choices=["broad", "sparkfun"])
+    ap = doc_parser(PROG, __doc__)
+    ap.add_argument("dataset", choices=["broad", "sparkfun"],
+                    help="broad: BROAD's trials; sparkfun: logs of SparkFun's stock firmware")
     ap.add_argument("inputs", nargs="+", metavar="FILE|FOLDER",
                     help="BROAD trials (.mat) or stock-firmware logs (.TXT), or folders of them")
-    ap.add_argument("--out", required=True, metavar="REC.tlog|DIR")
+    ap.add_argument("--out", required=True, metavar="REC.tlog|DIR",
+                    help="REC.tlog for one input, else a folder (each recording keeps its input's name)")
     ap.add_argument("--columns", metavar="LETTERS",
                     help="sparkfun: the columns the log has, e.g. tagm (default: told from the lines)")
     ap.add_argument("--force", action="store_true", help="replace existing recordings")
@@ -97,9 +99,15 @@ def _write(rec, extra: dict, target: str, params: dict) -> None:
     write_manifest(manifest_path(target), manifest)
 
 
+def _outputs(targets) -> list[str]:
+    """Every file the run writes: each recording's tlog and manifest."""
+    return [path for target in targets for path in (target, manifest_path(target))]
+
+
 def _refuse_existing(target: str, force: bool) -> None:
-    if not force and (os.path.exists(target) or os.path.exists(manifest_path(target))):
-        raise RazorError(f"{target} exists: give --force to replace it")
+    for path in _outputs([target]):
+        if not force and os.path.exists(path):
+            raise RazorError(f"{path} exists: give --force to replace it")
 
 
 def import_sparkfun(path: str, target: str, force: bool, columns: str | None) -> str:
@@ -141,6 +149,8 @@ def main(argv=None) -> int:
             raise RazorError("--columns is for sparkfun logs")
         files = _inputs(args.inputs, args.dataset)
         targets = _targets(files, args.out)
+        # never over an input, even with --force (which replaces earlier imports, file by file below)
+        check_outputs(_outputs(targets), inputs_of(*files), replace_recordings=True)
     except (RazorError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2

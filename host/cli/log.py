@@ -6,10 +6,13 @@
 
 With --view the samples also go to the rerun viewer (razor-view's live display, the filter on every
 sample; without a display, to PATH.rrd); the recording never waits for the viewer and does not
-depend on it. Durations are of device time (with ``--emulate --speed 100``, seven hours of data take 4.2
-minutes). Exit codes: 0 finished, 1 stopped by an error during the run (the manifest says why; all
-data written is intact), 2 bad input (one line, nothing recorded), 130 / 143 stopped by SIGINT /
-SIGTERM (the recording is kept, ``complete`` false).
+depend on it. Durations are of device time, and exact: ``--seconds 2`` at 100 Hz is 200 samples,
+received or lost (with ``--emulate --speed 100``, seven hours of data take 4.2 minutes). Exit codes:
+0 finished, 1 stopped by an error during the run (the manifest says why; all data written is
+intact), 2 bad input (one line, nothing recorded), 130 / 143 stopped by SIGINT / SIGTERM (the
+recording is kept, ``complete`` false). --resume PATH goes on from the device the recording was made
+from (its manifest's ``source``): the emulator with the same scenario, speed, faults and seed, or a
+board (by --port, or found on USB); a --port or --emulate given must agree.
 """
 
 from __future__ import annotations
@@ -26,8 +29,9 @@ from host.acquire.emulated import EmulatorProcess
 from host.acquire.link import LinkError
 from host.acquire.logger import Logger, LoggerError, LogSettings, out_base
 from host.acquire.session import HandshakeError
+from host.cli.helptext import doc_parser
 from protocol import RazorError, Recording, params as param_table
-from protocol.manifest import read_manifest, write_manifest
+from protocol.manifest import read_manifest
 
 PROG = "razor-log"
 
@@ -38,24 +42,22 @@ def fail(message: str, code: int = 2) -> int:
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog=__doc__.split("\n\n", 2)[2])
+    ap = doc_parser(PROG, __doc__)
     src = ap.add_mutually_exclusive_group()
     src.add_argument("--port", help="serial port or pyserial URL (default: find the Razor on USB)")
     src.add_argument("--emulate", metavar="SCENARIO",
                      help="run the emulated board (razor-emu) as the device: stationary, thesis, "
                           "heading-wrap, vehicle")
     dur = ap.add_mutually_exclusive_group()
-    dur.add_argument("--hours", type=float)
-    dur.add_argument("--minutes", type=float)
-    dur.add_argument("--seconds", type=float)
+    dur.add_argument("--hours", type=float, metavar="H", help="record H hours of device time")
+    dur.add_argument("--minutes", type=float, metavar="M", help="record M minutes of device time")
+    dur.add_argument("--seconds", type=float, metavar="S", help="record S seconds of device time")
     ap.add_argument("--rate", type=float, help="output data rate to set, Hz")
     ap.add_argument("--gyro-fsr", type=float, metavar="DPS", help="gyro full scale to set, deg/s")
     ap.add_argument("--accel-fsr", type=float, metavar="G", help="accelerometer full scale to set, g")
     ap.add_argument("--speed", default=None, help="with --emulate: time factor or 'max' (default 1)")
     ap.add_argument("--faults", default=None, metavar="SPEC", help="with --emulate: faults to inject")
-    ap.add_argument("--seed", type=int, default=0, help="with --emulate: random seed")
+    ap.add_argument("--seed", type=int, default=None, help="with --emulate: random seed (default 0)")
     ap.add_argument("--out", metavar="PATH", help="writes PATH.tlog and PATH.json "
                                                   "(default razor-YYYYMMDD-HHMMSS here)")
     ap.add_argument("--resume", metavar="PATH", help="continue the recording PATH after a crash")
@@ -68,24 +70,69 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _emulated_uptime(base: str, speed: str | None) -> float:
-    """Resuming with --emulate: the emulated board died with the crashed logger; a new one starts
-    where its clock would be now, as a board that kept running (its samples meanwhile are lost).
-    The last sample is the manifest's, or the tlog's when the manifest has none."""
-    last = None
+EMULATOR_DEFAULTS = {"speed": "1", "faults": None, "seed": 0}
+
+
+def _recorded(base: str) -> dict:
+    """The manifest of the recording to resume, or {} (the logger's own resume check says what is
+    wrong with it)."""
     try:
-        acc = read_manifest(base + ".json").get("accounting") or {}
-        if acc.get("last_usec") is not None and acc.get("last_host_usec") is not None:
-            last = acc["last_usec"], acc["last_host_usec"]
+        return read_manifest(base + ".json")
     except RazorError:
-        pass
+        return {}
+
+
+def _speed(text: str | None) -> str | None:
+    """--speed written one way ('20' for 20.0), so that a recording's and a given one compare."""
+    if text in (None, "max"):
+        return text
+    try:
+        return f"{float(text):g}"
+    except ValueError:
+        raise RazorError(f"--speed {text}: not a number or 'max'") from None
+
+
+def _describe(source: dict) -> str:
+    if source["kind"] == "board":
+        return "a board (by --port or found on USB)"
+    faults = f" --faults {source['faults']}" if source["faults"] else ""
+    return f"--emulate {source['scenario']} --speed {source['speed']}{faults} --seed {source['seed']}"
+
+
+def _source(args, recorded: dict | None, manifest: str) -> dict:
+    """The device to log from, as the manifest records it: a board, or the emulator with its
+    options. Resuming a recording whose manifest records one (recorded), what is not given is the
+    recording's, and what is given must agree with it."""
+    if args.emulate:
+        given = {"kind": "emulator", "scenario": args.emulate, "speed": _speed(args.speed),
+                 "faults": args.faults or None, "seed": args.seed}
+    elif args.port or recorded is None:
+        given = {"kind": "board"}
+    else:
+        return recorded
+    fill = recorded if recorded is not None and recorded["kind"] == given["kind"] else EMULATOR_DEFAULTS
+    source = {**given, **{key: fill[key] for key, value in given.items() if value is None}}
+    if recorded is not None and source != recorded:
+        raise RazorError(f"{manifest} records {_describe(recorded)}, not {_describe(source)}: resume "
+                         "with the same, or with neither --port nor --emulate")
+    return source
+
+
+def _emulated_uptime(base: str, recorded: dict, speed: str) -> float:
+    """Resuming with the emulator: the emulated board died with the crashed logger; a new one
+    starts where its clock would be now, as a board that kept running (its samples meanwhile are
+    lost). The last sample is the manifest's, or the tlog's when the manifest has none."""
+    last = None
+    acc = recorded.get("accounting") or {}
+    if acc.get("last_usec") is not None and acc.get("last_host_usec") is not None:
+        last = acc["last_usec"], acc["last_host_usec"]
     if last is None:
         try:
             rec = Recording.from_tlog(base + ".tlog", warn=False)
             last = int(rec.time_usec[-1]), int(rec.host_usec[-1])
         except RazorError:
             return 0.0  # nothing recorded yet (the logger's own resume check says what is wrong)
-    factor = 1.0 if speed in (None, "max") else float(speed)
+    factor = 1.0 if speed == "max" else float(speed)
     return last[0] * 1e-6 + max(0.0, time.time() - last[1] * 1e-6) * factor
 
 
@@ -150,10 +197,12 @@ def main(argv=None) -> int:
             raise RazorError("--speed and --faults are for --emulate")
         settings = LogSettings(out_base=base, duration_s=duration, params=_params(args),
                                fsync_interval_s=args.fsync_interval, resume=bool(args.resume))
+        recorded = _recorded(base) if args.resume else {}
+        source = _source(args, recorded.get("source"), settings.manifest)
         resolve = None
-        if args.emulate:
-            emulator = EmulatorProcess(args.emulate, args.speed, args.faults, args.seed,
-                                       _emulated_uptime(base, args.speed) if args.resume else 0.0)
+        if source["kind"] == "emulator":
+            emulator = EmulatorProcess(source["scenario"], source["speed"], source["faults"], source["seed"],
+                                       _emulated_uptime(base, recorded, source["speed"]) if args.resume else 0.0)
             port = emulator.port
         elif args.port:
             port = args.port
@@ -168,7 +217,8 @@ def main(argv=None) -> int:
             emulator.stop()
         return fail(str(exc))
 
-    logger = Logger(port, settings, resolve=resolve, emulator=emulator.stats if emulator else None,
+    logger = Logger(port, settings, source=source, resolve=resolve,
+                    emulator=emulator.stats if emulator else None,
                     device_alive=(lambda: emulator.alive() or f"the emulator stopped: {emulator.last_error()}")
                     if emulator else None, observer=view,
                     notice=lambda text: print(f"{PROG}: warning: {text}", file=sys.stderr),
@@ -186,8 +236,8 @@ def main(argv=None) -> int:
     for signum in signals:
         signal.signal(signum, on_signal)
     progress = Progress(sys.stderr)
+    stats = None
     try:
-        print(f"{PROG}: logging {port} to {settings.tlog}", file=sys.stderr)
         manifest = logger.run(progress=progress)
     except (LoggerError, LinkError, HandshakeError, RazorError) as exc:
         return fail(str(exc))
@@ -198,19 +248,20 @@ def main(argv=None) -> int:
             view.stream.flush()
         if emulator is not None:
             stats = emulator.stop()
-            if stats is not None and logger.manifest:
-                logger.manifest["emulator"] = stats
-                try:
-                    write_manifest(settings.manifest, logger.manifest)
-                except OSError:
-                    pass  # the manifest written at the end stays, without the emulator's figures
+    if stats is not None:
+        logger.amend_manifest(emulator=stats)
+    if logger.manifest_error:  # the previous manifest stays: this line says what there is instead
+        return fail(f"{logger.error}; {settings.tlog} holds {logger.acc.received} samples, whole to its "
+                    f"last record, but {settings.manifest} could not be updated ({logger.manifest_error}): "
+                    f"it still says {manifest['samples_received']} samples", 1)
     lost = manifest["samples_lost"]
     print(f"{settings.tlog}: {manifest['samples_received']} samples, {lost['total']} lost "
           f"({', '.join(f'{k} {v}' for k, v in lost.items() if k != 'total' and v)}"
           f"{'' if lost['total'] else 'none'}), complete: {str(manifest['complete']).lower()}, "
           f"stop: {manifest['stop_reason']}")
     if logger.error:
-        return fail(f"{logger.error}; data written so far is intact", 1)
+        short = f"; {settings.manifest} written {manifest['abridged']}" if "abridged" in manifest else ""
+        return fail(f"{logger.error}; data written so far is intact{short}", 1)
     if got:
         return 128 + got[0]
     return 0

@@ -5,7 +5,9 @@
 Writes DIR/noise.json (per sensor and axis), DIR/nominal.toml (the EKF's nominal design point that
 razor-ahrs and razor-tune read), DIR/allan_gyro.png, DIR/allan_accel.png (log-log curves with their
 confidence bands, fitted lines and read-off points), DIR/autocorr.png (the Gauss-Markov fits), and
-prints a summary table.
+prints a summary table. A Gauss-Markov term the record cannot support (one at least ten times its
+time constant, among other things: ``host.noise.terms.gm_left_out``) is left out of the table,
+noise.json (null) and nominal.toml (the filters' defaults apply), with a note saying what it needs.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import warnings
 
 import numpy as np
 
+from host.cli.helptext import doc_parser
 from host.noise.analysis import DEG, NoiseReport, analyse, nominal_point, report_dict
 from host.noise.terms import autocorrelation, gm_avar
 from protocol import RazorError, Recording, TlogWarning
@@ -30,17 +33,23 @@ OUTPUTS = ("noise.json", "nominal.toml", "allan_gyro.png", "allan_accel.png", "a
 
 
 def nominal_toml(nominal: dict, source: str) -> str:
-    """The nominal design point as TOML (parameters by name, units in the names)."""
+    """The nominal design point as TOML (parameters by name, units in the names); without its
+    gyro bias Gauss-Markov terms when the record does not support them (the filters' defaults)."""
     def vec(v):
         return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
 
     r = nominal["r_deg"]
+    if "gm_tau_s" in nominal:
+        bias = f"first-order Gauss-Markov per axis (x, y, z), by {nominal['gm_method']}"
+        section = ("[gyro_bias]\n"
+                   f"gm_tau_s = {vec(nominal['gm_tau_s'])}\n"
+                   f"gm_sigma_deg_s = {vec(nominal['gm_sigma_deg_s'])}\n\n")
+    else:
+        bias = "no Gauss-Markov term (the record does not support one: see razor-noise's notes), the filter's defaults"
+        section = ""
     return (f"# EKF nominal design point from razor-noise, source: {source}\n"
-            f"# gyro bias: first-order Gauss-Markov per axis (x, y, z), by {nominal['gm_method']}; "
-            "R: angle standard deviations\n"
-            "[gyro_bias]\n"
-            f"gm_tau_s = {vec(nominal['gm_tau_s'])}\n"
-            f"gm_sigma_deg_s = {vec(nominal['gm_sigma_deg_s'])}\n\n"
+            f"# gyro bias: {bias}; R: angle standard deviations\n"
+            f"{section}"
             "[measurement]\n"
             f"r_roll_deg = {r['roll']:.6g}\n"
             f"r_pitch_deg = {r['pitch']:.6g}\n"
@@ -54,8 +63,17 @@ def plot_allan(report: NoiseReport, sensor: str, path: str) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
 
     scale, unit = (DEG, "deg/s") if sensor == "gyro" else (1.0, "m/s²")
+    confidence = 100 * report.axes[0].allan.confidence
+    key = {"band": Patch(color="k", alpha=0.2, label=f"{confidence:.0f} % confidence band"),
+           "white": Line2D([], [], color="k", ls="--", lw=0.8, marker="o", label="white noise (● read at τ = 1 s)"),
+           "floor": Line2D([], [], color="k", ls="", marker="s", label="bias-instability floor"),
+           "rrw": Line2D([], [], color="k", ls=":", lw=0.8, marker="^", label="rate random walk (▲ read at τ = 3 s)"),
+           "gm": Line2D([], [], color="k", lw=0.6, alpha=0.6, label="white + Gauss-Markov fit")}
+    shown = {"band"}
     fig, ax = plt.subplots(figsize=(8, 5.5))
     for a, color in zip([a for a in report.axes if a.sensor == sensor], ("C0", "C1", "C2")):
         al, t = a.allan, a.terms
@@ -64,20 +82,24 @@ def plot_allan(report: NoiseReport, sensor: str, path: str) -> None:
         if t.white:
             ax.loglog(al.taus_s, t.white.at(al.taus_s) * scale, "--", color=color, lw=0.8)
             ax.plot([1.0], [t.white.value * scale], "o", color=color)
+            shown.add("white")
         if t.bias_instability:
             ax.plot([t.bias_instability_tau_s], [t.bias_instability * 0.664 * scale], "s", color=color)
+            shown.add("floor")
         if t.rate_random_walk:
             ax.loglog(al.taus_s, t.rate_random_walk.at(al.taus_s) * scale, ":", color=color, lw=0.8)
             ax.plot([3.0], [t.rate_random_walk.value * scale], "^", color=color)
-        model = np.sqrt(a.gm.white ** 2 / al.taus_s + gm_avar(al.taus_s, a.gm.sigma, a.gm.tau_s))
-        ax.loglog(al.taus_s, model * scale, "-", color=color, lw=0.6, alpha=0.6)
+            shown.add("rrw")
+        if a.gm:
+            model = np.sqrt(a.gm.white ** 2 / al.taus_s + gm_avar(al.taus_s, a.gm.sigma, a.gm.tau_s))
+            ax.loglog(al.taus_s, model * scale, "-", color=color, lw=0.6, alpha=0.6)
+            shown.add("gm")
     ax.set_xlabel("cluster time τ (s)")
     ax.set_ylabel(f"Allan deviation ({unit})")
-    ax.set_title(f"{sensor}: Allan deviation, {100 * report.axes[0].allan.confidence:.0f} % bands; "
-                 "-- white (● at 1 s), ■ bias-instability floor, : RRW (▲ at 3 s), thin: white+GM fit",
-                 fontsize=8)
+    ax.set_title(f"{sensor}: Allan deviation of each axis, with its noise terms", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    axis_lines, _ = ax.get_legend_handles_labels()
+    ax.legend(handles=axis_lines + [h for name, h in key.items() if name in shown], fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -91,34 +113,47 @@ def plot_autocorr(report: NoiseReport, rec: Recording, path: str) -> None:
 
     lo, hi = report.used
     gyro = rec.gyro[lo:hi]
+    gyro_axes = [a for a in report.axes if a.sensor == "gyro"]
     decimate = max(1, int(round(report.rate_hz)))  # one-second means: the white noise averages out
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
-    for i, (a, color) in enumerate(zip([a for a in report.axes if a.sensor == "gyro"], ("C0", "C1", "C2"))):
+    n = gyro.shape[0] // decimate
+    slowest = max((a.gm.tau_s for a in gyro_axes if a.gm), default=0.0)
+    lags = min(n - 1, int(5 * slowest))  # every axis to one lag: five time constants of the slowest fit
+    fig, axes = plt.subplots(1, 2, figsize=(13, 6))
+    for i, (a, color) in enumerate(zip(gyro_axes, ("C0", "C1", "C2"))):
         raw = autocorrelation(gyro[:, i], 200)
-        axes[0].plot(np.arange(raw.size) / report.rate_hz, raw, color=color, label=f"{a.axis} (raw)")
-        n = gyro.shape[0] // decimate
-        means = gyro[: n * decimate, i].reshape(n, decimate).mean(axis=1)
-        lags = min(n - 1, int(5 * a.gm.tau_s))
+        axes[0].plot(np.arange(raw.size) / report.rate_hz, raw, color=color, label=a.axis)
         if lags > 2:
-            r = autocorrelation(means, lags)
-            t = np.arange(r.size) * decimate / report.rate_hz
-            axes[1].plot(t, r, color=color, label=f"{a.axis}, 1 s means")
-            white_var = (a.gm.white or 0.0) ** 2 / (decimate / report.rate_hz)
-            share = a.gm.sigma ** 2 / (a.gm.sigma ** 2 + white_var)
-            axes[1].plot(t[1:], share * np.exp(-t[1:] / a.gm.tau_s), "--", color=color, lw=0.8)
-    axes[0].axhline(1 / math.e, color="k", lw=0.5)
-    axes[0].set_title("raw 100 Hz autocorrelation: white noise takes it to 0 at lag 1\n"
-                      "(the thesis's 1/e method reads tau = one sample)", fontsize=9)
-    axes[0].set_xlabel("lag (s)")
-    axes[1].set_title("1 s means: the Gauss-Markov part, with the Allan fit (--)", fontsize=9)
-    axes[1].set_xlabel("lag (s)")
-    if not axes[1].lines:
+            means = gyro[: n * decimate, i].reshape(n, decimate).mean(axis=1)
+            t = np.arange(1, lags + 1) * decimate / report.rate_hz  # from lag 1: lag 0 is 1 by definition
+            temp = "" if a.temp_corr is None else f", r = {a.temp_corr:+.2f} with temperature"
+            fit = "" if a.gm else " (no Gauss-Markov term)"
+            axes[1].plot(t, autocorrelation(means, lags)[1:], color=color, lw=0.8, alpha=0.7,
+                         label=f"{a.axis}: 1 s means{temp}{fit}")
+            if a.gm:
+                white_var = (a.gm.white or 0.0) ** 2 / (decimate / report.rate_hz)
+                share = a.gm.sigma ** 2 / (a.gm.sigma ** 2 + white_var)
+                axes[1].plot(t, share * np.exp(-t / a.gm.tau_s), "--", color=color, lw=1.5, zorder=3,
+                             label=f"{a.axis}: white + Gauss-Markov fit, T = {a.gm.tau_s:.0f} s")
+    axes[0].axhline(1 / math.e, color="k", lw=0.8, ls="-.", label="1/e: the thesis's read-off of T")
+    axes[0].set_title(f"raw {report.rate_hz:g} Hz samples: white noise takes it to 0 in one sample\n"
+                      "(the thesis's 1/e method reads T = one sample)", fontsize=9)
+    if lags > 2:
+        axes[1].set_title("1 s means (the white noise averaged out) and the Allan curve's fit (--), from a lag\n"
+                          f"of 1 s to one end for all axes: five time constants of the slowest fit (T = {slowest:.0f} s)",
+                          fontsize=9)
+        axes[1].legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, title_fontsize=8,
+                       title="where data and fit part, the bias is not one Gauss-Markov process: it drifts with\n"
+                             "the temperature (r), or it wanders more slowly than the record can resolve")
+    else:
+        axes[1].set_title("1 s means (the white noise averaged out)", fontsize=9)
         axes[1].text(0.5, 0.5, "too short for the 1 s means' autocorrelation", ha="center",
                      transform=axes[1].transAxes, fontsize=9)
+    fig.suptitle(f"gyro: autocorrelation of each axis's rate, {report.duration_s / 3600:.2f} h", fontsize=10)
     for ax in axes:
+        ax.set_xlabel("lag (s)")
+        ax.set_ylabel("normalised autocorrelation")
         ax.grid(True, alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=8)
+    axes[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -133,26 +168,32 @@ def summary(report: NoiseReport) -> str:
             white = f"{t.white.value * DEG * 60:.4f} °/√h" if t.white else "-"
             bi = f"{t.bias_instability * DEG * 3600:.2f} °/h" if t.bias_instability else "not resolved"
             rrw = f"{t.rate_random_walk.value * DEG * 3600 * 60:.2f} °/h/√h" if t.rate_random_walk else "not resolved"
-            sigma = f"{a.gm.sigma * DEG:.5f} °/s"
+            sigma = f"{a.gm.sigma * DEG:.3g} °/s" if a.gm else "-"
         else:
             white = f"{t.white.value * 60:.4f} m/s/√h" if t.white else "-"
             bi = f"{t.bias_instability * 1e3:.3f} mm/s²" if t.bias_instability else "not resolved"
             rrw = f"{t.rate_random_walk.value * 1e3:.3f} mm/s²√s" if t.rate_random_walk else "not resolved"
-            sigma = f"{a.gm.sigma * 1e3:.4f} mm/s²"
+            sigma = f"{a.gm.sigma * 1e3:.3g} mm/s²" if a.gm else "-"
         tau = f"{t.bias_instability_tau_s:.0f} s" if t.bias_instability_tau_s else "-"
+        gm_tau = f"{a.gm.tau_s:.4g} s" if a.gm else "-"
         rows.append(f"{a.sensor + ' ' + a.axis:8s} {white:>12s} {bi:>12s} {tau:>8s} {rrw:>12s} "
-                    f"{a.gm.tau_s:>7.0f} s {sigma:>11s}")
+                    f"{gm_tau:>9s} {sigma:>11s}")
     return "\n".join(rows)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
-    ap.add_argument("recording", metavar="REC.tlog")
-    ap.add_argument("--out", required=True, metavar="DIR")
+def parser() -> argparse.ArgumentParser:
+    ap = doc_parser(PROG, __doc__)
+    ap.add_argument("recording", metavar="REC.tlog", help="a stationary recording, hours long for the bias terms")
+    ap.add_argument("--out", required=True, metavar="DIR",
+                    help="the folder for noise.json, nominal.toml and the plots")
     ap.add_argument("--gm-method", choices=("allan-fit", "autocorr"), default="allan-fit",
                     help="Gauss-Markov model for nominal.toml: a white + GM fit to the Allan curve "
                          "(default), or the thesis's 1/e point of the raw autocorrelation")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     try:
         check_folder(args.out, OUTPUTS, inputs_of(args.recording))
         with warnings.catch_warnings(record=True) as caught:
@@ -164,8 +205,8 @@ def main(argv=None) -> int:
         os.makedirs(args.out, exist_ok=True)
         result = report_dict(report, os.path.abspath(args.recording))
         write_atomic(os.path.join(args.out, "noise.json"), json.dumps(result, indent=1) + "\n")
-        write_atomic(os.path.join(args.out, "nominal.toml"),
-                     nominal_toml(nominal_point(report, args.gm_method), os.path.abspath(args.recording)))
+        nominal = nominal_point(report, args.gm_method)
+        write_atomic(os.path.join(args.out, "nominal.toml"), nominal_toml(nominal, os.path.abspath(args.recording)))
         for sensor in ("gyro", "accel"):
             if any(a.sensor == sensor for a in report.axes):
                 plot_allan(report, sensor, os.path.join(args.out, f"allan_{sensor}.png"))
@@ -175,8 +216,11 @@ def main(argv=None) -> int:
         return 2
     for note in report.notes:
         print(f"{PROG}: note: {note}", file=sys.stderr)
+    if "gm_tau_s" not in nominal:
+        print(f"{PROG}: note: nominal.toml has no gyro bias Gauss-Markov term: razor-ahrs and razor-tune "
+              "use the filter's defaults for it", file=sys.stderr)
     print(f"{args.recording}: {report.duration_s / 3600:.2f} h at {report.rate_hz:g} Hz, temperature "
           f"{report.temperature['min_degc']:.1f} to {report.temperature['max_degc']:.1f} °C")
     print(summary(report))
-    print(f"wrote {args.out}/noise.json, nominal.toml and plots")
+    print(f"wrote {os.path.join(args.out, 'noise.json')}, nominal.toml and plots")
     return 0

@@ -29,7 +29,8 @@ import numpy as np
 
 from host.ahrs import FILTERS
 from host.ahrs.settings import read_toml, settings_toml
-from host.cli.ahrs import load_recording, recording_score_mask, recording_site, with_site
+from host.cli.ahrs import FILTER_HELP, load_recording, recording_score_mask, recording_site, with_site
+from host.cli.helptext import doc_parser
 from host.tuning.doe import DEFAULT_FACTOR, DESIGNS, pareto_chart, screen
 from host.tuning.fitness import DEFAULT_WORST_SHARE, OBJECTIVES, Fitness, rmse_report
 from host.tuning.ga import run_ga
@@ -60,9 +61,11 @@ def _note(text: str) -> None:
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
-    ap.add_argument("recording", metavar="REC.tlog")
-    ap.add_argument("--train", nargs="+", default=[], metavar="MORE.tlog",
+    ap = doc_parser(PROG, __doc__)
+    ap.add_argument("recording", nargs="?", metavar="REC.tlog",
+                    help="the training recording (required; before --train and --validate, which take "
+                         "every recording after them)")
+    ap.add_argument("--train", nargs="+", action="extend", default=[], metavar="MORE.tlog",
                     help="more training recordings: the fitness weighs them all (--worst-share)")
     ap.add_argument("--nominal", metavar="nominal.toml",
                     help="the nominal design point (razor-noise's nominal.toml); default: the filter's defaults")
@@ -75,15 +78,17 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--cv", type=int, metavar="K",
                     help="K-fold cross-validation over the training recordings: tune on K-1 folds, score "
                          "nominal and tuned on the one left out")
-    ap.add_argument("--validate", nargs="+", default=[], metavar="OTHER.tlog",
+    ap.add_argument("--validate", nargs="+", action="extend", default=[], metavar="OTHER.tlog",
                     help="recordings the search never sees, scored with nominal and tuned parameters")
     ap.add_argument("--doe", nargs="?", const="fractional", choices=DESIGNS,
                     help="screen first (32-run fractional factorial, or the full 512) and shape the "
                          "GA's bounds by the effects")
-    ap.add_argument("--pop", type=int, default=50)
-    ap.add_argument("--gens", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--filter", choices=sorted(FILTERS), default="thesis")
+    ap.add_argument("--pop", type=int, default=50, metavar="N",
+                    help="the GA's population (default %(default)s)")
+    ap.add_argument("--gens", type=int, default=20, metavar="N",
+                    help="the GA's generations (default %(default)s)")
+    ap.add_argument("--seed", type=int, default=0, help="random seed of the GA and of --simulate (default %(default)s)")
+    ap.add_argument("--filter", choices=sorted(FILTERS), default="thesis", help=FILTER_HELP)
     ap.add_argument("--fitness", choices=OBJECTIVES, default="rmse",
                     help="rmse: the thesis's overall error; broad: BROAD's total error; nis: the "
                          "innovations' likelihood (no reference needed)")
@@ -95,18 +100,21 @@ def parser() -> argparse.ArgumentParser:
                     help="truth: the recording's ground truth; smoothed: the thesis's zero-speed "
                          "method (smoothed accelerometer and magnetometer angles); smoother: the MEKF's "
                          "forward-backward smoother at its defaults (razor-ahrs --smooth)")
-    ap.add_argument("--smooth-hz", type=float, default=DEFAULT_CUTOFF_HZ, help="cutoff of --reference smoothed")
+    ap.add_argument("--smooth-hz", type=float, default=DEFAULT_CUTOFF_HZ, metavar="HZ",
+                    help="cutoff of --reference smoothed, Hz (default %(default)g)")
     ap.add_argument("--span", type=float, default=DEFAULT_SPAN,
-                    help="GA bounds: nominal x/÷ span (default 10), within each parameter's physical limits")
-    ap.add_argument("--doe-factor", type=float, default=DEFAULT_FACTOR,
-                    help="DoE levels: nominal x/÷ this factor (default 2)")
-    ap.add_argument("--bounds-c", type=float, default=1.0,
-                    help="the constant C of the thesis's bounds rule nominal +- S C (see host/tuning/space.py)")
+                    help="GA bounds: nominal x/÷ span (default %(default)g), within each parameter's physical limits")
+    ap.add_argument("--doe-factor", type=float, default=DEFAULT_FACTOR, metavar="FACTOR",
+                    help="DoE levels: nominal x/÷ this factor (default %(default)g)")
+    ap.add_argument("--bounds-c", type=float, default=1.0, metavar="C",
+                    help="the constant C of the thesis's bounds rule nominal +- S C (see host/tuning/space.py; "
+                         "default %(default)g)")
     ap.add_argument("--bounds", metavar="B.toml", help="[bounds] name = [low, high] in the name's unit")
     ap.add_argument("--declination", type=float, metavar="DEG",
                     help="the declination of every recording given (each recording's own otherwise)")
     ap.add_argument("--dask", metavar="ADDRESS", help="evaluate on a Dask distributed scheduler")
-    ap.add_argument("--out", required=True, metavar="DIR")
+    ap.add_argument("--out", required=True, metavar="DIR",
+                    help="the folder for tuned.toml, candidate.toml, tune.json and the plots")
     return ap
 
 
@@ -199,17 +207,21 @@ def plot_convergence(runs: dict, path: str, unit: str) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     fig, ax = plt.subplots(figsize=(9, 5))
     for (label, result), color in zip(runs.items(), ("C0", "C1")):
         g = [h["generation"] for h in result.history]
-        ax.plot(g, [h["best"] for h in result.history], color=color, lw=1.5, label=f"{label}: best")
+        best = [h["best"] for h in result.history]
+        ax.plot(g, best, color=color, lw=1.5, label=f"{label}: best, final {best[-1]:.4g}")
+        ax.plot(g[-1], best[-1], "o", color=color)
         ax.plot(g, [h["mean"] for h in result.history], color=color, ls="--", lw=0.9, label=f"{label}: mean")
         ax.plot(g, [h["worst"] for h in result.history], color=color, ls=":", lw=0.9, label=f"{label}: worst")
     if all(h["best"] > 0 for r in runs.values() for h in r.history):
         ax.set_yscale("log")
     else:
         ax.set_yscale("symlog", linthresh=0.01)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("generation")
     ax.set_ylabel(f"fitness ({unit})")
     ax.grid(alpha=0.3, which="both")
@@ -277,8 +289,22 @@ def cross_validate(trials: list[Trial], sims: list[Trial], k: int, args, space, 
     return {"k": k, "folds": folds, **summary(every)}
 
 
+def missing_recording(args) -> str:
+    """The error for a command line without REC.tlog: what --train and --validate took (each takes
+    every recording after it, REC.tlog too when it comes later)."""
+    took = [f"--{name} took {' '.join(paths)}" for name, paths in (("train", args.train), ("validate", args.validate))
+            if paths]
+    if not took:
+        return "the following arguments are required: REC.tlog"
+    return (f"REC.tlog is missing: {'; '.join(took)} (a list takes every recording after it): "
+            "give REC.tlog before --train and --validate")
+
+
 def main(argv=None) -> int:
-    args = parser().parse_args(argv)
+    ap = parser()
+    args = ap.parse_args(argv)
+    if args.recording is None:
+        ap.error(missing_recording(args))
     module = FILTERS[args.filter]
     start = time.perf_counter()
     fitness = None

@@ -8,7 +8,7 @@ With no source it looks for a Razor on USB. The filter runs on every sample. By 
 viewer is spawned (without a display, or without the viewer binary, the data goes to an .rrd file
 and the program says where); --serve serves the web viewer on localhost; --save writes an .rrd and
 opens nothing. Live runs go on until Ctrl-C or --seconds (wall time); a recording is played
-whole, or its first --seconds. A lost port is shown as a disconnect and the view carries on when
+whole, or its first --seconds (device time, as razor-log's durations are). A lost port is shown as a disconnect and the view carries on when
 it returns. Exit codes: 0 done (also after Ctrl-C), 1 the device was lost for good, 2 bad input.
 """
 
@@ -31,7 +31,8 @@ from host.acquire.link import LinkError
 from host.acquire.session import HandshakeError
 from host.acquire.stream import LiveStream
 from host.ahrs import FILTERS
-from host.cli.ahrs import Site, emulator_site, filter_settings, load_recording, recording_site, with_site
+from host.cli.ahrs import FILTER_HELP, Site, emulator_site, load_recording, recording_site, with_site
+from host.cli.helptext import doc_parser
 from host.view import scene
 from host.view.live import LiveView
 from host.view.sink import check_writable, open_sink
@@ -48,19 +49,19 @@ def _note(text: str) -> None:
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog=__doc__.split("\n\n", 2)[2])
+    ap = doc_parser(PROG, __doc__)
     ap.add_argument("recording", nargs="?", metavar="REC.tlog", help="play a recording")
     ap.add_argument("--port", help="serial port or pyserial URL of a board")
     ap.add_argument("--emulate", metavar="SCENARIO",
                     help="the emulated board, live: stationary, thesis, heading-wrap, vehicle")
     ap.add_argument("--params", metavar="P.toml", help="filter settings (default: the thesis's design point)")
-    ap.add_argument("--filter", choices=sorted(FILTERS), default="thesis")
+    ap.add_argument("--filter", choices=sorted(FILTERS), default="thesis", help=FILTER_HELP)
     out = ap.add_mutually_exclusive_group()
     out.add_argument("--save", metavar="OUT.rrd", help="write an .rrd instead of opening a viewer")
     out.add_argument("--serve", action="store_true", help="serve the web viewer on localhost")
-    ap.add_argument("--seconds", type=float, help="live: stop after this long; a recording: its first S seconds")
+    ap.add_argument("--seconds", type=float, metavar="S",
+                    help="live: stop after S seconds of wall time; a recording: its first S seconds of device "
+                         "time (razor-log's --hours, --minutes and --seconds are device time)")
     ap.add_argument("--rate", type=float, help="live: output data rate to set on the board, Hz")
     ap.add_argument("--speed", default=None, help="with --emulate: time factor (default 1, real time)")
     ap.add_argument("--faults", default=None, metavar="SPEC", help="with --emulate: faults to inject")
@@ -88,6 +89,14 @@ def _sink(args, live: bool, name: str):
     elif sink.kind == "web":
         print(f"{PROG}: web viewer at {sink.where}", file=sys.stderr)
     return sink
+
+
+def _site_settings(args, module, settings, site: Site, note, where: str):
+    """settings with the site of the source (``with_site``), and what they are said through note:
+    once the source is open, so that an error about the input comes first, and alone."""
+    if not args.params:
+        note(f"no --params: {module.Settings.DEFAULTS}")
+    return with_site(settings, args.params, args.declination, site, note, where)
 
 
 def _check_args(args) -> None:
@@ -139,6 +148,7 @@ def play(args, module, settings) -> int:
     rec = load_recording(args.recording, PROG)
     if len(rec) == 0:
         raise RazorError(f"{args.recording}: no IMU samples to show")
+    settings = _site_settings(args, module, settings, recording_site(args.recording), _note, "the recording")
     if args.seconds is not None:
         rec = rec[rec.t_s - rec.t_s[0] <= args.seconds]
     est = module.run(rec, settings)
@@ -202,16 +212,18 @@ def live(args, module, settings) -> int:
     if args.rate is not None:
         params = (("IMU_ODR_HZ", param_table.get("IMU_ODR_HZ").validate(args.rate)),)
     emulator = resolve = None
+    site, where = Site(), "the board"
     if args.emulate:
         emulator = EmulatorProcess(args.emulate, args.speed, args.faults, args.seed)
         port = emulator.port
-        settings = with_site(settings, args.params, args.declination, emulator_site(emulator.stats()),
-                             _note, "the emulated board")
+        site, where = emulator_site(emulator.stats()), "the emulated board"
     elif args.port:
         port = args.port
     else:
         port, serial_number = find_razor()
         resolve = resolver(serial_number)
+    notes = []  # said once the board answers
+    settings = _site_settings(args, module, settings, site, notes.append, where)
 
     stop = threading.Event()
     reason = []
@@ -225,7 +237,7 @@ def live(args, module, settings) -> int:
     try:
         compile_s = module.compile_seconds("step")  # before the stream: no sample waits for it
         if compile_s > 0.5:
-            _note(f"filter compiled in {compile_s:.1f} s")
+            notes.append(f"filter compiled in {compile_s:.1f} s")
         sink = _sink(args, live=True, name=f"{args.emulate or port} (live)")
         view = LiveView(sink.stream, lambda: module.Online(settings), draw_hz=args.draw_hz)
         stream = LiveStream(port, view, params=params, resolve=resolve)
@@ -233,6 +245,8 @@ def live(args, module, settings) -> int:
         scene.setup(sink.stream, truth=False)
         view.start()
         info = stream.start()
+        for text in notes:
+            _note(text)
         if info.missing:
             print(f"{PROG}: warning: {info.missing_line()}; heading without it", file=sys.stderr)
         rate = info.params.get("IMU_ODR_HZ")
@@ -286,13 +300,8 @@ def main(argv=None) -> int:
     module = FILTERS[args.filter]
     try:
         _check_args(args)
-        if not args.params:
-            _note(f"no --params: {module.Settings.DEFAULTS}")
-        if args.emulate:  # read now (a bad file stops before the emulator starts); the site once it runs
-            settings = module.read_settings(args.params) if args.params else module.Settings()
-        else:
-            sim = recording_site(args.recording) if args.recording else Site()
-            settings = filter_settings(module, args.params, args.declination, sim, _note)
+        # read now (a bad file stops before any source opens); with the source's site once it is open
+        settings = module.read_settings(args.params) if args.params else module.Settings()
         return play(args, module, settings) if args.recording else live(args, module, settings)
     except (RazorError, LinkError, HandshakeError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)

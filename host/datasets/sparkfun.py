@@ -50,12 +50,14 @@ def read_log(path: str, columns: str | None = None) -> tuple[Recording, dict]:
     if not data:
         first = next((line for line in lines if line.strip()), "")
         raise _expected(path, first[:60])
+    lengths, counts = np.unique([len(v) for _, v in data], return_counts=True)
+    n = int(lengths[np.argmax(counts)])
+    if columns is None and not sparkfun.layouts(n):  # numbers, but no line the firmware prints
+        raise _expected(path, next(line for line, v in data if len(v) == n)[:60])
     if sum("." not in line for line, _ in data) > len(data) / 2:
         raise StockError(f"{path}: the lines are raw counts (the firmware's 'c' toggle): turn calculated "
                          "units back on and record again")
     if columns is None:
-        lengths, counts = np.unique([len(v) for _, v in data], return_counts=True)
-        n = int(lengths[np.argmax(counts)])
         candidates = sparkfun.layouts(n)
         if len(candidates) > 1:  # the default, or the one set with every sensor in it
             sensors_on = [c for c in candidates if set("agm") <= set(c)]

@@ -116,9 +116,11 @@ def allan_deviation(samples, rate_hz: float, taus_s=None, *,
     else:
         m = np.unique(np.round(np.asarray(taus_s, dtype=np.float64) / tau0).astype(np.int64))
         m = m[(m >= 1) & (m <= (y.size - 1) // 2)]
-    x = np.empty(y.size + 1)
+    x = np.empty(y.size + 1)  # the phase, in place: no more than one copy of the samples
     x[0] = 0.0
-    np.cumsum((y - y.mean()) * tau0, out=x[1:])  # the mean drops out of every second difference
+    np.subtract(y, y.mean(), out=x[1:])  # the mean drops out of every second difference
+    x[1:] *= tau0
+    np.cumsum(x[1:], out=x[1:])
     terms = x.size - 2 * m
     avar = _avar_sums(x, m) / (2.0 * m * m * tau0 * tau0 * terms)
     adev = np.sqrt(avar)

@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from host.noise.allan import AllanResult, allan_deviation
-from host.noise.terms import (GaussMarkov, NoiseTerms, fit_gauss_markov, gauss_markov_autocorr,
-                              noise_terms)
+from host.noise.terms import (GM_MIN_SPAN, GaussMarkov, NoiseTerms, fit_gauss_markov,
+                              gauss_markov_autocorr, gm_left_out, noise_terms)
 from protocol import Recording, RecordingError
 from protocol.recording import ACCEL_FIELDS, GYRO_FIELDS, MAG_FIELDS, MAG_UNITS
 from protocol.sensors import STANDARD_GRAVITY
@@ -29,7 +29,7 @@ class AxisNoise:
     axis: str
     allan: AllanResult
     terms: NoiseTerms
-    gm: GaussMarkov
+    gm: GaussMarkov | None  # None: the record does not support the term (a note says why)
     gm_thesis: GaussMarkov
     temp_corr: float | None
     temp_coeff_per_degc: float | None
@@ -53,7 +53,7 @@ class NoiseReport:
 
 def _longest_clean_stretch(rec: Recording, period: float) -> tuple[int, int]:
     """The longest run of samples without a time gap or a non-finite value."""
-    bad = ~np.isfinite(np.hstack([rec.gyro, rec.accel])).all(axis=1)
+    bad = ~(np.isfinite(rec.gyro).all(axis=1) & np.isfinite(rec.accel).all(axis=1))
     gap = np.abs(np.diff(rec.time_usec) - period) > 0.5 * period
     breaks = np.flatnonzero(gap | bad[1:] | bad[:-1]) + 1
     edges = np.concatenate(([0], breaks, [len(rec)]))
@@ -104,11 +104,12 @@ def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
     part = rec[lo:hi]
     n = len(part)
     if n / rate < MIN_STRETCH_S:
-        where = "" if (lo, hi) == (0, len(rec)) else f"longest clean stretch (samples {lo} to {hi}) "
+        where = "recording" if (lo, hi) == (0, len(rec)) else f"longest clean stretch (samples {lo} to {hi})"
         raise RecordingError(
-            f"the {where}is {n / rate:.3g} s: a noise analysis needs at least {MIN_STRETCH_S:g} s of "
+            f"the {where} is {n / rate:.3g} s: a noise analysis needs at least {MIN_STRETCH_S:g} s of "
             f"clean stationary data (white noise, read at tau = 1 s, from {MIN_STRETCH_S:g} clusters: "
-            "+-9 %); bias instability and the Gauss-Markov terms need hours")
+            f"+-9 %); bias instability needs far longer, a Gauss-Markov term {GM_MIN_SPAN} times its "
+            "time constant")
     motion = detect_motion(part.t_s - part.t_s[0], part.gyro, rate)
     if motion:
         where = ", ".join(f"{a:.0f}-{b:.0f} s" for a, b in motion[:5])
@@ -119,7 +120,7 @@ def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
         sensors.append(("gyro", part.gyro))
     else:
         notes.append("no gyroscope data")
-    has_accel = bool((rec.fields_updated & ACCEL_FIELDS).any()) and np.abs(part.accel).max() > 0
+    has_accel = bool((rec.fields_updated & ACCEL_FIELDS).any()) and part.accel.any()
     if has_accel:
         sensors.append(("accel", part.accel))
     else:
@@ -132,7 +133,11 @@ def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
             for note in terms.notes:
                 notes.append(f"{name} {axis}: {note}")
             corr, coeff = _temp_relation(part.temperature, data[:, i], rate)
-            axes.append(AxisNoise(name, axis, allan, terms, fit_gauss_markov(allan, terms),
+            gm = fit_gauss_markov(allan, terms)
+            why = gm_left_out(gm, allan, terms)
+            if why:
+                notes.append(f"{name} {axis}: Gauss-Markov term left out: {why}")
+            axes.append(AxisNoise(name, axis, allan, terms, None if why else gm,
                                   gauss_markov_autocorr(data[:, i], rate, max_lag_s=3600.0), corr, coeff))
     temp = part.temperature
     temperature = {"min_degc": float(temp.min()), "max_degc": float(temp.max()),
@@ -140,8 +145,8 @@ def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
     heading = None
     fresh = part.fresh(MAG_FIELDS)
     if fresh.sum() > 100:
-        mag = part.mag[fresh] * MAG_UNITS[part.mag_unit]
-        horizontal = float(np.hypot(*mag[:, :2].mean(axis=0)))
+        mag = part.mag[fresh, :2] * MAG_UNITS[part.mag_unit]  # the horizontal field's
+        horizontal = float(np.hypot(*mag.mean(axis=0)))
         if horizontal > 0:
             heading = float(np.degrees(np.sqrt(np.var(mag[:, 0]) + np.var(mag[:, 1])) / horizontal / math.sqrt(2)))
     else:
@@ -157,13 +162,18 @@ def _maybe(x, scale=1.0):
     return None if x is None else float(x) * scale
 
 
+def _gm(gm: GaussMarkov | None, name: str, scale: float = 1.0):
+    """A figure of a Gauss-Markov term, None where the term is left out."""
+    return None if gm is None else _maybe(getattr(gm, name), scale)
+
+
 def axis_dict(a: AxisNoise) -> dict:
     t = a.terms
     white = t.white.value if t.white else None
     rrw = t.rate_random_walk.value if t.rate_random_walk else None
-    common = {"bias_instability_tau_s": t.bias_instability_tau_s, "gm_tau_s": a.gm.tau_s,
-              "gm_tau_rel_unc": a.gm.tau_rel_unc, "gm_sigma_rel_unc": a.gm.sigma_rel_unc,
-              "gm_method": a.gm.method, "gm_thesis_tau_s": a.gm_thesis.tau_s,
+    common = {"bias_instability_tau_s": t.bias_instability_tau_s, "gm_tau_s": _gm(a.gm, "tau_s"),
+              "gm_tau_rel_unc": _gm(a.gm, "tau_rel_unc"), "gm_sigma_rel_unc": _gm(a.gm, "sigma_rel_unc"),
+              "gm_method": "allan-fit", "gm_thesis_tau_s": a.gm_thesis.tau_s,
               "temp_corr": a.temp_corr,
               "allan": {"taus_s": a.allan.taus_s.tolist(), "adev": a.allan.adev.tolist(),
                         "ci_low": a.allan.ci_low.tolist(), "ci_high": a.allan.ci_high.tolist(),
@@ -173,12 +183,12 @@ def axis_dict(a: AxisNoise) -> dict:
                 "bias_instability_deg_h": _maybe(t.bias_instability, DEG * 3600),
                 "rrw_deg_h_rt_h": _maybe(rrw, DEG * 3600 * 60),
                 "quantisation_rad": t.quantisation,
-                "gm_sigma_deg_s": a.gm.sigma * DEG, "gm_thesis_sigma_deg_s": a.gm_thesis.sigma * DEG,
+                "gm_sigma_deg_s": _gm(a.gm, "sigma", DEG), "gm_thesis_sigma_deg_s": a.gm_thesis.sigma * DEG,
                 "temp_coeff_deg_s_per_degc": _maybe(a.temp_coeff_per_degc, DEG), **common}
     return {"vrw_m_s_rt_h": _maybe(white, 60.0), "white_noise_m_s2_rt_hz": white,
             "bias_instability_m_s2": t.bias_instability,
             "rrw_m_s2_rt_s": rrw, "quantisation_m_s": t.quantisation,
-            "gm_sigma_m_s2": a.gm.sigma, "gm_thesis_sigma_m_s2": a.gm_thesis.sigma,
+            "gm_sigma_m_s2": _gm(a.gm, "sigma"), "gm_thesis_sigma_m_s2": a.gm_thesis.sigma,
             "temp_coeff_m_s2_per_degc": a.temp_coeff_per_degc, **common}
 
 
@@ -198,15 +208,17 @@ DEFAULT_R_DEG = {"roll": 0.5, "pitch": 0.5, "heading": 2.0}
 
 def nominal_point(report: NoiseReport, gm_method: str = "allan-fit") -> dict:
     """The EKF's nominal design point: GM time constants and sigmas of the gyro bias (per axis;
-    from the Allan fit, or with gm_method="autocorr" the thesis's 1/e autocorrelation point),
-    and the measurement noise of roll, pitch and heading as angle standard deviations (per sample:
+    from the Allan fit, or with gm_method="autocorr" the thesis's 1/e autocorrelation point; left
+    out unless the record supports all three, so that the filters' defaults apply), and the
+    measurement noise of roll, pitch and heading as angle standard deviations (per sample:
     accelerometer white noise over g; magnetometer noise over the horizontal field)."""
     gyro = [report.axis("gyro", ax) for ax in "xyz"]
     gm = [a.gm if gm_method == "allan-fit" else a.gm_thesis for a in gyro]
-    nominal = {"gm_method": gm[0].method, "gm_tau_s": [g.tau_s for g in gm],
-               "gm_sigma_deg_s": [g.sigma * DEG for g in gm],
-               "gyro_white_deg_s_rt_hz": [(a.terms.white.value if a.terms.white else math.nan) * DEG for a in gyro],
+    nominal = {"gyro_white_deg_s_rt_hz": [(a.terms.white.value if a.terms.white else math.nan) * DEG for a in gyro],
                "r_deg": dict(DEFAULT_R_DEG)}
+    if all(gm):
+        nominal.update(gm_method=gm[0].method, gm_tau_s=[g.tau_s for g in gm],
+                       gm_sigma_deg_s=[g.sigma * DEG for g in gm])
     accel = [a for a in report.axes if a.sensor == "accel"]
     if accel:
         per_sample = {ax.axis: (ax.terms.white.value if ax.terms.white else math.nan) * math.sqrt(report.rate_hz)

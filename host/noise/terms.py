@@ -9,10 +9,13 @@ IEEE Std 952 / 1293 read-offs, each on the part of the curve with the term's slo
 
 The Gauss-Markov default fits a white + first-order Gauss-Markov model to the whole Allan curve,
 AVAR(tau) = N^2 / tau + (sigma T / tau)^2 (2 tau / T - 3 + 4 e^(-tau/T) - e^(-2 tau/T)),
-weighted by each point's degrees of freedom, with 1-sigma uncertainties from the fit. The thesis's
-method (1/e point of the autocorrelation of the raw samples) is kept for comparison: at 100 Hz the
-raw autocorrelation is dominated by white noise, so it collapses at lag one and reports the white
-noise's variance as the "bias" sigma (the thesis's 0.45 deg/s).
+weighted by each point's degrees of freedom, with 1-sigma uncertainties from the fit; a record
+supports such a term (``gm_left_out``) when it is at least GM_MIN_SPAN times its time constant T,
+T lies within the Allan curve's cluster times, the curve has a floor before the term's peak, and
+the fit determines sigma and T. The thesis's method (1/e point of the autocorrelation of the raw
+samples) is kept for comparison: at 100 Hz the raw autocorrelation is dominated by white noise, so
+it collapses at lag one and reports the white noise's variance as the "bias" sigma (the thesis's
+0.45 deg/s).
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ from host.noise.allan import AllanResult
 BI_FACTOR = math.sqrt(2 * math.log(2) / math.pi)  # 0.664
 SLOPE_TOLERANCE = 0.15
 WHITE_MIN_M = 10
+GM_MIN_SPAN = 10  # a Gauss-Markov time constant T is read from a clean stretch of at least 10 T
+GM_PEAK = 1.89  # a Gauss-Markov term's Allan deviation peaks at 1.89 T (near 0.62 sigma)
 
 
 @dataclass(frozen=True)
@@ -120,7 +125,8 @@ def noise_terms(a: AllanResult) -> NoiseTerms:
 @dataclass(frozen=True)
 class GaussMarkov:
     """First-order Gauss-Markov bias: stationary sigma (unit of the samples), time constant T (s),
-    their 1-sigma relative uncertainties, the white density fitted with them, and the method."""
+    their 1-sigma relative uncertainties (inf: the fit does not determine them; None: the method
+    gives none), the white density fitted with them, and the method."""
 
     sigma: float
     tau_s: float
@@ -146,8 +152,8 @@ def fit_gauss_markov(a: AllanResult, terms: NoiseTerms | None = None) -> GaussMa
     dev = np.sqrt(avar)
     i_min = first_minimum(dev)
     i_peak = i_min + int(np.argmax(dev[i_min:]))
-    s0 = max(float(dev[i_peak]) / 0.62, 1e-30)  # the GM bump peaks near 0.62 sigma at 1.89 T
-    t0 = float(np.clip(taus[i_peak] / 1.89, taus[0], taus[-1]))
+    s0 = max(float(dev[i_peak]) / 0.62, 1e-30)
+    t0 = float(np.clip(taus[i_peak] / GM_PEAK, taus[0], taus[-1]))
 
     def residual(p):
         n, s, t = np.exp(p)
@@ -157,14 +163,40 @@ def fit_gauss_markov(a: AllanResult, terms: NoiseTerms | None = None) -> GaussMa
     hi = [np.inf, np.inf, math.log(taus[-1] * 100)]
     fit = least_squares(residual, [math.log(n0), math.log(s0), math.log(t0)], bounds=(lo, hi))
     n, s, t = np.exp(fit.x)
-    s_unc = t_unc = None
     try:
         dof = max(1, taus.size - 3)
         cov = np.linalg.inv(fit.jac.T @ fit.jac) * (2 * fit.cost / dof)
         s_unc, t_unc = float(math.sqrt(cov[1, 1])), float(math.sqrt(cov[2, 2]))
-    except np.linalg.LinAlgError:
-        pass
+    except np.linalg.LinAlgError:  # a singular fit: sigma gone to nothing, T anything
+        s_unc = t_unc = math.inf
     return GaussMarkov(float(s), float(t), s_unc, t_unc, float(n), "allan-fit")
+
+
+def _span(seconds: float) -> str:
+    return (f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.0f} min" if seconds < 7200
+            else f"{seconds / 3600:.1f} h")
+
+
+def gm_left_out(gm: GaussMarkov, a: AllanResult, terms: NoiseTerms) -> str | None:
+    """Why the record behind the Allan curve a (read as terms) cannot support the fitted
+    Gauss-Markov term gm, or None when it can: shorter than GM_MIN_SPAN times its time constant T;
+    T outside the curve's cluster times; no floor on the curve before the term's peak (a bias that
+    wanders rises from one: without, the fit has taken the low-pass filter's bend or a chance
+    wiggle for it); sigma or T not determined by the fit (a relative uncertainty of one or more)."""
+    span, tau = a.n_samples / a.rate_hz, gm.tau_s
+    if span < GM_MIN_SPAN * tau:
+        return (f"its time constant of {tau:.3g} s needs a clean stretch of {GM_MIN_SPAN} times as long, "
+                f"{_span(GM_MIN_SPAN * tau)} (this one is {_span(span)})")
+    if not a.taus_s[0] <= tau <= a.taus_s[-1]:
+        return (f"its time constant of {tau:.3g} s is outside the Allan curve's cluster times "
+                f"({a.taus_s[0]:.3g} to {a.taus_s[-1]:.3g} s)")
+    floor = terms.bias_instability_tau_s
+    if floor is None or floor > GM_PEAK * tau:
+        return (f"the Allan curve has no floor before the term's peak ({GM_PEAK:g} times its time constant "
+                f"of {tau:.3g} s): no bias wander shows; record longer")
+    if not (gm.sigma_rel_unc < 1 and gm.tau_rel_unc < 1):
+        return "the fit does not determine its sigma and time constant (to within a factor e): record longer"
+    return None
 
 
 def gauss_markov_autocorr(samples: np.ndarray, rate_hz: float, max_lag_s: float | None = None) -> GaussMarkov:
@@ -188,9 +220,13 @@ def gauss_markov_autocorr(samples: np.ndarray, rate_hz: float, max_lag_s: float 
 
 
 def autocorrelation(samples: np.ndarray, max_lag: int) -> np.ndarray:
-    """Normalised (biased) autocorrelation at lags 0..max_lag, by FFT."""
+    """Normalised (biased) autocorrelation at lags 0..max_lag, by FFT: zero-padded to at least
+    n + max_lag (no wrapped product falls on these lags), one transform held at a time."""
     x = np.asarray(samples, dtype=np.float64) - np.mean(samples)
-    size = 1 << int(math.ceil(math.log2(2 * x.size)))
+    size = 1 << int(math.ceil(math.log2(x.size + max_lag)))
     spectrum = np.fft.rfft(x, size)
-    r = np.fft.irfft(spectrum * np.conj(spectrum), size)[: max_lag + 1]
+    del x
+    power = spectrum.real ** 2 + spectrum.imag ** 2
+    del spectrum
+    r = np.fft.irfft(power, size)[: max_lag + 1]
     return r / r[0]

@@ -103,10 +103,17 @@ def pareto_chart(s: Screening, path: str, unit: str = "deg") -> None:
     colors = ["C3" if s.effects[i] > 0 else "C0" for i in order]
     fig, ax = plt.subplots(figsize=(9, 4.8))
     ax.bar(range(len(names)), values, color=colors)
-    ax.axhline(s.margin, color="k", ls="--", lw=0.8, label=f"Lenth margin of error {s.margin:.3g}")
+    # the margin is an effect size, read on the left axis: its own style, and headroom above it so that
+    # it does not sit on the right axis's 100 %
+    margin = ax.axhline(s.margin, color="C2", ls="-.", lw=1.5,
+                        label=f"Lenth margin of error (left axis): {s.margin:.3g}")
+    ax.annotate(f"{s.margin:.3g}", (0, s.margin), xycoords=("axes fraction", "data"), xytext=(3, 3),
+                textcoords="offset points", color="C2", fontsize=8)
+    ax.set_ylim(0, 1.3 * max(s.margin, values.max()) or 1.0)
     share = ax.twinx()
     total = values.sum() if values.sum() > 0 else 1.0
-    share.plot(range(len(names)), 100 * np.cumsum(values) / total, "k.-", lw=0.8)
+    cumulative, = share.plot(range(len(names)), 100 * np.cumsum(values) / total, "k.-", lw=0.8,
+                             label="cumulative share of |effects| (right axis)")
     share.set_ylim(0, 105)
     share.set_ylabel("cumulative share of |effects| (%)")
     ax.set_xticks(range(len(names)))
@@ -114,7 +121,7 @@ def pareto_chart(s: Screening, path: str, unit: str = "deg") -> None:
     ax.set_ylabel(f"|main effect| ({unit})")
     ax.set_title(f"DoE screening, {s.kind} design, {s.coded.shape[0]} runs, levels nominal x/÷ "
                  f"{s.factor:g} (red: error grows with the parameter)", fontsize=9)
-    ax.legend(fontsize=8)
+    ax.legend(handles=[margin, cumulative], fontsize=8, loc="center right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -142,11 +142,12 @@ def noise_floor(doc: dict, tunables: tuple, source: str = "noise.json") -> dict:
     less of, {tunable name: value in its unit}: the gyro's white-noise density (rate noise) and
     its Gauss-Markov bias sigma (the bias process), per axis where the filter has axes, else the
     smallest of the three axes (a filter that assumes one axis quieter than the quietest axis
-    measured is fitting a trajectory, not this sensor)."""
+    measured is fitting a trajectory, not this sensor). A bias sigma razor-noise left out (null: the
+    record did not support the term) sets no floor."""
     try:
         gyro = doc["gyro"]
         white = {a: float(gyro[a]["white_noise_rad_s_rt_hz"]) * 180.0 / math.pi for a in "xyz"}
-        sigma = {a: float(gyro[a]["gm_sigma_deg_s"]) for a in "xyz"}
+        sigma = {a: float(gyro[a]["gm_sigma_deg_s"]) for a in "xyz" if gyro[a]["gm_sigma_deg_s"] is not None}
     except (KeyError, TypeError, ValueError):
         raise TuningError(f"{source}: not a noise model of razor-noise (no gyro x, y, z with "
                           "white_noise_rad_s_rt_hz and gm_sigma_deg_s)") from None
@@ -156,8 +157,8 @@ def noise_floor(doc: dict, tunables: tuple, source: str = "noise.json") -> dict:
     for t in tunables:
         if t.name in ("gyro_noise_deg_s_rt_hz",):
             floor[t.name] = min(white.values())
-        elif t.name == "bias_sigma_deg_s":
+        elif t.name == "bias_sigma_deg_s" and sigma:
             floor[t.name] = min(sigma.values())
-        elif t.name.startswith("gm_sigma_") and t.name[9] in "xyz":
+        elif t.name.startswith("gm_sigma_") and t.name[9] in sigma:
             floor[t.name] = sigma[t.name[9]]
     return floor

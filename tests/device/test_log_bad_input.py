@@ -3,6 +3,7 @@ no board or with a board speaking ASCII, a full disk, folders it cannot write, s
 line and a non-zero exit for a mistake; data already written stays intact."""
 
 import errno
+import json
 import os
 import pathlib
 import resource
@@ -20,7 +21,9 @@ import pytest
 
 from helpers import script
 from devicekit import read_json, run_log, wait_for
-from protocol import Recording, TlogWarning
+from host.acquire.accounting import MAX_GAP_RECORDS
+from protocol import Recording, TlogWarning, read_index
+from protocol.recording import HIGHRES_IMU
 
 
 def one_line_error(result, code=2):
@@ -132,11 +135,26 @@ def assert_stopped_at_the_full_disk(result, out, reason="disk full"):
         warnings.simplefilter("error", TlogWarning)  # no torn record at the end
         rec = Recording.from_tlog(out + ".tlog")
     assert len(rec) == manifest["samples_received"]
+    assert f": {len(rec)} samples, " in result.stdout  # the summary is the manifest's
     lost = manifest["samples_lost"]
     assert lost["total"] == lost["not_written"]  # nothing else went wrong
-    assert manifest["samples_received"] + lost["total"] <= manifest["emulator"]["samples_emitted"]
-    assert not os.path.exists(os.path.join(os.path.dirname(out), ".full.json.reserve"))
+    if "abridged" in manifest:  # a file size limit below the manifest's size
+        assert manifest["gaps"] == [] and "emulator" not in manifest and "written without its gap list" in line
+    else:
+        assert manifest["samples_received"] + lost["total"] <= manifest["emulator"]["samples_emitted"]
+    assert_nothing_left_beside(out)
     return rec
+
+
+def assert_nothing_left_beside(out):
+    """No reserve, no temporary manifest: only the recording's own files."""
+    folder, name = os.path.split(out)
+    assert sorted(f for f in os.listdir(folder) if f.startswith(f".{name}")) == []
+
+
+def file_size_limit(limit):
+    """For preexec_fn: ulimit -f (razor-log ignores SIGXFSZ: a write fails with EFBIG)."""
+    return lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
 
 @pytest.mark.parametrize("when", ["early", "midway"])
@@ -163,28 +181,57 @@ def test_a_disk_that_fills_at_the_last_record(tmp_path):
     argv = ["--emulate", "stationary", "--seconds", "5"]
     assert run_log(argv + ["--out", reference]).returncode == 0
     limit = os.path.getsize(reference + ".tlog") - 1000
-
-    def limited():
-        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
-
     out = str(tmp_path / "full")
-    result = run_log(argv + ["--out", out], preexec_fn=limited)
+    result = run_log(argv + ["--out", out], preexec_fn=file_size_limit(limit))
     rec = assert_stopped_at_the_full_disk(result, out, "disk full (file size limit)")
-    whole = len(Recording.from_tlog(reference + ".tlog"))  # 500, and what came as the stream stopped
+    whole = len(Recording.from_tlog(reference + ".tlog"))  # 500: what comes as the stream stops is past its end
     assert whole - 30 <= len(rec) < whole and os.path.getsize(out + ".tlog") <= limit
 
 
 def test_a_file_size_limit_midway(tmp_path):
     out = str(tmp_path / "full")
     limit = 3_000_000
-
-    def limited():
-        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
-
     result = run_log(["--emulate", "stationary", "--speed", "max", "--rate", "1000", "--minutes", "30",
-                      "--out", out], timeout=300, preexec_fn=limited)
+                      "--out", out], timeout=300, preexec_fn=file_size_limit(limit))
     rec = assert_stopped_at_the_full_disk(result, out, "disk full (file size limit)")
     assert len(rec) > 10_000 and os.path.getsize(out + ".tlog") <= limit
+
+
+@pytest.mark.parametrize("limit", [4096, 7168])
+def test_a_file_size_limit_below_the_manifests_size(tmp_path, limit):
+    """ulimit -f 4 and 7: the final manifest (about 7 KB with the emulator's counters) does not
+    fit. At 4 KiB the first manifest with the board's details is the write that fails; at 7 KiB
+    the tlog, or that manifest, whichever comes first. The final one is written abridged, and
+    counts what the tlog holds."""
+    out = str(tmp_path / "full")
+    result = run_log(["--emulate", "stationary", "--seconds", "25", "--out", out],
+                     preexec_fn=file_size_limit(limit))
+    assert_stopped_at_the_full_disk(result, out, "disk full (file size limit)")
+    assert os.path.getsize(out + ".json") <= limit
+    if limit == 4096:
+        assert "abridged" in read_json(out + ".json")
+
+
+def test_a_file_size_limit_below_even_an_abridged_manifest(device_factory, tmp_path):
+    """1,500 bytes: room for the first manifest (the run's request), not for the next one, even
+    abridged. That first one stays as it was, and the line says what the tlog holds; no summary
+    line, which would be the manifest's. (The board is razor-emu in a process of its own: its
+    counters file needs more than this limit.)"""
+    dev = device_factory(sim="stationary", speed=1)
+    out = str(tmp_path / "full")
+    result = run_log(["--port", dev.port, "--seconds", "25", "--out", out],
+                     preexec_fn=file_size_limit(1500))
+    line = one_line_error(result, code=1)
+    assert line.startswith("razor-log: error: disk full (file size limit): cannot write "), line
+    index = read_index(out + ".tlog")
+    assert index.truncated is None  # whole to its last record
+    samples = int((index.msgid == HIGHRES_IMU).sum())
+    assert (f"{out}.tlog holds {samples} samples, whole to its last record, but {out}.json could "
+            "not be updated (File too large): it still says 0 samples") in line, line
+    assert result.stdout == ""
+    first = read_json(out + ".json")
+    assert first["samples_received"] == 0 and first["accounting"] is None and first["requested_s"] == 25
+    assert_nothing_left_beside(out)
 
 
 def test_a_disk_too_small_for_the_manifest_is_refused(small_disk):
@@ -215,6 +262,7 @@ def test_an_output_folder_that_cannot_be_written(out, message):
     (["--port", "/dev/null", "--seconds", "4", "--speed", "3"], "--speed and --faults are for --emulate"),
     (["--emulate", "stationary", "--seconds", "4", "--rate", "33"], "IMU_ODR_HZ = 33 is not allowed"),
     (["--emulate", "nowhere", "--seconds", "4"], "unknown scenario 'nowhere'"),
+    (["--emulate", "stationary", "--seconds", "4", "--speed", "fast"], "--speed fast: not a number or 'max'"),
     (["--emulate", "stationary", "--seconds", "4", "--faults", "flip=two"], "fault 'flip=two'"),
     (["--seconds", "4"], "no Razor found on USB (1B4F:9D0F)"),
 ])
@@ -233,6 +281,26 @@ def test_existing_recordings_are_never_overwritten_and_complete_ones_not_resumed
         run_log(["--emulate", "stationary", "--resume", out]))
     assert open(out + ".tlog", "rb").read() == before
     assert "does not exist" in one_line_error(run_log(["--emulate", "stationary", "--resume", str(tmp_path / "none")]))
+
+
+def test_a_resume_must_agree_with_the_recordings_source(tmp_path):
+    """The manifest records the device (the emulator and its options here): a --port or --emulate
+    given to --resume that says otherwise is one line naming both, and nothing is touched. (This
+    recording is complete: the source is checked first.)"""
+    out = str(tmp_path / "r")
+    ok = run_log(["--emulate", "stationary", "--speed", "max", "--seconds", "1", "--out", out])
+    assert ok.returncode == 0, ok.stderr
+    assert read_json(out + ".json")["source"] == {"kind": "emulator", "scenario": "stationary",
+                                                  "speed": "max", "faults": None, "seed": 0}
+    before = [open(out + ext, "rb").read() for ext in (".tlog", ".json")]
+    for argv, given in ((["--emulate", "vehicle"], "--emulate vehicle --speed max --seed 0"),
+                        (["--emulate", "stationary", "--speed", "5"], "--emulate stationary --speed 5 --seed 0"),
+                        (["--emulate", "stationary", "--seed", "3"], "--emulate stationary --speed max --seed 3"),
+                        (["--port", "/dev/null"], "a board (by --port or found on USB)")):
+        line = one_line_error(run_log(argv + ["--resume", out]))
+        assert (f"{out}.json records --emulate stationary --speed max --seed 0, not {given}: resume "
+                "with the same, or with neither --port nor --emulate") in line, line
+    assert [open(out + ext, "rb").read() for ext in (".tlog", ".json")] == before
 
 
 @pytest.mark.parametrize("sig, code, reason", [(signal.SIGINT, 130, "interrupted by SIGINT"),
@@ -295,23 +363,77 @@ def test_a_logger_killed_during_the_handshake_can_be_resumed(tmp_path):
     assert manifest["samples_received"] >= 120 * 50
 
 
-def test_a_recording_that_lost_its_manifest_is_rebuilt_from_its_tlog(tmp_path):
-    out = str(tmp_path / "lost")
-    proc = subprocess.Popen(script("razor-log") + ["--emulate", "stationary", "--speed", "20",
-                                                   "--rate", "50", "--minutes", "2", "--out", out],
+def test_a_logger_killed_before_its_tlog_was_created_can_be_resumed(tmp_path, fake_port, device_factory):
+    """kill -9 between the first manifest and the tlog's creation (made here by killing it while
+    it waits for a board that never answers, and deleting the tlog it had just created): the
+    manifest holds the run's request and nothing was recorded, so --out points to --resume,
+    which starts the tlog (from a board, by --port, as the manifest's source says)."""
+    path, _ = fake_port
+    out = str(tmp_path / "early")
+    proc = subprocess.Popen(script("razor-log") + ["--port", path, "--rate", "50", "--seconds", "40",
+                                                   "--out", out],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    wait_for(lambda: (read_json(out + ".json") or {}).get("samples_received", 0) > 500, 60, "samples")
+    wait_for(lambda: os.path.exists(out + ".tlog"), 60, "the tlog")
     proc.send_signal(signal.SIGKILL)
     proc.wait()
+    os.unlink(out + ".tlog")
+    before = open(out + ".json").read()
+    assert read_json(out + ".json")["accounting"] is None
+    assert f"start it with --resume {out}" in one_line_error(
+        run_log(["--emulate", "stationary", "--seconds", "5", "--out", out]))
+    assert open(out + ".json").read() == before and not os.path.exists(out + ".tlog")
+    dev = device_factory(sim="stationary", speed=20)
+    resumed = run_log(["--port", dev.port, "--resume", out], timeout=120)
+    assert resumed.returncode == 0, resumed.stderr
+    manifest = read_json(out + ".json")
+    assert manifest["complete"] and manifest["rate_hz"] == 50 and manifest["requested_s"] == 40
+    assert manifest["source"] == {"kind": "board"}
+    assert len(Recording.from_tlog(out + ".tlog")) == manifest["samples_received"] == 40 * 50
+
+
+def killed_after(out, duration, samples):
+    """razor-log of the emulated board (50 Hz, 20 times real time) killed with SIGKILL once its
+    manifest counts more than `samples`."""
+    proc = subprocess.Popen(script("razor-log") + ["--emulate", "stationary", "--speed", "20", "--rate", "50",
+                                                   *duration, "--out", out],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for(lambda: (read_json(out + ".json") or {}).get("samples_received", 0) > samples, 60, "samples")
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+
+
+def test_the_gap_list_is_capped_across_resumed_sessions(tmp_path):
+    """Gaps past MAX_GAP_RECORDS, of all sessions together, are counted in gaps_unlisted: a
+    recording whose manifest lists that many already lists no more after --resume."""
+    out = str(tmp_path / "gappy")
+    killed_after(out, ["--seconds", "60"], 200)
+    manifest = read_json(out + ".json")
+    listed = [{"start": "2026-01-01T00:00:00.000Z", "end": "2026-01-01T00:00:01.000Z",
+               "cause": "disconnected"}] * MAX_GAP_RECORDS  # as many as a long session may list
+    manifest.update(gaps=listed, gaps_unlisted=7)
+    with open(out + ".json", "w") as f:
+        json.dump(manifest, f)
+    resumed = run_log(["--emulate", "stationary", "--speed", "20", "--resume", out], timeout=120)
+    assert resumed.returncode == 0, resumed.stderr
+    manifest = read_json(out + ".json")
+    assert manifest["complete"] and manifest["gaps"] == listed
+    assert manifest["gaps_unlisted"] >= 8  # the earlier 7 and the time the logger was down
+
+
+def test_a_recording_that_lost_its_manifest_is_rebuilt_from_its_tlog(tmp_path):
+    """(Five minutes: the board's clock runs on, 20 times real time, while the logger is down.)"""
+    out = str(tmp_path / "lost")
+    killed_after(out, ["--minutes", "5"], 500)
     before = len(Recording.from_tlog(out + ".tlog", warn=False))
     os.unlink(out + ".json")
     line = one_line_error(run_log(["--emulate", "stationary", "--resume", out]))
     assert "without its manifest" in line and "give the duration" in line
-    resumed = run_log(["--emulate", "stationary", "--speed", "20", "--resume", out, "--minutes", "2"],
+    resumed = run_log(["--emulate", "stationary", "--speed", "20", "--resume", out, "--minutes", "5"],
                       timeout=120)
     assert resumed.returncode == 0, resumed.stderr
     manifest = read_json(out + ".json")
     rec = Recording.from_tlog(out + ".tlog")
     assert manifest["complete"] and manifest["rate_hz"] == 50  # the tlog's own setting, again
     assert len(rec) == manifest["samples_received"] > before
+    assert manifest["samples_received"] + manifest["samples_lost"]["total"] == 5 * 60 * 50
     assert (np.diff(rec.time_usec) > 0).all()

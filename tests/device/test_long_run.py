@@ -1,12 +1,15 @@
 """Seven emulated hours at 100 Hz through faults (byte errors, unplug/replug every emulated hour) and
 a kill -9 of the logger followed by --resume: nothing that arrived intact is lost or duplicated,
-and the logger's count of received plus lost samples equals what the device emitted."""
+and the logger's count of received plus lost samples equals what the device emitted (with what it
+sent past the recording's end, discarded). The duration requested is the duration logged, at any
+speed, across resumed runs too."""
 
 import datetime as dt
 import signal
 import subprocess
 
 import numpy as np
+import pytest
 from pymavlink import mavutil
 
 from helpers import script
@@ -40,17 +43,20 @@ def test_seven_emulated_hours_with_faults_and_a_crash(device_factory, tmp_path):
     assert (np.diff(t) > 0).all()  # every sample once, in order
     assert np.all(np.diff(t) % 10_000 == 0)
     assert manifest["complete"] and manifest["stop_reason"] == "finished"
-    assert manifest["logged_s"] >= 7 * 3600 - 0.01
+    assert manifest["logged_s"] == pytest.approx(7 * 3600)
     assert manifest["samples_received"] == len(rec)
     lost = manifest["samples_lost"]
-    assert manifest["samples_received"] + lost["total"] == emulator["samples_emitted"]
+    assert manifest["samples_received"] + lost["total"] == 7 * 3600 * 100
+    assert (manifest["samples_received"] + lost["total"] + manifest["after_end_discarded"]
+            == emulator["samples_emitted"])
     assert lost["total"] == sum(v for k, v in lost.items() if k != "total")
     assert emulator["faults"]["unplugs"] >= 5 and manifest["reconnects"] >= 5
     assert emulator["faults"]["bits_flipped"] > 0 and manifest["crc_errors"] > 0 and lost["crc"] > 0
     assert lost["disconnected"] > 0  # unplugs and the logger's own downtime
     assert len(manifest["sessions"]) == 2
-    # what the emulator wrote whole is in the tlog, but for what the killed logger held unread
-    assert 0 <= emulator["samples_sent"] - len(rec) <= READ_CHUNK_FRAMES
+    # what the emulator wrote whole is in the tlog, but for what the killed logger held unread and
+    # what it sent past the recording's end
+    assert 0 <= emulator["samples_sent"] - len(rec) <= READ_CHUNK_FRAMES + manifest["after_end_discarded"]
 
     # pymavlink reads the whole file too
     conn = mavutil.mavlink_connection(out + ".tlog")
@@ -61,8 +67,9 @@ def test_seven_emulated_hours_with_faults_and_a_crash(device_factory, tmp_path):
 
 
 def test_kill_and_resume_with_the_emulator_in_tow(tmp_path):
-    """razor-log --emulate: the emulated board dies with the killed logger; on --resume a new one
-    starts where the board's clock would be, so device time runs on and the downtime is a gap."""
+    """razor-log --emulate: the emulated board dies with the killed logger; on --resume (no
+    --emulate: the manifest says which emulator) a new one starts where the board's clock would
+    be, so device time runs on and the downtime is a gap."""
     out = str(tmp_path / "emu")
     first = subprocess.Popen(script("razor-log") + ["--emulate", "stationary", "--speed", "20",
                                                     "--minutes", "20", "--out", out],
@@ -70,12 +77,16 @@ def test_kill_and_resume_with_the_emulator_in_tow(tmp_path):
     wait_for(lambda: (read_json(out + ".json") or {}).get("samples_received", 0) > 3000, 120, "samples")
     first.send_signal(signal.SIGKILL)
     first.wait()
-    resumed = run_log(["--emulate", "stationary", "--speed", "20", "--resume", out], timeout=300)
+    resumed = run_log(["--resume", out], timeout=300)
     assert resumed.returncode == 0, resumed.stderr
     manifest = read_json(out + ".json")
+    assert manifest["source"] == {"kind": "emulator", "scenario": "stationary", "speed": "20",
+                                  "faults": None, "seed": 0}
     rec = Recording.from_tlog(out + ".tlog")
     assert (np.diff(rec.time_usec) > 0).all()
-    assert manifest["complete"] and manifest["logged_s"] >= 20 * 60 - 0.01
+    # (the new board's clock is not in phase with the first one's: within one period)
+    assert manifest["complete"] and manifest["logged_s"] == pytest.approx(20 * 60, abs=0.01)
+    assert manifest["samples_received"] + manifest["samples_lost"]["total"] == 20 * 60 * 100
     assert manifest["samples_lost"]["disconnected"] > 0 and manifest["device_reboots"] == 0
     assert len(rec) == manifest["samples_received"]
     assert [s["stop_reason"] for s in manifest["sessions"]] == [None, "finished"]
@@ -93,3 +104,26 @@ def test_kill_and_resume_with_the_emulator_in_tow(tmp_path):
     # every gap is listed: together they are every sample lost
     assert sum(g.get("samples") or 0 for g in manifest["gaps"]) == manifest["samples_lost"]["total"]
     assert manifest["gaps_unlisted"] == 0
+
+
+@pytest.mark.parametrize("speed", ["max", "1"])
+def test_the_requested_duration_is_the_duration_logged(tmp_path, speed):
+    """--seconds 2 at 100 Hz is 200 samples at any speed: what the board sends while its stream
+    stops is past the end, neither written nor lost (after_end_discarded). Emulated time at a
+    speed other than 1 has no clock rate or TIMESYNC beside the host's, and a note says why."""
+    out = str(tmp_path / "two")
+    result = run_log(["--emulate", "stationary", "--speed", speed, "--seconds", "2", "--out", out],
+                     timeout=120)
+    assert result.returncode == 0, result.stderr
+    manifest = read_json(out + ".json")
+    rec = Recording.from_tlog(out + ".tlog")
+    assert len(rec) == manifest["samples_received"] == 200 and manifest["samples_lost"]["total"] == 0
+    assert np.all(np.diff(rec.time_usec) == 10_000)
+    assert manifest["logged_s"] == pytest.approx(2.0) and "logged 0:00:02 of 0:00:02, 200 samples" in result.stderr
+    assert 200 + manifest["after_end_discarded"] == manifest["emulator"]["samples_emitted"]
+    clock, sync = manifest["clock"], manifest["sessions"][-1]["timesync"]
+    if speed == "max":
+        assert clock["device_rate_ppm"] is None and clock["timesync"] is None and sync is None
+        assert clock["note"] == "emulated time at speed max: not comparable with the host clock"
+    else:
+        assert "note" not in clock and clock["timesync"] == sync and 0 < sync["rtt_s"] < 0.5

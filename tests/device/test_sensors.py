@@ -44,7 +44,8 @@ def test_samples_lost_to_the_i2c_bus_are_counted_by_their_own_cause(tmp_path):
     skipped = emulator["samples_dropped"]["sensor"]
     assert skipped > 20
     assert lost["device_sensor"] == skipped and lost["device_overflow"] == 0
-    assert manifest["samples_received"] + lost["total"] == emulator["samples_emitted"]
+    assert (manifest["samples_received"] + lost["total"] + manifest["after_end_discarded"]
+            == emulator["samples_emitted"])
     rec = Recording.from_tlog(out + ".tlog")
     gaps = int((np.round(np.diff(rec.time_usec) / 1000) - 1).sum())
     assert gaps <= lost["total"]  # and the rest were lost after the last sample received

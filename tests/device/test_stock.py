@@ -31,6 +31,23 @@ def test_razor_log_recognises_a_stock_board_and_sends_it_nothing(device_factory,
     assert stats["firmware"]["chars_received"] == 0 and stats["firmware"]["commands"] == 0
 
 
+def test_a_stock_board_with_every_column_on_is_recognised_too(device_factory, tmp_path):
+    """Its longest lines (every column: about 190 characters) are still told apart in time."""
+    dev = device_factory(firmware="stock", needs_emulator=True)
+    port = serial.serial_for_url(dev.port, timeout=0.1)
+    port.write(b"qeh")  # quaternion, Euler angles and heading on, as a user may have left them
+    port.flush()
+    time.sleep(0.3)
+    port.close()
+    result = run_log(["--port", dev.port, "--seconds", "10", "--out", str(tmp_path / "r")], timeout=60)
+    stats = dev.stop()
+    assert result.returncode == 2
+    errors = [l for l in result.stderr.splitlines() if "error:" in l]
+    assert len(errors) == 1 and "runs SparkFun's stock firmware" in errors[0], result.stderr
+    assert "quaternion, Euler angles, heading" in errors[0]
+    assert stats["firmware"]["chars_received"] == 3  # ours; razor-log sent nothing
+
+
 def test_a_saved_stock_capture_becomes_a_recording(device_factory, tmp_path):
     dev = device_factory(firmware="stock", needs_emulator=True)
     port = serial.serial_for_url(dev.port, timeout=0.1)
@@ -96,6 +113,9 @@ def test_bad_input_gets_one_line_naming_what_was_expected(tmp_path):
     odd = _log(tmp_path, ["100, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0"] * 5, "odd.txt")  # 8 values: tagq? no
     result = run(odd, "--out", tmp_path / "y.tlog")
     assert result.returncode == 2 and "say which with --columns" in result.stderr
+    csv = _log(tmp_path, ["1,2,3"] * 5, "counts.csv")  # whole numbers, but no stock line's length
+    result = run(csv, "--out", tmp_path / "w.tlog")
+    assert result.returncode == 2 and "expected lines like" in result.stderr and "'1,2,3'" in result.stderr
     raw = _log(tmp_path, ["100, 16, -3, 16384, 2, 1, 0, 100, 200, -300"] * 5, "raw.txt")
     result = run(raw, "--out", tmp_path / "z.tlog")
     assert result.returncode == 2 and "raw counts" in result.stderr
