@@ -311,14 +311,14 @@ class Emulator:
 
     # --- counters -------------------------------------------------------------------------
 
-    def fault_counts(self) -> dict:
-        """Every fault injected so far: the line's (flips, drops, ...) and the emulated chips' (I2C
-        errors, magnetometer overflows), beside each other."""
-        hw = self.native.hw_counters()  # (a stock board has no emulated chips to fault)
+    def fault_counts(self, hw: dict) -> dict:
+        """Every fault injected so far: the line's (flips, drops, ...) and, from the hardware's
+        counters hw, the emulated chips' (I2C errors, magnetometer overflows; a stock board has no
+        emulated chips to fault)."""
         return {**self.injector.counts.as_dict(), **{k: hw[k] for k in ("i2c_errors", "mag_overflows") if k in hw}}
 
     def stats(self) -> dict:
-        fw = self.native.counters()
+        fw, hw = self.native.counters(), self.native.hw_counters()
         unplugged = self.overflow_unplugged
         if self._overflow_at_unplug is not None:
             unplugged += fw["dropped_overflow"] - self._overflow_at_unplug
@@ -334,7 +334,7 @@ class Emulator:
             "samples_dropped": dropped,
             "samples_pending": (self.native.pending + self.native.usb_held_frames(HIGHRES_IMU)
                                 + len(self._pending_ends)),
-            "faults": self.fault_counts(),
+            "faults": self.fault_counts(hw),
             "fault_spec": _spec_dict(self.fault_spec),
             "bytes_written": self._written,
             "device_time_s": self.board.now_usec * 1e-6,
@@ -348,7 +348,7 @@ class Emulator:
             "reboots": self.native.reboots,
             "control_dropped": fw["ctrl_dropped"],
             "firmware": fw,
-            "hardware": self.native.hw_counters(),
+            "hardware": hw,
             "host": {"bytes": self.host_bytes, "messages": self.host.stats.messages,
                      "crc_errors": self.host.stats.crc_errors, "received": dict(self.received),
                      "commands": {str(k): v for k, v in self.commands.items()},

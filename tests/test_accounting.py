@@ -125,3 +125,14 @@ def test_a_recording_ends_with_its_last_sample():
     feed(acc, [20_000])
     assert acc.ended and acc.received == 3 and acc.after_end == 0
     assert acc.settle(3 + 4, LinkMarks(seq_lost=4)) == 4 and acc.after_end == 4 and acc.lost_total == 0
+
+
+def test_a_reboot_does_not_stretch_the_recording():
+    """The count of a recording's samples carries on across a reboot of the board: its new clock
+    starts near 0, far below where the recording started."""
+    acc = Accounting(period_usec=10_000, duration_usec=100_000)  # ten samples
+    first = 20_000_000  # the board had been up for 20 s
+    ok = feed(acc, [first + k * 10_000 for k in range(5)] + [k * 10_000 for k in range(10)])
+    assert acc.reboots == 1 and ok == [True] * 10 + [False] * 5
+    assert acc.received == 10 and acc.lost_total == 0 and acc.after_end == 5
+    assert acc.ended and acc.logged_s == pytest.approx(0.1)

@@ -114,7 +114,7 @@ def test_playback_without_a_display_falls_back_to_a_file(thesis_rec, tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "no display" in proc.stderr and "thesis.rrd" in proc.stderr
     data, _, _ = read_rrd(tmp_path / "thesis.rrd")
-    assert len(data["/world/board"][0]) == 501  # the first 5 s at 100 Hz
+    assert len(data["/world/board"][0]) == 500  # the first 5 s at 100 Hz: 500 samples, as razor-log's
 
 
 def test_log_view_streams_what_it_records(tmp_path):

@@ -105,22 +105,24 @@ class Accounting:
         downtime: the logger itself was not running before this sample (a resumed recording)."""
         t = self.unwrap(raw_usec)
         prev = self.last_usec
+        rebooted = prev is not None and prev - t > 10_000_000  # device time went back by more than 10 s
+        if rebooted:
+            self.reboots += 1
+            self._skipped_raw = None  # its counters start again from zero
+            self._wrap_offset = 0
+            self._last_raw = raw_usec
+            t = raw_usec
+            # the recording's sample count carries on across the reboot: the next slot, on the new clock
+            self.first_usec = t - (self._slot(prev) + 1) * self.period_usec
+            self._list_gap({"start_host_usec": self.last_host_usec, "end_host_usec": host_usec,
+                            "cause": "device_reboot", "samples": None})
         if prev is not None and self.length is not None and self._slot(t) >= self.length:
             self._past_end(t, host_usec, marks, downtime)
             return False
-        if prev is not None and t <= prev:
-            if prev - t > 10_000_000:  # device time went back by more than 10 s: a reboot
-                self.reboots += 1
-                self._skipped_raw = None  # its counters start again from zero
-                self._wrap_offset = 0
-                self._last_raw = raw_usec
-                t = raw_usec
-                self._list_gap({"start_host_usec": self.last_host_usec, "end_host_usec": host_usec,
-                                "cause": "device_reboot", "samples": None})
-            else:
+        if prev is not None and not rebooted:
+            if t <= prev:
                 self.duplicates += 1
                 return False
-        elif prev is not None:
             missing = int(round((t - prev) / self.period_usec)) - 1
             if missing > 0:
                 self._attribute(missing, marks, downtime, prev, t, host_usec)

@@ -151,6 +151,7 @@ class Logger:
         self.observer_errors = 0
         self.info = None
         self.manifest: dict = {}  # the manifest on disk, as last written (or read to resume)
+        self._starts_afresh = False  # resuming a recording killed before its tlog was created
         self.manifest_error: str | None = None  # why the final manifest could not be written
         self._prior = {"crc_errors": 0, "reconnects": 0, "gaps": [], "gaps_unlisted": 0, "sessions": []}
         self._counter_base: int | None = None
@@ -221,7 +222,8 @@ class Logger:
 
     def _load_for_resume(self) -> None:
         s = self.settings
-        if not os.path.exists(s.tlog) and not self._not_started():  # else the tlog starts now
+        self._starts_afresh = self._not_started()  # the tlog starts now, as a new recording's would
+        if not os.path.exists(s.tlog) and not self._starts_afresh:
             raise LoggerError(f"cannot resume: {s.tlog} does not exist")
         if not os.path.exists(s.manifest):
             # killed before it was written (an older razor-log), or lost: the tlog says the rest
@@ -433,7 +435,7 @@ class Logger:
         if s.resume and self.manifest["device"].get("uid") not in (None, self.info.uid):
             raise LoggerError(f"{self.url}: this board (uid {self.info.uid}) is not the one "
                               f"{s.tlog} was recorded from (uid {self.manifest['device']['uid']})")
-        if not s.resume:
+        if not s.resume or self._starts_afresh:
             # whoever streamed before us left samples that belong to no recording: stop, drain
             sess.set_stream(-1)
             self._drain()
@@ -450,7 +452,7 @@ class Logger:
         if self.acc is None:
             self.acc = Accounting(period_usec=period, duration_usec=round(self.requested_s * 1e6))
             self._counter_base = counter
-            if s.resume:
+            if s.resume and not self._starts_afresh:
                 self._counter_base = None  # what the board emitted before is not known
                 self._catch_up_from_tlog()
         else:

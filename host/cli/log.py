@@ -193,8 +193,8 @@ def main(argv=None) -> int:
             if duration is None:
                 raise RazorError("give a duration: --hours H, --minutes M or --seconds S")
             base = out_base(args.out or dt.datetime.now().strftime("razor-%Y%m%d-%H%M%S"))
-        if (args.speed or args.faults) and not args.emulate:
-            raise RazorError("--speed and --faults are for --emulate")
+        if (args.speed or args.faults or args.seed is not None) and not args.emulate:
+            raise RazorError("--speed, --faults and --seed are for --emulate")
         settings = LogSettings(out_base=base, duration_s=duration, params=_params(args),
                                fsync_interval_s=args.fsync_interval, resume=bool(args.resume))
         recorded = _recorded(base) if args.resume else {}

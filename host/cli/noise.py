@@ -116,8 +116,9 @@ def plot_autocorr(report: NoiseReport, rec: Recording, path: str) -> None:
     gyro_axes = [a for a in report.axes if a.sensor == "gyro"]
     decimate = max(1, int(round(report.rate_hz)))  # one-second means: the white noise averages out
     n = gyro.shape[0] // decimate
-    slowest = max((a.gm.tau_s for a in gyro_axes if a.gm), default=0.0)
-    lags = min(n - 1, int(5 * slowest))  # every axis to one lag: five time constants of the slowest fit
+    slowest = max((a.gm.tau_s for a in gyro_axes if a.gm), default=None)
+    # every axis to one lag: five time constants of the slowest fit, or a tenth of the record without one
+    lags = min(n - 1, int(5 * slowest) if slowest else n // 10)
     fig, axes = plt.subplots(1, 2, figsize=(13, 6))
     for i, (a, color) in enumerate(zip(gyro_axes, ("C0", "C1", "C2"))):
         raw = autocorrelation(gyro[:, i], 200)
@@ -138,9 +139,13 @@ def plot_autocorr(report: NoiseReport, rec: Recording, path: str) -> None:
     axes[0].set_title(f"raw {report.rate_hz:g} Hz samples: white noise takes it to 0 in one sample\n"
                       "(the thesis's 1/e method reads T = one sample)", fontsize=9)
     if lags > 2:
-        axes[1].set_title("1 s means (the white noise averaged out) and the Allan curve's fit (--), from a lag\n"
-                          f"of 1 s to one end for all axes: five time constants of the slowest fit (T = {slowest:.0f} s)",
-                          fontsize=9)
+        if slowest:
+            axes[1].set_title("1 s means (the white noise averaged out) and the Allan curve's fit (--), from a lag\n"
+                              f"of 1 s to one end for all axes: five time constants of the slowest fit (T = "
+                              f"{slowest:.0f} s)", fontsize=9)
+        else:
+            axes[1].set_title("1 s means (the white noise averaged out), from a lag of 1 s to a tenth of the\n"
+                              "record: no axis has a Gauss-Markov term to fit", fontsize=9)
         axes[1].legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, title_fontsize=8,
                        title="where data and fit part, the bias is not one Gauss-Markov process: it drifts with\n"
                              "the temperature (r), or it wanders more slowly than the record can resolve")

@@ -150,7 +150,7 @@ def play(args, module, settings) -> int:
         raise RazorError(f"{args.recording}: no IMU samples to show")
     settings = _site_settings(args, module, settings, recording_site(args.recording), _note, "the recording")
     if args.seconds is not None:
-        rec = rec[rec.t_s - rec.t_s[0] <= args.seconds]
+        rec = rec[rec.t_s - rec.t_s[0] < args.seconds]  # N seconds: N x rate samples, as razor-log's
     est = module.run(rec, settings)
     try:
         manifest = read_manifest(manifest_path(args.recording))

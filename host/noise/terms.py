@@ -167,8 +167,8 @@ def fit_gauss_markov(a: AllanResult, terms: NoiseTerms | None = None) -> GaussMa
         dof = max(1, taus.size - 3)
         cov = np.linalg.inv(fit.jac.T @ fit.jac) * (2 * fit.cost / dof)
         s_unc, t_unc = float(math.sqrt(cov[1, 1])), float(math.sqrt(cov[2, 2]))
-    except np.linalg.LinAlgError:  # a singular fit: sigma gone to nothing, T anything
-        s_unc = t_unc = math.inf
+    except (np.linalg.LinAlgError, ValueError):  # a singular fit (or a negative variance from a
+        s_unc = t_unc = math.inf                   # nearly singular one): sigma gone to nothing, T anything
     return GaussMarkov(float(s), float(t), s_unc, t_unc, float(n), "allan-fit")
 
 

@@ -259,7 +259,8 @@ def test_an_output_folder_that_cannot_be_written(out, message):
 @pytest.mark.parametrize("argv, message", [
     (["--emulate", "stationary"], "give a duration"),
     (["--emulate", "stationary", "--seconds", "-4"], "must be positive"),
-    (["--port", "/dev/null", "--seconds", "4", "--speed", "3"], "--speed and --faults are for --emulate"),
+    (["--port", "/dev/null", "--seconds", "4", "--speed", "3"], "--speed, --faults and --seed are for --emulate"),
+    (["--port", "/dev/null", "--seconds", "4", "--seed", "3"], "--speed, --faults and --seed are for --emulate"),
     (["--emulate", "stationary", "--seconds", "4", "--rate", "33"], "IMU_ODR_HZ = 33 is not allowed"),
     (["--emulate", "nowhere", "--seconds", "4"], "unknown scenario 'nowhere'"),
     (["--emulate", "stationary", "--seconds", "4", "--speed", "fast"], "--speed fast: not a number or 'max'"),
