@@ -113,7 +113,9 @@ def test_playback_without_a_display_falls_back_to_a_file(thesis_rec, tmp_path):
                cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "no display" in proc.stderr and "thesis.rrd" in proc.stderr
-    data, _, _ = read_rrd(tmp_path / "thesis.rrd")
+    beside = os.path.splitext(str(thesis_rec))[0] + ".rrd"  # beside the recording, not in the cwd
+    data, _, _ = read_rrd(beside)
+    assert not list(tmp_path.glob("*.rrd"))
     assert len(data["/world/board"][0]) == 500  # the first 5 s at 100 Hz: 500 samples, as razor-log's
 
 

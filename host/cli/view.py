@@ -5,8 +5,8 @@
                [--declination DEG] [--draw-hz HZ] [--stats OUT.json]
 
 With no source it looks for a Razor on USB. The filter runs on every sample. By default the rerun
-viewer is spawned (without a display, or without the viewer binary, the data goes to an .rrd file
-and the program says where); --serve serves the web viewer on localhost; --save writes an .rrd and
+viewer is spawned (without a display, or without the viewer binary, the data goes to an .rrd file,
+beside the recording, and the program says where); --serve serves the web viewer on localhost; --save writes an .rrd and
 opens nothing. Live runs go on until Ctrl-C or --seconds (wall time); a recording is played
 whole, or its first --seconds (device time, as razor-log's durations are). A lost port is shown as a disconnect and the view carries on when
 it returns. Exit codes: 0 done (also after Ctrl-C), 1 the device was lost for good, 2 bad input.
@@ -76,8 +76,11 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _fallback_path(recording: str | None) -> str:
+    """Where the data goes without a viewer: beside the recording (in the current folder when
+    that one cannot be written), or, live, razor-view-DATE.rrd in the current folder."""
     if recording:
-        return os.path.splitext(os.path.basename(recording))[0] + ".rrd"
+        beside = os.path.splitext(recording)[0] + ".rrd"
+        return beside if os.access(os.path.dirname(os.path.abspath(beside)), os.W_OK) else os.path.basename(beside)
     return dt.datetime.now().strftime("razor-view-%Y%m%d-%H%M%S.rrd")
 
 
