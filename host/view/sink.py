@@ -67,7 +67,7 @@ def open_sink(mode: str, save_path: str | None, fallback_path: str, *, live: boo
                 return Sink(stream, "viewer", "the rerun viewer")
             except Exception as exc:  # rerun raises plain RuntimeErrors here
                 problem = f"the viewer did not start ({exc})"
-        size = "; a live view takes about 35 MB a minute at 100 Hz" if live else ""
+        size = "; a live view takes about 30 MB a minute at 100 Hz" if live else ""
         mode, save_path, note = "save", fallback_path, f"{problem}: saving to {fallback_path} instead " \
                                                        f"(open it later with: rerun {fallback_path}{size})"
     if mode == "serve":
