@@ -43,9 +43,10 @@ def test_seven_emulated_hours_with_faults_and_a_crash(device_factory, tmp_path):
     assert (np.diff(t) > 0).all()  # every sample once, in order
     assert np.all(np.diff(t) % 10_000 == 0)
     assert manifest["complete"] and manifest["stop_reason"] == "finished"
-    assert manifest["logged_s"] == pytest.approx(7 * 3600)
     assert manifest["samples_received"] == len(rec)
     lost = manifest["samples_lost"]
+    # the span of the samples received: the whole 7 h but for samples lost at its very end
+    assert 7 * 3600 - lost["total"] * 0.01 <= manifest["logged_s"] <= 7 * 3600
     assert manifest["samples_received"] + lost["total"] == 7 * 3600 * 100
     assert (manifest["samples_received"] + lost["total"] + manifest["after_end_discarded"]
             == emulator["samples_emitted"])
@@ -84,8 +85,10 @@ def test_kill_and_resume_with_the_emulator_in_tow(tmp_path):
                                   "faults": None, "seed": 0}
     rec = Recording.from_tlog(out + ".tlog")
     assert (np.diff(rec.time_usec) > 0).all()
-    # (the new board's clock is not in phase with the first one's: within one period)
-    assert manifest["complete"] and manifest["logged_s"] == pytest.approx(20 * 60, abs=0.01)
+    # (the new board's clock is not in phase with the first one's: within one period; and the span
+    # of the samples received is shorter by any lost at the very end)
+    lost_s = manifest["samples_lost"]["total"] * 0.01
+    assert manifest["complete"] and 20 * 60 - lost_s - 0.01 <= manifest["logged_s"] <= 20 * 60 + 0.01
     assert manifest["samples_received"] + manifest["samples_lost"]["total"] == 20 * 60 * 100
     assert manifest["samples_lost"]["disconnected"] > 0 and manifest["device_reboots"] == 0
     assert len(rec) == manifest["samples_received"]
