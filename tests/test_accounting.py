@@ -108,11 +108,11 @@ def test_a_recording_ends_at_its_duration_and_what_comes_after_is_neither_record
     acc = Accounting(period_usec=10_000, duration_usec=50_000)  # device time below first + 50 ms
     assert acc.length == 5
     assert feed(acc, [0, 10_000, 20_000, 50_000, 60_000, 60_000, 80_000]) == [True] * 3 + [False] * 4
-    # 30 and 40 ms lost before the end; 50, 60 (twice: counted once) and 80 ms past it
+    # 30 and 40 ms lost before the end; 50, 60 (twice: counted once), 70 (unseen) and 80 ms past it
     assert acc.received == 3 and acc.lost["device_overflow"] == 2 and acc.lost_total == 2
-    assert acc.after_end == 3 and acc.ended and acc.logged_s == pytest.approx(0.03)
+    assert acc.after_end == 4 and acc.ended and acc.logged_s == pytest.approx(0.03)
     assert acc.gaps[-1]["samples"] == 2 and acc.gaps[-1]["end_device_s"] == pytest.approx(0.05)
-    assert acc.settle(10, LinkMarks()) == 2  # 70 and 90 ms emitted too: past the end, not lost
+    assert acc.settle(10, LinkMarks()) == 1  # 90 ms emitted too: past the end, not lost
     assert acc.lost_total == 2 and acc.after_end == 5
     again = Accounting.from_state(acc.state(), duration_usec=50_000)
     assert again.ended and not again.add(100_000, 0, LinkMarks()) and again.lost_total == 2

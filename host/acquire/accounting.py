@@ -137,14 +137,16 @@ class Accounting:
 
     def _past_end(self, t: int, host_usec: int, marks: LinkMarks, downtime: bool) -> None:
         """A sample past the recording's end: the recording's own samples missing before the first
-        of them are lost as in any gap; it and the rest are counted in after_end (once each)."""
+        of them are lost as in any gap; after_end counts the board's sample periods past the end
+        up to the latest such sample, so those it emitted but the host never saw (an unplug past
+        the end) are counted too, and each once."""
         if not self.after_end:
             missing = self.length - 1 - self._slot(self.last_usec)
             if missing > 0:
                 self._attribute(missing, marks, downtime, self.last_usec, t, host_usec)
         if self._after_usec is None or t > self._after_usec:
             self._after_usec = t
-            self.after_end += 1
+            self.after_end = max(self.after_end, self._slot(t) - (self.length - 1))
 
     def _attribute(self, missing: int, marks: LinkMarks, downtime: bool, prev: int, t: int,
                    host_usec: int) -> None:
