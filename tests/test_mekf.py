@@ -23,7 +23,7 @@ from protocol.recording import MAG_FIELDS
 
 DEG = math.pi / 180
 NO_DECL = EarthField(declination_deg=0.0)
-S0 = MekfSettings(declination_rad=0.0)
+S0 = MekfSettings(declination_rad=0.0, gyro_delay_s=0.0)  # ideal sensors sample the rate at its instant
 
 
 def settled(rec, after=0.3):
@@ -73,6 +73,22 @@ def test_noise_free_sensors_give_the_truth(scenario):
     e = attitude_errors(est.q, rec.truth_q, settled(rec, 0.05))
     assert e.total < 0.01, e
     np.testing.assert_allclose(est.bias[-1], 0.0, atol=1e-4)
+
+
+@pytest.mark.parametrize("delay_ms", [5.0, 12.0])
+def test_the_gyro_delay_is_compensated(delay_ms):
+    """A filtered gyro lags the rate: its samples are the rate delay_ms before their stamps (the
+    other sensors exact). Told the delay, the MEKF integrates the rate at each step's middle: the
+    truth again; taken for point samples (the trapezoid), it lags the truth."""
+    from firmware_emu.motion import SCENARIOS, kinematics
+
+    rec = ideal_recording("thesis", duration_s=120.0, field=NO_DECL)
+    rec.gyro = kinematics(SCENARIOS["thesis"], rec.t_s - delay_ms * 1e-3, NO_DECL).omega_body
+    told = attitude_errors(mekf.run(rec, replace(S0, gyro_delay_s=delay_ms * 1e-3)).q, rec.truth_q, settled(rec, 0.05))
+    point = attitude_errors(mekf.run(rec, S0).q, rec.truth_q, settled(rec, 0.05))
+    assert told.total < 0.01 and point.total > 0.05, (told, point)
+    with pytest.raises(SettingsError, match="gyro_delay_s"):
+        MekfSettings(gyro_delay_s=-0.001)
 
 
 def test_a_constant_gyro_bias_is_estimated():

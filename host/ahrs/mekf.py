@@ -4,8 +4,13 @@ State: the attitude q (body FRD -> NED) and the gyro bias b, with a 6-vector err
 x = [dtheta, db]: dtheta a small rotation in the navigation frame (q_true = exp(dtheta / 2) q),
 db the bias error. No Euler angles anywhere, so no attitude is singular.
 
-Propagation, with w = the trapezoidal gyro rate (the mean of the step's two samples) minus b:
-q <- q exp(w dt / 2); b is held (a gyro's bias is its turn-on value, a random constant, plus a
+Propagation, with w = the gyro rate at the middle of the step minus b: q <- q exp(w dt / 2). A
+sample lags the rate by the sensor's low-pass group delay d (``gyro_delay_s``, 5.9 ms on an
+MPU-9250 at 41 Hz), so the step's middle is interpolated from this sample and the last, w_k +
+(d / dt - 1/2) (w_k - w_k-1): the trapezoid for point samples (d = 0), the sample held over the
+step before it for d = dt / 2. (Taking the trapezoid for a filtered sensor puts the attitude half
+a sample or more behind: 0.5 degrees at 300 deg/s and 285 Hz, most of what the MEKF lost to VQF
+in inclination on BROAD's fast trials.) b is held (a gyro's bias is its turn-on value, a random constant, plus a
 slow wander: its best prediction is the estimate itself; decaying the estimate towards zero, as a
 zero-mean Gauss-Markov model would, pulls a 1 deg/s turn-on bias away from where the
 measurements put it). The error dynamics dtheta' = -R db - R n_g, db' = -db / tau + n_b (the
@@ -24,13 +29,17 @@ Measurements, each a scalar update on the 6 x 6 covariance:
 - **gravity direction**: the specific force turned into NED, R f, is low-passed there with the
   time constant ``accel_tau_s`` (as VQF does: over a few seconds the linear accelerations of a
   hand-held or pushed board average out, gravity does not; the low-passed vector turns with each
-  correction of the frame). Its direction a should be u = [0, 0, -1]; a = u + u x dtheta gives
+  correction of the frame), by two first-order stages of tau / 2 (a second-order filter: a
+  back-and-forth translation at 1 Hz is attenuated 25 times where one stage of tau would do it
+  6 times, for the same mean delay). Its direction a should be u = [0, 0, -1]; a = u + u x dtheta gives
   a_x = dtheta_y and a_y = -dtheta_x (heading untouched). The noise grows with the relative
   deviation d of its norm from g, r = sigma_a^2 (1 + (d / gate)^2), and the update is skipped while
   d > gate (a sustained acceleration).
 - **magnetic heading**: the field turned into NED, m = R m_b; its heading atan2(m_E, m_N) should
-  be the declination; the residual is dtheta_z, with noise sigma_m / cos(dip) (a steep field gives
-  a poor heading), growing as the field's norm and dip depart from the reference ones,
+  be the declination; the residual is dtheta_z - tan(dip) dtheta_h (dtheta_h the tilt error about
+  the field's horizontal direction: through a steep field a tilt error is seen as a heading error,
+  2.7 times as large at a dip of 70 degrees, so the tilt's uncertainty weighs in the update), with
+  noise sigma_m / cos(dip) (a steep field gives a poor heading), growing as the field's norm and dip depart from the reference ones,
   sigma_m^2 (1 + (dn / norm_gate)^2 + (dd / dip_gate)^2). The gain is restricted to the heading (its other rows are zeroed, the
   covariance updated in Joseph form): the magnetometer moves the heading and nothing else, so a
   disturbed field can never tilt the estimate, directly or through the bias. A sample is
@@ -91,13 +100,13 @@ _N_COUNT = len(COUNTERS)
 # The coefficients (coef), by name: the tunables, then the fixed settings (``_coefficients``).
 (K_GYRO_NOISE, K_BIAS_SIGMA, K_BIAS_TAU, K_ACCEL_SIGMA, K_ACCEL_GATE, K_MAG_SIGMA, K_MAG_NORM_GATE,
  K_MAG_DIP_GATE, K_REST_GYRO, K_REST_ACCEL, K_ACCEL_TAU, K_P0_ATTITUDE, K_P0_BIAS, K_DECLINATION, K_GAP,
- K_REST_TIME, K_MAG_RECOVER, K_HARD_IRON, _, _, K_UPDATE_PERIOD, K_RATE_NOISE) = range(22)
-_N_COEF = 22
+ K_REST_TIME, K_MAG_RECOVER, K_HARD_IRON, _, _, K_UPDATE_PERIOD, K_RATE_NOISE, K_GYRO_DELAY) = range(23)
+_N_COEF = 23
 
 # The auxiliary state (aux), by name; a name with a 3 after it is a vector of three slots.
 A_T_LAST = 0  # the last sample's time
 A_INITIALISED = 1  # 1 once the attitude is initialised
-A_GYRO3 = 2  # the last gyro sample (the trapezoid's first end)
+A_GYRO3 = 2  # the last gyro sample (for the rate at the interval's middle)
 A_MAG_NORM = 5  # the accepted field's norm and dip (NaN: none yet)
 A_MAG_DIP = 6
 A_MAG_DISTURBED_S = 7  # seconds the field has been rejected
@@ -109,11 +118,13 @@ A_BRIDGED_S = 16  # seconds bridged over gaps
 A_FORCE_LP3 = 17  # the specific force in the body frame, low-passed for the rest test
 A_RATE2_DT = 20  # the integral of |w|^2 dt since the last covariance propagation
 A_REACQUIRE = 21  # 1 after a gap until the attitude is taken anew from the sensors
-_N_AUX = 22
+A_FORCE_NED_1ST3 = 22  # the low-pass's first stage (A_FORCE_NED3 is its second)
+_N_AUX = 25
 
 REF_TAU_S = 30.0  # the reference field's norm and dip follow accepted samples this slowly
 REST_LP_S = 0.5  # low-pass time constant of the rest detector's gyro and accelerometer
 CLIP_SIGMA = 3.0  # innovations are clipped at this many standard deviations
+MAX_DELAY_SAMPLES = 2.0  # the gyro delay is compensated up to this many sample periods (further is noise)
 
 _JIT = dict(cache=True, error_model="numpy")
 _STEP = dict(_JIT, _nrt=False, fastmath={"contract", "reassoc", "nsz", "arcp"})
@@ -128,6 +139,7 @@ def _coefficients(theta, fixed, coef):
     coef[K_RATE_NOISE] = theta[11]
     for i in range(10):
         coef[K_P0_ATTITUDE + i] = fixed[i]
+    coef[K_GYRO_DELAY] = fixed[10]
 
 
 @njit(**_STEP, inline="always")
@@ -167,6 +179,7 @@ def _acquire(q, P, aux, coef, accel, mag, use_mag):
     for i in range(3):
         aux[A_FORCE_LP3 + i] = accel[i]
         aux[A_FORCE_NED3 + i] = f[i]
+        aux[A_FORCE_NED_1ST3 + i] = f[i]
     aux[A_REACQUIRE] = 0.0
 
 
@@ -225,42 +238,58 @@ def _propagate(P, S, R, coef, dt, w2dt):
         P[3 + i, 3 + i] += qb
 
 
-@njit(**_STEP)
-def _scalar_update(x, P, S, idx, sign, y, r, heading_only, diag):
-    """Measurement y of sign * x[idx] with variance r (a unit row of H): x and P updated.
-    heading_only keeps only the gain's heading row (Joseph form, since that gain is not the
-    optimal one): the magnetometer can then move nothing but the heading, neither the tilt nor the
-    bias (a bias learned from a disturbed field would tilt the estimate later). The innovation is clipped at CLIP_SIGMA of its
-    standard deviation (a Huber-like bound: an outlier moves the estimate by a bounded step, a
-    lasting offset is still corrected). Adds to NIS and log det S in diag."""
-    s = P[idx, idx] + r
-    innov = y - sign * x[idx]
+@njit(**_STEP, inline="always")
+def _clipped(innov, s, diag):
+    """The innovation clipped at CLIP_SIGMA of its standard deviation (a Huber-like bound: an
+    outlier moves the estimate by a bounded step, a lasting offset is still corrected); its NIS
+    and log det S added to diag."""
     bound = CLIP_SIGMA * math.sqrt(s)
     innov = max(-bound, min(bound, innov))
-    for i in range(6):  # S[6]: the gain, S[7]: the row H P
-        S[6, i] = sign * P[i, idx] / s
-        S[7, i] = sign * P[idx, i]
-    if heading_only:
-        for i in range(6):
-            if i != 2:
-                S[6, i] = 0.0
-    for i in range(6):
-        x[i] += S[6, i] * innov
-    if heading_only:  # Joseph form: the gain is not the optimal one
-        for i in range(6):
-            for j in range(i, 6):
-                v = P[i, j] - S[6, i] * S[7, j] - S[7, i] * S[6, j] + s * S[6, i] * S[6, j]
-                P[i, j] = v
-                P[j, i] = v
-    else:  # the optimal gain: P - k (h P)
-        for i in range(6):
-            for j in range(i, 6):
-                v = P[i, j] - S[6, i] * S[7, j]
-                P[i, j] = v
-                P[j, i] = v
     diag[0] += innov * innov / s
     diag[1] += 1.0
     diag[5] += math.log(s)
+    return innov
+
+
+@njit(**_STEP)
+def _scalar_update(x, P, S, idx, sign, y, r, diag):
+    """Measurement y of sign * x[idx] with variance r (a unit row of H), the optimal gain: x and
+    P updated, the innovation clipped (``_clipped``)."""
+    s = P[idx, idx] + r
+    innov = _clipped(y - sign * x[idx], s, diag)
+    for i in range(6):  # S[6]: the gain, S[7]: the row H P
+        S[6, i] = sign * P[i, idx] / s
+        S[7, i] = sign * P[idx, i]
+    for i in range(6):
+        x[i] += S[6, i] * innov
+    for i in range(6):  # P - k (h P)
+        for j in range(i, 6):
+            v = P[i, j] - S[6, i] * S[7, j]
+            P[i, j] = v
+            P[j, i] = v
+    return innov
+
+
+@njit(**_STEP)
+def _heading_row_update(x, P, S, h0, h1, y, r, diag):
+    """The field's heading as a measurement of H x with H = [h0, h1, 1, 0, 0, 0]: the heading
+    error plus the share of the tilt error the field's dip turns into heading (h0, h1 =
+    -tan(dip) along the field's horizontal direction). Only the gain's heading row is kept
+    (Joseph form, since that gain is not the optimal one): the magnetometer moves nothing but the
+    heading, neither the tilt nor the bias (a bias learned from a disturbed field would tilt the
+    estimate later); but its innovation and its weight count the tilt's uncertainty: a steep
+    field seen through an uncertain tilt is a poor heading. Clipped like the others."""
+    for i in range(6):  # S[7]: the row H P
+        S[7, i] = h0 * P[0, i] + h1 * P[1, i] + P[2, i]
+    s = h0 * S[7, 0] + h1 * S[7, 1] + S[7, 2] + r
+    innov = _clipped(y - (h0 * x[0] + h1 * x[1] + x[2]), s, diag)
+    k = S[7, 2] / s
+    x[2] += k * innov
+    for j in range(6):  # (I - k H) P (I - k H)^T + k r k^T with k nonzero in row 2 only: row and
+        v = P[2, j] - k * S[7, j]  # column 2 less k (H P), and the corner less it twice, plus s k^2
+        P[2, j] = v
+        P[j, 2] = v
+    P[2, 2] += s * k * k - k * S[7, 2]
     return innov
 
 
@@ -303,14 +332,20 @@ def _time_step(P, aux, counts, coef, t):
 
 
 @njit(**_STEP, inline="always")
-def _mean_propagation(q, b, aux, gyro, dt, bridged):
-    """The attitude over dt with the trapezoidal rate less the bias (none over a gap)."""
+def _mean_propagation(q, b, aux, coef, gyro, dt, bridged):
+    """The attitude over dt with the rate at the interval's middle less the bias (none over a
+    gap). A sample lags the rate by the sensor's group delay d (its low-pass filter), so the
+    middle of the interval before it, dt / 2 earlier, is at d - dt / 2 after the sample's instant:
+    the rate there is interpolated (extrapolated beyond d = dt / 2) from this sample and the last
+    one, w = w_k + (d / dt - 1/2) (w_k - w_k-1): the trapezoid for point samples (d = 0), this
+    sample held over the interval for d = dt / 2."""
     if bridged:
         _predict(q, 0.0, 0.0, 0.0, dt)
     else:
-        w0 = 0.5 * (gyro[0] + aux[A_GYRO3]) - b[0]
-        w1 = 0.5 * (gyro[1] + aux[A_GYRO3 + 1]) - b[1]
-        w2 = 0.5 * (gyro[2] + aux[A_GYRO3 + 2]) - b[2]
+        c = min(MAX_DELAY_SAMPLES, coef[K_GYRO_DELAY] / dt) - 0.5
+        w0 = gyro[0] + c * (gyro[0] - aux[A_GYRO3]) - b[0]
+        w1 = gyro[1] + c * (gyro[1] - aux[A_GYRO3 + 1]) - b[1]
+        w2 = gyro[2] + c * (gyro[2] - aux[A_GYRO3 + 2]) - b[2]
         _predict(q, w0, w1, w2, dt)
         aux[A_RATE2_DT] += (w0 * w0 + w1 * w1 + w2 * w2) * dt  # the rate squared over time, for its noise
     for i in range(3):
@@ -352,8 +387,8 @@ def _gravity_update(x, P, S, aux, counts, coef, diag):
     if d <= coef[K_ACCEL_GATE] and ln > 0.0:
         ax, ay = aux[A_FORCE_NED3] / ln, aux[A_FORCE_NED3 + 1] / ln
         r = coef[K_ACCEL_SIGMA] * coef[K_ACCEL_SIGMA] * (1.0 + (d / coef[K_ACCEL_GATE]) ** 2)
-        diag[2] = _scalar_update(x, P, S, 1, 1.0, ax, r, False, diag)
-        diag[3] = _scalar_update(x, P, S, 0, -1.0, ay, r, False, diag)
+        diag[2] = _scalar_update(x, P, S, 1, 1.0, ax, r, diag)
+        diag[3] = _scalar_update(x, P, S, 0, -1.0, ay, r, diag)
         counts[C_ACCEL_UPDATES] += 1
         return ACCEL_UPDATE
     counts[C_ACCEL_SKIPPED] += 1
@@ -394,7 +429,8 @@ def _heading_update(x, P, S, aux, counts, coef, diag, R, mag, du):
     r = (coef[K_MAG_SIGMA] * norm / h) ** 2 * (1.0 + dn * dn + dd * dd)  # less weight as it departs
     if y * y > CLIP_SIGMA ** 2 * (P[2, 2] + r):
         counts[C_MAG_CLIPPED] += 1  # an outlier: clipped
-    diag[4] = _scalar_update(x, P, S, 2, 1.0, y, r, True, diag)
+    tan_dip = mz / h
+    diag[4] = _heading_row_update(x, P, S, -tan_dip * mx / h, -tan_dip * my / h, y, r, diag)
     counts[C_MAG_UPDATES] += 1
     aux[A_MAG_DISTURBED_S] = 0.0
     f = min(1.0, du / REF_TAU_S)
@@ -411,7 +447,7 @@ def _rest_update(x, b, P, S, aux, counts, coef, diag):
         return 0
     r = coef[K_GYRO_NOISE] * coef[K_GYRO_NOISE] / (2.0 * REST_LP_S)
     for i in range(3):
-        _scalar_update(x, P, S, 3 + i, 1.0, aux[A_GYRO_LP3 + i] - b[i], r, False, diag)
+        _scalar_update(x, P, S, 3 + i, 1.0, aux[A_GYRO_LP3 + i] - b[i], r, diag)
     counts[C_REST_UPDATES] += 1
     return REST
 
@@ -424,8 +460,10 @@ def _fold(q, b, x, aux):
     for k in range(4):
         q[k] = n[k]
     lp = q_rotate(dq, (aux[A_FORCE_NED3], aux[A_FORCE_NED3 + 1], aux[A_FORCE_NED3 + 2]))
+    lp1 = q_rotate(dq, (aux[A_FORCE_NED_1ST3], aux[A_FORCE_NED_1ST3 + 1], aux[A_FORCE_NED_1ST3 + 2]))
     for i in range(3):
         aux[A_FORCE_NED3 + i] = lp[i]
+        aux[A_FORCE_NED_1ST3 + i] = lp1[i]
         b[i] += x[3 + i]
 
 
@@ -452,7 +490,7 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
     dt, bridged = _time_step(P, aux, counts, coef, t)
     if dt < 0.0:
         return SKIPPED
-    _mean_propagation(q, b, aux, gyro, dt, bridged)
+    _mean_propagation(q, b, aux, coef, gyro, dt, bridged)
     if aux[A_REACQUIRE] != 0.0 and tilt_ok:
         _acquire(q, P, aux, coef, accel, mag, mag_ok)  # after a gap: the board may have turned unseen
     counts[C_PREDICTED] += 1
@@ -462,10 +500,11 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
     R = _rot(q)
     _rest_detection(b, P, aux, coef, dt, gyro, accel, tilt_ok)
     if tilt_ok:  # the specific force in NED, low-passed: linear accelerations average out
-        a_f = min(1.0, dt / coef[K_ACCEL_TAU])
+        a_f = min(1.0, 2.0 * dt / coef[K_ACCEL_TAU])  # two stages of tau / 2
         f = _apply(R, accel)
         for i in range(3):
-            aux[A_FORCE_NED3 + i] += a_f * (f[i] - aux[A_FORCE_NED3 + i])
+            aux[A_FORCE_NED_1ST3 + i] += a_f * (f[i] - aux[A_FORCE_NED_1ST3 + i])
+            aux[A_FORCE_NED3 + i] += a_f * (aux[A_FORCE_NED_1ST3 + i] - aux[A_FORCE_NED3 + i])
 
     aux[A_SINCE_UPDATE_S] += dt  # the updates at most every update_period_s
     if aux[A_SINCE_UPDATE_S] < coef[K_UPDATE_PERIOD]:

@@ -317,14 +317,16 @@ class MekfSettings(FilterSettings):
     before the bias is measured), mag_recover_s (rejections this long adopt the current field),
     mag_hard_iron_gauss, update_period_s (the measurement updates run at most this often; the
     propagation on every sample: 100 Hz data is updated at every sample, BROAD's 285 Hz at every
-    third)."""
+    third), gyro_delay_s (the gyro's group delay behind its time stamps, compensated in the
+    propagation: 5.9 ms, the MPU-9250's at the firmware's default 41 Hz low-pass, datasheet
+    register map DLPF_CFG = 3; 0 for point samples, as an ideal simulation has)."""
 
     TUNABLE: ClassVar[tuple[Tunable, ...]] = MEKF_TUNABLE
     FILTER: ClassVar[str] = "mekf"
     DEFAULTS: ClassVar[str] = "the MEKF's defaults (gyro 0.01 deg/s/rtHz, accelerometer 1 deg, magnetometer 2 deg)"
 
     gyro_noise_rad_s_rt_hz: float = 0.01 * DEG
-    bias_sigma_rad_s: float = 0.05 * DEG
+    bias_sigma_rad_s: float = 0.01 * DEG
     bias_tau_s: float = 300.0
     accel_sigma_rad: float = 1.0 * DEG
     accel_gate: float = 0.1
@@ -333,7 +335,7 @@ class MekfSettings(FilterSettings):
     mag_dip_gate_rad: float = 5.0 * DEG
     rest_gyro_rad_s: float = 0.5 * DEG
     rest_accel: float = 0.03
-    accel_tau_s: float = 1.0
+    accel_tau_s: float = 2.0
     p0_attitude_rad: float = 5.0 * DEG
     p0_bias_rad_s: float = 1.0 * DEG
     declination_rad: float | None = None
@@ -343,6 +345,7 @@ class MekfSettings(FilterSettings):
     mag_hard_iron_gauss: tuple[float, float, float] = (0.0, 0.0, 0.0)
     update_period_s: float = 0.009
     gyro_rate_noise_rt_s: float = 0.0002
+    gyro_delay_s: float = 0.0059
 
     def __post_init__(self) -> None:
         value = tuple(float(v) for v in self.mag_hard_iron_gauss)
@@ -356,18 +359,21 @@ class MekfSettings(FilterSettings):
                 raise SettingsError(f"{name} must be positive and finite, not {v}")
         if self.declination_rad is not None and not abs(self.declination_rad) <= math.pi:
             raise SettingsError(f"declination must be within +-180 degrees, not {math.degrees(self.declination_rad):g}")
+        if not (math.isfinite(self.gyro_delay_s) and 0.0 <= self.gyro_delay_s <= 0.1):
+            raise SettingsError(f"gyro_delay_s must be within 0 and 0.1 s, not {self.gyro_delay_s:g}")
 
     def fixed_vector(self) -> np.ndarray:
         """p0 attitude, p0 bias, declination, gap_s, rest_time_s, mag_recover_s, hard iron (3),
-        update_period_s."""
+        update_period_s, gyro_delay_s."""
         return np.array([self.p0_attitude_rad, self.p0_bias_rad_s, self.declination_rad or 0.0, self.gap_s,
                          self.rest_time_s, self.mag_recover_s, *self.mag_hard_iron_gauss,
-                         self.update_period_s], dtype=np.float64)
+                         self.update_period_s, self.gyro_delay_s], dtype=np.float64)
 
 
 MekfSettings.SCHEMA = {
     "sensor": {"gyro_noise_deg_s_rt_hz": ("gyro_noise_rad_s_rt_hz", DEG, 1, True),
-               "rate_noise_rt_s": ("gyro_rate_noise_rt_s", 1.0, 1, False)},
+               "rate_noise_rt_s": ("gyro_rate_noise_rt_s", 1.0, 1, False),
+               "delay_s": ("gyro_delay_s", 1.0, 1, False)},
     "gyro_bias": {"sigma_deg_s": ("bias_sigma_rad_s", DEG, 1, True), "tau_s": ("bias_tau_s", 1.0, 1, True)},
     "accelerometer": {"sigma_deg": ("accel_sigma_rad", DEG, 1, True), "gate": ("accel_gate", 1.0, 1, True),
                       "tau_s": ("accel_tau_s", 1.0, 1, True)},
