@@ -5,9 +5,11 @@
 The model's constants that no sensor datasheet fixes (the low-pass of the specific force
 ``accel_tau_s``, the bias wander ``bias_sigma_rad_s``, the rate-proportional noise
 ``gyro_rate_noise_rt_s``, the field's heading noise ``mag_sigma_rad``) are chosen on a small grid
-by the mean total error over BROAD trials; the gyro's group delay is the MPU-9250 datasheet's at
-the firmware's default low-pass (5.9 ms), not fitted. The defaults a user gets are the grid point
-best on all twenty trials. That choice is scored honestly by two-fold cross-validation (the folds
+by the mean total error over BROAD trials, ties (points within TIE_DEG of the best) broken by the
+simulated `vehicle` (the sustained accelerations BROAD does not have: a car's turns and speed
+changes, 5 minutes, seed 1); the gyro's group delay is the MPU-9250 datasheet's at the firmware's
+default low-pass (5.9 ms), not fitted. The defaults a user gets are the point so chosen on all
+twenty trials. That choice is scored honestly by two-fold cross-validation (the folds
 of ``broad_comparison.py``): the procedure run on fold A picks the point that scores fold B, and
 vice versa, so every trial is scored by settings chosen without it. Beside it: VQF (9D, package
 defaults) on the same trials, and the previous defaults.
@@ -26,6 +28,7 @@ from dataclasses import replace  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from firmware_emu.cli import simulate  # noqa: E402
 from host.ahrs import mekf  # noqa: E402
 from host.ahrs.metrics import attitude_errors  # noqa: E402
 
@@ -37,6 +40,7 @@ DEG = np.pi / 180
 GRID = {"accel_tau_s": [1.0, 2.0], "bias_sigma_rad_s": [0.01 * DEG, 0.02 * DEG, 0.05 * DEG],
         "gyro_rate_noise_rt_s": [0.0002, 0.0005], "mag_sigma_rad": [1.0 * DEG, 2.0 * DEG]}
 PREVIOUS = {"accel_tau_s": 1.0, "bias_sigma_rad_s": 0.05 * DEG}  # the defaults before this choice
+TIE_DEG = 0.02  # grid points this close on BROAD's mean are told apart by the vehicle
 
 
 def main():
@@ -61,10 +65,25 @@ def main():
     grid = [dict(zip(GRID, values)) for values in itertools.product(*GRID.values())]
     table = [(point, scores(replace(base, **point))) for point in grid]
     mean = lambda s, ns: float(np.mean([s[n] for n in ns]))
-    best_all = min(table, key=lambda r: mean(r[1], names))
+    car, car_desc = simulate("vehicle", 300.0, seed=1)
+    car_model = car_desc["sensor_model"]
+    car_base = replace(base, declination_rad=np.radians(car_model["earth_field"]["declination_deg"]),
+                       mag_hard_iron_gauss=tuple(car_model["mag"]["hard_iron_gauss"]))
+    later = car.t_s - car.t_s[0] >= 30.0
+    vehicle = [attitude_errors(mekf.run(car, replace(car_base, **point)).q, car.truth_q, later).total
+               for point, _ in table]
+
+    def choose(trials):
+        best = min(mean(s, trials) for _, s in table)
+        return min((k for k, (_, s) in enumerate(table) if mean(s, trials) <= best + TIE_DEG),
+                   key=lambda k: vehicle[k])
+
+    best_all = table[choose(names)]
+    print(f"vehicle (total, deg) over the grid: {min(vehicle):.1f} to {max(vehicle):.1f}; "
+          f"at the choice {vehicle[choose(names)]:.1f}")
     held, chosen = {}, {}
     for train, test, label in ((fold_a, fold_b, "A"), (fold_b, fold_a, "B")):
-        point, s = min(table, key=lambda r: mean(r[1], train))
+        point, s = table[choose(train)]
         chosen[label] = point
         held.update({n: s[n] for n in test})
     previous = scores(replace(base, **PREVIOUS))

@@ -123,6 +123,56 @@ def _vehicle(t):
     return roll, pitch, yaw
 
 
+# The cart: accelerations lasting 2, 5, 10 and 20 s (mean 2, 1, 0.6 and 0.4 m/s^2, twice that at
+# their peak), each followed by 5 s of cruise, as long a braking and 5 s standing, then a 90-degree
+# turn in place over 6 s; 138 s in all, repeated.
+_CART = ((2.0, 4.0), (5.0, 5.0), (10.0, 6.0), (20.0, 8.0))  # (seconds of acceleration, m/s reached)
+_CART_CRUISE_S, _CART_STAND_S, _CART_TURN_S = 5.0, 5.0, 6.0
+_CART_LEG_S = np.array([2 * a + _CART_CRUISE_S + _CART_STAND_S + _CART_TURN_S for a, _ in _CART])
+_CART_PERIOD_S = float(_CART_LEG_S.sum())
+
+
+def _ramp(x):
+    """0 to 1 over x in [0, 1] with zero slope at both ends (x - sin(2 pi x) / (2 pi))."""
+    x = np.clip(x, 0.0, 1.0)
+    return x - np.sin(2 * np.pi * x) / (2 * np.pi)
+
+
+def _cart_leg(t):
+    """The leg (index), the time into it and the turns completed before it, at times t."""
+    cycles, tau = np.divmod(np.asarray(t, dtype=np.float64), _CART_PERIOD_S)
+    starts = np.concatenate(([0.0], np.cumsum(_CART_LEG_S)[:-1]))
+    leg = np.clip(np.searchsorted(starts, tau, side="right") - 1, 0, len(_CART) - 1)
+    return leg, tau - starts[leg], cycles * len(_CART) + leg
+
+
+def _cart_yaw(t):
+    leg, u, turns = _cart_leg(t)
+    accel_s = np.array([a for a, _ in _CART])[leg]
+    turning = (u - 2 * accel_s - _CART_CRUISE_S - _CART_STAND_S) / _CART_TURN_S
+    return np.radians(30.0) + np.pi / 2 * (turns + _ramp(turning))
+
+
+def _cart_velocity(t):
+    leg, u, turns = _cart_leg(t)
+    accel_s = np.array([a for a, _ in _CART])[leg]
+    top = np.array([v for _, v in _CART])[leg]
+    speed = top * (_ramp(u / accel_s) - _ramp((u - accel_s - _CART_CRUISE_S) / accel_s))
+    yaw = np.radians(30.0) + np.pi / 2 * turns  # the heading of this leg: it moves straight ahead
+    return np.stack([speed * np.cos(yaw), speed * np.sin(yaw), np.zeros_like(speed)], axis=1)
+
+
+def _cart(t):
+    """A board on a cart, nearly level (a lean of a degree), pitching a degree per m/s^2 of its
+    acceleration as a cart's springs let it."""
+    t = np.asarray(t, dtype=np.float64)
+    v0, v1 = _cart_velocity(t - _H), _cart_velocity(t + _H)
+    ahead = ((v1 - v0) / (2 * _H))[:, :2]
+    yaw = _cart_yaw(t)
+    along = ahead[:, 0] * np.cos(yaw) + ahead[:, 1] * np.sin(yaw)
+    return np.radians(0.8) + 0.0 * t, np.radians(-1.0) - np.radians(1.0) * along, yaw
+
+
 def _paused_time(t, period_s: float):
     """A time that stands still for about a fifth of every period: tau(t) with tau' =
     (1 - cos(2 pi t / P))^3 / (5/2), whose mean is 1 and which stays below 0.5 % of its mean for
@@ -163,6 +213,8 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
              _heading_wrap, default_duration_s=300.0),
     Scenario("vehicle", "a car turning, accelerating and braking", _vehicle, _vehicle_velocity,
              default_duration_s=600.0),
+    Scenario("cart", "a board on a cart: accelerations lasting 2, 5, 10 and 20 s, braking, turns "
+             "in place", _cart, _cart_velocity, default_duration_s=552.0),
     handheld(0),
 )}
 SEEDED = {"handheld": handheld}  # scenarios whose motion is drawn from the run's seed

@@ -210,6 +210,26 @@ def test_linear_acceleration_is_averaged_out_of_the_tilt():
     assert e.inclination < 0.5 * e_raw.inclination
 
 
+def test_sustained_accelerations_do_not_teach_the_bias():
+    """A board on a cart (razor-sim cart: accelerations lasting 2 to 20 s, braking, turns in
+    place; the MPU-9250's noise and a turn-on bias): the low-passed force tilts while the cart
+    speeds up, but it teaches the bias only when it looks like gravity alone, so the bias stays
+    where the rests put it and the heading holds. Taught by any force (``accel_still_dev`` 100 g),
+    the bias takes the accelerations' tilt and the heading is lost."""
+    rec, desc = simulate("cart", 276.0, seed=1)
+    model = desc["sensor_model"]
+    settings = MekfSettings(declination_rad=math.radians(model["earth_field"]["declination_deg"]),
+                            mag_hard_iron_gauss=tuple(model["mag"]["hard_iron_gauss"]))
+    later = rec.t_s - rec.t_s[0] > 30
+    est = mekf.run(rec, settings)
+    e = attitude_errors(est.q, rec.truth_q, later)
+    assert e.total < 2.5 and est.counters["accel_bias_protected"] > 0.5 * est.counters["accel_updates"], e
+    bias = np.degrees(est.bias[later] - np.array(model["gyro"]["bias"]))
+    assert np.abs(bias).max() < 0.3, np.abs(bias).max(axis=0)
+    unguarded = mekf.run(rec, replace(settings, accel_still_dev=100.0))
+    assert attitude_errors(unguarded.q, rec.truth_q, later).total > 10 * e.total
+
+
 def test_rest_sharpens_the_bias():
     """A board at rest with a gyro bias and noise: the rest detector measures the bias within
     0.02 deg/s in 10 s; without it (an accelerometer threshold of 0: never at rest; the gyro's
@@ -250,7 +270,8 @@ def test_the_tools_select_it(tmp_path):
     r = json.load(open(tmp_path / "a.json"))
     assert r["filter"] == "mekf" and r["error_deg"]["total"] < 2.0
     c = r["counters"]  # the MEKF's own counters, in a line as in the JSON
-    assert (f"updates: accelerometer {c['accel_updates']:,} ({c['accel_skipped_motion']:,} skipped in motion), "
+    assert (f"updates: accelerometer {c['accel_updates']:,} ({c['accel_skipped_motion']:,} skipped in motion, "
+            f"{c['accel_bias_protected']:,} kept from the bias), "
             f"magnetometer {c['mag_updates']:,} (rejected {c['mag_rejected_norm']:,} by norm") in proc.stdout
     assert c["accel_updates"] > 1000 and f"rest {c['rest_updates']:,}" in proc.stdout
     proc = subprocess.run(script("razor-tune") + [rec20, "--filter", "mekf", "--fitness", "broad", "--doe",

@@ -89,19 +89,20 @@ from protocol.recording import Recording
 G = 9.80665
 N_SUMS = N_ERRORS + 3
 N_DIAG = 6  # nis, degrees of freedom, innovation (accel x, accel y, heading), log det S
-COUNTERS = ("samples", "predicted", "accel_updates", "accel_skipped_motion", "mag_updates",
+COUNTERS = ("samples", "predicted", "accel_updates", "accel_skipped_motion", "accel_bias_protected", "mag_updates",
             "mag_rejected_norm", "mag_rejected_dip", "mag_innovation_clipped", "mag_references_reset",
             "rest_updates", "gyro_not_finite", "time_not_increasing", "gaps_bridged", "before_initialisation")
 _N_COUNT = len(COUNTERS)
-(C_SAMPLES, C_PREDICTED, C_ACCEL_UPDATES, C_ACCEL_SKIPPED, C_MAG_UPDATES, C_MAG_REJECTED_NORM,
+(C_SAMPLES, C_PREDICTED, C_ACCEL_UPDATES, C_ACCEL_SKIPPED, C_ACCEL_BIAS_PROTECTED, C_MAG_UPDATES, C_MAG_REJECTED_NORM,
  C_MAG_REJECTED_DIP, C_MAG_CLIPPED, C_MAG_REFERENCE_RESET, C_REST_UPDATES, C_GYRO_NOT_FINITE,
  C_TIME_NOT_INCREASING, C_GAPS_BRIDGED, C_BEFORE_INITIALISATION) = range(_N_COUNT)  # COUNTERS, by name
 
 # The coefficients (coef), by name: the tunables, then the fixed settings (``_coefficients``).
 (K_GYRO_NOISE, K_BIAS_SIGMA, K_BIAS_TAU, K_ACCEL_SIGMA, K_ACCEL_GATE, K_MAG_SIGMA, K_MAG_NORM_GATE,
  K_MAG_DIP_GATE, K_REST_GYRO, K_REST_ACCEL, K_ACCEL_TAU, K_P0_ATTITUDE, K_P0_BIAS, K_DECLINATION, K_GAP,
- K_REST_TIME, K_MAG_RECOVER, K_HARD_IRON, _, _, K_UPDATE_PERIOD, K_RATE_NOISE, K_GYRO_DELAY) = range(23)
-_N_COEF = 23
+ K_REST_TIME, K_MAG_RECOVER, K_HARD_IRON, _, _, K_UPDATE_PERIOD, K_RATE_NOISE, K_GYRO_DELAY,
+ K_STILL_DEV) = range(24)
+_N_COEF = 24
 
 # The auxiliary state (aux), by name; a name with a 3 after it is a vector of three slots.
 A_T_LAST = 0  # the last sample's time
@@ -119,11 +120,14 @@ A_FORCE_LP3 = 17  # the specific force in the body frame, low-passed for the res
 A_RATE2_DT = 20  # the integral of |w|^2 dt since the last covariance propagation
 A_REACQUIRE = 21  # 1 after a gap until the attitude is taken anew from the sensors
 A_FORCE_NED_1ST3 = 22  # the low-pass's first stage (A_FORCE_NED3 is its second)
-_N_AUX = 25
+A_STILL_S = 25  # seconds the specific force has looked like gravity alone (size g, steady)
+_N_AUX = 26
 
 REF_TAU_S = 30.0  # the reference field's norm and dip follow accepted samples this slowly
 REST_LP_S = 0.5  # low-pass time constant of the rest detector's gyro and accelerometer
 CLIP_SIGMA = 3.0  # innovations are clipped at this many standard deviations
+STILL_S = 0.5  # the specific force must have looked like gravity alone this long to teach the bias
+RESID_MAX = 1.0 * math.pi / 180  # and its direction within this of the predicted vertical
 MAX_DELAY_SAMPLES = 2.0  # the gyro delay is compensated up to this many sample periods (further is noise)
 
 _JIT = dict(cache=True, error_model="numpy")
@@ -140,6 +144,7 @@ def _coefficients(theta, fixed, coef):
     for i in range(10):
         coef[K_P0_ATTITUDE + i] = fixed[i]
     coef[K_GYRO_DELAY] = fixed[10]
+    coef[K_STILL_DEV] = fixed[11]
 
 
 @njit(**_STEP, inline="always")
@@ -252,19 +257,27 @@ def _clipped(innov, s, diag):
 
 
 @njit(**_STEP)
-def _scalar_update(x, P, S, idx, sign, y, r, diag):
-    """Measurement y of sign * x[idx] with variance r (a unit row of H), the optimal gain: x and
-    P updated, the innovation clipped (``_clipped``)."""
+def _scalar_update(x, P, S, idx, sign, y, r, bias_gain, diag):
+    """Measurement y of sign * x[idx] with variance r (a unit row of H): x and P updated, the
+    innovation clipped (``_clipped``). bias_gain False keeps the bias out of it (the gain's bias
+    rows zeroed, Joseph form since that gain is not the optimal one): a tilt measurement that may
+    be a sustained acceleration must not teach the bias, which would carry the error on after the
+    acceleration ends."""
     s = P[idx, idx] + r
     innov = _clipped(y - sign * x[idx], s, diag)
     for i in range(6):  # S[6]: the gain, S[7]: the row H P
         S[6, i] = sign * P[i, idx] / s
         S[7, i] = sign * P[idx, i]
+    if not bias_gain:
+        for i in range(3, 6):
+            S[6, i] = 0.0
     for i in range(6):
         x[i] += S[6, i] * innov
-    for i in range(6):  # P - k (h P)
+    for i in range(6):  # P - k (h P) - (h P)^T k^T + s k k^T (= P - k (h P) for the optimal gain)
         for j in range(i, 6):
             v = P[i, j] - S[6, i] * S[7, j]
+            if not bias_gain:
+                v += s * S[6, i] * S[6, j] - S[7, i] * S[6, j]
             P[i, j] = v
             P[j, i] = v
     return innov
@@ -379,17 +392,38 @@ def _rest_detection(b, P, aux, coef, dt, gyro, accel, tilt_ok):
 
 
 @njit(**_STEP, inline="always")
+def _still(aux, coef, f, dt):
+    """The clock of a specific force that looks like gravity alone: f (in NED) within
+    ``accel_still_dev`` of g in size and of its low-passed value (no acceleration, steady or
+    changing)."""
+    dev = math.sqrt((f[0] - aux[A_FORCE_NED3]) ** 2 + (f[1] - aux[A_FORCE_NED3 + 1]) ** 2
+                    + (f[2] - aux[A_FORCE_NED3 + 2]) ** 2)
+    fn = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+    if dev < coef[K_STILL_DEV] * G and abs(fn / G - 1.0) < coef[K_STILL_DEV]:
+        aux[A_STILL_S] += dt
+    else:
+        aux[A_STILL_S] = 0.0
+
+
+@njit(**_STEP, inline="always")
 def _gravity_update(x, P, S, aux, counts, coef, diag):
     """The direction of the low-passed specific force in NED as gravity's (two scalar updates):
-    noisier as its norm departs from g, skipped beyond the gate (a sustained acceleration)."""
+    noisier as its norm departs from g, skipped beyond the gate (a sustained acceleration). It
+    teaches the bias only where the force has looked like gravity alone for STILL_S (``_still``)
+    and agrees with the predicted vertical within RESID_MAX: a car's seconds-long acceleration or
+    turn tilts the low-passed force, and a bias learned from that tilt would turn the heading and
+    the tilt long after (on `vehicle`, 28 deg/s of bias about the vertical)."""
     ln = math.sqrt(aux[A_FORCE_NED3] ** 2 + aux[A_FORCE_NED3 + 1] ** 2 + aux[A_FORCE_NED3 + 2] ** 2)
     d = abs(ln / G - 1.0)
     if d <= coef[K_ACCEL_GATE] and ln > 0.0:
         ax, ay = aux[A_FORCE_NED3] / ln, aux[A_FORCE_NED3 + 1] / ln
         r = coef[K_ACCEL_SIGMA] * coef[K_ACCEL_SIGMA] * (1.0 + (d / coef[K_ACCEL_GATE]) ** 2)
-        diag[2] = _scalar_update(x, P, S, 1, 1.0, ax, r, diag)
-        diag[3] = _scalar_update(x, P, S, 0, -1.0, ay, r, diag)
+        learn = aux[A_STILL_S] >= STILL_S and ax * ax + ay * ay < RESID_MAX ** 2
+        diag[2] = _scalar_update(x, P, S, 1, 1.0, ax, r, learn, diag)
+        diag[3] = _scalar_update(x, P, S, 0, -1.0, ay, r, learn, diag)
         counts[C_ACCEL_UPDATES] += 1
+        if not learn:
+            counts[C_ACCEL_BIAS_PROTECTED] += 1
         return ACCEL_UPDATE
     counts[C_ACCEL_SKIPPED] += 1
     return 0
@@ -447,7 +481,7 @@ def _rest_update(x, b, P, S, aux, counts, coef, diag):
         return 0
     r = coef[K_GYRO_NOISE] * coef[K_GYRO_NOISE] / (2.0 * REST_LP_S)
     for i in range(3):
-        _scalar_update(x, P, S, 3 + i, 1.0, aux[A_GYRO_LP3 + i] - b[i], r, diag)
+        _scalar_update(x, P, S, 3 + i, 1.0, aux[A_GYRO_LP3 + i] - b[i], r, True, diag)
     counts[C_REST_UPDATES] += 1
     return REST
 
@@ -505,6 +539,7 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
         for i in range(3):
             aux[A_FORCE_NED_1ST3 + i] += a_f * (f[i] - aux[A_FORCE_NED_1ST3 + i])
             aux[A_FORCE_NED3 + i] += a_f * (aux[A_FORCE_NED_1ST3 + i] - aux[A_FORCE_NED3 + i])
+        _still(aux, coef, f, dt)
 
     aux[A_SINCE_UPDATE_S] += dt  # the updates at most every update_period_s
     if aux[A_SINCE_UPDATE_S] < coef[K_UPDATE_PERIOD]:
@@ -781,7 +816,8 @@ class Online(OnlineFilter):
 
 def updates_line(c: dict) -> str:
     """What the filter made of the measurements, from its counters (razor-ahrs prints it)."""
-    return (f"accelerometer {c['accel_updates']:,} ({c['accel_skipped_motion']:,} skipped in motion), "
+    return (f"accelerometer {c['accel_updates']:,} ({c['accel_skipped_motion']:,} skipped in motion, "
+            f"{c['accel_bias_protected']:,} kept from the bias), "
             f"magnetometer {c['mag_updates']:,} (rejected {c['mag_rejected_norm']:,} by norm and "
             f"{c['mag_rejected_dip']:,} by dip, {c['mag_innovation_clipped']:,} clipped, reference adopted "
             f"{c['mag_references_reset']:,} times), rest {c['rest_updates']:,}")

@@ -319,7 +319,11 @@ class MekfSettings(FilterSettings):
     propagation on every sample: 100 Hz data is updated at every sample, BROAD's 285 Hz at every
     third), gyro_delay_s (the gyro's group delay behind its time stamps, compensated in the
     propagation: 5.9 ms, the MPU-9250's at the firmware's default 41 Hz low-pass, datasheet
-    register map DLPF_CFG = 3; 0 for point samples, as an ideal simulation has)."""
+    register map DLPF_CFG = 3; 0 for point samples, as an ideal simulation has), accel_still_dev
+    (the accelerometer teaches the bias only where the specific force has stayed within this share
+    of g of g in size and of its low-passed value in NED for half a second, and its direction
+    within a degree of the predicted vertical: a sustained acceleration tilts the low-passed
+    force, and a bias learned from that tilt turns the attitude long after)."""
 
     TUNABLE: ClassVar[tuple[Tunable, ...]] = MEKF_TUNABLE
     FILTER: ClassVar[str] = "mekf"
@@ -346,6 +350,7 @@ class MekfSettings(FilterSettings):
     update_period_s: float = 0.009
     gyro_rate_noise_rt_s: float = 0.0002
     gyro_delay_s: float = 0.0059
+    accel_still_dev: float = 0.02
 
     def __post_init__(self) -> None:
         value = tuple(float(v) for v in self.mag_hard_iron_gauss)
@@ -353,7 +358,8 @@ class MekfSettings(FilterSettings):
             raise SettingsError(f"mag_hard_iron_gauss needs three values (x, y, z), got {len(value)}")
         object.__setattr__(self, "mag_hard_iron_gauss", value)
         for name in [t.field for t in MEKF_TUNABLE] + ["p0_attitude_rad", "p0_bias_rad_s", "gap_s",
-                                                       "rest_time_s", "mag_recover_s", "update_period_s"]:
+                                                       "rest_time_s", "mag_recover_s", "update_period_s",
+                                                       "accel_still_dev"]:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise SettingsError(f"{name} must be positive and finite, not {v}")
@@ -364,10 +370,10 @@ class MekfSettings(FilterSettings):
 
     def fixed_vector(self) -> np.ndarray:
         """p0 attitude, p0 bias, declination, gap_s, rest_time_s, mag_recover_s, hard iron (3),
-        update_period_s, gyro_delay_s."""
+        update_period_s, gyro_delay_s, accel_still_dev."""
         return np.array([self.p0_attitude_rad, self.p0_bias_rad_s, self.declination_rad or 0.0, self.gap_s,
                          self.rest_time_s, self.mag_recover_s, *self.mag_hard_iron_gauss,
-                         self.update_period_s, self.gyro_delay_s], dtype=np.float64)
+                         self.update_period_s, self.gyro_delay_s, self.accel_still_dev], dtype=np.float64)
 
 
 MekfSettings.SCHEMA = {
@@ -376,7 +382,8 @@ MekfSettings.SCHEMA = {
                "delay_s": ("gyro_delay_s", 1.0, 1, False)},
     "gyro_bias": {"sigma_deg_s": ("bias_sigma_rad_s", DEG, 1, True), "tau_s": ("bias_tau_s", 1.0, 1, True)},
     "accelerometer": {"sigma_deg": ("accel_sigma_rad", DEG, 1, True), "gate": ("accel_gate", 1.0, 1, True),
-                      "tau_s": ("accel_tau_s", 1.0, 1, True)},
+                      "tau_s": ("accel_tau_s", 1.0, 1, True),
+                      "still_dev": ("accel_still_dev", 1.0, 1, False)},
     "magnetometer": {"sigma_deg": ("mag_sigma_rad", DEG, 1, True), "norm_gate": ("mag_norm_gate", 1.0, 1, True),
                      "dip_gate_deg": ("mag_dip_gate_rad", DEG, 1, True),
                      "hard_iron_gauss": ("mag_hard_iron_gauss", 1.0, 3, False)},

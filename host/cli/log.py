@@ -47,7 +47,7 @@ def parser() -> argparse.ArgumentParser:
     src.add_argument("--port", help="serial port or pyserial URL (default: find the Razor on USB)")
     src.add_argument("--emulate", metavar="SCENARIO",
                      help="run the emulated board (razor-emu) as the device: stationary, thesis, "
-                          "heading-wrap, vehicle")
+                          "heading-wrap, vehicle, cart, handheld")
     dur = ap.add_mutually_exclusive_group()
     dur.add_argument("--hours", type=float, metavar="H", help="record H hours of device time")
     dur.add_argument("--minutes", type=float, metavar="M", help="record M minutes of device time")

@@ -53,7 +53,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("recording", nargs="?", metavar="REC.tlog", help="play a recording")
     ap.add_argument("--port", help="serial port or pyserial URL of a board")
     ap.add_argument("--emulate", metavar="SCENARIO",
-                    help="the emulated board, live: stationary, thesis, heading-wrap, vehicle")
+                    help="the emulated board, live: stationary, thesis, heading-wrap, vehicle, cart, handheld")
     ap.add_argument("--params", metavar="P.toml", help="filter settings (default: the thesis's design point)")
     ap.add_argument("--filter", choices=sorted(FILTERS), default="thesis", help=FILTER_HELP)
     out = ap.add_mutually_exclusive_group()
