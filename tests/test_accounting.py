@@ -114,6 +114,9 @@ def test_a_recording_ends_at_its_duration_and_what_comes_after_is_neither_record
     assert acc.gaps[-1]["samples"] == 2 and acc.gaps[-1]["end_device_s"] == pytest.approx(0.05)
     assert acc.settle(10, LinkMarks()) == 1  # 90 ms emitted too: past the end, not lost
     assert acc.lost_total == 2 and acc.after_end == 5
+    stopped = Accounting.from_state(acc.state(), duration_usec=50_000)
+    assert stopped.settle(9, LinkMarks()) == -1  # one period past the end had no sample after all
+    assert stopped.lost_total == 2 and stopped.after_end == 4  # the recording's own losses stand
     again = Accounting.from_state(acc.state(), duration_usec=50_000)
     assert again.ended and not again.add(100_000, 0, LinkMarks()) and again.lost_total == 2
 

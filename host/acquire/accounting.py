@@ -60,7 +60,7 @@ class Accounting:
     gaps_unlisted: int = 0  # this session's gaps beyond MAX_GAP_RECORDS: counted, not kept
     board_skipped: int = 0  # the board's count of stream samples its sensor skipped, unwrapped
     sensor_assigned: int = 0  # how many of them were moved to device_sensor
-    after_end: int = 0  # samples the board emitted past the recording's end: not recorded, not lost
+    after_end: int = 0  # the board's sample periods past the recording's end, to the latest seen: not recorded, not lost
     _after_usec: int | None = None  # the last of them received (device time)
     _skipped_raw: int | None = None  # its last SYS_STATUS errors_count2 (16 bits)
     _last_raw: int | None = None
@@ -199,11 +199,16 @@ class Accounting:
         difference (samples lost after the last received one leave no gap to see) goes to the
         transport causes or overflow; a negative one (gap time in which the device emitted
         nothing, e.g. its stream was off) is taken back from ``disconnected``, then overflow.
-        Once the recording is whole (``ended``), a positive difference came past its end: after_end.
-        Returns the correction."""
-        extra = emitted - self.received - self.lost_total - self.after_end
+        Once the recording is whole (``ended``), a positive difference came past its end
+        (after_end), and a negative one is first taken back from after_end (periods past the end
+        in which the board emitted nothing: its stream stopping). Returns the difference."""
+        extra = diff = emitted - self.received - self.lost_total - self.after_end
         if extra > 0 and self.ended:
             self.after_end += extra
+        elif extra < 0 and self.ended:  # periods past the end in which the board emitted nothing
+            take = min(-extra, self.after_end)
+            self.after_end -= take
+            extra += take
         elif extra > 0:
             before = self._marks
             transport = min(extra, max(0, marks.seq_lost - before.seq_lost))
@@ -216,7 +221,7 @@ class Accounting:
             self.lost[cause] -= take
             excess -= take
         self._split_device_losses()
-        return extra
+        return diff
 
     def _fit_point(self, host_usec: int, device_usec: int) -> None:
         f = self._fit

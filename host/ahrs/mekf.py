@@ -8,9 +8,10 @@ Propagation, with w = the gyro rate at the middle of the step minus b: q <- q ex
 sample lags the rate by the sensor's low-pass group delay d (``gyro_delay_s``, 5.9 ms on an
 MPU-9250 at 41 Hz), so the step's middle is interpolated from this sample and the last, w_k +
 (d / dt - 1/2) (w_k - w_k-1): the trapezoid for point samples (d = 0), the sample held over the
-step before it for d = dt / 2. (Taking the trapezoid for a filtered sensor puts the attitude half
-a sample or more behind: 0.5 degrees at 300 deg/s and 285 Hz, most of what the MEKF lost to VQF
-in inclination on BROAD's fast trials.) b is held (a gyro's bias is its turn-on value, a random constant, plus a
+step before it for d = dt / 2. (Taking the trapezoid for a filtered sensor puts the attitude
+behind the truth by the delay: 1.8 degrees at 300 deg/s for 5.9 ms; that was most of what the
+MEKF lost to VQF in inclination on BROAD's fast trials.) Summed over the steps the interpolation
+adds c dt (w_K - w_0) to the integrated rate, so it does not accumulate the gyro's noise. b is held (a gyro's bias is its turn-on value, a random constant, plus a
 slow wander: its best prediction is the estimate itself; decaying the estimate towards zero, as a
 zero-mean Gauss-Markov model would, pulls a 1 deg/s turn-on bias away from where the
 measurements put it). The error dynamics dtheta' = -R db - R n_g, db' = -db / tau + n_b (the
@@ -29,12 +30,15 @@ Measurements, each a scalar update on the 6 x 6 covariance:
 - **gravity direction**: the specific force turned into NED, R f, is low-passed there with the
   time constant ``accel_tau_s`` (as VQF does: over a few seconds the linear accelerations of a
   hand-held or pushed board average out, gravity does not; the low-passed vector turns with each
-  correction of the frame), by two first-order stages of tau / 2 (a second-order filter: a
-  back-and-forth translation at 1 Hz is attenuated 25 times where one stage of tau would do it
-  6 times, for the same mean delay). Its direction a should be u = [0, 0, -1]; a = u + u x dtheta gives
+  correction of the frame), by two first-order stages of tau / 2 (a second-order filter: at the
+  default 2 s a back-and-forth translation at 1 Hz is attenuated 40 times where one stage of tau
+  would do it 13 times, for the same mean delay). Its direction a should be u = [0, 0, -1]; a = u + u x dtheta gives
   a_x = dtheta_y and a_y = -dtheta_x (heading untouched). The noise grows with the relative
   deviation d of its norm from g, r = sigma_a^2 (1 + (d / gate)^2), and the update is skipped while
-  d > gate (a sustained acceleration).
+  d > gate (a sustained acceleration). It teaches the bias only where the force has looked like
+  gravity alone (within ``accel_still_dev`` of g in size and of its low-passed value) for STILL_S
+  and agrees with the predicted vertical within RESID_MAX; elsewhere it moves the tilt only (the
+  gain's bias rows zeroed, Joseph form).
 - **magnetic heading**: the field turned into NED, m = R m_b; its heading atan2(m_E, m_N) should
   be the declination; the residual is dtheta_z - tan(dip) dtheta_h (dtheta_h the tilt error about
   the field's horizontal direction: through a steep field a tilt error is seen as a heading error,
@@ -128,7 +132,6 @@ REST_LP_S = 0.5  # low-pass time constant of the rest detector's gyro and accele
 CLIP_SIGMA = 3.0  # innovations are clipped at this many standard deviations
 STILL_S = 0.5  # the specific force must have looked like gravity alone this long to teach the bias
 RESID_MAX = 1.0 * math.pi / 180  # and its direction within this of the predicted vertical
-MAX_DELAY_SAMPLES = 2.0  # the gyro delay is compensated up to this many sample periods (further is noise)
 
 _JIT = dict(cache=True, error_model="numpy")
 _STEP = dict(_JIT, _nrt=False, fastmath={"contract", "reassoc", "nsz", "arcp"})
@@ -186,6 +189,7 @@ def _acquire(q, P, aux, coef, accel, mag, use_mag):
         aux[A_FORCE_NED3 + i] = f[i]
         aux[A_FORCE_NED_1ST3 + i] = f[i]
     aux[A_REACQUIRE] = 0.0
+    aux[A_STILL_S] = 0.0  # the force's low-pass starts here: no history of stillness yet
 
 
 @njit(**_STEP)
@@ -284,7 +288,7 @@ def _scalar_update(x, P, S, idx, sign, y, r, bias_gain, diag):
 
 
 @njit(**_STEP)
-def _heading_row_update(x, P, S, h0, h1, y, r, diag):
+def _heading_row_update(x, P, S, h0, h1, y, r, counts, diag):
     """The field's heading as a measurement of H x with H = [h0, h1, 1, 0, 0, 0]: the heading
     error plus the share of the tilt error the field's dip turns into heading (h0, h1 =
     -tan(dip) along the field's horizontal direction). Only the gain's heading row is kept
@@ -295,7 +299,10 @@ def _heading_row_update(x, P, S, h0, h1, y, r, diag):
     for i in range(6):  # S[7]: the row H P
         S[7, i] = h0 * P[0, i] + h1 * P[1, i] + P[2, i]
     s = h0 * S[7, 0] + h1 * S[7, 1] + S[7, 2] + r
-    innov = _clipped(y - (h0 * x[0] + h1 * x[1] + x[2]), s, diag)
+    raw = y - (h0 * x[0] + h1 * x[1] + x[2])
+    if raw * raw > CLIP_SIGMA ** 2 * s:
+        counts[C_MAG_CLIPPED] += 1  # an outlier: clipped
+    innov = _clipped(raw, s, diag)
     k = S[7, 2] / s
     x[2] += k * innov
     for j in range(6):  # (I - k H) P (I - k H)^T + k r k^T with k nonzero in row 2 only: row and
@@ -339,6 +346,7 @@ def _time_step(P, aux, counts, coef, t):
         for i in range(3):
             P[i, i] += coef[K_P0_ATTITUDE] ** 2
         aux[A_REST_S] = 0.0
+        aux[A_STILL_S] = 0.0
         aux[A_REACQUIRE] = 1.0
         return dt, True
     return dt, False
@@ -355,7 +363,7 @@ def _mean_propagation(q, b, aux, coef, gyro, dt, bridged):
     if bridged:
         _predict(q, 0.0, 0.0, 0.0, dt)
     else:
-        c = min(MAX_DELAY_SAMPLES, coef[K_GYRO_DELAY] / dt) - 0.5
+        c = coef[K_GYRO_DELAY] / dt - 0.5
         w0 = gyro[0] + c * (gyro[0] - aux[A_GYRO3]) - b[0]
         w1 = gyro[1] + c * (gyro[1] - aux[A_GYRO3 + 1]) - b[1]
         w2 = gyro[2] + c * (gyro[2] - aux[A_GYRO3 + 2]) - b[2]
@@ -461,10 +469,8 @@ def _heading_update(x, P, S, aux, counts, coef, diag, R, mag, du):
         return 0
     y = wrap_pi(coef[K_DECLINATION] - math.atan2(my, mx))
     r = (coef[K_MAG_SIGMA] * norm / h) ** 2 * (1.0 + dn * dn + dd * dd)  # less weight as it departs
-    if y * y > CLIP_SIGMA ** 2 * (P[2, 2] + r):
-        counts[C_MAG_CLIPPED] += 1  # an outlier: clipped
     tan_dip = mz / h
-    diag[4] = _heading_row_update(x, P, S, -tan_dip * mx / h, -tan_dip * my / h, y, r, diag)
+    diag[4] = _heading_row_update(x, P, S, -tan_dip * mx / h, -tan_dip * my / h, y, r, counts, diag)
     counts[C_MAG_UPDATES] += 1
     aux[A_MAG_DISTURBED_S] = 0.0
     f = min(1.0, du / REF_TAU_S)
