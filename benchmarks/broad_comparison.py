@@ -62,6 +62,15 @@ def import_trials(broad_dir, folder):
     return paths, recs, {n: recording_score_mask(paths[n], recs[n]) for n in names}
 
 
+def trial_groups(broad_dir):
+    """Each BROAD trial's group (undisturbed or disturbed) by name, from its trials.json; one line
+    and an exit where the folder is not there."""
+    if not os.path.isdir(broad_dir):
+        raise SystemExit(f"no BROAD data at {broad_dir} (give --broad DIR)")
+    meta = json.load(open(os.path.join(broad_dir, "trials.json")))["trials"]
+    return {n: "disturbed" if "disturbed" in m["groups"] else "undisturbed" for n, m in meta.items()}
+
+
 def folds(names, groups):
     """Two halves: alternate trials within each group."""
     a, b = [], []
@@ -91,14 +100,11 @@ def main():
     ap.add_argument("--filters", default=",".join(FILTERS))
     ap.add_argument("--json", metavar="OUT.json")
     args = ap.parse_args()
-    if not os.path.isdir(args.broad):
-        raise SystemExit(f"no BROAD data at {args.broad} (give --broad DIR)")
-    meta = json.load(open(os.path.join(args.broad, "trials.json")))["trials"]
+    groups = trial_groups(args.broad)
 
     with tempfile.TemporaryDirectory() as tmp:
         paths, recs, masks = import_trials(args.broad, tmp)
         names = sorted(paths)
-        groups = {n: "disturbed" if "disturbed" in meta[n]["groups"] else "undisturbed" for n in names}
         total_samples = sum(len(r) for r in recs.values())
         fold_a, fold_b = folds(names, groups)
         print(f"{len(names)} BROAD trials ({sum(g == 'undisturbed' for g in groups.values())} undisturbed, "

@@ -48,13 +48,10 @@ def main():
     ap.add_argument("--broad", default=bc.DEFAULT_BROAD)
     ap.add_argument("--json", metavar="OUT.json")
     args = ap.parse_args()
-    if not os.path.isdir(args.broad):
-        raise SystemExit(f"no BROAD data at {args.broad} (give --broad DIR)")
-    meta = json.load(open(os.path.join(args.broad, "trials.json")))["trials"]
+    groups = bc.trial_groups(args.broad)
     with tempfile.TemporaryDirectory() as tmp:
         paths, recs, masks = bc.import_trials(args.broad, tmp)
     names = sorted(paths)
-    groups = {n: "disturbed" if "disturbed" in meta[n]["groups"] else "undisturbed" for n in names}
     fold_a, fold_b = bc.folds(names, groups)
 
     def scores(settings):
