@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, example, given, settings, strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_emu.board import DEFAULT_ASA, DEFAULT_SERIAL
@@ -225,6 +225,7 @@ def random_frames(draw):
 
 
 @settings(max_examples=60, deadline=None)
+@example(chunks=[b"\xfd\x00\x00\x00\x00\x00\x00\x14\x00\x00q\x9e"], index=1)  # a request itself
 @given(chunks=st.lists(st.one_of(st.binary(min_size=1, max_size=300),
                                  st.binary(min_size=1, max_size=40).map(lambda b: b"\xfd" + b),
                                  st.binary(min_size=1, max_size=40).map(lambda b: b"\xfe" + b),
@@ -241,7 +242,9 @@ def test_garbage_and_random_frames_never_stop_the_parser(chunks, index):
         bench.give(request)
     msgs = bench.run(0.3)
     answers = of_type(msgs, "PARAM_VALUE")
-    assert answers and all(m.param_index == index for m in answers)
+    # ours is answered (a random frame may be a well-formed request itself, answered too: a
+    # MAVLink 2 PARAM_REQUEST_READ of length 0 is a broadcast request for parameter 0)
+    assert any(m.param_index == index for m in answers)
     assert len(imu(msgs)) >= 29  # still streaming at 100 Hz
 
 
