@@ -128,7 +128,9 @@ def _vehicle(t):
 # turn in place over 6 s; 138 s in all, repeated.
 _CART = ((2.0, 4.0), (5.0, 5.0), (10.0, 6.0), (20.0, 8.0))  # (seconds of acceleration, m/s reached)
 _CART_CRUISE_S, _CART_STAND_S, _CART_TURN_S = 5.0, 5.0, 6.0
-_CART_LEG_S = np.array([2 * a + _CART_CRUISE_S + _CART_STAND_S + _CART_TURN_S for a, _ in _CART])
+_CART_ACCEL_S = np.array([a for a, _ in _CART])
+_CART_TOP = np.array([v for _, v in _CART])
+_CART_LEG_S = 2 * _CART_ACCEL_S + _CART_CRUISE_S + _CART_STAND_S + _CART_TURN_S
 _CART_PERIOD_S = float(_CART_LEG_S.sum())
 
 
@@ -148,15 +150,13 @@ def _cart_leg(t):
 
 def _cart_yaw(t):
     leg, u, turns = _cart_leg(t)
-    accel_s = np.array([a for a, _ in _CART])[leg]
-    turning = (u - 2 * accel_s - _CART_CRUISE_S - _CART_STAND_S) / _CART_TURN_S
+    turning = (u - 2 * _CART_ACCEL_S[leg] - _CART_CRUISE_S - _CART_STAND_S) / _CART_TURN_S
     return np.radians(30.0) + np.pi / 2 * (turns + _ramp(turning))
 
 
 def _cart_velocity(t):
     leg, u, turns = _cart_leg(t)
-    accel_s = np.array([a for a, _ in _CART])[leg]
-    top = np.array([v for _, v in _CART])[leg]
+    accel_s, top = _CART_ACCEL_S[leg], _CART_TOP[leg]
     speed = top * (_ramp(u / accel_s) - _ramp((u - accel_s - _CART_CRUISE_S) / accel_s))
     yaw = np.radians(30.0) + np.pi / 2 * turns  # the heading of this leg: it moves straight ahead
     return np.stack([speed * np.cos(yaw), speed * np.sin(yaw), np.zeros_like(speed)], axis=1)
