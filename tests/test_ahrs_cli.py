@@ -10,6 +10,7 @@ import pytest
 
 from firmware_emu.cli import simulate
 from helpers import REPO, script
+from host.ahrs import filter_named
 from host.cli.ahrs import main
 from protocol import Recording
 from protocol.recording import MAG_FIELDS
@@ -26,12 +27,12 @@ def test_program_on_a_shipped_recording(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "RMSE (deg)" in proc.stdout and "declination 5 deg from the recording" in proc.stderr
     result = json.loads(out.read_text())
-    assert result["filter"] == "thesis" and result["samples"] == 2000
+    assert result["filter"] == "mekf" and result["samples"] == 2000  # the default filter
     assert set(result["rmse_deg"]) == {"roll", "pitch", "heading", "overall"}
     assert set(result["error_deg"]) == {"total", "heading", "inclination"}
     r = result["rmse_deg"]
     assert r["overall"] == pytest.approx(math.sqrt(r["roll"] ** 2 + r["pitch"] ** 2 + r["heading"] ** 2))
-    assert r["overall"] < 1.0 and result["elapsed_s"] > 0
+    assert r["overall"] < 1.5 and result["elapsed_s"] > 0
     for name in ("attitude.png", "errors.png", "bias.png"):
         assert (tmp_path / "plots" / name).stat().st_size > 10_000
     est = np.genfromtxt(tmp_path / "est.csv", delimiter=",", names=True)
@@ -106,6 +107,7 @@ def test_params_file_is_used_and_declination_overrides(tmp_path, capsys):
                       "[filter]\ndeclination_deg = 5.0\nlatitude_deg = 45.0\n")
     assert main([THESIS_20S, "--params", str(params), "--json", str(tmp_path / "a.json")]) == 0
     a = json.loads((tmp_path / "a.json").read_text())
+    assert a["filter"] == "thesis"  # the file holds the thesis EKF's settings: no --filter needed
     assert a["settings"]["tunable"]["r_heading_deg"] == pytest.approx(2.0)
     assert a["settings"]["latitude_deg"] == pytest.approx(45.0)
     assert main([THESIS_20S, "--params", str(params), "--declination", "-30", "--json",
@@ -137,6 +139,14 @@ def test_bad_input_gets_one_line_and_exit_2(tmp_path, setup, message):
     errors = [line for line in lines if line.startswith("razor-ahrs: error:")]
     assert len(errors) == 1 and message in errors[0], proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_the_filter_is_the_one_named_else_the_parameter_file_s_else_the_mekf(tmp_path):
+    thesis = _write(tmp_path / "t.toml", b"[gyro_bias]\ngm_tau_s = [1, 1, 1]\n")
+    mekf_file = _write(tmp_path / "m.toml", b"[accelerometer]\ntau_s = 2.0\n")
+    either = _write(tmp_path / "e.toml", b"[filter]\ndeclination_deg = 5.0\n")
+    assert [filter_named(None, p) for p in (thesis, mekf_file, either, None)] == ["thesis", "mekf", "mekf", "mekf"]
+    assert filter_named("thesis", mekf_file) == "thesis" and filter_named("mekf") == "mekf"
 
 
 def _write(path, data: bytes) -> str:

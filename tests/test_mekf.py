@@ -230,6 +230,45 @@ def test_sustained_accelerations_do_not_teach_the_bias():
     assert attitude_errors(unguarded.q, rec.truth_q, later).total > 10 * e.total
 
 
+def test_a_sustained_acceleration_is_rejected_and_taken_back():
+    """A car (razor-sim vehicle: turns and speed changes lasting seconds, up to 0.8 g): the
+    low-passed force departs from its slow average, so it is rejected and the average nearer the
+    predicted vertical measured; the error is then at most three quarters of what it is with the rejection
+    switched off (accel_reject_rad 2, a chord no two unit vectors exceed). On a hand-held board's
+    motion the two averages agree and nothing is rejected. A 5 s push of 0.3 g on a still board
+    is rejected while it lasts (the tilt error half as large as without), and the force is taken
+    back once the two averages have agreed for accel_recover_s."""
+    rec, desc = simulate("vehicle", 180.0, seed=4)
+    model = desc["sensor_model"]
+    settings = MekfSettings(declination_rad=math.radians(model["earth_field"]["declination_deg"]),
+                            mag_hard_iron_gauss=tuple(model["mag"]["hard_iron_gauss"]))
+    later = rec.t_s - rec.t_s[0] > 30
+    est = mekf.run(rec, settings)
+    off = mekf.run(rec, replace(settings, accel_reject_rad=2.0))
+    e, e_off = (attitude_errors(x.q, rec.truth_q, later) for x in (est, off))
+    assert off.counters["accel_rejected"] == 0
+    assert est.counters["accel_rejected"] > 0.5 * est.counters["accel_updates"]
+    assert e.inclination < 0.75 * e_off.inclination and e.total < 0.75 * e_off.total, (e, e_off)
+
+    hand, hand_desc = simulate("handheld", 120.0, seed=4)
+    hand_model = hand_desc["sensor_model"]
+    hand_settings = replace(settings, declination_rad=math.radians(hand_model["earth_field"]["declination_deg"]),
+                            mag_hard_iron_gauss=tuple(hand_model["mag"]["hard_iron_gauss"]))
+    assert mekf.run(hand, hand_settings).counters["accel_rejected"] == 0
+
+    push = ideal_recording(angles=(0.0, 0.0, 0.3), duration_s=100.0, field=NO_DECL)
+    t = push.t_s
+    a = np.where((t > 20) & (t < 25), 3.0, 0.0)  # m/s^2, forward
+    push.accel = push.accel + np.stack([a, 0 * a, 0 * a], axis=1)
+    during = (t > 20) & (t < 30)
+    runs = [mekf.run(push[:n], s) for n, s in ((2000, S0), (6000, S0), (10000, S0),
+                                              (10000, replace(S0, accel_reject_rad=2.0)))]
+    before, by_60, by_100, unguarded = (r.counters["accel_rejected"] for r in runs)
+    assert before == 0 and by_60 > 0 and by_100 == by_60  # rejected in the push, taken back after it
+    e_push, e_unguarded = (attitude_errors(r.q, push.truth_q, during).inclination for r in runs[2:])
+    assert unguarded == 0 and e_push < 0.7 * e_unguarded, (e_push, e_unguarded)
+
+
 def test_rest_sharpens_the_bias():
     """A board at rest with a gyro bias and noise: the rest detector measures the bias within
     0.02 deg/s in 10 s; without it (an accelerometer threshold of 0: never at rest; the gyro's
@@ -271,8 +310,8 @@ def test_the_tools_select_it(tmp_path):
     assert r["filter"] == "mekf" and r["error_deg"]["total"] < 2.0
     c = r["counters"]  # the MEKF's own counters, in a line as in the JSON
     assert (f"updates: accelerometer {c['accel_updates']:,} ({c['accel_skipped_motion']:,} skipped in motion, "
-            f"{c['accel_bias_protected']:,} kept from the bias), "
-            f"magnetometer {c['mag_updates']:,} (rejected {c['mag_rejected_norm']:,} by norm") in proc.stdout
+            f"{c['accel_rejected']:,} rejected in a sustained acceleration, {c['accel_bias_protected']:,} kept "
+            f"from the bias), magnetometer {c['mag_updates']:,} (rejected {c['mag_rejected_norm']:,} by norm") in proc.stdout
     assert c["accel_updates"] > 1000 and f"rest {c['rest_updates']:,}" in proc.stdout
     proc = subprocess.run(script("razor-tune") + [rec20, "--filter", "mekf", "--fitness", "broad", "--doe",
                                                   "--pop", "8", "--gens", "2", "--out", str(tmp_path / "t")],

@@ -85,6 +85,7 @@ def test_razor_ahrs_smooth(tmp_path):
     assert r["smoothed"] is True and r["filter"] == "mekf" and r["error_deg"]["total"] < 1.0
     assert "mekf smoother filter" in proc.stdout and (tmp_path / "p" / "attitude.png").exists()
     assert len(open(tmp_path / "s.csv").read().splitlines()) == 2001  # a header and every sample
-    proc = subprocess.run(script("razor-ahrs") + [REC20, "--smooth"], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(script("razor-ahrs") + [REC20, "--filter", "thesis", "--smooth"], capture_output=True,
+                          text=True, timeout=120)
     assert proc.returncode == 2 and "--filter mekf" in proc.stderr and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1

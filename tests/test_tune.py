@@ -267,7 +267,7 @@ def sims(tmp_path_factory):
 def test_razor_tune_end_to_end(sims):
     d, (train, more, other) = sims
     out = d / "out"
-    proc = subprocess.run(script("razor-tune") + [train, "--train", more, "--doe", "--pop", "10", "--gens", "4",
+    proc = subprocess.run(script("razor-tune") + [train, "--train", more, "--filter", "thesis", "--doe", "--pop", "10", "--gens", "4",
                                                   "--seed", "5", "--validate", other, "--out", str(out)],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
@@ -320,7 +320,7 @@ def test_razor_tune_cross_validation_and_simulated_training(sims, tmp_path):
     acc = {"white_noise_m_s2_rt_hz": 0.0005, "gm_sigma_m_s2": 0.0004, "gm_tau_s": 300.0}
     noise.write_text(json.dumps({"gyro": {a: axis for a in "xyz"}, "accel": {a: acc for a in "xyz"}}))
     out = tmp_path / "cv"
-    proc = subprocess.run(script("razor-tune") + [paths[0], "--train", *paths[1:], "--cv", "3", "--simulate", "2",
+    proc = subprocess.run(script("razor-tune") + [paths[0], "--train", *paths[1:], "--filter", "thesis", "--cv", "3", "--simulate", "2",
                                                   "--noise", str(noise), "--pop", "6", "--gens", "2",
                                                   "--fitness", "broad", "--out", str(out)],
                           capture_output=True, text=True, timeout=900)
@@ -401,7 +401,7 @@ def test_razor_tune_lists_take_every_recording_after_them(capsys):
     (["--pop", "1"], "makes no sense"),
     (["--gens", "0"], "makes no sense"),
     (["--nominal", "{bad_nominal}"], "unknown key 'r_yaw_deg' in [measurement]"),
-    (["--bounds", "{bad_bounds}"], "exclude the nominal point"),
+    (["--filter", "thesis", "--bounds", "{bad_bounds}"], "exclude the nominal point"),
     (["--cv", "2"], "cross-validation needs 2 to 1 folds"),
     (["--noise", "{bad_noise}"], "not a noise model of razor-noise"),
     (["--simulate", "-1"], "give 0 to 100 runs"),

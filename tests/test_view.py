@@ -17,9 +17,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from helpers import script
 from host.acquire.emulated import EmulatorProcess
 from host.acquire.logger import Logger, LogSettings
-from host.ahrs import thesis_ekf
+from host.ahrs import mekf, thesis_ekf
 from host.ahrs.quaternion import to_euler
-from host.ahrs.settings import ThesisSettings
+from host.ahrs.settings import MekfSettings
 from host.view import scene
 from host.view.live import LiveView
 from protocol import Recording
@@ -91,8 +91,9 @@ def test_playback_logs_every_sample_as_the_filter_computed_it(thesis_rec, tmp_pa
     n = len(rec)
     for path in ESTIMATE_PATHS + ["/world/truth", "/attitude/roll/truth"]:
         assert path in data or path in static, path
-    # the board's orientation is the batch filter's output, sample by sample (float32 on disk)
-    est = thesis_ekf.run(rec, ThesisSettings(declination_rad=math.radians(5.0)))  # razor-sim's field
+    # the board's orientation is the batch filter's output (the default filter, the MEKF), sample by
+    # sample (float32 on disk)
+    est = mekf.run(rec, MekfSettings(declination_rad=math.radians(5.0)))  # razor-sim's field
     t, q_xyzw = data["/world/board"]
     assert len(t) == n
     np.testing.assert_allclose(t, rec.t_s, atol=1e-6)
@@ -135,7 +136,7 @@ def test_log_view_streams_what_it_records(tmp_path):
     manifest = json.load(open(f"{base}.json"))
     declination = manifest["emulator"]["sensor_model"]["earth_field"]["declination_deg"]
     assert f"declination {declination:g} deg" in proc.stderr  # the emulator's field, as razor-view takes it
-    est = thesis_ekf.run(rec, ThesisSettings(declination_rad=math.radians(declination)))
+    est = mekf.run(rec, MekfSettings(declination_rad=math.radians(declination)))  # the default filter
     np.testing.assert_allclose(roll[:, 0], np.degrees(to_euler(est.q)[:, 0]), atol=1e-6)
     tb, qb = data["/world/board"]
     assert 10 < len(tb) < len(rec)  # the drawing is decimated, not the filter

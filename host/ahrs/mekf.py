@@ -38,7 +38,11 @@ Measurements, each a scalar update on the 6 x 6 covariance:
   d > gate (a sustained acceleration). It teaches the bias only where the force has looked like
   gravity alone (within ``accel_still_dev`` of g in size and of its low-passed value) for STILL_S
   and agrees with the predicted vertical within RESID_MAX; elsewhere it moves the tilt only (the
-  gain's bias rows zeroed, Joseph form).
+  gain's bias rows zeroed, Joseph form). A sustained acceleration (a car's turn or speed change)
+  is told by the low-passed direction departing from a slow average of the force (five times
+  ``accel_tau_s``) by more than ``accel_reject_rad``: the low-passed force is rejected until the
+  two have agreed for ``accel_recover_s``; meanwhile the bias is kept out and the average nearer
+  the predicted vertical is measured (``_gravity_update``).
 - **magnetic heading**: the field turned into NED, m = R m_b; its heading atan2(m_E, m_N) should
   be the declination; the residual is dtheta_z - tan(dip) dtheta_h (dtheta_h the tilt error about
   the field's horizontal direction: through a steep field a tilt error is seen as a heading error,
@@ -93,11 +97,11 @@ from protocol.recording import Recording
 G = 9.80665
 N_SUMS = N_ERRORS + 3
 N_DIAG = 6  # nis, degrees of freedom, innovation (accel x, accel y, heading), log det S
-COUNTERS = ("samples", "predicted", "accel_updates", "accel_skipped_motion", "accel_bias_protected", "mag_updates",
+COUNTERS = ("samples", "predicted", "accel_updates", "accel_skipped_motion", "accel_bias_protected", "accel_rejected", "mag_updates",
             "mag_rejected_norm", "mag_rejected_dip", "mag_innovation_clipped", "mag_references_reset",
             "rest_updates", "gyro_not_finite", "time_not_increasing", "gaps_bridged", "before_initialisation")
 _N_COUNT = len(COUNTERS)
-(C_SAMPLES, C_PREDICTED, C_ACCEL_UPDATES, C_ACCEL_SKIPPED, C_ACCEL_BIAS_PROTECTED, C_MAG_UPDATES, C_MAG_REJECTED_NORM,
+(C_SAMPLES, C_PREDICTED, C_ACCEL_UPDATES, C_ACCEL_SKIPPED, C_ACCEL_BIAS_PROTECTED, C_ACCEL_REJECTED, C_MAG_UPDATES, C_MAG_REJECTED_NORM,
  C_MAG_REJECTED_DIP, C_MAG_CLIPPED, C_MAG_REFERENCE_RESET, C_REST_UPDATES, C_GYRO_NOT_FINITE,
  C_TIME_NOT_INCREASING, C_GAPS_BRIDGED, C_BEFORE_INITIALISATION) = range(_N_COUNT)  # COUNTERS, by name
 
@@ -105,8 +109,8 @@ _N_COUNT = len(COUNTERS)
 (K_GYRO_NOISE, K_BIAS_SIGMA, K_BIAS_TAU, K_ACCEL_SIGMA, K_ACCEL_GATE, K_MAG_SIGMA, K_MAG_NORM_GATE,
  K_MAG_DIP_GATE, K_REST_GYRO, K_REST_ACCEL, K_ACCEL_TAU, K_P0_ATTITUDE, K_P0_BIAS, K_DECLINATION, K_GAP,
  K_REST_TIME, K_MAG_RECOVER, K_HARD_IRON, _, _, K_UPDATE_PERIOD, K_RATE_NOISE, K_GYRO_DELAY,
- K_STILL_DEV) = range(24)
-_N_COEF = 24
+ K_STILL_DEV, K_ACCEL_REJECT, K_ACCEL_RECOVER) = range(26)
+_N_COEF = 26
 
 # The auxiliary state (aux), by name; a name with a 3 after it is a vector of three slots.
 A_T_LAST = 0  # the last sample's time
@@ -125,13 +129,18 @@ A_RATE2_DT = 20  # the integral of |w|^2 dt since the last covariance propagatio
 A_REACQUIRE = 21  # 1 after a gap until the attitude is taken anew from the sensors
 A_FORCE_NED_1ST3 = 22  # the low-pass's first stage (A_FORCE_NED3 is its second)
 A_STILL_S = 25  # seconds the specific force has looked like gravity alone (size g, steady)
-_N_AUX = 26
+A_FORCE_SLOW_1ST3 = 26  # the specific force in NED, low-passed with SLOW_TAU times tau_a (two stages)
+A_FORCE_SLOW3 = 29
+A_ACCEL_REJECTED = 32  # 1 while the low-passed force is rejected (it departs from its slow average)
+A_ACCEL_AGREED_S = 33  # seconds the two have agreed again since (the recovery clock)
+_N_AUX = 34
 
 REF_TAU_S = 30.0  # the reference field's norm and dip follow accepted samples this slowly
 REST_LP_S = 0.5  # low-pass time constant of the rest detector's gyro and accelerometer
 CLIP_SIGMA = 3.0  # innovations are clipped at this many standard deviations
 STILL_S = 0.5  # the specific force must have looked like gravity alone this long to teach the bias
 RESID_MAX = 1.0 * math.pi / 180  # and its direction within this of the predicted vertical
+SLOW_TAU = 5.0  # the slow average of the force in NED, for sustained accelerations: tau_a times this
 
 _JIT = dict(cache=True, error_model="numpy")
 _STEP = dict(_JIT, _nrt=False, fastmath={"contract", "reassoc", "nsz", "arcp"})
@@ -148,6 +157,8 @@ def _coefficients(theta, fixed, coef):
         coef[K_P0_ATTITUDE + i] = fixed[i]
     coef[K_GYRO_DELAY] = fixed[10]
     coef[K_STILL_DEV] = fixed[11]
+    coef[K_ACCEL_REJECT] = fixed[12]
+    coef[K_ACCEL_RECOVER] = fixed[13]
 
 
 @njit(**_STEP, inline="always")
@@ -188,6 +199,10 @@ def _acquire(q, P, aux, coef, accel, mag, use_mag):
         aux[A_FORCE_LP3 + i] = accel[i]
         aux[A_FORCE_NED3 + i] = f[i]
         aux[A_FORCE_NED_1ST3 + i] = f[i]
+        aux[A_FORCE_SLOW3 + i] = f[i]
+        aux[A_FORCE_SLOW_1ST3 + i] = f[i]
+    aux[A_ACCEL_REJECTED] = 0.0
+    aux[A_ACCEL_AGREED_S] = 0.0
     aux[A_REACQUIRE] = 0.0
     aux[A_STILL_S] = 0.0  # the force's low-pass starts here: no history of stillness yet
 
@@ -414,27 +429,56 @@ def _still(aux, coef, f, dt):
 
 
 @njit(**_STEP, inline="always")
-def _gravity_update(x, P, S, aux, counts, coef, diag):
+def _gravity_update(x, P, S, aux, counts, coef, diag, du):
     """The direction of the low-passed specific force in NED as gravity's (two scalar updates):
-    noisier as its norm departs from g, skipped beyond the gate (a sustained acceleration). It
-    teaches the bias only where the force has looked like gravity alone for STILL_S (``_still``)
-    and agrees with the predicted vertical within RESID_MAX: a car's seconds-long acceleration or
-    turn tilts the low-passed force, and a bias learned from that tilt would turn the heading and
-    the tilt long after (on `vehicle`, 28 deg/s of bias about the vertical)."""
+    noisier as its norm departs from g, skipped beyond the gate. It teaches the bias only where the
+    force has looked like gravity alone for STILL_S (``_still``) and agrees with the predicted
+    vertical within RESID_MAX: a car's seconds-long acceleration or turn tilts the low-passed
+    force, and a bias learned from that tilt would turn the heading and the tilt long after (on
+    `vehicle`, 28 deg/s of bias about the vertical).
+
+    A sustained acceleration: where the low-passed force's direction departs from its slow average
+    (SLOW_TAU times longer) by more than accel_reject_rad, the low-passed force is rejected until
+    the two have agreed again for accel_recover_s. While it is rejected the bias is kept out, and
+    of the two averages the one nearer the predicted vertical is the measurement: in a car's turn
+    the slow one (a few seconds of acceleration tilt the low-passed force by 10-20 degrees, their
+    slow average by 5-9), after a long push has ended the low-passed one (the slow average still
+    remembers the push). Over a few seconds a hand-held board's accelerations average out and the
+    two agree (BROAD's trials: within 4 degrees), so nothing is rejected. Both averages are in NED
+    and turn with the frame's corrections, so the test does not depend on the estimate's own tilt
+    (a residual against the predicted vertical would: the estimate follows the accelerometer and
+    so hides a slow acceleration from such a test)."""
     ln = math.sqrt(aux[A_FORCE_NED3] ** 2 + aux[A_FORCE_NED3 + 1] ** 2 + aux[A_FORCE_NED3 + 2] ** 2)
     d = abs(ln / G - 1.0)
-    if d <= coef[K_ACCEL_GATE] and ln > 0.0:
-        ax, ay = aux[A_FORCE_NED3] / ln, aux[A_FORCE_NED3 + 1] / ln
-        r = coef[K_ACCEL_SIGMA] * coef[K_ACCEL_SIGMA] * (1.0 + (d / coef[K_ACCEL_GATE]) ** 2)
-        learn = aux[A_STILL_S] >= STILL_S and ax * ax + ay * ay < RESID_MAX ** 2
-        diag[2] = _scalar_update(x, P, S, 1, 1.0, ax, r, learn, diag)
-        diag[3] = _scalar_update(x, P, S, 0, -1.0, ay, r, learn, diag)
-        counts[C_ACCEL_UPDATES] += 1
-        if not learn:
-            counts[C_ACCEL_BIAS_PROTECTED] += 1
-        return ACCEL_UPDATE
-    counts[C_ACCEL_SKIPPED] += 1
-    return 0
+    if not (d <= coef[K_ACCEL_GATE] and ln > 0.0):
+        counts[C_ACCEL_SKIPPED] += 1
+        return 0
+    ax, ay = aux[A_FORCE_NED3] / ln, aux[A_FORCE_NED3 + 1] / ln
+    learn = aux[A_STILL_S] >= STILL_S and ax * ax + ay * ay < RESID_MAX ** 2
+    ls = math.sqrt(aux[A_FORCE_SLOW3] ** 2 + aux[A_FORCE_SLOW3 + 1] ** 2 + aux[A_FORCE_SLOW3 + 2] ** 2)
+    apart = 0.0  # the chord between the two averages' directions (the angle, for small ones)
+    for i in range(3):
+        apart += (aux[A_FORCE_NED3 + i] / ln - aux[A_FORCE_SLOW3 + i] / ls) ** 2
+    if apart > coef[K_ACCEL_REJECT] ** 2:
+        aux[A_ACCEL_REJECTED] = 1.0
+        aux[A_ACCEL_AGREED_S] = 0.0
+    elif aux[A_ACCEL_REJECTED] != 0.0:
+        aux[A_ACCEL_AGREED_S] += du
+        if aux[A_ACCEL_AGREED_S] >= coef[K_ACCEL_RECOVER]:  # taken back
+            aux[A_ACCEL_REJECTED] = 0.0
+    if aux[A_ACCEL_REJECTED] != 0.0:
+        counts[C_ACCEL_REJECTED] += 1
+        learn = False
+        sx, sy = aux[A_FORCE_SLOW3] / ls, aux[A_FORCE_SLOW3 + 1] / ls
+        if sx * sx + sy * sy < ax * ax + ay * ay:  # the slow average stands in
+            ax, ay, d = sx, sy, abs(ls / G - 1.0)
+    r = coef[K_ACCEL_SIGMA] * coef[K_ACCEL_SIGMA] * (1.0 + (d / coef[K_ACCEL_GATE]) ** 2)
+    diag[2] = _scalar_update(x, P, S, 1, 1.0, ax, r, learn, diag)
+    diag[3] = _scalar_update(x, P, S, 0, -1.0, ay, r, learn, diag)
+    counts[C_ACCEL_UPDATES] += 1
+    if not learn:
+        counts[C_ACCEL_BIAS_PROTECTED] += 1
+    return ACCEL_UPDATE
 
 
 @njit(**_STEP, inline="always")
@@ -501,9 +545,13 @@ def _fold(q, b, x, aux):
         q[k] = n[k]
     lp = q_rotate(dq, (aux[A_FORCE_NED3], aux[A_FORCE_NED3 + 1], aux[A_FORCE_NED3 + 2]))
     lp1 = q_rotate(dq, (aux[A_FORCE_NED_1ST3], aux[A_FORCE_NED_1ST3 + 1], aux[A_FORCE_NED_1ST3 + 2]))
+    sl = q_rotate(dq, (aux[A_FORCE_SLOW3], aux[A_FORCE_SLOW3 + 1], aux[A_FORCE_SLOW3 + 2]))
+    sl1 = q_rotate(dq, (aux[A_FORCE_SLOW_1ST3], aux[A_FORCE_SLOW_1ST3 + 1], aux[A_FORCE_SLOW_1ST3 + 2]))
     for i in range(3):
         aux[A_FORCE_NED3 + i] = lp[i]
         aux[A_FORCE_NED_1ST3 + i] = lp1[i]
+        aux[A_FORCE_SLOW3 + i] = sl[i]
+        aux[A_FORCE_SLOW_1ST3 + i] = sl1[i]
         b[i] += x[3 + i]
 
 
@@ -541,10 +589,13 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
     _rest_detection(b, P, aux, coef, dt, gyro, accel, tilt_ok)
     if tilt_ok:  # the specific force in NED, low-passed: linear accelerations average out
         a_f = min(1.0, 2.0 * dt / coef[K_ACCEL_TAU])  # two stages of tau / 2
+        a_s = min(1.0, 2.0 * dt / (SLOW_TAU * coef[K_ACCEL_TAU]))
         f = _apply(R, accel)
         for i in range(3):
             aux[A_FORCE_NED_1ST3 + i] += a_f * (f[i] - aux[A_FORCE_NED_1ST3 + i])
             aux[A_FORCE_NED3 + i] += a_f * (aux[A_FORCE_NED_1ST3 + i] - aux[A_FORCE_NED3 + i])
+            aux[A_FORCE_SLOW_1ST3 + i] += a_s * (f[i] - aux[A_FORCE_SLOW_1ST3 + i])
+            aux[A_FORCE_SLOW3 + i] += a_s * (aux[A_FORCE_SLOW_1ST3 + i] - aux[A_FORCE_SLOW3 + i])
         _still(aux, coef, f, dt)
 
     aux[A_SINCE_UPDATE_S] += dt  # the updates at most every update_period_s
@@ -558,7 +609,7 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
         _record_update(S, P, R, du, coef)
     diag[0] = 0.0
     if tilt_ok:
-        status |= _gravity_update(x, P, S, aux, counts, coef, diag)
+        status |= _gravity_update(x, P, S, aux, counts, coef, diag, du)
     if mag_ok:
         status |= _heading_update(x, P, S, aux, counts, coef, diag, R, mag, du)
     status |= _rest_update(x, b, P, S, aux, counts, coef, diag)
@@ -823,6 +874,7 @@ class Online(OnlineFilter):
 def updates_line(c: dict) -> str:
     """What the filter made of the measurements, from its counters (razor-ahrs prints it)."""
     return (f"accelerometer {c['accel_updates']:,} ({c['accel_skipped_motion']:,} skipped in motion, "
+            f"{c['accel_rejected']:,} rejected in a sustained acceleration, "
             f"{c['accel_bias_protected']:,} kept from the bias), "
             f"magnetometer {c['mag_updates']:,} (rejected {c['mag_rejected_norm']:,} by norm and "
             f"{c['mag_rejected_dip']:,} by dip, {c['mag_innovation_clipped']:,} clipped, reference adopted "

@@ -323,7 +323,11 @@ class MekfSettings(FilterSettings):
     (the accelerometer teaches the bias only where the specific force has stayed within this share
     of g of g in size and of its low-passed value in NED for half a second, and its direction
     within a degree of the predicted vertical: a sustained acceleration tilts the low-passed
-    force, and a bias learned from that tilt turns the attitude long after)."""
+    force, and a bias learned from that tilt turns the attitude long after), accel_reject_rad and
+    accel_recover_s (a sustained acceleration: where the low-passed force's direction departs from
+    its slow average, five times accel_tau_s, by more than accel_reject_rad, it is rejected until
+    the two have agreed for accel_recover_s; meanwhile the bias is kept out and the average nearer
+    the predicted vertical is measured)."""
 
     TUNABLE: ClassVar[tuple[Tunable, ...]] = MEKF_TUNABLE
     FILTER: ClassVar[str] = "mekf"
@@ -351,6 +355,8 @@ class MekfSettings(FilterSettings):
     gyro_rate_noise_rt_s: float = 0.0002
     gyro_delay_s: float = 0.0059
     accel_still_dev: float = 0.02
+    accel_reject_rad: float = 5.0 * DEG
+    accel_recover_s: float = 8.0
 
     def __post_init__(self) -> None:
         value = tuple(float(v) for v in self.mag_hard_iron_gauss)
@@ -359,7 +365,7 @@ class MekfSettings(FilterSettings):
         object.__setattr__(self, "mag_hard_iron_gauss", value)
         for name in [t.field for t in MEKF_TUNABLE] + ["p0_attitude_rad", "p0_bias_rad_s", "gap_s",
                                                        "rest_time_s", "mag_recover_s", "update_period_s",
-                                                       "accel_still_dev"]:
+                                                       "accel_still_dev", "accel_reject_rad", "accel_recover_s"]:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise SettingsError(f"{name} must be positive and finite, not {v}")
@@ -370,10 +376,11 @@ class MekfSettings(FilterSettings):
 
     def fixed_vector(self) -> np.ndarray:
         """p0 attitude, p0 bias, declination, gap_s, rest_time_s, mag_recover_s, hard iron (3),
-        update_period_s, gyro_delay_s, accel_still_dev."""
+        update_period_s, gyro_delay_s, accel_still_dev, accel_reject_rad, accel_recover_s."""
         return np.array([self.p0_attitude_rad, self.p0_bias_rad_s, self.declination_rad or 0.0, self.gap_s,
                          self.rest_time_s, self.mag_recover_s, *self.mag_hard_iron_gauss,
-                         self.update_period_s, self.gyro_delay_s, self.accel_still_dev], dtype=np.float64)
+                         self.update_period_s, self.gyro_delay_s, self.accel_still_dev,
+                         self.accel_reject_rad, self.accel_recover_s], dtype=np.float64)
 
 
 MekfSettings.SCHEMA = {
@@ -383,7 +390,9 @@ MekfSettings.SCHEMA = {
     "gyro_bias": {"sigma_deg_s": ("bias_sigma_rad_s", DEG, 1, True), "tau_s": ("bias_tau_s", 1.0, 1, True)},
     "accelerometer": {"sigma_deg": ("accel_sigma_rad", DEG, 1, True), "gate": ("accel_gate", 1.0, 1, True),
                       "tau_s": ("accel_tau_s", 1.0, 1, True),
-                      "still_dev": ("accel_still_dev", 1.0, 1, False)},
+                      "still_dev": ("accel_still_dev", 1.0, 1, False),
+                      "reject_deg": ("accel_reject_rad", DEG, 1, False),
+                      "recover_s": ("accel_recover_s", 1.0, 1, False)},
     "magnetometer": {"sigma_deg": ("mag_sigma_rad", DEG, 1, True), "norm_gate": ("mag_norm_gate", 1.0, 1, True),
                      "dip_gate_deg": ("mag_dip_gate_rad", DEG, 1, True),
                      "hard_iron_gauss": ("mag_hard_iron_gauss", 1.0, 3, False)},

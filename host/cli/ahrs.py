@@ -1,6 +1,6 @@
 """razor-ahrs: run an attitude filter over a recording; with ground truth, its error.
 
-    razor-ahrs REC.tlog [--params P.toml] [--filter thesis] [--json OUT.json] [--plots DIR]
+    razor-ahrs REC.tlog [--params P.toml] [--filter mekf|thesis] [--json OUT.json] [--plots DIR]
                         [--estimate OUT.csv|OUT.npz] [--declination DEG] [--latitude DEG]
                         [--fit-hard-iron] [--smooth]
 
@@ -23,7 +23,7 @@ import warnings
 
 import numpy as np
 
-from host.ahrs import FILTERS
+from host.ahrs import FILTERS, filter_named
 from host.ahrs.magcal import fit_hard_iron
 from host.ahrs.metrics import attitude_errors
 from host.ahrs.quaternion import to_euler
@@ -277,8 +277,8 @@ def plot(rec: Recording, est, out: str, title: str) -> list[str]:
     return written
 
 
-FILTER_HELP = ("the attitude filter: thesis (the thesis's EKF) or mekf (a disturbance-robust multiplicative "
-               "EKF); default %(default)s")  # razor-ahrs, razor-tune and razor-view --filter
+FILTER_HELP = ("the attitude filter: mekf (a disturbance-robust multiplicative EKF) or thesis (the thesis's "
+               "EKF); default mekf, or the filter whose settings the parameter file holds")  # every --filter
 
 
 def parser() -> argparse.ArgumentParser:
@@ -286,8 +286,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("recording", metavar="REC.tlog", help="the recording to run the filter over")
     ap.add_argument("--params", metavar="P.toml",
                     help="filter settings (razor-noise's nominal.toml, razor-tune's tuned.toml); "
-                         "default: the thesis's simulation design point")
-    ap.add_argument("--filter", choices=sorted(FILTERS), default="thesis", help=FILTER_HELP)
+                         "default: the filter's defaults")
+    ap.add_argument("--filter", choices=sorted(FILTERS), help=FILTER_HELP)
     ap.add_argument("--json", metavar="OUT.json", help="write the results as JSON")
     ap.add_argument("--plots", metavar="DIR", help="write attitude.png, errors.png and bias.png")
     ap.add_argument("--estimate", metavar="OUT", help="write the per-sample estimate (.csv or .npz)")
@@ -305,8 +305,9 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
-    module = FILTERS[args.filter]
     try:
+        args.filter = filter_named(args.filter, args.params)
+        module = FILTERS[args.filter]
         if args.smooth and args.filter != "mekf":
             raise RazorError(f"--smooth: the smoother is the MEKF's, not the {args.filter} filter's; "
                              "add --filter mekf")

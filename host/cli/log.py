@@ -64,7 +64,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--view", action="store_true",
                     help="also stream to the rerun viewer while logging (as razor-view does)")
     ap.add_argument("--params", metavar="P.toml", help="with --view: the filter's settings")
-    ap.add_argument("--filter", default="thesis", help="with --view: the filter (default thesis)")
+    ap.add_argument("--filter", help="with --view: the filter, mekf or thesis (default mekf, or the filter "
+                                      "whose settings --params holds)")
     ap.add_argument("--fsync-interval", type=float, default=5.0, metavar="S",
                     help="force data to disk at least this often (default 5 s)")
     return ap
@@ -156,15 +157,16 @@ def _params(args) -> tuple:
 
 def start_view(args, base: str, emulator):
     """razor-view's live display as the logger's observer (imported only with --view)."""
-    from host.ahrs import FILTERS
+    from host.ahrs import FILTERS, filter_named
     from host.cli.ahrs import Site, emulator_site, filter_settings
     from host.view import scene
     from host.view.live import LiveView
     from host.view.sink import open_sink
 
-    if args.filter not in FILTERS:
-        raise RazorError(f"--filter {args.filter}: not one of {', '.join(sorted(FILTERS))}")
-    module = FILTERS[args.filter]
+    name = filter_named(args.filter, args.params)
+    if name not in FILTERS:
+        raise RazorError(f"--filter {name}: not one of {', '.join(sorted(FILTERS))}")
+    module = FILTERS[name]
     note = lambda text: print(f"{PROG}: note: {text}", file=sys.stderr)
     fs = filter_settings(module, args.params, None,
                          emulator_site(emulator.stats()) if emulator else Site(), note,
@@ -209,7 +211,7 @@ def main(argv=None) -> int:
         else:
             port, serial_number = find_razor()
             resolve = resolver(serial_number)
-        if (args.params or args.filter != "thesis") and not args.view:
+        if (args.params or args.filter) and not args.view:
             raise RazorError("--params and --filter are for --view")
         view = start_view(args, base, emulator) if args.view else None
     except RazorError as exc:

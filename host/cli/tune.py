@@ -3,7 +3,7 @@ data the search never saw.
 
     razor-tune REC.tlog [--train MORE.tlog ...] [--nominal nominal.toml] [--noise noise.json]
                [--simulate [N]] [--cv K] [--validate OTHER.tlog ...] [--doe [fractional|full]]
-               [--pop 50] [--gens 20] [--seed N] [--filter thesis] [--fitness rmse|broad|nis]
+               [--pop 50] [--gens 20] [--seed N] [--filter mekf|thesis] [--fitness rmse|broad|nis]
                [--reference truth|smoothed|smoother] [--worst-share 0.5] --out DIR
 
 Writes DIR/tuned.toml, the recommendation for razor-ahrs --params (the tuned set when it beats the
@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from host.ahrs import FILTERS
+from host.ahrs import FILTERS, filter_named
 from host.ahrs.settings import read_toml, settings_toml
 from host.cli.ahrs import FILTER_HELP, load_recording, recording_score_mask, recording_site, with_site
 from host.cli.helptext import doc_parser
@@ -88,7 +88,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--gens", type=int, default=20, metavar="N",
                     help="the GA's generations (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="random seed of the GA and of --simulate (default %(default)s)")
-    ap.add_argument("--filter", choices=sorted(FILTERS), default="thesis", help=FILTER_HELP)
+    ap.add_argument("--filter", choices=sorted(FILTERS), help=FILTER_HELP)
     ap.add_argument("--fitness", choices=OBJECTIVES, default="rmse",
                     help="rmse: the thesis's overall error; broad: BROAD's total error; nis: the "
                          "innovations' likelihood (no reference needed)")
@@ -305,10 +305,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.recording is None:
         ap.error(missing_recording(args))
-    module = FILTERS[args.filter]
     start = time.perf_counter()
     fitness = None
     try:
+        args.filter = filter_named(args.filter, args.nominal)
+        module = FILTERS[args.filter]
         if args.pop < 4 or args.gens < 1:
             raise TuningError(f"--pop {args.pop} --gens {args.gens} makes no sense: use a population "
                               "of at least 4 and at least 1 generation")

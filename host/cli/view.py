@@ -30,7 +30,7 @@ from host.acquire.emulated import EmulatorProcess
 from host.acquire.link import LinkError
 from host.acquire.session import HandshakeError
 from host.acquire.stream import LiveStream
-from host.ahrs import FILTERS
+from host.ahrs import FILTERS, filter_named
 from host.cli.ahrs import FILTER_HELP, Site, emulator_site, load_recording, recording_site, with_site
 from host.cli.helptext import doc_parser
 from host.view import scene
@@ -54,8 +54,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--port", help="serial port or pyserial URL of a board")
     ap.add_argument("--emulate", metavar="SCENARIO",
                     help="the emulated board, live: stationary, thesis, heading-wrap, vehicle, cart, handheld")
-    ap.add_argument("--params", metavar="P.toml", help="filter settings (default: the thesis's design point)")
-    ap.add_argument("--filter", choices=sorted(FILTERS), default="thesis", help=FILTER_HELP)
+    ap.add_argument("--params", metavar="P.toml", help="filter settings (default: the filter's defaults)")
+    ap.add_argument("--filter", choices=sorted(FILTERS), help=FILTER_HELP)
     out = ap.add_mutually_exclusive_group()
     out.add_argument("--save", metavar="OUT.rrd", help="write an .rrd instead of opening a viewer")
     out.add_argument("--serve", action="store_true", help="serve the web viewer on localhost")
@@ -300,9 +300,10 @@ def live(args, module, settings) -> int:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
-    module = FILTERS[args.filter]
     try:
         _check_args(args)
+        args.filter = filter_named(args.filter, args.params)
+        module = FILTERS[args.filter]
         # read now (a bad file stops before any source opens); with the source's site once it is open
         settings = module.read_settings(args.params) if args.params else module.Settings()
         return play(args, module, settings) if args.recording else live(args, module, settings)
