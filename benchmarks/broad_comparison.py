@@ -107,8 +107,8 @@ def main():
         names = sorted(paths)
         total_samples = sum(len(r) for r in recs.values())
         fold_a, fold_b = folds(names, groups)
-        print(f"{len(names)} BROAD trials ({sum(g == 'undisturbed' for g in groups.values())} undisturbed, "
-              f"{sum(g == 'disturbed' for g in groups.values())} disturbed), {total_samples:,} samples; "
+        print(f"{len(names)} BROAD trials ({sum(groups[n] == 'undisturbed' for n in names)} undisturbed, "
+              f"{sum(groups[n] == 'disturbed' for n in names)} disturbed), {total_samples:,} samples; "
               f"folds: A = {', '.join(n[:2] for n in fold_a)}; B = {', '.join(n[:2] for n in fold_b)}",
               flush=True)
 
