@@ -4,7 +4,7 @@ with ``rr.log`` (as a MAVProxy-style ground station handles each message as it c
 
     python benchmarks/view_speed.py [--seconds 20] [--repeat 3]
 
-Playback: the filter over the whole recording, then every entity logged in columns
+Playback: the filter (razor-view's default, the MEKF) over the whole recording, then every entity logged in columns
 (``send_columns``) to an .rrd; the alternative logs the same entities one sample at a time.
 Live: the emulated board behind its pty at real time, our LiveStream feeding either our LiveView
 (a worker thread, the filter on every sample, blocks of samples logged in columns, the 3D board
@@ -31,7 +31,9 @@ import rerun as rr  # noqa: E402
 from firmware_emu.cli import simulate  # noqa: E402
 from host.acquire.emulated import EmulatorProcess  # noqa: E402
 from host.acquire.stream import LiveStream  # noqa: E402
-from host.ahrs import thesis_ekf  # noqa: E402
+from host.ahrs import DEFAULT_FILTER, FILTERS  # noqa: E402
+
+FILTER = FILTERS[DEFAULT_FILTER]  # what razor-view runs without --filter: the MEKF
 from host.ahrs.quaternion import to_euler  # noqa: E402
 from host.view import scene  # noqa: E402
 from host.view.live import LiveView  # noqa: E402
@@ -67,7 +69,7 @@ def playback(tmp, rate_hz, naive):
     mag = rec.mag
     out = {}
     t0 = time.perf_counter()
-    est = thesis_ekf.run(rec)
+    est = FILTER.run(rec)
     s = stream_to(os.path.join(tmp, "cols.rrd"), live=False)
     scene.setup(s, truth=True)
     scene.log_block(s, scene.Block(rec.t_s, rec.gyro, rec.accel, mag, rec.fresh(MAG_FIELDS), est.q,
@@ -77,7 +79,7 @@ def playback(tmp, rate_hz, naive):
     s.disconnect()
     if naive:
         t0 = time.perf_counter()
-        est = thesis_ekf.run(rec)
+        est = FILTER.run(rec)
         s = stream_to(os.path.join(tmp, "naive.rrd"), live=False)
         scene.setup(s, truth=True)
         fresh = rec.fresh(MAG_FIELDS)
@@ -94,7 +96,7 @@ class PerSampleView:
     """The alternative live consumer: filter and rr.log on the link's thread, sample by sample."""
 
     def __init__(self, s):
-        self.s, self.filter, self.lat, self.processed = s, thesis_ekf.Online(), [], 0
+        self.s, self.filter, self.lat, self.processed = s, FILTER.Online(), [], 0
 
     def sample(self, msg, host_usec):
         t = time.perf_counter()
@@ -116,7 +118,7 @@ def live(tmp, rate_hz, seconds, kind):
     try:
         s = stream_to(os.path.join(tmp, f"live-{kind}.rrd"), live=True)
         scene.setup(s, truth=False)
-        view = LiveView(s, thesis_ekf.Online) if kind == "ours" else PerSampleView(s)
+        view = LiveView(s, FILTER.Online) if kind == "ours" else PerSampleView(s)
         stream = LiveStream(emulator.port, view, params=(("IMU_ODR_HZ", float(rate_hz)),))
         if kind == "ours":
             view.health = stream.health
@@ -148,8 +150,8 @@ def main():
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
-    thesis_ekf.compile_seconds("run")
-    thesis_ekf.compile_seconds("step")
+    FILTER.compile_seconds("run")
+    FILTER.compile_seconds("step")
     with tempfile.TemporaryDirectory() as tmp:
         print("playback of a 10-minute recording (filter + logging to .rrd), median of "
               f"{args.repeat}:")

@@ -125,6 +125,7 @@ def test_params_file_is_used_and_declination_overrides(tmp_path, capsys):
     (lambda d: [THESIS_20S, "--params", _write(d / "p.toml", b"[gyro_bias]\ngm_tau_s = [1, 1, 1]\n")],
      "missing key 'r_roll_deg' in [measurement]"),
     (lambda d: [THESIS_20S, "--params", _write(d / "p.toml", b"[gyro_bias\n")], "not valid TOML"),
+    (lambda d: [THESIS_20S, "--params", _write(d / "p.toml", b"\xff\xfe[filter]\n")], "not a text file"),
     (lambda d: [THESIS_20S, "--params", str(d / "none.toml")], "cannot read"),
     (lambda d: [THESIS_20S, "--json", str(d / "no" / "such" / "r.json")], "folder does not exist"),
     (lambda d: [THESIS_20S, "--estimate", str(d / "e.txt")], "name it .csv or .npz"),

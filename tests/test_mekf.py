@@ -1,5 +1,5 @@
 """The MEKF (host/ahrs/mekf.py): its entry points agree, noise-free sensors as the oracle, no
-singular attitude, disturbances handled, and its settings; the tools select it with --filter."""
+singular attitude, disturbances handled, and its settings; the tools run it by default."""
 
 import json
 import math
@@ -236,7 +236,7 @@ def test_a_sustained_acceleration_is_rejected_and_taken_back():
     predicted vertical measured; the error is then at most three quarters of what it is with the rejection
     switched off (accel_reject_rad 2, a chord no two unit vectors exceed). On a hand-held board's
     motion the two averages agree and nothing is rejected. A 5 s push of 0.3 g on a still board
-    is rejected while it lasts (the tilt error half as large as without), and the force is taken
+    is rejected while it lasts (the tilt error under 0.7 of what it is without), and the force is taken
     back once the two averages have agreed for accel_recover_s."""
     rec, desc = simulate("vehicle", 180.0, seed=4)
     model = desc["sensor_model"]

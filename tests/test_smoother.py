@@ -87,5 +87,5 @@ def test_razor_ahrs_smooth(tmp_path):
     assert len(open(tmp_path / "s.csv").read().splitlines()) == 2001  # a header and every sample
     proc = subprocess.run(script("razor-ahrs") + [REC20, "--filter", "thesis", "--smooth"], capture_output=True,
                           text=True, timeout=120)
-    assert proc.returncode == 2 and "--filter mekf" in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.returncode == 2 and "the smoother is the MEKF's" in proc.stderr and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1

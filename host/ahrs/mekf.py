@@ -444,7 +444,8 @@ def _gravity_update(x, P, S, aux, counts, coef, diag, du):
     the slow one (a few seconds of acceleration tilt the low-passed force by 10-20 degrees, their
     slow average by 5-9), after a long push has ended the low-passed one (the slow average still
     remembers the push). Over a few seconds a hand-held board's accelerations average out and the
-    two agree (BROAD's trials: within 4 degrees), so nothing is rejected. Both averages are in NED
+    two agree (BROAD's trials: within 4 degrees), so nothing is rejected. The test, and the
+    recovery clock, run only where the low-passed force passes the norm gate. Both averages are in NED
     and turn with the frame's corrections, so the test does not depend on the estimate's own tilt
     (a residual against the predicted vertical would: the estimate follows the accelerometer and
     so hides a slow acceleration from such a test)."""
@@ -459,7 +460,7 @@ def _gravity_update(x, P, S, aux, counts, coef, diag, du):
     apart = 0.0  # the chord between the two averages' directions (the angle, for small ones)
     for i in range(3):
         apart += (aux[A_FORCE_NED3 + i] / ln - aux[A_FORCE_SLOW3 + i] / ls) ** 2
-    if apart > coef[K_ACCEL_REJECT] ** 2:
+    if not apart <= coef[K_ACCEL_REJECT] ** 2:  # (a slow average of norm 0 gives NaN: rejected)
         aux[A_ACCEL_REJECTED] = 1.0
         aux[A_ACCEL_AGREED_S] = 0.0
     elif aux[A_ACCEL_REJECTED] != 0.0:

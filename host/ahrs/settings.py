@@ -246,6 +246,8 @@ def read_toml(path) -> dict:
         raise SettingsError(f"cannot read {path}: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise SettingsError(f"{path}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise SettingsError(f"{path}: not a text file (TOML is UTF-8 text)") from None
 
 
 def read_settings(path, cls=None) -> FilterSettings:

@@ -108,7 +108,7 @@ def load_recording(path: str, prog: str) -> Recording:
 
 def filter_settings(module, params_path: str | None, declination_deg: float | None,
                     site: Site, note, where: str = "the recording"):
-    """The filter's settings: the parameter file, else the default design point. The declination
+    """The filter's settings: the parameter file, else the filter's defaults. The declination
     and the hard iron, constants of a place and a board and not of the filter: the command line's
     declination, else the recording's own (its ``site``), else the parameter file's; each choice
     that overrides or assumes one says so in one line (declination still None: not given, heading
@@ -293,7 +293,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--estimate", metavar="OUT", help="write the per-sample estimate (.csv or .npz)")
     ap.add_argument("--declination", type=float, metavar="DEG",
                     help="magnetic declination, degrees east of true north")
-    ap.add_argument("--latitude", type=float, metavar="DEG", help="compensate the Earth's rotation")
+    ap.add_argument("--latitude", type=float, metavar="DEG",
+                    help="compensate the Earth's rotation (the thesis EKF: with --filter thesis)")
     ap.add_argument("--fit-hard-iron", action="store_true",
                     help="fit the magnetometer's hard-iron offset to this recording's turns")
     ap.add_argument("--smooth", action="store_true",
@@ -309,8 +310,10 @@ def main(argv=None) -> int:
         args.filter = filter_named(args.filter, args.params)
         module = FILTERS[args.filter]
         if args.smooth and args.filter != "mekf":
-            raise RazorError(f"--smooth: the smoother is the MEKF's, not the {args.filter} filter's; "
-                             "add --filter mekf")
+            given = (f"{args.params} holds the {args.filter} filter's settings" if args.params
+                     else f"--filter {args.filter}")
+            raise RazorError(f"--smooth: the smoother is the MEKF's, and {given}; run it with the MEKF's "
+                             "settings, or without --smooth")
         for path, what in ((args.json, "JSON"), (args.estimate, "estimate")):
             if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
                 raise RazorError(f"cannot write the {what} to {path}: its folder does not exist")
@@ -328,7 +331,8 @@ def main(argv=None) -> int:
         changes = {}
         if args.latitude is not None:
             if not hasattr(settings, "latitude_rad"):
-                raise RazorError(f"--latitude: the {args.filter} filter has no Earth-rate compensation")
+                raise RazorError(f"--latitude: the {args.filter} filter has no Earth-rate compensation (the thesis "
+                                 "EKF has: add --filter thesis)")
             changes["latitude_rad"] = math.radians(args.latitude)
         if args.fit_hard_iron:
             fit = fit_hard_iron(rec)

@@ -111,7 +111,8 @@ class SearchSpace:
         by_name = {t.name: i for i, t in enumerate(TUNABLE)}
         for name, pair in bounds.items():
             if name not in by_name:
-                raise TuningError(f"unknown parameter {name!r} in the bounds (known: {', '.join(by_name)})")
+                raise TuningError(f"unknown parameter {name!r} in the bounds (known: {', '.join(by_name)}; "
+                                  "the other filter's bounds need its --filter)")
             if (not isinstance(pair, (list, tuple)) or len(pair) != 2
                     or not all(isinstance(v, (int, float)) and v > 0 for v in pair) or pair[0] > pair[1]):
                 raise TuningError(f"the bounds of {name} must be [low, high] with 0 < low <= high, not {pair!r}")
