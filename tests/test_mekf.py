@@ -210,17 +210,23 @@ def test_linear_acceleration_is_averaged_out_of_the_tilt():
     assert e.inclination < 0.5 * e_raw.inclination
 
 
+def _simulated(scenario, duration_s, seed):
+    """razor-sim's recording, the MEKF's defaults with its site (declination, hard iron), its
+    sensor model, and the samples after the first 30 s."""
+    rec, desc = simulate(scenario, duration_s, seed=seed)
+    model = desc["sensor_model"]
+    settings = MekfSettings(declination_rad=math.radians(model["earth_field"]["declination_deg"]),
+                            mag_hard_iron_gauss=tuple(model["mag"]["hard_iron_gauss"]))
+    return rec, settings, model, rec.t_s - rec.t_s[0] > 30
+
+
 def test_sustained_accelerations_do_not_teach_the_bias():
     """A board on a cart (razor-sim cart: accelerations lasting 2 to 20 s, braking, turns in
     place; the MPU-9250's noise and a turn-on bias): the low-passed force tilts while the cart
     speeds up, but it teaches the bias only when it looks like gravity alone, so the bias stays
     where the rests put it and the heading holds. Taught by any force (``accel_still_dev`` 100 g),
     the bias takes the accelerations' tilt and the heading is lost."""
-    rec, desc = simulate("cart", 276.0, seed=1)
-    model = desc["sensor_model"]
-    settings = MekfSettings(declination_rad=math.radians(model["earth_field"]["declination_deg"]),
-                            mag_hard_iron_gauss=tuple(model["mag"]["hard_iron_gauss"]))
-    later = rec.t_s - rec.t_s[0] > 30
+    rec, settings, model, later = _simulated("cart", 276.0, 1)
     est = mekf.run(rec, settings)
     e = attitude_errors(est.q, rec.truth_q, later)
     assert e.total < 2.5 and est.counters["accel_bias_protected"] > 0.5 * est.counters["accel_updates"], e
@@ -238,11 +244,7 @@ def test_a_sustained_acceleration_is_rejected_and_taken_back():
     motion the two averages agree and nothing is rejected. A 5 s push of 0.3 g on a still board
     is rejected while it lasts (the tilt error under 0.7 of what it is without), and the force is taken
     back once the two averages have agreed for accel_recover_s."""
-    rec, desc = simulate("vehicle", 180.0, seed=4)
-    model = desc["sensor_model"]
-    settings = MekfSettings(declination_rad=math.radians(model["earth_field"]["declination_deg"]),
-                            mag_hard_iron_gauss=tuple(model["mag"]["hard_iron_gauss"]))
-    later = rec.t_s - rec.t_s[0] > 30
+    rec, settings, _, later = _simulated("vehicle", 180.0, 4)
     est = mekf.run(rec, settings)
     off = mekf.run(rec, replace(settings, accel_reject_rad=2.0))
     e, e_off = (attitude_errors(x.q, rec.truth_q, later) for x in (est, off))
@@ -250,10 +252,7 @@ def test_a_sustained_acceleration_is_rejected_and_taken_back():
     assert est.counters["accel_rejected"] > 0.5 * est.counters["accel_updates"]
     assert e.inclination < 0.75 * e_off.inclination and e.total < 0.75 * e_off.total, (e, e_off)
 
-    hand, hand_desc = simulate("handheld", 120.0, seed=4)
-    hand_model = hand_desc["sensor_model"]
-    hand_settings = replace(settings, declination_rad=math.radians(hand_model["earth_field"]["declination_deg"]),
-                            mag_hard_iron_gauss=tuple(hand_model["mag"]["hard_iron_gauss"]))
+    hand, hand_settings, _, _ = _simulated("handheld", 120.0, 4)
     assert mekf.run(hand, hand_settings).counters["accel_rejected"] == 0
 
     push = ideal_recording(angles=(0.0, 0.0, 0.3), duration_s=100.0, field=NO_DECL)
