@@ -32,12 +32,12 @@ from firmware_emu.cli import simulate  # noqa: E402
 from host.acquire.emulated import EmulatorProcess  # noqa: E402
 from host.acquire.stream import LiveStream  # noqa: E402
 from host.ahrs import DEFAULT_FILTER, FILTERS  # noqa: E402
-
-FILTER = FILTERS[DEFAULT_FILTER]  # what razor-view runs without --filter: the MEKF
 from host.ahrs.quaternion import to_euler  # noqa: E402
 from host.view import scene  # noqa: E402
 from host.view.live import LiveView  # noqa: E402
 from protocol.recording import MAG_FIELDS  # noqa: E402
+
+FILTER = FILTERS[DEFAULT_FILTER]  # what razor-view runs without --filter: the MEKF
 
 
 def stream_to(path, live):

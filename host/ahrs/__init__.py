@@ -27,14 +27,11 @@ def filter_named(name: str | None, params_path: str | None = None) -> str:
         return name
     if params_path:
         doc = read_toml(params_path)
-        for keys_too in (True, False):  # a file with a wrong key still shows whose it is by its sections
-
-            def fits(schema):
-                return all(section in schema and not (keys_too and isinstance(keys, dict)
-                                                      and not set(keys) <= set(schema[section]))
-                           for section, keys in doc.items())
-
-            matching = [n for n, module in FILTERS.items() if fits(module.Settings.SCHEMA)]
+        schemas = {n: module.Settings.SCHEMA for n, module in FILTERS.items()}
+        by_sections = [n for n, sc in schemas.items() if all(section in sc for section in doc)]
+        by_keys = [n for n in by_sections if all(not isinstance(keys, dict) or set(keys) <= set(schemas[n][section])
+                                                  for section, keys in doc.items())]
+        for matching in (by_keys, by_sections):  # a file with a wrong key still shows whose it is by its sections
             if len(matching) == 1:
                 return matching[0]
     return DEFAULT_FILTER

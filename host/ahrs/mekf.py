@@ -415,6 +415,15 @@ def _rest_detection(b, P, aux, coef, dt, gyro, accel, tilt_ok):
 
 
 @njit(**_STEP, inline="always")
+def _low_pass2(aux, first, second, a, f):
+    """Two first-order stages (gain a each, a = 2 dt / tau: tau / 2 apiece) of the vector f, at the
+    aux slots first and second."""
+    for i in range(3):
+        aux[first + i] += a * (f[i] - aux[first + i])
+        aux[second + i] += a * (aux[first + i] - aux[second + i])
+
+
+@njit(**_STEP, inline="always")
 def _still(aux, coef, f, dt):
     """The clock of a specific force that looks like gravity alone: f (in NED) within
     ``accel_still_dev`` of g in size and of its low-passed value (no acceleration, steady or
@@ -544,15 +553,11 @@ def _fold(q, b, x, aux):
     n = q_normalise(q_mul(dq, (q[0], q[1], q[2], q[3])))
     for k in range(4):
         q[k] = n[k]
-    lp = q_rotate(dq, (aux[A_FORCE_NED3], aux[A_FORCE_NED3 + 1], aux[A_FORCE_NED3 + 2]))
-    lp1 = q_rotate(dq, (aux[A_FORCE_NED_1ST3], aux[A_FORCE_NED_1ST3 + 1], aux[A_FORCE_NED_1ST3 + 2]))
-    sl = q_rotate(dq, (aux[A_FORCE_SLOW3], aux[A_FORCE_SLOW3 + 1], aux[A_FORCE_SLOW3 + 2]))
-    sl1 = q_rotate(dq, (aux[A_FORCE_SLOW_1ST3], aux[A_FORCE_SLOW_1ST3 + 1], aux[A_FORCE_SLOW_1ST3 + 2]))
+    for at in (A_FORCE_NED3, A_FORCE_NED_1ST3, A_FORCE_SLOW3, A_FORCE_SLOW_1ST3):
+        v = q_rotate(dq, (aux[at], aux[at + 1], aux[at + 2]))
+        for i in range(3):
+            aux[at + i] = v[i]
     for i in range(3):
-        aux[A_FORCE_NED3 + i] = lp[i]
-        aux[A_FORCE_NED_1ST3 + i] = lp1[i]
-        aux[A_FORCE_SLOW3 + i] = sl[i]
-        aux[A_FORCE_SLOW_1ST3 + i] = sl1[i]
         b[i] += x[3 + i]
 
 
@@ -589,14 +594,9 @@ def _step(q, b, P, x, S, aux, counts, coef, diag, t, gyro, accel, mag, tilt_ok, 
     R = _rot(q)
     _rest_detection(b, P, aux, coef, dt, gyro, accel, tilt_ok)
     if tilt_ok:  # the specific force in NED, low-passed: linear accelerations average out
-        a_f = min(1.0, 2.0 * dt / coef[K_ACCEL_TAU])  # two stages of tau / 2
-        a_s = min(1.0, 2.0 * dt / (SLOW_TAU * coef[K_ACCEL_TAU]))
         f = _apply(R, accel)
-        for i in range(3):
-            aux[A_FORCE_NED_1ST3 + i] += a_f * (f[i] - aux[A_FORCE_NED_1ST3 + i])
-            aux[A_FORCE_NED3 + i] += a_f * (aux[A_FORCE_NED_1ST3 + i] - aux[A_FORCE_NED3 + i])
-            aux[A_FORCE_SLOW_1ST3 + i] += a_s * (f[i] - aux[A_FORCE_SLOW_1ST3 + i])
-            aux[A_FORCE_SLOW3 + i] += a_s * (aux[A_FORCE_SLOW_1ST3 + i] - aux[A_FORCE_SLOW3 + i])
+        _low_pass2(aux, A_FORCE_NED_1ST3, A_FORCE_NED3, min(1.0, 2.0 * dt / coef[K_ACCEL_TAU]), f)
+        _low_pass2(aux, A_FORCE_SLOW_1ST3, A_FORCE_SLOW3, min(1.0, 2.0 * dt / (SLOW_TAU * coef[K_ACCEL_TAU])), f)
         _still(aux, coef, f, dt)
 
     aux[A_SINCE_UPDATE_S] += dt  # the updates at most every update_period_s
