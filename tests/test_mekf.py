@@ -297,6 +297,10 @@ def test_settings_round_trip_and_bad_keys(tmp_path):
         settings_from_dict({"accelerometer": {"r_roll_deg": 1.0}}, "m.toml", MekfSettings)
     with pytest.raises(SettingsError, match="accel_gate must be positive"):
         MekfSettings(accel_gate=0.0)
+    with pytest.raises(SettingsError, match="accel_reject_rad must be positive"):
+        MekfSettings(accel_reject_rad=-1.0)
+    with pytest.raises(SettingsError, match="accel_recover_s must be positive"):
+        MekfSettings(accel_recover_s=float("nan"))
     assert FILTERS["mekf"] is mekf and mekf.Settings is MekfSettings
 
 
