@@ -41,11 +41,17 @@ def test_samples_lost_to_the_i2c_bus_are_counted_by_their_own_cause(tmp_path):
     manifest = read_json(out + ".json")
     emulator = manifest["emulator"]
     lost = manifest["samples_lost"]
-    skipped = emulator["samples_dropped"]["sensor"]
+    skipped = emulator["samples_dropped"]["sensor"]  # the firmware's count, read from its memory
     assert skipped > 20
-    assert lost["device_sensor"] == skipped and lost["device_overflow"] == 0
+    # the board's own count as the host heard it (SYS_STATUS) is the firmware's
+    assert manifest["accounting"]["board_skipped"] == skipped
+    rec = Recording.from_tlog(out + ".tlog")
+    # the recording holds its 60 s of samples, received or lost, and every loss is the sensor's
+    assert len(rec) + lost["total"] == 60_000
+    assert lost["device_sensor"] == lost["total"] and lost["device_overflow"] == 0
+    # the skips the recording lacks are its own; the rest came while the stream stopped, past its end
+    assert 0 <= skipped - lost["device_sensor"] <= manifest["after_end_discarded"]
     assert (manifest["samples_received"] + lost["total"] + manifest["after_end_discarded"]
             == emulator["samples_emitted"])
-    rec = Recording.from_tlog(out + ".tlog")
     gaps = int((np.round(np.diff(rec.time_usec) / 1000) - 1).sum())
     assert gaps <= lost["total"]  # and the rest were lost after the last sample received
