@@ -184,7 +184,7 @@ def test_live_view_restarts_the_filter_when_the_board_restarts(tmp_path):
     time.sleep(0.3)
     for k in range(100):  # device time starts again near zero: the board rebooted
         view.sample(_imu(10_000 + k * 10_000), 0)
-    view.stop()
+    view.stop(timeout=120)  # all of it logged, however loaded the machine (the filter may compile first)
     stream.flush()
     stream.disconnect()
     assert view.processed == 300 and view.filter_restarts == 1 and not view.errors
@@ -229,6 +229,8 @@ def test_logger_recording_does_not_depend_on_its_observer(tmp_path):
     (["THESIS", "--port", "/dev/ttyACM0"], "one source"),
     (["THESIS", "--params", "missing.toml", "--save", "x.rrd"], "missing.toml"),
     (["--emulate", "nowhere", "--save", "x.rrd"], "nowhere"),
+    (["THESIS", "--bind", "0.0.0.0"], "--bind is for --serve"),
+    (["THESIS", "--serve", "--bind", "localhost:80"], "give an IP address"),
 ])
 def test_bad_input_gets_one_line(argv, message, thesis_rec, tmp_path):
     """The error, first and alone: no note of what would have been (no --params, the declination)."""
@@ -238,3 +240,76 @@ def test_bad_input_gets_one_line(argv, message, thesis_rec, tmp_path):
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith("razor-view: error:") and message in lines[0], proc.stderr
+
+
+def _listening_on(port: int) -> list[str]:
+    """The local addresses that listen on TCP port, from /proc/net/tcp and tcp6 (hex, as the
+    kernel writes them: 0100007F is 127.0.0.1)."""
+    found = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with open(table) as f:
+            for line in f.readlines()[1:]:
+                local, state = line.split()[1], line.split()[3]
+                address, hex_port = local.split(":")
+                if int(hex_port, 16) == port and state == "0A":  # LISTEN
+                    found.append(address)
+    return found
+
+
+LOOPBACK = {"0100007F", "00000000000000000000000001000000"}  # 127.0.0.1, ::1
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/net/tcp"), reason="reads the listening sockets from /proc/net")
+def test_serve_offers_the_recording_to_this_machine_only_and_its_server_ends_with_it(thesis_rec, tmp_path):
+    """razor-view --serve: rerun's server listens on the loopback address only, the web viewer's
+    page is served, the whole recording is in the server for a viewer that connects late (read
+    back over gRPC by rerun's own client), and Ctrl-C ends the server with razor-view."""
+    import signal
+    import socket
+    import urllib.request
+
+    from host.view.sink import GRPC_PORT, WEB_PORT, _viewer_binary
+
+    if _listening_on(GRPC_PORT) or _listening_on(WEB_PORT):
+        pytest.skip("rerun's ports 9090 and 9876 are taken here (another razor-view --serve?)")
+    view = subprocess.Popen(script("razor-view") + [str(thesis_rec), "--serve"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        lines = []
+        while not any("serving; Ctrl-C" in l for l in lines):
+            line = view.stderr.readline()
+            assert line, f"razor-view ended: {''.join(lines)}"
+            lines.append(line)
+        assert any("web viewer at http://127.0.0.1:9090/?url=rerun+http://127.0.0.1:9876/proxy" in l
+                   for l in lines), lines
+        for port in (GRPC_PORT, WEB_PORT):
+            assert _listening_on(port) and set(_listening_on(port)) <= LOOPBACK, _listening_on(port)
+        page = urllib.request.urlopen(f"http://127.0.0.1:{WEB_PORT}/", timeout=10).read().decode()
+        assert "<html" in page.lower()
+        # a viewer connecting now gets the whole recording from the server's buffer
+        saved = tmp_path / "late.rrd"
+        with socket.socket() as free:  # the late viewer's own port (rerun listens on one when saving)
+            free.bind(("127.0.0.1", 0))
+            own_port = free.getsockname()[1]
+        late = subprocess.Popen([_viewer_binary(), f"rerun+http://127.0.0.1:{GRPC_PORT}/proxy", "--save", str(saved),
+                                 "--port", str(own_port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        n = len(Recording.from_tlog(thesis_rec))
+        deadline = time.monotonic() + 60
+        got = 0
+        while got < n and time.monotonic() < deadline:
+            time.sleep(1.0)
+            try:
+                data, _, _ = read_rrd(saved)
+                got = len(data.get("/world/board", ([], []))[0])
+            except Exception:  # not yet written whole
+                pass
+        late.terminate()
+        late.wait(10)
+        assert got == n
+        view.send_signal(signal.SIGINT)
+        assert view.wait(30) == 0
+    finally:
+        if view.poll() is None:
+            view.kill()  # and its server with it (it asked for a SIGTERM when razor-view dies)
+            view.wait(10)
+    assert not _listening_on(GRPC_PORT) and not _listening_on(WEB_PORT)  # the server went with it

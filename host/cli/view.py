@@ -1,13 +1,14 @@
 """razor-view: live attitude in the rerun viewer, from a board, the emulator or a recording.
 
     razor-view (--port PORT | --emulate SCENARIO | REC.tlog) [--params P.toml] [--filter NAME]
-               [--save OUT.rrd | --serve] [--seconds S] [--rate HZ] [--speed X] [--faults SPEC]
+               [--save OUT.rrd | --serve [--bind ADDR]] [--seconds S] [--rate HZ] [--speed X] [--faults SPEC]
                [--declination DEG] [--draw-hz HZ] [--stats OUT.json]
 
 With no source it looks for a Razor on USB. The filter runs on every sample. By default the rerun
 viewer is spawned (without a display, or without the viewer binary, the data goes to an .rrd file,
-beside the recording, and the program says where); --serve serves the web viewer on localhost; --save writes an .rrd and
-opens nothing. Live runs go on until Ctrl-C or --seconds (wall time); a recording is played
+beside the recording, and the program says where); --serve serves the web viewer (ports 9090 and
+9876) to this machine only, or on --bind's address (0.0.0.0: every interface, for other
+machines); --save writes an .rrd and opens nothing. Live runs go on until Ctrl-C or --seconds (wall time); a recording is played
 whole, or its first --seconds (device time, as razor-log's durations are). A lost port is shown as a disconnect and the view carries on when
 it returns. Exit codes: 0 done (also after Ctrl-C), 1 the device was lost for good, 2 bad input.
 """
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import ipaddress
 import json
 import os
 import signal
@@ -58,7 +60,11 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--filter", choices=sorted(FILTERS), help=FILTER_HELP)
     out = ap.add_mutually_exclusive_group()
     out.add_argument("--save", metavar="OUT.rrd", help="write an .rrd instead of opening a viewer")
-    out.add_argument("--serve", action="store_true", help="serve the web viewer on localhost")
+    out.add_argument("--serve", action="store_true",
+                     help="serve the web viewer (ports 9090 and 9876), to this machine only unless --bind")
+    ap.add_argument("--bind", metavar="ADDR",
+                    help="with --serve: the address to serve on (default 127.0.0.1, this machine only; "
+                         "0.0.0.0 for every interface)")
     ap.add_argument("--seconds", type=float, metavar="S",
                     help="live: stop after S seconds of wall time; a recording: its first S seconds of device "
                          "time (razor-log's --hours, --minutes and --seconds are device time)")
@@ -86,11 +92,15 @@ def _fallback_path(recording: str | None) -> str:
 
 def _sink(args, live: bool, name: str):
     mode = "save" if args.save else "serve" if args.serve else "spawn"
-    sink = open_sink(mode, args.save, _fallback_path(args.recording), live=live, recording_name=name)
+    sink = open_sink(mode, args.save, _fallback_path(args.recording), live=live, recording_name=name,
+                     bind=args.bind or "127.0.0.1")
     if sink.note:
         print(f"{PROG}: {sink.note}", file=sys.stderr)
     elif sink.kind == "web":
         print(f"{PROG}: web viewer at {sink.where}", file=sys.stderr)
+        if not ipaddress.ip_address(args.bind or "127.0.0.1").is_loopback:
+            print(f"{PROG}: warning: serving on {args.bind}: whoever reaches this machine on ports 9090 "
+                  "and 9876 can watch", file=sys.stderr)
     return sink
 
 
@@ -114,6 +124,13 @@ def _check_args(args) -> None:
         raise RazorError("--seconds must be positive")
     if not args.draw_hz > 0:
         raise RazorError("--draw-hz must be positive")
+    if args.bind is not None and not args.serve:
+        raise RazorError("--bind is for --serve")
+    if args.bind is not None:
+        try:
+            ipaddress.ip_address(args.bind)
+        except ValueError:
+            raise RazorError(f"--bind {args.bind}: give an IP address (127.0.0.1, 0.0.0.0, ...)") from None
     check_outputs([args.save, args.stats], inputs_of(args.recording, args.params))
     if args.save:
         check_writable(args.save)
@@ -181,19 +198,23 @@ def play(args, module, settings) -> int:
                         "processed": len(rec), "filter_s": est.elapsed_s, "logged_s": logged_s,
                         "sink": sink.kind, "where": sink.where})
     if sink.kind == "web":
-        _serve_until_interrupted()
+        _serve_until_interrupted(sink)
     if sink.kind == "file":
         stream.disconnect()
     return 0
 
 
-def _serve_until_interrupted() -> None:
+def _serve_until_interrupted(sink) -> None:
+    """Serve until Ctrl-C (or until the server is ended from outside); the server ends with it."""
     print(f"{PROG}: serving; Ctrl-C to stop", file=sys.stderr)
     try:
-        while True:
-            time.sleep(1.0)
+        while sink.server.poll() is None:
+            time.sleep(0.5)
+        print(f"{PROG}: the rerun server ended (exit code {sink.server.returncode})", file=sys.stderr)
     except KeyboardInterrupt:
         pass
+    finally:
+        sink.close()
 
 
 def _write_stats(args, stats: dict) -> None:
@@ -292,7 +313,7 @@ def live(args, module, settings) -> int:
                         "filter_restarts": view.filter_restarts, "latency": lat,
                         "viewer_errors": view.errors, "sink": sink.kind, "where": sink.where})
     if sink.kind == "web" and code == 0 and not reason:
-        _serve_until_interrupted()
+        _serve_until_interrupted(sink)
     if sink.kind == "file":
         sink.stream.disconnect()
     return code

@@ -1,12 +1,22 @@
-"""Where the logged data goes: the rerun viewer (spawned), the web viewer served on localhost, or
-an ``.rrd`` file. Without a display or a viewer binary, spawning falls back to a file and says
-where it is."""
+"""Where the logged data goes: the rerun viewer (spawned), the web viewer served (on this machine
+only unless another bind address is given), or an ``.rrd`` file. Without a display or a viewer
+binary, spawning falls back to a file and says where it is.
+
+Serving: rerun-sdk's own ``serve_grpc`` and ``serve_web_viewer`` listen on every interface and
+take no address, so ``serve`` runs rerun's binary as a child (``rerun --serve-web --bind ADDR``:
+its gRPC server buffers the data for viewers that connect late, its web server hands out the
+viewer) and logs to it over gRPC; the child ends with the sink."""
 
 from __future__ import annotations
 
+import atexit
 import os
 import shutil
+import socket
+import subprocess
 import sys
+import tempfile
+import time
 from dataclasses import dataclass
 
 import rerun as rr
@@ -14,6 +24,9 @@ import rerun as rr
 from protocol import RazorError
 
 APP_ID = "razor-view"
+GRPC_PORT, WEB_PORT = 9876, 9090  # rerun's defaults
+SERVE_MEMORY = "1GiB"  # what the server keeps for viewers that connect late; the oldest goes first
+SERVE_START_S = 20.0  # the longest the server may take to listen
 
 
 @dataclass
@@ -22,6 +35,19 @@ class Sink:
     kind: str  # "viewer", "web", "file"
     where: str  # the file, the web viewer's address, or "the rerun viewer"
     note: str | None = None  # why it is not what was asked for
+    server: subprocess.Popen | None = None  # the rerun server a served sink logs to
+
+    def close(self) -> None:
+        """Flush what is logged; a served sink's server ends with it."""
+        try:
+            self.stream.flush()
+        finally:
+            if self.server is not None and self.server.poll() is None:
+                self.server.terminate()
+                try:
+                    self.server.wait(5.0)
+                except subprocess.TimeoutExpired:
+                    self.server.kill()
 
 
 def _display_problem() -> str | None:
@@ -51,9 +77,58 @@ def check_writable(path: str) -> None:
         raise RazorError(f"--save {path}: name the file .rrd")
 
 
+def _listening(host: str, port: int) -> bool:
+    try:
+        with socket.create_connection((host, port), timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
+def _end_with_parent() -> None:
+    """In the server's process, before it runs (Linux): a SIGTERM when razor-view dies, however
+    it dies (a SIGKILL runs no atexit)."""
+    import ctypes
+    import signal
+
+    ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+
+
+def _serve(stream: rr.RecordingStream, bind: str) -> tuple[str, subprocess.Popen]:
+    """rerun's server on bind (its gRPC and web ports), stream logging to it: the web viewer's
+    address and the server's process."""
+    exe = _viewer_binary()
+    if exe is None:
+        raise RazorError("cannot serve the web viewer: no rerun binary found (rerun-sdk ships one)")
+    host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind  # where this machine reaches it
+    busy = [str(p) for p in (GRPC_PORT, WEB_PORT) if _listening(host, p)]
+    if busy:
+        raise RazorError(f"cannot serve the web viewer: port {' and '.join(busy)} in use on {host} "
+                         "(another razor-view --serve?)")
+    with tempfile.TemporaryFile("w+b") as log:  # its log, read only if it fails to start
+        server = subprocess.Popen([exe, "--serve-web", "--bind", bind, "--port", str(GRPC_PORT),
+                                   "--web-viewer-port", str(WEB_PORT), "--server-memory-limit", SERVE_MEMORY],
+                                  stdin=subprocess.DEVNULL, stdout=log, stderr=log,
+                                  preexec_fn=_end_with_parent if sys.platform.startswith("linux") else None)
+        end = time.monotonic() + SERVE_START_S
+        while not (_listening(host, GRPC_PORT) and _listening(host, WEB_PORT)):
+            if server.poll() is not None or time.monotonic() > end:
+                if server.poll() is None:
+                    server.kill()
+                server.wait()
+                log.seek(0)
+                lines = [l for l in log.read().decode(errors="replace").splitlines() if l.strip()]
+                why = lines[-1].strip() if lines else f"it did not listen within {SERVE_START_S:g} s"
+                raise RazorError(f"cannot serve the web viewer on {bind}: {why}")
+            time.sleep(0.1)
+    uri = f"rerun+http://{host}:{GRPC_PORT}/proxy"
+    stream.connect_grpc(uri)
+    return f"http://{host}:{WEB_PORT}/?url={uri}", server
+
+
 def open_sink(mode: str, save_path: str | None, fallback_path: str, *, live: bool,
-              recording_name: str | None = None) -> Sink:
-    """mode "spawn" (the viewer), "serve" (web viewer on localhost) or "save" (to save_path)."""
+              recording_name: str | None = None, bind: str = "127.0.0.1") -> Sink:
+    """mode "spawn" (the viewer), "serve" (the web viewer, on bind) or "save" (to save_path)."""
     batcher = rr.ChunkBatcherConfig.LOW_LATENCY() if live else rr.ChunkBatcherConfig.DEFAULT()
     stream = rr.RecordingStream(APP_ID, batcher_config=batcher)
     if recording_name:
@@ -71,12 +146,10 @@ def open_sink(mode: str, save_path: str | None, fallback_path: str, *, live: boo
         mode, save_path, note = "save", fallback_path, f"{problem}: saving to {fallback_path} instead " \
                                                        f"(open it later with: rerun {fallback_path}{size})"
     if mode == "serve":
-        try:
-            uri = stream.serve_grpc(server_memory_limit="1GiB")
-            rr.serve_web_viewer(connect_to=uri, open_browser=False)
-        except Exception as exc:  # a port in use: rerun raises plain exceptions
-            raise RazorError(f"cannot serve the web viewer: {exc}") from None
-        return Sink(stream, "web", f"http://localhost:9090/?url={uri}")
+        where, server = _serve(stream, bind)
+        sink = Sink(stream, "web", where, server=server)
+        atexit.register(sink.close)  # however the program ends, the server ends with it
+        return sink
     check_writable(save_path)
     stream.save(save_path)
     return Sink(stream, "file", save_path, note)
