@@ -268,6 +268,23 @@ def test_a_sustained_acceleration_is_rejected_and_taken_back():
     assert unguarded == 0 and e_push < 0.7 * e_unguarded, (e_push, e_unguarded)
 
 
+@pytest.mark.parametrize("seed", [1, 6])
+def test_a_wrong_bias_does_not_lock_itself_in(seed):
+    """razor-sim heading-wrap (turns through 75 deg of pitch, no linear acceleration): on these
+    seeds the first seconds teach a z bias about 1.5 deg/s wrong, whose tilt error, turning with
+    the motion, looks like an acceleration to every test that sees the force through the estimate
+    (stillness, the residual, the sustained acceleration's), so the bias stopped its own correction
+    for the whole run (8.1 and 6.1 deg). The force has kept gravity's size, which the estimate
+    plays no part in: after GRAVITY_NORM_S of it, it is taken as gravity, and the bias is found."""
+    rec, settings, model, _ = _simulated("heading-wrap", 300.0, seed)
+    est = mekf.run(rec, settings)
+    last = rec.t_s - rec.t_s[0] > 150
+    assert attitude_errors(est.q, rec.truth_q, last).total < 1.0
+    error = np.degrees(est.bias[-1] - np.array(model["gyro"]["bias"]))
+    assert np.abs(error).max() < 0.1, error
+    assert est.counters["accel_bias_protected"] < 0.5 * est.counters["accel_updates"]
+
+
 def test_rest_sharpens_the_bias():
     """A board at rest with a gyro bias and noise: the rest detector measures the bias within
     0.02 deg/s in 10 s; without it (an accelerometer threshold of 0: never at rest; the gyro's

@@ -133,13 +133,22 @@ A_FORCE_SLOW_1ST3 = 26  # the specific force in NED, low-passed with SLOW_TAU ti
 A_FORCE_SLOW3 = 29
 A_ACCEL_REJECTED = 32  # 1 while the low-passed force is rejected (it departs from its slow average)
 A_ACCEL_AGREED_S = 33  # seconds the two have agreed again since (the recovery clock)
-_N_AUX = 34
+A_GRAVITY_NORM_S = 34  # seconds the specific force has kept gravity's size (the estimate plays no part)
+_N_AUX = 35
 
 REF_TAU_S = 30.0  # the reference field's norm and dip follow accepted samples this slowly
 REST_LP_S = 0.5  # low-pass time constant of the rest detector's gyro and accelerometer
 CLIP_SIGMA = 3.0  # innovations are clipped at this many standard deviations
 STILL_S = 0.5  # the specific force must have looked like gravity alone this long to teach the bias
 RESID_MAX = 1.0 * math.pi / 180  # and its direction within this of the predicted vertical
+# A force that has kept gravity's size (within accel_still_dev) this long is gravity: it teaches the
+# bias and is not rejected, whatever the estimate says. The tests of stillness, of the residual and of
+# a sustained acceleration all look at the force through the estimate, so a wrong bias (its tilt
+# error turning with the motion) looks like an acceleration to them and would stop its own
+# correction for good: on `heading-wrap`, seeds 1 and 6, a z bias learned 1.5 deg/s wrong in the
+# first seconds held for the whole run (8.1 and 6.1 deg). Shorter times (20-40 s) also learn from the
+# cart's 20-s accelerations of 0.04 g, which keep gravity's size (`cart`: 1.53 deg against 1.46).
+GRAVITY_NORM_S = 60.0
 SLOW_TAU = 5.0  # the slow average of the force in NED, for sustained accelerations: tau_a times this
 
 _JIT = dict(cache=True, error_model="numpy")
@@ -205,6 +214,7 @@ def _acquire(q, P, aux, coef, accel, mag, use_mag):
     aux[A_ACCEL_AGREED_S] = 0.0
     aux[A_REACQUIRE] = 0.0
     aux[A_STILL_S] = 0.0  # the force's low-pass starts here: no history of stillness yet
+    aux[A_GRAVITY_NORM_S] = 0.0
 
 
 @njit(**_STEP)
@@ -362,6 +372,7 @@ def _time_step(P, aux, counts, coef, t):
             P[i, i] += coef[K_P0_ATTITUDE] ** 2
         aux[A_REST_S] = 0.0
         aux[A_STILL_S] = 0.0
+        aux[A_GRAVITY_NORM_S] = 0.0
         aux[A_REACQUIRE] = 1.0
         return dt, True
     return dt, False
@@ -435,6 +446,10 @@ def _still(aux, coef, f, dt):
         aux[A_STILL_S] += dt
     else:
         aux[A_STILL_S] = 0.0
+    if abs(fn / G - 1.0) < coef[K_STILL_DEV]:
+        aux[A_GRAVITY_NORM_S] += dt
+    else:
+        aux[A_GRAVITY_NORM_S] = 0.0
 
 
 @njit(**_STEP, inline="always")
@@ -457,19 +472,25 @@ def _gravity_update(x, P, S, aux, counts, coef, diag, du):
     recovery clock, run only where the low-passed force passes the norm gate. Both averages are in NED
     and turn with the frame's corrections, so the test does not depend on the estimate's own tilt
     (a residual against the predicted vertical would: the estimate follows the accelerometer and
-    so hides a slow acceleration from such a test)."""
+    so hides a slow acceleration from such a test). The estimate's error still turns both averages
+    alike only while it holds still: a wrong bias's tilt error turns with the motion and parts
+    them, as the stillness and the residual tests see it too; so a force that has kept gravity's
+    size for GRAVITY_NORM_S is gravity, teaches the bias and is not rejected."""
     ln = math.sqrt(aux[A_FORCE_NED3] ** 2 + aux[A_FORCE_NED3 + 1] ** 2 + aux[A_FORCE_NED3 + 2] ** 2)
     d = abs(ln / G - 1.0)
     if not (d <= coef[K_ACCEL_GATE] and ln > 0.0):
         counts[C_ACCEL_SKIPPED] += 1
         return 0
     ax, ay = aux[A_FORCE_NED3] / ln, aux[A_FORCE_NED3 + 1] / ln
-    learn = aux[A_STILL_S] >= STILL_S and ax * ax + ay * ay < RESID_MAX ** 2
+    gravity = aux[A_GRAVITY_NORM_S] >= GRAVITY_NORM_S
+    learn = gravity or (aux[A_STILL_S] >= STILL_S and ax * ax + ay * ay < RESID_MAX ** 2)
     ls = math.sqrt(aux[A_FORCE_SLOW3] ** 2 + aux[A_FORCE_SLOW3 + 1] ** 2 + aux[A_FORCE_SLOW3 + 2] ** 2)
     apart = 0.0  # the chord between the two averages' directions (the angle, for small ones)
     for i in range(3):
         apart += (aux[A_FORCE_NED3 + i] / ln - aux[A_FORCE_SLOW3 + i] / ls) ** 2
-    if not apart <= coef[K_ACCEL_REJECT] ** 2:  # (a slow average of norm 0 gives NaN: rejected)
+    if gravity:
+        aux[A_ACCEL_REJECTED] = 0.0
+    elif not apart <= coef[K_ACCEL_REJECT] ** 2:  # (a slow average of norm 0 gives NaN: rejected)
         aux[A_ACCEL_REJECTED] = 1.0
         aux[A_ACCEL_AGREED_S] = 0.0
     elif aux[A_ACCEL_REJECTED] != 0.0:
