@@ -109,6 +109,7 @@ def _serve(stream: rr.RecordingStream, bind: str) -> tuple[str, subprocess.Popen
         server = subprocess.Popen([exe, "--serve-web", "--bind", bind, "--port", str(GRPC_PORT),
                                    "--web-viewer-port", str(WEB_PORT), "--server-memory-limit", SERVE_MEMORY],
                                   stdin=subprocess.DEVNULL, stdout=log, stderr=log,
+                                  env={**os.environ, "RUST_LOG_STYLE": "never", "NO_COLOR": "1"},  # plain lines
                                   preexec_fn=_end_with_parent if sys.platform.startswith("linux") else None)
         end = time.monotonic() + SERVE_START_S
         while not (_listening(host, GRPC_PORT) and _listening(host, WEB_PORT)):
@@ -121,9 +122,10 @@ def _serve(stream: rr.RecordingStream, bind: str) -> tuple[str, subprocess.Popen
                 why = lines[-1].strip() if lines else f"it did not listen within {SERVE_START_S:g} s"
                 raise RazorError(f"cannot serve the web viewer on {bind}: {why}")
             time.sleep(0.1)
-    uri = f"rerun+http://{host}:{GRPC_PORT}/proxy"
+    at = f"[{host}]" if ":" in host else host  # an IPv6 address in a URL
+    uri = f"rerun+http://{at}:{GRPC_PORT}/proxy"
     stream.connect_grpc(uri)
-    return f"http://{host}:{WEB_PORT}/?url={uri}", server
+    return f"http://{at}:{WEB_PORT}/?url={uri}", server
 
 
 def open_sink(mode: str, save_path: str | None, fallback_path: str, *, live: bool,
