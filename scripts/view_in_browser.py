@@ -44,10 +44,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from host.view.sink import GRPC_PORT, WEB_PORT, listening  # the ports razor-view --serve uses
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_RECORDING = os.path.join(ROOT, "recordings", "thesis_20s.tlog")
 DEFAULT_OUT = os.path.join(ROOT, "runs", "view_in_browser.png")
-WEB_PORT, GRPC_PORT = 9090, 9876  # rerun's defaults, which razor-view --serve uses
 WIDTH, HEIGHT = 1600, 1000
 # WebGL2 on SwiftShader through ANGLE: rerun's wgpu renderer then finds a (CPU) GL adapter. Recent
 # Chromium gives WebGL no software fallback unless asked (--enable-unsafe-swiftshader).
@@ -293,12 +294,6 @@ def find_chromium(name: str | None = None) -> str | None:
     return None
 
 
-def _port_in_use(port: int) -> bool:
-    with socket.socket() as s:
-        s.settimeout(0.5)
-        return s.connect_ex(("127.0.0.1", port)) == 0
-
-
 def _razor_view() -> list:
     exe = os.path.join(sysconfig.get_path("scripts"), "razor-view")  # this environment's
     if os.access(exe, os.X_OK):
@@ -394,7 +389,7 @@ def run(recording: str = DEFAULT_RECORDING, out: str = DEFAULT_OUT, timeout: flo
     browser = find_chromium(chromium)
     if browser is None:
         return Outcome(2, "chromium is not installed (Debian: apt-get install chromium)")
-    busy = [p for p in (WEB_PORT, GRPC_PORT) if _port_in_use(p)]
+    busy = [p for p in (WEB_PORT, GRPC_PORT) if listening("127.0.0.1", p)]
     if busy:
         return Outcome(2, f"port {' and '.join(map(str, busy))} in use (another razor-view --serve?); "
                           "razor-view serves on rerun's fixed ports")

@@ -77,7 +77,8 @@ def check_writable(path: str) -> None:
         raise RazorError(f"--save {path}: name the file .rrd")
 
 
-def _listening(host: str, port: int) -> bool:
+def listening(host: str, port: int) -> bool:
+    """Something accepts TCP connections on host:port."""
     try:
         with socket.create_connection((host, port), timeout=0.5):
             return True
@@ -101,7 +102,7 @@ def _serve(stream: rr.RecordingStream, bind: str) -> tuple[str, subprocess.Popen
     if exe is None:
         raise RazorError("cannot serve the web viewer: no rerun binary found (rerun-sdk ships one)")
     host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind  # where this machine reaches it
-    busy = [str(p) for p in (GRPC_PORT, WEB_PORT) if _listening(host, p)]
+    busy = [str(p) for p in (GRPC_PORT, WEB_PORT) if listening(host, p)]
     if busy:
         raise RazorError(f"cannot serve the web viewer: port {' and '.join(busy)} in use on {host} "
                          "(another razor-view --serve?)")
@@ -112,7 +113,7 @@ def _serve(stream: rr.RecordingStream, bind: str) -> tuple[str, subprocess.Popen
                                   env={**os.environ, "RUST_LOG_STYLE": "never", "NO_COLOR": "1"},  # plain lines
                                   preexec_fn=_end_with_parent if sys.platform.startswith("linux") else None)
         end = time.monotonic() + SERVE_START_S
-        while not (_listening(host, GRPC_PORT) and _listening(host, WEB_PORT)):
+        while not (listening(host, GRPC_PORT) and listening(host, WEB_PORT)):
             if server.poll() is not None or time.monotonic() > end:
                 if server.poll() is None:
                     server.kill()
