@@ -13,7 +13,7 @@ from firmware_emu.cli import simulate
 from helpers import ideal_recording, script
 from host.ahrs import thesis_ekf as te
 from host.ahrs.metrics import attitude_errors
-from host.ahrs.settings import TUNABLE, MekfSettings, ThesisSettings, read_settings
+from host.ahrs.settings import TUNABLE, TUNABLE_NAMES, MekfSettings, ThesisSettings, read_settings
 from host.cli.tune import main as tune_main, parser as tune_parser
 from host.tuning.doe import design, lenth, main_effects, screen
 from host.tuning.fitness import Fitness
@@ -70,6 +70,30 @@ def test_screening_runs_the_design_around_the_nominal_point(short_sim):
     assert s.thetas.shape == (32, 9) and f.evaluations == 32
     np.testing.assert_allclose(s.thetas / NOMINAL, 2.0 ** s.coded)
     assert np.all(np.isfinite(s.effects)) and set(s.as_dict()["effects"]) == {t.name for t in TUNABLE}
+
+
+def test_screening_gives_each_recordings_effects_and_their_agreement(short_sim):
+    """Oracle: each recording's error from a plain filter run at every design point, its ln ratio to
+    the nominal point's, the thesis's main effect of that, and the signs counted by hand."""
+    rec2, _ = simulate("heading-wrap", 60.0, seed=13)
+    recs = [short_sim, te.prepare_for(rec2, SETTINGS)]
+    f = Fitness(recs, SETTINGS, "broad")
+    s = screen(f, NOMINAL, "fractional", 2.0)
+
+    def error(m, theta):
+        return attitude_errors(te.run(m, SETTINGS.with_tunables(theta)).q, m.truth_q).total
+
+    rel = np.array([[math.log(error(m, t) / error(m, NOMINAL)) for t in s.thetas] for m in recs])
+    want = np.array([[r[s.coded[:, j] > 0].mean() - r[s.coded[:, j] < 0].mean() for j in range(9)] for r in rel])
+    np.testing.assert_allclose(s.recording_effects, want, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(s.response, rel.mean(axis=0) + 0.5 * rel.max(axis=0), rtol=1e-9, atol=1e-12)
+    by_hand = [sum(np.sign(want[r, j]) == np.sign(s.effects[j]) for r in range(2)) for j in range(9)]
+    assert s.agreeing.tolist() == by_hand
+    d = s.as_dict()
+    assert d["recordings"] == 2 and d["agreeing_recordings"] == {n: by_hand[i] for i, n in enumerate(s.names)}
+    plain = screen(lambda th: f(th), NOMINAL, "fractional", 2.0, names=s.names)  # a bare callable: no recordings
+    assert plain.recording_effects is None and "agreeing_recordings" not in plain.as_dict()
+    np.testing.assert_allclose(plain.effects, s.effects, rtol=1e-12)
 
 
 # --- search space and GA ----------------------------------------------------------------------------
@@ -273,11 +297,14 @@ def test_razor_tune_end_to_end(sims):
     assert proc.returncode == 0, proc.stderr
     assert "GA with DoE" in proc.stdout and "nominal" in proc.stdout
     assert "2 training recording(s)" in proc.stdout and "held out (validation)" in proc.stdout
+    assert "of 2 recordings share its sign" in proc.stdout
     result = json.loads((out / "tune.json").read_text())
     assert len(result["train"]) == 2
     for key in ("nominal", "best", "history", "doe", "validation", "evaluations", "elapsed_s", "recommendation"):
         assert key in result
     assert set(result["best"]["params"]) == {t.name for t in TUNABLE}
+    assert result["doe"]["recordings"] == 2 and set(result["doe"]["agreeing_recordings"]) == set(TUNABLE_NAMES)
+    assert all(0 <= k <= 2 for k in result["doe"]["agreeing_recordings"].values())
     assert len(result["history"]) == 4 and set(result["history"][0]) == {"generation", "best", "mean", "worst"}
     # runs on each training recording: the nominal point once for the ratios, then the fitness calls
     assert result["evaluations"] == 2 * (1 + 1 + 10 * 4 + 32 + 10 * 4)

@@ -469,8 +469,12 @@ def print_result(result: dict, runs: dict, doe, args, n_user: int, n_sim: int) -
         gens = f"{run.generations_to_within(0.01):12d}" if run else " " * 12
         print(f"{label:16s}{cells}{e['fitness']:11.4f}{gens}")
     if doe:
-        print("DoE: " + ", ".join(f"{k} {v:+.3g}" for k, v in list(result["doe"]["effects"].items())[:4])
-              + f" ... (Lenth margin {doe.margin:.3g}; significant: {', '.join(result['doe']['significant']) or 'none'})")
+        d = result["doe"]
+        agree = d.get("agreeing_recordings") if d.get("recordings", 0) > 1 else None
+        print("DoE: " + ", ".join(f"{k} {v:+.3g}" + (f" ({agree[k]} of {d['recordings']} recordings share its sign)"
+                                                        if agree else "")
+                                  for k, v in list(d["effects"].items())[:4])
+              + f" ... (Lenth margin {doe.margin:.3g}; significant: {', '.join(d['significant']) or 'none'})")
     cv = result["cv"]
     if cv:
         print(f"cross-validation, {cv['k']} folds ({metric}{unit}, each recording scored by a set tuned without it):")

@@ -7,6 +7,12 @@ parameters are positive scales). The main effect of a factor is, as the thesis d
 error at +1 minus the mean error at -1. Which effects stand out from noise is judged by Lenth's
 pseudo standard error (Lenth 1989, Technometrics 31:469), the usual test for unreplicated two-level
 designs: margin of error ME = t(0.975, m/3) * PSE over the m effects.
+
+Over several recordings the same runs also give each recording's own main effects (of its ln
+error, the same as of its ratio to the nominal point; for ``nis``, of the likelihood itself), and
+for every factor the number of recordings whose effect has the sign of the overall one. An effect
+that the recordings do not share is one a tuning on them will not carry to the next recording
+(``benchmarks/tune_agreement.py``).
 """
 
 from __future__ import annotations
@@ -52,7 +58,9 @@ def lenth(effects: np.ndarray, confidence: float = 0.95) -> tuple[float, float]:
 @dataclass(frozen=True)
 class Screening:
     """kind; factor (level ratio); names of the factors; coded (runs, n); thetas (runs, n) SI; response (runs,) fitness;
-    effects (9,) main effects in the fitness's unit; pse, margin (Lenth); significant (9,) bool."""
+    effects (9,) main effects in the fitness's unit; pse, margin (Lenth); significant (9,) bool;
+    recording_effects (recordings, 9): each recording's main effects of its ln error ratio, or None
+    (a fitness without recordings)."""
 
     kind: str
     factor: float
@@ -64,13 +72,28 @@ class Screening:
     pse: float
     margin: float
     significant: np.ndarray
+    recording_effects: np.ndarray | None = None
+
+    @property
+    def agreeing(self) -> np.ndarray | None:
+        """(9,) per factor: how many recordings' own effects have the overall effect's sign."""
+        if self.recording_effects is None:
+            return None
+        return (np.sign(self.recording_effects) == np.sign(self.effects)).sum(axis=0)
 
     def as_dict(self) -> dict:
         order = np.argsort(-np.abs(self.effects))
-        return {"design": self.kind, "runs": int(self.coded.shape[0]), "level_factor": self.factor,
-                "effects": {self.names[i]: float(self.effects[i]) for i in order},
-                "lenth_pse": self.pse, "margin_of_error": self.margin,
-                "significant": [self.names[i] for i in order if self.significant[i]]}
+        out = {"design": self.kind, "runs": int(self.coded.shape[0]), "level_factor": self.factor,
+               "effects": {self.names[i]: float(self.effects[i]) for i in order},
+               "lenth_pse": self.pse, "margin_of_error": self.margin,
+               "significant": [self.names[i] for i in order if self.significant[i]]}
+        if self.recording_effects is not None:
+            agreeing = self.agreeing
+            out["recordings"] = int(self.recording_effects.shape[0])
+            out["agreeing_recordings"] = {self.names[i]: int(agreeing[i]) for i in order}
+            out["recording_effects"] = {self.names[i]: [float(x) for x in self.recording_effects[:, i]]
+                                        for i in order}
+        return out
 
 
 def screen(fitness, nominal, kind: str = "fractional", factor: float = DEFAULT_FACTOR,
@@ -83,11 +106,19 @@ def screen(fitness, nominal, kind: str = "fractional", factor: float = DEFAULT_F
         names = tuple(t.name for t in getattr(getattr(fitness, "settings", None), "TUNABLE", TUNABLE))
     coded = design(kind, len(names))
     thetas = np.asarray(nominal, dtype=np.float64) * factor ** coded
-    response = np.asarray(fitness(thetas), dtype=np.float64)
+    recording_effects = None
+    if hasattr(fitness, "per"):  # a Fitness: the same runs, recording by recording
+        per = fitness.per(thetas)
+        response = np.asarray(fitness.aggregate(per), dtype=np.float64)
+        # the effect of ln(f / f_nominal) is that of ln f: the nominal point's constant cancels
+        own = per if fitness.objective == "nis" else np.log(np.maximum(per, 1e-12))
+        recording_effects = np.array([main_effects(coded, r) for r in own])
+    else:
+        response = np.asarray(fitness(thetas), dtype=np.float64)
     effects = main_effects(coded, response)
     pse, margin = lenth(effects)
     return Screening(kind, float(factor), tuple(names), coded, thetas, response, effects, pse, margin,
-                     np.abs(effects) > margin)
+                     np.abs(effects) > margin, recording_effects)
 
 
 def pareto_chart(s: Screening, path: str, unit: str = "deg") -> None:
@@ -103,6 +134,10 @@ def pareto_chart(s: Screening, path: str, unit: str = "deg") -> None:
     colors = ["C3" if s.effects[i] > 0 else "C0" for i in order]
     fig, ax = plt.subplots(figsize=(9, 4.8))
     ax.bar(range(len(names)), values, color=colors)
+    if s.recording_effects is not None:  # how many recordings share each effect's sign
+        for x, i in enumerate(order):
+            ax.annotate(f"{s.agreeing[i]}/{s.recording_effects.shape[0]}", (x, values[x]), xytext=(0, 2),
+                        textcoords="offset points", ha="center", fontsize=7)
     # the margin is an effect size, read on the left axis: its own style, and headroom above it so that
     # it does not sit on the right axis's 100 %
     margin = ax.axhline(s.margin, color="C2", ls="-.", lw=1.5,
@@ -120,7 +155,9 @@ def pareto_chart(s: Screening, path: str, unit: str = "deg") -> None:
     ax.set_xticklabels(names, rotation=40, ha="right", fontsize=8)
     ax.set_ylabel(f"|main effect| ({unit})")
     ax.set_title(f"DoE screening, {s.kind} design, {s.coded.shape[0]} runs, levels nominal x/÷ "
-                 f"{s.factor:g} (red: error grows with the parameter)", fontsize=9)
+                 f"{s.factor:g} (red: error grows with the parameter"
+                 + ("; k/n: recordings sharing the sign" if s.recording_effects is not None else "") + ")",
+                 fontsize=9)
     ax.legend(handles=[margin, cumulative], fontsize=8, loc="center right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
