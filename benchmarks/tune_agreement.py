@@ -2,6 +2,7 @@
 recording, on BROAD's twenty trials and, for contrast, on simulated power-ons of one sensor.
 
     python benchmarks/tune_agreement.py [--broad ../shared/datasets/broad] [--step 0.3] [--sims 6]
+                                        [--per-trial]
 
 For every tunable, d ln(error) / d ln(parameter) at the nominal point (the MEKF's defaults), by
 central differences of step x/÷ e^step, per recording (BROAD's total error over the movement
@@ -11,9 +12,11 @@ never saw only as far as the recordings agree on these directions, so the script
 - per parameter, the mean gradient over the recordings, its t statistic (mean / standard error) and
   how many recordings share the mean's sign, over BROAD's twenty and within each of the two folds of
   ``benchmarks/broad_comparison.py``;
-- the mean cosine similarity between two recordings' gradient vectors (1: all agree, 0: unrelated);
+- the mean cosine similarity between two recordings' gradient vectors (1: all agree, 0: unrelated),
+  the norm of the mean gradient beside the mean norm of one recording's, and the largest abs(t);
 - for each fold, the mean descent direction of its trials and on how many of the other fold's
-  trials the error falls along it.
+  trials the error falls along it;
+- with ``--per-trial``, every trial's gradient.
 
 The simulated runs are ``razor-sim handheld`` (300 s, declination 0, a gyro turn-on bias from N(0,
 2 deg/s) per axis), one sensor model and a new noise seed and turn-on bias each.
@@ -43,7 +46,7 @@ MEKF = FILTERS["mekf"]
 def gradients(recordings, masks, settings, step):
     """(recordings, tunables): d ln(total error) / d ln(parameter) at the settings' point."""
     nominal = settings.tunable_vector()
-    thetas = [nominal]
+    thetas = []
     for i in range(nominal.size):
         for sign in (1.0, -1.0):
             theta = nominal.copy()
@@ -51,8 +54,8 @@ def gradients(recordings, masks, settings, step):
             thetas.append(theta)
     fitness = Fitness([MEKF.prepare_for(r, settings) for r in recordings], settings, "broad", masks=masks,
                       worst_share=None)
-    per = np.log(fitness.per(np.array(thetas)))  # (recordings, 1 + 2 P)
-    return (per[:, 1::2] - per[:, 2::2]) / (2 * step)
+    per = np.log(fitness.per(np.array(thetas)))  # (recordings, 2 P): +step, -step for each parameter
+    return (per[:, 0::2] - per[:, 1::2]) / (2 * step)
 
 
 def mean_cosine(g):
@@ -79,6 +82,11 @@ def print_table(title, blocks, names):
         cells = [f"{r[i][1]:+.3f}, {r[i][2]:+.1f}, {r[i][3]} of {len(g)}" for r, (_, g) in zip(rows, blocks)]
         print(f"| {n} | " + " | ".join(cells) + " |")
     print("| mean cosine between two recordings | " + " | ".join(f"{mean_cosine(g):+.2f}" for _, g in blocks) + " |")
+    print("| norm of the mean gradient / mean norm of one recording's | "
+          + " | ".join(f"{np.linalg.norm(g.mean(axis=0)):.2f} / {np.linalg.norm(g, axis=1).mean():.2f}"
+                       for _, g in blocks) + " |")
+    print("| largest abs(t) | " + " | ".join(f"{max(abs(r[2]) for r in agreement_rows(g, names)):.1f}"
+                                          for _, g in blocks) + " |")
 
 
 def simulated(folder, count):
@@ -97,6 +105,7 @@ def main():
     ap.add_argument("--broad", default=bc.DEFAULT_BROAD)
     ap.add_argument("--step", type=float, default=0.3)
     ap.add_argument("--sims", type=int, default=6)
+    ap.add_argument("--per-trial", action="store_true", help="print every BROAD trial's gradient too")
     args = ap.parse_args()
     groups = bc.trial_groups(args.broad)
     settings = MEKF.Settings(declination_rad=0.0)
@@ -110,7 +119,7 @@ def main():
         gs = gradients(sims, [None] * len(sims), settings, args.step) if sims else None
     index = {n: i for i, n in enumerate(trials)}
     ga, gb = g[[index[n] for n in fold_a]], g[[index[n] for n in fold_b]]
-    blocks = [("BROAD, 20 trials", g), ("fold A", ga), ("fold B", gb)]
+    blocks = [(f"BROAD, {len(trials)} trials", g), ("fold A", ga), ("fold B", gb)]
     if gs is not None:
         blocks.append((f"razor-sim handheld, {len(gs)} runs", gs))
     print_table(f"d ln(total error) / d ln(parameter) at the MEKF's nominal point (step x/÷ e^{args.step:g})",
@@ -121,6 +130,11 @@ def main():
         print(f"- the mean descent direction of fold {label}: the error falls along it on "
               f"{int((train @ d < 0).sum())} of {len(train)} of its own trials and on "
               f"{int((test @ d < 0).sum())} of {len(test)} of the other fold's")
+    if args.per_trial:
+        print("\n| trial | " + " | ".join(names) + " |")
+        print("|---|" + "---|" * len(names))
+        for n, row in zip(trials, g):
+            print(f"| {n} | " + " | ".join(f"{x:+.2f}" for x in row) + " |")
     if gs is not None:
         half = len(gs) // 2
         d = -gs[:half].mean(axis=0)

@@ -5,6 +5,7 @@ import json
 import math
 import os
 import subprocess
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -91,9 +92,20 @@ def test_screening_gives_each_recordings_effects_and_their_agreement(short_sim):
     assert s.agreeing.tolist() == by_hand
     d = s.as_dict()
     assert d["recordings"] == 2 and d["agreeing_recordings"] == {n: by_hand[i] for i, n in enumerate(s.names)}
+    assert d["recording_effects_unit"] == "ln error"
     plain = screen(lambda th: f(th), NOMINAL, "fractional", 2.0, names=s.names)  # a bare callable: no recordings
     assert plain.recording_effects is None and "agreeing_recordings" not in plain.as_dict()
     np.testing.assert_allclose(plain.effects, s.effects, rtol=1e-12)
+    # an effect of exactly 0 has no sign: it shares none, and an overall 0 is shared by no recording
+    zero = replace(s, effects=np.r_[0.0, 1.0, -1.0, s.effects[3:]],
+                   recording_effects=np.array([[0.0, 0.0, -2.0, *want[0, 3:]], [1.0, 3.0, 0.0, *want[1, 3:]]]))
+    assert zero.agreeing[:3].tolist() == [0, 1, 1]
+    # the likelihood: each recording's effects are of its NLL itself, not of a log
+    n = Fitness(recs, SETTINGS, "nis")
+    sn = screen(n, NOMINAL, "fractional", 2.0)
+    per = n.per(sn.thetas)
+    np.testing.assert_allclose(sn.recording_effects, [main_effects(sn.coded, r) for r in per], rtol=1e-12)
+    assert sn.as_dict()["recording_effects_unit"] == "NLL per update"
 
 
 # --- search space and GA ----------------------------------------------------------------------------

@@ -471,7 +471,8 @@ def print_result(result: dict, runs: dict, doe, args, n_user: int, n_sim: int) -
     if doe:
         d = result["doe"]
         agree = d.get("agreeing_recordings") if d.get("recordings", 0) > 1 else None
-        print("DoE: " + ", ".join(f"{k} {v:+.3g}" + (f" ({agree[k]} of {d['recordings']} recordings share its sign)"
+        which = "recordings, simulated runs included," if n_sim else "recordings"
+        print("DoE: " + ", ".join(f"{k} {v:+.3g}" + (f" ({agree[k]} of {d['recordings']} {which} share its sign)"
                                                         if agree else "")
                                   for k, v in list(d["effects"].items())[:4])
               + f" ... (Lenth margin {doe.margin:.3g}; significant: {', '.join(d['significant']) or 'none'})")

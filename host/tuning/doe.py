@@ -58,9 +58,9 @@ def lenth(effects: np.ndarray, confidence: float = 0.95) -> tuple[float, float]:
 @dataclass(frozen=True)
 class Screening:
     """kind; factor (level ratio); names of the factors; coded (runs, n); thetas (runs, n) SI; response (runs,) fitness;
-    effects (9,) main effects in the fitness's unit; pse, margin (Lenth); significant (9,) bool;
-    recording_effects (recordings, 9): each recording's main effects of its ln error ratio, or None
-    (a fitness without recordings)."""
+    effects (n,) main effects in the fitness's unit; pse, margin (Lenth); significant (n,) bool;
+    recording_effects (recordings, n): each recording's own main effects, of its ln error (for
+    ``nis``, of its NLL per update), or None (a fitness without recordings)."""
 
     kind: str
     factor: float
@@ -73,13 +73,15 @@ class Screening:
     margin: float
     significant: np.ndarray
     recording_effects: np.ndarray | None = None
+    recording_unit: str = "ln error"
 
     @property
     def agreeing(self) -> np.ndarray | None:
-        """(9,) per factor: how many recordings' own effects have the overall effect's sign."""
+        """(n,) per factor: how many recordings' own effects have the overall effect's sign (an
+        effect of exactly 0 has no sign and shares none)."""
         if self.recording_effects is None:
             return None
-        return (np.sign(self.recording_effects) == np.sign(self.effects)).sum(axis=0)
+        return (np.sign(self.recording_effects) * np.sign(self.effects) > 0).sum(axis=0)
 
     def as_dict(self) -> dict:
         order = np.argsort(-np.abs(self.effects))
@@ -91,6 +93,7 @@ class Screening:
             agreeing = self.agreeing
             out["recordings"] = int(self.recording_effects.shape[0])
             out["agreeing_recordings"] = {self.names[i]: int(agreeing[i]) for i in order}
+            out["recording_effects_unit"] = self.recording_unit
             out["recording_effects"] = {self.names[i]: [float(x) for x in self.recording_effects[:, i]]
                                         for i in order}
         return out
@@ -106,19 +109,22 @@ def screen(fitness, nominal, kind: str = "fractional", factor: float = DEFAULT_F
         names = tuple(t.name for t in getattr(getattr(fitness, "settings", None), "TUNABLE", TUNABLE))
     coded = design(kind, len(names))
     thetas = np.asarray(nominal, dtype=np.float64) * factor ** coded
-    recording_effects = None
+    recording_effects, unit = None, "ln error"
     if hasattr(fitness, "per"):  # a Fitness: the same runs, recording by recording
         per = fitness.per(thetas)
         response = np.asarray(fitness.aggregate(per), dtype=np.float64)
         # the effect of ln(f / f_nominal) is that of ln f: the nominal point's constant cancels
-        own = per if fitness.objective == "nis" else np.log(np.maximum(per, 1e-12))
+        if fitness.objective == "nis":
+            own, unit = per, "NLL per update"
+        else:
+            own = np.log(np.maximum(per, 1e-12))
         recording_effects = np.array([main_effects(coded, r) for r in own])
     else:
         response = np.asarray(fitness(thetas), dtype=np.float64)
     effects = main_effects(coded, response)
     pse, margin = lenth(effects)
     return Screening(kind, float(factor), tuple(names), coded, thetas, response, effects, pse, margin,
-                     np.abs(effects) > margin, recording_effects)
+                     np.abs(effects) > margin, recording_effects, unit)
 
 
 def pareto_chart(s: Screening, path: str, unit: str = "deg") -> None:
@@ -134,9 +140,11 @@ def pareto_chart(s: Screening, path: str, unit: str = "deg") -> None:
     colors = ["C3" if s.effects[i] > 0 else "C0" for i in order]
     fig, ax = plt.subplots(figsize=(9, 4.8))
     ax.bar(range(len(names)), values, color=colors)
-    if s.recording_effects is not None:  # how many recordings share each effect's sign
+    several = s.recording_effects is not None and s.recording_effects.shape[0] > 1
+    if several:  # how many recordings share each effect's sign
+        agreeing = s.agreeing
         for x, i in enumerate(order):
-            ax.annotate(f"{s.agreeing[i]}/{s.recording_effects.shape[0]}", (x, values[x]), xytext=(0, 2),
+            ax.annotate(f"{agreeing[i]}/{s.recording_effects.shape[0]}", (x, values[x]), xytext=(0, 2),
                         textcoords="offset points", ha="center", fontsize=7)
     # the margin is an effect size, read on the left axis: its own style, and headroom above it so that
     # it does not sit on the right axis's 100 %
@@ -156,7 +164,7 @@ def pareto_chart(s: Screening, path: str, unit: str = "deg") -> None:
     ax.set_ylabel(f"|main effect| ({unit})")
     ax.set_title(f"DoE screening, {s.kind} design, {s.coded.shape[0]} runs, levels nominal x/÷ "
                  f"{s.factor:g} (red: error grows with the parameter"
-                 + ("; k/n: recordings sharing the sign" if s.recording_effects is not None else "") + ")",
+                 + ("; k/n: recordings sharing the sign" if several else "") + ")",
                  fontsize=9)
     ax.legend(handles=[margin, cumulative], fontsize=8, loc="center right")
     fig.tight_layout()
