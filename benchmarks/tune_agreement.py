@@ -34,6 +34,7 @@ import tempfile  # noqa: E402
 import numpy as np  # noqa: E402
 
 from host.ahrs import FILTERS  # noqa: E402
+from host.tuning.doe import sharing_sign  # noqa: E402
 from host.tuning.fitness import Fitness  # noqa: E402
 from protocol import Recording  # noqa: E402
 
@@ -69,7 +70,7 @@ def agreement_rows(g, names):
     """Per parameter: mean, t, recordings sharing the mean's sign."""
     mean = g.mean(axis=0)
     se = g.std(axis=0, ddof=1) / np.sqrt(len(g))
-    same = (np.sign(g) == np.sign(mean)).sum(axis=0)
+    same = sharing_sign(g, mean)
     return [(n, m, m / s if s > 0 else 0.0, int(k)) for n, m, s, k in zip(names, mean, se, same)]
 
 
@@ -85,8 +86,7 @@ def print_table(title, blocks, names):
     print("| norm of the mean gradient / mean norm of one recording's | "
           + " | ".join(f"{np.linalg.norm(g.mean(axis=0)):.2f} / {np.linalg.norm(g, axis=1).mean():.2f}"
                        for _, g in blocks) + " |")
-    print("| largest abs(t) | " + " | ".join(f"{max(abs(r[2]) for r in agreement_rows(g, names)):.1f}"
-                                          for _, g in blocks) + " |")
+    print("| largest abs(t) | " + " | ".join(f"{max(abs(row[2]) for row in r):.1f}" for r in rows) + " |")
 
 
 def simulated(folder, count):
@@ -130,16 +130,16 @@ def main():
         print(f"- the mean descent direction of fold {label}: the error falls along it on "
               f"{int((train @ d < 0).sum())} of {len(train)} of its own trials and on "
               f"{int((test @ d < 0).sum())} of {len(test)} of the other fold's")
-    if args.per_trial:
-        print("\n| trial | " + " | ".join(names) + " |")
-        print("|---|" + "---|" * len(names))
-        for n, row in zip(trials, g):
-            print(f"| {n} | " + " | ".join(f"{x:+.2f}" for x in row) + " |")
     if gs is not None:
         half = len(gs) // 2
         d = -gs[:half].mean(axis=0)
         print(f"- the simulated runs: the mean descent direction of the first {half} runs lowers the error "
               f"on {int((gs[half:] @ d < 0).sum())} of the other {len(gs) - half}")
+    if args.per_trial:
+        print("\n| trial | " + " | ".join(names) + " |")
+        print("|---|" + "---|" * len(names))
+        for n, row in zip(trials, g):
+            print(f"| {n} | " + " | ".join(f"{x:+.2f}" for x in row) + " |")
 
 
 if __name__ == "__main__":

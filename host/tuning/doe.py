@@ -55,6 +55,12 @@ def lenth(effects: np.ndarray, confidence: float = 0.95) -> tuple[float, float]:
     return pse, me
 
 
+def sharing_sign(per_recording: np.ndarray, overall: np.ndarray) -> np.ndarray:
+    """(n,) per factor: how many rows of per_recording (recordings, n) have the sign of overall (n,)
+    (an effect of exactly 0 has no sign and shares none)."""
+    return (np.sign(per_recording) * np.sign(overall) > 0).sum(axis=0)
+
+
 @dataclass(frozen=True)
 class Screening:
     """kind; factor (level ratio); names of the factors; coded (runs, n); thetas (runs, n) SI; response (runs,) fitness;
@@ -77,11 +83,10 @@ class Screening:
 
     @property
     def agreeing(self) -> np.ndarray | None:
-        """(n,) per factor: how many recordings' own effects have the overall effect's sign (an
-        effect of exactly 0 has no sign and shares none)."""
+        """(n,) per factor: how many recordings' own effects have the overall effect's sign."""
         if self.recording_effects is None:
             return None
-        return (np.sign(self.recording_effects) * np.sign(self.effects) > 0).sum(axis=0)
+        return sharing_sign(self.recording_effects, self.effects)
 
     def as_dict(self) -> dict:
         order = np.argsort(-np.abs(self.effects))
