@@ -16,6 +16,13 @@ never saw only as far as the recordings agree on these directions, so the script
   the norm of the mean gradient beside the mean norm of one recording's, and the largest abs(t);
 - for each fold, the mean descent direction of its trials and on how many of the other fold's
   trials the error falls along it;
+- whether a recording's direction is its own or the motion's: the cosine between the gradients of
+  the first and the second half of one recording's scored samples (the same run of the filter,
+  scored on each half), against the cosine between a half of one recording and the other half of
+  another; and between two BROAD trials of the same motion recorded in another session (names that
+  differ only in the session letter: 01/02, 04/05, 10/11, 28/29/30); and, to show that the
+  gradients are not noise of the finite differences, the cosine between each trial's gradient at
+  the step and at half of it;
 - with ``--per-trial``, every trial's gradient.
 
 The simulated runs are ``razor-sim handheld`` (300 s, declination 0, a gyro turn-on bias from N(0,
@@ -59,8 +66,45 @@ def gradients(recordings, masks, settings, step):
     return (per[:, 0::2] - per[:, 1::2]) / (2 * step)
 
 
+def half_masks(mask, n):
+    """The first and the second half of a recording's scored samples (all n when mask is None)."""
+    mask = np.ones(n, bool) if mask is None else np.asarray(mask, bool)
+    scored = np.flatnonzero(mask)
+    cut = scored[len(scored) // 2]
+    first, second = mask.copy(), mask.copy()
+    first[cut:] = False
+    second[:cut] = False
+    return first, second
+
+
+def unit_rows(g):
+    return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+
+
+def split_half(recordings, masks, settings, step):
+    """(the mean cosine between one recording's two halves, the mean cosine between a half of one
+    recording and the other half of another)."""
+    halves = [half_masks(m, r.time_usec.size) for r, m in zip(recordings, masks)]
+    first = unit_rows(gradients(recordings, [h[0] for h in halves], settings, step))
+    second = unit_rows(gradients(recordings, [h[1] for h in halves], settings, step))
+    c = first @ second.T
+    off = ~np.eye(len(c), dtype=bool)
+    return float(np.diag(c).mean()), float(c[off].mean())
+
+
+def session_pairs(trials):
+    """Pairs of BROAD trials of one motion in two sessions: names equal but for the number and the
+    final session letter (01_undisturbed_slow_rotation_A, 02_undisturbed_slow_rotation_B)."""
+    motion = {}
+    for n in trials:
+        head, _, letter = n.rpartition("_")
+        if len(letter) == 1 and letter.isupper():
+            motion.setdefault(head.split("_", 1)[1], []).append(n)
+    return [(a, b) for group in motion.values() for i, a in enumerate(group) for b in group[i + 1:]]
+
+
 def mean_cosine(g):
-    unit = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+    unit = unit_rows(g)
     c = unit @ unit.T
     n = len(g)
     return float((c.sum() - n) / (n * (n - 1)))
@@ -115,8 +159,11 @@ def main():
         trials = sorted(paths)
         fold_a, fold_b = bc.folds(trials, groups)
         g = gradients([recs[n] for n in trials], [masks[n] for n in trials], settings, args.step)
+        g_half_step = gradients([recs[n] for n in trials], [masks[n] for n in trials], settings, args.step / 2)
+        halves = split_half([recs[n] for n in trials], [masks[n] for n in trials], settings, args.step)
         sims = simulated(tmp, args.sims) if args.sims else []
         gs = gradients(sims, [None] * len(sims), settings, args.step) if sims else None
+        sim_halves = split_half(sims, [None] * len(sims), settings, args.step) if sims else None
     index = {n: i for i, n in enumerate(trials)}
     ga, gb = g[[index[n] for n in fold_a]], g[[index[n] for n in fold_b]]
     blocks = [(f"BROAD, {len(trials)} trials", g), ("fold A", ga), ("fold B", gb)]
@@ -135,6 +182,21 @@ def main():
         d = -gs[:half].mean(axis=0)
         print(f"- the simulated runs: the mean descent direction of the first {half} runs lowers the error "
               f"on {int((gs[half:] @ d < 0).sum())} of the other {len(gs) - half}")
+    unit = unit_rows(g)
+    pairs = session_pairs(trials)
+    same = [float(unit[index[a]] @ unit[index[b]]) for a, b in pairs]
+    print(f"- the finite differences: a trial's gradient at step x/÷ e^{args.step / 2:g} against the one at "
+          f"e^{args.step:g}, mean cosine {(unit * unit_rows(g_half_step)).sum(axis=1).mean():+.2f}")
+    print(f"- one recording's own direction: the cosine between the two halves of one BROAD trial, "
+          f"mean {halves[0]:+.2f}; between a half of one trial and the other half of another, "
+          f"{halves[1]:+.2f}")
+    if sim_halves is not None:
+        print(f"- the same for the simulated runs: {sim_halves[0]:+.2f} within a run, "
+              f"{sim_halves[1]:+.2f} across two")
+    if pairs:
+        print(f"- one motion, another session ({len(pairs)} pairs: "
+              + ", ".join(f"{a[:2]}/{b[:2]} {c:+.2f}" for (a, b), c in zip(pairs, same))
+              + f"): mean cosine {np.mean(same):+.2f}")
     if args.per_trial:
         print("\n| trial | " + " | ".join(names) + " |")
         print("|---|" + "---|" * len(names))

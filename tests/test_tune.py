@@ -166,6 +166,38 @@ def test_the_noise_model_is_a_floor():
     assert space.nominal[3] == pytest.approx(math.radians(0.02)) and units["gm_sigma_y_deg_s"][0] == pytest.approx(0.001)
     with pytest.raises(TuningError, match="not a noise model"):
         noise_floor({"accel": {}}, TUNABLE)
+    assert "rest_accel" not in noise_floor(doc, MekfSettings.TUNABLE, rest_time_s=1.5)  # no accelerometer in it
+    with pytest.raises(TuningError, match="the record's rate_hz"):
+        noise_floor({**doc, "accel": {a: {"white_noise_m_s2_rt_hz": 0.005} for a in "xyz"}}, MekfSettings.TUNABLE,
+                    rest_time_s=1.5)
+
+
+def test_the_rest_threshold_floor_is_where_a_resting_board_is_seen_at_rest():
+    """The noise model's floor of the MEKF's rest_accel: a simulation of the test it guards (iid
+    accelerometer noise, 150 samples in a row within the threshold) passes half the time at the
+    floor; and the MEKF itself, on a board lying still with that noise, is at rest throughout a
+    quarter above the floor and hardly ever a fifth below it."""
+    from host.ahrs import FILTERS
+    from host.tuning.space import rest_accel_floor
+
+    sigma, rate, rest_s = 0.05, 100.0, 1.5  # m/s^2 per axis per sample: a BROAD-like accelerometer
+    doc = {"gyro": {a: {"white_noise_rad_s_rt_hz": math.radians(0.005), "gm_sigma_deg_s": None} for a in "xyz"},
+           "accel": {a: {"white_noise_m_s2_rt_hz": sigma / math.sqrt(rate)} for a in "xyz"}, "rate_hz": rate}
+    floor = noise_floor(doc, MekfSettings.TUNABLE, rest_time_s=rest_s)["rest_accel"]
+    assert floor == pytest.approx(rest_accel_floor(sigma, rate, rest_s))
+    rng = np.random.default_rng(5)
+    windows = rng.normal(0.0, sigma, (20_000, int(rest_s * rate), 3))
+    passed = (np.linalg.norm(windows, axis=2) < floor * 9.80665).all(axis=1).mean()
+    assert passed == pytest.approx(0.5, abs=0.02)
+    assert 0.01 < floor < MekfSettings.rest_accel  # the nominal 3 % of g clears this sensor's noise
+    mekf = FILTERS["mekf"]
+    still = ideal_recording(angles=(0.1, -0.05, 0.0), duration_s=120.0)
+    still.accel = still.accel + rng.normal(0.0, sigma, still.accel.shape)
+    updates = {f: mekf.run(still, replace(MekfSettings(declination_rad=0.0), rest_accel=f * floor)).counters["rest_updates"]
+               for f in (0.8, 1.25)}
+    assert updates[1.25] > 0.8 * 118 * rate and updates[0.8] < 0.1 * updates[1.25], updates
+    space = SearchSpace.around(MekfSettings().tunable_vector(), 10.0, MekfSettings.TUNABLE).with_floor({"rest_accel": floor})
+    assert space.in_units()["rest_accel"][0] == pytest.approx(floor)
 
 
 def test_ga_finds_the_minimum_of_a_known_function_and_is_reproducible():

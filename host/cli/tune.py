@@ -71,7 +71,8 @@ def parser() -> argparse.ArgumentParser:
                     help="the nominal design point (razor-noise's nominal.toml); default: the filter's defaults")
     ap.add_argument("--noise", metavar="noise.json",
                     help="this sensor's noise model (razor-noise's noise.json): no search goes below its "
-                         "rate noise and bias instability, and --simulate uses it")
+                         "rate noise and bias instability, nor puts the MEKF's rest threshold within its "
+                         "accelerometer noise, and --simulate uses it")
     ap.add_argument("--simulate", nargs="?", type=int, const=SIM_DEFAULT_RUNS, default=0, metavar="N",
                     help=f"add N simulated training runs (default {SIM_DEFAULT_RUNS}: "
                          f"{', '.join(SIM_MOTIONS)}), each a new power-on, from --noise's model")
@@ -325,7 +326,8 @@ def main(argv=None) -> int:
         check_folder(args.out, OUTPUTS, inputs)
         os.makedirs(args.out, exist_ok=True)
         base = module.read_settings(args.nominal) if args.nominal else module.Settings()
-        floor = noise_floor(read_noise_model(args.noise), base.TUNABLE, args.noise) if args.noise else {}
+        floor = (noise_floor(read_noise_model(args.noise), base.TUNABLE, args.noise,
+                             rest_time_s=getattr(base, "rest_time_s", None)) if args.noise else {})
         user_bounds = read_bounds(args.bounds) if args.bounds else {}
 
         def shaped(space: SearchSpace) -> SearchSpace:

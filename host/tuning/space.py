@@ -3,7 +3,9 @@
 A gene is ln(value in SI). Bounds are per parameter, lower <= nominal <= upper, and never leave the
 parameter's physical limits (``Tunable.limits``: the range where the filter means what it says),
 nor, given the sensor's own noise model (``razor-noise``'s noise.json), go below what that model
-measured for the rate noise and the bias instability (``noise_floor``):
+measured for the rate noise and the bias instability, nor put a rest detector's accelerometer
+threshold where that sensor's own noise keeps a board at rest from being seen at rest
+(``noise_floor``):
 
 - without screening: nominal x/÷ ``span`` for every parameter (default 10);
 - from a DoE screening, the thesis's rule "nominal +- S * C" (S the factor's main effect, C a
@@ -21,8 +23,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.stats import chi2
 
 from host.ahrs.settings import TUNABLE, SettingsError
+from protocol.sensors import STANDARD_GRAVITY
 
 DEFAULT_SPAN = 10.0
 
@@ -138,13 +142,29 @@ class SearchSpace:
         return SearchSpace(nominal, lower, upper, self.tunables)
 
 
-def noise_floor(doc: dict, tunables: tuple, source: str = "noise.json") -> dict:
+def rest_accel_floor(sigma_m_s2: float, rate_hz: float, rest_time_s: float) -> float:
+    """The smallest rest threshold (a fraction of g) at which a board at rest, its accelerometer's
+    white noise sigma_m_s2 per axis and per sample at rate_hz, is seen at rest for rest_time_s at
+    least half the time: the MEKF's test resets its rest clock on any sample whose deviation from
+    its low-passed value exceeds the threshold, and that squared deviation over sigma^2 is
+    chi-square with 3 degrees of freedom; n = rest_time_s * rate_hz samples in a row must pass, so
+    each must with probability 0.5^(1/n). Below this a resting board is more often declared moving
+    than at rest (on BROAD's trials, half the nominal 3 % of g: the detector never fired)."""
+    n = max(1.0, rest_time_s * rate_hz)
+    per_sample = -math.expm1(math.log(0.5) / n)  # 1 - 0.5^(1/n), exact for small values
+    return sigma_m_s2 * math.sqrt(float(chi2.isf(per_sample, 3))) / STANDARD_GRAVITY
+
+
+def noise_floor(doc: dict, tunables: tuple, source: str = "noise.json", rest_time_s: float | None = None) -> dict:
     """What this sensor's noise model (razor-noise's noise.json) says the filter cannot assume
     less of, {tunable name: value in its unit}: the gyro's white-noise density (rate noise) and
     its Gauss-Markov bias sigma (the bias process), per axis where the filter has axes, else the
     smallest of the three axes (a filter that assumes one axis quieter than the quietest axis
     measured is fitting a trajectory, not this sensor). A bias sigma razor-noise left out (null: the
-    record did not support the term) sets no floor."""
+    record did not support the term) sets no floor. Given the filter's rest_time_s, a rest
+    detector's accelerometer threshold (``rest_accel``) gets ``rest_accel_floor`` of the
+    accelerometer's white noise per sample at the noise record's rate (the RMS of the three axes:
+    the test is on the deviation's norm); a model without the accelerometer sets none."""
     try:
         gyro = doc["gyro"]
         white = {a: float(gyro[a]["white_noise_rad_s_rt_hz"]) * 180.0 / math.pi for a in "xyz"}
@@ -162,4 +182,24 @@ def noise_floor(doc: dict, tunables: tuple, source: str = "noise.json") -> dict:
             floor[t.name] = min(sigma.values())
         elif t.name.startswith("gm_sigma_") and t.name[9] in sigma:
             floor[t.name] = sigma[t.name[9]]
+        elif t.name == "rest_accel" and rest_time_s is not None:
+            accel = _accel_per_sample(doc, source)
+            if accel is not None:
+                floor[t.name] = rest_accel_floor(accel, doc["rate_hz"], rest_time_s)
     return floor
+
+
+def _accel_per_sample(doc: dict, source: str) -> float | None:
+    """The accelerometer's white noise per sample at the record's rate, RMS over the axes (m/s^2);
+    None when the model has no accelerometer."""
+    if "accel" not in doc:
+        return None
+    try:
+        white = [float(doc["accel"][a]["white_noise_m_s2_rt_hz"]) for a in "xyz"]
+        rate = float(doc["rate_hz"])
+    except (KeyError, TypeError, ValueError):
+        raise TuningError(f"{source}: the accelerometer's noise needs white_noise_m_s2_rt_hz for x, y, z "
+                          "and the record's rate_hz") from None
+    if not all(math.isfinite(v) and v > 0 for v in [*white, rate]):
+        raise TuningError(f"{source}: the accelerometer's white noise and the record's rate must be positive numbers")
+    return math.sqrt(sum(w * w for w in white) / 3.0) * math.sqrt(rate)
