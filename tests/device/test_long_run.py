@@ -31,7 +31,12 @@ def test_seven_emulated_hours_with_faults_and_a_crash(device_factory, tmp_path):
     first.send_signal(signal.SIGKILL)
     first.wait()
     before = Recording.from_tlog(out + ".tlog", warn=False)  # readable after the crash
-    assert len(before) > 1_000_000
+    at_kill = read_json(out + ".json")  # the last manifest the killed logger wrote
+    # every sample it had counted is on disk, but for what it held in its last read; how many were
+    # lost on the way depends on how busy the machine is (at 200x, a loaded machine drops some,
+    # each counted): the accounting below holds whatever the load
+    assert len(before) >= at_kill["samples_received"] - READ_CHUNK_FRAMES
+    assert len(before) + at_kill["samples_lost"]["total"] > 0.99 * 3.2 * 3600 * 100
 
     resumed = run_log(["--port", dev.port, "--resume", out], timeout=600)
     assert resumed.returncode == 0, resumed.stderr
