@@ -185,13 +185,13 @@ def noise_floor(doc: dict, tunables: tuple, source: str = "noise.json", rest_tim
         elif t.name == "rest_accel" and rest_time_s is not None:
             accel = _accel_per_sample(doc, source)
             if accel is not None:
-                floor[t.name] = rest_accel_floor(accel, doc["rate_hz"], rest_time_s)
+                floor[t.name] = rest_accel_floor(*accel, rest_time_s)
     return floor
 
 
-def _accel_per_sample(doc: dict, source: str) -> float | None:
-    """The accelerometer's white noise per sample at the record's rate, RMS over the axes (m/s^2);
-    None when the model has no accelerometer."""
+def _accel_per_sample(doc: dict, source: str) -> tuple[float, float] | None:
+    """(the accelerometer's white noise per sample at the record's rate, RMS over the axes (m/s^2),
+    that rate (Hz)); None when the model has no accelerometer."""
     if "accel" not in doc:
         return None
     try:
@@ -202,4 +202,4 @@ def _accel_per_sample(doc: dict, source: str) -> float | None:
                           "and the record's rate_hz") from None
     if not all(math.isfinite(v) and v > 0 for v in [*white, rate]):
         raise TuningError(f"{source}: the accelerometer's white noise and the record's rate must be positive numbers")
-    return math.sqrt(sum(w * w for w in white) / 3.0) * math.sqrt(rate)
+    return math.sqrt(sum(w * w for w in white) / 3.0) * math.sqrt(rate), rate
