@@ -334,24 +334,26 @@ def test_the_tools_select_it(tmp_path):
             f"{c['accel_rejected']:,} rejected in a sustained acceleration, {c['accel_bias_protected']:,} kept "
             f"from the bias), magnetometer {c['mag_updates']:,} (rejected {c['mag_rejected_norm']:,} by norm") in proc.stdout
     assert c["accel_updates"] > 1000 and f"rest {c['rest_updates']:,}" in proc.stdout
-    noise = tmp_path / "noise.json"  # an accelerometer noisy enough to lift the rest threshold's floor above 3 % of g
-    noise.write_text(json.dumps({"rate_hz": 100.0,
+    noise = tmp_path / "noise.json"  # an accelerometer so noisy that the rest threshold would need more than its limit
+    noise.write_text(json.dumps({"rate_hz": 1000.0,
                                  "gyro": {a: {"white_noise_rad_s_rt_hz": math.radians(0.005), "gm_sigma_deg_s": None}
                                           for a in "xyz"},
-                                 "accel": {a: {"white_noise_m_s2_rt_hz": 0.009} for a in "xyz"}}))
+                                 "accel": {a: {"white_noise_m_s2_rt_hz": 0.015} for a in "xyz"}}))
     proc = subprocess.run(script("razor-tune") + [rec20, "--filter", "mekf", "--fitness", "broad", "--doe",
                                                   "--noise", str(noise), "--pop", "8", "--gens", "2",
                                                   "--out", str(tmp_path / "t")],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
-    floor = rest_accel_floor(0.09, 100.0, MekfSettings.rest_time_s)
-    assert "noise floor: " in proc.stderr and f"rest_accel {floor:.3g}" in proc.stderr, proc.stderr
+    floor = rest_accel_floor(0.15, 100.0, MekfSettings.rest_time_s)  # at the recording's 100 Hz
+    limit = next(x for x in mekf.TUNABLE if x.name == "rest_accel").limits[1]
+    assert floor > limit and f"rest_accel would need at least {floor:.3g}, beyond its limit {limit:g}" in proc.stderr
+    assert "noise floor: " in proc.stderr and f"rest_accel {limit:.3g}" in proc.stderr, proc.stderr
     tuned = read_mekf_settings(tmp_path / "t" / "tuned.toml")
     t = json.load(open(tmp_path / "t" / "tune.json"))
     assert t["filter"] == "mekf" and set(t["doe"]["effects"]) == {x.name for x in mekf.TUNABLE}
     assert t["best"]["fitness"] <= t["nominal"]["fitness"] + 1e-9
     assert tuned.tunables_in_units() == pytest.approx(t["best"]["params"])
-    assert t["bounds"]["GA"]["rest_accel"][0] == pytest.approx(floor) and tuned.rest_accel >= floor * (1 - 1e-9)
+    assert t["bounds"]["GA"]["rest_accel"] == pytest.approx([limit, limit]) and tuned.rest_accel == pytest.approx(limit)
     proc = subprocess.run(script("razor-view") + [rec20, "--filter", "mekf", "--save", str(tmp_path / "v.rrd")],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0 and (tmp_path / "v.rrd").stat().st_size > 100_000, proc.stderr

@@ -20,7 +20,7 @@ from host.tuning.doe import design, lenth, main_effects, screen
 from host.tuning.fitness import Fitness
 from host.tuning.ga import run_ga
 from host.tuning.reference import smoothed_reference
-from host.tuning.space import SearchSpace, TuningError, noise_floor
+from host.tuning.space import SearchSpace, TuningError, noise_floor, rest_noise_floor
 
 SETTINGS = ThesisSettings(declination_rad=math.radians(5.0))
 NOMINAL = SETTINGS.tunable_vector()
@@ -166,10 +166,13 @@ def test_the_noise_model_is_a_floor():
     assert space.nominal[3] == pytest.approx(math.radians(0.02)) and units["gm_sigma_y_deg_s"][0] == pytest.approx(0.001)
     with pytest.raises(TuningError, match="not a noise model"):
         noise_floor({"accel": {}}, TUNABLE)
-    assert "rest_accel" not in noise_floor(doc, MekfSettings.TUNABLE, rest_time_s=1.5)  # no accelerometer in it
-    with pytest.raises(TuningError, match="the record's rate_hz"):
-        noise_floor({**doc, "accel": {a: {"white_noise_m_s2_rt_hz": 0.005} for a in "xyz"}}, MekfSettings.TUNABLE,
-                    rest_time_s=1.5)
+    assert rest_noise_floor(doc, 100.0, 1.5) is None  # no accelerometer in it
+    left_out = {**doc, "accel": {a: {"white_noise_m_s2_rt_hz": None} for a in "xyz"}}  # razor-noise's null
+    assert rest_noise_floor(left_out, 100.0, 1.5) is None
+    with pytest.raises(TuningError, match="white_noise_m_s2_rt_hz for x, y and z"):
+        rest_noise_floor({**doc, "accel": {"x": {}}}, 100.0, 1.5)
+    with pytest.raises(TuningError, match="must be positive"):
+        rest_noise_floor({**doc, "accel": {a: {"white_noise_m_s2_rt_hz": -1.0} for a in "xyz"}}, 100.0, 1.5)
 
 
 def test_the_rest_threshold_floor_is_where_a_resting_board_is_seen_at_rest():
@@ -182,8 +185,8 @@ def test_the_rest_threshold_floor_is_where_a_resting_board_is_seen_at_rest():
 
     sigma, rate, rest_s = 0.05, 100.0, 1.5  # m/s^2 per axis per sample: a BROAD-like accelerometer
     doc = {"gyro": {a: {"white_noise_rad_s_rt_hz": math.radians(0.005), "gm_sigma_deg_s": None} for a in "xyz"},
-           "accel": {a: {"white_noise_m_s2_rt_hz": sigma / math.sqrt(rate)} for a in "xyz"}, "rate_hz": rate}
-    floor = noise_floor(doc, MekfSettings.TUNABLE, rest_time_s=rest_s)["rest_accel"]
+           "accel": {a: {"white_noise_m_s2_rt_hz": sigma / math.sqrt(rate)} for a in "xyz"}, "rate_hz": 1000.0}
+    floor = rest_noise_floor(doc, rate, rest_s)  # at the recordings' rate, not the noise record's
     assert floor == pytest.approx(rest_accel_floor(sigma, rate, rest_s))
     rng = np.random.default_rng(5)
     windows = rng.normal(0.0, sigma, (20_000, int(rest_s * rate), 3))

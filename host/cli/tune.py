@@ -35,7 +35,7 @@ from host.tuning.doe import DEFAULT_FACTOR, DESIGNS, pareto_chart, screen
 from host.tuning.fitness import DEFAULT_WORST_SHARE, OBJECTIVES, Fitness, rmse_report
 from host.tuning.ga import run_ga
 from host.tuning.reference import DEFAULT_CUTOFF_HZ, smoothed_reference, smoother_reference
-from host.tuning.space import DEFAULT_SPAN, SearchSpace, TuningError, noise_floor
+from host.tuning.space import DEFAULT_SPAN, SearchSpace, TuningError, noise_floor, rest_noise_floor
 from protocol import RazorError, params as param_table
 from protocol.manifest import json_finite, write_atomic
 from protocol.noise_model import read_noise_model
@@ -326,9 +326,22 @@ def main(argv=None) -> int:
         check_folder(args.out, OUTPUTS, inputs)
         os.makedirs(args.out, exist_ok=True)
         base = module.read_settings(args.nominal) if args.nominal else module.Settings()
-        floor = (noise_floor(read_noise_model(args.noise), base.TUNABLE, args.noise,
-                             rest_time_s=getattr(base, "rest_time_s", None)) if args.noise else {})
+        noise = read_noise_model(args.noise) if args.noise else None
+        floor = noise_floor(noise, base.TUNABLE, args.noise) if noise is not None else {}
         user_bounds = read_bounds(args.bounds) if args.bounds else {}
+        need_reference = args.fitness != "nis"
+        trials = [load(p, base, args, module, need_reference) for p in user_paths]
+        if noise is not None and any(t.name == "rest_accel" for t in base.TUNABLE):
+            # at the fastest recording's rate: there a rest_time_s holds the most samples to pass
+            rate = max(1.0 / float(np.median(np.diff(t.m.t_s))) for t in trials)
+            rest = rest_noise_floor(noise, rate, base.rest_time_s, args.noise)
+            if rest is not None:
+                floor["rest_accel"] = rest
+        for t in base.TUNABLE:
+            if floor.get(t.name, 0.0) > t.limits[1]:
+                _note(f"{args.noise}: {t.name} would need at least {floor[t.name]:.3g}, beyond its limit "
+                      f"{t.limits[1]:g}: searched at the limit")
+                floor[t.name] = t.limits[1]
 
         def shaped(space: SearchSpace) -> SearchSpace:
             """Every search space: the physical limits (SearchSpace), the noise model's floor, --bounds."""
@@ -341,9 +354,8 @@ def main(argv=None) -> int:
             _note(f"the nominal point raised to {args.noise}'s noise floor: {', '.join(raised)}")
         nominal = space.nominal
         base = base.with_tunables(nominal)
+        trials = [replace(t, settings=t.settings.with_tunables(nominal)) for t in trials]
         settings = replace(base, declination_rad=None, mag_hard_iron_gauss=(0.0, 0.0, 0.0))  # tuning only
-        need_reference = args.fitness != "nis"
-        trials = [load(p, base, args, module, need_reference) for p in user_paths]
         sim_paths = simulate_training(args, args.out, inputs, trials[0].board) if args.simulate else []
         if args.simulate and not args.noise:
             _note("--simulate without --noise: the simulator's MPU-9250 noise model, not this sensor's")

@@ -155,16 +155,14 @@ def rest_accel_floor(sigma_m_s2: float, rate_hz: float, rest_time_s: float) -> f
     return sigma_m_s2 * math.sqrt(float(chi2.isf(per_sample, 3))) / STANDARD_GRAVITY
 
 
-def noise_floor(doc: dict, tunables: tuple, source: str = "noise.json", rest_time_s: float | None = None) -> dict:
+def noise_floor(doc: dict, tunables: tuple, source: str = "noise.json") -> dict:
     """What this sensor's noise model (razor-noise's noise.json) says the filter cannot assume
     less of, {tunable name: value in its unit}: the gyro's white-noise density (rate noise) and
     its Gauss-Markov bias sigma (the bias process), per axis where the filter has axes, else the
     smallest of the three axes (a filter that assumes one axis quieter than the quietest axis
     measured is fitting a trajectory, not this sensor). A bias sigma razor-noise left out (null: the
-    record did not support the term) sets no floor. Given the filter's rest_time_s, a rest
-    detector's accelerometer threshold (``rest_accel``) gets ``rest_accel_floor`` of the
-    accelerometer's white noise per sample at the noise record's rate (the RMS of the three axes:
-    the test is on the deviation's norm); a model without the accelerometer sets none."""
+    record did not support the term) sets no floor. (The rest threshold's floor depends on the
+    recordings' rate: ``rest_noise_floor``.)"""
     try:
         gyro = doc["gyro"]
         white = {a: float(gyro[a]["white_noise_rad_s_rt_hz"]) * 180.0 / math.pi for a in "xyz"}
@@ -182,24 +180,26 @@ def noise_floor(doc: dict, tunables: tuple, source: str = "noise.json", rest_tim
             floor[t.name] = min(sigma.values())
         elif t.name.startswith("gm_sigma_") and t.name[9] in sigma:
             floor[t.name] = sigma[t.name[9]]
-        elif t.name == "rest_accel" and rest_time_s is not None:
-            accel = _accel_per_sample(doc, source)
-            if accel is not None:
-                floor[t.name] = rest_accel_floor(*accel, rest_time_s)
     return floor
 
 
-def _accel_per_sample(doc: dict, source: str) -> tuple[float, float] | None:
-    """(the accelerometer's white noise per sample at the record's rate, RMS over the axes (m/s^2),
-    that rate (Hz)); None when the model has no accelerometer."""
-    if "accel" not in doc:
+def rest_noise_floor(doc: dict, rate_hz: float, rest_time_s: float, source: str = "noise.json") -> float | None:
+    """The floor of a rest detector's accelerometer threshold (a fraction of g) that this sensor's
+    noise model sets for recordings at rate_hz: ``rest_accel_floor`` of the accelerometer's white
+    noise per sample at that rate (density x sqrt(rate), the RMS of the three axes: the test is on
+    the deviation's norm; with unequal axes a board lying still passes at the floor less than half
+    the time, so the floor errs low). None when the model has no accelerometer or razor-noise left
+    its white noise out (null)."""
+    accel = doc.get("accel")
+    if accel is None:
         return None
     try:
-        white = [float(doc["accel"][a]["white_noise_m_s2_rt_hz"]) for a in "xyz"]
-        rate = float(doc["rate_hz"])
+        white = [accel[a]["white_noise_m_s2_rt_hz"] for a in "xyz"]
+        if any(w is None for w in white):
+            return None
+        white = [float(w) for w in white]
     except (KeyError, TypeError, ValueError):
-        raise TuningError(f"{source}: the accelerometer's noise needs white_noise_m_s2_rt_hz for x, y, z "
-                          "and the record's rate_hz") from None
-    if not all(math.isfinite(v) and v > 0 for v in [*white, rate]):
-        raise TuningError(f"{source}: the accelerometer's white noise and the record's rate must be positive numbers")
-    return math.sqrt(sum(w * w for w in white) / 3.0) * math.sqrt(rate), rate
+        raise TuningError(f"{source}: the accelerometer's noise needs white_noise_m_s2_rt_hz for x, y and z") from None
+    if not all(math.isfinite(w) and w > 0 for w in white):
+        raise TuningError(f"{source}: the accelerometer's white noise must be positive numbers")
+    return rest_accel_floor(math.sqrt(sum(w * w for w in white) / 3.0) * math.sqrt(rate_hz), rate_hz, rest_time_s)

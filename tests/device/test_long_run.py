@@ -37,6 +37,7 @@ def test_seven_emulated_hours_with_faults_and_a_crash(device_factory, tmp_path):
     # each counted): the accounting below holds whatever the load
     assert len(before) >= at_kill["samples_received"] - READ_CHUNK_FRAMES
     assert len(before) + at_kill["samples_lost"]["total"] > 0.99 * 3.2 * 3600 * 100
+    assert len(before) > 0.5 * 3.2 * 3600 * 100  # however loaded, most of it arrived
 
     resumed = run_log(["--port", dev.port, "--resume", out], timeout=600)
     assert resumed.returncode == 0, resumed.stderr
