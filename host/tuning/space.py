@@ -144,8 +144,8 @@ class SearchSpace:
 
 def rest_accel_floor(sigma_m_s2: float, rate_hz: float, rest_time_s: float) -> float:
     """The smallest rest threshold (a fraction of g) at which a board at rest, its accelerometer's
-    white noise sigma_m_s2 per axis and per sample at rate_hz, is seen at rest for rest_time_s at
-    least half the time: the MEKF's test resets its rest clock on any sample whose deviation from
+    white noise sigma_m_s2 per axis and per sample at rate_hz, is seen at rest for rest_time_s
+    half the time: the MEKF's test resets its rest clock on any sample whose deviation from
     its low-passed value exceeds the threshold, and that squared deviation over sigma^2 is
     chi-square with 3 degrees of freedom; n = rest_time_s * rate_hz samples in a row must pass, so
     each must with probability 0.5^(1/n). Below this a resting board is more often declared moving
