@@ -130,6 +130,7 @@ class Trial:
     settings: object
     simulated: bool = False
     board: dict = field(default_factory=dict)  # the board's parameters as the tlog recorded them
+    rate_hz: float = 0.0  # the recording's sample rate
 
     @property
     def name(self) -> str:
@@ -154,7 +155,7 @@ def load(path: str, base, args, module, need_reference: bool, prefer_truth: bool
         raise RazorError(f"{path} has no ground truth: tuning against truth needs it "
                          "(or --reference smoothed or smoother, or --fitness nis)")
     return Trial(path, module.prepare_for(rec, settings), recording_score_mask(path, rec), settings, simulated,
-                 dict((rec.meta or {}).get("params") or {}))
+                 dict((rec.meta or {}).get("params") or {}), rec.rate_hz)
 
 
 SIM_BOARD = {"IMU_ODR_HZ": "--rate", "IMU_GYRO_FSR": "--gyro-fsr", "IMU_ACCEL_FSR": "--accel-fsr",
@@ -333,15 +334,13 @@ def main(argv=None) -> int:
         trials = [load(p, base, args, module, need_reference) for p in user_paths]
         if noise is not None and any(t.name == "rest_accel" for t in base.TUNABLE):
             # at the fastest recording's rate: there a rest_time_s holds the most samples to pass
-            rate = max(1.0 / float(np.median(np.diff(t.m.t_s))) for t in trials)
-            rest = rest_noise_floor(noise, rate, base.rest_time_s, args.noise)
+            rest = rest_noise_floor(noise, max(t.rate_hz for t in trials), base.rest_time_s, args.noise)
             if rest is not None:
                 floor["rest_accel"] = rest
         for t in base.TUNABLE:
-            if floor.get(t.name, 0.0) > t.limits[1]:
+            if floor.get(t.name, 0.0) > t.limits[1]:  # SearchSpace.with_floor keeps it at the limit
                 _note(f"{args.noise}: {t.name} would need at least {floor[t.name]:.3g}, beyond its limit "
                       f"{t.limits[1]:g}: searched at the limit")
-                floor[t.name] = t.limits[1]
 
         def shaped(space: SearchSpace) -> SearchSpace:
             """Every search space: the physical limits (SearchSpace), the noise model's floor, --bounds."""

@@ -130,12 +130,13 @@ class SearchSpace:
                 for t, lo, hi in zip(self.tunables, self.lower, self.upper)}
 
     def with_floor(self, floor: dict) -> SearchSpace:
-        """Lower bounds raised to {name: value in the name's unit} (``noise_floor``); the nominal
-        point and the upper bound move up with them where they lie below."""
+        """Lower bounds raised to {name: value in the name's unit} (``noise_floor``), but never
+        beyond the parameter's physical limit; the nominal point and the upper bound move up with
+        them where they lie below."""
         lower, upper, nominal = self.lower.copy(), self.upper.copy(), self.nominal.copy()
         for i, t in enumerate(self.tunables):
             if t.name in floor:
-                value = floor[t.name] * t.scale
+                value = min(floor[t.name], t.limits[1]) * t.scale
                 lower[i] = max(lower[i], value)
                 nominal[i] = max(nominal[i], value)
                 upper[i] = max(upper[i], value)
