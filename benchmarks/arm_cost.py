@@ -3,9 +3,10 @@ run under unicorn on the emulated hardware, every instruction counted and its M0
 (firmware_emu/arm.py states the timings and the approximation), and from those the CPU load at
 48 MHz, with the I2C bus time and the USB bytes beside it. The hardware is the timed model
 (firmware_emu/hw/emu_hw.h): the bus takes its time at 400 kHz while the loop goes on (a transfer
-runs from the SERCOM's interrupt, whose cycles per byte arm.SERCOM_ISR_CYCLES charges), and the
-board layer waits for the host to collect each USB packet as SerialUSB does; so the CPU on the
-board is the counted cycles, the interrupts' and the USB waits (board_cpu_percent_*).
+runs from the SERCOM's interrupt, whose cycles per byte arm.SERCOM_ISR_CYCLES charges), and a USB
+packet goes into the IN bank only when the bank is free (the Arduino core's part of each,
+arm.USB_SEND_CYCLES, charged per packet), so nothing waits; the CPU on the board is the counted
+cycles, the interrupts' and the USB core's (board_cpu_percent_*).
 
     python benchmarks/arm_cost.py [--seconds 2] [--json FILE]
 
@@ -13,7 +14,7 @@ Prints flash and RAM (arm-none-eabi-size) and the stack's high-water mark; instr
 per sample at 100 Hz and 1 kHz and the fixed cost per second (heartbeat, reports, idle polls); per
 received message (a PARAM_REQUEST_READ answered, a COMMAND_LONG acknowledged, a byte of garbage);
 the load at 100 Hz and 1 kHz; and the highest sample rate each of the CPU, the I2C bus (400 kHz),
-the two together (Wire busy-waits) and USB full speed would carry, against the MPU-9250's own limit (1 kHz with its filters on).
+the CPU with the bus's interrupts and USB full speed would carry, against the MPU-9250's own limit (1 kHz with its filters on).
 """
 
 import argparse
@@ -29,11 +30,9 @@ sys.path.insert(0, os.path.join(ROOT, "tests"))
 
 from firmware_emu import arm  # noqa: E402
 from helpers import Bench, arm_message_cost, received_messages  # noqa: E402
-from protocol import decode_all  # noqa: E402
 
 CLOCK_HZ = 48e6
 USB_PACKETS_PER_S = 19 * 1000  # full speed bulk: at most 19 packets per 1 ms frame
-USB_PACKET = 63  # the Arduino SAMD core sends each write in packets of at most 63 bytes (no ZLP)
 
 
 def measure(image, rate, seconds):
@@ -49,20 +48,16 @@ def measure(image, rate, seconds):
     hw, fw = bench.native.hw_counters(), bench.native.counters()
     status = [m for m in msgs if m.get_type() == "SYS_STATUS"]
     return {"cycles": cpu.cost.cycles, "instructions": cpu.cost.instructions, "isr_cycles": cpu.cost.isr_cycles,
+            "usb_cycles": cpu.cost.usb_cycles, "pass_us_max": fw["pass_us_max"],
             "seconds": (bench.native.now_ns - t0) * 1e-9,
             "samples": fw["samples_sent"] - fw0["samples_sent"],
             "i2c_bytes": hw["i2c_bytes"] - hw0["i2c_bytes"],
             "i2c_transfers": hw["i2c_transfers"] - hw0["i2c_transfers"],
             "i2c_busy_s": (hw["i2c_busy_ns"] - hw0["i2c_busy_ns"]) * 1e-9,
-            "usb_wait_s": (hw["usb_wait_ns"] - hw0["usb_wait_ns"]) * 1e-9,
+            "usb_packets_sent": hw["usb_packets"] - hw0["usb_packets"],
             "load_permille": status[-1].load if status else None,
-            "usb_bytes": len(bench.wire) - wire, "usb_packets": usb_packets(bytes(bench.wire[wire:])),
+            "usb_bytes": len(bench.wire) - wire,
             "stack": cpu.stack_used(), "hardware_model": bench.native.hardware_model()}
-
-
-def usb_packets(wire):
-    """The USB packets the board sends for these bytes: the core writes one frame per call."""
-    return sum(-(-len(m.get_msgbuf()) // USB_PACKET) for m in decode_all(wire))
 
 
 def main():
@@ -91,34 +86,36 @@ def main():
         cpu = r["cycles"] / span / CLOCK_HZ
         isr = r["isr_cycles"] / span / CLOCK_HZ  # the SERCOM's interrupt, per bus byte
         bus = r["i2c_busy_s"] / span  # START, address, bytes with their ACKs, repeated START, STOP
-        usb = r["usb_wait_s"] / span
+        usb = r["usb_cycles"] / span / CLOCK_HZ  # the Arduino core's part of each packet
         board = cpu + isr + usb
         figures[f"cpu_compute_percent_{rate_name(rate)}"] = 100 * cpu
         figures[f"i2c_interrupt_percent_{rate_name(rate)}"] = 100 * isr
         figures[f"i2c_busy_percent_{rate_name(rate)}"] = 100 * bus
-        figures[f"usb_wait_percent_{rate_name(rate)}"] = 100 * usb
+        figures[f"usb_core_percent_{rate_name(rate)}"] = 100 * usb
         figures[f"board_cpu_percent_{rate_name(rate)}"] = 100 * board
         figures[f"sys_status_load_percent_{rate_name(rate)}"] = (None if r["load_permille"] is None
                                                                  else r["load_permille"] / 10)
         print(f"{rate:>5} Hz: CPU {cpu:.1%} of 48 MHz computing, {isr:.1%} in the SERCOM's interrupt; I2C bus "
               f"busy {bus:.1%} ({r['i2c_bytes'] / r['samples']:.1f} bytes, {r['i2c_transfers'] / r['samples']:.2f} "
-              f"transfers a sample) while the loop goes on; USB waits {usb:.1%}, which SerialUSB waits out: {board:.1%} of the "
+              f"transfers a sample) while the loop goes on; USB packets {usb:.1%}: {board:.1%} of the "
               f"CPU on the board (the firmware's own SYS_STATUS.load: {figures[f'sys_status_load_percent_{rate_name(rate)}']}%); "
               f"USB {r['usb_bytes'] / span / 1e3:.1f} kB/s")
     sample_bytes = hi["usb_bytes"] / hi["samples"]
-    sample_packets = hi["usb_packets"] / hi["samples"]
+    sample_packets = hi["usb_packets_sent"] / hi["samples"]
     bus_bytes = hi["i2c_bytes"] / hi["samples"]
     bus_s = hi["i2c_busy_s"] / hi["samples"]
     isr_s = hi["isr_cycles"] / CLOCK_HZ / hi["samples"]
-    wait_s = hi["usb_wait_s"] / hi["samples"]
+    usb_s = hi["usb_cycles"] / CLOCK_HZ / hi["samples"]
     print(f"highest rate each would carry: CPU {CLOCK_HZ / per_sample:,.0f} Hz, I2C {1 / bus_s:,.0f} Hz, "
-          f"the CPU with the bus's interrupts and the USB waits {1 / (per_sample / CLOCK_HZ + isr_s + wait_s):,.0f} Hz, "
+          f"the CPU with the bus's interrupts and the USB core {1 / (per_sample / CLOCK_HZ + isr_s + usb_s):,.0f} Hz, "
           f"USB full speed {USB_PACKETS_PER_S / sample_packets:,.0f} Hz ({sample_bytes:.1f} bytes, "
           f"{sample_packets:.2f} packets a sample); the MPU-9250 with its filters on: 1,000 Hz")
     figures.update({"flash_bytes": image.flash, "static_ram_bytes": image.ram - reserved,
                     "stack_high_water_bytes": max(r["stack"] for r in results.values()),
                     "cycles_per_sample": per_sample, "instructions_per_sample": instr,
                     "fixed_cycles_per_s": fixed, "i2c_bytes_per_sample_1khz": bus_bytes,
+                    "usb_packets_per_sample_1khz": sample_packets,
+                    "loop_pass_us_max": max(r["pass_us_max"] for r in results.values()),
                     "seconds_measured": args.seconds, "hardware_model": hi["hardware_model"]})
     if args.json:
         with open(args.json, "w") as f:

@@ -10,7 +10,7 @@ entry points through unicorn, and unicorn stops at each hal.h function's first i
 the call is served from the board's emulated hardware and returned from. unicorn 2 models the
 Cortex-M0 but no NVIC: the image's one interrupt, the NMI that the MPU-9250's INT line raises
 (``image_nmi``), is run by the runner: between passes by a call, and for an edge during a hal.h
-call (the bus or a USB wait takes time) when that call returns, as if it had preempted it: the
+call (a bus recovery takes time) when that call returns, as if it had preempted it: the
 call's return goes to ``image_preempted``, which runs the handler for each such edge, micros()
 reading each edge's own time, then returns the call's result to its caller.
 
@@ -50,16 +50,20 @@ RAM = (0x2000_0000, 0x0000_8000)  # 32 KB
 HALT = 0x0003_FFF0  # a return address no code lives at: a call into the image ends there
 STACK_PAINT = 0x5A5A5A5A
 HAL = ("hal_i2c_start", "hal_i2c_poll", "hal_i2c_abort", "hal_i2c_recover", "hal_micros", "hal_usb_read",
-       "hal_usb_write_free", "hal_usb_write", "hal_reboot", "hal_serial_number", "image_irq_pending",
+       "hal_usb_state", "hal_usb_send", "hal_reboot", "hal_serial_number", "image_irq_pending",
        "hal_reset_cause", "hal_watchdog_start", "hal_watchdog_feed", "hal_nvm_read", "hal_nvm_write")
 NVM_ROW = 256  # HAL_NVM_ROW_BYTES
-TIMED = ("hal_i2c_recover", "hal_usb_write")  # the calls during which time passes (and edges come)
+TIMED = ("hal_i2c_recover",)  # the calls during which time passes (and edges come)
 # The SERCOM's I2C master interrupt, once per byte on the bus (MB or SB) and once at the STOP, as
 # the board layer's handler (firmware/razor_m0/i2c_sercom.c) runs it: exception entry and return
 # (15 cycles each on the M0+, TRM 5.5), the flags read and cleared, DATA moved, the next command
 # written, the pointers advanced (about 35). The image does not contain it (the board layer is the
 # sketch's), so the runner charges it per byte: SERCOM_ISR_CYCLES.
 SERCOM_ISR_CYCLES = 65
+# A packet put in the free USB bank through the Arduino core (hal_usb_send: Serial_::write, then
+# USBDeviceClass::send's checks, its memcpy into the endpoint's cache buffer at about 5 cycles a
+# byte, and the bank's four register writes), charged per packet: USB_SEND_CYCLES + 5 per byte.
+USB_SEND_CYCLES, USB_SEND_CYCLES_PER_BYTE = 60, 5
 IMAGE_PARAMS, IMAGE_STREAM = 1, 2  # image_options (firmware/image/image.c)
 
 
@@ -125,6 +129,7 @@ class Cost:
     instructions: int = 0
     cycles: int = 0
     isr_cycles: int = 0  # the SERCOM interrupt's, charged per bus byte (SERCOM_ISR_CYCLES)
+    usb_cycles: int = 0  # the Arduino core's part of each USB packet (USB_SEND_CYCLES)
 
 
 class ArmCpu:
@@ -165,7 +170,7 @@ class ArmCpu:
         serving = {"hal_i2c_start": self._i2c_start, "hal_i2c_poll": self._i2c_poll,
                    "hal_i2c_abort": self._i2c_abort, "hal_i2c_recover": self._i2c_recover,
                    "hal_micros": self._micros, "hal_usb_read": self._usb_read,
-                   "hal_usb_write_free": self._usb_write_free, "hal_usb_write": self._usb_write,
+                   "hal_usb_state": self._usb_state, "hal_usb_send": self._usb_send,
                    "hal_reboot": self._reboot, "hal_serial_number": self._serial,
                    "image_irq_pending": self._irq_pending, "hal_reset_cause": self._reset_cause,
                    "hal_watchdog_start": self._watchdog_start, "hal_watchdog_feed": self._watchdog_feed,
@@ -229,6 +234,9 @@ class ArmCpu:
 
     def pending(self) -> int:
         return self.call("image_pending") & 0xFFFFFFFF
+
+    def usb_queued(self) -> int:
+        return self.call("image_usb_queued") & 0xFFFF
 
     def streaming(self) -> int:
         return self.call("image_streaming") & 0xFFFFFFFF
@@ -336,14 +344,18 @@ class ArmCpu:
             uc.mem_write(buf, self._rx.raw[:n])
         return n
 
-    def _usb_write_free(self, uc) -> int:
-        return self.lib.emu_board_usb_write_free(self.board)
+    def _usb_state(self, uc) -> int:
+        return self.lib.emu_board_usb_state(self.board)
 
-    def _usb_write(self, uc) -> int:
+    def _usb_send(self, uc) -> int:
         data, n = self._args(uc, 2)
-        return self.lib.emu_board_usb_write(self.board, bytes(uc.mem_read(data, n)), n)
+        sent = self.lib.emu_board_usb_send(self.board, bytes(uc.mem_read(data, n)), n)
+        if sent and self._count_hook is not None:
+            self.cost.usb_cycles += USB_SEND_CYCLES + USB_SEND_CYCLES_PER_BYTE * n
+        return sent
 
     def _reboot(self, uc) -> None:
+        self.lib.emu_board_reboot_wait(self.board)  # the packet in the bank goes out first
         self.rebooted = True
         uc.emu_stop()  # the MCU restarts: the board's loop powers it on again
 

@@ -11,11 +11,13 @@ selects ends in exactly one counter, so tests can reconcile what the host receiv
 ``samples_emitted`` is the firmware's own count (its HEARTBEAT ``custom_mode``); ``samples_sent``
 counts HIGHRES_IMU frames written to the pty whole and undamaged (less those still unread in it
 when it was unplugged, which count as dropped, disconnected); ``samples_damaged`` those hit by an
-injected byte fault (lost to the host's CRC check or resync); ``samples_dropped`` those never
-written: ``overflow`` (the firmware's transmit ring, the host not reading), ``disconnected`` (the
-ring overflowing while unplugged, and what the USB side and the pty held when the cable went),
-``reboot`` (in the ring when the MCU restarted), ``sensor`` (the firmware skipped them: a failed
-I2C read or a FIFO overflow); ``samples_pending`` those still in the ring or the USB buffers.
+injected byte fault, or cut by a reset of the board's USB device (lost to the host's CRC check
+or resync); ``samples_dropped`` those never written: ``overflow`` (the firmware's transmit ring,
+the host not reading), ``disconnected`` (the ring overflowing while unplugged, what the USB side
+and the pty held when the cable went, and the frame the board gave up half sent), ``reboot`` (in
+the ring or the board's USB queue when the MCU restarted), ``sensor`` (the firmware skipped them:
+a failed I2C read or a FIFO overflow); ``samples_pending`` those still in the ring, the board's
+USB queue or the USB buffers.
 """
 
 from __future__ import annotations
@@ -255,11 +257,11 @@ class Emulator:
         if out and self.port.plugged:
             self._settle_pty()
             self._cut_pending()
+            self.native.set_connected(False)
             data, ends, msgids, _ = self.native.take(WRITE_CHUNK)
             while ends.size:  # what the USB side held is lost with the cable
                 self.samples_cut += int((msgids == HIGHRES_IMU).sum())
                 data, ends, msgids, _ = self.native.take(WRITE_CHUNK)
-            self.native.set_connected(False)
             self._overflow_at_unplug = self._totals()["dropped_overflow"]
             self._to_board.clear()
             self.port.unplug()
@@ -312,7 +314,7 @@ class Emulator:
                     return
                 is_imu = msgids == HIGHRES_IMU
                 data, damaged, ends = self.injector.corrupt(data, ends)
-                damaged = damaged | cut  # a USB timeout kept a packet of it from the host
+                damaged = damaged | cut  # a reset of the USB device kept a part of it from the host
                 self.samples_damaged += int((damaged & is_imu).sum())
                 base = self._written
                 self._pending += data
@@ -365,7 +367,8 @@ class Emulator:
         if self._overflow_at_unplug is not None:
             unplugged += total["dropped_overflow"] - self._overflow_at_unplug
         dropped = {"overflow": total["dropped_overflow"] - unplugged,
-                   "disconnected": unplugged + self.samples_cut,
+                   # lost with the cable: on the USB side, and the frames the board gave up
+                   "disconnected": unplugged + self.samples_cut + total.get("usb_cut_samples", 0),
                    "reboot": self.native.dropped_reboot,
                    "sensor": total["skipped_sensor"]}
         dropped["total"] = sum(dropped.values())

@@ -59,7 +59,7 @@ class _ChipConfig(ctypes.Structure):
 _HW_COUNTERS = ("i2c_transfers", "i2c_bytes", "i2c_errors", "i2c_busy_ns", "imu_samples", "fifo_bytes_lost",
                 "fifo_empty_reads", "fifo_reset_violations", "int_pulses", "mag_samples", "mag_overruns",
                 "mag_overflows", "ak_mode_violations", "source_underruns", "usb_tx_bytes", "usb_rx_bytes",
-                "usb_packets", "usb_wait_ns", "usb_timeouts", "usb_failed_writes", "usb_cut_frames",
+                "usb_packets", "usb_refused_sends", "usb_lost_packets", "usb_cut_frames",
                 "i2c_stuck", "i2c_aborts", "i2c_recoveries", "i2c_stuck_ns_max")
 
 
@@ -110,7 +110,7 @@ _IRQ = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_int64)
 
 class _Cpu(ctypes.Structure):
     _fields_ = [("one_pass", _PASS), ("power_on", _POWER_ON), ("next_due", _U64), ("clock", _U64),
-                ("pending", _U32), ("streaming", _I32), ("counters", _COUNTERS), ("irq", _IRQ),
+                ("pending", _U32), ("usb_queued", _U32), ("streaming", _I32), ("counters", _COUNTERS), ("irq", _IRQ),
                 ("ctx", ctypes.c_void_p)]
 
 
@@ -159,7 +159,7 @@ _SIGNATURES = {
     "emu_board_usb_held": ([P], SIZE),
     "emu_board_usb_collected": ([P], SIZE),
     "emu_board_usb_held_frames": ([P, ctypes.c_uint32], SIZE),
-    "emu_board_set_connected": ([P, ctypes.c_int32], SIZE),
+    "emu_board_set_connected": ([P, ctypes.c_int32], None),
     "emu_board_firmware_version": ([], ctypes.c_uint32),
     "emu_board_counters": ([P, P, SIZE], SIZE),
     "emu_board_counter_name": ([SIZE], ctypes.c_char_p),
@@ -182,8 +182,9 @@ _SIGNATURES = {
     "emu_hw_micros": ([P], ctypes.c_uint32),
     "emu_hw_usb_read": ([P, P, SIZE], SIZE),
     "emu_hw_set_isr_time": ([P, ctypes.c_int64], None),
-    "emu_board_usb_write_free": ([P], SIZE),
-    "emu_board_usb_write": ([P, ctypes.c_char_p, SIZE], SIZE),
+    "emu_board_usb_state": ([P], ctypes.c_int32),
+    "emu_board_usb_send": ([P, ctypes.c_char_p, SIZE], SIZE),
+    "emu_board_reboot_wait": ([P], ctypes.c_int64),
     "emu_board_set_resets": ([P, ctypes.POINTER(_ResetFaults), ctypes.c_double], None),
     "emu_board_reset_counts": ([P, ctypes.POINTER(_ResetCounts)], None),
     "emu_board_counter_totals": ([P, P, SIZE], SIZE),
@@ -279,7 +280,7 @@ class NativeBoard:
 
     def use_cpu(self, cpu) -> None:
         """Run another firmware on this board from now on: an object with power_on, one_pass
-        (1 when it rebooted), next_due, clock, pending, streaming and counters(out, cap), such as
+        (1 when it rebooted), next_due, clock, pending, usb_queued, streaming and counters(out, cap), such as
         the ARM image under unicorn (firmware_emu.arm.ArmCpu). It is powered on at once."""
         def guard(fn, default=0):
             def call(*args):
@@ -292,7 +293,8 @@ class NativeBoard:
         self._cpu_error = None
         self._cpu = _Cpu(_PASS(guard(lambda _: cpu.one_pass())), _POWER_ON(guard(lambda _: cpu.power_on(), None)),
                          _U64(guard(lambda _: cpu.next_due())), _U64(guard(lambda _: cpu.clock())),
-                         _U32(guard(lambda _: cpu.pending())), _I32(guard(lambda _: cpu.streaming())),
+                         _U32(guard(lambda _: cpu.pending())), _U32(guard(lambda _: cpu.usb_queued())),
+                         _I32(guard(lambda _: cpu.streaming())),
                          _COUNTERS(guard(lambda _, out, cap: cpu.counters(out, cap))),
                          _IRQ(guard(lambda _, at: cpu.irq(at), None)), None)
         self.lib.emu_board_set_cpu(self._b, ctypes.byref(self._cpu))
@@ -326,7 +328,7 @@ class NativeBoard:
                 "mpu9250_clock_ppm": self.chip_ppm, "ak8963_clock_ppm": self.mag_ppm,
                 "imu_period_us": chip.imu_period_usec, "imu_nominal_period_us": chip.imu_nominal_usec,
                 "i2c_hz": 400_000 if timed else None,
-                "usb": ("full speed, 63-byte packets, 19 a 1 ms frame, 70 ms write timeout (SparkFun SAMD core)"
+                "usb": ("full speed, one IN bank of 63-byte packets, 19 a 1 ms frame (SparkFun SAMD core)"
                         if timed else "instant"),
                 "data_ready_irq_latency_us": ([EMU_IRQ_LATENCY_US, EMU_IRQ_LATENCY_US + EMU_IRQ_JITTER_US]
                                               if timed else [0, 0])}
@@ -399,9 +401,10 @@ class NativeBoard:
         """Frames of one message id among those held."""
         return self.lib.emu_board_usb_held_frames(self._b, msgid)
 
-    def set_connected(self, connected: bool) -> int:
-        """Plug or unplug the cable; returns the bytes lost with an unplug."""
-        return self.lib.emu_board_set_connected(self._b, int(connected))
+    def set_connected(self, connected: bool) -> None:
+        """Plug or unplug the cable. Unplugged, what the USB side holds is lost with it: take it
+        all (and count it) before the next plug."""
+        self.lib.emu_board_set_connected(self._b, int(connected))
 
     # --- state ------------------------------------------------------------------------------
 

@@ -140,13 +140,9 @@ class StockBoard:
             self._command(c)
         return len(data)
 
-    def set_connected(self, connected: bool) -> int:
-        lost = self._held if not connected else 0
-        if not connected:
-            self._lines.clear()
-            self._held = 0
+    def set_connected(self, connected: bool) -> None:
+        """As NativeBoard's: the lines held stay for the emulator to take and count as lost."""
         self.connected = connected
-        return lost
 
     @property
     def usb_held(self) -> int:

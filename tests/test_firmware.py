@@ -375,6 +375,79 @@ def test_magnetometer_overflows_are_not_fresh_readings():
     assert read + overflows + c["mag_overruns"] - before["mag_overruns"] == pytest.approx(measured, abs=3)
 
 
+def test_a_host_that_stops_reading_never_stalls_the_loop():
+    """At 1 kHz on the timed hardware, a host that opens the port and reads nothing for 5 s: the
+    USB bank stays full, and the loop goes on as before (the Arduino core's SerialUSB.write would
+    wait 70 ms for it, and the FIFO fill meanwhile). Its longest pass stays under a millisecond,
+    no sample is lost at the chip, the board layer never sends into a full bank, and every sample
+    the stream selected is sent, dropped from the ring (counted) or still waiting; once the host
+    reads again the stream goes on, frames whole."""
+    bench = streaming_bench(params={"IMU_ODR_HZ": 1000})
+    native = bench.native
+    bench.run(1.0)
+    before = native.counters()
+    native.host_reading(False)
+    bench.board.run(native.now_usec + 5_000_000)
+    native.host_reading(True)
+    msgs = bench.run(2.0)
+    c, hw = native.counters(), native.hw_counters()
+    assert c["pass_us_max"] < 1000
+    assert c["dropped_overflow"] - before["dropped_overflow"] > 3000  # the host was away 5 s
+    assert c["skipped_sensor"] == c["imu_lost"] == 0 and hw["fifo_bytes_lost"] == 0
+    assert hw["usb_refused_sends"] == 0 and hw["usb_lost_packets"] == 0
+    assert c["samples_emitted"] == c["samples_sent"] + c["dropped_overflow"] + c["samples_pending"]
+    assert bench.decoder.stats.crc_errors == 0 and imu(msgs)
+
+
+def test_usb_packets_run_across_frames_and_the_host_gets_them_whole():
+    """The USB queue hands the bank 63-byte packets whatever the frames' bounds (a 75-byte sample
+    is 1.2 packets, not 2), and what the host reassembles is every frame in order, sequence
+    numbers without a gap."""
+    bench = streaming_bench(params={"IMU_ODR_HZ": 1000})
+    hw0 = bench.native.hw_counters()
+    msgs = bench.run(2.0)
+    hw = bench.native.hw_counters()
+    frames = [m for m in msgs if m.get_srcComponent() == 200]
+    packets = hw["usb_packets"] - hw0["usb_packets"]
+    one_frame_each = sum(-(-len(m.get_msgbuf()) // 63) for m in frames)  # a write per frame, as SerialUSB
+    fewest = sum(len(m.get_msgbuf()) for m in frames) / 63
+    assert fewest <= packets < 0.85 * one_frame_each  # measured: 2,996 against 3,996 and at least 2,347
+    seqs = np.array([m.get_seq() for m in frames])
+    assert np.all(np.diff(seqs) % 256 == 1)
+
+
+def test_an_unplug_with_the_bank_full_loses_its_packet_and_gives_up_the_frame_begun():
+    """The host stops reading (the bank stays full, its buffers throttled), then the cable goes: the
+    packet in the bank never arrives, the frame the board had begun is given up when it sees no
+    host, and the stream the next host gets starts at a frame. Every sample the firmware packed is
+    then the host's (whole), lost with the cable (held on the USB side, or the bank's), given up,
+    or still in the board's USB queue: exactly."""
+    bench = streaming_bench(params={"IMU_ODR_HZ": 1000})
+    native = bench.native
+    c0 = native.counters()
+    msgs = bench.run(0.5)
+    native.host_reading(False)
+    bench.board.run(native.now_usec + 1_000_000)
+    native.set_connected(False)
+    lost_with_cable = 0
+    data, ends, msgids, cut = native.take()
+    while ends.size:  # what the host side held goes with the cable
+        lost_with_cable += int((msgids == mavlink.MAVLINK_MSG_ID_HIGHRES_IMU).sum())
+        data, ends, msgids, cut = native.take()
+    bench.board.run(native.now_usec + 300_000)  # the board sees no host
+    native.set_connected(True)
+    native.host_reading(True)
+    errors = bench.decoder.stats.crc_errors + bench.decoder.stats.discarded_bytes
+    msgs += bench.run(1.0)
+    c, hw = native.counters(), native.hw_counters()
+    assert hw["usb_lost_packets"] == 1 and hw["usb_refused_sends"] == 0
+    assert c["usb_cut_frames"] == 1 and c["usb_cut_samples"] <= 1
+    assert bench.decoder.stats.crc_errors + bench.decoder.stats.discarded_bytes == errors  # at a frame
+    # (the samples packed before, less those still queued then, the host had had whole)
+    packed = c["samples_sent"] - (c0["samples_sent"] - c0["usb_queued_samples"])
+    assert packed == len(imu(msgs)) + lost_with_cable + c["usb_cut_samples"] + c["usb_queued_samples"]
+
+
 def test_the_ring_drops_its_oldest_when_nobody_reads_and_says_so():
     bench = streaming_bench(params={"IMU_TX_BUF": 16})
     native = bench.native
@@ -382,7 +455,8 @@ def test_the_ring_drops_its_oldest_when_nobody_reads_and_says_so():
     bench.board.run(native.now_usec + 5_000_000)  # five seconds without reading
     native.host_reading(True)
     c = native.counters()
-    assert c["dropped_overflow"] > 0 and native.pending == 16
+    assert c["dropped_overflow"] > 0 and c["samples_pending"] == 16
+    assert native.pending == 16 + c["usb_queued_samples"] and c["usb_queued_samples"] > 0
     msgs = bench.run(1.5)
     c = native.counters()
     texts = [m.text for m in of_type(msgs, "STATUSTEXT")]

@@ -55,8 +55,9 @@ def test_a_hang_is_reset_by_the_watchdog_within_its_period():
 
 
 def test_a_loop_that_waits_is_never_reset():
-    """Idle (stream off, nothing due for a second at a time), then streaming through USB stalls that
-    make every write wait its 70 ms: the loop feeds the watchdog all along."""
+    """Idle (stream off, nothing due for a second at a time), then streaming through USB stalls (the
+    host reads nothing for 2 s in every 4, the bank stays full): the loop feeds the watchdog all
+    along."""
     bench = Bench(faults=parse_faults("stall=4s/2s"))
     bench.run(5.0)
     bench.command(*STREAM)

@@ -98,22 +98,21 @@ def test_the_clock_never_runs_back():
     assert lib.clock_extend(clock, 20) == 2**32 + 20  # a wrap: a small step forward
 
 
-def test_sys_status_load_is_the_firmwares_measured_busy_time():
-    """SYS_STATUS.load (per mille) from the time the loop spent in passes that did something: on
-    the timed hardware (the host build's instructions take no emulated time) the USB waits, not the
-    bus: a transfer runs on its own while the loop goes on; it grows with the rate."""
-    loads = {}
+def test_nothing_in_a_pass_waits_so_sys_status_load_reads_no_waits():
+    """SYS_STATUS.load (per mille) is the time the loop spent in passes that did something. On the
+    emulated board the host build's instructions take no emulated time, so the load is what the
+    passes wait: a transfer runs on its own while the loop goes on, and a USB packet goes into the
+    bank only when the bank is free, so it reads 0 at 100 Hz and 1 kHz (the Arduino core's
+    SerialUSB.write, waiting for each packet, made it 6 % at 1 kHz), and the longest pass stays
+    under a millisecond. The board's CPU itself is measured on the ARM image
+    (benchmarks/arm_cost.py)."""
     for rate in (100, 1000):
         bench = streaming(params={"IMU_ODR_HZ": rate})
         msgs = bench.run(3.0)
-        hw = bench.native.hw_counters()
-        elapsed_ns = bench.native.now_usec * 1e3
-        usb = hw["usb_wait_ns"] / elapsed_ns  # the share of time writes waited for the host
-        loads[rate] = of_type(msgs, "SYS_STATUS")[-1].load
-        assert 0 < loads[rate] < 1000
-        assert loads[rate] / 1000 == pytest.approx(usb, rel=0.35)
-        assert loads[rate] / 1000 < hw["i2c_busy_ns"] / elapsed_ns / 4  # the bus time is not the CPU's
-    assert loads[1000] > 3 * loads[100]
+        status = of_type(msgs, "SYS_STATUS")
+        assert len(status) >= 2 and all(m.load <= 1 for m in status[1:])
+        assert bench.native.counters()["pass_us_max"] < 1000
+        assert bench.native.hw_counters()["usb_refused_sends"] == 0
 
 
 @pytest.mark.parametrize("ppm", [-10_000, 10_000])

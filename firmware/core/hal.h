@@ -5,10 +5,9 @@
  * sketch (firmware/razor_m0/, the real Razor M0 on the Arduino SAMD core) and the emulated
  * hardware the emulator runs the core against (firmware_emu/hw/). The core is a polled state
  * machine (razor_poll) that never waits for the bus: an I2C transfer is started and its result
- * looked for at a later pass (the board layer runs it from the SERCOM's interrupt). A USB write
- * still waits as the Arduino core does (SerialUSB, until the host has collected the packet before
- * it, up to 70 ms when the host stops reading). The board layer's handler of the MPU-9250's INT
- * line calls razor_data_ready (razor.h), which may preempt any of these.
+ * looked for at a later pass (the board layer runs it from the SERCOM's interrupt), and a USB
+ * packet is put in the endpoint's bank only when the bank is free. The board layer's handler of
+ * the MPU-9250's INT line calls razor_data_ready (razor.h), which may preempt any of these.
  */
 #ifndef RAZOR_HAL_H
 #define RAZOR_HAL_H
@@ -60,18 +59,29 @@ uint32_t hal_micros(void);
 /* Bytes the host has sent, up to cap; returns at once with what there is (0 if none). */
 size_t hal_usb_read(uint8_t *buf, size_t cap);
 
-/* How many bytes the core may write now; 0 while no host is connected. (The Arduino layer cannot
- * know the USB side's room: a fixed amount while a host has the port open.) */
-size_t hal_usb_write_free(void);
-
 /*
- * Send len bytes to the host; returns len, or 0 when the write failed (nothing, or part of it, went
- * out). The core writes one whole MAVLink frame per call and only when hal_usb_write_free() says
- * it fits. The Arduino layer waits as SerialUSB.write does (see above).
+ * Sending goes one USB packet at a time through the CDC data IN endpoint's single bank (SAMD21
+ * datasheet, the USB device's EPSTATUSn.BK1RDY): a packet put in the bank stays there until the
+ * host's next IN token collects it, and only then may the next one go in. The core keeps its own
+ * queue and puts a packet in only when the bank is free, so no call here ever waits for the host.
  */
-size_t hal_usb_write(const uint8_t *data, size_t len);
+#define HAL_USB_PACKET 63 /* bytes in one packet: the SparkFun SAMD core sends EPX_SIZE - 1 */
 
-/* Restart the MCU (after what was written has gone out). Does not return. */
+enum hal_usb_state {
+    HAL_USB_NO_HOST = 0, /* not configured, or no program has the port open (DTR low) */
+    HAL_USB_BUSY = 1,    /* the last packet is still in the bank */
+    HAL_USB_FREE = 2,    /* the bank is free: hal_usb_send will not wait */
+};
+
+/* The IN bank's state now. */
+enum hal_usb_state hal_usb_state(void);
+
+/* Put 1..HAL_USB_PACKET bytes in the bank, for the host to collect; call only when hal_usb_state()
+ * has just said HAL_USB_FREE. Returns len, or 0 when nothing went (the host went away). Never
+ * waits. */
+size_t hal_usb_send(const uint8_t *data, size_t len);
+
+/* Restart the MCU (after the packet in the bank has gone out, 20 ms at most). Does not return. */
 RAZOR_NORETURN void hal_reboot(void);
 
 /* The chip's 128-bit serial number, as 16 bytes, word 0 first, each word little-endian. */

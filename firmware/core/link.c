@@ -88,26 +88,114 @@ bool link_ctrl_commit(struct link *link, const mavlink_message_t *msg, const mav
     return true;
 }
 
+/* ---- the USB queue ----------------------------------------------------------------------- */
+
+enum { TX_MASK = RAZOR_USB_TX_BYTES - 1 };
+_Static_assert((RAZOR_USB_TX_BYTES & TX_MASK) == 0 && RAZOR_USB_TX_BYTES <= 32768, "a power of two");
+
+static uint16_t tx_room(const struct link *link)
+{
+    return (uint16_t)(RAZOR_USB_TX_BYTES - link->tx_len);
+}
+
+static void tx_put(struct link *link, const uint8_t *data, uint16_t len)
+{
+    const uint16_t at = (uint16_t)((link->tx_head + link->tx_len) & TX_MASK);
+    const uint16_t first = (uint16_t)(RAZOR_USB_TX_BYTES - at < len ? RAZOR_USB_TX_BYTES - at : len);
+    memcpy(&link->tx[at], data, first);
+    memcpy(link->tx, data + first, (size_t)(len - first));
+    link->tx_len = (uint16_t)(link->tx_len + len);
+    link->n.frames_sent++;
+}
+
+static uint8_t tx_at(const struct link *link, uint16_t offset)
+{
+    return link->tx[(link->tx_head + offset) & TX_MASK];
+}
+
 bool link_flush(struct link *link)
 {
     uint16_t start = 0;
-    uint8_t sent = 0;
-    while (sent < link->frames) {
-        const uint16_t len = link->frame_len[sent];
-        if (hal_usb_write_free() < len || hal_usb_write(&link->ctrl[start], len) != len) {
-            break;
-        }
-        start = (uint16_t)(start + len);
-        sent++;
-        link->n.frames_sent++;
+    uint8_t moved = 0;
+    while (moved < link->frames && link->frame_len[moved] <= tx_room(link)) {
+        tx_put(link, &link->ctrl[start], link->frame_len[moved]);
+        start = (uint16_t)(start + link->frame_len[moved]);
+        moved++;
     }
-    if (sent) {
+    if (moved) {
         memmove(link->ctrl, &link->ctrl[start], (size_t)(link->ctrl_len - start));
-        memmove(link->frame_len, &link->frame_len[sent], (size_t)(link->frames - sent) * sizeof link->frame_len[0]);
+        memmove(link->frame_len, &link->frame_len[moved], (size_t)(link->frames - moved) * sizeof link->frame_len[0]);
         link->ctrl_len = (uint16_t)(link->ctrl_len - start);
-        link->frames = (uint8_t)(link->frames - sent);
+        link->frames = (uint8_t)(link->frames - moved);
     }
     return link->frames == 0;
+}
+
+/* The host went away: the rest of a frame the bank has taken part of is given up, so the stream
+ * a new host sees starts at a frame (a whole frame's worth of bytes it would take for garbage). */
+static void give_up_front(struct link *link)
+{
+    if (link->front_left == 0) {
+        return;
+    }
+    link->tx_head = (uint16_t)((link->tx_head + link->front_left) & TX_MASK);
+    link->tx_len = (uint16_t)(link->tx_len - link->front_left);
+    link->front_left = 0;
+    link->n.usb_cut++;
+    if (link->front_sample) {
+        link->n.samples_cut++;
+        link->tx_samples--;
+    }
+}
+
+void link_pump(struct link *link)
+{
+    for (;;) {
+        const enum hal_usb_state state = hal_usb_state();
+        link->host = (uint8_t)state;
+        if (state == HAL_USB_NO_HOST) {
+            give_up_front(link);
+        }
+        if (state != HAL_USB_FREE || link->tx_len == 0) {
+            return;
+        }
+        /* the next packet: the queue's next bytes, the frames they end counted as they go; sent
+         * from the queue itself unless it runs across the ring's end */
+        uint8_t packet[HAL_USB_PACKET];
+        const uint16_t whole = link->tx_len < HAL_USB_PACKET ? link->tx_len : HAL_USB_PACKET;
+        const bool in_place = link->tx_head + whole <= RAZOR_USB_TX_BYTES;
+        uint16_t n = 0, head = link->tx_head, left = link->front_left, samples = link->tx_samples;
+        bool sample = link->front_sample;
+        while (n < HAL_USB_PACKET && n < link->tx_len) {
+            if (left == 0) { /* a frame starts: MAVLink 2, unsigned (the core never signs) */
+                left = (uint16_t)(tx_at(link, (uint16_t)(n + 1)) + MAVLINK_NUM_NON_PAYLOAD_BYTES);
+                sample = tx_at(link, (uint16_t)(n + 7)) == MAVLINK_MSG_ID_HIGHRES_IMU && tx_at(link, (uint16_t)(n + 8)) == 0 &&
+                         tx_at(link, (uint16_t)(n + 9)) == 0;
+            }
+            uint16_t take = (uint16_t)(HAL_USB_PACKET - n);
+            take = take < left ? take : left;
+            const uint16_t to_end = (uint16_t)(RAZOR_USB_TX_BYTES - head);
+            take = take < to_end ? take : to_end;
+            if (!in_place) {
+                memcpy(&packet[n], &link->tx[head], take);
+            }
+            head = (uint16_t)((head + take) & TX_MASK);
+            n = (uint16_t)(n + take);
+            left = (uint16_t)(left - take);
+            if (left == 0 && sample) {
+                samples--;
+            }
+        }
+        if (hal_usb_send(in_place ? &link->tx[link->tx_head] : packet, n) != n) {
+            return; /* it went away meanwhile: the next pump sees it */
+        }
+        link->tx_head = head;
+        link->tx_len = (uint16_t)(link->tx_len - n);
+        link->front_left = left;
+        link->front_sample = sample;
+        link->tx_samples = samples;
+        link->n.usb_packets++;
+    }
 }
 
 /* counts -> SI in single precision, as protocol.sensors.counts_to_si, turned into body axes */
@@ -123,7 +211,7 @@ static void to_body(const int16_t chip[3], const int8_t axes[3][2], const float 
 bool link_send_sample(struct link *link, const struct sample *s, const float mag_scale[2][3])
 {
     enum { FRAME_MAX = MAVLINK_MSG_ID_HIGHRES_IMU_LEN + MAVLINK_NUM_NON_PAYLOAD_BYTES };
-    if (!link_ctrl_empty(link) || hal_usb_write_free() < FRAME_MAX) {
+    if (!link_ctrl_empty(link) || tx_room(link) < FRAME_MAX) {
         return false;
     }
     const float g = RAZOR_GYRO_SCALE[s->scale & 3u];
@@ -151,11 +239,14 @@ bool link_send_sample(struct link *link, const struct sample *s, const float mag
                                         time_usec, accel[0], accel[1], accel[2], gyro[0], gyro[1],
                                         gyro[2], mag[0], mag[1], mag[2], 0.0f, 0.0f, 0.0f, temp,
                                         fields, 0);
-    uint8_t buf[MAVLINK_MAX_PACKET_LEN];
-    const uint16_t len = mavlink_msg_to_send_buffer(buf, &msg);
-    if (hal_usb_write(buf, len) != len) {
-        return false; /* cannot happen after the free-space check; the frame is lost if it does */
+    const uint16_t at = (uint16_t)((link->tx_head + link->tx_len) & TX_MASK);
+    if (RAZOR_USB_TX_BYTES - at >= FRAME_MAX) { /* packed in place (the usual case) */
+        link->tx_len = (uint16_t)(link->tx_len + mavlink_msg_to_send_buffer(&link->tx[at], &msg));
+        link->n.frames_sent++;
+    } else {
+        uint8_t buf[MAVLINK_MAX_PACKET_LEN];
+        tx_put(link, buf, mavlink_msg_to_send_buffer(buf, &msg));
     }
-    link->n.frames_sent++;
+    link->tx_samples++;
     return true;
 }

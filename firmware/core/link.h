@@ -3,10 +3,18 @@
  *
  * Receiving: bytes from hal_usb_read through the library's frame parser (its state in this
  * struct, mavlink_frame_char_buffer), a bounded number per pass. Sending: control messages
- * (acknowledgements, parameter values, text) are packed into a small queue and written first,
- * whole frames only; samples are packed as they are written, only when the control queue is
- * empty, so sequence numbers reach the wire in order. A frame that does not fit in the queue is
- * not packed at all (counted), so no sequence number is spent on a frame that is never sent.
+ * (acknowledgements, parameter values, text) are packed into a small queue and go first, whole
+ * frames only; samples are packed only when the control queue is empty, so sequence numbers reach
+ * the wire in order. A frame that does not fit in the control queue is not packed at all (counted),
+ * so no sequence number is spent on a frame that is never sent.
+ *
+ * Frames go out through the USB queue (RAZOR_USB_TX_BYTES): a frame enters it whole, and
+ * link_pump moves it on one USB packet at a time (packets run across frames), only while the
+ * endpoint's bank is free (hal_usb_state), so nothing waits for the host. The queue's room is the
+ * byte budget of a pass: it comes back only as the host collects packets, so a host that stops
+ * reading stops the samples' packing, and the ring (ring.h) then drops its oldest. When the host
+ * goes away in the middle of a frame, the rest of that frame is given up (counted), so the next
+ * host's stream starts at a frame.
  */
 #ifndef RAZOR_LINK_H
 #define RAZOR_LINK_H
@@ -23,7 +31,10 @@ struct link_counters {
     uint32_t rx_messages;
     uint32_t rx_errors;     /* frames refused by the parser: bad CRC, impossible length */
     uint32_t ctrl_dropped;  /* control messages that found the queue full */
-    uint32_t frames_sent;
+    uint32_t frames_sent;   /* frames into the USB queue */
+    uint32_t usb_packets;   /* packets put in the USB bank */
+    uint32_t usb_cut;       /* frames whose rest was given up: the host went away in the middle */
+    uint32_t samples_cut;   /* ... of them samples (HIGHRES_IMU) */
 };
 
 struct link {
@@ -38,6 +49,14 @@ struct link {
     uint16_t ctrl_len;
     uint16_t frame_len[RAZOR_CTRL_FRAMES];
     uint8_t frames;
+    /* the USB queue, a ring of whole frames but for the one the bank has taken part of */
+    uint8_t tx[RAZOR_USB_TX_BYTES];
+    uint16_t tx_head;    /* the next byte for the bank */
+    uint16_t tx_len;
+    uint16_t front_left; /* bytes of the frame at the head not yet in the bank (0: at a frame) */
+    bool front_sample;   /* that frame is a sample */
+    uint16_t tx_samples; /* samples in the queue not yet wholly in the bank */
+    uint8_t host;        /* enum hal_usb_state, as the last pump saw it */
     struct link_counters n;
 };
 
@@ -57,7 +76,7 @@ bool link_ctrl_room(const struct link *link, uint16_t payload_len);
 bool link_ctrl_commit(struct link *link, const mavlink_message_t *msg, const mavlink_status_t *st,
                       uint16_t payload_len);
 
-/* Write queued control frames while they fit; true when the queue is empty. */
+/* Move queued control frames into the USB queue while they fit; true when none is left. */
 bool link_flush(struct link *link);
 
 static inline bool link_ctrl_empty(const struct link *link)
@@ -65,8 +84,23 @@ static inline bool link_ctrl_empty(const struct link *link)
     return link->frames == 0;
 }
 
-/* Pack and write one sample as HIGHRES_IMU if it fits now; mag_scale: gauss per raw AK8963 count
- * at 14 and 16 bit, per AK8963 axis. */
+/* Pack one sample as HIGHRES_IMU into the USB queue if it fits now; mag_scale: gauss per raw
+ * AK8963 count at 14 and 16 bit, per AK8963 axis. */
 bool link_send_sample(struct link *link, const struct sample *s, const float mag_scale[2][3]);
+
+/* Put packets of the USB queue in the endpoint's bank while it is free; never waits. */
+void link_pump(struct link *link);
+
+/* Whether a host had the port open at the last pump. */
+static inline bool link_host_present(const struct link *link)
+{
+    return link->host != 0; /* HAL_USB_NO_HOST */
+}
+
+/* Nothing left to send: the control queue and the USB queue are empty. */
+static inline bool link_idle(const struct link *link)
+{
+    return link->frames == 0 && link->tx_len == 0;
+}
 
 #endif /* RAZOR_LINK_H */

@@ -946,14 +946,16 @@ static void report(struct razor *r, uint64_t now)
         text_uint(&t, r->unreported_drops);
         text_str(&t, " samples");
         r->last_drop_report = now; /* no host there, or no room: again in a second */
-        if (hal_usb_write_free() > 0 && send_text(r, MAV_SEVERITY_WARNING, &t)) {
+        if (link_host_present(&r->link) && send_text(r, MAV_SEVERITY_WARNING, &t)) {
             r->unreported_drops = 0;
         }
     }
-    struct text missing = {.len = 0};
-    if (r->imu.absence != IMU_FOUND || r->mag.absence != IMU_FOUND) {
-        missing_text(r, &missing);
+    if (r->imu.absence == IMU_FOUND && r->mag.absence == IMU_FOUND) {
+        r->next_missing_report = 0; /* (the usual case: no text made, nothing cleared) */
+        return;
     }
+    struct text missing;
+    missing_text(r, &missing);
     if (missing.len == 0) {
         r->next_missing_report = 0;
     } else if (now >= r->next_missing_report) {
@@ -962,22 +964,27 @@ static void report(struct razor *r, uint64_t now)
     }
 }
 
+/* Control frames first, then samples, as the USB queue has room: its room comes back only as the
+ * host collects packets (link_pump), so that is the pass's byte budget. */
 static void transmit(struct razor *r)
 {
-    if (!link_flush(&r->link)) {
-        return; /* control frames go first */
+    link_pump(&r->link);
+    if (link_flush(&r->link)) {
+        const struct sample *s;
+        while ((s = ring_peek(&r->ring)) != NULL && link_send_sample(&r->link, s, (const float(*)[3])r->mag.scale)) {
+            ring_pop(&r->ring);
+            r->n.samples_sent++;
+            link_pump(&r->link);
+        }
     }
-    const struct sample *s;
-    while ((s = ring_peek(&r->ring)) != NULL && link_send_sample(&r->link, s, (const float(*)[3])r->mag.scale)) {
-        ring_pop(&r->ring);
-        r->n.samples_sent++;
-    }
+    link_pump(&r->link);
 }
 
 /* What a pass does that takes the CPU or the bus: transfers, bytes in, frames out. */
 static uint32_t work_done(const struct razor *r)
 {
-    return r->imu.n.transfers + r->mag.n.transfers + r->link.n.rx_bytes + r->link.n.frames_sent;
+    return r->imu.n.transfers + r->mag.n.transfers + r->link.n.rx_bytes + r->link.n.frames_sent +
+           r->link.n.usb_packets;
 }
 
 void razor_poll(struct razor *r)
@@ -992,11 +999,15 @@ void razor_poll(struct razor *r)
     settings_poll(r, samples_before);
     report(r, now);
     transmit(r);
+    const uint64_t took = clock_now(&r->clock) - now;
     if (work_done(r) != work) { /* a pass that found nothing to do is the loop idling */
-        r->busy_us += clock_now(&r->clock) - now;
+        r->busy_us += took;
+    }
+    if (took > r->pass_us_max) {
+        r->pass_us_max = took < UINT32_MAX ? (uint32_t)took : UINT32_MAX;
     }
     keep_alive(r, transfers);
-    if (r->reboot_pending && (link_ctrl_empty(&r->link) || now >= r->reboot_by)) {
+    if (r->reboot_pending && (link_idle(&r->link) || now >= r->reboot_by)) {
         hal_reboot();
     }
 }
@@ -1090,6 +1101,7 @@ void razor_init(struct razor *r, const struct razor_boot *boot)
     X(imu_unstamped, r->imu.n.unstamped)                                                        \
     X(imu_transfers, r->imu.n.transfers)                                                        \
     X(load_permille, r->load_permille)                                                          \
+    X(pass_us_max, r->pass_us_max)                                                              \
     X(imu_register_mismatches, r->imu.n.register_mismatches)                                    \
     X(i2c_transfers, r->bus.n.transfers)                                                        \
     X(i2c_nacks, r->bus.n.nacks)                                                                \
@@ -1109,6 +1121,10 @@ void razor_init(struct razor *r, const struct razor_boot *boot)
     X(rx_errors, r->link.n.rx_errors)                                                           \
     X(ctrl_dropped, r->link.n.ctrl_dropped)                                                     \
     X(frames_sent, r->link.n.frames_sent)                                                       \
+    X(usb_packets, r->link.n.usb_packets)                                                       \
+    X(usb_queued_samples, r->link.tx_samples)                                                   \
+    X(usb_cut_frames, r->link.n.usb_cut)                                                        \
+    X(usb_cut_samples, r->link.n.samples_cut)                                                   \
     X(param_rejects, r->n.param_rejects)                                                        \
     X(commands, r->n.commands)                                                                  \
     X(commands_refused, r->n.commands_refused)                                                  \

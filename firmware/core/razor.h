@@ -58,7 +58,7 @@ struct razor_boot {
 };
 
 struct razor_stats {
-    uint32_t samples_sent;     /* HIGHRES_IMU frames written */
+    uint32_t samples_sent;     /* HIGHRES_IMU frames packed into the USB queue */
     uint32_t dropped_overflow; /* dropped from the ring: the host did not read */
     uint32_t skipped_sensor;   /* stream samples lost to sensor read errors and FIFO overflows */
     uint32_t param_rejects;
@@ -98,6 +98,7 @@ struct razor {
     uint64_t busy_us;
     uint64_t busy_since;
     uint16_t load_permille; /* SYS_STATUS.load */
+    uint32_t pass_us_max;   /* the longest pass of the main loop since boot */
     struct razor_stats n;
     /* resets and the watchdog */
     struct razor_retained *kept; /* NULL: the board keeps nothing across resets */
@@ -125,10 +126,16 @@ void razor_data_ready(struct razor *r);
  * these moments, at a transfer's end and when data arrives. */
 uint64_t razor_next_due(const struct razor *r);
 
-/* Samples waiting in the transmit ring. */
+/* Samples not yet wholly in the USB bank: in the transmit ring, or packed in the USB queue. */
 static inline uint16_t razor_pending(const struct razor *r)
 {
-    return r->ring.count;
+    return (uint16_t)(r->ring.count + r->link.tx_samples);
+}
+
+/* Bytes in the USB queue, not yet in the endpoint's bank. */
+static inline uint16_t razor_usb_queued(const struct razor *r)
+{
+    return r->link.tx_len;
 }
 
 static inline bool razor_streaming(const struct razor *r)

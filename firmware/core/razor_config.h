@@ -2,8 +2,9 @@
  * Sizes of the firmware's fixed buffers, and the MAVLink C library's configuration.
  *
  * RAM on the SAMD21G18: 32 KB. The largest user is the transmit ring (RAZOR_RING_SAMPLES samples
- * of 28 bytes: 14 KB); the MAVLink buffers take about 0.9 KB, the control queue 1 KB; the stack
- * and the Arduino core keep the rest (docs/firmware.md has the measured budget).
+ * of 28 bytes: 14 KB); the MAVLink buffers take about 0.9 KB, the control queue and the USB queue
+ * 1 KB each; the stack and the Arduino core keep the rest (docs/firmware.md has the measured
+ * budget).
  */
 #ifndef RAZOR_CONFIG_H
 #define RAZOR_CONFIG_H
@@ -11,6 +12,7 @@
 #define RAZOR_RING_SAMPLES 512      /* transmit ring; IMU_TX_BUF sets how much of it is used */
 #define RAZOR_CTRL_BYTES 1024       /* packed control frames (ACKs, PARAM_VALUEs, ...) waiting */
 #define RAZOR_CTRL_FRAMES 24        /* ... and how many of them */
+#define RAZOR_USB_TX_BYTES 1024     /* frames on their way to the USB bank (a power of two): 13 samples' */
 #define RAZOR_RX_CHUNK 64           /* bytes taken from USB per read */
 #define RAZOR_RX_PER_POLL 512       /* at most this many bytes parsed per pass of the main loop */
 #define RAZOR_IMU_READS_PER_POLL 8  /* FIFO samples read per pass at most, in one burst (the FIFO holds 36) */

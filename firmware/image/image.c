@@ -55,12 +55,12 @@ __attribute__((noipa)) size_t hal_usb_read(uint8_t *buf, size_t cap)
     return 0;
 }
 
-__attribute__((noipa)) size_t hal_usb_write_free(void)
+__attribute__((noipa)) enum hal_usb_state hal_usb_state(void)
 {
-    return 0;
+    return HAL_USB_NO_HOST;
 }
 
-__attribute__((noipa)) size_t hal_usb_write(const uint8_t *data, size_t len)
+__attribute__((noipa)) size_t hal_usb_send(const uint8_t *data, size_t len)
 {
     (void)data, (void)len;
     return 0;
@@ -158,6 +158,11 @@ uint64_t image_clock(void)
 uint32_t image_pending(void)
 {
     return razor_pending(&image_razor);
+}
+
+uint32_t image_usb_queued(void)
+{
+    return razor_usb_queued(&image_razor);
 }
 
 int32_t image_streaming(void)

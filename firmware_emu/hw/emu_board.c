@@ -11,11 +11,11 @@
  *
  * The board layer is the Arduino sketch's (firmware/razor_m0) on the emulated hardware: an I2C
  * transfer runs on its own once started, as the sketch's SERCOM master runs it from its interrupt,
- * and its end (that interrupt) wakes the loop; the USB write is SerialUSB.write's (it waits for
- * the host to collect the packet before, up to 70 ms) behind the sketch's fixed room, and the
+ * and its end (that interrupt) wakes the loop; a USB packet goes into the IN endpoint's bank only
+ * when the bank is free, as the sketch's hal_usb_state lets it, so it never waits; and the
  * MPU-9250's INT line runs the firmware's data-ready handler (razor_data_ready) as the board's
- * NMI does. A pass takes the time its waits take (a USB write, a bus recovery's clocks); the chips
- * sample and the bus runs meanwhile.
+ * NMI does. A pass takes the time its waits take (a bus recovery's clocks, a reboot's wait for the
+ * bank); the chips sample and the bus runs meanwhile.
  *
  * The functions named emu_board_* are what firmware_emu/native.py calls through ctypes. Each
  * emulated board is its own struct; the hal.h calls find the board of the calling thread.
@@ -30,10 +30,11 @@
 #include "version.h"
 
 #define EMU_TICK_US 1000000 /* the loop passes at least this often whatever the firmware says */
-/* Before a pass the source has given the chips this far ahead: a pass may last a 70 ms USB wait
- * and its transfers, and the chips sample all along. */
+/* Before a pass the source has given the chips this far ahead: a pass may last a bus recovery or
+ * a reboot's 20 ms wait for the USB bank, and the chips sample all along. */
 #define EMU_HORIZON_NS 200000000
 #define EMU_COUNTERS_MAX 64 /* the firmware's counters the board sums over its boots */
+#define EMU_REBOOT_WAIT_NS 20000000 /* hal_reboot's delay for the last packet (the sketch's) */
 
 /* The reset faults, each every so often in emulated time (0: never). */
 struct emu_reset_faults {
@@ -59,7 +60,8 @@ struct emu_cpu {
     void (*power_on)(void *ctx);          /* razor_init after a reset */
     uint64_t (*next_due)(void *ctx);      /* razor_next_due, in the firmware's own clock */
     uint64_t (*clock)(void *ctx);         /* the firmware's 64-bit time (its clock's last reading) */
-    uint32_t (*pending)(void *ctx);       /* samples in its transmit ring */
+    uint32_t (*pending)(void *ctx);       /* samples in its transmit ring and its USB queue */
+    uint32_t (*usb_queued)(void *ctx);    /* bytes in its USB queue, waiting for the bank */
     int32_t (*streaming)(void *ctx);
     size_t (*counters)(void *ctx, uint32_t *out, size_t cap); /* razor_counters */
     void (*irq)(void *ctx, int64_t at_ns); /* the INT line rose: its handler runs at at_ns */
@@ -126,34 +128,36 @@ size_t hal_usb_read(uint8_t *buf, size_t cap)
     return emu_hw_usb_read(&board->hw, buf, cap);
 }
 
-/* As firmware/razor_m0/hal_arduino.cpp: SerialUSB says nothing useful about room, so a fixed
- * amount while a host is connected (ideal hardware: what its buffers hold). */
-size_t emu_board_usb_write_free(const struct emu_board *b)
+int emu_board_usb_state(struct emu_board *b)
 {
-    if (b->hw.opt.ideal) {
-        return emu_hw_usb_room(&b->hw);
-    }
-    return b->hw.usb_connected ? EMU_USB_ROOM : 0u;
+    return emu_hw_usb_state(&b->hw);
 }
 
-size_t emu_board_usb_write(struct emu_board *b, const uint8_t *data, size_t len)
+size_t emu_board_usb_send(struct emu_board *b, const uint8_t *data, size_t len)
 {
     const int64_t sent = emu_hw_usb_send(&b->hw, data, len);
     return sent == (int64_t)len ? len : 0u;
 }
 
-size_t hal_usb_write_free(void)
+enum hal_usb_state hal_usb_state(void)
 {
-    return emu_board_usb_write_free(board);
+    return (enum hal_usb_state)emu_board_usb_state(board);
 }
 
-size_t hal_usb_write(const uint8_t *data, size_t len)
+size_t hal_usb_send(const uint8_t *data, size_t len)
 {
-    return emu_board_usb_write(board, data, len);
+    return emu_board_usb_send(board, data, len);
+}
+
+/* As the sketch's: the packet in the bank goes out first (its 20 ms delay). */
+int64_t emu_board_reboot_wait(struct emu_board *b)
+{
+    return emu_hw_usb_drain(&b->hw, EMU_REBOOT_WAIT_NS);
 }
 
 RAZOR_NORETURN void hal_reboot(void)
 {
+    emu_board_reboot_wait(board);
     longjmp(board->reboot, 1);
 }
 
@@ -237,6 +241,11 @@ static uint32_t host_pending(void *ctx)
     return razor_pending(&((struct emu_board *)ctx)->fw);
 }
 
+static uint32_t host_usb_queued(void *ctx)
+{
+    return razor_usb_queued(&((struct emu_board *)ctx)->fw);
+}
+
 static int32_t host_streaming(void *ctx)
 {
     return razor_streaming(&((struct emu_board *)ctx)->fw);
@@ -289,9 +298,14 @@ static void schedule(struct emu_board *b)
     const uint64_t now = last + (uint32_t)(emu_hw_micros(&b->hw) - (uint32_t)last);
     const int64_t later = due > now ? (int64_t)(due - now) : 1; /* overdue: at once, but later */
     b->next_pass = b->hw.now + 1000 * (later < EMU_TICK_US ? later : EMU_TICK_US);
-    const int64_t end = emu_hw_i2c_end(&b->hw); /* the SERCOM's interrupt at the transfer's STOP */
-    if (end < b->next_pass) {
-        b->next_pass = end > b->hw.now ? end : b->hw.now + 1000;
+    int64_t wake = emu_hw_i2c_end(&b->hw); /* the SERCOM's interrupt at the transfer's STOP */
+    if (b->cpu.usb_queued(b->cpu.ctx)) {
+        /* more to send: the spinning loop puts the next packet in as soon as the bank is free */
+        const int64_t free_at = emu_hw_usb_free_at(&b->hw);
+        wake = free_at < wake ? free_at : wake;
+    }
+    if (wake < b->next_pass) {
+        b->next_pass = wake > b->hw.now ? wake : b->hw.now + 1000;
     }
     b->woken = 0;
 }
@@ -384,8 +398,10 @@ int32_t emu_board_run(struct emu_board *b, int64_t until_usec, int32_t backlog, 
             b->restarted = 0;
             return EMU_BACKLOG;
         }
+        /* the host should read first: samples back up, or its buffers fill (a hung CPU drains
+         * nothing), and it has whole frames to take */
         if (backlog > 0 && ((!b->hung && b->cpu.pending(b->cpu.ctx) >= (uint32_t)backlog) ||
-                            b->hw.host_held >= EMU_USB_HANDOVER)) { /* a hung CPU drains nothing */
+                            b->hw.host_held >= EMU_USB_HANDOVER) && emu_hw_usb_frames_ready(&b->hw)) {
             return EMU_BACKLOG;
         }
         *owed_out = emu_hw_owed(&b->hw, b->hw.now + EMU_HORIZON_NS);
@@ -457,8 +473,8 @@ void emu_board_init(struct emu_board *b, const struct emu_options *opt, const fl
     for (int i = 0; i < 3; i++) {
         b->next_fault[i] = INT64_MAX;
     }
-    const struct emu_cpu host = {host_pass,    host_power_on,  host_next_due, host_clock, host_pending,
-                                 host_streaming, host_counters, host_irq,      b};
+    const struct emu_cpu host = {host_pass,       host_power_on,  host_next_due, host_clock, host_pending,
+                                 host_usb_queued, host_streaming, host_counters, host_irq,   b};
     emu_board_set_cpu(b, &host);
 }
 
@@ -528,9 +544,9 @@ size_t emu_board_usb_held_frames(const struct emu_board *b, uint32_t msgid)
     return emu_hw_usb_held_frames(&b->hw, msgid);
 }
 
-size_t emu_board_set_connected(struct emu_board *b, int32_t connected)
+void emu_board_set_connected(struct emu_board *b, int32_t connected)
 {
-    return emu_hw_set_connected(&b->hw, connected);
+    emu_hw_set_connected(&b->hw, connected);
 }
 
 size_t emu_board_counters(const struct emu_board *b, uint32_t *out, size_t cap)

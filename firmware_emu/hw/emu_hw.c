@@ -11,6 +11,8 @@
 #define MPU_WRONG_ID 0x70 /* an MPU-6500: the same part without the magnetometer */
 #define AK_WRONG_ID 0x00
 
+static void usb_device_reset(struct emu_hw *hw); /* the USB section, below */
+
 /* ---- random numbers (splitmix64) ---------------------------------------------------------- */
 
 static uint64_t rng_next(struct emu_hw *hw)
@@ -672,6 +674,7 @@ uint8_t emu_hw_reset_cause(const struct emu_hw *hw)
 
 void emu_hw_mcu_reset(struct emu_hw *hw, uint8_t cause)
 {
+    usb_device_reset(hw);
     hw->rcause = cause;
     hw->boot_at = hw->now;
     hw->wdt.running = 0;
@@ -874,21 +877,6 @@ static struct emu_usb_frame *frame_at(struct emu_hw *hw, uint32_t k)
     return &hw->frames[(hw->frames_head + k) % EMU_USB_TX_FRAMES];
 }
 
-/* The frame holding absolute offset `at`, and where it starts. */
-static struct emu_usb_frame *frame_of(struct emu_hw *hw, uint64_t at, uint64_t *start)
-{
-    uint64_t s = hw->tx_taken;
-    for (uint32_t k = 0; k < hw->frames_count; k++) {
-        struct emu_usb_frame *f = frame_at(hw, k);
-        if (at < f->end) {
-            *start = s;
-            return f;
-        }
-        s = f->end;
-    }
-    return NULL;
-}
-
 /* When the host collects the packet in the IN bank (INT64_MAX: not while its buffers are full). */
 static int64_t usb_collect_time(struct emu_hw *hw)
 {
@@ -931,119 +919,119 @@ static void usb_service(struct emu_hw *hw)
     }
 }
 
-/* A wait that gave up: the packet in the bank is replaced by a zero-length one. */
-static void usb_give_up(struct emu_hw *hw)
+int emu_hw_usb_state(struct emu_hw *hw)
 {
-    if (hw->ep_len) {
-        uint64_t start = 0;
-        struct emu_usb_frame *f = frame_of(hw, hw->resolved, &start);
-        if (f != NULL) {
-            if (!f->lost) {
-                hw->n.usb_cut_frames++;
+    usb_service(hw);
+    if (!hw->usb_connected || hw->usb_reset_unseen) {
+        hw->usb_reset_unseen = 0; /* the device has seen the bus reset (or detach) */
+        return HAL_USB_NO_HOST;
+    }
+    return hw->ep_busy ? HAL_USB_BUSY : HAL_USB_FREE;
+}
+
+/* Delineate frames in what the firmware put in the bank: a frame is one record once its last byte
+ * is in, so the host side hands out whole frames. MAVLink 2 (0xFD): its length from the header,
+ * 12 bytes around the payload and 13 more when signed; anything else is one byte of garbage. */
+static void usb_frames_of(struct emu_hw *hw, const uint8_t *data, size_t len)
+{
+    size_t i = 0;
+    while (i < len) {
+        struct emu_usb_parse *p = &hw->parse;
+        if (p->got < 10) {
+            if (p->got == 0 && data[i] != 0xFD) {
+                p->left = 1; /* garbage: a record of its own */
+                p->msgid = UINT32_MAX;
+            } else {
+                p->header[p->got++] = data[i++];
+                if (p->got < 10) {
+                    continue;
+                }
+                p->msgid = p->header[7] | ((uint32_t)p->header[8] << 8) | ((uint32_t)p->header[9] << 16);
+                p->left = (uint32_t)p->header[1] + 2u + ((p->header[2] & 1u) ? 13u : 0u);
             }
-            f->lost |= (uint8_t)(1u << ((hw->resolved - start) / EMU_USB_CHUNK));
         }
-        hw->resolved += hw->ep_len;
+        const size_t take = len - i < p->left ? len - i : p->left;
+        i += take;
+        p->left -= (uint32_t)take;
+        if (p->left == 0) {
+            struct emu_usb_frame *f = frame_at(hw, hw->frames_count++);
+            f->end = hw->tx_written - len + i;
+            f->msgid = p->msgid;
+            f->cut = 0;
+            p->got = 0;
+        }
+    }
+}
+
+/* The USB device is reset (the MCU restarts, or the cable goes): the packet in the bank never
+ * reaches the host, and neither does the rest of a frame the firmware had begun. The frames it
+ * cuts stay records, marked cut, of what did reach the host: a frame the firmware had put in the
+ * bank whole keeps its message id (the firmware counts it sent), one it had begun is garbage (the
+ * firmware counts its sample as still pending, lost with it). */
+static void usb_device_reset(struct emu_hw *hw)
+{
+    usb_service(hw);
+    if (hw->ep_busy) {
+        for (uint32_t k = hw->frames_count; k-- > 0;) {
+            struct emu_usb_frame *f = frame_at(hw, k);
+            if (f->end <= hw->resolved) {
+                break;
+            }
+            f->end = hw->resolved;
+            f->cut = 1;
+            hw->n.usb_cut_frames++;
+        }
+        hw->tx_written = hw->resolved;
+        hw->ep_busy = 0;
         hw->ep_len = 0;
+        hw->n.usb_lost_packets++;
     }
-    hw->ep_timed_out = 1;
-}
-
-/* Wait as USBDeviceClass::send does for the IN bank to be free; 0 when it gave up. */
-static int usb_wait_bank(struct emu_hw *hw)
-{
-    if (!hw->ep_busy) {
-        return 1;
-    }
-    const int64_t at = usb_collect_time(hw);
-    if (at <= hw->now) {
-        usb_collect(hw, at);
-        return 1;
-    }
-    if (hw->ep_timed_out) {
-        usb_give_up(hw); /* at once, while the last wait's packet is still not taken */
-        return 0;
-    }
-    const int64_t from = hw->now;
-    if (at <= hw->now + EMU_USB_TIMEOUT_NS) {
-        emu_hw_advance(hw, at); /* the chips go on meanwhile; usb_service collects it */
-        hw->n.usb_wait_ns += (uint64_t)(hw->now - from);
-        if (hw->ep_busy) {
-            usb_collect(hw, at);
+    if (hw->parse.got > 0) {
+        const uint64_t start = hw->frames_count ? frame_at(hw, hw->frames_count - 1)->end : hw->tx_taken;
+        if (hw->tx_written > start) {
+            struct emu_usb_frame *f = frame_at(hw, hw->frames_count++);
+            f->end = hw->tx_written;
+            f->msgid = UINT32_MAX;
+            f->cut = 1;
+            hw->n.usb_cut_frames++;
         }
-        return 1;
+        hw->parse.got = 0;
+        hw->parse.left = 0;
     }
-    emu_hw_advance(hw, hw->now + EMU_USB_TIMEOUT_NS);
-    hw->n.usb_wait_ns += (uint64_t)(hw->now - from);
-    if (!hw->ep_busy) {
-        return 1; /* taken meanwhile */
-    }
-    hw->n.usb_timeouts++;
-    usb_give_up(hw);
-    return 0;
-}
-
-size_t emu_hw_usb_room(const struct emu_hw *hw)
-{
-    if (!hw->usb_connected || hw->frames_count == EMU_USB_TX_FRAMES) {
-        return 0;
-    }
-    const uint64_t ring = EMU_USB_TX - (hw->tx_written - hw->tx_taken);
-    const uint64_t host = host_room(hw);
-    return (size_t)(ring < host ? ring : host);
-}
-
-static uint32_t frame_msgid(const uint8_t *data, size_t len)
-{
-    if (len >= 10 && data[0] == 0xFD) {
-        return data[7] | ((uint32_t)data[8] << 8) | ((uint32_t)data[9] << 16);
-    }
-    return UINT32_MAX;
 }
 
 int64_t emu_hw_usb_send(struct emu_hw *hw, const uint8_t *data, size_t len)
 {
-    if (!hw->usb_connected || len > EMU_USB_TX - (hw->tx_written - hw->tx_taken) ||
-        hw->frames_count == EMU_USB_TX_FRAMES || len == 0) {
+    usb_service(hw);
+    if (!hw->usb_connected || hw->ep_busy || len == 0 || len > EMU_USB_CHUNK ||
+        len > EMU_USB_TX - (hw->tx_written - hw->tx_taken) || hw->frames_count + len > EMU_USB_TX_FRAMES) {
+        hw->n.usb_refused_sends++; /* the board layer broke hal.h's contract (or its host went) */
         return -1;
     }
-    if (hw->opt.ideal && len > host_room(hw)) {
-        return -1;
-    }
-    const uint64_t start = hw->tx_written;
     for (size_t i = 0; i < len; i++) {
-        hw->tx[(start + i) % EMU_USB_TX] = data[i];
+        hw->tx[(hw->tx_written + i) % EMU_USB_TX] = data[i];
     }
-    struct emu_usb_frame *f = frame_at(hw, hw->frames_count);
-    f->end = start + len;
-    f->msgid = frame_msgid(data, len);
-    f->lost = 0;
-    hw->frames_count++;
-    hw->tx_written = start + len;
-    const uint64_t cut_before = hw->n.usb_cut_frames;
-    for (size_t off = 0; off < len; off += EMU_USB_CHUNK) {
-        if (!usb_wait_bank(hw)) {
-            /* nothing of this frame reaches the host: its packets were never made ready, or the
-             * one that was is the one given up */
-            hw->frames_count--;
-            hw->tx_written = start;
-            if (hw->resolved > start) { /* the packet given up was this frame's own */
-                hw->resolved = start;
-                hw->n.usb_cut_frames = cut_before;
-            }
-            hw->n.usb_failed_writes++;
-            return -1;
-        }
-        hw->ep_timed_out = 0;
-        hw->ep_busy = 1;
-        hw->ep_len = (uint32_t)(len - off < EMU_USB_CHUNK ? len - off : EMU_USB_CHUNK);
-        hw->ep_ready = hw->now;
-        if (hw->opt.ideal) {
-            usb_collect(hw, hw->now);
-        }
-    }
+    hw->tx_written += len;
+    usb_frames_of(hw, data, len);
+    hw->ep_busy = 1;
+    hw->ep_len = (uint32_t)len;
+    hw->ep_ready = hw->now;
     hw->n.usb_tx_bytes += len;
+    if (hw->opt.ideal) {
+        usb_collect(hw, hw->now);
+    }
     return (int64_t)len;
+}
+
+int64_t emu_hw_usb_drain(struct emu_hw *hw, int64_t timeout_ns)
+{
+    const int64_t from = hw->now;
+    usb_service(hw);
+    if (hw->ep_busy) {
+        const int64_t at = usb_collect_time(hw);
+        emu_hw_advance(hw, at <= from + timeout_ns ? at : from + timeout_ns);
+    }
+    return hw->now - from;
 }
 
 size_t emu_hw_usb_take(struct emu_hw *hw, uint8_t *out, size_t cap, uint32_t *ends, uint32_t *msgids,
@@ -1060,18 +1048,15 @@ size_t emu_hw_usb_take(struct emu_hw *hw, uint8_t *out, size_t cap, uint32_t *en
         if (taken + len > cap) {
             break;
         }
-        size_t kept = 0;
         for (size_t i = 0; i < len; i++) {
-            if (!(f->lost & (1u << (i / EMU_USB_CHUNK)))) {
-                out[taken + kept++] = hw->tx[(hw->tx_taken + i) % EMU_USB_TX];
-            }
+            out[taken + i] = hw->tx[(hw->tx_taken + i) % EMU_USB_TX];
         }
-        hw->host_held -= kept;
+        hw->host_held -= len;
         hw->tx_taken = f->end;
-        taken += kept;
+        taken += len;
         ends[k] = (uint32_t)taken;
         msgids[k] = f->msgid;
-        cut[k] = f->lost != 0;
+        cut[k] = f->cut;
         k++;
         hw->frames_head = (hw->frames_head + 1u) % EMU_USB_TX_FRAMES;
         hw->frames_count--;
@@ -1097,6 +1082,16 @@ size_t emu_hw_usb_give(struct emu_hw *hw, const uint8_t *data, size_t len)
     return k;
 }
 
+int64_t emu_hw_usb_free_at(struct emu_hw *hw)
+{
+    return hw->ep_busy ? usb_collect_time(hw) : INT64_MAX;
+}
+
+int emu_hw_usb_frames_ready(struct emu_hw *hw)
+{
+    return hw->frames_count && frame_at(hw, 0)->end <= hw->resolved;
+}
+
 size_t emu_hw_usb_held_frames(const struct emu_hw *hw, uint32_t msgid)
 {
     size_t count = 0;
@@ -1111,22 +1106,13 @@ size_t emu_hw_usb_held(const struct emu_hw *hw)
     return (size_t)(hw->tx_written - hw->tx_taken);
 }
 
-size_t emu_hw_set_connected(struct emu_hw *hw, int connected)
+void emu_hw_set_connected(struct emu_hw *hw, int connected)
 {
-    size_t lost = 0;
-    if (!connected) {
-        lost = (size_t)(hw->tx_written - hw->tx_taken);
-        hw->tx_taken = hw->tx_written;
-        hw->resolved = hw->tx_written;
-        hw->frames_head = 0;
-        hw->frames_count = 0;
-        hw->host_held = 0;
-        hw->ep_busy = 0;
-        hw->ep_len = 0;
-        hw->ep_timed_out = 0;
+    if (!connected && hw->usb_connected) {
+        usb_device_reset(hw);
+        hw->usb_reset_unseen = 1;
         hw->rx_head = 0;
         hw->rx_len = 0;
     }
     hw->usb_connected = connected;
-    return lost;
 }

@@ -19,14 +19,15 @@
  *   tolerance, PS-MPU-9250A-01 table 3.4: +-1 %); the AK8963 on its own (`mag_ppm`).
  * - INT: with INT_ENABLE RAW_RDY_EN each sample pulses the pin (50 us, LATCH_INT_EN 0); the board
  *   layer's edge interrupt (emu_hw_set_irq) runs `irq_latency` later, with some jitter.
- * - USB full speed as the SparkFun SAMD core's USBDeviceClass::send does it: a write is cut into
- *   packets of at most 63 bytes; one IN bank, so each packet waits until the host has collected the
- *   one before (at most EMU_USB_PACKETS_PER_FRAME packets in each 1 ms frame, each taking its bus
- *   time); a wait that lasts 70 ms gives up: the waiting packet is replaced by a zero-length one
- *   (its bytes never reach the host), the write fails, and later writes fail at once until the host
- *   takes that packet. The host collects while its driver has room: a host program that reads
- *   keeps it drained; one that opened the port and reads nothing leaves EMU_USB_THROTTLE bytes
- *   before its tty throttles the port (emu_hw_usb_host_reading).
+ * - USB full speed, the CDC data IN endpoint's one bank (EPSTATUS.BK1RDY): a packet of at most 63
+ *   bytes (what the SparkFun SAMD core's USBDeviceClass::send puts in it at once when it is free)
+ *   stays in the bank until the host collects it (at most EMU_USB_PACKETS_PER_FRAME packets in
+ *   each 1 ms frame, each taking its bus time), and only then may the next go in; a send while it
+ *   is full is the board layer's error (counted and refused: on the board, the core would wait).
+ *   The host collects while its driver has room: a host program that reads keeps it drained; one
+ *   that opened the port and reads nothing leaves EMU_USB_THROTTLE bytes before its tty throttles
+ *   the port (emu_hw_usb_host_reading). An MCU reset or an unplug resets the USB device: the
+ *   packet in the bank never reaches the host, and the device sees NO_HOST at least once.
  *
  * What the chips do, from their datasheets (register map sections in mpu9250_regs.h):
  * - MPU-9250: reset values (every register 0x00 but PWR_MGMT_1 0x01 and WHO_AM_I 0x71); H_RESET,
@@ -57,8 +58,8 @@
 
 #define EMU_IMU_QUEUE 4096      /* samples given ahead of time */
 #define EMU_MAG_QUEUE 1024
-#define EMU_USB_TX 65536        /* bytes written by the firmware that the host side has not taken */
-#define EMU_USB_TX_FRAMES 4096  /* one write per frame */
+#define EMU_USB_TX 131072       /* bytes sent by the firmware that the host side has not taken */
+#define EMU_USB_TX_FRAMES 8192  /* frames among them */
 #define EMU_USB_RX 4096
 
 #define EMU_I2C_BIT_NS 2500             /* SCL at 400 kHz */
@@ -73,11 +74,9 @@
 #define EMU_USB_FRAME_NS 1000000
 #define EMU_USB_BIT_NS 83               /* 12 Mbit/s */
 #define EMU_USB_PACKET_OVERHEAD 16      /* token, sync, PID, CRC, handshake, gaps: bytes' worth */
-#define EMU_USB_TIMEOUT_NS 70000000     /* TX_TIMEOUT_MS */
 #define EMU_USB_HOST_BYTES 65536        /* the host's CDC-ACM and tty buffers while its program reads */
 #define EMU_USB_THROTTLE 4096           /* ... and what they take before throttling when it does not */
 #define EMU_USB_HANDOVER 16384          /* a run hands over to the host side when it holds this much */
-#define EMU_USB_ROOM 512                /* what the board layer lets the core write in one pass */
 
 /* One MPU-9250 sample: MPU-9250 axes, SI units (m/s^2, rad/s, degC), before the ADC. */
 struct emu_imu_input {
@@ -153,10 +152,9 @@ struct emu_hw_counters {
     uint64_t usb_tx_bytes;
     uint64_t usb_rx_bytes;
     uint64_t usb_packets;        /* collected by the host */
-    uint64_t usb_wait_ns;        /* time writes waited for the host to collect a packet */
-    uint64_t usb_timeouts;       /* waits that gave up after 70 ms */
-    uint64_t usb_failed_writes;  /* writes that failed (a timeout, or at once after one) */
-    uint64_t usb_cut_frames;     /* frames a timeout cut (a packet of theirs never went out) */
+    uint64_t usb_refused_sends;  /* sends while the bank was full or no host there: a board-layer bug */
+    uint64_t usb_lost_packets;   /* packets in the bank when the USB device was reset */
+    uint64_t usb_cut_frames;     /* frames such a reset cut (a part of them never reached the host) */
     uint64_t i2c_stuck;          /* times the bus stuck (injected) */
     uint64_t i2c_aborts;         /* transfers the master gave up */
     uint64_t i2c_recoveries;     /* recoveries clocked (nine clocks and a STOP each) */
@@ -189,11 +187,19 @@ struct emu_i2c {
     int64_t end;    /* its STOP's end */
 };
 
-/* One frame the firmware wrote, until the host side takes it. */
+/* One frame the firmware sent, until the host side takes it. */
 struct emu_usb_frame {
-    uint64_t end;    /* absolute offset of its end in what the firmware wrote */
-    uint32_t msgid;  /* MAVLink 2 message id, or UINT32_MAX */
-    uint8_t lost;    /* its packets (of 63 bytes from its start) that never went out */
+    uint64_t end;    /* absolute offset of its end in what the firmware sent */
+    uint32_t msgid;  /* MAVLink 2 message id, or UINT32_MAX (garbage) */
+    uint8_t cut;     /* a reset of the USB device kept a part of it from the host */
+};
+
+/* The frame being delineated in what the firmware sends (packets run across frames). */
+struct emu_usb_parse {
+    uint8_t header[10];
+    uint32_t got;    /* header bytes so far */
+    uint32_t left;   /* bytes of it still to come after the header */
+    uint32_t msgid;
 };
 
 /* The MCU's watchdog (SAMD21 datasheet 18, WDT): clocked by GCLK_WDT, the ultra-low-power RC
@@ -262,12 +268,13 @@ struct emu_hw {
     struct emu_usb_frame frames[EMU_USB_TX_FRAMES];
     uint32_t frames_head;
     uint32_t frames_count;
+    struct emu_usb_parse parse;
+    int32_t usb_reset_unseen; /* unplugged since the firmware last saw NO_HOST */
     uint64_t resolved;     /* bytes collected by the host or lost, from the start (absolute) */
     uint64_t host_held;    /* collected, not taken: in the host's buffers */
     int32_t ep_busy;       /* a packet is in the IN bank, not collected */
     uint32_t ep_len;       /* its length (0: a zero-length packet) */
     int64_t ep_ready;      /* when it was made ready */
-    int32_t ep_timed_out;  /* LastTransmitTimedOut */
     int64_t usb_bus_free;  /* the end of the last packet's transfer */
     int64_t usb_frame;     /* the 1 ms frame the count below is for */
     uint32_t usb_frame_packets;
@@ -300,10 +307,13 @@ int64_t emu_hw_i2c_end(const struct emu_hw *hw);
 int emu_hw_i2c(struct emu_hw *hw, uint8_t address, const uint8_t *tx, size_t tx_len, uint8_t *rx, size_t rx_len);
 uint32_t emu_hw_micros(const struct emu_hw *hw);
 size_t emu_hw_usb_read(struct emu_hw *hw, uint8_t *buf, size_t cap);
-/* USBDeviceClass::send: the bytes written (len), or -1 (not configured, or a 70 ms timeout). */
+/* hal_usb_state: the bank's state (enum hal_usb_state), HAL_USB_NO_HOST once after an unplug. */
+int emu_hw_usb_state(struct emu_hw *hw);
+/* hal_usb_send: a packet into the free bank (len, at most EMU_USB_CHUNK), or -1 (refused). */
 int64_t emu_hw_usb_send(struct emu_hw *hw, const uint8_t *data, size_t len);
-/* Room for a write that will not wait (ideal mode's contract), 0 while no host is connected. */
-size_t emu_hw_usb_room(const struct emu_hw *hw);
+/* Let time pass until the host has collected the bank's packet, timeout_ns at most (what the
+ * board layer's reboot waits); returns the time waited. */
+int64_t emu_hw_usb_drain(struct emu_hw *hw, int64_t timeout_ns);
 
 /* the sample source's side */
 size_t emu_hw_push_imu(struct emu_hw *hw, const struct emu_imu_input *in, size_t n);
@@ -318,18 +328,24 @@ int64_t emu_hw_next_sample(const struct emu_hw *hw);
 void emu_hw_advance(struct emu_hw *hw, int64_t t);
 
 /* the host side of the USB cable: whole frames out, with their ends, message ids and whether a
- * timeout cut them; bytes in */
+ * reset of the USB device cut them; bytes in */
 size_t emu_hw_usb_take(struct emu_hw *hw, uint8_t *out, size_t cap, uint32_t *ends, uint32_t *msgids,
                        uint8_t *cut, size_t max_frames, size_t *frames);
 size_t emu_hw_usb_give(struct emu_hw *hw, const uint8_t *data, size_t len);
 /* Whether the host program reads (its buffers drain) or not (they throttle at EMU_USB_THROTTLE). */
 void emu_hw_usb_host_reading(struct emu_hw *hw, int reading);
+/* When the host collects the packet in the bank (INT64_MAX: none there, or its buffers full). */
+int64_t emu_hw_usb_free_at(struct emu_hw *hw);
+/* Whether the host side has a whole frame to take. */
+int emu_hw_usb_frames_ready(struct emu_hw *hw);
 /* Frames with this MAVLink 2 message id among those the USB side holds. */
 size_t emu_hw_usb_held_frames(const struct emu_hw *hw, uint32_t msgid);
 /* Bytes the firmware wrote that the host side has not taken. */
 size_t emu_hw_usb_held(const struct emu_hw *hw);
-/* Unplugging loses what the USB side held: returns those bytes' count. */
-size_t emu_hw_set_connected(struct emu_hw *hw, int connected);
+/* Plug or unplug the cable. Unplugging resets the USB device (the bank's packet is lost, the
+ * frames it cuts marked) and leaves every frame the USB side holds for the host side to take and
+ * count as lost with the cable. */
+void emu_hw_set_connected(struct emu_hw *hw, int connected);
 
 /* the watchdog and the reset controller: hal.h, served */
 void emu_hw_wdt_start(struct emu_hw *hw, uint32_t timeout_ms);
