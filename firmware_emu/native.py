@@ -369,8 +369,8 @@ class NativeBoard:
 
     def take(self, cap: int = TAKE_BYTES) -> tuple[bytes, np.ndarray, np.ndarray, np.ndarray]:
         """Whole frames the host has collected, up to cap bytes: the bytes, where each frame ends,
-        its MAVLink message id, and whether a USB timeout cut it (a packet of it never went out:
-        what reached the host of it is in the bytes)."""
+        its MAVLink message id, and whether a reset of the USB device cut it (a packet of it never
+        went out: what reached the host of it is in the bytes)."""
         cap = min(cap, TAKE_BYTES)
         n = self.lib.emu_board_usb_take(self._b, self._out.ctypes.data, cap, self._ends.ctypes.data,
                                         self._msgids.ctypes.data, self._cut.ctypes.data, TAKE_FRAMES,
