@@ -299,9 +299,24 @@ def _known(msgid, crc_extra):
 
 
 @njit(cache=True, nogil=True)
-def _frame_inside(buf, i, end, n, settle, crc_extra, payload_len, table):
+def _followed(buf, end, n, settle, crc_extra, payload_len):
+    """Does the header of a possible frame (a known id, a length it can have) start at end? 1 yes,
+    0 no, -1 its bytes have not all arrived (and more are coming)."""
+    if end == n or not _magic(buf[end]):
+        return -1 if end == n and not settle else 0
+    if end + (HEADER_V2 if buf[end] == MAGIC_V2 else HEADER_V1) > n:
+        return 0 if settle else -1
+    length, msgid, incompat = _header(buf, end)
+    if incompat & 0xFE or not _known(msgid, crc_extra):
+        return 0
+    return 1 if _possible(buf, end, msgid, payload_len) else 0
+
+
+@njit(cache=True, nogil=True)
+def _frame_inside(buf, i, end, n, settle, wait_headers, crc_extra, payload_len, table):
     """Does an intact frame start inside buf[i + 1:end] and end beyond end? 1 yes, 0 no, -1 one
-    may, but its bytes have not all arrived (and more are coming)."""
+    may, but its bytes have not all arrived (and more are coming; for its header's bytes, only
+    when wait_headers)."""
     j = i
     while True:
         j = _next_magic(buf, j + 1, end)
@@ -309,11 +324,11 @@ def _frame_inside(buf, i, end, n, settle, crc_extra, payload_len, table):
             return 0
         if buf[j] == MAGIC_V2:
             if j + HEADER_V2 > n:
-                return 0 if settle else -1
+                return -1 if wait_headers and not settle else 0
             if buf[j + 2] & 0xFE:
                 continue
         elif j + HEADER_V1 > n:
-            return 0 if settle else -1
+            return -1 if wait_headers and not settle else 0
         length, msgid, _ = _header(buf, j)
         if not _known(msgid, crc_extra) or j + length <= end or not _possible(buf, j, msgid, payload_len):
             continue
@@ -409,14 +424,19 @@ def scan_stream(buf, n, final, settle, state, counters, last_seq, crc_extra, pay
         end = i + length
         if end == n and not settle and _magic(buf[end - 1]):
             break  # its last byte may be the next frame's first: one more byte tells
-        if end < n and not _magic(buf[end]):
-            # no frame right behind it: a truncated frame that the next frame's first bytes
-            # completed by a chance CRC match would swallow that frame; it wins only if none
-            # starts inside it and runs past it
-            inside = _frame_inside(buf, i, end, n, settle, crc_extra, payload_len, table)
+        followed = _followed(buf, end, n, settle, crc_extra, payload_len)
+        if followed <= 0:
+            # no frame header right behind it (or not yet): a truncated frame that the next
+            # frame's bytes completed by a chance CRC match would swallow that frame; it wins
+            # only if none starts inside it and runs past it
+            # (a frame whose header has not all arrived is waited for only when what follows is
+            # known not to be a frame header)
+            inside = _frame_inside(buf, i, end, n, settle, followed == 0, crc_extra, payload_len, table)
             if inside < 0:
                 break  # that frame is not all here yet
             if inside:
+                if followed < 0:
+                    break  # what follows it decides, and it is not all here yet
                 _reject(state, counters, i, length)
                 continue
         state[S_POS] = end

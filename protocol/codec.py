@@ -161,9 +161,12 @@ class StreamDecoder:
     payload length is one the message can have, and its CRC (with the message's CRC_EXTRA)
     checks. A frame that fails drops only its first byte and the scan goes on after it, so a
     corrupt length never swallows the intact frames behind it. A frame that checks but is not
-    followed by a magic byte wins only if no intact frame starts inside it and runs past it (a
-    truncated frame completed by a chance CRC match). The last frame of a chunk is held back until
-    one more byte, or a pause (``idle``), says whether it ends there.
+    followed by the header of a possible frame (magic, flags, a known id, a length it can have)
+    wins only if no intact frame starts inside it and runs past it (a truncated frame completed by
+    a chance CRC match; MAVLink 2's trimmed payloads make a short frame legal, so its length alone
+    cannot tell). The last frame of a chunk is held back while that is undecided (a frame header
+    inside it runs past it, or its last byte may be the next frame's first), until more bytes, or
+    a pause (``idle``), decide.
 
     Frames of message ids the dialect does not know cannot be CRC-checked: they are counted (by
     id) and their bytes discarded (rescanned).

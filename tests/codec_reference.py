@@ -154,14 +154,19 @@ class ReferenceDecoder:
             end = i + length
             if end == n and not settle and buf[end - 1] in _MAGICS:
                 break  # its last byte may be the next frame's first: one more byte tells
-            if end < n and buf[end] not in _MAGICS:
-                # no frame right behind it: a truncated frame that the next frame's first bytes
-                # completed by a chance CRC match would swallow that frame; it wins only if none
-                # starts inside it and runs past it
-                inside = self._frame_inside(buf, i, end, n, settle)
+            followed = self._followed(buf, end, n, settle)
+            if not followed:
+                # no frame header right behind it (or not yet): a truncated frame that the next
+                # frame's bytes completed by a chance CRC match would swallow that frame; it wins
+                # only if none starts inside it and runs past it
+                # (a frame whose header has not all arrived is waited for only when what
+                # follows is known not to be a frame header)
+                inside = self._frame_inside(buf, i, end, n, settle, wait_headers=followed is False)
                 if inside is None:
                     break  # that frame is not all here yet
                 if inside:
+                    if followed is None:
+                        break  # what follows it decides, and it is not all here yet
                     self._reject(i, length)
                     continue
             self._pos = end
@@ -170,9 +175,26 @@ class ReferenceDecoder:
             self._track(msg._header)
             yield msg
 
-    def _frame_inside(self, buf, i: int, end: int, n: int, settle: bool) -> bool | None:
+    def _followed(self, buf, end: int, n: int, settle: bool) -> bool | None:
+        """Does the header of a possible frame (a known id, a length it can have) start at end?
+        None: its bytes have not all arrived (and more are coming)."""
+        if end == n or buf[end] not in _MAGICS:
+            return None if end == n and not settle else False
+        if end + (10 if buf[end] == MAGIC_V2 else 6) > n:
+            return False if settle else None
+        if buf[end] == MAGIC_V2:
+            if buf[end + 2] & 0xFE:
+                return False
+            msgid = buf[end + 7] | (buf[end + 8] << 8) | (buf[end + 9] << 16)
+        else:
+            msgid = buf[end + 5]
+        limits = _LENGTHS.get(msgid)
+        return limits is not None and _possible_length(buf[end], buf[end + 1], limits)
+
+    def _frame_inside(self, buf, i: int, end: int, n: int, settle: bool, wait_headers: bool) -> bool | None:
         """Does an intact frame start inside buf[i + 1:end] and end beyond end? None: one may,
-        but its bytes have not all arrived (and more are coming)."""
+        but its bytes have not all arrived (and more are coming; for its header's bytes, only
+        when wait_headers)."""
         j = i
         while True:
             j2 = buf.find(b"\xfd", j + 1, end)
@@ -182,14 +204,14 @@ class ReferenceDecoder:
                 return False
             if buf[j] == MAGIC_V2:
                 if j + 10 > n:
-                    return False if settle else None
+                    return None if wait_headers and not settle else False
                 if buf[j + 2] & 0xFE:
                     continue
                 length = buf[j + 1] + 12 + (13 if buf[j + 2] & 1 else 0)
                 msgid = buf[j + 7] | (buf[j + 8] << 8) | (buf[j + 9] << 16)
             else:
                 if j + 6 > n:
-                    return False if settle else None
+                    return None if wait_headers and not settle else False
                 length = buf[j + 1] + 8
                 msgid = buf[j + 5]
             limits = _LENGTHS.get(msgid)
