@@ -1,0 +1,33 @@
+"""The firmware core's input path under libFuzzer (firmware/fuzz/): a short, time-boxed pass in CI
+(the ten-minute run and its results: docs/firmware.md, "Fuzzing the input path"). clang is needed;
+CI installs it, and under RAZOR_REQUIRE_ARM the test fails rather than skips without it."""
+
+import glob
+import importlib.util
+import os
+
+import pytest
+
+from helpers import REPO
+
+SECONDS = 30
+
+
+def _fuzz_build():
+    spec = importlib.util.spec_from_file_location("razor_fuzz_build", os.path.join(REPO, "firmware", "fuzz", "build.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_firmware_input_path_survives_a_short_fuzzing_pass(tmp_path):
+    fuzz = _fuzz_build()
+    if fuzz.clang() is None:
+        if os.environ.get("RAZOR_REQUIRE_ARM"):
+            pytest.fail("clang is required here (RAZOR_REQUIRE_ARM)")
+        pytest.skip("clang is not installed (apt-get install clang); CI installs it")
+    target = fuzz.build(str(tmp_path))
+    fuzz.seeds(str(tmp_path / "seeds"))
+    status = fuzz.run(target, str(tmp_path), SECONDS)
+    found = [p for kind in ("crash", "leak", "timeout", "oom") for p in glob.glob(str(tmp_path / f"{kind}-*"))]
+    assert status == 0 and not found, f"libFuzzer found {found} (exit {status}): replay with {target} FILE"
