@@ -39,6 +39,8 @@ CITATION = ('D. Laidig, M. Caruso, A. Cereatti, T. Seel, "BROAD - A Benchmark fo
             'Orientation Estimation", Data 6(7):72, 2021, doi:10.3390/data6070072')
 SOURCE = "https://github.com/dlaidig/broad (data_mat/)"
 LONG_DROPOUT_S = 1.0
+FLOAT32_MAX = float(np.finfo(np.float32).max)  # HIGHRES_IMU's fields
+MAX_TIME_USEC = 2**62  # a trial's last time, well inside the tlog's int64
 
 
 class BroadError(RazorError):
@@ -91,6 +93,8 @@ def read_trial(path) -> Trial:
     if missing:
         have = ", ".join(k for k in d if not k.startswith("__")) or "nothing"
         raise BroadError(f"{path}: not a BROAD trial: missing {', '.join(missing)} (it has {have})")
+    for key in KEYS:
+        _numbers(path, key, d[key])
     n = d["imu_gyr"].shape[0] if d["imu_gyr"].ndim == 2 else -1
     shapes = {"imu_gyr": (n, 3), "imu_acc": (n, 3), "imu_mag": (n, 3), "opt_quat": (n, 4)}
     for key, shape in shapes.items():
@@ -99,17 +103,31 @@ def read_trial(path) -> Trial:
     movement = np.asarray(d["movement"]).reshape(-1)
     if movement.size != n:
         raise BroadError(f"{path}: movement has {movement.size} samples, the IMU {n}")
-    rate = float(np.asarray(d["sampling_rate"]).reshape(-1)[0])
-    if not (np.isfinite(rate) and rate > 0) or n < 2:
+    rate = float(d["sampling_rate"].reshape(-1)[0]) if d["sampling_rate"].size else float("nan")
+    # one sample per microsecond at most (the tlog's time step), and times that fit its 64 bits
+    if not (np.isfinite(rate) and n * 1e6 / MAX_TIME_USEC < rate <= 1e6) or n < 2:
         raise BroadError(f"{path}: sampling_rate {rate} and {n} samples: nothing to import")
     for key in ("imu_gyr", "imu_acc", "imu_mag"):
         if not np.isfinite(d[key]).all():
             raise BroadError(f"{path}: {key} has non-finite values")
+        if (np.abs(d[key]) > FLOAT32_MAX).any():
+            raise BroadError(f"{path}: {key} has values beyond what a tlog's float32 holds")
+    q = d["opt_quat"]
+    norm = np.linalg.norm(np.where(np.abs(q) > 2.0, 0.0, q), axis=1)  # NaN rows (dropouts) stay NaN
+    if (np.abs(q) > 2.0).any() or (norm < 0.5).any():
+        raise BroadError(f"{path}: opt_quat has rows that are no rotation (a component beyond 2, or a norm below 0.5)")
     info = d.get("info")
     return Trial(name=name, rate_hz=rate, gyro=np.asarray(d["imu_gyr"], np.float64),
                  accel=np.asarray(d["imu_acc"], np.float64), mag_ut=np.asarray(d["imu_mag"], np.float64),
                  truth_enu=np.asarray(d["opt_quat"], np.float64), movement=movement.astype(bool),
                  info=str(info.reshape(-1)[0]) if info is not None and info.size else "")
+
+
+def _numbers(path, key: str, value) -> None:
+    """A field that must be an array of real numbers (MATLAB can hold text, cells, structs there)."""
+    if not isinstance(value, np.ndarray) or value.dtype.kind not in "biuf":
+        kind = value.dtype if isinstance(value, np.ndarray) else type(value).__name__
+        raise BroadError(f"{path}: {key} is not an array of real numbers ({kind})")
 
 
 def sensor_to_body(v: np.ndarray) -> np.ndarray:
