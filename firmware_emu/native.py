@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ctypes
 import importlib.util
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -208,7 +209,10 @@ def library(naive: bool = False) -> ctypes.CDLL:
     if spec is None or spec.origin is None:
         raise RazorError("the emulated board's firmware is not built: run pip install -e . in the "
                          "project folder (it needs a C compiler)")
-    lib = ctypes.CDLL(spec.origin)
+    # RAZOR_NATIVE_DIR: a folder with another build of the same sources (the sanitizers' build,
+    # docs/firmware.md), loaded instead of the installed one
+    other = os.environ.get("RAZOR_NATIVE_DIR")
+    lib = ctypes.CDLL(os.path.join(other, os.path.basename(spec.origin)) if other else spec.origin)
     if (ctypes.c_char * 65).in_dll(lib, "RAZOR_TABLES_DIGEST").value.decode() != firmware_tables.digest():
         raise RazorError("the emulated board's firmware was built from other tables than protocol/ "
                          "now has (parameters, scales, axes edited since): run pip install -e . again")

@@ -1,0 +1,35 @@
+"""The emulator's firmware under AddressSanitizer and UndefinedBehaviorSanitizer
+(scripts/sanitized_tests.py): a short pass of the tests that send the board hostile input. The
+whole emulator session under the sanitizers, and what it found: docs/firmware.md, "Sanitizers"."""
+
+import importlib.util
+import os
+import subprocess
+import sys
+
+import pytest
+
+from helpers import REPO
+
+HOSTILE = ["tests/test_firmware.py", "-k", "garbage or hostile or accepts_exactly or longer_than or reboot"]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("razor_sanitized", os.path.join(REPO, "scripts", "sanitized_tests.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_hostile_input_tests_pass_on_the_sanitized_firmware(tmp_path):
+    script = _script()
+    preload = script.runtime()
+    if preload is None:
+        pytest.skip("gcc has no libasan/libubsan here")
+    script.build(str(tmp_path))
+    result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *HOSTILE], cwd=REPO,
+                            env=script.environment(str(tmp_path), preload), capture_output=True, text=True,
+                            timeout=900)
+    report = (result.stdout + result.stderr)[-3000:]
+    assert result.returncode == 0 and "passed" in result.stdout, report
+    assert "runtime error" not in report and "AddressSanitizer" not in report, report
