@@ -306,7 +306,7 @@ def _followed(buf, end, n, settle, crc_extra, payload_len):
         return -1 if end == n and not settle else 0
     if end + (HEADER_V2 if buf[end] == MAGIC_V2 else HEADER_V1) > n:
         return 0 if settle else -1
-    length, msgid, incompat = _header(buf, end)
+    _, msgid, incompat = _header(buf, end)
     if incompat & 0xFE or not _known(msgid, crc_extra):
         return 0
     return 1 if _possible(buf, end, msgid, payload_len) else 0

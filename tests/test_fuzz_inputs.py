@@ -6,6 +6,7 @@ Each test is bounded (a few seconds); docs/logging.md, "Fuzzed inputs", says wha
 The SparkFun importer's oversized times and huge values (issue 30, N21) are another change's:
 the generated logs here keep their numbers in the firmware's own ranges, to find other faults."""
 
+import os
 import warnings
 
 import numpy as np
@@ -13,7 +14,7 @@ import pytest
 import scipy.io
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from helpers import make_recording
+from helpers import REPO, make_recording
 from host.cli import imports
 from host.datasets import broad, sparkfun
 from protocol import RazorError
@@ -151,6 +152,15 @@ def test_what_the_fuzzing_found_in_broad_trials_is_one_line(tmp_path, capsys, ke
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and said in err[0] and "Traceback" not in err[0], err
     assert not (tmp_path / "t.tlog").exists()
+
+
+def test_a_trial_that_crashes_scipys_reader_is_one_line(tmp_path, capsys):
+    """A mutated trial (tests/data/broad_loadmat_crash.mat) on which scipy 1.17.1's loadmat
+    dies of a segmentation fault: it took razor-import with it (and the fuzzing run)."""
+    path = os.path.join(REPO, "tests", "data", "broad_loadmat_crash.mat")
+    assert imports.main(["broad", path, "--out", str(tmp_path / "t.tlog")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a readable MATLAB file" in err[0], err
 
 
 # --- the SparkFun importer ------------------------------------------------------------------

@@ -22,7 +22,9 @@ The recording keeps the data, in the toolkit's conventions:
 
 from __future__ import annotations
 
+import multiprocessing
 import os
+import signal
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,18 +79,11 @@ class Coverage:
 
 def read_trial(path) -> Trial:
     """A BROAD .mat file; BroadError names what is wrong (missing keys, shapes, a damaged file)."""
-    import scipy.io
-
     path = os.fspath(path)
     name = os.path.splitext(os.path.basename(path))[0]
     if os.path.isdir(path):
         raise BroadError(f"{path} is a folder, not a .mat file")
-    try:
-        d = scipy.io.loadmat(path)
-    except FileNotFoundError:
-        raise BroadError(f"{path}: no such file") from None
-    except Exception as exc:  # scipy raises ValueError, MatReadError, TypeError... on damaged files
-        raise BroadError(f"{path}: not a readable MATLAB file (truncated or damaged? {exc})") from None
+    d = _loadmat(path)
     missing = [k for k in KEYS if k not in d]
     if missing:
         have = ", ".join(k for k in d if not k.startswith("__")) or "nothing"
@@ -121,6 +116,48 @@ def read_trial(path) -> Trial:
                  accel=np.asarray(d["imu_acc"], np.float64), mag_ut=np.asarray(d["imu_mag"], np.float64),
                  truth_enu=np.asarray(d["opt_quat"], np.float64), movement=movement.astype(bool),
                  info=str(info.reshape(-1)[0]) if info is not None and info.size else "")
+
+
+def _loadmat(path: str) -> dict:
+    """scipy.io.loadmat in a child process: on some damaged files its reader crashes the process
+    (scipy 1.17.1: a segmentation fault in _mio5's read_var_array, found by tests/test_fuzz_inputs.py),
+    which must cost one line, not the program."""
+    ctx = multiprocessing.get_context("fork")
+    receive, send = ctx.Pipe(duplex=False)
+    child = ctx.Process(target=_loadmat_child, args=(path, send))
+    child.start()
+    send.close()
+    try:
+        kind, value = receive.recv()
+    except EOFError:  # the child died before it could answer
+        kind, value = "crash", None
+    finally:
+        receive.close()
+        child.join()
+    if kind == "missing":
+        raise BroadError(f"{path}: no such file")
+    if kind == "crash":
+        how = signal.Signals(-child.exitcode).name if child.exitcode and child.exitcode < 0 else child.exitcode
+        raise BroadError(f"{path}: not a readable MATLAB file (damaged: scipy's reader crashed, {how})")
+    if kind == "error":
+        raise BroadError(f"{path}: not a readable MATLAB file (truncated or damaged? {value})")
+    return value
+
+
+def _loadmat_child(path: str, send) -> None:
+    import faulthandler
+
+    import scipy.io
+
+    faulthandler.disable()  # a crash here is the parent's one line, not a dump on stderr
+    try:
+        send.send(("ok", scipy.io.loadmat(path)))
+    except FileNotFoundError:
+        send.send(("missing", None))
+    except Exception as exc:  # scipy raises ValueError, MatReadError, TypeError... on damaged files
+        send.send(("error", str(exc)))
+    finally:
+        send.close()
 
 
 def _numbers(path, key: str, value) -> None:
