@@ -56,8 +56,8 @@ size_t hal_usb_read(uint8_t *buf, size_t cap)
 }
 
 /* The transmit side: room for any frame, and what is written is dropped. */
-size_t hal_usb_write_free(void) { return 4096; }
-size_t hal_usb_write(const uint8_t *data, size_t len) { (void)data; return len; }
+enum hal_usb_state hal_usb_state(void) { return HAL_USB_FREE; } /* a host that collects at once */
+size_t hal_usb_send(const uint8_t *data, size_t len) { (void)data; return len; }
 
 RAZOR_NORETURN void hal_reboot(void) { longjmp(stub.reboot, 1); }
 void hal_serial_number(uint8_t out[16]) { memset(out, 0x5A, 16); }
