@@ -15,6 +15,7 @@ import secrets
 import numpy as np
 
 from protocol.errors import ManifestError
+from protocol.schema import Bool, Free, Int, List, Num, Str, Table, check, parse
 
 SCHEMA_VERSION = 1
 
@@ -22,34 +23,56 @@ SCHEMA_VERSION = 1
 LOSS_CAUSES = ("crc", "sequence_gap", "device_overflow", "device_sensor", "disconnected", "not_written",
                "watchdog_reset", "brownout", "device_reboot")  # the last three: the board reset (protocol.resets)
 
-# key -> (accepted types, required). None is accepted only where listed.
-SCHEMA: dict[str, tuple[tuple[type, ...], bool]] = {
-    "schema_version": ((int,), True),
-    "software_version": ((str,), True),
-    "tlog": ((str,), True),
-    "complete": ((bool,), True),
-    "stop_reason": ((str, type(None)), True),
-    "start_utc": ((str,), True),
-    "stop_utc": ((str, type(None)), True),
-    "device": ((dict,), True),
-    "params": ((dict,), True),
-    "samples_received": ((int,), True),
-    "samples_lost": ((dict,), True),
-    "crc_errors": ((int,), True),
-    "reconnects": ((int,), True),
-    "gaps": ((list,), True),
+COUNT = Int(lo=0)
+DEVICE_USEC = Int()  # device or host time, microseconds (int64)
+OBJECT = Table(extra=Free())  # a dict whose contents its writer and readers agree on
+LIST = List(Free())
+
+# the samples that count in the error: [first, last] device times (an imported dataset's movement)
+SCORE_MASK = Table({"name": Str(), "samples": COUNT, "segments_usec": List(List(DEVICE_USEC, length=2))},
+                   required=frozenset({"segments_usec"}))
+# where it was recorded: declination_deg (magnetic north east of true), the board's hard iron
+SITE = Table({"declination_deg": Num(-180, 180), "hard_iron_gauss": List(Num(-100, 100), length=3)})
+# razor-log's Accounting.state() and the counter it started from: what --resume carries on with
+ACCOUNTING = Table({
+    "period_usec": Int(1, 10_000_000), "received": COUNT,
+    "lost": Table({cause: COUNT for cause in LOSS_CAUSES}),
+    "duplicates": COUNT, "reboots": COUNT, "time_wraps": COUNT,
+    "first_usec": Int(nullable=True), "last_usec": Int(nullable=True),
+    "last_host_usec": Int(lo=0, nullable=True), "last_raw": Int(0, 2**64 - 1, nullable=True),
+    "wrap_offset": COUNT, "board_skipped": COUNT, "sensor_assigned": COUNT,
+    "skipped_raw": Int(0, 2**16 - 1, nullable=True), "after_end": COUNT,
+    "last_slot": COUNT, "end_slot": Int(lo=0, nullable=True),
+    "period_fit": Table({"usec": Num(0, 2.0**63), "periods": Num(0, 2.0**63)}, required=frozenset({"usec", "periods"})),
+    "counter_base": Int(0, 2**32 - 1, nullable=True),
+}, required=frozenset({"period_usec", "received", "lost"}), nullable=True)
+
+# Every manifest: the keys every writer gives (required), and the ones some give, each checked
+# down to the fields its readers use; other keys are kept as they are.
+SCHEMA = Table({
+    "schema_version": Int(lo=1), "software_version": Str(), "tlog": Str(), "complete": Bool(),
+    "stop_reason": Str(nullable=True), "start_utc": Str(), "stop_utc": Str(nullable=True),
+    "device": OBJECT, "params": OBJECT, "samples_received": COUNT,
+    "samples_lost": Table({"total": COUNT, **{cause: COUNT for cause in LOSS_CAUSES}},
+                          required=frozenset({"total"}), extra=COUNT),
+    "crc_errors": COUNT, "reconnects": COUNT, "gaps": LIST,
     # the device clock against the host's (device_rate_ppm, timesync) and the sensor's sample rate in
     # device time (sample_rate_hz, sample_rate_ppm against the nominal rate_hz)
-    "clock": ((dict,), False),
-    "emulator": ((dict,), False),
-    "sessions": ((list,), False),
-    "source": ((dict, type(None)), False),  # razor-log's device: a board, or the emulator and its options
-    "provenance": ((dict,), False),  # imported recordings: dataset, source, licence, citation
-    "score_mask": ((dict,), False),  # the samples that count in the error: segments of device time
-    "site": ((dict,), False),  # where it was recorded: declination_deg (magnetic north east of true)
+    "clock": OBJECT, "emulator": OBJECT, "sessions": LIST,
+    "source": Table(extra=Free(), nullable=True),  # razor-log's device: a board, or the emulator and its options
+    "provenance": OBJECT,  # imported recordings: dataset, source, licence, citation
+    "score_mask": SCORE_MASK, "site": SITE,
     # where the board's values came from: its flash row, its defaults, or a host (razor-log)
-    "settings": ((dict,), False),
-}
+    "settings": OBJECT,
+    # razor-log's: what was asked for and what --resume goes on from
+    "requested_s": Num(0, 1e9, gt=True), "requested_params": List(List(Free(), length=2)),
+    "rate_hz": Num(0, 1e6, gt=True), "logged_s": Num(lo=0, nullable=True),
+    "gaps_unlisted": COUNT, "duplicates": COUNT, "time_wraps": COUNT, "device_reboots": COUNT,
+    "stale_discarded": COUNT, "after_end_discarded": COUNT, "board_resets": LIST, "link": OBJECT,
+    "accounting": ACCOUNTING,
+}, required=frozenset({"schema_version", "software_version", "tlog", "complete", "stop_reason", "start_utc",
+                       "stop_utc", "device", "params", "samples_received", "samples_lost", "crc_errors",
+                       "reconnects", "gaps"}), extra=Free())
 
 
 def software_version() -> str:
@@ -85,27 +108,22 @@ def new_manifest(tlog_name: str, start_utc: str, **fields) -> dict:
 
 
 def validate(manifest: dict, where: str = "manifest") -> dict:
-    """Check keys and types; ManifestError names the first key that is wrong."""
+    """Check the manifest against SCHEMA and its sums; ManifestError names the first field that is
+    wrong."""
     if not isinstance(manifest, dict):
         raise ManifestError(f"{where}: not a JSON object")
-    for key, (types, required) in SCHEMA.items():
-        if key not in manifest:
-            if required:
-                raise ManifestError(f"{where}: missing key {key!r}")
-            continue
-        value = manifest[key]
-        if not isinstance(value, types) or (bool not in types and isinstance(value, bool)):
-            names = " or ".join("null" if t is type(None) else t.__name__ for t in types)
-            raise ManifestError(f"{where}: key {key!r} should be {names}, not {value!r:.60}")
+    check(SCHEMA, manifest, where, ManifestError)
     lost = manifest["samples_lost"]
-    if "total" not in lost:
-        raise ManifestError(f"{where}: samples_lost has no 'total'")
     causes = sum(v for k, v in lost.items() if k != "total")
     if causes != lost["total"]:
         raise ManifestError(f"{where}: samples_lost total {lost['total']} != sum of causes {causes}")
     for i, gap in enumerate(manifest["gaps"]):
         if not isinstance(gap, dict) or not {"start", "end", "cause"} <= set(gap):
             raise ManifestError(f"{where}: gaps[{i}] needs start, end and cause")
+    for i, (first, last) in enumerate(manifest.get("score_mask", {}).get("segments_usec", [])):
+        if first > last:
+            raise ManifestError(f"{where}: key 'score_mask.segments_usec[{i}]' should be [first, last], "
+                                f"not [{first}, {last}]")
     return manifest
 
 
@@ -116,7 +134,7 @@ def score_mask(manifest: dict | None, time_usec: np.ndarray) -> np.ndarray | Non
     if not spec:
         return None
     mask = np.zeros(len(time_usec), dtype=bool)
-    for first, last in spec.get("segments_usec", []):
+    for first, last in spec["segments_usec"]:
         mask[np.searchsorted(time_usec, first):np.searchsorted(time_usec, last, side="right")] = True
     return mask
 
@@ -159,15 +177,15 @@ def write_atomic(path, text: str) -> None:
 
 def write_manifest(path, manifest: dict, indent: int | None = 2) -> None:
     """indent None: on one line, where little room is left."""
-    validate(manifest, os.fspath(path))
-    write_atomic(path, json.dumps(json_finite(manifest), indent=indent, sort_keys=False) + "\n")
+    manifest = validate(json_finite(manifest), os.fspath(path))  # as it is written: NaN is null
+    write_atomic(path, json.dumps(manifest, indent=indent, sort_keys=False) + "\n")
 
 
 def read_manifest(path) -> dict:
     path = os.fspath(path)
     try:
         with open(path, encoding="utf-8") as f:
-            manifest = json.load(f)
+            manifest = parse(lambda: json.load(f), path, ManifestError)
     except FileNotFoundError:
         raise ManifestError(f"{path}: no such manifest") from None
     except (OSError, UnicodeDecodeError) as exc:

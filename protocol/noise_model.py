@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 
 from protocol.errors import RazorError
+from protocol.schema import parse
 
 
 def read_noise_model(path) -> dict:
@@ -17,7 +18,7 @@ def read_noise_model(path) -> dict:
     JSON that is not an object."""
     try:
         with open(path, encoding="utf-8") as f:
-            doc = json.load(f)
+            doc = parse(lambda: json.load(f), str(path))
     except OSError as exc:
         raise RazorError(f"cannot read {path}: {exc.strerror}") from None
     except ValueError:

@@ -121,3 +121,24 @@ def body_to_chip(values, axes) -> np.ndarray:
     for i, (k, sign) in enumerate(axes):
         out[..., k] = sign * v[..., i]
     return out
+
+
+# --- what a sensor can report ----------------------------------------------------------------
+
+FULL_SCALE_MARGIN = 1.05  # a reading beyond its full scale times this is no reading (saturation: 1.0)
+
+
+def full_scale(params: dict | None) -> dict:
+    """The largest magnitude each sensor can report, in SI (``gyro`` rad/s, ``accel`` m/s^2, ``mag_ut``
+    uT): the ranges the recording's parameters (IMU_GYRO_FSR, IMU_ACCEL_FSR) set, else the widest
+    this chip has (a recording that does not say, an imported one). A reading is impossible beyond
+    FULL_SCALE_MARGIN times these."""
+    params = params or {}
+
+    def fsr(name, table):
+        value = params.get(name)
+        return value if value in table else max(table)
+
+    return {"gyro": math.radians(fsr("IMU_GYRO_FSR", GYRO_LSB_PER_DPS)),
+            "accel": fsr("IMU_ACCEL_FSR", ACCEL_LSB_PER_G) * STANDARD_GRAVITY,
+            "mag_ut": MAG_MAX_COUNT[16] * MAG_UT_PER_LSB[16]}

@@ -34,6 +34,7 @@ from typing import ClassVar
 import numpy as np
 
 from protocol.errors import RazorError
+from protocol.schema import TOML, List, Num, Table, check, parse
 
 DEG = math.pi / 180.0
 
@@ -199,38 +200,27 @@ _SCHEMA: dict[str, dict[str, tuple[str, float, int, bool]]] = {
 ThesisSettings.SCHEMA = _SCHEMA
 
 
+def toml_schema(cls) -> Table:
+    """A settings class's TOML layout (``cls.SCHEMA``) as a schema: a number for a scalar, a list
+    of 3 numbers for a per-axis value; the required keys."""
+    return Table({section: Table({key: List(Num(), length=length) if length > 1 else Num()
+                                  for key, (_, _, length, _) in keys.items()},
+                                 required=frozenset(k for k, (_, _, _, req) in keys.items() if req))
+                  for section, keys in cls.SCHEMA.items()})
+
+
 def settings_from_dict(doc: dict, source: str = "parameters", cls=None) -> FilterSettings:
     """Settings (of cls, default ThesisSettings) from a parsed TOML document; SettingsError names
-    any unknown or missing key."""
+    any unknown, missing or malformed key (``toml_schema``)."""
     cls = cls or ThesisSettings
-    _SCHEMA = cls.SCHEMA
+    # an absent section is an empty one: its required keys are missing
+    check(toml_schema(cls), {**{section: {} for section in cls.SCHEMA}, **doc}, source, SettingsError, TOML)
     values: dict = {}
-    for section in doc:
-        if section not in _SCHEMA:
-            raise SettingsError(f"{source}: unknown section [{section}] (known: "
-                                f"{', '.join(_SCHEMA)})")
-        if not isinstance(doc[section], dict):
-            raise SettingsError(f"{source}: {section} must be a [section], not a value")
-        for key in doc[section]:
-            if key not in _SCHEMA[section]:
-                raise SettingsError(f"{source}: unknown key {key!r} in [{section}] (known: "
-                                    f"{', '.join(_SCHEMA[section])})")
-    for section, keys in _SCHEMA.items():
-        for key, (name, scale, length, required) in keys.items():
-            if key not in doc.get(section, {}):
-                if required:
-                    raise SettingsError(f"{source}: missing key {key!r} in [{section}]")
-                continue
-            raw = doc[section][key]
-            items = raw if isinstance(raw, list) else [raw]
-            if len(items) != length or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                               for v in items):
-                shape = f"a list of {length} numbers" if length > 1 else "a number"
-                raise SettingsError(f"{source}: [{section}] {key} must be {shape}, not {raw!r}")
-            if not all(math.isfinite(v) for v in items):
-                raise SettingsError(f"{source}: [{section}] {key} is not a finite number: {raw!r}")
-            si = [float(v) * scale for v in items]
-            values[name] = tuple(si) if length > 1 else si[0]
+    for section, keys in cls.SCHEMA.items():
+        for key, (name, scale, length, _) in keys.items():
+            if key in doc.get(section, {}):
+                raw = doc[section][key]
+                values[name] = tuple(float(v) * scale for v in raw) if length > 1 else float(raw) * scale
     try:
         return cls(**values)
     except SettingsError as exc:
@@ -241,7 +231,7 @@ def read_toml(path) -> dict:
     """A TOML file as a dict; SettingsError with one line for a missing or malformed file."""
     try:
         with open(path, "rb") as f:
-            return tomllib.load(f)
+            return parse(lambda: tomllib.load(f), str(path), SettingsError)
     except OSError as exc:
         raise SettingsError(f"cannot read {path}: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:

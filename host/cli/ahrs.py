@@ -32,6 +32,7 @@ from protocol import RazorError, Recording, TlogWarning
 from protocol.manifest import json_finite, manifest_path, read_manifest, score_mask, write_atomic
 from protocol.outputs import check_folder, check_outputs, inputs_of
 from protocol.recording import MAG_FIELDS, MAG_UNITS
+from protocol.screen import screened
 
 PROG = "razor-ahrs"
 MAX_PLOT_POINTS = 20_000
@@ -51,20 +52,25 @@ class Site:
     hard_iron_gauss: tuple[float, float, float] | None = None
 
 
+def recording_manifest(tlog_path) -> dict | None:
+    """The manifest beside a tlog, validated (``protocol.manifest.SCHEMA``); None when there is
+    none. A manifest that is there but malformed is ManifestError, one line naming the field."""
+    path = manifest_path(tlog_path)
+    if not os.path.exists(path):
+        return None
+    return read_manifest(path)
+
+
 def recording_site(tlog_path) -> Site:
     """What the manifest beside a tlog says of its site (``site``: razor-sim and razor-import write
     it; for an emulated recording without one, the simulated field's). A real board's log does not
     know its place: --declination gives it."""
-    try:
-        with open(manifest_path(tlog_path), encoding="utf-8") as f:
-            manifest = json.load(f)
-    except (OSError, ValueError):
-        return Site()
-    if not isinstance(manifest, dict):
+    manifest = recording_manifest(tlog_path)
+    if manifest is None:
         return Site()
     emulated = emulator_site(manifest.get("emulator"))
-    site = manifest.get("site") if isinstance(manifest.get("site"), dict) else {}
-    declination = float(site["declination_deg"]) if _finite(site.get("declination_deg")) else emulated.declination_deg
+    site = manifest.get("site", {})
+    declination = float(site["declination_deg"]) if "declination_deg" in site else emulated.declination_deg
     return Site(declination, _triad(site.get("hard_iron_gauss")) or emulated.hard_iron_gauss)
 
 
@@ -97,12 +103,19 @@ def emulator_site(stats) -> Site:
 
 
 def load_recording(path: str, prog: str) -> Recording:
-    """A tlog as a Recording, its loader's warnings printed as one line each."""
+    """A tlog as a Recording, its loader's warnings printed as one line each, without the samples
+    no sensor could have given (``protocol.screen``: out of range, not finite, impossible times),
+    which are named in one line."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", TlogWarning)
         rec = Recording.from_tlog(path)
     for w in caught:
         print(f"{prog}: warning: {w.message}", file=sys.stderr)
+    rec, found = screened(rec)
+    if found.line():
+        print(f"{prog}: warning: {path}: {found.line()}", file=sys.stderr)
+    if len(rec) == 0:
+        raise RazorError(f"{path}: no sample a sensor could have given ({found.line()})")
     return rec
 
 
@@ -150,12 +163,9 @@ def with_site(settings, params_path: str | None, declination_deg: float | None, 
 
 def recording_score_mask(tlog_path: str, rec: Recording):
     """The samples that count in the error, from the manifest beside the tlog (an imported
-    dataset's ``score_mask``, such as BROAD's movement phase); None: all of them."""
-    try:
-        manifest = read_manifest(manifest_path(tlog_path))
-    except RazorError:
-        return None
-    return score_mask(manifest, rec.time_usec)
+    dataset's ``score_mask``, such as BROAD's movement phase); None: all of them. A malformed
+    manifest is ManifestError (one line)."""
+    return score_mask(recording_manifest(tlog_path), rec.time_usec)
 
 
 def field_norm_spread(rec: Recording, hard_iron_gauss) -> float | None:
@@ -324,6 +334,7 @@ def main(argv=None) -> int:
         if args.plots:
             check_folder(args.plots, PLOTS, inputs)
         rec = load_recording(args.recording, PROG)
+        mask = recording_score_mask(args.recording, rec) if rec.has_truth else None
         if not args.params:
             _note(f"no --params: {module.Settings.DEFAULTS}")
         settings = filter_settings(module, args.params, args.declination,
@@ -383,7 +394,6 @@ def main(argv=None) -> int:
               f"{b[0]:+.4f}, {b[1]:+.4f}, {b[2]:+.4f} deg/s")
     err = None
     if rec.has_truth:
-        mask = recording_score_mask(args.recording, rec)
         err = attitude_errors(est.q, rec.truth_q, mask)
         if mask is not None:
             _note(f"errors over the manifest's score mask ({int(mask.sum()):,} of {len(rec):,} samples)")
@@ -411,6 +421,7 @@ def main(argv=None) -> int:
                 "rmse_deg": err.rmse_deg() if err else None,
                 "error_deg": err.error_deg() if err else None,
                 "samples": len(rec), "samples_scored": err.samples if err else 0,
+                "samples_left_out": rec.meta.get("screen"),
                 "elapsed_s": est.elapsed_s, "compile_s": compile_s,
                 "heading_measured": est.heading_measured, "counters": c, "bridged_s": est.bridged_s,
                 "nis": {"mean": float(nis.mean()) if nis.size else None,

@@ -83,12 +83,11 @@ EMULATOR_DEFAULTS = {"speed": "1", "faults": None, "seed": 0, "chip_ppm": None, 
 
 
 def _recorded(base: str) -> dict:
-    """The manifest of the recording to resume, or {} (the logger's own resume check says what is
-    wrong with it)."""
-    try:
-        return read_manifest(base + ".json")
-    except RazorError:
+    """The manifest of the recording to resume, validated (one line naming a bad field, before
+    anything starts), or {} when there is none (the logger's own resume check says what then)."""
+    if not os.path.exists(base + ".json"):
         return {}
+    return read_manifest(base + ".json")
 
 
 def _speed(text: str | None) -> str | None:

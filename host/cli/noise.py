@@ -17,14 +17,14 @@ import json
 import math
 import os
 import sys
-import warnings
 
 import numpy as np
 
+from host.cli.ahrs import load_recording
 from host.cli.helptext import doc_parser
 from host.noise.analysis import DEG, NoiseReport, analyse, nominal_point, report_dict
 from host.noise.terms import autocorrelation, gm_avar
-from protocol import RazorError, Recording, TlogWarning
+from protocol import RazorError, Recording
 from protocol.manifest import write_atomic
 from protocol.outputs import check_folder, inputs_of
 
@@ -201,11 +201,7 @@ def main(argv=None) -> int:
     args = parser().parse_args(argv)
     try:
         check_folder(args.out, OUTPUTS, inputs_of(args.recording))
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", TlogWarning)
-            rec = Recording.from_tlog(args.recording)
-        for w in caught:
-            print(f"{PROG}: warning: {w.message}", file=sys.stderr)
+        rec = load_recording(args.recording, PROG)
         report = analyse(rec)
         os.makedirs(args.out, exist_ok=True)
         result = report_dict(report, os.path.abspath(args.recording))

@@ -17,6 +17,7 @@ hold tuning only: a place's declination and a board's hard iron come with each r
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -40,6 +41,7 @@ from protocol import RazorError, params as param_table
 from protocol.manifest import json_finite, write_atomic
 from protocol.noise_model import read_noise_model
 from protocol.outputs import check_folder, check_outputs, inputs_of
+from protocol.schema import TOML, List, Num, Table, check
 
 PROG = "razor-tune"
 OUTPUTS = ("tuned.toml", "candidate.toml", "tune.json", "convergence.png", "pareto.png")  # into --out
@@ -291,6 +293,55 @@ def cross_validate(trials: list[Trial], sims: list[Trial], k: int, args, space, 
     return {"k": k, "folds": folds, **summary(every)}
 
 
+SHARED_SHARE = 0.01  # a validation recording with this share of the training samples is not held out
+
+
+def _digest(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def sample_keys(trial: Trial) -> np.ndarray:
+    """One 64-bit key per sample of a trial: its time, gyro and accelerometer bits mixed."""
+    rows = np.ascontiguousarray(np.column_stack([trial.m.t_s, trial.m.gyro, trial.m.accel]))
+    mix = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9, 0xD6E8FEB86659FD93,
+                    0xFF51AFD7ED558CCD, 0xC4CEB9FE1A85EC53, 0x27D4EB2F165667C5], np.uint64)
+    return (rows.view(np.uint64) * mix).sum(axis=1, dtype=np.uint64)
+
+
+def check_held_out(validate: list[str], train: list[str]) -> None:
+    """--validate recordings must be none of the training ones: not the same file, nor a copy
+    (the same bytes); TuningError names the pair. (The same samples in another file:
+    ``check_held_out_samples``.)"""
+    digests = {}
+    for v in validate:
+        for t in train:
+            if os.path.realpath(v) == os.path.realpath(t):
+                raise TuningError(f"--validate {v}: not held out: it is the training recording {t}")
+            if os.path.isfile(v) and os.path.isfile(t) and os.path.getsize(v) == os.path.getsize(t):
+                for p in (v, t):
+                    digests.setdefault(p, _digest(p))
+                if digests[v] == digests[t]:
+                    raise TuningError(f"--validate {v}: not held out: a copy of the training recording {t} "
+                                      "(the same bytes)")
+
+
+def check_held_out_samples(validate: list[Trial], train: list[Trial]) -> None:
+    """A validation recording that holds SHARED_SHARE or more of its samples (time, gyro and
+    accelerometer alike) in a training recording is not held out: TuningError names both."""
+    train_keys = [(t, sample_keys(t)) for t in train]
+    for v in validate:
+        keys = sample_keys(v)
+        for t, tk in train_keys:
+            shared = int(np.isin(keys, tk).sum())
+            if shared >= SHARED_SHARE * keys.size:
+                raise TuningError(f"--validate {v.path}: not held out: {shared:,} of its {keys.size:,} samples "
+                                  f"are samples of the training recording {t.path}")
+
+
 def missing_recording(args) -> str:
     """The error for a command line without REC.tlog: what --train and --validate took (each takes
     every recording after it, REC.tlog too when it comes later)."""
@@ -323,6 +374,7 @@ def main(argv=None) -> int:
         if args.cv is not None and not 2 <= args.cv <= len(user_paths):
             raise TuningError(f"--cv {args.cv}: cross-validation needs 2 to {len(user_paths)} folds (one "
                               f"training recording or more per fold; there are {len(user_paths)})")
+        check_held_out(args.validate, user_paths)
         inputs = inputs_of(*user_paths, *args.validate, args.nominal, args.bounds, args.noise)
         check_folder(args.out, OUTPUTS, inputs)
         os.makedirs(args.out, exist_ok=True)
@@ -360,6 +412,7 @@ def main(argv=None) -> int:
             _note("--simulate without --noise: the simulator's MPU-9250 noise model, not this sensor's")
         sims = [load(p, base, args, module, True, prefer_truth=True, simulated=True) for p in sim_paths]
         validate = [load(p, base, args, module, True, prefer_truth=True) for p in args.validate]
+        check_held_out_samples(validate, trials)
         train = trials + sims
         fitness = make_fitness(train, args, settings)
         module.compile_seconds("evaluate")
@@ -457,11 +510,13 @@ def main(argv=None) -> int:
     return 0
 
 
+BOUNDS = Table({"bounds": Table(extra=List(Num(0, gt=True), length=2))}, required=frozenset({"bounds"}))
+
+
 def read_bounds(path: str) -> dict:
-    doc = read_toml(path)
-    if set(doc) != {"bounds"}:
-        raise TuningError(f"{path}: expected only a [bounds] section")
-    return doc["bounds"]
+    """--bounds B.toml: [bounds] name = [low, high] (``BOUNDS``; the names are checked against the
+    filter's tunables by ``SearchSpace.with_bounds``)."""
+    return check(BOUNDS, read_toml(path), path, TuningError, TOML)["bounds"]
 
 
 def print_result(result: dict, runs: dict, doe, args, n_user: int, n_sim: int) -> None:

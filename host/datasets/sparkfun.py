@@ -22,6 +22,7 @@ from protocol import RazorError, Recording, sensors, sparkfun
 from protocol.recording import ACCEL_FIELDS, GYRO_FIELDS, MAG_FIELDS
 
 MILLIS_WRAP = 2**32
+MAX_STEP_MS = 10_000  # ten periods of the firmware's slowest rate (1 Hz): a longer step is a gap or a jump
 PROVENANCE = ("SparkFun 9DoF Razor IMU M0 stock firmware (sparkfun/9DOF_Razor_IMU, "
               "Firmware/_9DoF_Razor_M0_Firmware): ASCII lines of comma-separated values")
 
@@ -34,6 +35,24 @@ def _expected(path: str, found: str) -> StockError:
     return StockError(f"{path}: not SparkFun stock firmware output: expected lines like "
                       f"'10250, 0.01, -0.02, 1.00, 0.12, -0.06, 0.00, -18.30, 27.45, -40.05' (time in ms, "
                       f"then accelerometer g, gyro deg/s, magnetometer uT), found {found!r}")
+
+
+def _limits() -> dict:
+    """What each column can hold, in the units printed (g, deg/s, uT): the sensors' widest full
+    scales (the log does not say which was set)."""
+    fs = sensors.full_scale(None)
+    m = sensors.FULL_SCALE_MARGIN
+    return {"a": fs["accel"] / sensors.STANDARD_GRAVITY * m, "g": math.degrees(fs["gyro"]) * m,
+            "m": fs["mag_ut"] * m}
+
+
+def _continued(kept: list, k: int) -> bool:
+    """Whether the line after kept[k] follows its time (a gap in the log), rather than coming back
+    to the times before it (kept[k]'s time is corrupt)."""
+    if k + 1 >= len(kept):
+        return False
+    step = kept[k + 1][0] - kept[k][0]
+    return 0 <= step <= MAX_STEP_MS
 
 
 def read_log(path: str, columns: str | None = None) -> tuple[Recording, dict]:
@@ -83,23 +102,35 @@ def read_log(path: str, columns: str | None = None) -> tuple[Recording, dict]:
             offsets[c] = k
             k += sparkfun.COLUMNS[c][0]
     counts = {"lines": len(lines), "samples": 0, "not_data": len(lines) - len(data),
-              "wrong_field_count": 0, "raw_counts": 0, "time_backwards": 0, "time_repeated": 0}
-    rows = []
-    wraps, previous = 0, None
+              "wrong_field_count": 0, "raw_counts": 0, "out_of_range": 0, "time_impossible": 0,
+              "time_jump": 0, "time_backwards": 0, "time_repeated": 0}
+    limits = _limits()
+    kept = []
     for line, values in data:
         if len(values) != n:
             counts["wrong_field_count"] += 1
-            continue
-        if "." not in line:
+        elif "." not in line:
             counts["raw_counts"] += 1  # the 'c' toggle: integer counts, not units
-            continue
+        elif values[0] >= MILLIS_WRAP:
+            counts["time_impossible"] += 1  # millis() is 32 bits
+        elif any(abs(v) > limits[c] for c in "agm" if c in offsets
+                 for v in values[offsets[c]:offsets[c] + 3]):
+            counts["out_of_range"] += 1  # beyond what the sensor can report: a corrupted line
+        else:
+            kept.append(values)
+    rows = []
+    wraps, previous = 0, None
+    for k, values in enumerate(kept):
         t_ms = int(values[0])
         if previous is not None and t_ms < previous:
-            if previous - t_ms > MILLIS_WRAP // 2:
+            if t_ms + MILLIS_WRAP - previous <= MAX_STEP_MS:
                 wraps += 1  # millis() wrapped (every 49.7 days)
             else:
                 counts["time_backwards"] += 1
                 continue
+        elif previous is not None and t_ms - previous > MAX_STEP_MS and not _continued(kept, k):
+            counts["time_jump"] += 1  # a lone time far ahead, which the next line does not follow
+            continue
         t = t_ms + wraps * MILLIS_WRAP
         if rows and t == rows[-1][0]:
             counts["time_repeated"] += 1

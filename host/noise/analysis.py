@@ -125,6 +125,11 @@ def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
         sensors.append(("accel", part.accel))
     else:
         notes.append("no accelerometer data: roll and pitch noise fall back to defaults")
+    constant = [f"{name} {axis}" for name, data in sensors for i, axis in enumerate("xyz") if np.ptp(data[:, i]) == 0]
+    if constant:
+        raise RecordingError(f"{', '.join(constant)}: the same value in every sample of the {n / rate:.0f} s "
+                             "analysed: no noise to measure (a stuck sensor, or a channel that is not "
+                             "recorded); a noise model needs readings that vary")
     axes = []
     for name, data in sensors:
         for i, axis in enumerate("xyz"):
