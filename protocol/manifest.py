@@ -14,7 +14,8 @@ import secrets
 
 import numpy as np
 
-from protocol.errors import ManifestError
+from protocol import params as params_table
+from protocol.errors import ManifestError, RazorError
 from protocol.schema import Bool, Free, Int, List, Num, Str, Table, check, parse
 
 SCHEMA_VERSION = 1
@@ -42,7 +43,7 @@ ACCOUNTING = Table({
     "last_host_usec": Int(lo=0, nullable=True), "last_raw": Int(0, 2**64 - 1, nullable=True),
     "wrap_offset": COUNT, "board_skipped": COUNT, "sensor_assigned": COUNT,
     "skipped_raw": Int(0, 2**16 - 1, nullable=True), "after_end": COUNT,
-    "last_slot": COUNT, "end_slot": Int(lo=0, nullable=True),
+    "last_slot": Int(), "end_slot": Int(nullable=True),
     "period_fit": Table({"usec": Num(0, 2.0**63), "periods": Num(0, 2.0**63)}, required=frozenset({"usec", "periods"})),
     "counter_base": Int(0, 2**32 - 1, nullable=True),
 }, required=frozenset({"period_usec", "received", "lost"}), nullable=True)
@@ -120,6 +121,16 @@ def validate(manifest: dict, where: str = "manifest") -> dict:
     for i, gap in enumerate(manifest["gaps"]):
         if not isinstance(gap, dict) or not {"start", "end", "cause"} <= set(gap):
             raise ManifestError(f"{where}: gaps[{i}] needs start, end and cause")
+    acc = manifest.get("accounting") or {}
+    if (acc.get("first_usec") is None) != (acc.get("last_usec") is None):
+        raise ManifestError(f"{where}: key 'accounting.first_usec' and 'accounting.last_usec' should both be "
+                            "null (nothing counted yet) or both device times")
+    for i, pair in enumerate(manifest.get("requested_params", [])):
+        try:
+            params_table.get(pair[0]).validate(pair[1])
+        except (RazorError, TypeError, ValueError) as exc:
+            raise ManifestError(f"{where}: key 'requested_params[{i}]' should be [name, value] of a board "
+                                f"parameter, not {pair!r:.60} ({exc})") from None
     for i, (first, last) in enumerate(manifest.get("score_mask", {}).get("segments_usec", [])):
         if first > last:
             raise ManifestError(f"{where}: key 'score_mask.segments_usec[{i}]' should be [first, last], "

@@ -42,7 +42,7 @@ def recording_of(path) -> str | None:
             return None
         with open(p, encoding="utf-8") as f:
             doc = json.load(f)
-    except (OSError, UnicodeDecodeError, ValueError):
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):  # nested thousands deep: no manifest
         return None
     if isinstance(doc, dict) and "schema_version" in doc and isinstance(doc.get("tlog"), str):
         return os.path.join(os.path.dirname(p), doc["tlog"])

@@ -29,21 +29,14 @@ class Style:
 
     toml: bool = False
 
-    def name(self, path: tuple) -> str:
-        """The field whose value is wrong."""
+    def name(self, path: tuple, key: bool = False) -> str:
+        """The field whose value is wrong; key: a key that is missing or unknown."""
         if not self.toml:
             return f"key {_dotted(path)!r}"
         if len(path) == 1:
-            return f"[{path[0]}]"
-        return f"[{path[0]}] {_dotted(path[1:])}"
-
-    def key(self, path: tuple) -> str:
-        """A key that is missing or unknown."""
-        if not self.toml:
-            return f"key {_dotted(path)!r}"
-        if len(path) == 1:
-            return f"section [{path[0]}]"
-        return f"key {_dotted(path[1:])!r} in [{path[0]}]"
+            return f"section [{path[0]}]" if key else f"[{path[0]}]"
+        rest = _dotted(path[1:])
+        return f"key {rest!r} in [{path[0]}]" if key else f"[{path[0]}] {rest}"
 
     def should(self, desc: str) -> str:
         if not self.toml:
@@ -214,14 +207,14 @@ class Table(Node):
         if not isinstance(value, dict):
             fail(path, self, value)
             return
+        for key in value:
+            if key not in self.keys and self.extra is None:
+                fail(path + (key,), self, value, unknown=list(self.keys))
         for key in self.keys:
             if key in self.required and key not in value:
                 fail(path + (key,), self, value, missing=True)
         for key, v in value.items():
-            node = self.keys.get(key, self.extra)
-            if node is None:
-                fail(path + (key,), self, value, unknown=sorted(self.keys))
-            _check(node, v, path + (key,), fail)
+            _check(self.keys.get(key, self.extra), v, path + (key,), fail)
 
 
 @dataclass(frozen=True)
@@ -260,9 +253,9 @@ def check(node: Node, value, where: str, error: type = RazorError, style: Style 
 
     def fail(path, n, v, finite=True, missing=False, unknown=None):
         if missing:
-            raise error(f"{where}: missing {style.key(path)}")
+            raise error(f"{where}: missing {style.name(path, key=True)}")
         if unknown is not None:
-            raise error(f"{where}: unknown {style.key(path)} (known: {', '.join(unknown)})")
+            raise error(f"{where}: unknown {style.name(path, key=True)} (known: {', '.join(unknown)})")
         name = style.name(path)
         if not finite:
             raise error(f"{where}: {name} is not a finite number: {v!r}")

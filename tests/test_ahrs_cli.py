@@ -79,9 +79,11 @@ def test_bad_samples_and_gaps_are_reported(tmp_path, capsys):
     rec.to_tlog(path)
     assert main([str(path), "--json", str(tmp_path / "r.json")]) == 0
     err = capsys.readouterr().err
-    assert "gyro not finite 5" in err and "gaps bridged 1" in err
-    counters = json.loads((tmp_path / "r.json").read_text())["counters"]
-    assert counters["gyro_not_finite"] == 5 and counters["gaps_bridged"] == 1
+    # the non-finite gyro samples are left out before the filter (protocol.screen), and said
+    assert "5 of 900 samples left out of the filter and the error: 5 with a gyro reading not finite" in err
+    assert "gaps bridged 1" in err
+    result = json.loads((tmp_path / "r.json").read_text())
+    assert result["samples_left_out"]["gyro"] == 5 and result["counters"]["gaps_bridged"] == 1
 
 
 def test_uncalibrated_magnetometer_is_flagged_and_fitted(tmp_path, capsys):

@@ -75,19 +75,23 @@ def _set(path: str, value):
     return change
 
 
-@pytest.mark.parametrize("field, value", [
-    ("accounting.received", math.nan),
-    ("requested_s", 1e308),
-    ("accounting.period_usec", "abc"),
-    ("accounting.period_usec", 0),
-    ("requested_s", -7195.0),  # was "0:00:20 of -1:59:55", and complete
-    ("accounting.received", -999447),  # was "-999447 samples"
-    ("samples_received", -999447),
-    ("accounting.period_fit.usec", math.inf),
-    ("accounting.lost.crc", 1.5),
-    ("accounting.last_usec", "soon"),
+@pytest.mark.parametrize("field, value, named", [
+    ("accounting.received", math.nan, None),
+    ("requested_s", 1e308, None),
+    ("accounting.period_usec", "abc", None),
+    ("accounting.period_usec", 0, None),
+    ("requested_s", -7195.0, None),  # was "0:00:20 of -1:59:55", and complete
+    ("accounting.received", -999447, None),  # was "-999447 samples"
+    ("samples_received", -999447, None),
+    ("accounting.period_fit.usec", math.inf, None),
+    ("accounting.lost.crc", 1.5, None),
+    ("accounting.last_usec", "soon", None),
+    ("accounting.first_usec", None, "accounting.first_usec"),
+    ("requested_params", [["IMU_ODR_HZ", "fast"]], "requested_params[0]"),
+    ("requested_params", [["IMU_ODR_HZ", 77.0]], "requested_params[0]"),
 ])
-def test_resume_of_a_hand_edited_manifest_names_the_field_and_writes_nothing(stopped_log, tmp_path, field, value):
+def test_resume_of_a_hand_edited_manifest_names_the_field_and_writes_nothing(stopped_log, tmp_path, field, value,
+                                                                             named):
     out = str(tmp_path / "run")
     copy_recording(stopped_log + ".tlog", out)
     edit_manifest(out + ".tlog", _set(field, value))
@@ -95,7 +99,7 @@ def test_resume_of_a_hand_edited_manifest_names_the_field_and_writes_nothing(sto
     proc = subprocess.run(script("razor-log") + ["--resume", out], capture_output=True, text=True, timeout=180)
     assert proc.returncode == 2, proc.stderr
     line = one_error(proc.stderr)
-    assert f"'{field}'" in line and "run.json" in line, line
+    assert f"'{named or field}'" in line and "run.json" in line, line
     assert snapshot(tmp_path) == before
 
 
