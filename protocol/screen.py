@@ -77,17 +77,12 @@ def _time_flags(t: np.ndarray) -> np.ndarray:
     """Samples whose time is no sample's: lone leaps ahead (more than DEVICE_BACK_TOLERANCE_US
     past the sample before, and the next one comes back), then every one not after all earlier
     kept times."""
-    bad = np.zeros(t.size, bool)
-    if t.size < 2:
-        return bad
     step = np.diff(t)
     leap = np.zeros(t.size, bool)
     leap[1:-1] = (step[:-1] > DEVICE_BACK_TOLERANCE_US) & (step[1:] < 0)
-    bad |= leap
-    kept = np.where(leap, np.iinfo(np.int64).min, t)
-    before = np.maximum.accumulate(np.concatenate(([np.iinfo(np.int64).min], kept[:-1])))
-    bad |= t <= before
-    return bad
+    lowest = np.iinfo(np.int64).min
+    before = np.maximum.accumulate(np.concatenate(([lowest], np.where(leap, lowest, t)[:-1])))
+    return leap | (t <= before)
 
 
 def screen(rec: Recording) -> Screen:
