@@ -200,12 +200,12 @@ _SCHEMA: dict[str, dict[str, tuple[str, float, int, bool]]] = {
 ThesisSettings.SCHEMA = _SCHEMA
 
 
-def toml_schema(cls) -> Table:
+def toml_schema(cls, required: bool = True) -> Table:
     """A settings class's TOML layout (``cls.SCHEMA``) as a schema: a number for a scalar, a list
-    of 3 numbers for a per-axis value; the required keys."""
+    of 3 numbers for a per-axis value; the required keys (unless not required)."""
     return Table({section: Table({key: List(Num(), length=length) if length > 1 else Num()
                                   for key, (_, _, length, _) in keys.items()},
-                                 required=frozenset(k for k, (_, _, _, req) in keys.items() if req))
+                                 required=frozenset(k for k, (_, _, _, req) in keys.items() if req and required))
                   for section, keys in cls.SCHEMA.items()})
 
 
@@ -213,7 +213,8 @@ def settings_from_dict(doc: dict, source: str = "parameters", cls=None) -> Filte
     """Settings (of cls, default ThesisSettings) from a parsed TOML document; SettingsError names
     any unknown, missing or malformed key (``toml_schema``)."""
     cls = cls or ThesisSettings
-    # an absent section is an empty one: its required keys are missing
+    check(toml_schema(cls, required=False), doc, source, SettingsError, TOML)  # what is there, first
+    # then what is missing (an absent section is an empty one: its required keys are missing)
     check(toml_schema(cls), {**{section: {} for section in cls.SCHEMA}, **doc}, source, SettingsError, TOML)
     values: dict = {}
     for section, keys in cls.SCHEMA.items():
