@@ -16,6 +16,7 @@ import numpy as np
 from firmware_emu.native import BACKLOG, DEFAULT_CHIP_PPM, DEFAULT_MAG_PPM, NEED, NativeBoard
 from protocol import params as param_table
 from protocol.device import RAZOR_PID, RAZOR_VID
+from protocol.sensors import ACCEL_LSB_PER_G, GYRO_LSB_PER_DPS, accel_scale, gyro_scale
 
 DEFAULT_SERIAL = hashlib.sha256(b"razor-emu board").digest()[:16]
 # An AK8963's fuse ROM: sensitivity adjustments of about +19, +20 and +15 %, as real parts have
@@ -51,6 +52,17 @@ class Board:
             i2c_stuck=(faults.i2c_stuck.period_usec, faults.i2c_stuck.duration_usec) if faults.i2c_stuck else None)
         self.native.set_resets(faults.hang, faults.chip_reset, faults.brownout)
         source.attach(self.native)
+
+    def params_in_force(self) -> dict:
+        """The parameters as the chips' registers have them now (the rate and the two ranges, as
+        set since boot by any host), the rest as booted; before the MPU-9250 samples, as booted."""
+        chip = self.native.chip_config()
+        if not chip.imu_sampling or chip.imu_nominal_usec <= 0:
+            return dict(self.boot_params)
+        nearest = lambda table, scale, of: float(min(table, key=lambda fsr: abs(of(fsr) - scale)))
+        return {**self.boot_params, "IMU_ODR_HZ": 1e6 / chip.imu_nominal_usec,
+                "IMU_GYRO_FSR": nearest(GYRO_LSB_PER_DPS, chip.gyro_scale, gyro_scale),
+                "IMU_ACCEL_FSR": nearest(ACCEL_LSB_PER_G, chip.accel_scale, accel_scale)}
 
     @property
     def now_usec(self) -> int:

@@ -384,7 +384,8 @@ class Emulator:
             "seed": self.seed,
             "source": self.source.describe(),
             **self._sensor_model,
-            "params": dict(self.board.boot_params),
+            "params": self.board.params_in_force(),  # as set since boot, by any host
+            "boot_params": dict(self.board.boot_params),
             "device": self.board.describe(),
             "hardware_model": self.native.hardware_model(),
             "heartbeats": fw["heartbeats"],

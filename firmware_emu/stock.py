@@ -50,6 +50,9 @@ class StockBoard:
         self.streaming = True
         self.pending = 0
 
+    def params_in_force(self) -> dict:
+        return dict(self.boot_params)  # it has none: its settings are its own (letters typed at it)
+
     def _period(self) -> int:
         return int(round(1e6 / self.rate_hz))
 
