@@ -1,6 +1,7 @@
 #include "imu.h"
 
 #include <stddef.h>
+#include <string.h>
 
 #include "hal.h"
 #include "mpu9250_regs.h"
@@ -63,6 +64,7 @@ static int16_t be16(const uint8_t *b)
 static void imu_build_table(struct imu *imu)
 {
     const struct imu_settings *w = &imu->want;
+    imu->built = *w;
     const uint8_t div = (uint8_t)(1000u / w->odr_hz - 1u);
     const uint8_t config = (uint8_t)(MPU9250_CONFIG_FIFO_MODE | (w->dlpf_cfg & MPU9250_CONFIG_DLPF_MASK));
     const uint8_t gyro = (uint8_t)((w->gyro_fs << MPU9250_GYRO_FS_SHIFT) & MPU9250_GYRO_FS_MASK);
@@ -184,11 +186,11 @@ void imu_restore(struct imu *imu, uint64_t now)
     }
 }
 
-/* The table is written and read back: the settings are the chip's; the FIFO starts over. */
+/* The table is written and read back: the settings it holds are the chip's; the FIFO starts over. */
 static void imu_applied(struct imu *imu, uint64_t now)
 {
-    imu->applied = imu->want;
-    imu->period_us = 1000000u / imu->want.odr_hz;
+    imu->applied = imu->built;
+    imu->period_us = 1000000u / imu->built.odr_hz;
     imu->check_next = 0;
     imu->check_at = now + RAZOR_REGISTER_CHECK_US;
     /* a new configuration starts the stream again; the same one restored after a stuck bus goes on
@@ -226,9 +228,14 @@ static void imu_table_done(struct imu *imu, bool ok, uint64_t now)
         imu_enter(imu, IMU_RESET, now);
         return;
     }
-    if (++imu->step == 2 * IMU_REG_COUNT) {
-        imu_applied(imu, now);
+    if (++imu->step < 2 * IMU_REG_COUNT) {
+        return;
     }
+    if (memcmp(&imu->built, &imu->want, sizeof imu->want) != 0) {
+        imu->step = 0; /* other settings were asked for meanwhile: their table, from its start */
+        return;
+    }
+    imu_applied(imu, now);
 }
 
 /* The oldest edge not matched yet, as 64-bit time. */

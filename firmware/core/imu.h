@@ -102,6 +102,7 @@ struct imu {
     uint8_t who_am_i;
     struct imu_settings want;    /* from the parameters */
     struct imu_settings applied; /* what the samples in the FIFO were taken with */
+    struct imu_settings built;   /* what the register table being written holds */
     uint32_t period_us;
     struct imu_reg regs[IMU_REG_COUNT];
     uint8_t check_next;
