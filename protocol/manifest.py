@@ -20,7 +20,8 @@ SCHEMA_VERSION = 1
 
 # Causes a sample can be lost to; samples_lost holds "total" and one count for each.
 LOSS_CAUSES = ("crc", "sequence_gap", "device_overflow", "device_sensor", "disconnected", "not_written",
-               "watchdog_reset", "brownout", "device_reboot")  # the last three: the board reset (protocol.resets)
+               "watchdog_reset", "brownout", "device_reboot",  # these three: the board reset (protocol.resets)
+               "stream_stopped")  # someone else turned the board's stream off: samples it never emitted
 
 # key -> (accepted types, required). None is accepted only where listed.
 SCHEMA: dict[str, tuple[tuple[type, ...], bool]] = {

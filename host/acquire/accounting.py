@@ -27,7 +27,13 @@ received samples is k - 1 lost samples, attributed in this order:
   other (the time the MCU spent in reset itself, milliseconds, is not seen). A reset the board
   cannot date (a power-on) or that it did not report is noticed by its clock going back more
   than 10 s, and the recording carries on from it without a count (``device_reboot``, samples
-  None).
+  None). A board whose HEARTBEAT count of samples emitted went back restarted too
+  (``board_restarted``): the next sample that goes back in time, by any amount, is its new run's
+  first.
+- ``stream_stopped``: the board's stream was turned off by someone else (its HEARTBEAT said it was
+  not streaming, ``stream_off``) until the logger asked for it again: samples the board never
+  emitted, lost to the recording all the same (``settle`` does not expect them in the board's
+  count).
 
 The firmware's HEARTBEAT ``custom_mode`` counts samples emitted since boot; ``settle`` uses it at
 the end of a run to make the total exact (the samples lost after the last one received leave no gap
@@ -39,7 +45,10 @@ END_MARGIN of a period before the end counted past it (so that a few us of jitte
 whether the one due at the end itself is in): ``ceil(duration / period - END_MARGIN)`` of them, by
 the chip's period, not the nominal rate. A gap counts whole periods: where the chip's sampling
 started again in a new phase (reconfigured, or a new emulated board after a resume), the
-recording's device time goes on in it, as across a reboot. The samples the board emits past that end (while the
+recording's device time goes on in it, as across a reboot. A change of the board's rate
+(``set_rate``: its IMU_ODR_HZ, by anyone) starts a rate segment: the samples so far stay counted in
+the periods they were at, those to come are counted in the new one (measured again from it), so
+the recording's length is the sum over its segments. The samples the board emits past that end (while the
 stream stops) are neither recorded nor lost: ``after_end`` counts them.
 """
 
@@ -102,6 +111,8 @@ class Accounting:
     _fit: list = field(default_factory=lambda: [0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # n, x0, y0, sx, sy, sxx, sxy
     _period: float = field(init=False, default=0.0)  # _period_fit's ratio, kept (asked for at every sample)
     _reset: object = None  # a BoardReset the board reported, for the first sample after it
+    _restarted: bool = False  # the board's HEARTBEAT count went back: it rebooted (undated)
+    _stream_off: bool = False  # the board's stream was off until asked again: the next gap is its
 
     def __post_init__(self):
         self._set_period()
@@ -179,7 +190,7 @@ class Accounting:
         new = np.zeros(raw.size, dtype=bool)
         k = 0
         while k < raw.size:
-            if (raw.size - k >= _PLAIN_RUN_MIN and not downtime and self._last_raw is not None
+            if (raw.size - k >= _PLAIN_RUN_MIN and not downtime and not self._stream_off and self._last_raw is not None
                     and self.last_usec is not None and self._fit[0]):
                 j = self._plain(raw, host, k)
                 if j > k:
@@ -215,6 +226,54 @@ class Accounting:
         if self.last_usec is not None:
             self._reset = reset
 
+    def board_restarted(self) -> None:
+        """The board restarted without dating it (its HEARTBEAT count of samples went back): the
+        next sample that goes back in time is the first of its new run."""
+        if self.last_usec is not None:
+            self._restarted = True
+
+    def stream_off(self) -> None:
+        """The board's stream was off (someone else stopped it) and is asked for again: the gap
+        before the next sample is lost as ``stream_stopped``."""
+        if self.last_usec is not None:
+            self._stream_off = True
+
+    def set_rate(self, period_usec: int) -> None:
+        """The board's nominal sample period changed (IMU_ODR_HZ, by anyone): a new rate segment
+        from the next sample on, its period measured again from the nominal one."""
+        if period_usec != self.period_usec:
+            self.period_usec = int(period_usec)
+            self._period_fit = [0.0, 0.0]
+            self._set_period()
+
+    def host_usec_at(self, device_usec: float) -> int | None:
+        """Host time at a device time, from the clock fit over the samples so far (the inverse of
+        its line); None until the fit has two host times apart."""
+        n, x0, y0, sx, sy, sxx, sxy = self._fit
+        den = n * sxx - sx * sx
+        if n < 2 or den <= 0:
+            return None
+        slope = (n * sxy - sx * sy) / den
+        if slope <= 0:
+            return None
+        return round(x0 + (device_usec - y0 - (sy - slope * sx) / n) / slope)
+
+    def _gap_host_times(self, prev: int, t: int, host_usec: int) -> tuple[int | None, int]:
+        """A gap's host times: its device times mapped through the clock fit (samples of one read
+        share the read's host time, which says nothing of when each was taken), moved back
+        together where the end would come after the read that brought it; before the fit, the
+        last sample's host time, and that moved on by the gap's device time."""
+        start, end = self.host_usec_at(prev), self.host_usec_at(t)
+        if start is None:
+            if self.last_host_usec is None:
+                return None, host_usec
+            start, end = self.last_host_usec, self.last_host_usec + (t - prev)
+        end = max(end, start + 1)  # t > prev: a gap takes time, even at a speed the fit rounds away
+        late = end - host_usec
+        if late > 0:
+            start, end = start - late, end - late
+        return start, end
+
     def add(self, raw_usec: int, host_usec: int, marks: LinkMarks, downtime: bool = False) -> bool:
         """One received sample; False when it is a duplicate or out of order (not to be logged).
         downtime: the logger itself was not running before this sample (a resumed recording)."""
@@ -225,7 +284,8 @@ class Accounting:
             t = self._after_reset(raw_usec, reset)
         else:
             t = self.unwrap(raw_usec)
-        rebooted = dated or (self.last_usec is not None and self.last_usec - t > 10_000_000)  # back by 10 s
+        rebooted = dated or (self.last_usec is not None and (self.last_usec - t > 10_000_000  # back by 10 s
+                                                             or (self._restarted and t < self.last_usec)))
         if rebooted and not dated:
             t = self._rebooted(raw_usec, host_usec)
         prev = self.last_usec
@@ -237,7 +297,7 @@ class Accounting:
                 return False
             step = max(1, round((t - prev) / self.sample_period_usec))  # sample periods since the last
             due = t if step == 1 else prev + step * self.sample_period_usec  # a gap: whole periods
-            cause = reset.loss_cause if dated else None
+            cause = reset.loss_cause if dated else "stream_stopped" if self._stream_off else None
             if self.duration_usec is not None and due >= self._end_usec():
                 self._past_end(t, host_usec, marks, downtime, cause)
                 return False
@@ -250,6 +310,7 @@ class Accounting:
         self.last_usec = t
         self.last_host_usec = host_usec
         self._marks = marks
+        self._stream_off = False
         self.received += 1
         self._fit_point(host_usec, t)
         return True
@@ -260,6 +321,7 @@ class Accounting:
         sample's device time."""
         self.reboots += 1
         self._reset = None
+        self._restarted = False
         self._skipped_raw = None
         delta = reset.uptime_usec - self._last_raw
         if self._last_raw < WRAP:  # a 32-bit clock (or a 64-bit one not past 2^32 yet)
@@ -274,6 +336,7 @@ class Accounting:
         on its new clock, this sample the next after the last (its device times moved onto it).
         Returns this sample's device time."""
         self.reboots += 1
+        self._restarted = False
         self._skipped_raw = None
         self._wrap_offset = 0
         self._last_raw = raw_usec
@@ -318,7 +381,7 @@ class Accounting:
     def _attribute(self, missing: int, marks: LinkMarks, downtime: bool, prev: int, t: int,
                    host_usec: int, reset_cause: str | None = None) -> None:
         before = self._marks
-        if reset_cause is not None:  # the board reset (a reconnect that came with it is its doing)
+        if reset_cause is not None:  # the board reset, or its stream was off (a reconnect with it is its doing)
             cause = reset_cause
             self.lost[cause] += missing
         elif downtime or marks.disconnects > before.disconnects:
@@ -332,8 +395,9 @@ class Accounting:
             self.lost["device_overflow"] += missing - transport
             # the board's part is overflow or its sensor: samples_lost tells them apart, by its counts
             cause = "device" if missing > transport else link_cause
+        start_host, end_host = self._gap_host_times(prev, t, host_usec)
         self._list_gap({"start_device_s": prev * 1e-6, "end_device_s": t * 1e-6,
-                        "start_host_usec": self.last_host_usec, "end_host_usec": host_usec,
+                        "start_host_usec": start_host, "end_host_usec": end_host,
                         "cause": cause, "samples": missing})
 
     def _list_gap(self, gap: dict) -> None:
@@ -372,7 +436,7 @@ class Accounting:
         Once the recording is whole (``ended``), a positive difference came past its end
         (after_end), and a negative one is first taken back from after_end (periods past the end
         in which the board emitted nothing: its stream stopping). Returns the difference."""
-        extra = diff = emitted - self.received - self.lost_total - self.after_end
+        extra = diff = emitted - self.received - self.lost_total + self.lost["stream_stopped"] - self.after_end
         if extra > 0 and self.ended:
             self.after_end += extra
         elif extra < 0 and self.ended:  # periods past the end in which the board emitted nothing

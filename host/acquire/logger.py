@@ -43,12 +43,13 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from host.acquire.accounting import MAX_GAP_RECORDS, Accounting, LinkMarks
 from host.acquire.link import Link
 from host.acquire.session import DeviceSession, HandshakeError
 from host.acquire.stream import link_health
-from protocol import Recording, RazorError, read_index
+from protocol import Recording, RazorError, params as param_table, read_index
 from protocol.manifest import new_manifest, read_manifest, write_manifest
 from protocol.recording import HIGHRES_IMU, unwrap_micros32
 from protocol.resets import parse_reset_text
@@ -57,6 +58,8 @@ from protocol.tlog import TlogWriter, stamp, trim_truncated_tail
 RECORD_BYTES = 8 + 12 + 63  # a tlog record of one HIGHRES_IMU, at most
 RESERVE_BYTES = 512 * 1024  # set aside for the final manifest (its gap list is capped to fit)
 QUIET_S = 0.3  # no sample for this long: the device's buffer is drained
+STALL_S = 2.0  # no sample for this long with the port up: the stream is asked for again
+STREAM_TRIES = 4  # times it is asked for, each pause twice the one before (1 s first); then the run stops
 DEVICE_TYPES = {"HEARTBEAT", "SYS_STATUS", "AUTOPILOT_VERSION", "PARAM_VALUE", "STATUSTEXT",
                 "COMMAND_ACK", "TIMESYNC", "MESSAGE_INTERVAL"}
 
@@ -197,6 +200,11 @@ class Logger:
         self.timesync: dict | None = None
         self.write_failed = False
         self.board_settings: dict | None = None  # where the board says its values came from
+        self.param_changes: list = []  # the board's parameters changed during this run, by anyone
+        self._following = False  # the board's PARAM_VALUEs update the values in force
+        self._stream_seen_off = False  # a HEARTBEAT said the board is not streaming
+        self._stream_tries = 0  # requests for the stream since the last sample
+        self._next_stream_try = 0.0
 
     # --- preparation ----------------------------------------------------------------------
 
@@ -280,7 +288,8 @@ class Logger:
         self._prior = {"crc_errors": manifest["crc_errors"], "reconnects": manifest["reconnects"],
                        "gaps": list(manifest["gaps"]), "gaps_unlisted": manifest.get("gaps_unlisted", 0),
                        "sessions": list(manifest.get("sessions", [])),
-                       "board_resets": list(manifest.get("board_resets", []))}
+                       "board_resets": list(manifest.get("board_resets", [])),
+                       "param_changes": list(manifest.get("param_changes", []))}
         self.params_to_set = tuple(tuple(p) for p in manifest.get("requested_params", ()))
         if manifest["accounting"] is not None:
             self._counter_base = manifest["accounting"].get("counter_base")
@@ -329,6 +338,7 @@ class Logger:
     def _on_samples(self, samples) -> None:
         """A read's samples: accounted, the new ones written as they came (one write), then shown."""
         self._last_sample_wall = time.monotonic()
+        self._stream_tries, self._next_stream_try = 0, 0.0
         if not self.accepting or self.acc is None:  # no accounting before a resumed one knows the rate
             self.stale_discarded += len(samples)
             return
@@ -365,6 +375,34 @@ class Logger:
                     self.acc.board_status(msg.errors_count2)
                 if self.accepting and self.acc is not None:
                     self._watch_resets(msg, host_usec)
+                    self._watch_stream(msg)
+                if msg.get_type() == "PARAM_VALUE" and self._following:
+                    self._follow_param(msg, host_usec)
+
+    def _watch_stream(self, msg) -> None:
+        """A HEARTBEAT saying the board is not streaming (STANDBY) while the recording runs: someone
+        else turned the stream off; the run's loop asks for it again (_keep_streaming)."""
+        if (msg.get_type() == "HEARTBEAT" and msg.system_status == mavlink.MAV_STATE_STANDBY
+                and self._following and not self.stop_event.is_set()):
+            self._stream_seen_off = True
+            self._wake.set()
+
+    def _follow_param(self, msg, host_usec: int) -> None:
+        """What the board reports wins: a parameter it says changed (by this logger, by another
+        program, after a reset) is the value in force from here on, recorded with its time; a new
+        IMU_ODR_HZ starts a rate segment in the accounting."""
+        name, value = param_table.decode_param_id(msg.param_id), float(msg.param_value)
+        previous = self.info.params.get(name)
+        if previous is None or previous == value:
+            return
+        self.info.params[name] = value
+        acc = self.acc
+        self.param_changes.append({"name": name, "value": value, "previous": previous,
+                                   "host": utc(host_usec * 1e-6),
+                                   "device_s": None if acc.last_usec is None else acc.last_usec * 1e-6})
+        if name == "IMU_ODR_HZ":
+            acc.set_rate(int(round(1e6 / value)))
+        self.notice(f"the board's {name} is now {value:g} (was {previous:g}); recording with it")
 
     def _watch_resets(self, msg, host_usec: int) -> None:
         """A board that restarted while the port stayed open says why (STATUSTEXT, protocol.resets),
@@ -381,6 +419,8 @@ class Logger:
             self.acc.board_reset(reset)
             self.board_resets.append({"host": utc(host_usec * 1e-6), **reset.as_dict()})
             self.notice(f"the board reset: {msg.text.rstrip(chr(0))}; streaming again")
+        if restarted and reset is None:
+            self.acc.board_restarted()
         if reset is not None or restarted:
             self._counter_base = None
             if not self.stop_event.is_set():
@@ -482,6 +522,7 @@ class Logger:
                 if self._board_reset.is_set():
                     self._board_reset.clear()
                     self._restart_stream(self._board_reset)
+                self._keep_streaming()
                 if time.monotonic() - last_manifest >= s.manifest_interval_s:
                     self._write_manifest()
                     last_manifest = time.monotonic()
@@ -545,7 +586,9 @@ class Logger:
                 self._counter_base = None  # the board restarted meanwhile: no exact total
         self.acc.board_status(sess.sys_status().errors_count2)  # its count before our stream
         self.accepting = True
+        self._following = True
         sess.set_stream(0)
+        self._last_sample_wall = time.monotonic()
 
     def _drain(self) -> None:
         """Wait until the device's buffer is empty (no sample for QUIET_S). What comes meanwhile
@@ -564,9 +607,45 @@ class Logger:
 
     def _restart_stream(self, retry: threading.Event | None = None) -> None:
         """After a reconnect or a reset: the board may have restarted; configuration and stream
-        again."""
-        if not self.session.restream(self.params_to_set):
+        again, its values read again first (a restart loads them from its flash or defaults, and
+        says nothing: the PARAM_VALUEs are followed as any)."""
+        try:
+            self.session.fetch_params()
+        except HandshakeError:
+            pass  # said again by the echoes of what is set, or the next time
+        if self.session.restream(self.params_to_set):
+            self._last_sample_wall = time.monotonic()
+        else:
             (retry or self._reconnected).set()  # try again next turn
+
+    def _keep_streaming(self) -> None:
+        """A stream that stopped while the board lives (its HEARTBEAT says it is not streaming,
+        or no sample came for STALL_S with the port up) is asked for again, STREAM_TRIES times at
+        most, each pause twice the one before; past that, the run stops with one line. A stream
+        that was off (not a board that was slow) loses its gap as ``stream_stopped``."""
+        now = time.monotonic()
+        quiet = now - self._last_sample_wall
+        stalled = quiet > max(STALL_S, 10e-6 * self.acc.period_usec)  # ten periods, at the slowest rates
+        if not self.link.connected or not (self._stream_seen_off or stalled) or now < self._next_stream_try:
+            return
+        if self._stream_tries >= STREAM_TRIES:
+            why = "its HEARTBEAT says it is not streaming" if self._stream_seen_off else "it sends nothing"
+            self.stop_reason = f"stream stopped: no sample for {quiet:.0f} s ({why})"
+            self.error = (f"the board stopped streaming: no sample for {quiet:.0f} s after asking for it "
+                          f"{STREAM_TRIES} times ({why})")
+            self.stop_event.set()
+            return
+        self._next_stream_try = now + 2.0 ** self._stream_tries
+        self._stream_tries += 1
+        if self._stream_seen_off:
+            with self._lock:
+                self.acc.stream_off()
+            self.notice("the board's stream was turned off (by another program?); asking for it again")
+        self._stream_seen_off = False
+        try:
+            self.session.set_stream(0)
+        except HandshakeError:
+            pass  # counted as a try: the board may be busy, or gone quiet
 
     @property
     def requested_s(self) -> float:
@@ -718,6 +797,7 @@ class Logger:
             "duplicates": acc.duplicates, "time_wraps": acc.time_wraps,
             "device_reboots": acc.reboots, "stale_discarded": self.stale_discarded,
             "board_resets": self._prior.get("board_resets", []) + self.board_resets,
+            "param_changes": self._prior.get("param_changes", []) + self.param_changes,
             "after_end_discarded": acc.after_end,
             "link": link.decoder.stats.as_dict(),
             "accounting": {**acc.state(), "counter_base": self._counter_base},
