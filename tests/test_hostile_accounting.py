@@ -22,17 +22,25 @@ def reads(acc, times, per_read, host0=1_000_000_000, seq_lost=None):
 
 
 def test_a_gap_inside_one_read_has_a_host_start_before_its_end():
-    """Four samples to a read, one lost in the middle of a read: both ends of its gap came in the
-    same read (both had its host time); from the clock fit they are a gap's length apart."""
+    """Four samples to a read, a sample lost here and there: a gap whose two ends came in one read
+    (both had its host time) starts before that read by its device time on the host's clock; a
+    gap across two reads keeps the tlog's stamps of both."""
     acc = Accounting(period_usec=10_000)
-    times = [k * 10_000 for k in range(400) if k not in (201, 333)]
-    seq = np.cumsum([0] + [1 if t in (202 * 10_000, 334 * 10_000) else 0 for t in times[1:]])
+    times = [k * 10_000 for k in range(400) if k not in (202, 335, 338)]
+    seq = np.cumsum([0] + [1 if t in (203 * 10_000, 336 * 10_000, 339 * 10_000) else 0 for t in times[1:]])
     reads(acc, times, 4, seq_lost=seq)
-    assert [(g["cause"], g["samples"]) for g in acc.gaps] == [("sequence_gap", 1), ("sequence_gap", 1)]
+    read_of = {t: 1_000_000_000 + times[min(k // 4 * 4 + 3, len(times) - 1)] + 3_000 for k, t in enumerate(times)}
+    kinds = set()
     for g in acc.gaps:
-        span = g["end_host_usec"] - g["start_host_usec"]
-        assert abs(span - 20_000) <= 50  # the device's 20 ms, on the host's clock
-        assert g["end_host_usec"] <= 1_000_000_000 + 340 * 10_000 + 3_000  # never after its read
+        prev, t = round(g["start_device_s"] * 1e6), round(g["end_device_s"] * 1e6)
+        assert g["end_host_usec"] == read_of[t]
+        if read_of[prev] == read_of[t]:
+            kinds.add("inside")
+            assert abs(g["end_host_usec"] - g["start_host_usec"] - (t - prev)) <= 50
+        else:
+            kinds.add("across")
+            assert g["start_host_usec"] == read_of[prev]
+    assert kinds == {"inside", "across"} and len(acc.gaps) == 3
 
 
 def test_a_gap_before_the_clock_fit_spans_its_device_time():

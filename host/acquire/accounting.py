@@ -246,33 +246,26 @@ class Accounting:
             self._period_fit = [0.0, 0.0]
             self._set_period()
 
-    def host_usec_at(self, device_usec: float) -> int | None:
-        """Host time at a device time, from the clock fit over the samples so far (the inverse of
-        its line); None until the fit has two host times apart."""
-        n, x0, y0, sx, sy, sxx, sxy = self._fit
+    def device_per_host(self) -> float | None:
+        """Device time per host time, the slope of the clock fit over the samples so far; None
+        until it has two host times apart."""
+        n, _, _, sx, sy, sxx, sxy = self._fit
         den = n * sxx - sx * sx
         if n < 2 or den <= 0:
             return None
         slope = (n * sxy - sx * sy) / den
-        if slope <= 0:
-            return None
-        return round(x0 + (device_usec - y0 - (sy - slope * sx) / n) / slope)
+        return slope if slope > 0 else None
 
     def _gap_host_times(self, prev: int, t: int, host_usec: int) -> tuple[int | None, int]:
-        """A gap's host times: its device times mapped through the clock fit (samples of one read
-        share the read's host time, which says nothing of when each was taken), moved back
-        together where the end would come after the read that brought it; before the fit, the
-        last sample's host time, and that moved on by the gap's device time."""
-        start, end = self.host_usec_at(prev), self.host_usec_at(t)
-        if start is None:
-            if self.last_host_usec is None:
-                return None, host_usec
-            start, end = self.last_host_usec, self.last_host_usec + (t - prev)
-        end = max(end, start + 1)  # t > prev: a gap takes time, even at a speed the fit rounds away
-        late = end - host_usec
-        if late > 0:
-            start, end = start - late, end - late
-        return start, end
+        """A gap's host times: the tlog's stamps of the last sample before it and the first after
+        it; where both came in one read (whose samples share its stamp), the start is the read's
+        stamp less the gap's device time on the host's clock (by the clock fit's slope; before
+        the fit, as it is)."""
+        start = self.last_host_usec
+        if start is None or start < host_usec:
+            return start, host_usec
+        rate = self.device_per_host() or 1.0
+        return host_usec - max(1, round((t - prev) / rate)), host_usec
 
     def add(self, raw_usec: int, host_usec: int, marks: LinkMarks, downtime: bool = False) -> bool:
         """One received sample; False when it is a duplicate or out of order (not to be logged).
