@@ -86,3 +86,14 @@ def test_a_reboot_known_only_from_the_heartbeat_is_seen_at_the_first_sample_back
     acc.board_restarted()
     assert acc.add(500_000, 5_000_000, LinkMarks()) and acc.add(510_000, 5_010_000, LinkMarks())
     assert acc.reboots == 1 and acc.duplicates == 0 and acc.gaps[-1]["cause"] == "device_reboot"
+
+
+def test_samples_the_board_count_takes_back_leave_the_gap_list_too():
+    """A gap of two periods in which the board emitted one sample fewer (the chip restarted in
+    a new phase): settle takes one back from device_overflow, and from the gap that listed it, so
+    that the gap list and samples_lost agree (the list held 2, the total 1)."""
+    acc = Accounting(period_usec=10_000, duration_usec=1_000_000)
+    reads(acc, [k * 10_000 for k in range(40)] + [k * 10_000 + 4_000 for k in range(42, 100)], 2)
+    assert acc.lost["device_overflow"] == 2 and acc.gaps[-1]["samples"] == 2
+    acc.settle(acc.received + 1, LinkMarks())
+    assert acc.lost_total == 1 and sum(g["samples"] for g in acc.gaps) == 1

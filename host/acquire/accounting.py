@@ -446,9 +446,21 @@ class Accounting:
         for cause in ("disconnected", "device_overflow", "sequence_gap", "crc"):
             take = min(max(excess, 0), self.lost[cause])
             self.lost[cause] -= take
+            self._unlist(take, {"device_overflow": "device"}.get(cause, cause))
             excess -= take
         self._split_device_losses()
         return diff
+
+    def _unlist(self, samples: int, cause: str) -> None:
+        """Samples taken back from a cause by the board's count: from the latest gaps listed with
+        it, so that the gap list and samples_lost agree."""
+        for gap in reversed(self.gaps):
+            if samples <= 0:
+                return
+            if gap["cause"] == cause and gap["samples"]:
+                take = min(samples, gap["samples"])
+                gap["samples"] -= take
+                samples -= take
 
     def _fit_point(self, host_usec: int, device_usec: int) -> None:
         f = self._fit

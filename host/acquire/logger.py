@@ -201,6 +201,8 @@ class Logger:
         self.write_failed = False
         self.board_settings: dict | None = None  # where the board says its values came from
         self.param_changes: list = []  # the board's parameters changed during this run, by anyone
+        self.param_changes_unlisted = 0  # beyond MAX_GAP_RECORDS of them, all runs together
+        self._changes_said: set = set()  # the parameters whose change was said on stderr
         self._following = False  # the board's PARAM_VALUEs update the values in force
         self._stream_seen_off = False  # a HEARTBEAT said the board is not streaming
         self._stream_tries = 0  # requests for the stream since the last sample
@@ -289,7 +291,8 @@ class Logger:
                        "gaps": list(manifest["gaps"]), "gaps_unlisted": manifest.get("gaps_unlisted", 0),
                        "sessions": list(manifest.get("sessions", [])),
                        "board_resets": list(manifest.get("board_resets", [])),
-                       "param_changes": list(manifest.get("param_changes", []))}
+                       "param_changes": list(manifest.get("param_changes", [])),
+                       "param_changes_unlisted": manifest.get("param_changes_unlisted", 0)}
         self.params_to_set = tuple(tuple(p) for p in manifest.get("requested_params", ()))
         if manifest["accounting"] is not None:
             self._counter_base = manifest["accounting"].get("counter_base")
@@ -397,12 +400,18 @@ class Logger:
             return
         self.info.params[name] = value
         acc = self.acc
+        if name == "IMU_ODR_HZ":
+            acc.set_rate(int(round(1e6 / value)))
+        if name not in self._changes_said:  # one line per parameter, however many changes
+            self._changes_said.add(name)
+            self.notice(f"the board's {name} is now {value:g} (was {previous:g}); recording with it "
+                        "(each change in the manifest's param_changes)")
+        if len(self._prior.get("param_changes", [])) + len(self.param_changes) >= MAX_GAP_RECORDS:
+            self.param_changes_unlisted += 1  # a flood: the tlog has each PARAM_VALUE
+            return
         self.param_changes.append({"name": name, "value": value, "previous": previous,
                                    "host": utc(host_usec * 1e-6),
                                    "device_s": None if acc.last_usec is None else acc.last_usec * 1e-6})
-        if name == "IMU_ODR_HZ":
-            acc.set_rate(int(round(1e6 / value)))
-        self.notice(f"the board's {name} is now {value:g} (was {previous:g}); recording with it")
 
     def _watch_resets(self, msg, host_usec: int) -> None:
         """A board that restarted while the port stayed open says why (STATUSTEXT, protocol.resets),
@@ -798,6 +807,7 @@ class Logger:
             "device_reboots": acc.reboots, "stale_discarded": self.stale_discarded,
             "board_resets": self._prior.get("board_resets", []) + self.board_resets,
             "param_changes": self._prior.get("param_changes", []) + self.param_changes,
+            "param_changes_unlisted": self._prior.get("param_changes_unlisted", 0) + self.param_changes_unlisted,
             "after_end_discarded": acc.after_end,
             "link": link.decoder.stats.as_dict(),
             "accounting": {**acc.state(), "counter_base": self._counter_base},
