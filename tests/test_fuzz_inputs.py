@@ -22,7 +22,9 @@ from protocol import sparkfun as stock
 from protocol.recording import Recording
 from test_broad import fake_trial
 
-FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# 60 examples a test in the suite; RAZOR_FUZZ_EXAMPLES for a long run (docs/logging.md)
+FUZZ = settings(max_examples=int(os.environ.get("RAZOR_FUZZ_EXAMPLES", "60")), deadline=None,
+                suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
 def mutated(data: bytes, draw) -> bytes:
