@@ -10,10 +10,10 @@ the firmware uses (firmware/core/settings.h), for tests and for looking at a fil
 from __future__ import annotations
 
 import os
-import secrets
 import struct
 
 from protocol import RazorError, params as param_table
+from protocol.files import write_atomic
 
 ROW_BYTES = 256  # hal.h HAL_NVM_ROW_BYTES
 MAGIC = 0x4D505A52  # settings.h SETTINGS_MAGIC, "RZPM"
@@ -98,16 +98,5 @@ class NvmFile:
 
     def save(self, row: bytes) -> None:
         """Replace the file's row with `row`, atomically."""
-        folder = os.path.dirname(self.path)
-        tmp = os.path.join(folder, f".{os.path.basename(self.path)}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-        try:
-            with open(tmp, "wb") as f:
-                f.write(row)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        write_atomic(self.path, bytes(row))
         self.row = bytes(row)

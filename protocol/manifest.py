@@ -1,8 +1,8 @@
 """The manifest beside every tlog (``NAME.json``): what was recorded, and what was lost and why.
 
-Written atomically (a temporary file in the same folder, fsync, rename, fsync of the folder), so a
-reader, or a crash at any moment, sees either the previous manifest or the new one, never half of
-one. The logger rewrites it during a run.
+Written atomically (``protocol.files.write_atomic``: a new temporary file in the same folder, fsync,
+rename, fsync of the folder), so a reader, or a crash at any moment, sees either the previous
+manifest or the new one, never half of one, and never writes through a link. The logger rewrites it during a run.
 """
 
 from __future__ import annotations
@@ -10,11 +10,11 @@ from __future__ import annotations
 import json
 import math
 import os
-import secrets
 
 import numpy as np
 
 from protocol.errors import ManifestError
+from protocol.files import write_atomic  # noqa: F401 (the manifest's writer; others import it from here)
 
 SCHEMA_VERSION = 1
 
@@ -130,31 +130,6 @@ def json_finite(obj):
     if isinstance(obj, (list, tuple)):
         return [json_finite(v) for v in obj]
     return obj
-
-
-def write_atomic(path, text: str) -> None:
-    """Replace ``path`` with ``text`` so that readers never see a partial file."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # the umask applies
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    dir_fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
 
 
 def write_manifest(path, manifest: dict, indent: int | None = 2) -> None:

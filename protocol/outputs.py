@@ -5,7 +5,8 @@ slip such as ``razor-ahrs R.tlog --json R.json`` (R.json is the recording's mani
 provenance, loss accounting and score mask) stops with one line and destroys nothing.
 
 A recording is a ``NAME.tlog`` and its manifest ``NAME.json``; a JSON file whose keys are a
-manifest's (``schema_version`` and ``tlog``) counts as one wherever it is.
+manifest's (``schema_version`` and ``tlog``) counts as one wherever it is. An output that is a
+symbolic link, or whose name (or its temporary's) is too long, is refused too (``protocol.files``).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import json
 import os
 
 from protocol.errors import RazorError
+from protocol.files import check_names, replaced_names
 
 MANIFEST_PEEK_BYTES = 4096  # a manifest says what it is in its first lines
 
@@ -64,11 +66,13 @@ def inputs_of(*paths) -> list[str]:
 def check_outputs(outputs, inputs=(), *, replace_recordings: bool = False) -> None:
     """RazorError (one line) when an output file would overwrite an input of the run or a
     recording (unless replace_recordings: a program whose output is a recording, told to
-    replace it). outputs: paths (None is skipped); inputs: from ``inputs_of``."""
+    replace it), is a symbolic link, or has a name too long (``files.check_names``). outputs: paths
+    (None is skipped); inputs: from ``inputs_of``."""
     inputs = set(inputs)
     for out in outputs:
         if not out:
             continue
+        check_names(*replaced_names(out), made_from=out)
         p = _real(out)
         tlog = recording_of(p)
         if tlog is not None and (not replace_recordings or p in inputs):

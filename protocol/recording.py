@@ -11,6 +11,7 @@ metadata messages (HEARTBEAT, AUTOPILOT_VERSION, PARAM_VALUE, STATUSTEXT) go thr
 
 from __future__ import annotations
 
+import contextlib
 import os
 import warnings
 from dataclasses import dataclass, field, replace
@@ -18,7 +19,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from protocol import codec, params as params_table
+from protocol import codec, files, params as params_table
 from protocol.errors import ManifestError, RecordingError, TlogWarning
 from protocol.manifest import manifest_path, read_manifest
 from protocol.tlog import STAMP_BACK_TOLERANCE_US, TlogWriter, host_now_usec, offsets_text, read_index
@@ -212,7 +213,9 @@ class Recording:
         """Write the recording as a self-describing tlog: HEARTBEAT, AUTOPILOT_VERSION (when the
         metadata has a device uid), every PARAM_VALUE, then HIGHRES_IMU per sample, each followed
         by ATT_POS_MOCAP where truth exists. Host stamps are ``host_usec`` when present, else
-        start_host_usec (default now) plus device time. Returns the number of records written."""
+        start_host_usec (default now) plus device time. path is replaced whole, atomically and never
+        through a link (``files.replacing``), or appended to (append); or it is a binary file
+        object. Returns the number of records written."""
         encoder = codec.Encoder(system, component)
         if self.host_usec is not None:
             host = self.host_usec
@@ -221,7 +224,9 @@ class Recording:
             device, _ = unwrap_micros32(self.time_usec)  # a host clock runs on through the wrap
             host = start + (device - (device[0] if len(self) else 0))
         first = int(host[0]) if len(self) else (start_host_usec or host_now_usec())
-        with TlogWriter(path, append=append, flush_interval_s=None, fsync_interval_s=None) as out:
+        with contextlib.ExitStack() as stack:  # a path is replaced whole (never through a link), or appended to
+            target = path if append or hasattr(path, "write") else stack.enter_context(files.replacing(path))
+            out = stack.enter_context(TlogWriter(target, append=append, flush_interval_s=None, fsync_interval_s=None))
             for msg in _header_messages(self.meta):
                 out.write(encoder.encode(msg), first)
             seq = encoder.seq

@@ -18,7 +18,7 @@ from typing import Iterator
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from protocol import _kernels
+from protocol import _kernels, files
 from protocol.codec import CRC_EXTRA, PAYLOAD_LENGTHS
 from protocol.errors import TlogError, TlogWarning
 
@@ -42,13 +42,19 @@ class TlogWriter:
     ``flush_interval_s``: hand buffered records to the OS at least this often (None: only on
     ``flush``/``close``); ``fsync_interval_s``: force them to the disk this often (None: never
     automatically). Checked on every write against a monotonic clock. OSError (disk full, file size
-    limit) propagates to the caller; records written before it stay readable.
+    limit) propagates to the caller; records written before it stay readable. ``target`` is a path,
+    opened never through a link (``protocol.files``: appended to, or created new where append is
+    False), or a binary file object to write to (``files.replacing``'s).
     """
 
-    def __init__(self, path, *, append: bool = True, flush_interval_s: float | None = 1.0,
+    def __init__(self, target, *, append: bool = True, flush_interval_s: float | None = 1.0,
                  fsync_interval_s: float | None = 5.0, clock=time.monotonic):
-        self.path = os.fspath(path)
-        self._file = open(self.path, "ab" if append else "wb")
+        self._owned = not hasattr(target, "write")
+        if not self._owned:
+            self.path, self._file = getattr(target, "name", None), target
+        else:
+            self.path = os.fspath(target)
+            self._file = files.open_append(self.path) if append else files.create(self.path)
         self._flush_interval = flush_interval_s
         self._fsync_interval = fsync_interval_s
         self._clock = clock
@@ -87,7 +93,11 @@ class TlogWriter:
         self._last_fsync = self._last_flush
 
     def close(self) -> None:
+        """Synced and closed; a file object it was given is flushed, and left to its owner."""
         if self._file.closed:
+            return
+        if not self._owned:
+            self.flush()
             return
         try:
             self.sync()
@@ -248,7 +258,7 @@ def trim_truncated_tail(path) -> int:
     index = read_index(path, warn=False)
     if index.truncated is None:
         return 0
-    with open(path, "r+b") as f:
+    with files.open_update(path) as f:
         f.truncate(index.truncated[0])
         os.fsync(f.fileno())
     return index.truncated[1]

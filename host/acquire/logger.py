@@ -48,7 +48,7 @@ from host.acquire.accounting import MAX_GAP_RECORDS, Accounting, LinkMarks
 from host.acquire.link import Link
 from host.acquire.session import DeviceSession, HandshakeError
 from host.acquire.stream import link_health
-from protocol import Recording, RazorError, read_index
+from protocol import Recording, RazorError, files, read_index
 from protocol.manifest import new_manifest, read_manifest, write_manifest
 from protocol.recording import HIGHRES_IMU, unwrap_micros32
 from protocol.resets import parse_reset_text
@@ -197,6 +197,7 @@ class Logger:
         self.timesync: dict | None = None
         self.write_failed = False
         self.board_settings: dict | None = None  # where the board says its values came from
+        self._lock_fd: int | None = None  # the recording's lock (protocol.files.lock), while held
 
     # --- preparation ----------------------------------------------------------------------
 
@@ -205,12 +206,16 @@ class Logger:
         folder = os.path.dirname(os.path.abspath(s.tlog))
         if not os.path.isdir(folder):
             raise LoggerError(f"cannot write {s.tlog}: folder {folder} does not exist")
+        # every file made beside the recording: none a link, none with a name too long
+        files.check_names(s.tlog, s.manifest, s.reserve, files.lock_name(s.tlog),
+                          files.replaced_names(s.manifest)[1], made_from=s.out_base)
         try:  # os.access says yes to root even where a file cannot be created: try it
             probe = tempfile.NamedTemporaryFile(dir=folder, prefix=".razor-log-probe-")
             probe.close()
         except OSError as exc:
             raise LoggerError(f"cannot write {s.tlog}: folder {folder} is not writable "
                               f"({exc.strerror or exc})") from None
+        self._lock_fd = files.lock(s.tlog, "razor-log")  # another writer, or --resume, is refused
         if s.resume:
             self._load_for_resume()
         else:
@@ -231,7 +236,8 @@ class Logger:
         limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]  # each file's own: a smaller reserve
         reserve = RESERVE_BYTES if limit == resource.RLIM_INFINITY else min(RESERVE_BYTES, limit)
         try:  # room for the final manifest, whatever happens to the disk meanwhile
-            with open(s.reserve, "wb") as f:
+            self._release_reserve()  # one left by a run killed (kill -9): this one's anew
+            with files.create(s.reserve) as f:
                 f.write(bytes(reserve))
                 os.fsync(f.fileno())
         except OSError as exc:
@@ -430,7 +436,22 @@ class Logger:
 
     def run(self, progress=None) -> dict:
         """Log until done, signalled (``stop_event``) or failed. Returns the final manifest.
-        Raises LoggerError, LinkError or HandshakeError before anything is recorded."""
+        Raises LoggerError, LinkError or HandshakeError before anything is recorded. The recording
+        is locked from the start (another writer or --resume is refused) until ``release``, which
+        the caller calls when it is done with the manifest (razor-log amends it after the run)."""
+        try:
+            return self._run(progress)
+        except BaseException:
+            self.release()
+            raise
+
+    def release(self) -> None:
+        """Let go of the recording's lock."""
+        if self._lock_fd is not None:
+            files.unlock(self.settings.tlog, self._lock_fd)
+            self._lock_fd = None
+
+    def _run(self, progress) -> dict:
         s = self.settings
         self._prepare_files()
         self.accepting = s.resume  # a resumed recording takes every sample that comes

@@ -30,6 +30,7 @@ from host.ahrs.quaternion import to_euler
 from host.cli.helptext import doc_parser
 from protocol import RazorError, Recording, TlogWarning
 from protocol.manifest import json_finite, manifest_path, read_manifest, score_mask, write_atomic
+from protocol.files import replacing, save_figure
 from protocol.outputs import check_folder, check_outputs, inputs_of
 from protocol.recording import MAG_FIELDS, MAG_UNITS
 
@@ -179,18 +180,16 @@ def write_estimate(path: str, est) -> None:
     """The per-sample estimate as CSV or, for a .npz name, numpy arrays (SI)."""
     euler = np.degrees(to_euler(est.q))
     if path.endswith(".npz"):
-        tmp = path + ".tmp.npz"
-        np.savez(tmp, t_s=est.t_s, q=est.q, bias_rad_s=est.bias, p_diag=est.p_diag, nis=est.nis,
-                 nis_dof=est.nis_dof, innovation=est.innovation, status=est.status)
-        os.replace(tmp, path)
+        with replacing(path) as f:
+            np.savez(f, t_s=est.t_s, q=est.q, bias_rad_s=est.bias, p_diag=est.p_diag, nis=est.nis,
+                     nis_dof=est.nis_dof, innovation=est.innovation, status=est.status)
         return
     header = ("t_s,qw,qx,qy,qz,roll_deg,pitch_deg,heading_deg,bias_x_deg_s,bias_y_deg_s,bias_z_deg_s,"
               "nis,status")
     cols = np.column_stack([est.t_s, est.q, euler, np.degrees(est.bias), est.nis, est.status])
-    tmp = path + ".tmp"
-    np.savetxt(tmp, cols, delimiter=",", header=header, comments="",
-               fmt=["%.6f"] + ["%.9f"] * 4 + ["%.5f"] * 3 + ["%.6f"] * 3 + ["%.4g", "%d"])
-    os.replace(tmp, path)
+    with replacing(path, "w") as f:
+        np.savetxt(f, cols, delimiter=",", header=header, comments="",
+                   fmt=["%.6f"] + ["%.9f"] * 4 + ["%.5f"] * 3 + ["%.6f"] * 3 + ["%.4g", "%d"])
 
 
 PLOTS = ("attitude.png", "errors.png", "bias.png")  # what --plots writes
@@ -230,7 +229,7 @@ def plot(rec: Recording, est, out: str, title: str) -> list[str]:
     axes[-1].set_xlabel("time (s)")
     fig.tight_layout()
     written.append(os.path.join(out, PLOTS[0]))
-    fig.savefig(written[-1], dpi=110)
+    save_figure(fig, written[-1])
     plt.close(fig)
 
     if truth is not None:
@@ -246,7 +245,7 @@ def plot(rec: Recording, est, out: str, title: str) -> list[str]:
         axes[-1].set_xlabel("time (s)")
         fig.tight_layout()
         written.append(os.path.join(out, PLOTS[1]))
-        fig.savefig(written[-1], dpi=110)
+        save_figure(fig, written[-1])
         plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(11, 4.5))
@@ -272,7 +271,7 @@ def plot(rec: Recording, est, out: str, title: str) -> list[str]:
     ax.set_title(bias_title, fontsize=9)
     fig.tight_layout()
     written.append(os.path.join(out, PLOTS[2]))
-    fig.savefig(written[-1], dpi=110)
+    save_figure(fig, written[-1])
     plt.close(fig)
     return written
 

@@ -86,14 +86,7 @@ def _targets(files, out) -> list[str]:
 def _write(rec, extra: dict, target: str, params: dict) -> None:
     """The recording to target (tlog written aside, then renamed) and its manifest."""
     now = dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
-    part = target + ".part"
-    try:
-        rec.to_tlog(part, start_host_usec=0)
-        os.replace(part, target)
-    except BaseException:
-        if os.path.exists(part):
-            os.unlink(part)
-        raise
+    rec.to_tlog(target, start_host_usec=0)  # written beside it, then renamed
     manifest = new_manifest(os.path.basename(target), now, complete=True, stop_reason="imported",
                             stop_utc=now, params=params, samples_received=len(rec), **extra)
     write_manifest(manifest_path(target), manifest)

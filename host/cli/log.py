@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import math
 import os
 import signal
 import sys
@@ -152,13 +153,39 @@ def _emulated_uptime(base: str, recorded: dict, speed: str) -> float:
     return last[0] * 1e-6 + max(0.0, time.time() - last[1] * 1e-6) * factor
 
 
+MAX_DURATION_S = 366 * 86400.0  # a year: anything longer is a slip
+
+
 def _duration(args) -> float | None:
-    for value, unit in ((args.hours, 3600.0), (args.minutes, 60.0), (args.seconds, 1.0)):
+    for value, unit, name in ((args.hours, 3600.0, "hours"), (args.minutes, 60.0, "minutes"),
+                              (args.seconds, 1.0, "seconds")):
         if value is not None:
             if not value > 0:
                 raise RazorError("the duration must be positive")
+            if not value * unit <= MAX_DURATION_S:
+                raise RazorError(f"--{name} {value:g}: the duration must be finite, at most a year "
+                                 f"({MAX_DURATION_S / unit:g} {name})")
             return value * unit
     return None
+
+
+def _fsync_interval(value: float) -> float:
+    if not (math.isfinite(value) and value > 0):
+        raise RazorError(f"--fsync-interval {value:g}: give a positive number of seconds")
+    return value
+
+
+def _resumable(base: str) -> None:
+    """RazorError where there is nothing to resume at base: no tlog and no manifest."""
+    if os.path.lexists(base + ".tlog") or os.path.lexists(base + ".json"):
+        return
+    folder, name = os.path.split(base)
+    if os.path.lexists(os.path.join(folder, f".{name}.json.reserve")):  # the logger's first file
+        why = ("it was stopped before its manifest was written, so nothing was recorded; start it "
+               f"again with --out {base}")
+    else:
+        why = f"check the name, or start a recording with --out {base}"
+    raise RazorError(f"cannot resume {base}: {base}.json does not exist, nor {base}.tlog: {why}")
 
 
 def _params(args) -> tuple:
@@ -200,8 +227,10 @@ def main(argv=None) -> int:
     emulator = view = None
     try:
         duration = _duration(args)
+        _fsync_interval(args.fsync_interval)
         if args.resume:
             base = out_base(args.resume)
+            _resumable(base)
             if args.rate or args.gyro_fsr or args.accel_fsr or (
                     duration is not None and os.path.exists(base + ".json")):
                 raise RazorError("--resume continues with the duration and settings the recording was "
@@ -270,6 +299,7 @@ def main(argv=None) -> int:
             stats = emulator.stop()
     if stats is not None:
         logger.amend_manifest(emulator=stats)
+    logger.release()
     if logger.manifest_error:  # the previous manifest stays: this line says what there is instead
         return fail(f"{logger.error}; {settings.tlog} holds {logger.acc.received} samples, whole to its "
                     f"last record, but {settings.manifest} could not be updated ({logger.manifest_error}): "

@@ -26,6 +26,7 @@ from host.noise.analysis import DEG, NoiseReport, analyse, nominal_point, report
 from host.noise.terms import autocorrelation, gm_avar
 from protocol import RazorError, Recording, TlogWarning
 from protocol.manifest import write_atomic
+from protocol.files import save_figure
 from protocol.outputs import check_folder, inputs_of
 
 PROG = "razor-noise"
@@ -101,7 +102,7 @@ def plot_allan(report: NoiseReport, sensor: str, path: str) -> None:
     axis_lines, _ = ax.get_legend_handles_labels()
     ax.legend(handles=axis_lines + [h for name, h in key.items() if name in shown], fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -160,7 +161,7 @@ def plot_autocorr(report: NoiseReport, rec: Recording, path: str) -> None:
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     plt.close(fig)
 
 

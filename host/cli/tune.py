@@ -38,6 +38,7 @@ from host.tuning.reference import DEFAULT_CUTOFF_HZ, smoothed_reference, smoothe
 from host.tuning.space import DEFAULT_SPAN, SearchSpace, TuningError, noise_floor, rest_noise_floor
 from protocol import RazorError, params as param_table
 from protocol.manifest import json_finite, write_atomic
+from protocol.files import save_figure
 from protocol.noise_model import read_noise_model
 from protocol.outputs import check_folder, check_outputs, inputs_of
 
@@ -230,7 +231,7 @@ def plot_convergence(runs: dict, path: str, unit: str) -> None:
     ax.legend(fontsize=8)
     ax.set_title("GA convergence: best, mean and worst of each generation", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     plt.close(fig)
 
 

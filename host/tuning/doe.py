@@ -25,6 +25,7 @@ from scipy.stats import t as student_t
 
 from host.ahrs.settings import TUNABLE
 from host.tuning.space import TuningError
+from protocol.files import save_figure
 
 DESIGNS = ("fractional", "full")
 DEFAULT_FACTOR = 2.0
@@ -173,5 +174,5 @@ def pareto_chart(s: Screening, path: str, unit: str = "deg") -> None:
                  fontsize=9)
     ax.legend(handles=[margin, cumulative], fontsize=8, loc="center right")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     plt.close(fig)
