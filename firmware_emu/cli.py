@@ -127,6 +127,9 @@ def emu_parser() -> argparse.ArgumentParser:
                     help=f"the AK8963's clock against the board's crystal, ppm (default {DEFAULT_MAG_PPM:g})")
     ap.add_argument("--uptime", type=float, default=0.0, metavar="S",
                     help="device time at start, s (a board that has been running for a while)")
+    ap.add_argument("--uptime-at", type=float, default=None, metavar="UNIX_S",
+                    help="the host's Unix time at which the board's clock read --uptime: it has run on "
+                         "since, at --speed (a board that kept running while its host was away)")
     ap.add_argument("--link", metavar="PATH", help="stable symlink to the port, re-pointed on replug")
     ap.add_argument("--stream", action="store_true",
                     help="stream samples from boot (default: off until a host sends SET_MESSAGE_INTERVAL)")
@@ -171,7 +174,7 @@ def build_emulator(args) -> Emulator:
                              f"+-{MAX_PPM:g} ppm (a real part's is within +-10000)")
     return Emulator(source, speed=speed, faults=parse_faults(args.faults), seed=args.seed,
                     link=args.link, params=_param_overrides(args), clock_ppm=args.clock_ppm,
-                    uptime_s=args.uptime, stream_on_boot=getattr(args, "stream", False), firmware=firmware,
+                    uptime_s=args.uptime, uptime_at=args.uptime_at, stream_on_boot=getattr(args, "stream", False), firmware=firmware,
                     chip_ppm=getattr(args, "chip_ppm", None), mag_ppm=getattr(args, "mag_ppm", None),
                     nvm=getattr(args, "nvm", None))
 

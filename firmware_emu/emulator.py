@@ -65,13 +65,16 @@ def parse_speed(speed) -> float:
 class Emulator:
     def __init__(self, source, *, speed=1.0, faults: FaultSpec | str | None = None, seed: int = 0,
                  link: str | None = None, params: dict | None = None, clock_ppm: float = 0.0,
-                 serial: bytes = DEFAULT_SERIAL, uptime_s: float = 0.0, stream_on_boot: bool = False,
+                 serial: bytes = DEFAULT_SERIAL, uptime_s: float = 0.0, uptime_at: float | None = None,
+                 stream_on_boot: bool = False,
                  firmware: str = "razor", chip_ppm: float | None = None, mag_ppm: float | None = None,
                  nvm: str | None = None):
         """clock_ppm: the MCU crystal against the host's clock; chip_ppm, mag_ppm: the MPU-9250's
         and AK8963's sample clocks against the MCU's crystal (default: the board's, see
         firmware_emu.board.Board); nvm: a file that keeps the board's settings row in flash across
-        emulated power cycles (firmware_emu.nvm; created erased where there is none)."""
+        emulated power cycles (firmware_emu.nvm; created erased where there is none); uptime_at:
+        the host's Unix time at which the board's clock read uptime_s, and it has run on since (at a
+        set speed): its time when the loop starts is where a board that kept running would be."""
         self.speed = parse_speed(speed)
         self.fault_spec = faults if isinstance(faults, FaultSpec) else parse_faults(faults)
         self.nvm = NvmFile(nvm) if nvm is not None else None
@@ -109,6 +112,7 @@ class Emulator:
         self._thread: threading.Thread | None = None
         self._wall0 = 0.0
         self._dev0 = 0
+        self._uptime_at = uptime_at
         self._unplugged_since: float | None = None
         self.error: Exception | None = None
 
@@ -167,6 +171,9 @@ class Emulator:
 
     def _loop(self) -> None:
         self._wall0, self._dev0 = time.monotonic(), self.board.now_usec
+        if self._uptime_at is not None and math.isfinite(self.speed):  # the board ran on meanwhile
+            ran = self._device_clock(self._wall0 + (time.time() - self._uptime_at)) - self._dev0
+            self._dev0 += max(0, ran)
         self._last_wall = self._wall0
         while not self._stop.is_set():
             wall = time.monotonic()

@@ -58,6 +58,7 @@ MAX_GAP_RECORDS = 1_000  # gaps listed one by one in the manifest, all sessions 
 PERIOD_WINDOW = 2_000  # sample periods: the measured period's time constant (20 s at 100 Hz)
 MAX_FIT_GAP = 32  # sample periods: a longer gap is counted but does not measure the period
 MIN_RATE_PERIODS = 100  # sample periods measured before the manifest reports the sample rate
+MIN_FIT_SPREAD_USEC2 = 2.5e11  # the host times' variance (us^2) the clock fit needs: 1.7 s of samples
 END_MARGIN = 0.25  # sample periods before the end: a sample due there is past it
 RESET_BACK_USEC = 100_000  # after a reported reset, a sample this far back is its new run's first
 _KEEP = 1.0 - 1.0 / PERIOD_WINDOW  # what one sample period keeps of the period's sums
@@ -100,6 +101,7 @@ class Accounting:
     _wrap_offset: int = 0
     _marks: LinkMarks = field(default_factory=LinkMarks)
     _fit: list = field(default_factory=lambda: [0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # n, x0, y0, sx, sy, sxx, sxy
+    _fit_done: list = field(default_factory=lambda: [0, 0.0, 0.0])  # the segments before: n, centred sxx, sxy
     _period: float = field(init=False, default=0.0)  # _period_fit's ratio, kept (asked for at every sample)
     _reset: object = None  # a BoardReset the board reported, for the first sample after it
 
@@ -228,6 +230,8 @@ class Accounting:
         rebooted = dated or (self.last_usec is not None and self.last_usec - t > 10_000_000)  # back by 10 s
         if rebooted and not dated:
             t = self._rebooted(raw_usec, host_usec)
+        if rebooted or downtime:
+            self._fit_segment()
         prev = self.last_usec
         if prev is None:
             self.first_usec = t
@@ -404,20 +408,34 @@ class Accounting:
         f[5] += x * x
         f[6] += x * y
 
-    def clock(self) -> dict:
-        """Device clock rate against the host's (least squares over every sample), and the chip's
-        sample rate in device time (the measured period), in Hz and against the nominal rate;
-        each None until there is enough data (about a second of samples, MIN_RATE_PERIODS)."""
+    def _fit_segment(self) -> None:
+        """The clock fit starts a new segment: the samples after a board restarted, or after the
+        logger was down (a resumed run, whose emulated board is another). Each segment has its own
+        offset, and the rate is the slope they share (pooled least squares), never fitted across."""
+        self._fit_done = self._fit_sums()
+        self._fit = [0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+
+    def _fit_sums(self) -> list:
+        """n and the centred sums sxx, sxy of every segment, this one's included."""
         n, _, _, sx, sy, sxx, sxy = self._fit
-        den = n * sxx - sx * sx
+        done = self._fit_done
+        if not n:
+            return list(done)
+        return [done[0] + n, done[1] + sxx - sx * sx / n, done[2] + sxy - sx * sy / n]
+
+    def clock(self) -> dict:
+        """Device clock rate against the host's (least squares over every sample, each segment
+        with its own offset: ``_fit_segment``), and the chip's sample rate in device time (the
+        measured period), in Hz and against the nominal rate; each None until there is enough
+        data (about a second of samples, MIN_RATE_PERIODS)."""
+        n, sxx, sxy = self._fit_sums()
         rate = {"sample_rate_hz": None, "sample_rate_ppm": None}
         if self._period_fit[1] >= MIN_RATE_PERIODS:
             rate = {"sample_rate_hz": 1e6 / self.sample_period_usec,
                     "sample_rate_ppm": (self.period_usec / self.sample_period_usec - 1.0) * 1e6}
-        if n < 100 or den <= 0 or sxx / max(n, 1) < 1e12:  # under about a second of data
+        if n < 100 or sxx <= 0 or sxx / n < MIN_FIT_SPREAD_USEC2:  # under about a second of data
             return {"device_rate_ppm": None, "samples": n, **rate}
-        slope = (n * sxy - sx * sy) / den
-        return {"device_rate_ppm": (slope - 1.0) * 1e6, "samples": n, **rate}
+        return {"device_rate_ppm": (sxy / sxx - 1.0) * 1e6, "samples": n, **rate}
 
     def state(self) -> dict:
         """What a resumed logger needs to carry on."""
@@ -429,7 +447,8 @@ class Accounting:
                 "board_skipped": self.board_skipped, "sensor_assigned": self.sensor_assigned,
                 "skipped_raw": self._skipped_raw, "after_end": self.after_end,
                 "last_slot": self._last_slot, "end_slot": self._end_slot,
-                "period_fit": {"usec": self._period_fit[0], "periods": self._period_fit[1]}}
+                "period_fit": {"usec": self._period_fit[0], "periods": self._period_fit[1]},
+                "clock_fit": {"segments": list(self._fit_done), "open": list(self._fit)}}
 
     @classmethod
     def from_state(cls, state: dict, duration_usec: int | None = None) -> "Accounting":
@@ -450,6 +469,11 @@ class Accounting:
         acc._wrap_offset = int(state.get("wrap_offset", 0))
         fit = state.get("period_fit", {"usec": 0.0, "periods": 0.0})
         acc._period_fit = [float(fit["usec"]), float(fit["periods"])]
+        clock = state.get("clock_fit")  # (none before: the fit starts again)
+        if clock is not None:
+            done, fit = clock["segments"], clock["open"]
+            acc._fit_done = [int(done[0]), float(done[1]), float(done[2])]
+            acc._fit = [int(fit[0]), *(float(v) for v in fit[1:])]
         acc._set_period()
         if "last_slot" in state:
             acc._last_slot = int(state["last_slot"])

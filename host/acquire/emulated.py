@@ -23,13 +23,17 @@ class EmulatorProcess:
     """razor-emu as a child process (the device side is never imported by the host); it dies
     with the logger, and its counters are read from its --stats file."""
 
-    def __init__(self, scenario, speed, faults, seed, uptime_s=0.0, chip_ppm=None, nvm=None):
+    def __init__(self, scenario, speed, faults, seed, uptime_s=0.0, chip_ppm=None, nvm=None, uptime_at=None):
+        """uptime_s: the board's clock at start, or at the host's Unix time uptime_at (razor-emu
+        --uptime-at: it runs on from then to its start, as a board that kept running)."""
         self.dir = tempfile.mkdtemp(prefix="razor-log-emu-")
         self.link = os.path.join(self.dir, "ttyRAZOR0")
         self.stats_path = os.path.join(self.dir, "stats.json")
         argv = [sys.executable, "-m", "firmware_emu", "--sim", scenario, "--speed", speed or "1",
                 "--seed", str(seed), "--link", self.link, "--stats", self.stats_path,
                 "--uptime", f"{uptime_s:.6f}"]
+        if uptime_at is not None:
+            argv += ["--uptime-at", f"{uptime_at:.6f}"]
         if faults:
             argv += ["--faults", faults]
         if chip_ppm is not None:

@@ -135,22 +135,27 @@ def _source(args, recorded: dict | None, manifest: str) -> dict:
     return source
 
 
-def _emulated_uptime(base: str, recorded: dict, speed: str) -> float:
+def _emulated_uptime(base: str, recorded: dict, speed: str) -> tuple[float, float]:
     """Resuming with the emulator: the emulated board died with the crashed logger; a new one
-    starts where its clock would be now, as a board that kept running (its samples meanwhile are
-    lost). The last sample is the manifest's, or the tlog's when the manifest has none."""
+    goes on where its clock would be, as a board that kept running (its samples meanwhile are
+    lost): its clock (s) at a host Unix time (s), from which razor-emu runs it on to its own
+    start (--uptime-at). The last sample is the manifest's, or the tlog's when the manifest has
+    none; its time is the board's own clock (``last_raw``), not the recording's (which goes on
+    across a reboot)."""
     last = None
     acc = recorded.get("accounting") or {}
-    if acc.get("last_usec") is not None and acc.get("last_host_usec") is not None:
-        last = acc["last_usec"], acc["last_host_usec"]
+    board_usec = acc.get("last_raw", acc.get("last_usec"))
+    if board_usec is not None and acc.get("last_host_usec") is not None:
+        last = board_usec, acc["last_host_usec"]
     if last is None:
         try:
             rec = Recording.from_tlog(base + ".tlog", warn=False)
             last = int(rec.time_usec[-1]), int(rec.host_usec[-1])
         except RazorError:
-            return 0.0  # nothing recorded yet (the logger's own resume check says what is wrong)
+            return 0.0, time.time()  # nothing recorded yet (the logger's own resume check says what is wrong)
+    now = time.time()
     factor = 1.0 if speed == "max" else float(speed)
-    return last[0] * 1e-6 + max(0.0, time.time() - last[1] * 1e-6) * factor
+    return last[0] * 1e-6 + max(0.0, now - last[1] * 1e-6) * factor, now
 
 
 MAX_DURATION_S = 366 * 86400.0  # a year: anything longer is a slip
@@ -249,9 +254,9 @@ def main(argv=None) -> int:
         source = _source(args, recorded.get("source"), settings.manifest)
         resolve = None
         if source["kind"] == "emulator":
+            uptime, at = _emulated_uptime(base, recorded, source["speed"]) if args.resume else (0.0, None)
             emulator = EmulatorProcess(source["scenario"], source["speed"], source["faults"], source["seed"],
-                                       _emulated_uptime(base, recorded, source["speed"]) if args.resume else 0.0,
-                                       chip_ppm=source.get("chip_ppm"), nvm=source.get("nvm"))
+                                       uptime, uptime_at=at, chip_ppm=source.get("chip_ppm"), nvm=source.get("nvm"))
             port = emulator.port
         elif args.port:
             port = args.port
