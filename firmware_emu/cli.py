@@ -323,7 +323,7 @@ def sim_main(argv=None) -> int:
         if not out.endswith(".tlog"):
             raise RazorError(f"--out {out}: name it FILE.tlog (its manifest is FILE.json)")
         for path in (out, manifest_path(out)):
-            if os.path.exists(path) and not args.force:
+            if os.path.exists(path) and not os.path.islink(path) and not args.force:  # a link: check_outputs
                 raise RazorError(f"{path} exists: give --force to replace the recording, or choose another --out")
         check_outputs([out, manifest_path(out)], inputs_of(args.noise), replace_recordings=args.force)
         if args.scenario not in SCENARIOS:

@@ -76,6 +76,12 @@ class Emulator:
         the host's Unix time at which the board's clock read uptime_s, and it has run on since (at a
         set speed): its time when the loop starts is where a board that kept running would be."""
         self.speed = parse_speed(speed)
+        self.clock_ppm = clock_ppm
+        # uptime_s at the host's time uptime_at: the board ran on since (at a set speed), so it
+        # starts where it is now, and the loop starts where it is then (_ran_on)
+        self._anchor = (uptime_at, uptime_s * 1e6) if uptime_at is not None and math.isfinite(self.speed) else None
+        if self._anchor is not None:
+            uptime_s = self._ran_on() * 1e-6
         self.fault_spec = faults if isinstance(faults, FaultSpec) else parse_faults(faults)
         self.nvm = NvmFile(nvm) if nvm is not None else None
         self.nvm_save_errors = 0  # rows the board wrote that the file could not take
@@ -90,7 +96,6 @@ class Emulator:
         self.source = source
         self.injector = FaultInjector(self.fault_spec, seed)
         self.port = PtyPort(link)
-        self.clock_ppm = clock_ppm
         self.seed = seed
         model = getattr(source, "model", None)  # a simulation's sensor model (its field, its errors)
         self._sensor_model = {"sensor_model": dataclasses.asdict(model)} if model is not None else {}
@@ -112,7 +117,6 @@ class Emulator:
         self._thread: threading.Thread | None = None
         self._wall0 = 0.0
         self._dev0 = 0
-        self._uptime_at = uptime_at
         self._unplugged_since: float | None = None
         self.error: Exception | None = None
 
@@ -159,6 +163,11 @@ class Emulator:
 
     # --- the loop -------------------------------------------------------------------------
 
+    def _ran_on(self) -> int:
+        """The device time now of a board whose clock read the anchor's uptime at its host time."""
+        at, uptime_usec = self._anchor
+        return int(uptime_usec) + int(max(0.0, time.time() - at) * self.speed * 1e6 * (1 + self.clock_ppm * 1e-6))
+
     def _device_clock(self, wall: float) -> int:
         return self._dev0 + int((wall - self._wall0) * self.speed * 1e6 * (1 + self.clock_ppm * 1e-6))
 
@@ -171,9 +180,8 @@ class Emulator:
 
     def _loop(self) -> None:
         self._wall0, self._dev0 = time.monotonic(), self.board.now_usec
-        if self._uptime_at is not None and math.isfinite(self.speed):  # the board ran on meanwhile
-            ran = self._device_clock(self._wall0 + (time.time() - self._uptime_at)) - self._dev0
-            self._dev0 += max(0, ran)
+        if self._anchor is not None:  # the board ran on while it was made
+            self._dev0 = max(self._dev0, self._ran_on())
         self._last_wall = self._wall0
         while not self._stop.is_set():
             wall = time.monotonic()

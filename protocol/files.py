@@ -168,8 +168,11 @@ def lock(path, program: str) -> int:
         except FileNotFoundError:
             pass
         os.close(fd)
-    os.ftruncate(fd, 0)
-    os.write(fd, f"{program} (pid {os.getpid()})\n".encode())
+    try:  # who holds it, for the line another process says (a full disk leaves it unsaid)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{program} (pid {os.getpid()})\n".encode())
+    except OSError:
+        pass
     return fd
 
 

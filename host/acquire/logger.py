@@ -215,7 +215,10 @@ class Logger:
         except OSError as exc:
             raise LoggerError(f"cannot write {s.tlog}: folder {folder} is not writable "
                               f"({exc.strerror or exc})") from None
-        self._lock_fd = files.lock(s.tlog, "razor-log")  # another writer, or --resume, is refused
+        try:  # another writer, or --resume, is refused
+            self._lock_fd = files.lock(s.tlog, "razor-log")
+        except OSError as exc:
+            raise LoggerError(f"cannot write {files.lock_name(s.tlog)}: {exc.strerror or exc}") from None
         if s.resume:
             self._load_for_resume()
         else:

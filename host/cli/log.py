@@ -135,7 +135,7 @@ def _source(args, recorded: dict | None, manifest: str) -> dict:
     return source
 
 
-def _emulated_uptime(base: str, recorded: dict, speed: str) -> tuple[float, float]:
+def _emulated_uptime(base: str, recorded: dict, speed: str) -> tuple[float, float | None]:
     """Resuming with the emulator: the emulated board died with the crashed logger; a new one
     goes on where its clock would be, as a board that kept running (its samples meanwhile are
     lost): its clock (s) at a host Unix time (s), from which razor-emu runs it on to its own
@@ -152,13 +152,13 @@ def _emulated_uptime(base: str, recorded: dict, speed: str) -> tuple[float, floa
             rec = Recording.from_tlog(base + ".tlog", warn=False)
             last = int(rec.time_usec[-1]), int(rec.host_usec[-1])
         except RazorError:
-            return 0.0, time.time()  # nothing recorded yet (the logger's own resume check says what is wrong)
+            return 0.0, None  # nothing recorded yet (the logger's own resume check says what is wrong)
     now = time.time()
     factor = 1.0 if speed == "max" else float(speed)
     return last[0] * 1e-6 + max(0.0, now - last[1] * 1e-6) * factor, now
 
 
-MAX_DURATION_S = 366 * 86400.0  # a year: anything longer is a slip
+MAX_DURATION_S = 2**63 * 1e-6  # what the board's 64-bit clock of microseconds counts (292,000 years)
 
 
 def _duration(args) -> float | None:
@@ -168,8 +168,8 @@ def _duration(args) -> float | None:
             if not value > 0:
                 raise RazorError("the duration must be positive")
             if not value * unit <= MAX_DURATION_S:
-                raise RazorError(f"--{name} {value:g}: the duration must be finite, at most a year "
-                                 f"({MAX_DURATION_S / unit:g} {name})")
+                raise RazorError(f"--{name} {value:g}: the duration must be finite, within what the "
+                                 f"board's 64-bit clock counts ({MAX_DURATION_S / unit:.3g} {name})")
             return value * unit
     return None
 
@@ -184,8 +184,7 @@ def _resumable(base: str) -> None:
     """RazorError where there is nothing to resume at base: no tlog and no manifest."""
     if os.path.lexists(base + ".tlog") or os.path.lexists(base + ".json"):
         return
-    folder, name = os.path.split(base)
-    if os.path.lexists(os.path.join(folder, f".{name}.json.reserve")):  # the logger's first file
+    if os.path.lexists(LogSettings(out_base=base).reserve):  # the logger's first file
         why = ("it was stopped before its manifest was written, so nothing was recorded; start it "
                f"again with --out {base}")
     else:
@@ -232,7 +231,7 @@ def main(argv=None) -> int:
     emulator = view = None
     try:
         duration = _duration(args)
-        _fsync_interval(args.fsync_interval)
+        fsync_interval = _fsync_interval(args.fsync_interval)
         if args.resume:
             base = out_base(args.resume)
             _resumable(base)
@@ -249,7 +248,7 @@ def main(argv=None) -> int:
         if args.nvm and not args.emulate:
             raise RazorError("--nvm is for --emulate (a board keeps its own flash)")
         settings = LogSettings(out_base=base, duration_s=duration, params=_params(args),
-                               fsync_interval_s=args.fsync_interval, resume=bool(args.resume))
+                               fsync_interval_s=fsync_interval, resume=bool(args.resume))
         recorded = _recorded(base) if args.resume else {}
         source = _source(args, recorded.get("source"), settings.manifest)
         resolve = None

@@ -5,23 +5,15 @@ or logged. One line and exit 2 for each, nothing written, the data already writt
 import os
 import signal
 import subprocess
-import time
 
 import pytest
 
 from helpers import script
 from devicekit import read_json, run_log, wait_for
-from protocol import TlogWarning, read_index
+from test_log_bad_input import one_line_error
+from protocol import read_index
 
 PRECIOUS = b"precious: must never be overwritten\n"
-
-
-def one_line_error(result, code=2):
-    assert result.returncode == code, (result.returncode, result.stderr)
-    errors = [l for l in result.stderr.strip().splitlines() if "error:" in l]
-    assert len(errors) == 1, result.stderr
-    assert "Traceback" not in result.stderr
-    return errors[0]
 
 
 def listing(folder) -> dict:
@@ -30,7 +22,7 @@ def listing(folder) -> dict:
             for f in os.listdir(folder)}
 
 
-def logging(out, *argv):
+def started(out, *argv):
     """razor-log of the emulated board at speed 1, once its manifest counts samples."""
     proc = subprocess.Popen(script("razor-log") + ["--emulate", "stationary", *argv, "--out", out],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -43,7 +35,7 @@ def test_a_recording_being_written_is_locked_against_resume_and_a_second_writer(
     line naming that process, and writes nothing; the first goes on and its manifest counts what
     its tlog holds, with no corrupt region. Killed with -9, the lock goes with it: --resume works."""
     out = str(tmp_path / "r")
-    first = logging(out, "--seconds", "120")
+    first = started(out, "--seconds", "120")
     for argv in (["--resume", out], ["--emulate", "stationary", "--resume", out],
                  ["--emulate", "stationary", "--seconds", "5", "--out", out]):
         line = one_line_error(run_log(argv, timeout=120))
@@ -59,7 +51,7 @@ def test_a_recording_being_written_is_locked_against_resume_and_a_second_writer(
     assert not any(f.endswith(".lock") for f in os.listdir(tmp_path))  # removed at the end
 
     killed = str(tmp_path / "k")
-    proc = logging(killed, "--speed", "20", "--seconds", "60")
+    proc = started(killed, "--speed", "20", "--seconds", "60")
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert os.path.exists(f"{tmp_path}/.k.tlog.lock")  # left, but no longer held
@@ -88,7 +80,7 @@ def test_a_link_planted_beside_a_killed_recording_is_refused_on_resume(tmp_path,
     link to a copy of it), --resume refuses with one line and the file is as it was (it was
     overwritten with 524,288 zero bytes)."""
     out = str(tmp_path / "k")
-    proc = logging(out, "--speed", "20", "--seconds", "60")
+    proc = started(out, "--speed", "20", "--seconds", "60")
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     victim = tmp_path / "victim.tlog"
@@ -146,8 +138,8 @@ def test_a_bad_fsync_interval_is_refused(tmp_path, argv, says):
 
 
 @pytest.mark.parametrize("argv, says", [
-    (["--seconds", "inf"], "--seconds inf: the duration must be finite, at most a year"),
-    (["--hours", "1e300"], "--hours 1e+300: the duration must be finite, at most a year"),
+    (["--seconds", "inf"], "--seconds inf: the duration must be finite, within what the board's 64-bit clock counts"),
+    (["--hours", "1e300"], "--hours 1e+300: the duration must be finite, within what the board's 64-bit clock"),
     (["--minutes", "nan"], "the duration must be positive"),
 ])
 def test_an_absurd_duration_is_refused(tmp_path, argv, says):
