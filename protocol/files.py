@@ -31,14 +31,17 @@ class LockedError(RazorError):
     """A recording another process is writing."""
 
 
-def _opened(path, flags: int, mode: str):
+def _open_fd(path, flags: int) -> int:
     try:
-        fd = os.open(path, flags, 0o666)  # the umask applies
+        return os.open(path, flags, 0o666)  # the umask applies
     except OSError as exc:
         if exc.errno == errno.ELOOP or (exc.errno == errno.EEXIST and os.path.islink(path)):
             raise UnsafePathError(_link_line(path)) from None
         raise
-    return os.fdopen(fd, mode)
+
+
+def _opened(path, flags: int, mode: str):
+    return os.fdopen(_open_fd(path, flags), mode)
 
 
 def _link_line(path) -> str:
@@ -149,12 +152,7 @@ def lock(path, program: str) -> int:
     ``unlock``."""
     lock_path = lock_name(path)
     while True:
-        try:
-            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o666)
-        except OSError as exc:
-            if exc.errno == errno.ELOOP:
-                raise UnsafePathError(_link_line(lock_path)) from None
-            raise
+        fd = _open_fd(lock_path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

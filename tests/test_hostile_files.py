@@ -10,10 +10,10 @@ import subprocess
 import pytest
 
 from helpers import script
+from test_outputs import STOCK_LINES
 from protocol.files import UnsafePathError, check_names, create, open_append, replacing, write_atomic
 
 PRECIOUS = b"precious: must never be overwritten\n"
-STOCK_LINES = "".join(f"{10 * k}, 0.00, 0.00, 1.00, 0.10, 0.00, 0.00, 20.00, 5.00, -40.00\r\n" for k in range(50))
 
 
 @pytest.fixture(scope="module")
