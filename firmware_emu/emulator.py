@@ -67,14 +67,23 @@ def parse_speed(speed) -> float:
 class Emulator:
     def __init__(self, source, *, speed=1.0, faults: FaultSpec | str | None = None, seed: int = 0,
                  link: str | None = None, params: dict | None = None, clock_ppm: float = 0.0,
-                 serial: bytes = DEFAULT_SERIAL, uptime_s: float = 0.0, stream_on_boot: bool = False,
+                 serial: bytes = DEFAULT_SERIAL, uptime_s: float = 0.0, uptime_at: float | None = None,
+                 stream_on_boot: bool = False,
                  firmware: str = "razor", chip_ppm: float | None = None, mag_ppm: float | None = None,
                  nvm: str | None = None):
         """clock_ppm: the MCU crystal against the host's clock; chip_ppm, mag_ppm: the MPU-9250's
         and AK8963's sample clocks against the MCU's crystal (default: the board's, see
         firmware_emu.board.Board); nvm: a file that keeps the board's settings row in flash across
-        emulated power cycles (firmware_emu.nvm; created erased where there is none)."""
+        emulated power cycles (firmware_emu.nvm; created erased where there is none); uptime_at:
+        the host's Unix time at which the board's clock read uptime_s, and it has run on since (at a
+        set speed): its time when the loop starts is where a board that kept running would be."""
         self.speed = parse_speed(speed)
+        self.clock_ppm = clock_ppm
+        # uptime_s at the host's time uptime_at: the board ran on since (at a set speed), so it
+        # starts where it is now, and the loop starts where it is then (_ran_on)
+        self._anchor = (uptime_at, uptime_s * 1e6) if uptime_at is not None and math.isfinite(self.speed) else None
+        if self._anchor is not None:
+            uptime_s = self._ran_on() * 1e-6
         self.fault_spec = faults if isinstance(faults, FaultSpec) else parse_faults(faults)
         self.nvm = NvmFile(nvm) if nvm is not None else None
         self.nvm_save_errors = 0  # rows the board wrote that the file could not take
@@ -89,7 +98,6 @@ class Emulator:
         self.source = source
         self.injector = FaultInjector(self.fault_spec, seed)
         self.port = PtyPort(link)
-        self.clock_ppm = clock_ppm
         self.seed = seed
         model = getattr(source, "model", None)  # a simulation's sensor model (its field, its errors)
         self._sensor_model = {"sensor_model": dataclasses.asdict(model)} if model is not None else {}
@@ -157,6 +165,11 @@ class Emulator:
 
     # --- the loop -------------------------------------------------------------------------
 
+    def _ran_on(self) -> int:
+        """The device time now of a board whose clock read the anchor's uptime at its host time."""
+        at, uptime_usec = self._anchor
+        return int(uptime_usec) + int(max(0.0, time.time() - at) * self.speed * 1e6 * (1 + self.clock_ppm * 1e-6))
+
     def _device_clock(self, wall: float) -> int:
         return self._dev0 + int((wall - self._wall0) * self.speed * 1e6 * (1 + self.clock_ppm * 1e-6))
 
@@ -169,6 +182,8 @@ class Emulator:
 
     def _loop(self) -> None:
         self._wall0, self._dev0 = time.monotonic(), self.board.now_usec
+        if self._anchor is not None:  # the board ran on while it was made
+            self._dev0 = max(self._dev0, self._ran_on())
         self._last_wall = self._wall0
         while not self._stop.is_set():
             wall = time.monotonic()

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import math
 import os
 import signal
 import sys
@@ -133,31 +134,61 @@ def _source(args, recorded: dict | None, manifest: str) -> dict:
     return source
 
 
-def _emulated_uptime(base: str, recorded: dict, speed: str) -> float:
+def _emulated_uptime(base: str, recorded: dict, speed: str) -> tuple[float, float | None]:
     """Resuming with the emulator: the emulated board died with the crashed logger; a new one
-    starts where its clock would be now, as a board that kept running (its samples meanwhile are
-    lost). The last sample is the manifest's, or the tlog's when the manifest has none."""
+    goes on where its clock would be, as a board that kept running (its samples meanwhile are
+    lost): its clock (s) at a host Unix time (s), from which razor-emu runs it on to its own
+    start (--uptime-at). The last sample is the manifest's, or the tlog's when the manifest has
+    none; its time is the board's own clock (``last_raw``), not the recording's (which goes on
+    across a reboot)."""
     last = None
     acc = recorded.get("accounting") or {}
-    if acc.get("last_usec") is not None and acc.get("last_host_usec") is not None:
-        last = acc["last_usec"], acc["last_host_usec"]
+    board_usec = acc.get("last_raw", acc.get("last_usec"))
+    if board_usec is not None and acc.get("last_host_usec") is not None:
+        last = board_usec, acc["last_host_usec"]
     if last is None:
         try:
             rec = Recording.from_tlog(base + ".tlog", warn=False)
             last = int(rec.time_usec[-1]), int(rec.host_usec[-1])
         except RazorError:
-            return 0.0  # nothing recorded yet (the logger's own resume check says what is wrong)
+            return 0.0, None  # nothing recorded yet (the logger's own resume check says what is wrong)
+    now = time.time()
     factor = 1.0 if speed == "max" else float(speed)
-    return last[0] * 1e-6 + max(0.0, time.time() - last[1] * 1e-6) * factor
+    return last[0] * 1e-6 + max(0.0, now - last[1] * 1e-6) * factor, now
+
+
+MAX_DURATION_S = 2**63 * 1e-6  # what the board's 64-bit clock of microseconds counts (292,000 years)
 
 
 def _duration(args) -> float | None:
-    for value, unit in ((args.hours, 3600.0), (args.minutes, 60.0), (args.seconds, 1.0)):
+    for value, unit, name in ((args.hours, 3600.0, "hours"), (args.minutes, 60.0, "minutes"),
+                              (args.seconds, 1.0, "seconds")):
         if value is not None:
             if not value > 0:
                 raise RazorError("the duration must be positive")
+            if not value * unit <= MAX_DURATION_S:
+                raise RazorError(f"--{name} {value:g}: the duration must be finite, within what the "
+                                 f"board's 64-bit clock counts ({MAX_DURATION_S / unit:.3g} {name})")
             return value * unit
     return None
+
+
+def _fsync_interval(value: float) -> float:
+    if not (math.isfinite(value) and value > 0):
+        raise RazorError(f"--fsync-interval {value:g}: give a positive number of seconds")
+    return value
+
+
+def _resumable(base: str) -> None:
+    """RazorError where there is nothing to resume at base: no tlog and no manifest."""
+    if os.path.lexists(base + ".tlog") or os.path.lexists(base + ".json"):
+        return
+    if os.path.lexists(LogSettings(out_base=base).reserve):  # the logger's first file
+        why = ("it was stopped before its manifest was written, so nothing was recorded; start it "
+               f"again with --out {base}")
+    else:
+        why = f"check the name, or start a recording with --out {base}"
+    raise RazorError(f"cannot resume {base}: {base}.json does not exist, nor {base}.tlog: {why}")
 
 
 def _params(args) -> tuple:
@@ -199,8 +230,10 @@ def main(argv=None) -> int:
     emulator = view = None
     try:
         duration = _duration(args)
+        fsync_interval = _fsync_interval(args.fsync_interval)
         if args.resume:
             base = out_base(args.resume)
+            _resumable(base)
             if args.rate or args.gyro_fsr or args.accel_fsr or (
                     duration is not None and os.path.exists(base + ".json")):
                 raise RazorError("--resume continues with the duration and settings the recording was "
@@ -214,14 +247,14 @@ def main(argv=None) -> int:
         if args.nvm and not args.emulate:
             raise RazorError("--nvm is for --emulate (a board keeps its own flash)")
         settings = LogSettings(out_base=base, duration_s=duration, params=_params(args),
-                               fsync_interval_s=args.fsync_interval, resume=bool(args.resume))
+                               fsync_interval_s=fsync_interval, resume=bool(args.resume))
         recorded = _recorded(base) if args.resume else {}
         source = _source(args, recorded.get("source"), settings.manifest)
         resolve = None
         if source["kind"] == "emulator":
+            uptime, at = _emulated_uptime(base, recorded, source["speed"]) if args.resume else (0.0, None)
             emulator = EmulatorProcess(source["scenario"], source["speed"], source["faults"], source["seed"],
-                                       _emulated_uptime(base, recorded, source["speed"]) if args.resume else 0.0,
-                                       chip_ppm=source.get("chip_ppm"), nvm=source.get("nvm"))
+                                       uptime, uptime_at=at, chip_ppm=source.get("chip_ppm"), nvm=source.get("nvm"))
             port = emulator.port
         elif args.port:
             port = args.port
@@ -269,6 +302,7 @@ def main(argv=None) -> int:
             stats = emulator.stop()
     if stats is not None:
         logger.amend_manifest(emulator=stats)
+    logger.release()
     if logger.manifest_error:  # the previous manifest stays: this line says what there is instead
         return fail(f"{logger.error}; {settings.tlog} holds {logger.acc.received} samples, whole to its "
                     f"last record, but {settings.manifest} could not be updated ({logger.manifest_error}): "
