@@ -47,6 +47,9 @@ ACCOUNTING = Table({
     "last_slot": Int(), "end_slot": Int(nullable=True),
     "period_fit": Table({"usec": Num(0, 2.0**63), "periods": Num(0, 2.0**63)}, required=frozenset({"usec", "periods"})),
     "counter_base": Int(0, 2**32 - 1, nullable=True),
+    # the device clock's fit against the host's: the closed segments' sums and the open one's
+    "clock_fit": Table({"segments": List(Num(), length=3), "open": List(Num(), length=7)},
+                       required=frozenset({"segments", "open"})),
 }, required=frozenset({"period_usec", "received", "lost"}), nullable=True)
 
 # Every manifest: the keys every writer gives (required), and the ones some give, each checked

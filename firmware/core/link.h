@@ -68,6 +68,13 @@ void link_begin_pass(struct link *link);
 /* The next message from the host, or false when no whole one has arrived (in this pass). */
 bool link_receive(struct link *link, mavlink_message_t *msg);
 
+/* Whether the control queue has room for a received message's answers (RAZOR_CTRL_ANSWER). */
+static inline bool link_ctrl_answerable(const struct link *link)
+{
+    return link->frames + RAZOR_CTRL_ANSWER_FRAMES <= RAZOR_CTRL_FRAMES &&
+           link->ctrl_len + RAZOR_CTRL_ANSWER_BYTES <= RAZOR_CTRL_BYTES;
+}
+
 /* Whether a control frame of len bytes (payload) fits in the queue now. */
 bool link_ctrl_room(const struct link *link, uint16_t payload_len);
 

@@ -786,10 +786,13 @@ static void on_message(struct razor *r, const mavlink_message_t *m, uint64_t now
 
 /* ---- the main loop ---------------------------------------------------------------------- */
 
+/* Messages are taken while their answers have room: a host that sends faster than the USB takes
+ * the answers out (a PARAM_SET flood: 37 bytes back for 25 in) is held back by USB's own flow
+ * control, its bytes waiting in the endpoint, and no answer is dropped. */
 static void receive(struct razor *r, uint64_t now)
 {
     mavlink_message_t msg;
-    while (link_receive(&r->link, &msg)) {
+    while (link_ctrl_answerable(&r->link) && link_receive(&r->link, &msg)) {
         on_message(r, &msg, now);
     }
 }

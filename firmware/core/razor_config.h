@@ -12,6 +12,8 @@
 #define RAZOR_RING_SAMPLES 512      /* transmit ring; IMU_TX_BUF sets how much of it is used */
 #define RAZOR_CTRL_BYTES 1024       /* packed control frames (ACKs, PARAM_VALUEs, ...) waiting */
 #define RAZOR_CTRL_FRAMES 24        /* ... and how many of them */
+#define RAZOR_CTRL_ANSWER_FRAMES 3  /* what one received message may be answered with at most: */
+#define RAZOR_CTRL_ANSWER_BYTES 300 /* an ACK and AUTOPILOT_VERSION (90 bytes), a text */
 #define RAZOR_USB_TX_BYTES 1024     /* frames on their way to the USB bank (a power of two): 13 samples' */
 #define RAZOR_RX_CHUNK 64           /* bytes taken from USB per read */
 #define RAZOR_RX_PER_POLL 512       /* at most this many bytes parsed per pass of the main loop */
