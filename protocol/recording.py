@@ -323,7 +323,7 @@ def _truth(index, time_usec: np.ndarray) -> np.ndarray | None:
 def _metadata(index, system: int, component: int) -> dict:
     """Device identity, parameters and status texts from the (few) metadata messages."""
     src = (index.sysid == system) & (index.compid == component)
-    meta: dict = {"device": {}, "params": {}, "statustext": []}
+    meta: dict = {"device": {}, "params": {}, "params_seen": {}, "statustext": []}
     mav = mavlink.MAVLink(None)
 
     def decode(row):
@@ -339,7 +339,11 @@ def _metadata(index, system: int, component: int) -> dict:
                 for k, v in msg.to_dict().items() if k != "mavpackettype"}
     for row in np.flatnonzero(src & (index.msgid == mavlink.MAVLINK_MSG_ID_PARAM_VALUE)):
         msg = decode(row)
-        meta["params"][params_table.decode_param_id(msg.param_id)] = float(msg.param_value)
+        name = params_table.decode_param_id(msg.param_id)
+        meta["params"][name] = float(msg.param_value)  # the last value: the one in force at the end
+        seen = meta["params_seen"].setdefault(name, [])  # every value it had (a range changed mid-run)
+        if float(msg.param_value) not in seen:
+            seen.append(float(msg.param_value))
     for row in np.flatnonzero(src & (index.msgid == mavlink.MAVLINK_MSG_ID_STATUSTEXT)):
         msg = decode(row)
         meta["statustext"].append({"host_usec": int(index.host_usec[row]),

@@ -87,7 +87,7 @@ def _time_flags(t: np.ndarray) -> np.ndarray:
 
 def screen(rec: Recording) -> Screen:
     """The flags of rec's samples against the full scales of its parameters (``rec.meta['params']``)."""
-    limits = full_scale(rec.meta.get("params"))
+    limits = full_scale(rec.meta.get("params"), rec.meta.get("params_seen"))
     m = FULL_SCALE_MARGIN
     with np.errstate(invalid="ignore", over="ignore"):
         flags = np.zeros(len(rec), np.uint8)

@@ -128,16 +128,17 @@ def body_to_chip(values, axes) -> np.ndarray:
 FULL_SCALE_MARGIN = 1.05  # a reading beyond its full scale times this is no reading (saturation: 1.0)
 
 
-def full_scale(params: dict | None) -> dict:
+def full_scale(params: dict | None, seen: dict | None = None) -> dict:
     """The largest magnitude each sensor can report, in SI (``gyro`` rad/s, ``accel`` m/s^2, ``mag_ut``
-    uT): the ranges the recording's parameters (IMU_GYRO_FSR, IMU_ACCEL_FSR) set, else the widest
-    this chip has (a recording that does not say, an imported one). A reading is impossible beyond
-    FULL_SCALE_MARGIN times these."""
-    params = params or {}
+    uT): the ranges the recording's parameters (IMU_GYRO_FSR, IMU_ACCEL_FSR) set, the widest of
+    every value they had (``seen``: a range changed during the recording, by anyone), else the
+    widest this chip has (a recording that does not say, an imported one). A reading is impossible
+    beyond FULL_SCALE_MARGIN times these."""
+    params, seen = params or {}, seen or {}
 
     def fsr(name, table):
-        value = params.get(name)
-        return value if value in table else max(table)
+        values = [v for v in (params.get(name), *seen.get(name, ())) if v in table]
+        return max(values) if values else max(table)
 
     return {"gyro": math.radians(fsr("IMU_GYRO_FSR", GYRO_LSB_PER_DPS)),
             "accel": fsr("IMU_ACCEL_FSR", ACCEL_LSB_PER_G) * STANDARD_GRAVITY,

@@ -215,6 +215,23 @@ def test_an_impossible_gyro_sample_is_left_out_and_said(tmp_path, capsys, value)
     assert len(warned) == 1 and "1 of 2,000 samples" in warned[0] and "250 deg/s full scale" in warned[0]
 
 
+def test_a_range_changed_during_the_recording_judges_by_the_widest_it_had():
+    """The board's gyro range went from 2000 to 250 deg/s during the recording (anyone may set
+    it): the recording's PARAM_VALUEs hold both, and a 1,500 deg/s reading from before the change
+    is a reading, not an impossible one; 3,000 deg/s still is."""
+    from protocol.screen import GYRO_BAD, screen
+
+    rec = Recording.from_tlog(THESIS)
+    assert rec.meta["params"]["IMU_GYRO_FSR"] == 250 and rec.meta["params_seen"]["IMU_GYRO_FSR"] == [250]
+    rec.meta["params_seen"]["IMU_GYRO_FSR"] = [2000.0, 250.0]
+    rec.gyro[100, 2] = math.radians(1500)
+    rec.gyro[200, 2] = math.radians(3000)
+    flags = screen(rec).flags
+    assert not flags[100] & GYRO_BAD and flags[200] & GYRO_BAD
+    rec.meta["params_seen"]["IMU_GYRO_FSR"] = [250.0]  # without the history: 1,500 is beyond it
+    assert screen(rec).flags[100] & GYRO_BAD
+
+
 def test_an_accelerometer_beyond_its_range_and_a_lone_time_leap_are_left_out(tmp_path, capsys):
     clean, _ = _rmse(copy_recording(THESIS, tmp_path / "clean"), capsys)
     rec = Recording.from_tlog(THESIS)

@@ -157,6 +157,16 @@ class Accounting:
             return 0.0
         return (self.last_usec - self.first_usec + self.sample_period_usec) * 1e-6
 
+    @property
+    def left_s(self) -> float:
+        """Device time still to come before the recording's end (all of it before the first sample;
+        inf with no end)."""
+        if self.duration_usec is None:
+            return math.inf
+        if self.last_usec is None:
+            return self.duration_usec * 1e-6
+        return max(self._end_usec() - self.last_usec, 0.0) * 1e-6
+
     def _end_usec(self) -> float:
         """Device time from which a sample is past the recording's end."""
         return self.first_usec + self.duration_usec - END_MARGIN * self.sample_period_usec

@@ -60,6 +60,7 @@ RESERVE_BYTES = 512 * 1024  # set aside for the final manifest (its gap list is 
 QUIET_S = 0.3  # no sample for this long: the device's buffer is drained
 STALL_S = 2.0  # no sample for this long with the port up: the stream is asked for again
 STREAM_TRIES = 4  # times it is asked for, each pause twice the one before (1 s first); then the run stops
+REPLUG_GRACE_S = 30.0  # an unplugged board is waited for the rest of the recording and this much more
 DEVICE_TYPES = {"HEARTBEAT", "SYS_STATUS", "AUTOPILOT_VERSION", "PARAM_VALUE", "STATUSTEXT",
                 "COMMAND_ACK", "TIMESYNC", "MESSAGE_INTERVAL"}
 
@@ -208,6 +209,7 @@ class Logger:
         self._stream_tries = 0  # requests for the stream since the last sample
         self._next_stream_try = 0.0
         self._lock_fd: int | None = None  # the recording's lock (protocol.files.lock), while held
+        self._gone_since: float | None = None  # when the port went away, while it is away
 
     # --- preparation ----------------------------------------------------------------------
 
@@ -556,6 +558,7 @@ class Logger:
                     self._board_reset.clear()
                     self._restart_stream(self._board_reset)
                 self._keep_streaming()
+                self._wait_for_the_board()
                 if time.monotonic() - last_manifest >= s.manifest_interval_s:
                     self._write_manifest()
                     last_manifest = time.monotonic()
@@ -650,6 +653,24 @@ class Logger:
             self._last_sample_wall = time.monotonic()
         else:
             (retry or self._reconnected).set()  # try again next turn
+
+    def _wait_for_the_board(self) -> None:
+        """An unplugged board is waited for as long as the rest of the recording would take (on its
+        clock, at the most) and REPLUG_GRACE_S more; a board gone longer cannot end the recording,
+        and the run stops with one line and a manifest that says so."""
+        now = time.monotonic()
+        if self.link.connected or self.acc.duration_usec is None:
+            self._gone_since = None
+            return
+        if self._gone_since is None:
+            self._gone_since = now
+            return
+        waited, left = now - self._gone_since, self.acc.left_s
+        if waited > left + REPLUG_GRACE_S:
+            self.stop_reason = f"board gone: unplugged for {waited:.0f} s"
+            self.error = (f"the board has been gone {waited:.0f} s, longer than the {left:.0f} s left of "
+                          f"the recording and {REPLUG_GRACE_S:.0f} s more")
+            self.stop_event.set()
 
     def _keep_streaming(self) -> None:
         """A stream that stopped while the board lives (its HEARTBEAT says it is not streaming,

@@ -32,11 +32,11 @@ class Device:
 
 @pytest.fixture
 def device_factory(request, tmp_path):
-    """device_factory(sim=..., speed=..., faults=..., seed=...) -> Device."""
+    """device_factory(sim=..., speed=..., faults=..., seed=..., args=(razor-emu's other options)) -> Device."""
     real = request.config.getoption("--device-port")
     started = []
 
-    def make(sim="stationary", speed="1", faults="", seed=0, needs_emulator=False, firmware="razor"):
+    def make(sim="stationary", speed="1", faults="", seed=0, needs_emulator=False, firmware="razor", args=()):
         if real:
             if needs_emulator:
                 pytest.skip("needs the emulator's counters or injected faults")
@@ -49,6 +49,7 @@ def device_factory(request, tmp_path):
             argv += ["--faults", faults]
         if firmware != "razor":
             argv += ["--firmware", firmware]
+        argv += list(args)
         proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         port = proc.stdout.readline().strip()
         assert port == link, proc.stderr.read()

@@ -116,6 +116,30 @@ def test_a_board_that_goes_quiet_stops_the_run_with_one_line(device_factory, tmp
     assert 10 < waited < 40
 
 
+def test_a_board_unplugged_for_good_stops_the_run_with_one_line(device_factory, tmp_path):
+    """The board unplugged 3 s into a 6 s recording (its clock from 995 s, the cable out at 1000 s
+    for 999 s) and never plugged again: razor-log waits for
+    it as long as the rest of the recording would take and REPLUG_GRACE_S more, then stops with one
+    line and a manifest that says so (it waited for ever)."""
+    from host.acquire.logger import REPLUG_GRACE_S
+
+    dev = device_factory(speed="1", faults="unplug=1000s/999s", args=["--uptime", "995"], needs_emulator=True)
+    out = str(tmp_path / "u")
+    proc = start_log(dev, out, 6)
+    once_logging(out, 100)
+    wait_for(lambda: not os.path.lexists(dev.port), 30, "the board unplugged")
+    gone = time.monotonic()
+    code, stdout, stderr = finish(proc, 120)
+    waited = time.monotonic() - gone
+    manifest = read_json(out + ".json")
+    errors = [line for line in stderr.splitlines() if "error:" in line]
+    assert code == 1 and len(errors) == 1 and "Traceback" not in stderr, stderr
+    assert "the board has been gone" in errors[0] and "intact" in errors[0]
+    assert not manifest["complete"] and manifest["stop_reason"].startswith("board gone")
+    assert manifest["samples_received"] == len(Recording.from_tlog(out + ".tlog")) > 0
+    assert REPLUG_GRACE_S < waited < REPLUG_GRACE_S + 30
+
+
 def test_a_reboot_by_another_program_is_seen_and_the_run_goes_on(device_factory, tmp_path):
     """PREFLIGHT_REBOOT from another program: the board says why it reset, razor-log counts the
     reboot and its gap (device_reboot) and streams again."""
@@ -186,6 +210,7 @@ def test_a_param_set_flood_changing_the_gyro_range_is_followed(device_factory, t
     changes = [c for c in manifest["param_changes"] if c["name"] == "IMU_GYRO_FSR"]
     assert changes and changes[-1]["value"] == 250 and changes[0]["previous"] == 2000
     rec = Recording.from_tlog(out + ".tlog")
+    assert {2000, 1000, 500, 250} <= set(rec.meta["params_seen"]["IMU_GYRO_FSR"])  # every range it had
     after = rec.time_usec > changes[-1]["device_s"] * 1e6 + 100_000  # the chip configured by then
     assert after.sum() > 200
     counts = rec.gyro[after] / gyro_scale(250)
