@@ -418,10 +418,10 @@ def test_usb_packets_run_across_frames_and_the_host_gets_them_whole():
 
 def test_an_unplug_with_the_bank_full_loses_its_packet_and_gives_up_the_frame_begun():
     """The host stops reading (the bank stays full, its buffers throttled), then the cable goes: the
-    packet in the bank never arrives, the frame the board had begun is given up when it sees no
-    host, and the stream the next host gets starts at a frame. Every sample the firmware packed is
-    then the host's (whole), lost with the cable (held on the USB side, or the bank's), given up,
-    or still in the board's USB queue: exactly."""
+    packet in the bank never arrives, what the board's USB queue holds (the frame it had begun
+    with it) is given up when it sees no host, and the stream the next host gets starts at a
+    frame. Every sample the firmware packed is then the host's (whole), lost with the cable (held
+    on the USB side, or the bank's), given up, or still in the board's USB queue: exactly."""
     bench = streaming_bench(params={"IMU_ODR_HZ": 1000})
     native = bench.native
     c0 = native.counters()
@@ -441,7 +441,7 @@ def test_an_unplug_with_the_bank_full_loses_its_packet_and_gives_up_the_frame_be
     msgs += bench.run(1.0)
     c, hw = native.counters(), native.hw_counters()
     assert hw["usb_lost_packets"] == 1 and hw["usb_refused_sends"] == 0
-    assert c["usb_cut_frames"] == 1 and c["usb_cut_samples"] <= 1
+    assert c["usb_cut_frames"] >= c["usb_cut_samples"] >= 10  # the queue was full: 13 samples' worth
     assert bench.decoder.stats.crc_errors + bench.decoder.stats.discarded_bytes == errors  # at a frame
     # (the samples packed before, less those still queued then, the host had had whole)
     packed = c["samples_sent"] - (c0["samples_sent"] - c0["usb_queued_samples"])

@@ -117,7 +117,7 @@ bool link_flush(struct link *link)
 {
     uint16_t start = 0;
     uint8_t moved = 0;
-    while (moved < link->frames && link->frame_len[moved] <= tx_room(link)) {
+    while (link_host_present(link) && moved < link->frames && link->frame_len[moved] <= tx_room(link)) {
         tx_put(link, &link->ctrl[start], link->frame_len[moved]);
         start = (uint16_t)(start + link->frame_len[moved]);
         moved++;
@@ -131,21 +131,26 @@ bool link_flush(struct link *link)
     return link->frames == 0;
 }
 
-/* The host went away: the rest of a frame the bank has taken part of is given up, so the stream
- * a new host sees starts at a frame (a whole frame's worth of bytes it would take for garbage). */
-static void give_up_front(struct link *link)
+/* The host went away: what the queue holds is given up (counted), the rest of a frame the bank
+ * has taken part of with it, so a new host's stream starts at a frame, and with the ring's
+ * samples: what the ring then drops for want of a host falls between the last sample the old
+ * host had and the first the new one gets, where the host sees the port was gone. */
+static void give_up_queue(struct link *link)
 {
-    if (link->front_left == 0) {
+    if (link->tx_len == 0) {
         return;
     }
-    link->tx_head = (uint16_t)((link->tx_head + link->front_left) & TX_MASK);
-    link->tx_len = (uint16_t)(link->tx_len - link->front_left);
-    link->front_left = 0;
-    link->n.usb_cut++;
-    if (link->front_sample) {
-        link->n.samples_cut++;
-        link->tx_samples--;
+    uint16_t at = link->front_left;
+    link->n.usb_cut += link->front_left ? 1u : 0u;
+    while (at < link->tx_len) { /* the whole frames behind it */
+        at = (uint16_t)(at + tx_at(link, (uint16_t)(at + 1)) + MAVLINK_NUM_NON_PAYLOAD_BYTES);
+        link->n.usb_cut++;
     }
+    link->n.samples_cut += link->tx_samples;
+    link->tx_samples = 0;
+    link->tx_head = (uint16_t)((link->tx_head + link->tx_len) & TX_MASK);
+    link->tx_len = 0;
+    link->front_left = 0;
 }
 
 void link_pump(struct link *link)
@@ -154,7 +159,7 @@ void link_pump(struct link *link)
         const enum hal_usb_state state = hal_usb_state();
         link->host = (uint8_t)state;
         if (state == HAL_USB_NO_HOST) {
-            give_up_front(link);
+            give_up_queue(link);
         }
         if (state != HAL_USB_FREE || link->tx_len == 0) {
             return;
@@ -211,8 +216,8 @@ static void to_body(const int16_t chip[3], const int8_t axes[3][2], const float 
 bool link_send_sample(struct link *link, const struct sample *s, const float mag_scale[2][3])
 {
     enum { FRAME_MAX = MAVLINK_MSG_ID_HIGHRES_IMU_LEN + MAVLINK_NUM_NON_PAYLOAD_BYTES };
-    if (!link_ctrl_empty(link) || tx_room(link) < FRAME_MAX) {
-        return false;
+    if (!link_ctrl_empty(link) || tx_room(link) < FRAME_MAX || !link_host_present(link)) {
+        return false; /* (with no host there, the sample waits in the ring) */
     }
     const float g = RAZOR_GYRO_SCALE[s->scale & 3u];
     const float a = RAZOR_ACCEL_SCALE[(s->scale >> 2) & 3u];

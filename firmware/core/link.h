@@ -13,8 +13,9 @@
  * endpoint's bank is free (hal_usb_state), so nothing waits for the host. The queue's room is the
  * byte budget of a pass: it comes back only as the host collects packets, so a host that stops
  * reading stops the samples' packing, and the ring (ring.h) then drops its oldest. When the host
- * goes away in the middle of a frame, the rest of that frame is given up (counted), so the next
- * host's stream starts at a frame.
+ * goes away, what the queue holds is given up (counted: at most RAZOR_USB_TX_BYTES, 13 samples),
+ * so the next host's stream starts at a frame, and a gap the ring leaves meanwhile falls where the
+ * host sees its port was gone.
  */
 #ifndef RAZOR_LINK_H
 #define RAZOR_LINK_H
@@ -33,7 +34,7 @@ struct link_counters {
     uint32_t ctrl_dropped;  /* control messages that found the queue full */
     uint32_t frames_sent;   /* frames into the USB queue */
     uint32_t usb_packets;   /* packets put in the USB bank */
-    uint32_t usb_cut;       /* frames whose rest was given up: the host went away in the middle */
+    uint32_t usb_cut;       /* frames given up (whole or their rest): the host went away */
     uint32_t samples_cut;   /* ... of them samples (HIGHRES_IMU) */
 };
 
@@ -83,7 +84,8 @@ bool link_ctrl_room(const struct link *link, uint16_t payload_len);
 bool link_ctrl_commit(struct link *link, const mavlink_message_t *msg, const mavlink_status_t *st,
                       uint16_t payload_len);
 
-/* Move queued control frames into the USB queue while they fit; true when none is left. */
+/* Move queued control frames into the USB queue while they fit and a host is there (the last
+ * pump saw one); true when none is left. */
 bool link_flush(struct link *link);
 
 static inline bool link_ctrl_empty(const struct link *link)
@@ -91,8 +93,8 @@ static inline bool link_ctrl_empty(const struct link *link)
     return link->frames == 0;
 }
 
-/* Pack one sample as HIGHRES_IMU into the USB queue if it fits now; mag_scale: gauss per raw
- * AK8963 count at 14 and 16 bit, per AK8963 axis. */
+/* Pack one sample as HIGHRES_IMU into the USB queue if it fits now and a host is there; mag_scale:
+ * gauss per raw AK8963 count at 14 and 16 bit, per AK8963 axis. */
 bool link_send_sample(struct link *link, const struct sample *s, const float mag_scale[2][3]);
 
 /* Put packets of the USB queue in the endpoint's bank while it is free; never waits. */
