@@ -14,6 +14,7 @@ the same one line. Booleans are never numbers (JSON ``true`` is not 1).
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
 from protocol.errors import RazorError
@@ -57,11 +58,14 @@ def _dotted(path: tuple) -> str:
     return out
 
 
-class Node:
+class Node(ABC):
+    """A schema node: what a value must be (each kind below says it and checks it)."""
+
     nullable: bool = False
 
+    @abstractmethod
     def desc(self) -> str:
-        raise NotImplementedError
+        """What the value must be, in words."""
 
     def full_desc(self) -> str:
         return self.desc() + (" or null" if self.nullable else "")
@@ -69,8 +73,9 @@ class Node:
     def plural(self) -> str:
         return self.desc() + "s"
 
+    @abstractmethod
     def check(self, value, path: tuple, fail) -> None:
-        raise NotImplementedError
+        """Call fail(path, node, value, ...) for what value breaks."""
 
 
 def _number(value) -> bool:

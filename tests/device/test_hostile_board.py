@@ -51,6 +51,17 @@ def once_logging(out, samples=150):
              f"{samples} samples logged")
 
 
+def stopped_with_one_line(code, stderr, out, line, reason):
+    """razor-log stopped with exit 1 and one error line (no traceback) saying `line`, its data intact,
+    and a manifest that says it is not complete, why, and what the tlog holds."""
+    manifest = read_json(out + ".json")
+    errors = [e for e in stderr.splitlines() if "error:" in e]
+    assert code == 1 and len(errors) == 1 and "Traceback" not in stderr, stderr
+    assert line in errors[0] and "intact" in errors[0]
+    assert not manifest["complete"] and manifest["stop_reason"].startswith(reason)
+    assert manifest["samples_received"] == len(Recording.from_tlog(out + ".tlog")) > 0
+
+
 def finish(proc, timeout):
     try:
         stdout, stderr = proc.communicate(timeout=timeout)
@@ -107,12 +118,7 @@ def test_a_board_that_goes_quiet_stops_the_run_with_one_line(device_factory, tmp
     finally:
         dev.proc.send_signal(signal.SIGCONT)
     waited = time.monotonic() - quiet
-    manifest = read_json(out + ".json")
-    errors = [line for line in stderr.splitlines() if "error:" in line]
-    assert code == 1 and len(errors) == 1 and "Traceback" not in stderr, stderr
-    assert "the board stopped streaming: no sample for" in errors[0] and "intact" in errors[0]
-    assert not manifest["complete"] and manifest["stop_reason"].startswith("stream stopped")
-    assert manifest["samples_received"] == len(Recording.from_tlog(out + ".tlog")) > 0
+    stopped_with_one_line(code, stderr, out, "the board stopped streaming: no sample for", "stream stopped")
     assert 10 < waited < 40
 
 
@@ -131,12 +137,7 @@ def test_a_board_unplugged_for_good_stops_the_run_with_one_line(device_factory, 
     gone = time.monotonic()
     code, stdout, stderr = finish(proc, 120)
     waited = time.monotonic() - gone
-    manifest = read_json(out + ".json")
-    errors = [line for line in stderr.splitlines() if "error:" in line]
-    assert code == 1 and len(errors) == 1 and "Traceback" not in stderr, stderr
-    assert "the board has been gone" in errors[0] and "intact" in errors[0]
-    assert not manifest["complete"] and manifest["stop_reason"].startswith("board gone")
-    assert manifest["samples_received"] == len(Recording.from_tlog(out + ".tlog")) > 0
+    stopped_with_one_line(code, stderr, out, "the board has been gone", "board gone")
     assert REPLUG_GRACE_S < waited < REPLUG_GRACE_S + 30
 
 
