@@ -25,13 +25,13 @@ import numpy as np  # noqa: E402
 
 from firmware_emu.cli import simulate  # noqa: E402
 from host.ahrs import quaternion as Q  # noqa: E402
-from host.ahrs import thesis_ekf as te  # noqa: E402
-from host.ahrs.metrics import attitude_errors  # noqa: E402
+from host.ahrs.thesis_ekf import THESIS_EKF  # noqa: E402
+from host.ahrs.metrics import BOTH, THESIS, attitude_errors  # noqa: E402
 from host.ahrs.settings import ThesisSettings  # noqa: E402
 
-COMPILE = ("import time; t = time.perf_counter(); from host.ahrs import thesis_ekf as te; "
-           "i = time.perf_counter(); te.compile_seconds('run'); r = time.perf_counter(); "
-           "te.compile_seconds('evaluate'); e = time.perf_counter(); "
+COMPILE = ("import time; t = time.perf_counter(); from host.ahrs.thesis_ekf import THESIS_EKF; "
+           "i = time.perf_counter(); THESIS_EKF.compile_seconds('run'); r = time.perf_counter(); "
+           "THESIS_EKF.compile_seconds('evaluate'); e = time.perf_counter(); "
            "print(f'{i - t:.2f} {r - i:.2f} {e - r:.2f}')")
 
 
@@ -69,12 +69,12 @@ def main():
 
     rec, _ = simulate("thesis", 500.0, seed=1)
     settings = ThesisSettings(declination_rad=math.radians(5.0))
-    m = te.prepare_for(rec, settings)
-    te.compile_seconds("run")
-    te.compile_seconds("evaluate")
+    m = THESIS_EKF.prepare_for(rec, settings)
+    THESIS_EKF.compile_seconds("run")
+    THESIS_EKF.compile_seconds("evaluate")
 
-    ours = [te.run(m, settings).elapsed_s for _ in range(args.repeat)]
-    est = te.run(m, settings)
+    ours = [THESIS_EKF.run(m, settings).elapsed_s for _ in range(args.repeat)]
+    est = THESIS_EKF.run(m, settings)
     t0 = time.perf_counter()
     q_ahrs = ahrs_ekf(rec, settings.declination_rad)
     theirs = time.perf_counter() - t0
@@ -92,14 +92,14 @@ def main():
     base = settings.tunable_vector()
     thetas = base * np.exp(rng.uniform(-1.0, 1.0, (args.sets, base.size)))  # x/÷ e around nominal
     print(f"\nkernel: {args.sets} parameter sets x {n:,} samples, errors against truth:")
-    for which, label in ((te.THESIS, "thesis RMSE"), (te.BOTH, "thesis + BROAD errors")):
+    for which, label in ((THESIS, "thesis RMSE"), (BOTH, "thesis + BROAD errors")):
         for threads in (1, 2):
             numba.set_num_threads(threads)
-            te.evaluate(m, thetas[:2], settings, which=which)
+            THESIS_EKF.evaluate(m, thetas[:2], settings, which=which)
             times = []
             for _ in range(max(3, args.repeat // 4)):
                 t0 = time.perf_counter()
-                te.evaluate(m, thetas, settings, which=which)
+                THESIS_EKF.evaluate(m, thetas, settings, which=which)
                 times.append(time.perf_counter() - t0)
             rate = args.sets * n / np.median(times)
             print(f"  {label:22s} {threads} core{'s' if threads > 1 else ' '}: median {np.median(times):.2f} s"

@@ -29,7 +29,7 @@ from dataclasses import replace  # noqa: E402
 import numpy as np  # noqa: E402
 
 from firmware_emu.cli import simulate  # noqa: E402
-from host.ahrs import mekf  # noqa: E402
+from host.ahrs.mekf import MEKF  # noqa: E402
 from host.ahrs.metrics import attitude_errors  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -55,9 +55,9 @@ def main():
     fold_a, fold_b = bc.folds(names, groups)
 
     def scores(settings):
-        return {n: attitude_errors(mekf.run(recs[n], settings).q, recs[n].truth_q, masks[n]).total for n in names}
+        return {n: attitude_errors(MEKF.run(recs[n], settings).q, recs[n].truth_q, masks[n]).total for n in names}
 
-    base = mekf.Settings(declination_rad=0.0)  # BROAD's heading is magnetic
+    base = MEKF.Settings(declination_rad=0.0)  # BROAD's heading is magnetic
     vqf = {n: attitude_errors(others.vqf_9d(recs[n]), recs[n].truth_q, masks[n]).total for n in names}
     grid = [dict(zip(GRID, values)) for values in itertools.product(*GRID.values())]
     table = [(point, scores(replace(base, **point))) for point in grid]
@@ -67,7 +67,7 @@ def main():
     car_base = replace(base, declination_rad=np.radians(car_model["earth_field"]["declination_deg"]),
                        mag_hard_iron_gauss=tuple(car_model["mag"]["hard_iron_gauss"]))
     later = car.t_s - car.t_s[0] >= 30.0
-    vehicle = [attitude_errors(mekf.run(car, replace(car_base, **point)).q, car.truth_q, later).total
+    vehicle = [attitude_errors(MEKF.run(car, replace(car_base, **point)).q, car.truth_q, later).total
                for point, _ in table]
 
     def choose(trials):

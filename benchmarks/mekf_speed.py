@@ -6,7 +6,8 @@ thesis EKF in the same run: one filter over a trial, the parallel kernel, and a 
                                     [--against REV]
 
 --against REV: the MEKF of an earlier git revision (its host/ahrs/mekf.py), loaded beside today's
-and run interleaved with it over the same trial: the before-and-after of a change, in one run.
+and run interleaved with it over the same trial: the before-and-after of a change, in one run
+(a revision with the filter contract of host/ahrs/filter.py: its module's MEKF).
 
 Goals (issue 10): one filter >= 1 M samples/s; the population-50, 20-generation tuning over five
 BROAD trials in under a minute on this machine (2 cores). Compile time is reported apart.
@@ -25,7 +26,9 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from host.ahrs import mekf, thesis_ekf  # noqa: E402
+from host.ahrs.mekf import MEKF  # noqa: E402
+from host.ahrs.metrics import BROAD  # noqa: E402
+from host.ahrs.thesis_ekf import THESIS_EKF  # noqa: E402
 from host.cli.ahrs import recording_score_mask  # noqa: E402
 from host.tuning.fitness import Fitness  # noqa: E402
 from host.tuning.ga import run_ga  # noqa: E402
@@ -64,19 +67,19 @@ def against(rev: str, rec, mask, repeat: int) -> None:
     """Today's MEKF and revision rev's, interleaved: one filter, and the kernel with 8 sets."""
     before = _revision_module(rev)
     times = {"before": [], "now": [], "kernel before": [], "kernel now": []}
-    pair = {"before": before, "now": mekf}
+    pair = {"before": before.MEKF, "now": MEKF}
     prepared = {}
     for k, module in pair.items():
         st = module.Settings(declination_rad=0.0)
         prepared[k] = (st, module.prepare_for(rec, st), np.tile(st.tunable_vector(), (8, 1)))
         module.run(prepared[k][1], st)
-        module.kernel_sums(prepared[k][1], prepared[k][2], st, mask, mekf.BROAD)
+        module.kernel_sums(prepared[k][1], prepared[k][2], st, mask, BROAD)
     for _ in range(repeat):
         for k, module in pair.items():
             st, m, thetas = prepared[k]
             times[k].append(module.run(m, st).elapsed_s)
             s = time.perf_counter()
-            module.kernel_sums(m, thetas, st, mask, mekf.BROAD)
+            module.kernel_sums(m, thetas, st, mask, BROAD)
             times["kernel " + k].append(time.perf_counter() - s)
     ratio = np.median(np.array(times["before"]) / np.array(times["now"]))
     kratio = np.median(np.array(times["kernel before"]) / np.array(times["kernel now"]))
@@ -93,8 +96,8 @@ def main():
     ap.add_argument("--against", metavar="REV", help="time an earlier revision's MEKF beside today's")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    compile_s = {k: mekf.compile_seconds(k) for k in ("run", "evaluate", "step")}
-    thesis_ekf.compile_seconds("run")
+    compile_s = {k: MEKF.compile_seconds(k) for k in ("run", "evaluate", "step")}
+    THESIS_EKF.compile_seconds("run")
     print("MEKF compile (or load from the disk cache): " +
           ", ".join(f"{k} {v:.1f} s" for k, v in compile_s.items()) +
           f"; all in {time.perf_counter() - t0:.1f} s")
@@ -105,13 +108,13 @@ def main():
         paths = [os.path.join(tmp, n + ".tlog") for n in FIVE]
         recs = [Recording.from_tlog(p) for p in paths]
         masks = [recording_score_mask(p, r) for p, r in zip(paths, recs)]
-    settings = mekf.MekfSettings(declination_rad=0.0)
+    settings = MEKF.Settings(declination_rad=0.0)
     rec = recs[0]
     n = len(rec)
-    m = mekf.prepare_for(rec, settings)
-    runs = [mekf.run(m, settings).elapsed_s for _ in range(args.repeat)]
-    tm = thesis_ekf.prepare_for(rec, thesis_ekf.Settings(declination_rad=0.0))
-    runs_t = [thesis_ekf.run(tm, thesis_ekf.Settings(declination_rad=0.0)).elapsed_s for _ in range(args.repeat)]
+    m = MEKF.prepare_for(rec, settings)
+    runs = [MEKF.run(m, settings).elapsed_s for _ in range(args.repeat)]
+    tm = THESIS_EKF.prepare_for(rec, THESIS_EKF.Settings(declination_rad=0.0))
+    runs_t = [THESIS_EKF.run(tm, THESIS_EKF.Settings(declination_rad=0.0)).elapsed_s for _ in range(args.repeat)]
     runs_v = []
     for _ in range(max(3, args.repeat // 3)):
         s = time.perf_counter()
@@ -132,12 +135,12 @@ def main():
     k = []
     for _ in range(5):
         s = time.perf_counter()
-        mekf.kernel_sums(m, thetas, settings, masks[0], mekf.BROAD)
+        MEKF.kernel_sums(m, thetas, settings, masks[0], BROAD)
         k.append(time.perf_counter() - s)
     print(f"parallel kernel, 50 parameter sets over the trial: {50 * n / np.median(k) / 1e6:.2f} M filter-samples/s "
           f"(2 cores, median of 5)")
 
-    prepared = [mekf.prepare_for(r, settings) for r in recs]
+    prepared = [MEKF.prepare_for(r, settings) for r in recs]
     total = sum(len(r) for r in recs)
     times = []
     for seed in range(1, args.seeds + 1):

@@ -24,7 +24,8 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from host.ahrs import FILTERS, mekf  # noqa: E402
+from host.ahrs import FILTERS  # noqa: E402
+from host.ahrs.mekf import MEKF  # noqa: E402
 from host.ahrs.metrics import attitude_errors  # noqa: E402
 from host.tuning.fitness import Fitness  # noqa: E402
 from host.tuning.ga import run_ga  # noqa: E402
@@ -35,16 +36,16 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import others  # noqa: E402
 from broad_comparison import DEFAULT_BROAD, import_trials  # noqa: E402
 
-SETTINGS = mekf.Settings(declination_rad=0.0)
+SETTINGS = MEKF.Settings(declination_rad=0.0)
 
 
 def forward(rec):
-    est = mekf.run(rec, SETTINGS)
+    est = MEKF.run(rec, SETTINGS)
     return est.q, est.elapsed_s
 
 
 def smoothed(rec):
-    est = mekf.run(rec, SETTINGS, smooth=True)
+    est = MEKF.run(rec, SETTINGS, smooth=True)
     return est.q, est.elapsed_s
 
 
@@ -73,7 +74,7 @@ def tuned_against(reference, train, test, recs, masks, pop, gens):
         if reference == "smoothed":
             rec.truth_q = smoothed_reference(rec)
         elif reference == "smoother":
-            rec.truth_q = mekf.run(rec, SETTINGS, smooth=True).q
+            rec.truth_q = MEKF.run(rec, SETTINGS, smooth=True).q
         prepared.append(module.prepare_for(rec, settings))
     fitness = Fitness(prepared, settings, "broad", masks=[masks[n] for n in train])
     space = SearchSpace.around(settings.tunable_vector(), 10.0, settings.TUNABLE)
@@ -96,7 +97,7 @@ def main():
     if not os.path.isdir(args.broad):
         raise SystemExit(f"no BROAD data at {args.broad} (give --broad DIR)")
     meta = json.load(open(os.path.join(args.broad, "trials.json")))["trials"]
-    compile_s = mekf.compile_seconds("run") + mekf.compile_seconds("smooth")
+    compile_s = MEKF.compile_seconds("run") + MEKF.compile_seconds("smooth")
     with tempfile.TemporaryDirectory() as tmp:
         _, recs, masks = import_trials(args.broad, tmp)
     names = sorted(recs)

@@ -15,7 +15,7 @@ from dataclasses import replace
 import numpy as np
 
 from firmware_emu.cli import simulate
-from host.ahrs import thesis_ekf as te
+from host.ahrs.thesis_ekf import THESIS_EKF
 from host.ahrs.magcal import fit_hard_iron
 from host.ahrs.metrics import attitude_errors, per_sample_errors
 from host.ahrs.settings import ThesisSettings
@@ -35,7 +35,7 @@ def main():
     errs = []
     for seed in range(1, args.seeds + 1):
         rec, _ = simulate("thesis", 500.0, seed=seed)
-        errs.append(attitude_errors(te.run(rec, settings).q, rec.truth_q))
+        errs.append(attitude_errors(THESIS_EKF.run(rec, settings).q, rec.truth_q))
     table = np.array([[e.roll, e.pitch, e.heading, e.overall] for e in errs])
     print("| test | roll | pitch | heading | overall |\n|---|---|---|---|---|")
     print(row("thesis, table 5-2, nominal", THESIS_NOMINAL))
@@ -50,7 +50,7 @@ def main():
     for seed in (1, 2, 3):
         rec, description = simulate("heading-wrap", 300.0, seed=seed)
         fit = fit_hard_iron(rec)
-        est = te.run(rec, replace(settings, mag_hard_iron_gauss=fit.offset_gauss))
+        est = THESIS_EKF.run(rec, replace(settings, mag_hard_iron_gauss=fit.offset_gauss))
         e = attitude_errors(est.q, rec.truth_q)
         per, used = per_sample_errors(est.q, rec.truth_q)
         print(f"  seed {seed}: overall {e.overall:.3f}, total {e.total:.3f}, worst sample "

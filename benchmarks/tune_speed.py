@@ -20,7 +20,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from firmware_emu.cli import simulate  # noqa: E402
-from host.ahrs import thesis_ekf as te  # noqa: E402
+from host.ahrs.thesis_ekf import THESIS_EKF  # noqa: E402
 from host.ahrs.metrics import attitude_errors  # noqa: E402
 from host.ahrs.settings import ThesisSettings  # noqa: E402
 from host.tuning.fitness import Fitness  # noqa: E402
@@ -36,9 +36,9 @@ def main():
     args = ap.parse_args()
     rec, _ = simulate("thesis", 500.0, seed=1)
     settings = ThesisSettings(declination_rad=math.radians(5.0))
-    m = te.prepare_for(rec, settings)
-    te.compile_seconds("run")
-    te.compile_seconds("evaluate")
+    m = THESIS_EKF.prepare_for(rec, settings)
+    THESIS_EKF.compile_seconds("run")
+    THESIS_EKF.compile_seconds("evaluate")
     fitness = Fitness([m], settings, worst_share=None)  # the thesis's fitness: degrees
     space = SearchSpace.around(settings.tunable_vector())
     times, results = [], []
@@ -51,7 +51,7 @@ def main():
     population = space.from_genes(np.random.default_rng(0).uniform(space.gene_lower, space.gene_upper, (50, 9)))
     t0 = time.perf_counter()
     for theta in population:
-        attitude_errors(te.run(m, settings.with_tunables(theta)).q, rec.truth_q)
+        attitude_errors(THESIS_EKF.run(m, settings.with_tunables(theta)).q, rec.truth_q)
     per_run = (time.perf_counter() - t0) / len(population)
 
     nominal = fitness(settings.tunable_vector())[0]

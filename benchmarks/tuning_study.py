@@ -19,7 +19,8 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from firmware_emu.cli import simulate  # noqa: E402
-from host.ahrs import thesis_ekf as te  # noqa: E402
+from host.ahrs.thesis_ekf import THESIS_EKF  # noqa: E402
+from host.ahrs.metrics import THESIS  # noqa: E402
 from host.ahrs.settings import ThesisSettings  # noqa: E402
 from host.tuning.doe import screen  # noqa: E402
 from host.tuning.fitness import Fitness  # noqa: E402
@@ -27,11 +28,11 @@ from host.tuning.ga import run_ga  # noqa: E402
 from host.tuning.reference import smoothed_reference  # noqa: E402
 from host.tuning.space import SearchSpace  # noqa: E402
 
-THESIS = {"nominal": 0.7543, "GA": 0.507, "GA with DoE": 0.4819}  # table 5-2, overall, degrees
+THESIS_TABLE = {"nominal": 0.7543, "GA": 0.507, "GA with DoE": 0.4819}  # table 5-2, overall, degrees
 
 
 def overall(m, theta, settings):
-    return te.evaluate(m, theta, settings, which=te.THESIS)[0].overall
+    return THESIS_EKF.evaluate(m, theta, settings, which=THESIS)[0].overall
 
 
 def main():
@@ -47,8 +48,8 @@ def main():
     gens = {"GA": [], "GA with DoE": []}
     start = time.perf_counter()
     for seed in range(1, args.seeds + 1):
-        train = te.prepare_for(simulate("thesis", 500.0, seed=seed)[0], settings)
-        other = te.prepare_for(simulate("thesis", 500.0, seed=seed + 1000)[0], settings)
+        train = THESIS_EKF.prepare_for(simulate("thesis", 500.0, seed=seed)[0], settings)
+        other = THESIS_EKF.prepare_for(simulate("thesis", 500.0, seed=seed + 1000)[0], settings)
         f = Fitness([train], settings, worst_share=None)  # the thesis's fitness: degrees
         ga = run_ga(f, SearchSpace.around(nominal), args.pop, args.gens, seed)
         doe = screen(f, nominal)
@@ -67,7 +68,7 @@ def main():
     print("|---|---|---|---|---|")
     for label in rows:
         g = f"{np.mean(gens[label]):.1f} ± {np.std(gens[label], ddof=1):.1f}" if label in gens else ""
-        print(f"| {label} | {THESIS[label]:.4f} | {np.mean(rows[label]):.4f} ± {np.std(rows[label], ddof=1):.4f} | "
+        print(f"| {label} | {THESIS_TABLE[label]:.4f} | {np.mean(rows[label]):.4f} ± {np.std(rows[label], ddof=1):.4f} | "
               f"{np.mean(val[label]):.4f} ± {np.std(val[label], ddof=1):.4f} | {g} |")
     diff = np.array(rows["GA with DoE"]) - np.array(rows["GA"])
     print(f"\nGA with DoE minus GA, training error: mean {np.mean(diff):+.4f} deg, better on "
@@ -75,15 +76,15 @@ def main():
 
     print("\nwithout motion capture (seed 1; each tuned set scored against the true truth of the validation run):")
     rec, _ = simulate("thesis", 500.0, seed=1)
-    other = te.prepare_for(simulate("thesis", 500.0, seed=1001)[0], settings)
-    truth = te.prepare_for(rec, settings)
+    other = THESIS_EKF.prepare_for(simulate("thesis", 500.0, seed=1001)[0], settings)
+    truth = THESIS_EKF.prepare_for(rec, settings)
     smoothed = rec[:]
     smoothed.truth_q = smoothed_reference(rec, settings.declination_rad)
     bare = rec[:]
     bare.truth_q = None
     for label, m, objective in (("true truth", truth, "rmse"),
-                                ("smoothed reference (--reference smoothed)", te.prepare_for(smoothed, settings), "rmse"),
-                                ("innovation likelihood (--fitness nis)", te.prepare_for(bare, settings), "nis")):
+                                ("smoothed reference (--reference smoothed)", THESIS_EKF.prepare_for(smoothed, settings), "rmse"),
+                                ("innovation likelihood (--fitness nis)", THESIS_EKF.prepare_for(bare, settings), "nis")):
         result = run_ga(Fitness([m], settings, objective, worst_share=None), SearchSpace.around(nominal),
                         args.pop, args.gens, 1)
         print(f"  {label:45s} validation overall {overall(other, result.best, settings):.4f} deg "

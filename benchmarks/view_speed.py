@@ -96,7 +96,7 @@ class PerSampleView:
     """The alternative live consumer: filter and rr.log on the link's thread, sample by sample."""
 
     def __init__(self, s):
-        self.s, self.filter, self.lat, self.processed = s, FILTER.Online(), [], 0
+        self.s, self.filter, self.lat, self.processed = s, FILTER.online(), [], 0
 
     def sample(self, msg, host_usec):
         t = time.perf_counter()
@@ -118,7 +118,7 @@ def live(tmp, rate_hz, seconds, kind):
     try:
         s = stream_to(os.path.join(tmp, f"live-{kind}.rrd"), live=True)
         scene.setup(s, truth=False)
-        view = LiveView(s, FILTER.Online) if kind == "ours" else PerSampleView(s)
+        view = LiveView(s, FILTER.online) if kind == "ours" else PerSampleView(s)
         stream = LiveStream(emulator.port, view, params=(("IMU_ODR_HZ", float(rate_hz)),))
         if kind == "ours":
             view.health = stream.health

@@ -13,6 +13,7 @@ from firmware_emu.motion import EarthField
 from helpers import ideal_recording
 from host.ahrs import quaternion as Q
 from host.ahrs import thesis_ekf as te
+from host.ahrs.thesis_ekf import THESIS_EKF
 from host.ahrs.magcal import CalibrationError, fit_hard_iron
 from host.ahrs.measurement import HEADING, TILT, prepare
 from host.ahrs.metrics import attitude_errors, per_sample_errors
@@ -179,7 +180,7 @@ def thesis_sim():
 
 def test_ideal_sensors_give_near_exact_attitude():
     rec = ideal_recording("thesis", 120.0)
-    est = te.run(rec, NOMINAL)
+    est = THESIS_EKF.run(rec, NOMINAL)
     err = attitude_errors(est.q, rec.truth_q)
     assert err.total < 0.02 and err.overall < 0.05, err
 
@@ -187,47 +188,12 @@ def test_ideal_sensors_give_near_exact_attitude():
 def test_thesis_simulation_nominal_point(thesis_sim):
     """Table 5-2 of the thesis, nominal design point: 0.1763 / 0.2912 / 0.6731 / 0.7543 deg. Ours on
     this trajectory and noise realisation is of the same size (docs/filters.md has the table)."""
-    est = te.run(thesis_sim, NOMINAL)
+    est = THESIS_EKF.run(thesis_sim, NOMINAL)
     err = attitude_errors(est.q, thesis_sim.truth_q)
     assert err.samples == len(thesis_sim)
     assert err.roll < 0.3 and err.pitch < 0.4 and err.heading < 1.0 and err.overall < 1.0, err
     assert est.counters["updated"] == len(thesis_sim) - 1
     assert np.isfinite(est.nis[1:]).all() and np.all(est.nis_dof[1:] == 3)
-
-
-def test_step_batch_and_kernel_agree():
-    rec, _ = simulate("heading-wrap", 40.0, seed=5)
-    rec.gyro[500:503] = np.nan  # skipped
-    rec.fields_updated[1000:1400:2] &= ~np.uint16(MAG_FIELDS)  # tilt-only updates
-    keep = np.ones(len(rec), bool)
-    keep[2000:2050] = False  # a 0.5 s gap, bridged
-    rec = rec[keep]
-    settings = replace(NOMINAL, latitude_rad=math.radians(52.0),
-                       mag_hard_iron_gauss=fit_hard_iron(rec).offset_gauss)
-    est = te.run(rec, settings)
-    f = te.ThesisEKF(settings)
-    fresh = rec.fresh(MAG_FIELDS)
-    steps = [f.step(t, g, a, m, fr) for t, g, a, m, fr in zip(rec.t_s, rec.gyro, rec.accel, rec.mag, fresh)]
-    q_step = np.array([s.q for s in steps])
-    np.testing.assert_allclose(q_step, est.q, atol=1e-13)
-    np.testing.assert_allclose(np.array([s.bias for s in steps]), est.bias, atol=1e-13)
-    np.testing.assert_array_equal(np.array([s.status for s in steps]), est.status)
-    assert f.counters == est.counters
-    m = te.prepare_for(rec, settings)
-    assert est.counters["gyro_not_finite"] == 3 and est.counters["gaps_bridged"] == 1
-    tilt_only = int(np.count_nonzero(m.flags == TILT))
-    assert tilt_only >= 200 and est.counters["tilt_only_updates"] == tilt_only
-    thetas = np.stack([settings.tunable_vector(), settings.tunable_vector() * 1.5])
-    kernel = te.evaluate(m, thetas, settings)
-    direct = attitude_errors(est.q, rec.truth_q)
-    for a, b in zip(kernel[0].rmse_deg().values(), direct.rmse_deg().values()):
-        assert a == pytest.approx(b, rel=1e-10)
-    for a, b in zip(kernel[0].error_deg().values(), direct.error_deg().values()):
-        assert a == pytest.approx(b, rel=1e-10)
-    other = te.run(rec, settings.with_tunables(thetas[1]))
-    assert kernel[1].overall == pytest.approx(attitude_errors(other.q, rec.truth_q).overall, rel=1e-10)
-    only = te.evaluate(m, thetas, settings, which=te.THESIS)[0]
-    assert only.overall == pytest.approx(direct.overall, rel=1e-10) and math.isnan(only.total)
 
 
 def test_hard_iron_fit_recovers_the_simulated_offset():
@@ -248,7 +214,7 @@ def test_hard_iron_fit_recovers_the_simulated_offset():
 def test_heading_wrap_stays_bounded():
     rec, _ = simulate("heading-wrap", 300.0, seed=2)
     settings = replace(NOMINAL, mag_hard_iron_gauss=fit_hard_iron(rec).offset_gauss)
-    est = te.run(rec, settings)
+    est = THESIS_EKF.run(rec, settings)
     err = attitude_errors(est.q, rec.truth_q)
     assert np.isfinite(est.q).all()
     assert est.counters["chart_changes"] >= 2  # it went through the thesis form's singular angle
@@ -261,7 +227,7 @@ def test_heading_wrap_stays_bounded():
 def test_level_at_heading_180_is_not_singular(heading_deg):
     """The thesis's form has q0 = 0 here: level, heading +-180."""
     rec = ideal_recording(angles=(0.0, 0.0, math.radians(heading_deg)), duration_s=20.0)
-    est = te.run(rec, NOMINAL)
+    est = THESIS_EKF.run(rec, NOMINAL)
     err = attitude_errors(est.q, rec.truth_q)
     assert np.isfinite(est.q).all() and np.isfinite(est.p_diag).all()
     assert err.total < 1e-6, err
@@ -280,7 +246,7 @@ def test_slow_turn_through_180_level():
     rec = Recording(time_usec=t, gyro=k.omega_body, accel=k.specific_force, mag=k.field_body,
                     temperature=np.full(t.size, 25.0), fields_updated=np.full(t.size, IMU_FIELDS, np.uint16),
                     truth_q=k.q)
-    est = te.run(rec, NOMINAL)
+    est = THESIS_EKF.run(rec, NOMINAL)
     per, used = per_sample_errors(est.q, rec.truth_q)
     assert np.degrees(per[used, 3]).max() < 1e-4
     assert est.counters["chart_changes"] >= 1
@@ -289,7 +255,7 @@ def test_slow_turn_through_180_level():
 def test_without_magnetometer_tilt_only(thesis_sim):
     rec = thesis_sim[:6000]
     rec.fields_updated = rec.fields_updated & ~np.uint16(MAG_FIELDS)
-    est = te.run(rec, NOMINAL)
+    est = THESIS_EKF.run(rec, NOMINAL)
     assert not est.heading_measured
     assert est.counters["tilt_only_updates"] + est.counters["tilt_only_skipped_near_vertical"] == len(rec) - 1
     err = attitude_errors(est.q, rec.truth_q)
@@ -300,10 +266,10 @@ def test_bias_is_estimated_with_a_wide_gauss_markov_model(thesis_sim):
     """The simulator's gyro bias is [0.2, 0.4, 0.6] deg/s plus a 0.01 deg/s GM part."""
     settings = NOMINAL.with_tunables({f"gm_sigma_{a}_deg_s": 1.0 * DEG for a in "xyz"}
                                      | {f"gm_tau_{a}_s": 1e5 for a in "xyz"})
-    est = te.run(thesis_sim, settings)
+    est = THESIS_EKF.run(thesis_sim, settings)
     np.testing.assert_allclose(np.degrees(est.bias[-1]), [0.2, 0.4, 0.6], atol=0.05)
     # tilt improves; heading stays at the magnetometer's 0.5 degree misalignment
-    nominal = attitude_errors(te.run(thesis_sim, NOMINAL).q, thesis_sim.truth_q)
+    nominal = attitude_errors(THESIS_EKF.run(thesis_sim, NOMINAL).q, thesis_sim.truth_q)
     assert attitude_errors(est.q, thesis_sim.truth_q).inclination < 0.5 * nominal.inclination
 
 
@@ -315,7 +281,7 @@ def test_earth_rate_compensation_stops_the_heading_drift():
     rec.mag[:] = 0.0
     drift = {}
     for name, latitude in (("off", None), ("on", lat)):
-        est = te.run(rec, replace(NOMINAL, latitude_rad=latitude))
+        est = THESIS_EKF.run(rec, replace(NOMINAL, latitude_rad=latitude))
         drift[name] = abs(np.degrees(Q.to_euler(est.q[-1])[2] - Q.to_euler(est.q[1])[2]))
     expected = math.degrees(te.EARTH_RATE * math.sin(lat) * 600.0)  # 1.77 degrees
     assert drift["off"] == pytest.approx(expected, rel=0.02)
@@ -330,7 +296,7 @@ def test_bad_samples_are_counted():
     keep = np.ones(len(rec), bool)
     keep[100:300] = False  # 2 s gap
     rec = rec[keep]
-    est = te.run(rec, NOMINAL)
+    est = THESIS_EKF.run(rec, NOMINAL)
     c = est.counters
     assert c["gyro_not_finite"] == 5 and c["time_not_increasing"] == 1 and c["no_tilt"] == 1
     assert c["gaps_bridged"] == 1 and est.bridged_s == pytest.approx(2.01)
@@ -341,7 +307,7 @@ def test_bad_samples_are_counted():
 def test_a_recording_that_starts_without_tilt_waits():
     rec = ideal_recording("stationary", 2.0)
     rec.accel[:20] = np.nan
-    est = te.run(rec, NOMINAL)
+    est = THESIS_EKF.run(rec, NOMINAL)
     assert np.isnan(est.q[:20]).all() and np.isfinite(est.q[20:]).all()
     assert est.counters["before_initialisation"] == 20
 
@@ -350,7 +316,7 @@ def test_declination_must_match_the_measurements():
     rec = ideal_recording("stationary", 1.0)
     m = prepare(rec, 0.0)
     with pytest.raises(ValueError, match="declination"):
-        te.run(m, NOMINAL)
+        THESIS_EKF.run(m, NOMINAL)
 
 
 # --- settings ---------------------------------------------------------------------------------------
@@ -455,18 +421,3 @@ def test_broad_angles_do_not_depend_on_enu_or_ned():
     b = attitude_errors(Q.enu_to_ned(est), Q.enu_to_ned(ref))
     assert a.total == pytest.approx(b.total) and a.heading_broad == pytest.approx(b.heading_broad)
     assert a.inclination == pytest.approx(b.inclination)
-
-
-def test_kernel_likelihood_equals_the_batch_diagnostics():
-    rec, _ = simulate("thesis", 30.0, seed=8)
-    m = te.prepare_for(rec, NOMINAL)
-    est = te.run(m, NOMINAL)
-    sums = te.kernel_sums(m, NOMINAL.tunable_vector(), NOMINAL, which=te.LIKELIHOOD)[0]
-    upd = np.isfinite(est.nis)
-    assert sums[8] == upd.sum() == est.counters["updated"]
-    assert sums[7] == pytest.approx(np.sum(est.nis[upd] + est.log_det_s[upd]), rel=1e-10)
-    assert np.isnan(sums[:6]).all()
-    rec.truth_q = None  # the likelihood needs no truth
-    sums2 = te.kernel_sums(te.prepare_for(rec, NOMINAL), NOMINAL.tunable_vector(), NOMINAL,
-                           which=te.LIKELIHOOD)[0]
-    assert sums2[7] == pytest.approx(sums[7], rel=1e-12)

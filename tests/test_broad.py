@@ -183,7 +183,7 @@ def test_real_trial_imports_and_the_filter_scores_on_its_movement_phase(tmp_path
 def test_the_smoother_beats_offline_vqf_on_broad(tmp_path):
     """razor-ahrs --smooth's figure (issue 19): over the twenty trials, at the MEKF's defaults, the
     mean total error below VQF's offline mode's (its defaults) on the same movement samples."""
-    from host.ahrs import mekf
+    from host.ahrs.mekf import MEKF
     from host.cli.ahrs import recording_score_mask
 
     proc = run(script("razor-import") + ["broad", BROAD_DIR, "--out", str(tmp_path)])
@@ -192,7 +192,7 @@ def test_the_smoother_beats_offline_vqf_on_broad(tmp_path):
     for path in sorted(str(p) for p in tmp_path.glob("*.tlog")):
         rec = Recording.from_tlog(path)
         mask = recording_score_mask(path, rec)
-        est = mekf.run(rec, mekf.Settings(declination_rad=0.0), smooth=True)
+        est = MEKF.run(rec, MEKF.Settings(declination_rad=0.0), smooth=True)
         ours.append(attitude_errors(est.q, rec.truth_q, mask).total)
         theirs.append(attitude_errors(others.vqf_offline_9d(rec), rec.truth_q, mask).total)
     assert len(ours) == 20 and np.mean(ours) < np.mean(theirs), (np.mean(ours), np.mean(theirs))

@@ -13,15 +13,14 @@ import pytest
 from firmware_emu.cli import simulate
 from firmware_emu.motion import EarthField
 from helpers import REPO, ideal_recording, script
-from host.ahrs import FILTERS, mekf
+from host.ahrs import FILTERS
+from host.ahrs.mekf import MEKF
 from host.ahrs.estimate import ACCEL_UPDATE, INITIALISED, MAG_REJECTED, MAG_UPDATE, PREDICTED, STATUS
-from host.ahrs.magcal import fit_hard_iron
 from host.ahrs.metrics import attitude_errors
 from host.ahrs.quaternion import rotate
-from host.ahrs.settings import MekfSettings, SettingsError, read_mekf_settings, settings_from_dict, settings_toml
+from host.ahrs.settings import MekfSettings, SettingsError, settings_from_dict, settings_toml
 from host.tuning.space import rest_accel_floor
 from protocol import Recording
-from protocol.recording import MAG_FIELDS
 
 DEG = math.pi / 180
 NO_DECL = EarthField(declination_deg=0.0)
@@ -32,46 +31,10 @@ def settled(rec, after=0.3):
     return np.arange(len(rec)) > after * len(rec)
 
 
-def test_step_batch_and_kernel_agree():
-    rec, _ = simulate("heading-wrap", 40.0, seed=5)
-    rec.gyro[500:503] = np.nan  # skipped
-    rec.fields_updated[1000:1400:2] &= ~np.uint16(MAG_FIELDS)
-    keep = np.ones(len(rec), bool)
-    keep[2000:2050] = False  # a 0.5 s gap, bridged
-    rec = rec[keep]
-    settings = replace(MekfSettings(declination_rad=5 * DEG), mag_hard_iron_gauss=fit_hard_iron(rec).offset_gauss)
-    est = mekf.run(rec, settings)
-    f = mekf.Online(settings)
-    fresh = rec.fresh(MAG_FIELDS)
-    steps = [f.step(t, g, a, m, fr) for t, g, a, m, fr in zip(rec.t_s, rec.gyro, rec.accel, rec.mag, fresh)]
-    np.testing.assert_allclose(np.array([s.q for s in steps]), est.q, atol=1e-12)
-    np.testing.assert_allclose(np.array([s.bias for s in steps]), est.bias, atol=1e-12)
-    np.testing.assert_array_equal(np.array([s.status for s in steps]), est.status)
-    assert f.counters == est.counters
-    assert est.counters["gyro_not_finite"] == 3 and est.counters["gaps_bridged"] == 1
-    assert est.bridged_s == pytest.approx(0.51, abs=0.005)
-    m = mekf.prepare_for(rec, settings)
-    thetas = np.stack([settings.tunable_vector(), settings.tunable_vector() * 1.5])
-    kernel = mekf.evaluate(m, thetas, settings)
-    direct = attitude_errors(est.q, rec.truth_q)
-    for a, b in zip(kernel[0].error_deg().values(), direct.error_deg().values()):
-        assert a == pytest.approx(b, rel=1e-9)
-    for a, b in zip(kernel[0].rmse_deg().values(), direct.rmse_deg().values()):
-        assert a == pytest.approx(b, rel=1e-9)
-    other = mekf.run(rec, settings.with_tunables(thetas[1]))
-    assert kernel[1].total == pytest.approx(attitude_errors(other.q, rec.truth_q).total, rel=1e-9)
-    # the likelihood sums equal the batch diagnostics
-    sums = mekf.kernel_sums(m, thetas[0], settings, which=mekf.LIKELIHOOD)[0]
-    upd = np.isfinite(est.nis)
-    assert sums[mekf.N_ERRORS + 1] == pytest.approx(np.sum(est.nis[upd] + est.log_det_s[upd]), rel=1e-9)
-    assert sums[mekf.N_ERRORS + 2] == pytest.approx(np.sum(est.nis_dof[upd]), rel=1e-12)
-    assert mekf.compile_seconds("run") == 0.0  # compiled once per process
-
-
 @pytest.mark.parametrize("scenario", ["thesis", "heading-wrap"])
 def test_noise_free_sensors_give_the_truth(scenario):
     rec = ideal_recording(scenario, duration_s=120.0, field=NO_DECL)
-    est = mekf.run(rec, S0)
+    est = MEKF.run(rec, S0)
     e = attitude_errors(est.q, rec.truth_q, settled(rec, 0.05))
     assert e.total < 0.01, e
     np.testing.assert_allclose(est.bias[-1], 0.0, atol=1e-4)
@@ -86,8 +49,8 @@ def test_the_gyro_delay_is_compensated(delay_ms):
 
     rec = ideal_recording("thesis", duration_s=120.0, field=NO_DECL)
     rec.gyro = kinematics(SCENARIOS["thesis"], rec.t_s - delay_ms * 1e-3, NO_DECL).omega_body
-    told = attitude_errors(mekf.run(rec, replace(S0, gyro_delay_s=delay_ms * 1e-3)).q, rec.truth_q, settled(rec, 0.05))
-    point = attitude_errors(mekf.run(rec, S0).q, rec.truth_q, settled(rec, 0.05))
+    told = attitude_errors(MEKF.run(rec, replace(S0, gyro_delay_s=delay_ms * 1e-3)).q, rec.truth_q, settled(rec, 0.05))
+    point = attitude_errors(MEKF.run(rec, S0).q, rec.truth_q, settled(rec, 0.05))
     assert told.total < 0.01 and point.total > 0.05, (told, point)
     with pytest.raises(SettingsError, match="gyro_delay_s"):
         MekfSettings(gyro_delay_s=-0.001)
@@ -97,7 +60,7 @@ def test_a_constant_gyro_bias_is_estimated():
     rec = ideal_recording("heading-wrap", duration_s=300.0, field=NO_DECL)
     bias = np.radians([0.3, -0.2, 0.5])
     rec.gyro = rec.gyro + bias
-    est = mekf.run(rec, S0)
+    est = MEKF.run(rec, S0)
     np.testing.assert_allclose(np.degrees(est.bias[-3000:].mean(axis=0)), np.degrees(bias), atol=0.03)
     assert attitude_errors(est.q, rec.truth_q, settled(rec)).total < 0.3
 
@@ -106,7 +69,7 @@ def test_a_constant_gyro_bias_is_estimated():
                                         (-120, 60, 90)])
 def test_no_attitude_is_singular(angles_deg):
     rec = ideal_recording(angles=tuple(np.radians(angles_deg)), duration_s=20.0, field=NO_DECL)
-    est = mekf.run(rec, S0)
+    est = MEKF.run(rec, S0)
     assert np.isfinite(est.q).all()
     assert attitude_errors(est.q, rec.truth_q).total < 0.01
 
@@ -125,7 +88,7 @@ def test_tumbling_through_every_attitude():
     rec = Recording(time_usec=t_usec, gyro=k.omega_body, accel=k.specific_force, mag=k.field_body,
                     temperature=np.full(n, 25.0), fields_updated=np.full(n, IMU_FIELDS, np.uint16),
                     truth_q=k.q)
-    est = mekf.run(rec, S0)
+    est = MEKF.run(rec, S0)
     assert attitude_errors(est.q, rec.truth_q).total < 0.05
 
 
@@ -143,11 +106,11 @@ def test_a_magnetic_disturbance_cannot_tilt_the_estimate_and_is_rejected():
     rec = ideal_recording("heading-wrap", duration_s=120.0, field=NO_DECL)
     rec.gyro = rec.gyro + np.radians([0.0, 0.0, 0.05])
     disturbed, near = _with_magnet(rec, 40.0, 55.0, [0.0, 0.25, 0.1])
-    est = mekf.run(disturbed, S0)
+    est = MEKF.run(disturbed, S0)
     e = attitude_errors(est.q, rec.truth_q, near)
     assert e.inclination < 0.05  # tilt untouched by the magnet
     assert e.heading_broad < 1.0 and est.counters["mag_rejected_norm"] + est.counters["mag_rejected_dip"] > 1000
-    gullible = mekf.run(disturbed, replace(S0, mag_norm_gate=10.0, mag_dip_gate_rad=3.0))
+    gullible = MEKF.run(disturbed, replace(S0, mag_norm_gate=10.0, mag_dip_gate_rad=3.0))
     g = attitude_errors(gullible.q, rec.truth_q, near)
     assert g.heading_broad > 5 * e.heading_broad
     assert g.inclination < 0.05  # even a filter that takes the disturbed field is not tilted by it
@@ -170,11 +133,11 @@ def test_after_a_gap_the_attitude_is_taken_anew():
     model = desc["sensor_model"]
     settings = replace(S0, declination_rad=math.radians(model["earth_field"]["declination_deg"]),
                        mag_hard_iron_gauss=tuple(model["mag"]["hard_iron_gauss"]))
-    est = mekf.run(gap, settings)
+    est = MEKF.run(gap, settings)
     assert est.counters["gaps_bridged"] == 1
     after = (gap.t_s > gap.t_s[2000]) & (gap.t_s < gap.t_s[2000] + 1.0)
     assert attitude_errors(est.q, gap.truth_q, after).total < 3.0
-    whole = attitude_errors(mekf.run(rec, settings).q, rec.truth_q).total
+    whole = attitude_errors(MEKF.run(rec, settings).q, rec.truth_q).total
     assert attitude_errors(est.q, gap.truth_q).total < 1.5 * whole
 
 
@@ -205,8 +168,8 @@ def test_linear_acceleration_is_averaged_out_of_the_tilt():
     from host.ahrs.quaternion import conjugate
     rec.accel = rec.accel + rotate(conjugate(rec.truth_q), push)  # f = R^T (a - g)
     rec.gyro = rec.gyro + np.radians([0.3, -0.3, 0.0]) * (t[:, None] > 10)
-    est = mekf.run(rec, S0)
-    raw = mekf.run(rec, replace(S0, accel_tau_s=1e-3))  # the force taken as it comes
+    est = MEKF.run(rec, S0)
+    raw = MEKF.run(rec, replace(S0, accel_tau_s=1e-3))  # the force taken as it comes
     e, e_raw = (attitude_errors(x.q, rec.truth_q, t > 15) for x in (est, raw))
     assert raw.counters["accel_skipped_motion"] > 2000 and est.counters["accel_skipped_motion"] == 0
     assert e.inclination < 0.5 * e_raw.inclination
@@ -229,12 +192,12 @@ def test_sustained_accelerations_do_not_teach_the_bias():
     where the rests put it and the heading holds. Taught by any force (``accel_still_dev`` 100 g),
     the bias takes the accelerations' tilt and the heading is lost."""
     rec, settings, model, later = _simulated("cart", 276.0, 1)
-    est = mekf.run(rec, settings)
+    est = MEKF.run(rec, settings)
     e = attitude_errors(est.q, rec.truth_q, later)
     assert e.total < 2.5 and est.counters["accel_bias_protected"] > 0.5 * est.counters["accel_updates"], e
     bias = np.degrees(est.bias[later] - np.array(model["gyro"]["bias"]))
     assert np.abs(bias).max() < 0.3, np.abs(bias).max(axis=0)
-    unguarded = mekf.run(rec, replace(settings, accel_still_dev=100.0))
+    unguarded = MEKF.run(rec, replace(settings, accel_still_dev=100.0))
     assert attitude_errors(unguarded.q, rec.truth_q, later).total > 10 * e.total
 
 
@@ -247,22 +210,22 @@ def test_a_sustained_acceleration_is_rejected_and_taken_back():
     is rejected while it lasts (the tilt error under 0.7 of what it is without), and the force is taken
     back once the two averages have agreed for accel_recover_s."""
     rec, settings, _, later = _simulated("vehicle", 180.0, 4)
-    est = mekf.run(rec, settings)
-    off = mekf.run(rec, replace(settings, accel_reject_rad=2.0))
+    est = MEKF.run(rec, settings)
+    off = MEKF.run(rec, replace(settings, accel_reject_rad=2.0))
     e, e_off = (attitude_errors(x.q, rec.truth_q, later) for x in (est, off))
     assert off.counters["accel_rejected"] == 0
     assert est.counters["accel_rejected"] > 0.5 * est.counters["accel_updates"]
     assert e.inclination < 0.75 * e_off.inclination and e.total < 0.75 * e_off.total, (e, e_off)
 
     hand, hand_settings, _, _ = _simulated("handheld", 120.0, 4)
-    assert mekf.run(hand, hand_settings).counters["accel_rejected"] == 0
+    assert MEKF.run(hand, hand_settings).counters["accel_rejected"] == 0
 
     push = ideal_recording(angles=(0.0, 0.0, 0.3), duration_s=100.0, field=NO_DECL)
     t = push.t_s
     a = np.where((t > 20) & (t < 25), 3.0, 0.0)  # m/s^2, forward
     push.accel = push.accel + np.stack([a, 0 * a, 0 * a], axis=1)
     during = (t > 20) & (t < 30)
-    runs = [mekf.run(push[:n], s) for n, s in ((2000, S0), (6000, S0), (10000, S0),
+    runs = [MEKF.run(push[:n], s) for n, s in ((2000, S0), (6000, S0), (10000, S0),
                                               (10000, replace(S0, accel_reject_rad=2.0)))]
     before, by_60, by_100, unguarded = (r.counters["accel_rejected"] for r in runs)
     assert before == 0 and by_60 > 0 and by_100 == by_60  # rejected in the push, taken back after it
@@ -279,7 +242,7 @@ def test_a_wrong_bias_does_not_lock_itself_in(seed):
     for the whole run (8.1 and 6.1 deg). The force has kept gravity's size, which the estimate
     plays no part in: after GRAVITY_NORM_S of it, it is taken as gravity, and the bias is found."""
     rec, settings, model, _ = _simulated("heading-wrap", 300.0, seed)
-    est = mekf.run(rec, settings)
+    est = MEKF.run(rec, settings)
     last = rec.t_s - rec.t_s[0] > 150
     assert attitude_errors(est.q, rec.truth_q, last).total < 1.0
     error = np.degrees(est.bias[-1] - np.array(model["gyro"]["bias"]))
@@ -297,8 +260,8 @@ def test_rest_sharpens_the_bias():
     bias = np.radians([0.3, -0.2, 0.5])
     rec.gyro = rec.gyro + bias + rng.normal(0, 0.05 * DEG, rec.gyro.shape)
     rec.accel = rec.accel + rng.normal(0, 0.02, rec.accel.shape)
-    est = mekf.run(rec, S0)
-    lazy = mekf.run(rec, replace(S0, rest_accel=1e-9))
+    est = MEKF.run(rec, S0)
+    lazy = MEKF.run(rec, replace(S0, rest_accel=1e-9))
     assert est.counters["rest_updates"] > 2500 and lazy.counters["rest_updates"] == 0
     np.testing.assert_allclose(np.degrees(est.bias[1000:]), np.degrees(np.tile(bias, (2000, 1))), atol=0.02)
     assert abs(np.degrees(lazy.bias[-1, 2] - bias[2])) > 0.1
@@ -308,10 +271,10 @@ def test_settings_round_trip_and_bad_keys(tmp_path):
     s = MekfSettings(accel_sigma_rad=0.7 * DEG, mag_hard_iron_gauss=(0.1, -0.2, 0.05), declination_rad=3 * DEG)
     path = tmp_path / "m.toml"
     path.write_text(settings_toml(s, "a comment"))
-    back = read_mekf_settings(path)
+    back = MEKF.read_settings(path)
     np.testing.assert_allclose(back.tunable_vector(), s.tunable_vector(), rtol=1e-12)
     assert back == s
-    assert set(s.tunables_in_units()) == {t.name for t in mekf.TUNABLE} and len(mekf.TUNABLE) == 12
+    assert set(s.tunables_in_units()) == {t.name for t in MEKF.TUNABLE} and len(MEKF.TUNABLE) == 12
     with pytest.raises(SettingsError, match="unknown key 'r_roll_deg'"):
         settings_from_dict({"accelerometer": {"r_roll_deg": 1.0}}, "m.toml", MekfSettings)
     with pytest.raises(SettingsError, match="accel_gate must be positive"):
@@ -320,7 +283,7 @@ def test_settings_round_trip_and_bad_keys(tmp_path):
         MekfSettings(accel_reject_rad=-1.0)
     with pytest.raises(SettingsError, match="accel_recover_s must be positive"):
         MekfSettings(accel_recover_s=float("nan"))
-    assert FILTERS["mekf"] is mekf and mekf.Settings is MekfSettings
+    assert FILTERS["mekf"] is MEKF and MEKF.Settings is MekfSettings
 
 
 def test_the_tools_select_it(tmp_path):
@@ -347,12 +310,12 @@ def test_the_tools_select_it(tmp_path):
     assert proc.returncode == 0, proc.stderr
     rate = Recording.from_tlog(rec20).rate_hz  # 100 Hz on the emulated chip's own clock
     floor = rest_accel_floor(0.015 * math.sqrt(rate), rate, MekfSettings.rest_time_s)  # at the recording's rate
-    limit = next(x for x in mekf.TUNABLE if x.name == "rest_accel").limits[1]
+    limit = next(x for x in MEKF.TUNABLE if x.name == "rest_accel").limits[1]
     assert floor > limit and f"rest_accel would need at least {floor:.3g}, beyond its limit {limit:g}" in proc.stderr
     assert "noise floor: " in proc.stderr and f"rest_accel {limit:.3g}" in proc.stderr, proc.stderr
-    tuned = read_mekf_settings(tmp_path / "t" / "tuned.toml")
+    tuned = MEKF.read_settings(tmp_path / "t" / "tuned.toml")
     t = json.load(open(tmp_path / "t" / "tune.json"))
-    assert t["filter"] == "mekf" and set(t["doe"]["effects"]) == {x.name for x in mekf.TUNABLE}
+    assert t["filter"] == "mekf" and set(t["doe"]["effects"]) == {x.name for x in MEKF.TUNABLE}
     assert t["best"]["fitness"] <= t["nominal"]["fitness"] + 1e-9
     assert tuned.tunables_in_units() == pytest.approx(t["best"]["params"])
     assert t["bounds"]["GA"]["rest_accel"] == pytest.approx([limit, limit]) and tuned.rest_accel == pytest.approx(limit)
@@ -384,13 +347,13 @@ def test_a_turning_board_is_never_at_rest():
     fields = np.full(len(t), 0xFFFF, np.uint16)
     from protocol import Recording
 
-    limit = next(x for x in mekf.TUNABLE if x.name == "rest_gyro_deg_s").limits[1]
+    limit = next(x for x in MEKF.TUNABLE if x.name == "rest_gyro_deg_s").limits[1]
     s = replace(S0, rest_gyro_rad_s=math.radians(limit))
     turning = Recording(time_usec=np.round(t * 1e6).astype(np.int64),
                         gyro=k.omega_body + np.radians([0.6, -0.5, 0.55]) + rng.normal(0, 0.01 * DEG, (len(t), 3)),
                         accel=k.specific_force, mag=k.field_body, temperature=np.full(len(t), 25.0),
                         fields_updated=fields, truth_q=k.q)
-    assert mekf.run(turning, s).counters["rest_updates"] == 0
+    assert MEKF.run(turning, s).counters["rest_updates"] == 0
     still = ideal_recording(angles=(0.1, -0.05, 0.0), duration_s=60.0, field=NO_DECL)
     still.gyro = still.gyro + np.radians([0.6, -0.5, 0.55])
-    assert mekf.run(still, s).counters["rest_updates"] > 3000
+    assert MEKF.run(still, s).counters["rest_updates"] > 3000

@@ -14,6 +14,7 @@ from firmware_emu.cli import simulate
 from firmware_emu.motion import EarthField
 from helpers import REPO, ideal_recording, script
 from host.ahrs import mekf
+from host.ahrs.mekf import MEKF
 from host.ahrs.metrics import attitude_errors
 
 sys.path.insert(0, os.path.join(REPO, "benchmarks"))
@@ -50,10 +51,10 @@ def test_smoothing_beats_the_forward_pass_on_noisy_motion(scenario):
     board's timing decides the noise drawn.)"""
     rec, desc = simulate(scenario, 120.0, seed=4)
     model = desc["sensor_model"]
-    settings = mekf.Settings(declination_rad=np.radians(model["earth_field"]["declination_deg"]),
+    settings = MEKF.Settings(declination_rad=np.radians(model["earth_field"]["declination_deg"]),
                              mag_hard_iron_gauss=tuple(model["mag"]["hard_iron_gauss"]))
-    forward = mekf.run(rec, settings)
-    smoothed = mekf.run(rec, settings, smooth=True)
+    forward = MEKF.run(rec, settings)
+    smoothed = MEKF.run(rec, settings, smooth=True)
     f, s = attitude_errors(forward.q, rec.truth_q), attitude_errors(smoothed.q, rec.truth_q)
     assert s.inclination < 0.8 * f.inclination and s.total < 1.03 * f.total, (f, s)
     np.testing.assert_allclose(smoothed.q[-1], forward.q[-1], atol=1e-12)
@@ -65,7 +66,7 @@ def test_smoothing_beats_the_forward_pass_on_noisy_motion(scenario):
 
 def test_noise_free_sensors_stay_on_the_truth():
     rec = ideal_recording("heading-wrap", duration_s=60.0, field=EarthField(declination_deg=0.0))
-    est = mekf.run(rec, mekf.Settings(declination_rad=0.0, gyro_delay_s=0.0), smooth=True)  # point samples
+    est = MEKF.run(rec, MEKF.Settings(declination_rad=0.0, gyro_delay_s=0.0), smooth=True)  # point samples
     assert attitude_errors(est.q, rec.truth_q).total < 0.05
 
 

@@ -12,7 +12,7 @@ import pytest
 
 from firmware_emu.cli import simulate
 from helpers import ideal_recording, script
-from host.ahrs import thesis_ekf as te
+from host.ahrs.thesis_ekf import THESIS_EKF
 from host.ahrs.metrics import attitude_errors
 from host.ahrs.settings import TUNABLE, TUNABLE_NAMES, MekfSettings, ThesisSettings, read_settings
 from host.cli.tune import main as tune_main, parser as tune_parser
@@ -29,7 +29,7 @@ NOMINAL = SETTINGS.tunable_vector()
 @pytest.fixture(scope="module")
 def short_sim():
     rec, _ = simulate("thesis", 60.0, seed=11)
-    return te.prepare_for(rec, SETTINGS)
+    return THESIS_EKF.prepare_for(rec, SETTINGS)
 
 
 # --- DoE --------------------------------------------------------------------------------------------
@@ -77,12 +77,12 @@ def test_screening_gives_each_recordings_effects_and_their_agreement(short_sim):
     """Oracle: each recording's error from a plain filter run at every design point, its ln ratio to
     the nominal point's, the thesis's main effect of that, and the signs counted by hand."""
     rec2, _ = simulate("heading-wrap", 60.0, seed=13)
-    recs = [short_sim, te.prepare_for(rec2, SETTINGS)]
+    recs = [short_sim, THESIS_EKF.prepare_for(rec2, SETTINGS)]
     f = Fitness(recs, SETTINGS, "broad")
     s = screen(f, NOMINAL, "fractional", 2.0)
 
     def error(m, theta):
-        return attitude_errors(te.run(m, SETTINGS.with_tunables(theta)).q, m.truth_q).total
+        return attitude_errors(THESIS_EKF.run(m, SETTINGS.with_tunables(theta)).q, m.truth_q).total
 
     rel = np.array([[math.log(error(m, t) / error(m, NOMINAL)) for t in s.thetas] for m in recs])
     want = np.array([[r[s.coded[:, j] > 0].mean() - r[s.coded[:, j] < 0].mean() for j in range(9)] for r in rel])
@@ -196,7 +196,7 @@ def test_the_rest_threshold_floor_is_where_a_resting_board_is_seen_at_rest():
     mekf = FILTERS["mekf"]
     still = ideal_recording(angles=(0.1, -0.05, 0.0), duration_s=120.0)
     still.accel = still.accel + rng.normal(0.0, sigma, still.accel.shape)
-    updates = {f: mekf.run(still, replace(MekfSettings(declination_rad=0.0), rest_accel=f * floor)).counters["rest_updates"]
+    updates = {f: MEKF.run(still, replace(MekfSettings(declination_rad=0.0), rest_accel=f * floor)).counters["rest_updates"]
                for f in (0.8, 1.25)}
     assert updates[1.25] > 0.8 * 118 * rate and updates[0.8] < 0.1 * updates[1.25], updates
     space = SearchSpace.around(MekfSettings().tunable_vector(), 10.0, MekfSettings.TUNABLE).with_floor({"rest_accel": floor})
@@ -229,7 +229,7 @@ def test_ga_beats_the_nominal_point_on_the_thesis_simulation(short_sim):
     nominal = f(NOMINAL)[0]
     assert result.best_fitness < 0.8 * nominal
     assert result.evaluations == f.evaluations - 1 == 12 * 6  # and the nominal point's run
-    tuned = te.run(short_sim, SETTINGS.with_tunables(result.best))
+    tuned = THESIS_EKF.run(short_sim, SETTINGS.with_tunables(result.best))
     assert attitude_errors(tuned.q, short_sim.truth_q).overall == pytest.approx(result.best_fitness, rel=1e-9)
 
 
@@ -238,17 +238,17 @@ def test_ga_beats_the_nominal_point_on_the_thesis_simulation(short_sim):
 
 def test_fitness_is_the_mean_over_recordings_and_nis_needs_no_truth(short_sim):
     rec2, _ = simulate("thesis", 60.0, seed=12)
-    m2 = te.prepare_for(rec2, SETTINGS)
+    m2 = THESIS_EKF.prepare_for(rec2, SETTINGS)
     thetas = np.stack([NOMINAL, NOMINAL * 2])
     both = Fitness([short_sim, m2], SETTINGS, worst_share=None)(thetas)
     one, two = (Fitness([m], SETTINGS, worst_share=None)(thetas) for m in (short_sim, m2))
     np.testing.assert_allclose(both, (one + two) / 2, rtol=1e-12)
     broad = Fitness([short_sim], SETTINGS, "broad", worst_share=None)(thetas)
-    expected = [attitude_errors(te.run(short_sim, SETTINGS.with_tunables(t)).q, short_sim.truth_q).total
+    expected = [attitude_errors(THESIS_EKF.run(short_sim, SETTINGS.with_tunables(t)).q, short_sim.truth_q).total
                 for t in thetas]
     np.testing.assert_allclose(broad, expected, rtol=1e-9)
     rec2.truth_q = None
-    nis = Fitness([te.prepare_for(rec2, SETTINGS)], SETTINGS, "nis", worst_share=None)(thetas)
+    nis = Fitness([THESIS_EKF.prepare_for(rec2, SETTINGS)], SETTINGS, "nis", worst_share=None)(thetas)
     assert np.all(np.isfinite(nis))
 
 
@@ -256,11 +256,11 @@ def test_robust_fitness_is_the_log_ratio_mean_plus_a_share_of_the_worst(short_si
     """Oracle: each recording's error from a plain filter run, then mean(ln(f / f_nominal)) + W max(...)."""
     rec2, _ = simulate("heading-wrap", 60.0, seed=13)
     s2 = ThesisSettings(declination_rad=math.radians(5.0))
-    recs = [short_sim, te.prepare_for(rec2, s2)]
+    recs = [short_sim, THESIS_EKF.prepare_for(rec2, s2)]
     thetas = np.stack([NOMINAL, NOMINAL * 0.5, NOMINAL * np.r_[np.ones(6) * 3, np.ones(3) * 0.3]])
 
     def error(m, theta):
-        return attitude_errors(te.run(m, SETTINGS.with_tunables(theta)).q, m.truth_q).total
+        return attitude_errors(THESIS_EKF.run(m, SETTINGS.with_tunables(theta)).q, m.truth_q).total
 
     f0 = np.array([error(m, NOMINAL) for m in recs])
     per = np.array([[error(m, t) for t in thetas] for m in recs])
@@ -278,9 +278,9 @@ def test_each_recording_is_scored_with_its_own_site(short_sim):
     that declination, whatever the shared settings say."""
     rec, _ = simulate("heading-wrap", 60.0, seed=14)
     site = ThesisSettings(declination_rad=math.radians(-10.0))
-    m = te.prepare_for(rec, site)
+    m = THESIS_EKF.prepare_for(rec, site)
     got = Fitness([m], ThesisSettings(), "broad", worst_share=None, per_recording=[site])(NOMINAL)[0]
-    expected = attitude_errors(te.run(rec, site).q, rec.truth_q).total
+    expected = attitude_errors(THESIS_EKF.run(rec, site).q, rec.truth_q).total
     assert got == pytest.approx(expected, rel=1e-9)
 
 
@@ -447,13 +447,13 @@ def test_razor_tune_without_truth_smoothed_and_nis(sims, tmp_path):
         assert proc.returncode == 0, proc.stderr
         assert json.loads((out / "tune.json").read_text())["reference"] == extra[1] or extra[0] == "--fitness"
     # the smoother's reference is the smoother's estimate (razor-ahrs --smooth), the reference's error small
-    from host.ahrs import mekf
+    from host.ahrs.mekf import MEKF
     from host.tuning.reference import smoother_reference
     from protocol.errors import RecordingError
 
     truth = Recording.from_tlog(train)
-    ref = smoother_reference(truth, np.radians(5.0), mekf.Settings().mag_hard_iron_gauss)
-    np.testing.assert_array_equal(ref, mekf.run(truth, mekf.Settings(declination_rad=np.radians(5.0)), smooth=True).q)
+    ref = smoother_reference(truth, np.radians(5.0), MEKF.Settings().mag_hard_iron_gauss)
+    np.testing.assert_array_equal(ref, MEKF.run(truth, MEKF.Settings(declination_rad=np.radians(5.0)), smooth=True).q)
     rec.mag[:] = np.nan
     with pytest.raises(RecordingError, match="needs magnetometer"):
         smoother_reference(rec)

@@ -17,7 +17,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from helpers import script
 from host.acquire.emulated import EmulatorProcess
 from host.acquire.logger import Logger, LogSettings
-from host.ahrs import mekf, thesis_ekf
+from host.ahrs.mekf import MEKF
+from host.ahrs.thesis_ekf import THESIS_EKF
 from host.ahrs.quaternion import to_euler
 from host.ahrs.settings import MekfSettings
 from host.view import scene
@@ -93,7 +94,7 @@ def test_playback_logs_every_sample_as_the_filter_computed_it(thesis_rec, tmp_pa
         assert path in data or path in static, path
     # the board's orientation is the batch filter's output (the default filter, the MEKF), sample by
     # sample (float32 on disk)
-    est = mekf.run(rec, MekfSettings(declination_rad=math.radians(5.0)))  # razor-sim's field
+    est = MEKF.run(rec, MekfSettings(declination_rad=math.radians(5.0)))  # razor-sim's field
     t, q_xyzw = data["/world/board"]
     assert len(t) == n
     np.testing.assert_allclose(t, rec.t_s, atol=1e-6)
@@ -136,7 +137,7 @@ def test_log_view_streams_what_it_records(tmp_path):
     manifest = json.load(open(f"{base}.json"))
     declination = manifest["emulator"]["sensor_model"]["earth_field"]["declination_deg"]
     assert f"declination {declination:g} deg" in proc.stderr  # the emulator's field, as razor-view takes it
-    est = mekf.run(rec, MekfSettings(declination_rad=math.radians(declination)))  # the default filter
+    est = MEKF.run(rec, MekfSettings(declination_rad=math.radians(declination)))  # the default filter
     np.testing.assert_allclose(roll[:, 0], np.degrees(to_euler(est.q)[:, 0]), atol=1e-6)
     tb, qb = data["/world/board"]
     assert 10 < len(tb) < len(rec)  # the drawing is decimated, not the filter
@@ -178,7 +179,7 @@ def _imu(t_usec, fields=IMU_FIELDS):
 def test_live_view_restarts_the_filter_when_the_board_restarts(tmp_path):
     stream = rr.RecordingStream("razor-view-test")
     stream.save(str(tmp_path / "restart.rrd"))
-    view = LiveView(stream, lambda: thesis_ekf.Online()).start()
+    view = LiveView(stream, lambda: THESIS_EKF.online()).start()
     for k in range(200):
         view.sample(_imu(5_000_000 + k * 10_000), 0)
     time.sleep(0.3)

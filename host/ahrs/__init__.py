@@ -1,20 +1,18 @@
 """Attitude and heading estimation: quaternion utilities, measurement models, filters, metrics.
 
-``FILTERS`` names each filter's module; every one offers the same entry points (``Settings``,
-``read_settings``, ``prepare_for``, ``run``, ``kernel_sums``, ``evaluate``, ``compile_seconds``,
-``updates_line`` (its counters in a line), and ``Online(settings).step`` for one sample at a time,
-an ``estimate.OnlineFilter``), with the status bits of ``estimate.STATUS``, which
-razor-ahrs, razor-tune, razor-view and razor-log --view select with ``--filter NAME``
-(``filter_named``: the MEKF unless a parameter file is the thesis EKF's).
+``FILTERS`` holds every filter (a ``host.ahrs.filter.Filter``: settings, compiled step, counters;
+its batch run, per-sample filter and tuning kernel built from them), which razor-ahrs, razor-tune,
+razor-view and razor-log --view select with ``--filter NAME`` (``filter_named``).
 """
 
 from __future__ import annotations
 
-from host.ahrs import mekf, thesis_ekf
+from host.ahrs.mekf import MEKF
 from host.ahrs.settings import read_toml
+from host.ahrs.thesis_ekf import THESIS_EKF
 
-FILTERS = {"thesis": thesis_ekf, "mekf": mekf}
-DEFAULT_FILTER = "mekf"  # below VQF on BROAD's trials and below the thesis EKF under a car's accelerations
+FILTERS = {"thesis": THESIS_EKF, "mekf": MEKF}
+DEFAULT_FILTER = "mekf"  # docs/filters.md compares the two
 
 
 def filter_named(name: str | None, params_path: str | None = None) -> str:
@@ -27,7 +25,7 @@ def filter_named(name: str | None, params_path: str | None = None) -> str:
         return name
     if params_path:
         doc = read_toml(params_path)
-        schemas = {n: module.Settings.SCHEMA for n, module in FILTERS.items()}
+        schemas = {n: f.Settings.SCHEMA for n, f in FILTERS.items()}
         by_sections = [n for n, sc in schemas.items() if all(section in sc for section in doc)]
         by_keys = [n for n in by_sections if all(not isinstance(keys, dict) or set(keys) <= set(schemas[n][section])
                                                   for section, keys in doc.items())]

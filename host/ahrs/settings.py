@@ -169,14 +169,6 @@ class ThesisSettings(FilterSettings):
         if self.latitude_rad is not None and not abs(self.latitude_rad) <= math.pi / 2:
             raise SettingsError(f"latitude must be within +-90 degrees, not {math.degrees(self.latitude_rad):g}")
 
-    def fixed_vector(self) -> np.ndarray:
-        """The fixed settings as the compiled filter reads them: gyro white density (3),
-        p0 attitude, p0 bias, declination, latitude (NaN: off), gap_s, hard iron (3, gauss)."""
-        lat = math.nan if self.latitude_rad is None else self.latitude_rad
-        return np.array([*self.gyro_white_rad_s_rt_hz, self.p0_attitude_rad, self.p0_bias_rad_s,
-                         self.declination_rad or 0.0, lat, self.gap_s, *self.mag_hard_iron_gauss],
-                        dtype=np.float64)
-
 
 # --- TOML -------------------------------------------------------------------------------------
 
@@ -367,14 +359,6 @@ class MekfSettings(FilterSettings):
         if not (math.isfinite(self.gyro_delay_s) and 0.0 <= self.gyro_delay_s <= 0.1):
             raise SettingsError(f"gyro_delay_s must be within 0 and 0.1 s, not {self.gyro_delay_s:g}")
 
-    def fixed_vector(self) -> np.ndarray:
-        """p0 attitude, p0 bias, declination, gap_s, rest_time_s, mag_recover_s, hard iron (3),
-        update_period_s, gyro_delay_s, accel_still_dev, accel_reject_rad, accel_recover_s."""
-        return np.array([self.p0_attitude_rad, self.p0_bias_rad_s, self.declination_rad or 0.0, self.gap_s,
-                         self.rest_time_s, self.mag_recover_s, *self.mag_hard_iron_gauss,
-                         self.update_period_s, self.gyro_delay_s, self.accel_still_dev,
-                         self.accel_reject_rad, self.accel_recover_s], dtype=np.float64)
-
 
 MekfSettings.SCHEMA = {
     "sensor": {"gyro_noise_deg_s_rt_hz": ("gyro_noise_rad_s_rt_hz", DEG, 1, True),
@@ -397,8 +381,3 @@ MekfSettings.SCHEMA = {
                "gap_s": ("gap_s", 1.0, 1, False), "mag_recover_s": ("mag_recover_s", 1.0, 1, False),
                "update_period_s": ("update_period_s", 1.0, 1, False)},
 }
-
-
-def read_mekf_settings(path) -> MekfSettings:
-    """MEKF settings from a TOML file (razor-tune --filter mekf writes one)."""
-    return read_settings(path, MekfSettings)

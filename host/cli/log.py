@@ -221,7 +221,7 @@ def start_view(args, base: str, emulator):
     if sink.note:
         print(f"{PROG}: {sink.note}", file=sys.stderr)
     scene.setup(sink.stream, truth=False)
-    return LiveView(sink.stream, lambda: module.Online(fs)).start()
+    return LiveView(sink.stream, lambda: module.online(fs)).start()
 
 
 def main(argv=None) -> int:

@@ -263,7 +263,7 @@ def live(args, module, settings) -> int:
         if compile_s > 0.5:
             notes.append(f"filter compiled in {compile_s:.1f} s")
         sink = _sink(args, live=True, name=f"{args.emulate or port} (live)")
-        view = LiveView(sink.stream, lambda: module.Online(settings), draw_hz=args.draw_hz)
+        view = LiveView(sink.stream, lambda: module.online(settings), draw_hz=args.draw_hz)
         stream = LiveStream(port, view, params=params, resolve=resolve)
         view.health = stream.health
         scene.setup(sink.stream, truth=False)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.signal import butter, filtfilt
 
-from host.ahrs import mekf
+from host.ahrs.mekf import MEKF
 from host.ahrs.measurement import HEADING, prepare
 from protocol.errors import RecordingError
 from protocol.recording import MAG_FIELDS, Recording
@@ -61,8 +61,8 @@ def smoothed_reference(rec: Recording, declination_rad: float = 0.0, hard_iron_g
 def smoother_reference(rec: Recording, declination_rad: float = 0.0, hard_iron_gauss=(0.0, 0.0, 0.0)) -> np.ndarray:
     """Reference attitudes (N, 4) body -> NED from the MEKF's smoother at its default settings
     (NaN before it starts)."""
-    settings = mekf.Settings(declination_rad=declination_rad, mag_hard_iron_gauss=tuple(hard_iron_gauss))
-    est = mekf.run(rec, settings, smooth=True)
+    settings = MEKF.Settings(declination_rad=declination_rad, mag_hard_iron_gauss=tuple(hard_iron_gauss))
+    est = MEKF.run(rec, settings, smooth=True)
     if not est.heading_measured:
         raise RecordingError("a smoother reference needs magnetometer samples (its heading is free without)")
     return est.q

@@ -28,7 +28,7 @@ RESTART_BACKWARDS_S = 1.0  # device time going back this far: the board restarte
 class LiveView:
     def __init__(self, stream, make_filter, *, health=None, draw_hz: float = 50.0,
                  queue_size: int = 200_000):
-        """stream: a rerun RecordingStream; make_filter(): a fresh per-sample filter (``Online``);
+        """stream: a rerun RecordingStream; make_filter(): a fresh per-sample filter (a filter's ``online()``);
         health(): the link's health (``link_health``), logged twice a second."""
         self.stream = stream
         self.make_filter = make_filter
