@@ -12,42 +12,10 @@ static void imu_enter(struct imu *imu, enum imu_state state, uint64_t now)
     imu->since = now;
 }
 
-/* A transfer's result into the counters: true when it went through. */
-static bool imu_ok(struct imu *imu, int result)
-{
-    if (result == BUS_OK) {
-        imu->failures = 0;
-        return true;
-    }
-    imu->n.i2c_errors++;
-    if (imu->failures < UINT8_MAX) {
-        imu->failures++;
-    }
-    return false;
-}
-
-/* Start a transfer for op (its result comes at a later pass); false when the bus is taken. */
-static bool imu_io(struct imu *imu, struct bus *bus, uint64_t now, enum imu_op op, const uint8_t *tx,
-                   size_t tx_len, size_t rx_len)
-{
-    if (!bus_start(bus, BUS_IMU, now, MPU9250_ADDRESS, tx, tx_len, imu->rx, rx_len)) {
-        return false;
-    }
-    imu->n.transfers++;
-    imu->op = op;
-    imu->op_at = now;
-    return true;
-}
-
+/* Start reading len bytes from reg into imu->rx, for op; false when the bus is taken. */
 static bool imu_read(struct imu *imu, struct bus *bus, uint64_t now, enum imu_op op, uint8_t reg, size_t len)
 {
-    return imu_io(imu, bus, now, op, &reg, 1, len);
-}
-
-static bool imu_write(struct imu *imu, struct bus *bus, uint64_t now, enum imu_op op, uint8_t reg, uint8_t value)
-{
-    const uint8_t tx[2] = {reg, value};
-    return imu_io(imu, bus, now, op, tx, 2, 0);
+    return i2c_dev_read(&imu->i2c, bus, now, op, reg, imu->rx, len);
 }
 
 static int16_t be16(const uint8_t *b)
@@ -110,8 +78,8 @@ static void imu_fifo_reset_step(struct imu *imu, struct bus *bus, uint64_t now)
     if (imu->step == 3) {
         imu->fifo_on_at = imu->stamps; /* it may or may not write the samples of edges from here */
     }
-    (void)imu_write(imu, bus, now, IMU_OP_FIFO_RESET, FIFO_RESET_WRITES[imu->step][0],
-                    FIFO_RESET_WRITES[imu->step][1]);
+    (void)i2c_dev_write(&imu->i2c, bus, now, IMU_OP_FIFO_RESET, FIFO_RESET_WRITES[imu->step][0],
+                        FIFO_RESET_WRITES[imu->step][1]);
 }
 
 /* A write of the reset went through (or not: start over). After the last, the stamps after
@@ -156,7 +124,7 @@ static void imu_out_of_step(struct imu *imu)
 
 void imu_init(struct imu *imu, const struct imu_settings *want, uint64_t now)
 {
-    *imu = (struct imu){0};
+    *imu = (struct imu){.i2c = I2C_DEV_INIT(BUS_IMU, MPU9250_ADDRESS)};
     imu->want = *want;
     imu_enter(imu, IMU_RESET, now);
 }
@@ -173,7 +141,7 @@ void imu_configure(struct imu *imu, const struct imu_settings *want)
 
 void imu_restore(struct imu *imu, uint64_t now)
 {
-    imu->op = IMU_OP_NONE; /* whatever was under way went with the stuck bus (it gave it up) */
+    imu->i2c.op = IMU_OP_NONE; /* whatever was under way went with the stuck bus (it gave it up) */
     imu->take = 0;
     if (imu->state == IMU_RUN || imu->state == IMU_CONFIGURE) {
         imu->restore = imu->state == IMU_RUN || imu->restore; /* (not a new configuration) */
@@ -210,7 +178,8 @@ static void imu_table_step(struct imu *imu, struct bus *bus, uint64_t now)
         imu_build_table(imu);
     }
     if (imu->step < IMU_REG_COUNT) {
-        (void)imu_write(imu, bus, now, IMU_OP_TABLE, imu->regs[imu->step].reg, imu->regs[imu->step].set);
+        const struct imu_reg *r = &imu->regs[imu->step];
+        (void)i2c_dev_write(&imu->i2c, bus, now, IMU_OP_TABLE, r->reg, r->set);
     } else {
         (void)imu_read(imu, bus, now, IMU_OP_TABLE, imu->regs[imu->step - IMU_REG_COUNT].reg, 1);
     }
@@ -343,8 +312,8 @@ static uint32_t imu_edges_by(const struct imu *imu, const struct clock *clock, u
 
 static void imu_count_done(struct imu *imu, const struct clock *clock)
 {
-    const uint32_t k1 = imu_edges_by(imu, clock, imu->k0, imu->op_at + IMU_COUNT_SEEN_US);
-    imu->last_count_at = imu->op_at;
+    const uint32_t k1 = imu_edges_by(imu, clock, imu->k0, imu->count_at + IMU_COUNT_SEEN_US);
+    imu->last_count_at = imu->count_at;
     const uint16_t count = (uint16_t)(((imu->rx[0] & 0x1Fu) << 8) | imu->rx[1]);
     const uint16_t n = count / IMU_SAMPLE_BYTES;
     if (count % IMU_SAMPLE_BYTES != 0 || n >= IMU_FIFO_SAMPLES || n < imu->unread) {
@@ -372,9 +341,8 @@ static void imu_burst_done(struct imu *imu, const struct clock *clock, struct im
 /* The transfer under way ended: its result taken where its sequence is. */
 static void imu_done(struct imu *imu, struct clock *clock, uint64_t now, int result, struct imu_batch *out)
 {
-    const enum imu_op op = imu->op;
-    imu->op = IMU_OP_NONE;
-    const bool ok = imu_ok(imu, result);
+    const enum imu_op op = (enum imu_op)imu->i2c.op;
+    const bool ok = i2c_dev_done(&imu->i2c, result);
     switch (op) {
     case IMU_OP_H_RESET: /* answered or not: the chip gets its time, then WHO_AM_I says */
         imu->unread = 0;
@@ -458,6 +426,7 @@ static void imu_run(struct imu *imu, struct bus *bus, struct clock *clock, uint6
         const uint32_t k0 = imu->stamps;
         if (imu_read(imu, bus, now, IMU_OP_COUNT, MPU9250_FIFO_COUNTH, 2)) {
             imu->k0 = k0;
+            imu->count_at = now;
         }
     }
 }
@@ -468,21 +437,21 @@ void imu_poll(struct imu *imu, struct bus *bus, struct clock *clock, struct imu_
     out->lost_before = imu->lost_pending;
     imu->lost_pending = 0;
     const uint64_t now = clock_now(clock);
-    if (imu->op != IMU_OP_NONE) {
+    if (imu->i2c.op != IMU_OP_NONE) {
         const int result = bus_result(bus, BUS_IMU, now);
         if (result == BUS_PENDING) {
             return;
         }
         imu_done(imu, clock, now, result, out);
     }
-    if (imu->failures > RAZOR_FAILURES_MAX && (imu->state == IMU_RUN || imu->state == IMU_CONFIGURE)) {
-        imu->failures = 0;
+    if (imu->i2c.failures > RAZOR_FAILURES_MAX && (imu->state == IMU_RUN || imu->state == IMU_CONFIGURE)) {
+        imu->i2c.failures = 0;
         imu->n.resets++;
         imu_enter(imu, IMU_RESET, now);
     }
     switch (imu->state) {
     case IMU_RESET:
-        (void)imu_write(imu, bus, now, IMU_OP_H_RESET, MPU9250_PWR_MGMT_1, MPU9250_H_RESET);
+        (void)i2c_dev_write(&imu->i2c, bus, now, IMU_OP_H_RESET, MPU9250_PWR_MGMT_1, MPU9250_H_RESET);
         return;
     case IMU_WAIT_RESET:
         if (now - imu->since >= MPU9250_RESET_WAIT_US) {
@@ -505,7 +474,7 @@ void imu_poll(struct imu *imu, struct bus *bus, struct clock *clock, struct imu_
 
 uint64_t imu_next_due(const struct imu *imu, const struct clock *clock)
 {
-    if (imu->op != IMU_OP_NONE) {
+    if (imu->i2c.op != IMU_OP_NONE) {
         return UINT64_MAX; /* the transfer's end (or its deadline, bus_next_due) */
     }
     switch (imu->state) {

@@ -33,6 +33,7 @@
 
 #include "bus.h"
 #include "clock.h"
+#include "i2c_dev.h"
 #include "razor_config.h"
 #include "sample.h"
 
@@ -88,10 +89,8 @@ struct imu_counters {
     uint32_t samples;             /* read from the FIFO */
     uint32_t lost;                /* sample slots lost to FIFO overflows and failed reads */
     uint32_t resets;              /* times the driver went back through reset */
-    uint32_t i2c_errors;          /* failed transfers */
     uint32_t fifo_resets;         /* after an overflow or a failed read */
     uint32_t register_mismatches; /* a register read back was not what was written */
-    uint32_t transfers;           /* I2C transfers made */
     uint32_t unstamped;           /* samples without a data-ready stamp: timed by the period */
 };
 
@@ -107,13 +106,13 @@ struct imu {
     struct imu_reg regs[IMU_REG_COUNT];
     uint8_t check_next;
     uint64_t check_at;
-    uint8_t failures; /* failed transfers in a row */
-    /* the bus's side: one transfer at a time, its result taken at a later pass */
-    enum imu_op op;   /* what the transfer under way is for */
+    /* the bus's side: one transfer at a time (i2c.op an enum imu_op), its result taken at a later
+     * pass; i2c.transfers and i2c.errors count them */
+    struct i2c_dev i2c;
     uint8_t step;     /* where the table or the FIFO reset is */
     uint8_t tries;    /* WHO_AM_I reads so far */
     bool restore;     /* configured again after a stuck bus: what the FIFO reset throws away is lost */
-    uint64_t op_at;   /* when the transfer under way started */
+    uint64_t count_at; /* when the count's transfer started */
     uint32_t k0;      /* edges when the count's transfer started */
     uint32_t fifo_on_at; /* edges when the FIFO's writes were enabled again */
     uint16_t take;    /* samples the burst under way reads (0: none wanted) */

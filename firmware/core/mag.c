@@ -13,40 +13,10 @@ static void mag_enter(struct mag *mag, enum mag_state state, uint64_t now)
     mag->step = 0;
 }
 
-static bool mag_ok(struct mag *mag, int result)
-{
-    if (result == BUS_OK) {
-        mag->failures = 0;
-        return true;
-    }
-    mag->n.i2c_errors++;
-    if (mag->failures < UINT8_MAX) {
-        mag->failures++;
-    }
-    return false;
-}
-
-/* Start a transfer for op (its result at a later pass); false when the bus is taken. */
-static bool mag_io(struct mag *mag, struct bus *bus, uint64_t now, enum mag_op op, const uint8_t *tx,
-                   size_t tx_len, size_t rx_len)
-{
-    if (!bus_start(bus, BUS_MAG, now, AK8963_ADDRESS, tx, tx_len, mag->rx, rx_len)) {
-        return false;
-    }
-    mag->n.transfers++;
-    mag->op = op;
-    return true;
-}
-
+/* Start reading len bytes from reg into mag->rx, for op; false when the bus is taken. */
 static bool mag_read(struct mag *mag, struct bus *bus, uint64_t now, enum mag_op op, uint8_t reg, size_t len)
 {
-    return mag_io(mag, bus, now, op, &reg, 1, len);
-}
-
-static bool mag_write(struct mag *mag, struct bus *bus, uint64_t now, enum mag_op op, uint8_t reg, uint8_t value)
-{
-    const uint8_t tx[2] = {reg, value};
-    return mag_io(mag, bus, now, op, tx, 2, 0);
+    return i2c_dev_read(&mag->i2c, bus, now, op, reg, mag->rx, len);
 }
 
 static uint8_t mag_cntl1(const struct mag_settings *s)
@@ -62,7 +32,7 @@ static int16_t le16(const uint8_t *b)
 
 void mag_init(struct mag *mag, const struct mag_settings *want, uint64_t now)
 {
-    *mag = (struct mag){0};
+    *mag = (struct mag){.i2c = I2C_DEV_INIT(BUS_MAG, AK8963_ADDRESS)};
     mag->want = *want;
     mag_enter(mag, MAG_PROBE, now);
 }
@@ -75,8 +45,8 @@ void mag_configure(struct mag *mag, const struct mag_settings *want)
 void mag_restart(struct mag *mag, uint64_t now)
 {
     mag->n.resets++;
-    if (mag->op != MAG_OP_NONE) {
-        mag->op = MAG_OP_STALE; /* its result is taken (the bus is shared) and thrown away */
+    if (mag->i2c.op != MAG_OP_NONE) {
+        mag->i2c.op = MAG_OP_STALE; /* its result is taken (the bus is shared) and thrown away */
     }
     mag->tries = 0;
     mag_enter(mag, MAG_PROBE, now);
@@ -125,9 +95,8 @@ static void mag_scales(struct mag *mag)
 /* The transfer under way ended; true when it brought a new reading. */
 static bool mag_done(struct mag *mag, uint64_t now, int result)
 {
-    const enum mag_op op = mag->op;
-    mag->op = MAG_OP_NONE;
-    const bool ok = mag_ok(mag, result);
+    const enum mag_op op = (enum mag_op)mag->i2c.op;
+    const bool ok = i2c_dev_done(&mag->i2c, result);
     switch (op) {
     case MAG_OP_WIA:
         if (!ok) {
@@ -213,7 +182,7 @@ static bool mag_done(struct mag *mag, uint64_t now, int result)
 static void mag_run(struct mag *mag, struct bus *bus, uint64_t now)
 {
     if (mag_cntl1(&mag->want) != mag_cntl1(&mag->applied)) {
-        (void)mag_write(mag, bus, now, MAG_OP_POWER_DOWN, AK8963_CNTL1, AK8963_MODE_POWER_DOWN);
+        (void)i2c_dev_write(&mag->i2c, bus, now, MAG_OP_POWER_DOWN, AK8963_CNTL1, AK8963_MODE_POWER_DOWN);
         return;
     }
     if (mag->st1 & AK8963_ST1_DRDY) {
@@ -234,7 +203,7 @@ static void mag_run(struct mag *mag, struct bus *bus, uint64_t now)
 bool mag_poll(struct mag *mag, struct bus *bus, uint64_t now, bool start)
 {
     bool fresh = false;
-    if (mag->op != MAG_OP_NONE) {
+    if (mag->i2c.op != MAG_OP_NONE) {
         const int result = bus_result(bus, BUS_MAG, now);
         if (result == BUS_PENDING) {
             return false;
@@ -244,27 +213,27 @@ bool mag_poll(struct mag *mag, struct bus *bus, uint64_t now, bool start)
     if (!start) {
         return fresh;
     }
-    if (mag->failures > RAZOR_FAILURES_MAX && mag->state != MAG_ABSENT) {
-        mag->failures = 0;
+    if (mag->i2c.failures > RAZOR_FAILURES_MAX && mag->state != MAG_ABSENT) {
+        mag->i2c.failures = 0;
         mag_restart(mag, now);
     }
     switch (mag->state) {
     case MAG_PROBE:
         if (mag->step == 1) {
-            (void)mag_write(mag, bus, now, MAG_OP_SRST, AK8963_CNTL2, AK8963_CNTL2_SRST);
+            (void)i2c_dev_write(&mag->i2c, bus, now, MAG_OP_SRST, AK8963_CNTL2, AK8963_CNTL2_SRST);
         } else {
             (void)mag_read(mag, bus, now, MAG_OP_WIA, AK8963_WIA, 1);
         }
         return fresh;
     case MAG_RESET_WAIT:
         if (now - mag->since >= AK8963_RESET_WAIT_US) {
-            (void)mag_write(mag, bus, now, MAG_OP_FUSE, AK8963_CNTL1, AK8963_MODE_FUSE_ROM);
+            (void)i2c_dev_write(&mag->i2c, bus, now, MAG_OP_FUSE, AK8963_CNTL1, AK8963_MODE_FUSE_ROM);
         }
         return fresh;
     case MAG_FUSE_WAIT:
         if (now - mag->since >= AK8963_MODE_WAIT_US) {
             if (mag->step == 1) {
-                (void)mag_write(mag, bus, now, MAG_OP_FUSE_OFF, AK8963_CNTL1, AK8963_MODE_POWER_DOWN);
+                (void)i2c_dev_write(&mag->i2c, bus, now, MAG_OP_FUSE_OFF, AK8963_CNTL1, AK8963_MODE_POWER_DOWN);
             } else {
                 (void)mag_read(mag, bus, now, MAG_OP_ASA, AK8963_ASAX, 3);
             }
@@ -275,7 +244,7 @@ bool mag_poll(struct mag *mag, struct bus *bus, uint64_t now, bool start)
             if (mag->step == 1) {
                 (void)mag_read(mag, bus, now, MAG_OP_MODE_BACK, AK8963_CNTL1, 1);
             } else {
-                (void)mag_write(mag, bus, now, MAG_OP_MODE, AK8963_CNTL1, mag_cntl1(&mag->want));
+                (void)i2c_dev_write(&mag->i2c, bus, now, MAG_OP_MODE, AK8963_CNTL1, mag_cntl1(&mag->want));
             }
         }
         return fresh;
@@ -294,7 +263,7 @@ bool mag_poll(struct mag *mag, struct bus *bus, uint64_t now, bool start)
 
 uint64_t mag_next_due(const struct mag *mag)
 {
-    if (mag->op != MAG_OP_NONE) {
+    if (mag->i2c.op != MAG_OP_NONE) {
         return UINT64_MAX; /* the transfer's end (or its deadline, bus_next_due) */
     }
     switch (mag->state) {

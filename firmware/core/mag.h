@@ -16,6 +16,7 @@
 #include <stdint.h>
 
 #include "bus.h"
+#include "i2c_dev.h"
 #include "imu.h"
 
 enum mag_state {
@@ -54,13 +55,12 @@ struct mag_counters {
     uint32_t overflows;           /* ST2 HOFL: readings refused */
     uint32_t overruns;            /* ST1 DOR: readings the chip overwrote unread */
     uint32_t resets;
-    uint32_t i2c_errors;
     uint32_t register_mismatches;
-    uint32_t transfers;
 };
 
 struct mag {
     enum mag_state state;
+    struct i2c_dev i2c; /* the transfer under way (i2c.op an enum mag_op) and the transfers counted */
     uint64_t since;
     enum imu_absence absence;
     uint8_t wia;
@@ -73,8 +73,6 @@ struct mag {
     uint64_t expected;  /* when the next measurement should be ready */
     uint64_t last_look; /* when ST1 was last read */
     uint64_t check_at;
-    uint8_t failures;
-    enum mag_op op;   /* the transfer under way */
     uint8_t tries;    /* WIA reads so far */
     uint8_t step;     /* within a state: PROBE WIA then SRST, FUSE_WAIT ASA then power-down,
                          POWER_DOWN_WAIT the mode then its read-back */

@@ -78,7 +78,7 @@ static bool send_sys_status(struct razor *r)
     mavlink_msg_sys_status_pack_status(
         RAZOR_SYSTEM_ID, RAZOR_COMPONENT_ID, &st_, &msg_, SENSORS, SENSORS, health, r->load_permille, UINT16_MAX, -1,
         -1, 0, (uint16_t)r->link.n.rx_errors, (uint16_t)r->n.dropped_overflow,
-        (uint16_t)r->n.skipped_sensor, (uint16_t)(r->imu.n.i2c_errors + r->mag.n.i2c_errors),
+        (uint16_t)r->n.skipped_sensor, (uint16_t)(r->imu.i2c.errors + r->mag.i2c.errors),
         (uint16_t)(r->imu.n.resets + r->mag.n.resets), 0, 0, 0);
     return CTRL_END(r, MAVLINK_MSG_ID_SYS_STATUS_LEN);
 }
@@ -554,7 +554,7 @@ static void keep_alive(struct razor *r, uint32_t transfers)
         r->kept->time = r->clock.time;
         r->kept->time32 = r->clock.last;
     }
-    const bool progress = r->imu.n.transfers + r->mag.n.transfers != transfers || imu_next_due(&r->imu, &r->clock) > now;
+    const bool progress = r->imu.i2c.transfers + r->mag.i2c.transfers != transfers || imu_next_due(&r->imu, &r->clock) > now;
     if (progress && now - r->watchdog_fed >= RAZOR_WATCHDOG_FEED_US) {
         hal_watchdog_feed();
         r->watchdog_fed = now;
@@ -986,7 +986,7 @@ static void transmit(struct razor *r)
 /* What a pass does that takes the CPU or the bus: transfers, bytes in, frames out. */
 static uint32_t work_done(const struct razor *r)
 {
-    return r->imu.n.transfers + r->mag.n.transfers + r->link.n.rx_bytes + r->link.n.frames_sent +
+    return r->imu.i2c.transfers + r->mag.i2c.transfers + r->link.n.rx_bytes + r->link.n.frames_sent +
            r->link.n.usb_packets;
 }
 
@@ -994,7 +994,7 @@ void razor_poll(struct razor *r)
 {
     const uint64_t now = clock_now(&r->clock);
     const uint32_t work = work_done(r);
-    const uint32_t transfers = r->imu.n.transfers + r->mag.n.transfers;
+    const uint32_t transfers = r->imu.i2c.transfers + r->mag.i2c.transfers;
     const uint32_t samples_before = r->imu.n.samples;
     link_begin_pass(&r->link);
     receive(r, now);
@@ -1099,10 +1099,10 @@ void razor_init(struct razor *r, const struct razor_boot *boot)
     X(samples_pending, r->ring.count)                                                           \
     X(imu_lost, r->imu.n.lost)                                                                  \
     X(imu_resets, r->imu.n.resets)                                                              \
-    X(imu_i2c_errors, r->imu.n.i2c_errors)                                                      \
+    X(imu_i2c_errors, r->imu.i2c.errors)                                                        \
     X(imu_fifo_resets, r->imu.n.fifo_resets)                                                    \
     X(imu_unstamped, r->imu.n.unstamped)                                                        \
-    X(imu_transfers, r->imu.n.transfers)                                                        \
+    X(imu_transfers, r->imu.i2c.transfers)                                                      \
     X(load_permille, r->load_permille)                                                          \
     X(pass_us_max, r->pass_us_max)                                                              \
     X(imu_register_mismatches, r->imu.n.register_mismatches)                                    \
@@ -1117,7 +1117,7 @@ void razor_init(struct razor *r, const struct razor_boot *boot)
     X(mag_overflows, r->mag.n.overflows)                                                        \
     X(mag_overruns, r->mag.n.overruns)                                                          \
     X(mag_resets, r->mag.n.resets)                                                              \
-    X(mag_i2c_errors, r->mag.n.i2c_errors)                                                      \
+    X(mag_i2c_errors, r->mag.i2c.errors)                                                        \
     X(mag_register_mismatches, r->mag.n.register_mismatches)                                    \
     X(rx_bytes, r->link.n.rx_bytes)                                                             \
     X(rx_messages, r->link.n.rx_messages)                                                       \
