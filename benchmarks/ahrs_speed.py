@@ -5,8 +5,7 @@ first-call compile time, cold and from the on-disk cache, in fresh processes.
 
     python benchmarks/ahrs_speed.py [--sets 200] [--repeat 21]
 
-Goals (issue 6): one filter over 50,000 samples in <= 25 ms (>= 2 M samples/s) and >= 100x the
-`ahrs` EKF; the kernel >= 5 M filter-samples/s on 2 cores.
+The figures and their goals: docs/benchmarks.md.
 """
 
 import os

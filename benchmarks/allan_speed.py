@@ -4,7 +4,7 @@ same data and taus, in the same run; and the peak memory of ours.
 
     python benchmarks/allan_speed.py [--hours 7] [--taus 100] [--repeat 3]
 
-Goals (issue 5): <= 2 s for the six channels, >= 3x faster than allantools, < 1 GB peak memory.
+The figures and their goals: docs/benchmarks.md.
 """
 
 import argparse

@@ -7,8 +7,7 @@ For each sign, `razor-log --emulate stationary --rate 1000 --chip-ppm +-PPM --mi
 and tlog: the samples lost (by cause) and the firmware's FIFO resets (the emulator's counters,
 as `razor-emu --stats` names them), the recording's sample period against the chip's own (a
 least-squares line through the samples' time_usec), and how far the time stamps lie from that
-line (p99 and largest). Figures must hold: nothing lost, no FIFO reset, the period to 0.5 us, the
-time stamps within 20 us (p99) of the line.
+line (p99 and largest). The figures and their goals: docs/benchmarks.md.
 """
 
 import argparse

@@ -4,7 +4,7 @@ StreamDecoder on pyserial reads, and pymavlink's mavutil.recv_match.
 
     python benchmarks/emulator_throughput.py [--seconds 10] [--rate 1000] [--repeat 3]
 
-Goal (issue 3): at least 20,000 HIGHRES_IMU messages/s with a host reading.
+The figures and their goal: docs/benchmarks.md.
 """
 
 import argparse

@@ -6,11 +6,10 @@ hardware model.
     python benchmarks/faults_hour.py [--hours 1] [--faults i2c_stuck=600s/5ms,hang=1800s,chip_reset=1000s,brownout=1300s]
                                      [--speed max] [--json FILE]
 
-Goal (issue 29): the recording ends complete; every stuck bus recovered within 10 ms; every hang
-reset by the watchdog with the stream back
-within 1 s (device time from the last sample before the hang to the first after the reset);
-received + lost exactly the recording's length, every loss with its cause; a few hundred samples
-lost in all at most.
+Checks that the recording ends complete, received + lost exactly its length with every loss's
+cause, and measures how long each stuck bus took to free and how long the stream was gone after
+each hang (device time, last sample before to first after). The figures and their goals:
+docs/benchmarks.md.
 """
 
 import argparse

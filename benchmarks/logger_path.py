@@ -4,14 +4,14 @@ ways in the same run:
 - per read, as razor-log runs it: ``StreamDecoder.feed_frames`` (the compiled scanner) hands each
   4 KiB read's frames over as arrays, ``Accounting.add_samples`` takes the run of samples (its
   compiled loop for the plain ones), the new ones go to the tlog in one write;
-- per message, as it ran before: ``StreamDecoder.feed_iter`` makes a pymavlink message of each
-  frame, ``Accounting.add`` takes each sample, each is written as its own record.
+- per message: ``StreamDecoder.feed_iter`` makes a pymavlink message of each frame,
+  ``Accounting.add`` takes each sample, each is written as its own record.
 
 Both must write the same tlog byte for byte and leave the same accounting.
 
     python benchmarks/logger_path.py [--hours 1] [--repeat 3]
 
-Goal (issue 34): the logger's decode and write path keeps up with 150,000 samples/s or more.
+The figures and their goal: docs/benchmarks.md.
 """
 
 import argparse

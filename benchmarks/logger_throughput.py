@@ -8,7 +8,7 @@ core of MAVProxy-style ground-station logging) on the same emulated board, in th
 2. CPU at 100 Hz real time: razor-emu --speed 1; each logger for --cpu-seconds; the logger
    process's own user + system CPU time over its wall time (os.wait4).
 
-Goals (issue 4): >= 20,000 messages/s with zero loss; < 5 % of one core at 100 Hz.
+The figures and their goals: docs/benchmarks.md.
 """
 
 import argparse

@@ -5,11 +5,9 @@ thesis EKF in the same run: one filter over a trial, the parallel kernel, and a 
     python benchmarks/mekf_speed.py [--broad ../shared/datasets/broad] [--repeat 21] [--seeds 3]
                                     [--against REV]
 
---against REV: the MEKF of an earlier git revision (its host/ahrs/mekf.py), loaded beside today's
-and run interleaved with it over the same trial: the before-and-after of a change, in one run.
-
-Goals (issue 10): one filter >= 1 M samples/s; the population-50, 20-generation tuning over five
-BROAD trials in under a minute on this machine (2 cores). Compile time is reported apart.
+--against REV: the MEKF of an earlier git revision (its host/ahrs/mekf.py), loaded beside the
+working tree's and run interleaved with it over the same trial: the before-and-after of a change,
+in one run. Compile time is reported apart. The figures and their goals: docs/benchmarks.md.
 """
 
 import os

@@ -3,8 +3,8 @@ peak memory (the child process's maximum resident set) and its wall time, each o
 
     python benchmarks/noise_memory.py [--hours 7] [--repeat 3]
 
-The log is the README's main job, razor-log --emulate stationary --hours 7 --speed max (about
-40 s). Goal (issue 20): under 1 GB for 7 hours.
+The log is the README's main job, razor-log --emulate stationary --hours 7 --speed max. The
+figures and their goal: docs/benchmarks.md.
 """
 
 import argparse

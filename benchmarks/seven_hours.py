@@ -3,8 +3,8 @@ the same seven hours simulated straight to a tlog with no link at all (razor-sim
 
     python benchmarks/seven_hours.py [--hours 7] [--repeat 1]
 
-Goal (issue 15): razor-log --emulate stationary --hours 7 --speed max in under 60 s, the C
-firmware in the loop, nothing lost.
+The logger's run is razor-log --emulate stationary --hours 7 --speed max, the C firmware in the
+loop; it must lose nothing. The figures and their goal: docs/benchmarks.md.
 """
 
 import argparse

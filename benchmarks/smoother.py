@@ -9,7 +9,7 @@ over the trials, the undisturbed and the disturbed ones. Speed: samples per seco
 (compile excluded), the median over trials and repeats, the estimators interleaved so that they
 share the machine's load alike.
 
-Goals (issue 19): the smoother's mean total error below offlineVQF's; at least 1 M samples/s.
+The figures: docs/filters.md; the goals: docs/benchmarks.md.
 """
 
 import os

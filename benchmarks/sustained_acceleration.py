@@ -9,8 +9,7 @@ and a turn-on bias per seed); every estimator at its defaults, given the simulat
 declination and the magnetometer's hard iron (VQF: the field with the hard iron taken off, its
 heading turned by the declination), and the MEKF once more with its rejection of sustained
 accelerations switched off (``accel_reject_rad`` 2: a chord no two directions exceed); the total
-error angle's RMSE after the first 30 s (degrees). The MEKF's rejection defaults were set looking
-at seeds 1-3 of `vehicle`; seeds 4-6 are new noise and turn-on biases it never saw.
+error angle's RMSE after the first 30 s (degrees). The figures: docs/filters.md.
 """
 
 import os

@@ -4,7 +4,7 @@ streaming decoder's throughput.
 
     python benchmarks/tlog_load.py [--hours 7] [--repeat 3] [--out DIR]
 
-Goals (issue 2): bulk load <= 3 s, >= 30x pymavlink; streaming decode >= 50,000 messages/s.
+The figures and their goals: docs/benchmarks.md.
 """
 
 import argparse

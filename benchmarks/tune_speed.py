@@ -5,8 +5,7 @@ timed over one generation and scaled to the run's 1,000 evaluations.
 
     python benchmarks/tune_speed.py [--repeat 3]
 
-Goal (issue 7): <= 10 s of wall time on this 2-core machine. The thesis reports 90.41 min in MATLAB
-R2018a on a dual-core 2.4 GHz laptop for the same size of run.
+The figures, their goal and the thesis's own time for the same size of run: docs/benchmarks.md.
 """
 
 import os

@@ -12,8 +12,7 @@ redrawn at most 50 times a second) or the per-sample alternative on the link's t
 from a sample's arrival (the link's callback) to the return of the logging call; CPU is this
 process's (link, filter, rerun's threads; the emulator runs in its own process).
 
-Goals (issue 8): at 100 Hz, p99 latency under 20 ms; at 1 kHz the filter on every sample using
-under half of one core; a 10-minute recording in the viewer within a few seconds.
+The figures and their goals: docs/benchmarks.md.
 """
 
 import os
