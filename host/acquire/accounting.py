@@ -1,55 +1,17 @@
 """Sample accounting: every lost sample counted with its cause, from what the host can see.
 
-Pure computation, fed one sample at a time (device time, host time, and the link counters at that
-moment), or a read's worth at once (``add_samples``: a compiled loop takes the samples that are
-each the next one, and every other sample goes through ``add``). The MPU-9250 samples on its own oscillator, up to about 1 % off the MCU crystal that
-device time counts, so the sample period is measured, not taken from the nominal rate: a ratio of
-device time to sample periods over consecutive samples (and short gaps whose count is not in
-doubt), forgetting with a time constant of PERIOD_WINDOW periods so that it follows the chip's
-drift; it starts from the nominal period. A gap of k measured periods in device time between two
-received samples is k - 1 lost samples, attributed in this order:
-
-- ``disconnected``: the port was gone (or the logger was not running) between the two;
-- ``crc`` / ``sequence_gap``: frames missing by MAVLink sequence number between the two (the
-  transport lost them): ``crc`` when the decoder saw CRC failures meanwhile, else ``sequence_gap``;
-- ``device_overflow``: the rest, gaps in device time without missing frames: the board dropped
-  them from its transmit buffer (the firmware sequences frames at send time and says so by
-  STATUSTEXT);
-- ``device_sensor``: of those device-side gaps, the samples the board's own count says its sensor
-  never delivered (a failed I2C read, a FIFO overflow): SYS_STATUS ``errors_count2``, which the
-  firmware sends each second, moves them from ``device_overflow``.
-
-- ``watchdog_reset`` / ``brownout`` / ``device_reboot``: the board reset in between (its
-  watchdog, its supply, or a reboot or its reset pin) and said so (``protocol.resets``): the gap
-  runs from the last sample before to where the run before the reset ended (the board keeps its
-  clock across a reset in RAM that survives it, to within a sample period of the reset) and on,
-  on the new clock, to the first sample after; it is counted whole, in sample periods, as any
-  other (the time the MCU spent in reset itself, milliseconds, is not seen). A reset the board
-  cannot date (a power-on) or that it did not report is noticed by its clock going back more
-  than 10 s, and the recording carries on from it without a count (``device_reboot``, samples
-  None). A board whose HEARTBEAT count of samples emitted went back restarted too
-  (``board_restarted``): the next sample that goes back in time, by any amount, is its new run's
-  first.
-- ``stream_stopped``: the board's stream was turned off by someone else (its HEARTBEAT said it was
-  not streaming, ``stream_off``) until the logger asked for it again: samples the board never
-  emitted, lost to the recording all the same (``settle`` does not expect them in the board's
-  count).
-
-The firmware's HEARTBEAT ``custom_mode`` counts samples emitted since boot; ``settle`` uses it at
-the end of a run to make the total exact (the samples lost after the last one received leave no gap
-to see). A 32-bit device clock (naive firmware) is unwrapped on the fly.
-
-A recording of ``duration_usec`` is device time: it holds the samples, received or lost, whose
-device time lies in [first, first + duration), the first's included, and a sample due in the last
-END_MARGIN of a period before the end counted past it (so that a few us of jitter never decide
-whether the one due at the end itself is in): ``ceil(duration / period - END_MARGIN)`` of them, by
-the chip's period, not the nominal rate. A gap counts whole periods: where the chip's sampling
-started again in a new phase (reconfigured, or a new emulated board after a resume), the
-recording's device time goes on in it, as across a reboot. A change of the board's rate
-(``set_rate``: its IMU_ODR_HZ, by anyone) starts a rate segment: the samples so far stay counted in
-the periods they were at, those to come are counted in the new one (measured again from it), so
-the recording's length is the sum over its segments. The samples the board emits past that end (while the
-stream stops) are neither recorded nor lost: ``after_end`` counts them.
+Pure computation, fed one sample at a time (device time, host time and the link counters then) or a
+read's worth at once (``add_samples``). The MPU-9250 samples on its own oscillator, so the sample
+period is measured from the samples (from the nominal one, forgetting over PERIOD_WINDOW periods),
+and a gap of k measured periods in device time is k - 1 lost samples, given the first cause that
+holds: ``disconnected``; ``crc`` / ``sequence_gap`` (frames missing by sequence number);
+``device_overflow`` (none missing: the board's buffer), less the ``device_sensor`` samples the
+board's own count (SYS_STATUS ``errors_count2``) says its sensor never delivered. A reset the board
+reports (``protocol.resets``) is ``watchdog_reset`` / ``brownout`` / ``device_reboot``, a stream
+someone else turned off ``stream_stopped``. ``settle`` makes the total exact at the end from the
+HEARTBEAT count of samples emitted. A recording of ``duration_usec`` holds
+``ceil(duration / period - END_MARGIN)`` samples, summed over its rate segments (``set_rate``).
+Every rule in full: docs/logging.md.
 """
 
 from __future__ import annotations

@@ -1,33 +1,14 @@
 """Crash-safe acquisition to tlog + manifest.
 
 The reader thread (Link) hands every device message to the logger, which writes it to the tlog at
-once (the writer flushes at least every second and fsyncs on a period), counts samples and their
-losses (``Accounting``) and drops duplicates; the calling thread runs the session (handshake,
+once (flushed at least every second, fsynced on a period), counts samples and their losses
+(``Accounting``) and drops duplicates; the calling thread runs the session (handshake,
 configuration, stream start and stop), rewrites the manifest atomically every few seconds, and
-decides when to stop: the requested duration of device time is logged, a signal, or a write
-error. The manifest is written before the tlog is created, so a recording always has one.
-
-The requested duration is the duration logged, in device time: the samples, received or lost, whose
-device time lies within the duration from the first's (``Accounting``: the one due at the end itself
-is past it), on any board at any speed; the chip samples on its own oscillator, so they number
-duration / its measured period (``clock.sample_rate_hz``), not duration x the nominal rate
-(``rate_hz``). What the board sends past that end while its stream stops is discarded, neither
-written nor lost (``after_end_discarded``).
-An emulated board at a speed other than 1 has a clock not comparable with the host's: the
-manifest's ``clock`` has no device clock rate or TIMESYNC for it (the sample rate, in device time,
-stands), and a ``note`` says why.
-
-A full disk (or a file size limit) stops the run at the first write that fails: the tlog is cut to
-its last whole record, the samples received but not written are counted (``not_written``), and
-the final manifest, which says so in ``stop_reason``, goes into the space a reserve file set
-aside at the start (``.NAME.json.reserve``, removed at the end): its counts are what the tlog
-holds. Where a file size limit leaves less room than the manifest needs, it is written abridged
-(no gap list, no emulator counters); where even that cannot be written, the previous manifest
-stays as it was and ``manifest_error`` says why. After a crash (``kill -9``) the tlog is readable
-up to its last flushed record and ``resume=True`` continues the same recording: the truncated
-tail is cut, the accounting is carried on from the manifest and the tlog (or rebuilt from the tlog
-alone), and the time the logger was down is a gap; a recording killed before its tlog was created
-starts it.
+stops at the requested duration of device time, a signal or a write error. The manifest is
+written before the tlog is created, so a recording always has one; a failed write (a full disk)
+stops the run with a final manifest in space set aside at the start; ``resume=True`` carries a
+recording on after a crash. The duration, the emulated clock, full disks and resuming in full:
+docs/logging.md.
 """
 
 from __future__ import annotations
