@@ -14,8 +14,7 @@ supports such a term (``gm_left_out``) when it is at least GM_MIN_SPAN times its
 T lies within the Allan curve's cluster times, the curve has a floor before the term's peak, and
 the fit determines sigma and T. The thesis's method (1/e point of the autocorrelation of the raw
 samples) is kept for comparison: at 100 Hz the raw autocorrelation is dominated by white noise, so
-it collapses at lag one and reports the white noise's variance as the "bias" sigma (the thesis's
-0.45 deg/s).
+it collapses at lag one and reports the white noise's variance as the "bias" sigma (docs/noise.md).
 """
 
 from __future__ import annotations

@@ -150,7 +150,7 @@ def rest_accel_floor(sigma_m_s2: float, rate_hz: float, rest_time_s: float) -> f
     its low-passed value exceeds the threshold, and that squared deviation over sigma^2 is
     chi-square with 3 degrees of freedom; n = rest_time_s * rate_hz samples in a row must pass, so
     each must with probability 0.5^(1/n). Below this a resting board is more often declared moving
-    than at rest (on BROAD's trials, half the nominal 3 % of g: the detector never fired)."""
+    than at rest."""
     n = max(1.0, rest_time_s * rate_hz)
     per_sample = -math.expm1(math.log(0.5) / n)  # 1 - 0.5^(1/n), exact for small values
     return sigma_m_s2 * math.sqrt(float(chi2.isf(per_sample, 3))) / STANDARD_GRAVITY
