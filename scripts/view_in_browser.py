@@ -16,7 +16,7 @@ NIS), and the 3D view changed between them (the board moves). The last screensho
 
 One summary line; exit 0 when the viewer drew while playing, 1 when it did not (the console's
 warnings and errors follow on stderr), 2 when it could not be tried (no chromium, the ports in
-use, razor-view did not start). About 40 s on two cores, most of it SwiftShader.
+use, razor-view did not start).
 
 razor-view serves on fixed ports (9090 the viewer, 9876 the data: rerun's defaults), so one such
 run at a time on a machine.
