@@ -6,24 +6,11 @@
  * of the table is read back every 100 ms; a mismatch (the chip was reset by a brown-out) or more
  * than RAZOR_FAILURES_MAX failed transfers in a row sends the driver back through reset.
  *
- * Why the FIFO: the chip queues up to 36 samples (512 bytes, 14 per sample), so a main loop held
- * up by USB or by a burst of parameter messages skips nothing even at 1 kHz, which polling the
- * data registers could not promise.
- *
- * Times come from the chip's data-ready interrupt: INT pulses as each sample is written, and the
- * board's handler calls imu_data_ready, which records micros() in a ring (IMU_STAMPS). The FIFO
- * is read as PX4's InvenSense drivers read it: FIFO_COUNTH/L alone, then exactly the whole samples
- * it counted in one burst from FIFO_R_W, so a sample the chip writes during a read stays in the
- * FIFO for the next one. The samples a count finds are matched to the newest stamps taken before
- * it: as many new samples as new stamps, give or take those that came during the count's own
- * transfer; a sample with no stamp (the INT line not seen) is timed one period after the one
- * before, and counted. The FIFO is read when a stamp says a sample is there (at 1 kHz two at a
- * time), and every few periods without one, in case the INT line is dead.
- *
- * The FIFO is reset as the drivers of PX4 and ArduPilot do it: the FIFO_EN register cleared (the
- * chip stops writing it), USER_CTRL FIFO_RST, then the writes enabled again; every write checked
- * and the reset tried again until it went through. What a reset loses is counted from the stamps:
- * every sample the chip wrote that was not read.
+ * The FIFO lets a loop held up by USB skip no sample. It is read as PX4's InvenSense drivers read
+ * it: FIFO_COUNTH/L alone, then exactly the whole samples counted, in one burst. Each sample is
+ * timed by the data-ready stamp (imu_data_ready) matched to it, or one period after the one before
+ * when it has none (counted). What a FIFO reset throws away is counted from the stamps. The whole
+ * of it: docs/firmware.md, "The sensor drivers".
  */
 #ifndef RAZOR_IMU_H
 #define RAZOR_IMU_H
