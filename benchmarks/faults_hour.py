@@ -6,9 +6,9 @@ hardware model.
     python benchmarks/faults_hour.py [--hours 1] [--faults i2c_stuck=600s/5ms,hang=1800s,chip_reset=1000s,brownout=1300s]
                                      [--speed max] [--json FILE]
 
-Checks that the recording ends complete, received + lost exactly its length with every loss's
-cause, and measures how long each stuck bus took to free and how long the stream was gone after
-each hang (device time, last sample before to first after). The figures and their goals:
+Prints whether the recording ended complete, received + lost against its length with the losses
+by cause, how long the longest stuck bus took to free and how long the stream was gone after each
+hang (device time, last sample before to first after). The figures and their goals:
 docs/benchmarks.md.
 """
 
