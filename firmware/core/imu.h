@@ -6,24 +6,11 @@
  * of the table is read back every 100 ms; a mismatch (the chip was reset by a brown-out) or more
  * than RAZOR_FAILURES_MAX failed transfers in a row sends the driver back through reset.
  *
- * Why the FIFO: the chip queues up to 36 samples (512 bytes, 14 per sample), so a main loop held
- * up by USB or by a burst of parameter messages skips nothing even at 1 kHz, which polling the
- * data registers could not promise.
- *
- * Times come from the chip's data-ready interrupt: INT pulses as each sample is written, and the
- * board's handler calls imu_data_ready, which records micros() in a ring (IMU_STAMPS). The FIFO
- * is read as PX4's InvenSense drivers read it: FIFO_COUNTH/L alone, then exactly the whole samples
- * it counted in one burst from FIFO_R_W, so a sample the chip writes during a read stays in the
- * FIFO for the next one. The samples a count finds are matched to the newest stamps taken before
- * it: as many new samples as new stamps, give or take those that came during the count's own
- * transfer; a sample with no stamp (the INT line not seen) is timed one period after the one
- * before, and counted. The FIFO is read when a stamp says a sample is there (at 1 kHz two at a
- * time), and every few periods without one, in case the INT line is dead.
- *
- * The FIFO is reset as the drivers of PX4 and ArduPilot do it: the FIFO_EN register cleared (the
- * chip stops writing it), USER_CTRL FIFO_RST, then the writes enabled again; every write checked
- * and the reset tried again until it went through. What a reset loses is counted from the stamps:
- * every sample the chip wrote that was not read.
+ * The FIFO lets a loop held up by USB skip no sample. It is read as PX4's InvenSense drivers read
+ * it: FIFO_COUNTH/L alone, then exactly the whole samples counted, in one burst. Each sample is
+ * timed by the data-ready stamp (imu_data_ready) matched to it, or one period after the one before
+ * when it has none (counted). What a FIFO reset throws away is counted from the stamps. The whole
+ * of it: docs/firmware.md, "The sensor drivers".
  */
 #ifndef RAZOR_IMU_H
 #define RAZOR_IMU_H
@@ -33,6 +20,7 @@
 
 #include "bus.h"
 #include "clock.h"
+#include "i2c_dev.h"
 #include "razor_config.h"
 #include "sample.h"
 
@@ -88,10 +76,8 @@ struct imu_counters {
     uint32_t samples;             /* read from the FIFO */
     uint32_t lost;                /* sample slots lost to FIFO overflows and failed reads */
     uint32_t resets;              /* times the driver went back through reset */
-    uint32_t i2c_errors;          /* failed transfers */
     uint32_t fifo_resets;         /* after an overflow or a failed read */
     uint32_t register_mismatches; /* a register read back was not what was written */
-    uint32_t transfers;           /* I2C transfers made */
     uint32_t unstamped;           /* samples without a data-ready stamp: timed by the period */
 };
 
@@ -107,13 +93,13 @@ struct imu {
     struct imu_reg regs[IMU_REG_COUNT];
     uint8_t check_next;
     uint64_t check_at;
-    uint8_t failures; /* failed transfers in a row */
-    /* the bus's side: one transfer at a time, its result taken at a later pass */
-    enum imu_op op;   /* what the transfer under way is for */
+    /* the bus's side: one transfer at a time (i2c.op an enum imu_op), its result taken at a later
+     * pass; i2c.transfers and i2c.errors count them */
+    struct i2c_dev i2c;
     uint8_t step;     /* where the table or the FIFO reset is */
     uint8_t tries;    /* WHO_AM_I reads so far */
     bool restore;     /* configured again after a stuck bus: what the FIFO reset throws away is lost */
-    uint64_t op_at;   /* when the transfer under way started */
+    uint64_t count_at; /* when the count's transfer started */
     uint32_t k0;      /* edges when the count's transfer started */
     uint32_t fifo_on_at; /* edges when the FIFO's writes were enabled again */
     uint16_t take;    /* samples the burst under way reads (0: none wanted) */
