@@ -1,15 +1,21 @@
 """The compiled loops every filter shares, written once: the batch run, the scoring loop, the
 population kernel (many parameter sets over one recording, in parallel) and the live step.
 
-Each is a template over the names a filter module defines (``FILTER_NAMES``): ``_new_state(coef)``
-(its state: a named tuple of arrays, with ``P``, ``diag``, ``counts`` and ``aux`` among them), ``_sample(inputs, i)`` (sample i of its input arrays), ``_raw_sample(coef,
-t, gyro, accel, mag, fresh)`` (a raw sample, as the live path gets it), ``_step(s, coef, sample,
-record)`` (one sample: its status bits), ``_attitude(s)`` and ``_bias(s)`` (tuples),
-``_likelihood_updates(diag)`` (what one step's NIS sum counts as updates) and ``AUX`` (its aux
-offsets, with ``initialised`` and ``bridged_s``). ``compile_for`` compiles the templates against
-them. numba cannot cache a function that takes another one as an argument or closes over it, so
-each template's code is rebound to the filter's names and to the filter's source file: its cache
-then lives, and is invalidated, with the filter (and with this file, whose hash is in the name).
+Each is a template over the names a filter module defines (``FILTER_NAMES``):
+
+- ``_new_state(coef)``: its state, a named tuple of arrays with ``P``, ``diag``, ``counts`` and
+  ``aux`` among them;
+- ``_sample(inputs, i)``: sample i of its input arrays; ``_raw_sample(coef, t, gyro, accel, mag,
+  fresh)``: a raw sample, as the live path gets one;
+- ``_step(s, coef, sample, record)``: one sample through the filter, its status bits;
+- ``_attitude(s)``, ``_bias(s)``: tuples; ``_likelihood_updates(diag)``: what one step's NIS sum
+  counts as updates;
+- ``AUX``: its aux offsets, ``initialised`` and ``bridged_s`` among them.
+
+``compile_for`` compiles the templates against them. numba cannot cache a function that takes
+another one as an argument or closes over it, so each template's code is rebound to the filter's
+names and source file: its cache lives, and is invalidated, with the filter's (and with this
+file's, whose hash is in the compiled names).
 """
 
 from __future__ import annotations

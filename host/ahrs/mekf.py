@@ -384,25 +384,13 @@ def _gravity_update(s, coef, du):
     """The direction of the low-passed specific force in NED as gravity's (two scalar updates):
     noisier as its norm departs from g, skipped beyond the gate. It teaches the bias only where the
     force has looked like gravity alone for STILL_S (``_still``) and agrees with the predicted
-    vertical within RESID_MAX: a car's seconds-long acceleration or turn tilts the low-passed
-    force, and a bias learned from that tilt would turn the heading and the tilt long after (on
-    `vehicle`, 28 deg/s of bias about the vertical).
-
-    A sustained acceleration: where the low-passed force's direction departs from its slow average
-    (SLOW_TAU times longer) by more than accel_reject_rad, the low-passed force is rejected until
-    the two have agreed again for accel_recover_s. While it is rejected the bias is kept out, and
-    of the two averages the one nearer the predicted vertical is the measurement: in a car's turn
-    the slow one (a few seconds of acceleration tilt the low-passed force by 10-20 degrees, their
-    slow average by 5-9), after a long push has ended the low-passed one (the slow average still
-    remembers the push). Over a few seconds a hand-held board's accelerations average out and the
-    two agree (BROAD's trials: within 4 degrees), so nothing is rejected. The test, and the
-    recovery clock, run only where the low-passed force passes the norm gate. Both averages are in NED
-    and turn with the frame's corrections, so the test does not depend on the estimate's own tilt
-    (a residual against the predicted vertical would: the estimate follows the accelerometer and
-    so hides a slow acceleration from such a test). The estimate's error still turns both averages
-    alike only while it holds still: a wrong bias's tilt error turns with the motion and parts
-    them, as the stillness and the residual tests see it too; so a force that has kept gravity's
-    size for GRAVITY_NORM_S is gravity, teaches the bias and is not rejected."""
+    vertical within RESID_MAX, or has kept gravity's size for GRAVITY_NORM_S: a bias learned from a
+    sustained acceleration's tilt would turn the attitude long after. Where the low-passed force's
+    direction departs from its slow average by more than accel_reject_rad (a sustained
+    acceleration), it is rejected until the two have agreed for accel_recover_s; meanwhile the bias
+    is kept out and the average nearer the predicted vertical is measured. Both averages are in
+    NED and turn with the frame's corrections, so the test does not depend on the estimate's own
+    tilt (docs/filters.md, "The MEKF's equations")."""
     aux, counts, diag = s.aux, s.counts, s.diag
     ln = math.sqrt(aux[AUX.force_ned] ** 2 + aux[AUX.force_ned + 1] ** 2 + aux[AUX.force_ned + 2] ** 2)
     d = abs(ln / G - 1.0)
