@@ -57,9 +57,9 @@ def per_read(stream, period, out):
             writer.write_records(block.records(new), int(new.sum()))
 
         link = SimpleNamespace(counters=SimpleNamespace(gaps=[]))  # what the session asks of a link
-        session = DeviceSession(link, on_samples=on_samples)
+        DeviceSession(link, on_samples=on_samples)  # it takes the link's reads (link.on_frames)
         for k in range(0, len(stream), CHUNK):
-            session._route(dec.feed_frames(stream[k:k + CHUNK]), HOST_USEC)
+            link.on_frames(dec.feed_frames(stream[k:k + CHUNK]), HOST_USEC)  # as the link delivers a read
     return acc
 
 

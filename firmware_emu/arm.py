@@ -162,7 +162,7 @@ class ArmCpu:
         self.uc.mem_write(self.stack_bottom, STACK_PAINT.to_bytes(4, "little") * ((self.stack_top - self.stack_bottom) // 4))
         self.lib = native.lib
         self.hw = native.hw_pointer
-        self.board = native._b
+        self.board = native.board_pointer
         self._edges: list[int] = []  # INT edges during the hal.h call being served
         self._running = False  # unicorn is executing the image
         self.rebooted = False

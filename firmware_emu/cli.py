@@ -230,7 +230,7 @@ def emu_main(argv=None) -> int:
     try:
         while not stop.wait(STATS_PERIOD_S):
             write_stats()
-            if not emu._thread.is_alive():
+            if not emu.running:
                 break
     finally:
         stats = emu.stop()

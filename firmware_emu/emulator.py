@@ -128,6 +128,11 @@ class Emulator:
     def path(self) -> str:
         return self.port.path
 
+    @property
+    def running(self) -> bool:
+        """The board's thread (``start``) is running: False once it stopped, by ``stop`` or an error."""
+        return self._thread is not None and self._thread.is_alive()
+
     def start(self) -> "Emulator":
         """Plug in and run in a background thread (the port exists when this returns)."""
         self.port.plug()

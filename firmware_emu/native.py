@@ -278,6 +278,11 @@ class NativeBoard:
         self._counts = np.zeros(len(self.lib.counter_names), np.uint32)
 
     @property
+    def board_pointer(self):
+        """The board's struct, for a CPU that calls the library's board functions on it."""
+        return self._b
+
+    @property
     def hw_pointer(self) -> int:
         """The emulated hardware's struct, for a CPU that serves hal.h from it."""
         return self.lib.emu_board_hw(self._b)

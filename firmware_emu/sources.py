@@ -88,7 +88,7 @@ class SimSource:
         self.model = model or sensor_by_name(sensor)
         self.seed = seed
         self.default_params = dict(SENSOR_PARAMS.get(sensor, {}))
-        self._sim = SensorSimulator(self.scenario, self.model, seed)
+        self.simulator = SensorSimulator(self.scenario, self.model, seed)  # the sensors' signals, read by a firmware
 
     def attach(self, native: NativeBoard) -> None:
         """A board is powered on with this source."""
@@ -101,11 +101,11 @@ class SimSource:
         cfg = SensorConfig.from_chip(chip)
         if owed & OWED_IMU:
             times = native.owed_times(OWED_IMU, _count(chip.imu_period_usec))
-            block = self._sim.imu(times * 1e-3, cfg)
+            block = self.simulator.imu(times * 1e-3, cfg)
             native.push_imu(imu_rows(times, block.gyro, block.accel, block.temperature))
         if owed & OWED_MAG:
             times = native.owed_times(OWED_MAG, _count(chip.mag_period_usec))
-            native.push_mag(mag_rows(times, self._sim.mag(times * 1e-3)))
+            native.push_mag(mag_rows(times, self.simulator.mag(times * 1e-3)))
 
     def describe(self) -> dict:
         return {"kind": "sim", "scenario": self.scenario.name, "seed": self.seed}

@@ -74,8 +74,8 @@ class StockBoard:
 
     def _print(self, times: np.ndarray) -> None:
         cfg = SensorConfig(odr_hz=self.rate_hz, gyro_dlpf_hz=5.0, accel_dlpf_hz=5.05)  # the DMP's 5 Hz filter
-        block = self.source._sim.imu(times, cfg)
-        field = self.source._sim.mag(times)
+        block = self.source.simulator.imu(times, cfg)
+        field = self.source.simulator.mag(times)
         accel = sensors.body_to_chip(block.accel, sensors.IMU_AXES) / sensors.STANDARD_GRAVITY
         gyro = np.degrees(sensors.body_to_chip(block.gyro, sensors.IMU_AXES))
         mag = sensors.body_to_chip(field, sensors.MAG_AXES) / sensors.GAUSS_PER_UT

@@ -33,6 +33,16 @@ class LinkError(RazorError):
     """The port cannot be opened (missing, no permission, busy)."""
 
 
+class KeptInputSerial(serial.Serial):
+    """pyserial's port, except that opening it keeps the input the kernel holds. Its posix open()
+    flushes through the implementation hook ``_reset_input_buffer`` (serialposix.py), which
+    ``reset_input_buffer()`` also calls: overridden to flush only once the port is open."""
+
+    def _reset_input_buffer(self) -> None:
+        if self.is_open:
+            super()._reset_input_buffer()
+
+
 def open_port(url: str, baud: int = 115200):
     """Open a port the same way for every kind; LinkError says why it could not be.
 
@@ -43,16 +53,11 @@ def open_port(url: str, baud: int = 115200):
     if baud == 1200:
         raise LinkError("refusing 1200 baud: opening the Razor's port at 1200 baud reboots it "
                         "into its bootloader")
+    options = {"baudrate": baud, "timeout": READ_TIMEOUT_S, "write_timeout": 1.0}
     try:
-        port = serial.serial_for_url(url, baudrate=baud, timeout=READ_TIMEOUT_S, write_timeout=1.0,
-                                     do_not_open=True)
-        if hasattr(port, "_reset_input_buffer"):  # a posix port: its open() flushes the input
-            port._reset_input_buffer = lambda: None
-            port.open()
-            del port._reset_input_buffer
-        else:
-            port.open()
-        return port
+        if "://" in url:  # loop://, socket://, rfc2217://: pyserial's URL handlers
+            return serial.serial_for_url(url, **options)
+        return KeptInputSerial(url, **options)  # a device or a pty, as serial_for_url opens it
     except serial.SerialException as exc:
         cause = exc.__context__ if isinstance(exc.__context__, OSError) else None
         code = getattr(cause, "errno", None) or getattr(exc, "errno", None)
