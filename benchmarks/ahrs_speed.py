@@ -23,7 +23,7 @@ import time  # noqa: E402
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
-from firmware_emu.cli import simulate  # noqa: E402
+from firmware_emu.simulate import simulate  # noqa: E402
 from host.ahrs import quaternion as Q  # noqa: E402
 from host.ahrs import thesis_ekf as te  # noqa: E402
 from host.ahrs.metrics import attitude_errors  # noqa: E402

@@ -24,7 +24,7 @@ from dataclasses import replace  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from firmware_emu.cli import simulate  # noqa: E402
+from firmware_emu.simulate import simulate  # noqa: E402
 from host.ahrs import FILTERS  # noqa: E402
 from host.ahrs.metrics import attitude_errors  # noqa: E402
 from host.ahrs.quaternion import multiply  # noqa: E402

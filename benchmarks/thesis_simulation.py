@@ -14,7 +14,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from firmware_emu.cli import simulate
+from firmware_emu.simulate import simulate
 from host.ahrs import thesis_ekf as te
 from host.ahrs.magcal import fit_hard_iron
 from host.ahrs.metrics import attitude_errors, per_sample_errors

@@ -19,7 +19,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from firmware_emu.cli import simulate  # noqa: E402
+from firmware_emu.simulate import simulate  # noqa: E402
 from host.ahrs import thesis_ekf as te  # noqa: E402
 from host.ahrs.metrics import attitude_errors  # noqa: E402
 from host.ahrs.settings import ThesisSettings  # noqa: E402

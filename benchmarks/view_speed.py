@@ -28,7 +28,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 import rerun as rr  # noqa: E402
 
-from firmware_emu.cli import simulate  # noqa: E402
+from firmware_emu.simulate import simulate  # noqa: E402
 from host.acquire.emulated import EmulatorProcess  # noqa: E402
 from host.acquire.stream import LiveStream  # noqa: E402
 from host.ahrs import DEFAULT_FILTER, FILTERS  # noqa: E402

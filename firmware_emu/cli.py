@@ -7,8 +7,6 @@ on stderr, one clear line and exit code 2 for a user's mistake.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import datetime as dt
 import json
 import math
 import os
@@ -18,26 +16,18 @@ import sys
 import tempfile
 import threading
 
-import numpy as np
-
-from pymavlink.dialects.v20 import common as mavlink
-
-from firmware_emu.board import Board
 from firmware_emu.emulator import Emulator, parse_speed
 from firmware_emu.faults import parse_faults
-from firmware_emu.motion import SCENARIOS, kinematics
+from firmware_emu.motion import SCENARIOS
 from firmware_emu.native import DEFAULT_CHIP_PPM, DEFAULT_MAG_PPM
-from firmware_emu.sensor_model import SensorModel
-from firmware_emu.sources import SENSORS, ReplaySource, SimSource, default_sensor, sensor_by_name
-from protocol import Encoder, RazorError, Recording, codec, decode_all, params as param_table
-from protocol.codec import BOARD_COMPONENT, BOARD_SYSTEM, HOST_COMPONENT, HOST_SYSTEM
-from protocol.manifest import manifest_path, new_manifest, write_atomic, write_manifest
+from firmware_emu.simulate import record, sensor_model
+from firmware_emu.sources import SENSORS, ReplaySource, SimSource
+from protocol import RazorError, Recording
+from protocol.manifest import manifest_path, write_atomic
 from protocol.noise_model import read_noise_model
 from protocol.outputs import check_outputs, inputs_of
-from protocol.recording import HIGHRES_IMU
 
 STATS_PERIOD_S = 1.0
-SIM_STEP_USEC = 1_000_000
 
 
 def _fail(prog: str, message: str) -> int:
@@ -80,24 +70,10 @@ def _add_sensor_options(ap) -> None:
                     help="the simulated place's magnetic declination (default 5)")
 
 
-def sensor_model(args, scenario_name: str) -> SensorModel:
-    """The sensor model --sensor, --noise, --turn-on-bias and --declination ask for."""
-    noise, bias, declination = (getattr(args, k, None) for k in ("noise", "turn_on_bias", "declination"))
-    model = sensor_by_name(getattr(args, "sensor", None) or default_sensor(scenario_name))
-    if noise is not None:
-        try:
-            model = model.with_noise(read_noise_model(noise), noise)
-        except ValueError as exc:
-            raise RazorError(str(exc)) from None
-    if bias is not None:
-        if not (math.isfinite(bias) and 0 <= bias <= 50):
-            raise RazorError(f"--turn-on-bias {bias:g}: give a standard deviation of 0-50 deg/s")
-        model = model.with_turn_on_bias(math.radians(bias), getattr(args, "seed", 0))
-    if declination is not None:
-        if not (math.isfinite(declination) and abs(declination) <= 180):
-            raise RazorError(f"--declination {declination:g}: give -180 to 180 degrees")
-        model = model.with_declination(declination)
-    return model
+def _model_options(args) -> dict:
+    """``sensor_model``'s options from --noise, --turn-on-bias and --declination."""
+    noise = {"noise": read_noise_model(args.noise), "noise_name": args.noise} if args.noise else {}
+    return {**noise, "turn_on_bias_deg_s": args.turn_on_bias, "declination_deg": args.declination}
 
 
 # --- razor-emu ----------------------------------------------------------------------------------
@@ -161,8 +137,8 @@ def build_emulator(args) -> Emulator:
     else:
         if args.sim not in SCENARIOS:
             raise RazorError(f"unknown scenario {args.sim!r}; choose one of {', '.join(SCENARIOS)}")
-        source = SimSource(args.sim, model=sensor_model(args, args.sim), seed=args.seed,
-                           sensor=getattr(args, "sensor", None))
+        model = sensor_model(args.sim, sensor=args.sensor, seed=args.seed, **_model_options(args))
+        source = SimSource(args.sim, model=model, seed=args.seed, sensor=args.sensor)
     try:
         speed = parse_speed(args.speed)
     except ValueError as exc:
@@ -185,62 +161,77 @@ def stats_text(stats: dict) -> str:
     return "{\n" + ",\n".join(f" {json.dumps(k)}: {json.dumps(v)}" for k, v in stats.items()) + "\n}\n"
 
 
-def emu_main(argv=None) -> int:
-    args = emu_parser().parse_args(argv)
-    auto_link_dir = None
-    try:
-        spec = parse_faults(args.faults)
-        if spec.unplug is not None and not args.link:
-            # the pty's name changes on every replug: give the host a path that does not
-            auto_link_dir = tempfile.mkdtemp(prefix="razor-emu-")
-            args.link = os.path.join(auto_link_dir, "ttyRAZOR0")
-        check_outputs([args.stats, args.nvm], inputs_of(getattr(args, "replay", None)))
-        emu = build_emulator(args)
-    except (RazorError, OSError) as exc:
-        return _fail("razor-emu", str(exc))
+class StatsFile:
+    """--stats: the counters written on ``write``; a failed write (a full disk) is said once and
+    kept in ``failed``, and the board goes on."""
 
+    def __init__(self, path: str | None, emu: Emulator):
+        self.path, self.emu = path, emu
+        self.failed: OSError | None = None
+
+    def write(self) -> None:
+        if not self.path:
+            return
+        try:
+            write_atomic(self.path, stats_text(self.emu.stats()))
+        except OSError as exc:
+            if self.failed is None:
+                print(f"razor-emu: warning: cannot write {self.path}: {exc.strerror or exc}; "
+                      "the board goes on without its counters", file=sys.stderr)
+                self.failed = exc
+
+
+def auto_link(args) -> str | None:
+    """With unplug faults and no --link, a link in a new folder (the pty's name changes on every
+    replug: the host is given a path that does not); the folder, to remove at exit."""
+    if parse_faults(args.faults).unplug is None or args.link:
+        return None
+    folder = tempfile.mkdtemp(prefix="razor-emu-")
+    args.link = os.path.join(folder, "ttyRAZOR0")
+    return folder
+
+
+def stop_on_signals() -> threading.Event:
+    """An event that SIGINT and SIGTERM set."""
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    return stop
 
-    stats_failed = []
 
-    def write_stats():
-        """The counters to --stats; a failed write (a full disk) is said once and the board goes on."""
-        if args.stats:
-            try:
-                write_atomic(args.stats, stats_text(emu.stats()))
-            except OSError as exc:
-                if not stats_failed:
-                    print(f"razor-emu: warning: cannot write {args.stats}: {exc.strerror or exc}; "
-                          "the board goes on without its counters", file=sys.stderr)
-                stats_failed.append(exc)
-
+def emu_main(argv=None) -> int:
+    args = emu_parser().parse_args(argv)
+    try:
+        link_dir = auto_link(args)
+        check_outputs([args.stats, args.nvm], inputs_of(args.replay))
+        emu = build_emulator(args)
+    except (RazorError, OSError) as exc:
+        return _fail("razor-emu", str(exc))
+    stop = stop_on_signals()
+    stats = StatsFile(args.stats, emu)
     try:
         emu.start()
     except RazorError as exc:
         return _fail("razor-emu", str(exc))
-    write_stats()  # before the port is announced: a host that reads it finds it there
-    if stats_failed:
+    stats.write()  # before the port is announced: a host that reads it finds it there
+    if stats.failed:
         emu.stop()
-        return _fail("razor-emu", f"cannot write {args.stats}: {stats_failed[0].strerror or stats_failed[0]}")
+        return _fail("razor-emu", f"cannot write {args.stats}: {stats.failed.strerror or stats.failed}")
     print(emu.path, flush=True)
     print(f"razor-emu: {emu.source.describe()} at speed {args.speed}, "
           f"faults: {args.faults or 'none'}", file=sys.stderr)
     try:
-        while not stop.wait(STATS_PERIOD_S):
-            write_stats()
-            if not emu.running:
-                break
+        while not stop.wait(STATS_PERIOD_S) and emu.running:
+            stats.write()
     finally:
-        stats = emu.stop()
-        write_stats()
-        if auto_link_dir:
-            shutil.rmtree(auto_link_dir, ignore_errors=True)
+        counters = emu.stop()
+        stats.write()
+        if link_dir:
+            shutil.rmtree(link_dir, ignore_errors=True)
     if emu.error is not None:
         return _fail("razor-emu", f"emulator stopped: {emu.error}")
-    print(f"razor-emu: {stats['samples_emitted']} samples emitted, {stats['samples_sent']} sent, "
-          f"{stats['samples_dropped']['total']} dropped", file=sys.stderr)
+    print(f"razor-emu: {counters['samples_emitted']} samples emitted, {counters['samples_sent']} sent, "
+          f"{counters['samples_dropped']['total']} dropped", file=sys.stderr)
     return 0
 
 
@@ -261,88 +252,29 @@ def sim_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def simulate(scenario: str, duration_s: float | None = None, *, seed: int = 0,
-             params: dict | None = None, model: SensorModel | None = None,
-             sensor: str | None = None) -> tuple[Recording, dict]:
-    """A simulated Recording (with truth and device metadata) and its description: what the
-    emulated board's firmware sends, read straight from its USB side (no pty), the stream on from
-    boot; the device's HEARTBEAT, AUTOPILOT_VERSION and parameters are its own answers."""
-    source = SimSource(scenario, model=model, seed=seed, sensor=sensor)
-    duration_s = source.scenario.default_duration_s if duration_s is None else duration_s
-    if not duration_s > 0:
-        raise RazorError(f"duration must be positive, not {duration_s:g}")
-    board = Board(source, params=params, stream_on_boot=True)
-    host = Encoder(HOST_SYSTEM, HOST_COMPONENT)
-    board.native.give(host.encode(mavlink.MAVLink_command_long_message(
-        BOARD_SYSTEM, BOARD_COMPONENT, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
-        mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0))
-        + host.encode(mavlink.MAVLink_param_request_list_message(BOARD_SYSTEM, BOARD_COMPONENT)))
-    wanted = int(round(duration_s * board.boot_params["IMU_ODR_HZ"]))
-    chunks, frame_ends, kinds, size, imu = [], [], [], 0, 0
-    while imu < wanted:
-        data, ends, msgids = board.collect(board.now_usec + SIM_STEP_USEC)
-        chunks.append(data)
-        frame_ends.append(ends + size)
-        kinds.append(msgids)
-        size += len(data)
-        imu += int((msgids == HIGHRES_IMU).sum())
-    data = b"".join(chunks)
-    ends = np.concatenate(frame_ends)
-    starts = np.concatenate(([0], ends[:-1]))
-    is_imu = np.concatenate(kinds) == HIGHRES_IMU
-    rows = codec.frame_rows(np.frombuffer(data, np.uint8), starts[is_imu][:wanted], HIGHRES_IMU)
-    others = decode_all(b"".join(data[s:e] for s, e in zip(starts[~is_imu], ends[~is_imu])))
-    heartbeat = [m for m in others if m.get_type() == "HEARTBEAT"][-1]
-    version = next(m for m in others if m.get_type() == "AUTOPILOT_VERSION").to_dict()
-    version.pop("mavpackettype")
-    device_params = {param_table.decode_param_id(m.param_id): float(m.param_value)
-                     for m in others if m.get_type() == "PARAM_VALUE"}
-    t = rows["time_usec"].astype(np.int64)
-    truth = kinematics(source.scenario, t * 1e-6, source.model.earth_field, source.model.gravity).q
-    vec = lambda p: np.stack([rows[a + p].astype(np.float64) for a in "xyz"], axis=1)  # noqa: E731
-    rec = Recording(time_usec=t, gyro=vec("gyro"), accel=vec("acc"), mag=vec("mag"),
-                    temperature=rows["temperature"].astype(np.float64),
-                    fields_updated=rows["fields_updated"], truth_q=truth)
-    rec.meta = {"params": device_params,
-                "device": {"heartbeat": {"type": heartbeat.type, "autopilot": heartbeat.autopilot,
-                                         "system_status": heartbeat.system_status},
-                           "autopilot_version": version}}
-    description = {"source": source.describe(), "duration_s": duration_s,
-                   "sensor_model": dataclasses.asdict(source.model), "params": device_params,
-                   "device": board.describe()}
-    return rec, description
+def check_sim_out(out: str, force: bool, noise: str | None) -> None:
+    """RazorError unless razor-sim may write the recording out (FILE.tlog) and its manifest."""
+    folder = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(folder):
+        raise RazorError(f"cannot write {out}: folder {folder} does not exist")
+    if not out.endswith(".tlog"):
+        raise RazorError(f"--out {out}: name it FILE.tlog (its manifest is FILE.json)")
+    for path in (out, manifest_path(out)):
+        if os.path.exists(path) and not os.path.islink(path) and not force:  # a link: check_outputs
+            raise RazorError(f"{path} exists: give --force to replace the recording, or choose another --out")
+    check_outputs([out, manifest_path(out)], inputs_of(noise), replace_recordings=force)
 
 
 def sim_main(argv=None) -> int:
     args = sim_parser().parse_args(argv)
-    out = args.out
     try:
-        folder = os.path.dirname(os.path.abspath(out))
-        if not os.path.isdir(folder):
-            raise RazorError(f"cannot write {out}: folder {folder} does not exist")
-        if not out.endswith(".tlog"):
-            raise RazorError(f"--out {out}: name it FILE.tlog (its manifest is FILE.json)")
-        for path in (out, manifest_path(out)):
-            if os.path.exists(path) and not os.path.islink(path) and not args.force:  # a link: check_outputs
-                raise RazorError(f"{path} exists: give --force to replace the recording, or choose another --out")
-        check_outputs([out, manifest_path(out)], inputs_of(args.noise), replace_recordings=args.force)
+        check_sim_out(args.out, args.force, args.noise)
         if args.scenario not in SCENARIOS:
             raise RazorError(f"unknown scenario {args.scenario!r}; choose one of {', '.join(SCENARIOS)}")
-        start = dt.datetime.now(dt.timezone.utc)
-        rec, description = simulate(args.scenario, args.duration, seed=args.seed,
-                                    params=_param_overrides(args), model=sensor_model(args, args.scenario),
-                                    sensor=args.sensor)
-        rec.to_tlog(out, start_host_usec=int(start.timestamp() * 1e6))
-        stop = dt.datetime.now(dt.timezone.utc)
-        manifest = new_manifest(
-            os.path.basename(out), start.isoformat(), complete=True, stop_reason="finished",
-            stop_utc=stop.isoformat(), device=description["device"], params=description["params"],
-            samples_received=len(rec), emulator=description,
-            site={"declination_deg": description["sensor_model"]["earth_field"]["declination_deg"],
-                  "hard_iron_gauss": list(description["sensor_model"]["mag"]["hard_iron_gauss"])})
-        write_manifest(manifest_path(out), manifest)
+        rec = record(args.out, args.scenario, args.duration, seed=args.seed, params=_param_overrides(args),
+                     sensor=args.sensor, **_model_options(args))
     except (RazorError, OSError) as exc:
         return _fail("razor-sim", str(exc))
-    print(f"{out}: {len(rec)} samples, {rec.duration_s:.1f} s at {rec.rate_hz:g} Hz, "
+    print(f"{args.out}: {len(rec)} samples, {rec.duration_s:.1f} s at {rec.rate_hz:g} Hz, "
           f"scenario {args.scenario}, seed {args.seed}")
     return 0

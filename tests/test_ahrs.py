@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from firmware_emu.cli import simulate
 from firmware_emu.motion import EarthField
+from firmware_emu.simulate import simulate
 from helpers import ideal_recording
 from host.ahrs import quaternion as Q
 from host.ahrs import thesis_ekf as te

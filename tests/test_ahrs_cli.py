@@ -8,7 +8,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from firmware_emu.cli import simulate
+from firmware_emu.simulate import simulate
 from helpers import REPO, script
 from host.ahrs import filter_named
 from host.cli.ahrs import main

@@ -293,7 +293,7 @@ def test_replay_streams_the_recording(tmp_path, start_after_s):
     """Whenever the host starts the stream (as the board boots, with the AK8963 not yet measuring
     at 0.1 s, or later, with the two chips' grids in another phase), every recorded sample plays,
     each recorded magnetometer reading with it."""
-    from firmware_emu.cli import simulate
+    from firmware_emu.simulate import simulate
 
     rec, _ = simulate("thesis", 5.0, seed=1)
     rec.to_tlog(tmp_path / "r.tlog")

@@ -10,8 +10,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from firmware_emu.cli import simulate
 from firmware_emu.motion import EarthField
+from firmware_emu.simulate import simulate
 from helpers import REPO, ideal_recording, script
 from host.ahrs import FILTERS, mekf
 from host.ahrs.estimate import ACCEL_UPDATE, INITIALISED, MAG_REJECTED, MAG_UPDATE, PREDICTED, STATUS

@@ -6,7 +6,7 @@ import warnings
 import numpy as np
 import pytest
 
-from firmware_emu.cli import simulate
+from firmware_emu.simulate import simulate
 from protocol import Recording, TlogWarning
 from protocol.manifest import read_manifest
 

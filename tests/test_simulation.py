@@ -12,11 +12,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from helpers import script
-from firmware_emu.cli import simulate
 from firmware_emu.motion import SCENARIOS, EarthField, Scenario, kinematics
 from firmware_emu.native import DEFAULT_CHIP_PPM
 from firmware_emu.sensor_model import (MagErrors, SensorConfig, SensorModel, SensorSimulator,
                                        Thermal, TriadErrors)
+from firmware_emu.simulate import simulate
 from firmware_emu.sources import SimSource, SourceError
 from protocol import Recording, sensors
 from protocol.recording import MAG_FIELDS

@@ -10,8 +10,8 @@ import sys
 import numpy as np
 import pytest
 
-from firmware_emu.cli import simulate
 from firmware_emu.motion import EarthField
+from firmware_emu.simulate import simulate
 from helpers import REPO, ideal_recording, script
 from host.ahrs import mekf
 from host.ahrs.metrics import attitude_errors

@@ -10,7 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from firmware_emu.cli import simulate
+from firmware_emu.simulate import simulate
 from helpers import ideal_recording, script
 from host.ahrs import thesis_ekf as te
 from host.ahrs.metrics import attitude_errors
