@@ -36,7 +36,7 @@ import numpy as np  # noqa: E402
 
 from host.ahrs import FILTERS  # noqa: E402
 from host.ahrs.metrics import attitude_errors  # noqa: E402
-from host.cli.ahrs import recording_score_mask  # noqa: E402
+from host.ahrs.site import recording_score_mask  # noqa: E402
 from protocol import Recording  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))

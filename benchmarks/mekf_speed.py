@@ -26,7 +26,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from host.ahrs import mekf, thesis_ekf  # noqa: E402
-from host.cli.ahrs import recording_score_mask  # noqa: E402
+from host.ahrs.site import recording_score_mask  # noqa: E402
 from host.tuning.fitness import Fitness  # noqa: E402
 from host.tuning.ga import run_ga  # noqa: E402
 from host.tuning.space import SearchSpace  # noqa: E402

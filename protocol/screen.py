@@ -1,6 +1,6 @@
 """Samples no sensor could have given, flagged per sample before any analysis uses a recording.
 
-Every analysis program loads its recordings through ``screened`` (``host.cli.ahrs.load_recording``):
+Every analysis program loads its recordings through ``screened`` (``host.ahrs.site.load_recording``):
 
 - a gyro or accelerometer reading that is not finite, or beyond the full scale the recording's
   parameters set (``protocol.sensors.full_scale``): the sample is left out;

@@ -184,7 +184,7 @@ def test_the_smoother_beats_offline_vqf_on_broad(tmp_path):
     """razor-ahrs --smooth's figure (issue 19): over the twenty trials, at the MEKF's defaults, the
     mean total error below VQF's offline mode's (its defaults) on the same movement samples."""
     from host.ahrs import mekf
-    from host.cli.ahrs import recording_score_mask
+    from host.ahrs.site import recording_score_mask
 
     proc = run(script("razor-import") + ["broad", BROAD_DIR, "--out", str(tmp_path)])
     assert proc.returncode == 0, proc.stderr

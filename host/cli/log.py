@@ -203,7 +203,7 @@ def _params(args) -> tuple:
 def start_view(args, base: str, emulator):
     """razor-view's live display as the logger's observer (imported only with --view)."""
     from host.ahrs import FILTERS, filter_named
-    from host.cli.ahrs import Site, emulator_site, filter_settings
+    from host.ahrs.site import Site, emulator_site, filter_settings
     from host.view import scene
     from host.view.live import LiveView
     from host.view.sink import open_sink

@@ -20,7 +20,7 @@ import sys
 
 import numpy as np
 
-from host.cli.ahrs import load_recording
+from host.ahrs.site import load_recording
 from host.cli.helptext import doc_parser
 from host.noise.analysis import DEG, NoiseReport, analyse, nominal_point, report_dict
 from host.noise.terms import autocorrelation, gm_avar
@@ -198,11 +198,15 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _warn(text: str) -> None:
+    print(f"{PROG}: warning: {text}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     try:
         check_folder(args.out, OUTPUTS, inputs_of(args.recording))
-        rec = load_recording(args.recording, PROG)
+        rec = load_recording(args.recording, _warn)
         report = analyse(rec)
         os.makedirs(args.out, exist_ok=True)
         result = report_dict(report, os.path.abspath(args.recording))

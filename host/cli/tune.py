@@ -30,7 +30,8 @@ import numpy as np
 
 from host.ahrs import FILTERS, filter_named
 from host.ahrs.settings import read_toml, settings_toml
-from host.cli.ahrs import FILTER_HELP, load_recording, recording_score_mask, recording_site, with_site
+from host.ahrs.site import load_recording, recording_score_mask, recording_site, with_site
+from host.cli.ahrs import FILTER_HELP
 from host.cli.helptext import doc_parser
 from host.tuning.doe import DEFAULT_FACTOR, DESIGNS, pareto_chart, screen
 from host.tuning.fitness import DEFAULT_WORST_SHARE, OBJECTIVES, Fitness, rmse_report
@@ -61,6 +62,10 @@ SIM_DECLINATION_DEG = 15.0
 
 def _note(text: str) -> None:
     print(f"{PROG}: note: {text}", file=sys.stderr)
+
+
+def _warn(text: str) -> None:
+    print(f"{PROG}: warning: {text}", file=sys.stderr)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -148,7 +153,7 @@ def load(path: str, base, args, module, need_reference: bool, prefer_truth: bool
                          os.path.basename(path))
     if settings.declination_rad is None:
         settings = replace(settings, declination_rad=0.0)
-    rec = load_recording(path, PROG)
+    rec = load_recording(path, _warn)
     if args.reference == "smoother" and not (prefer_truth and rec.has_truth):
         rec.truth_q = smoother_reference(rec, settings.declination_rad, settings.mag_hard_iron_gauss)
     elif args.reference == "smoothed" and not (prefer_truth and rec.has_truth):

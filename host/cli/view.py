@@ -33,7 +33,8 @@ from host.acquire.link import LinkError
 from host.acquire.session import HandshakeError
 from host.acquire.stream import LiveStream
 from host.ahrs import FILTERS, filter_named
-from host.cli.ahrs import FILTER_HELP, Site, emulator_site, load_recording, recording_site, with_site
+from host.ahrs.site import Site, emulator_site, load_recording, recording_site, with_site
+from host.cli.ahrs import FILTER_HELP
 from host.cli.helptext import doc_parser
 from host.view import scene
 from host.view.live import LiveView
@@ -48,6 +49,10 @@ PROG = "razor-view"
 
 def _note(text: str) -> None:
     print(f"{PROG}: note: {text}", file=sys.stderr)
+
+
+def _warn(text: str) -> None:
+    print(f"{PROG}: warning: {text}", file=sys.stderr)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -165,7 +170,7 @@ def link_columns(rec, manifest: dict | None) -> tuple[np.ndarray, dict]:
 
 
 def play(args, module, settings) -> int:
-    rec = load_recording(args.recording, PROG)
+    rec = load_recording(args.recording, _warn)
     if len(rec) == 0:
         raise RazorError(f"{args.recording}: no IMU samples to show")
     settings = _site_settings(args, module, settings, recording_site(args.recording), _note, "the recording")

@@ -1,0 +1,141 @@
+"""A recording's site and the filter settings for it: the place's declination and the board's hard
+iron come with a recording (its manifest), never from tuned parameters; and the recording loaded
+as every analysis program loads it (screened, its warnings said through a callback).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import warnings
+
+from protocol import RazorError, Recording, TlogWarning
+from protocol.manifest import manifest_path, read_manifest, score_mask
+from protocol.screen import screened
+
+
+@dataclasses.dataclass(frozen=True)
+class Site:
+    """A place's and a board's constants, which come with a recording, never from tuned
+    parameters: the declination (deg, magnetic north east of true north) and the magnetometer's
+    hard iron (gauss); None: the recording does not say."""
+
+    declination_deg: float | None = None
+    hard_iron_gauss: tuple[float, float, float] | None = None
+
+
+def recording_manifest(tlog_path) -> dict | None:
+    """The manifest beside a tlog, validated (``protocol.manifest.SCHEMA``); None when there is
+    none. A manifest that is there but malformed is ManifestError, one line naming the field."""
+    path = manifest_path(tlog_path)
+    if not os.path.exists(path):
+        return None
+    return read_manifest(path)
+
+
+def recording_site(tlog_path) -> Site:
+    """What the manifest beside a tlog says of its site (``site``: razor-sim and razor-import write
+    it; for an emulated recording without one, the simulated field's). A real board's log does not
+    know its place: --declination gives it."""
+    manifest = recording_manifest(tlog_path)
+    if manifest is None:
+        return Site()
+    emulated = emulator_site(manifest.get("emulator"))
+    site = manifest.get("site", {})
+    declination = float(site["declination_deg"]) if "declination_deg" in site else emulated.declination_deg
+    return Site(declination, _triad(site.get("hard_iron_gauss")) or emulated.hard_iron_gauss)
+
+
+def _finite(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _triad(value) -> tuple[float, float, float] | None:
+    if isinstance(value, (list, tuple)) and len(value) == 3 and all(_finite(v) for v in value):
+        return tuple(float(v) for v in value)
+    return None
+
+
+def emulator_site(stats) -> Site:
+    """The emulated board's site, from its counters (--stats) or a manifest's ``emulator``: its
+    simulated field's declination and its simulated magnetometer's hard iron."""
+    try:
+        model = stats["sensor_model"]
+    except (KeyError, TypeError):
+        return Site()
+    try:
+        declination = model["earth_field"]["declination_deg"]
+    except (KeyError, TypeError):
+        declination = None
+    try:
+        hard_iron = _triad(model["mag"]["hard_iron_gauss"])
+    except (KeyError, TypeError):
+        hard_iron = None
+    return Site(float(declination) if _finite(declination) else None, hard_iron)
+
+
+def load_recording(path: str, warn) -> Recording:
+    """A tlog as a Recording without the samples no sensor could have given (``protocol.screen``:
+    out of range, not finite, impossible times); its loader's warnings and a line naming what was
+    left out go to warn, one line each. RazorError when no sample is left."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", TlogWarning)
+        rec = Recording.from_tlog(path)
+    for w in caught:
+        warn(str(w.message))
+    rec, found = screened(rec)
+    if found.line():
+        warn(f"{path}: {found.line()}")
+    if len(rec) == 0:
+        raise RazorError(f"{path}: no sample a sensor could have given ({found.line()})")
+    return rec
+
+
+def filter_settings(module, params_path: str | None, declination_deg: float | None,
+                    site: Site, note, where: str = "the recording"):
+    """The filter's settings: the parameter file, else the filter's defaults. The declination
+    and the hard iron, constants of a place and a board and not of the filter: the command line's
+    declination, else the recording's own (its ``site``), else the parameter file's; each choice
+    that overrides or assumes one says so in one line (declination still None: not given, heading
+    magnetic)."""
+    settings = module.read_settings(params_path) if params_path else module.Settings()
+    return with_site(settings, params_path, declination_deg, site, note, where)
+
+
+def with_site(settings, params_path: str | None, declination_deg: float | None, site: Site, note,
+              where: str = "the recording"):
+    """settings (read from params_path, or None) with the site's constants, as ``filter_settings``
+    chooses them."""
+    in_file = None if settings.declination_rad is None else math.degrees(settings.declination_rad)
+    chosen = in_file
+    if declination_deg is not None:
+        chosen = declination_deg
+        if site.declination_deg is not None and abs(site.declination_deg - declination_deg) > 0.05:
+            note(f"{where} says declination {site.declination_deg:g} deg; using the {declination_deg:g} deg "
+                 "given by --declination")
+    elif site.declination_deg is not None:
+        chosen = site.declination_deg
+        if in_file is not None and abs(in_file - site.declination_deg) > 0.05:
+            note(f"declination {site.declination_deg:g} deg from {where}, not the {in_file:g} deg of "
+                 f"{params_path} (a place's declination comes with its recording)")
+        elif in_file is None:
+            note(f"declination {site.declination_deg:g} deg from {where}")
+    elif in_file is not None:
+        note(f"{where} does not say its declination: assuming the {in_file:g} deg of {params_path} "
+             "(give --declination DEG for this place)")
+    changes = {}
+    if chosen != in_file:
+        changes["declination_rad"] = math.radians(chosen)
+    if site.hard_iron_gauss is not None and tuple(site.hard_iron_gauss) != tuple(settings.mag_hard_iron_gauss):
+        if any(settings.mag_hard_iron_gauss):
+            note(f"hard iron from {where}, not the one of {params_path}")
+        changes["mag_hard_iron_gauss"] = tuple(site.hard_iron_gauss)
+    return dataclasses.replace(settings, **changes) if changes else settings
+
+
+def recording_score_mask(tlog_path: str, rec: Recording):
+    """The samples that count in the error, from the manifest beside the tlog (an imported
+    dataset's ``score_mask``, such as BROAD's movement phase); None: all of them. A malformed
+    manifest is ManifestError (one line)."""
+    return score_mask(recording_manifest(tlog_path), rec.time_usec)
