@@ -375,7 +375,7 @@ def test_razor_tune_end_to_end(sims):
 
 
 def test_the_nominal_point_is_recommended_when_tuning_does_not_hold():
-    from host.cli.tune import failed_checks
+    from host.tuning.pipeline import failed_checks
 
     better = {"nominal_mean": 1.0, "tuned_mean": 0.8}
     assert failed_checks([("cross-validation", better), ("validation", better)]) == []
