@@ -190,58 +190,56 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv=None) -> int:
-    args = parser().parse_args(argv)
-    try:
-        args.filter = filter_named(args.filter, args.params)
-        module = FILTERS[args.filter]
-        if args.smooth and args.filter != "mekf":
-            given = (f"{args.params} holds the {args.filter} filter's settings" if args.params
-                     else f"--filter {args.filter}")
-            raise RazorError(f"--smooth: the smoother is the MEKF's, and {given}; run it with the MEKF's "
-                             "settings, or without --smooth")
-        for path, what in ((args.json, "JSON"), (args.estimate, "estimate")):
-            if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
-                raise RazorError(f"cannot write the {what} to {path}: its folder does not exist")
-        if args.estimate and not args.estimate.endswith((".csv", ".npz")):
-            raise RazorError(f"--estimate {args.estimate}: name it .csv or .npz")
-        inputs = inputs_of(args.recording, args.params)
-        check_outputs([args.json, args.estimate], inputs)
-        if args.plots:
-            check_folder(args.plots, PLOTS, inputs)
-        rec = load_recording(args.recording, _warn)
-        mask = recording_score_mask(args.recording, rec) if rec.has_truth else None
-        if not args.params:
-            _note(f"no --params: {module.Settings.DEFAULTS}")
-        settings = filter_settings(module, args.params, args.declination,
-                                   recording_site(args.recording), _note)
-        changes = {}
-        if args.latitude is not None:
-            if not hasattr(settings, "latitude_rad"):
-                raise RazorError(f"--latitude: the {args.filter} filter has no Earth-rate compensation (the thesis "
-                                 "EKF has: add --filter thesis)")
-            changes["latitude_rad"] = math.radians(args.latitude)
-        if args.fit_hard_iron:
-            fit = fit_hard_iron(rec)
-            changes["mag_hard_iron_gauss"] = fit.offset_gauss
-            print(f"hard iron {', '.join(f'{v:+.4f}' for v in fit.offset_gauss)} gauss (field "
-                  f"{fit.radius_gauss:.3f} gauss, residual {fit.residual_gauss * 1e3:.1f} mG, "
-                  f"{fit.samples} samples, spread {fit.spread:.2f})")
-        if changes:
-            settings = dataclasses.replace(settings, **changes)
-        if settings.declination_rad is None:
-            _note("no declination given: heading is magnetic (use --declination)")
+def check_args(args) -> None:
+    """RazorError for options that do not go together or outputs that cannot be written."""
+    if args.smooth and args.filter != "mekf":
+        given = (f"{args.params} holds the {args.filter} filter's settings" if args.params
+                 else f"--filter {args.filter}")
+        raise RazorError(f"--smooth: the smoother is the MEKF's, and {given}; run it with the MEKF's "
+                         "settings, or without --smooth")
+    for path, what in ((args.json, "JSON"), (args.estimate, "estimate")):
+        if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
+            raise RazorError(f"cannot write the {what} to {path}: its folder does not exist")
+    if args.estimate and not args.estimate.endswith((".csv", ".npz")):
+        raise RazorError(f"--estimate {args.estimate}: name it .csv or .npz")
+    inputs = inputs_of(args.recording, args.params)
+    check_outputs([args.json, args.estimate], inputs)
+    if args.plots:
+        check_folder(args.plots, PLOTS, inputs)
 
-        if args.smooth:
-            compile_s = module.compile_seconds("smooth")
-            est = module.run(rec, settings, smooth=True)
-        else:
-            compile_s = module.compile_seconds("run")
-            est = module.run(rec, settings)
-    except (RazorError, OSError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
 
+def settings_for(args, module, rec: Recording):
+    """The filter's settings for this recording: the parameter file's (or the defaults) with the
+    site, --latitude and a hard iron fitted to the recording (--fit-hard-iron, printed)."""
+    if not args.params:
+        _note(f"no --params: {module.Settings.DEFAULTS}")
+    settings = filter_settings(module, args.params, args.declination, recording_site(args.recording), _note)
+    changes = {}
+    if args.latitude is not None:
+        if not hasattr(settings, "latitude_rad"):
+            raise RazorError(f"--latitude: the {args.filter} filter has no Earth-rate compensation (the thesis "
+                             "EKF has: add --filter thesis)")
+        changes["latitude_rad"] = math.radians(args.latitude)
+    if args.fit_hard_iron:
+        fit = fit_hard_iron(rec)
+        changes["mag_hard_iron_gauss"] = fit.offset_gauss
+        print(f"hard iron {', '.join(f'{v:+.4f}' for v in fit.offset_gauss)} gauss (field "
+              f"{fit.radius_gauss:.3f} gauss, residual {fit.residual_gauss * 1e3:.1f} mG, "
+              f"{fit.samples} samples, spread {fit.spread:.2f})")
+    if changes:
+        settings = dataclasses.replace(settings, **changes)
+    if settings.declination_rad is None:
+        _note("no declination given: heading is magnetic (use --declination)")
+    return settings
+
+
+LOST = ("gyro_not_finite", "time_not_increasing", "gaps_bridged", "no_tilt", "tilt_only_skipped_near_vertical",
+        "update_rejected", "before_initialisation")  # the counters of samples not used in full
+
+
+def usage_notes(rec: Recording, est, settings) -> None:
+    """Notes on what the filter could not use: no magnetometer, a magnetometer whose norm varies,
+    samples not used in full."""
     c = est.counters
     if not est.heading_measured:
         _note("no usable magnetometer: tilt only; heading is free (not observable) and drifts with "
@@ -251,66 +249,95 @@ def main(argv=None) -> int:
         if spread is not None and spread > 0.1:
             _note(f"the magnetometer's norm varies by {100 * spread:.0f} %: an uncorrected hard iron? "
                   "(--fit-hard-iron, or [magnetometer] hard_iron_gauss in the parameters)")
-    lost = {k: v for k, v in c.items() if k in ("gyro_not_finite", "time_not_increasing", "gaps_bridged",
-                                                "no_tilt", "tilt_only_skipped_near_vertical",
-                                                "update_rejected", "before_initialisation") and v}
+    lost = {k: v for k, v in c.items() if k in LOST and v}
     if lost:
         _note("samples not used in full: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in lost.items())
               + (f" ({est.bridged_s:.2f} s bridged)" if c["gaps_bridged"] else ""))
+
+
+def print_summary(args, module, rec: Recording, est, compile_s: float, mask):
+    """The run's summary, its final attitude and, with truth, the error table; the errors (or None)."""
     rate = len(rec) / est.elapsed_s if est.elapsed_s > 0 else math.inf
     print(f"{args.recording}: {len(rec):,} samples, {rec.duration_s:.1f} s; {est.filter} filter in "
           f"{est.elapsed_s * 1e3:.1f} ms ({rate / 1e6:.1f} M samples/s"
           + (f"; compiled in {compile_s:.1f} s" if compile_s > 0.5 else "") + ")")
-    print(f"updates: {module.updates_line(c)}")
+    print(f"updates: {module.updates_line(est.counters)}")
     final = est.q[np.flatnonzero(np.isfinite(est.q).all(axis=1))[-1]] if np.isfinite(est.q).any() else None
     if final is not None:
         r, p, y = np.degrees(to_euler(final))
         b = np.degrees(est.bias[-1])
         print(f"final attitude roll {r:.2f}, pitch {p:.2f}, heading {y:.2f} deg; gyro bias "
               f"{b[0]:+.4f}, {b[1]:+.4f}, {b[2]:+.4f} deg/s")
-    err = None
-    if rec.has_truth:
-        err = attitude_errors(est.q, rec.truth_q, mask)
-        if mask is not None:
-            _note(f"errors over the manifest's score mask ({int(mask.sum()):,} of {len(rec):,} samples)")
-        print(error_table(err) + ("" if est.heading_measured else "   (heading free)"))
-        if err.coverage < 0.99:
-            _note(f"errors over {err.samples:,} samples with truth ({100 * err.coverage:.1f} %)")
-    else:
+    if not rec.has_truth:
         _note("no ground truth in the recording: no error table")
+        return None
+    err = attitude_errors(est.q, rec.truth_q, mask)
+    if mask is not None:
+        _note(f"errors over the manifest's score mask ({int(mask.sum()):,} of {len(rec):,} samples)")
+    print(error_table(err) + ("" if est.heading_measured else "   (heading free)"))
+    if err.coverage < 0.99:
+        _note(f"errors over {err.samples:,} samples with truth ({100 * err.coverage:.1f} %)")
+    return err
+
+
+def result_dict(args, rec: Recording, est, err, settings, compile_s: float) -> dict:
+    """--json: the run, its errors and the settings it ran with."""
     nis = est.nis[np.isfinite(est.nis)]
     dof = est.nis_dof[np.isfinite(est.nis)]
+    return {
+        "filter": args.filter, "smoothed": args.smooth, "recording": os.path.abspath(args.recording),
+        "rmse_deg": err.rmse_deg() if err else None,
+        "error_deg": err.error_deg() if err else None,
+        "samples": len(rec), "samples_scored": err.samples if err else 0,
+        "samples_left_out": rec.meta.get("screen"),
+        "elapsed_s": est.elapsed_s, "compile_s": compile_s,
+        "heading_measured": est.heading_measured, "counters": est.counters, "bridged_s": est.bridged_s,
+        "nis": {"mean": float(nis.mean()) if nis.size else None,
+                "expected": float(dof.mean()) if dof.size else None},
+        "final_bias_deg_s": [float(v) for v in np.degrees(est.bias[-1])] if len(rec) else None,
+        "settings": {"tunable": settings.tunables_in_units(),
+                     "declination_deg": math.degrees(settings.declination_rad or 0.0),
+                     "latitude_deg": None if getattr(settings, "latitude_rad", None) is None
+                     else math.degrees(settings.latitude_rad),
+                     "mag_hard_iron_gauss": list(settings.mag_hard_iron_gauss)},
+    }
 
+
+def write_outputs(args, rec: Recording, est, err, settings, compile_s: float) -> None:
+    """--estimate, --plots and --json, each said in a line."""
+    if args.estimate:
+        write_estimate(args.estimate, est)
+        print(f"wrote the estimate to {args.estimate}")
+    if args.plots:
+        title = f"{os.path.basename(args.recording)}: {est.filter} filter"
+        if err is not None:
+            title += f", overall RMSE {err.overall:.3f} deg"
+        written = plot(rec, est, args.plots, title)
+        print(f"wrote {', '.join(written)}")
+    if args.json:
+        write_atomic(args.json, json.dumps(json_finite(result_dict(args, rec, est, err, settings, compile_s)),
+                                           indent=1) + "\n")
+        print(f"wrote {args.json}")
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     try:
-        if args.estimate:
-            write_estimate(args.estimate, est)
-            print(f"wrote the estimate to {args.estimate}")
-        if args.plots:
-            title = f"{os.path.basename(args.recording)}: {est.filter} filter"
-            if err is not None:
-                title += f", overall RMSE {err.overall:.3f} deg"
-            written = plot(rec, est, args.plots, title)
-            print(f"wrote {', '.join(written)}")
-        if args.json:
-            result = {
-                "filter": args.filter, "smoothed": args.smooth, "recording": os.path.abspath(args.recording),
-                "rmse_deg": err.rmse_deg() if err else None,
-                "error_deg": err.error_deg() if err else None,
-                "samples": len(rec), "samples_scored": err.samples if err else 0,
-                "samples_left_out": rec.meta.get("screen"),
-                "elapsed_s": est.elapsed_s, "compile_s": compile_s,
-                "heading_measured": est.heading_measured, "counters": c, "bridged_s": est.bridged_s,
-                "nis": {"mean": float(nis.mean()) if nis.size else None,
-                        "expected": float(dof.mean()) if dof.size else None},
-                "final_bias_deg_s": [float(v) for v in np.degrees(est.bias[-1])] if len(rec) else None,
-                "settings": {"tunable": settings.tunables_in_units(),
-                             "declination_deg": math.degrees(settings.declination_rad or 0.0),
-                             "latitude_deg": None if getattr(settings, "latitude_rad", None) is None
-                             else math.degrees(settings.latitude_rad),
-                             "mag_hard_iron_gauss": list(settings.mag_hard_iron_gauss)},
-            }
-            write_atomic(args.json, json.dumps(json_finite(result), indent=1) + "\n")
-            print(f"wrote {args.json}")
+        args.filter = filter_named(args.filter, args.params)
+        module = FILTERS[args.filter]
+        check_args(args)
+        rec = load_recording(args.recording, _warn)
+        mask = recording_score_mask(args.recording, rec) if rec.has_truth else None
+        settings = settings_for(args, module, rec)
+        compile_s = module.compile_seconds("smooth" if args.smooth else "run")
+        est = module.run(rec, settings, smooth=True) if args.smooth else module.run(rec, settings)
+    except (RazorError, OSError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    usage_notes(rec, est, settings)
+    err = print_summary(args, module, rec, est, compile_s, mask)
+    try:
+        write_outputs(args, rec, est, err, settings, compile_s)
     except (RazorError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2

@@ -224,51 +224,50 @@ def start_view(args, base: str, emulator):
     return LiveView(sink.stream, lambda: module.Online(fs)).start()
 
 
-def main(argv=None) -> int:
-    args = parser().parse_args(argv)
-    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a file size limit is an error, not a kill
-    emulator = view = None
-    try:
-        duration = _duration(args)
-        fsync_interval = _fsync_interval(args.fsync_interval)
-        if args.resume:
-            base = out_base(args.resume)
-            _resumable(base)
-            if args.rate or args.gyro_fsr or args.accel_fsr or (
-                    duration is not None and os.path.exists(base + ".json")):
-                raise RazorError("--resume continues with the duration and settings the recording was "
-                                 "started with; give no --hours/--minutes/--seconds/--rate/--*-fsr")
-        else:
-            if duration is None:
-                raise RazorError("give a duration: --hours H, --minutes M or --seconds S")
-            base = out_base(args.out or dt.datetime.now().strftime("razor-%Y%m%d-%H%M%S"))
-        if (args.speed or args.faults or args.seed is not None or args.chip_ppm is not None) and not args.emulate:
-            raise RazorError("--speed, --faults, --seed and --chip-ppm are for --emulate")
-        if args.nvm and not args.emulate:
-            raise RazorError("--nvm is for --emulate (a board keeps its own flash)")
-        settings = LogSettings(out_base=base, duration_s=duration, params=_params(args),
-                               fsync_interval_s=fsync_interval, resume=bool(args.resume))
-        recorded = _recorded(base) if args.resume else {}
-        source = _source(args, recorded.get("source"), settings.manifest)
-        resolve = None
-        if source["kind"] == "emulator":
-            uptime, at = _emulated_uptime(base, recorded, source["speed"]) if args.resume else (0.0, None)
-            emulator = EmulatorProcess(source["scenario"], source["speed"], source["faults"], source["seed"],
-                                       uptime, uptime_at=at, chip_ppm=source.get("chip_ppm"), nvm=source.get("nvm"))
-            port = emulator.port
-        elif args.port:
-            port = args.port
-        else:
-            port, serial_number = find_razor()
-            resolve = resolver(serial_number)
-        if (args.params or args.filter) and not args.view:
-            raise RazorError("--params and --filter are for --view")
-        view = start_view(args, base, emulator) if args.view else None
-    except RazorError as exc:
-        if emulator is not None:
-            emulator.stop()
-        return fail(str(exc))
+def log_settings(args) -> LogSettings:
+    """The recording to make, or to resume, from the command line; RazorError for options that
+    do not go together."""
+    duration = _duration(args)
+    fsync_interval = _fsync_interval(args.fsync_interval)
+    if args.resume:
+        base = out_base(args.resume)
+        _resumable(base)
+        if args.rate or args.gyro_fsr or args.accel_fsr or (
+                duration is not None and os.path.exists(base + ".json")):
+            raise RazorError("--resume continues with the duration and settings the recording was "
+                             "started with; give no --hours/--minutes/--seconds/--rate/--*-fsr")
+    else:
+        if duration is None:
+            raise RazorError("give a duration: --hours H, --minutes M or --seconds S")
+        base = out_base(args.out or dt.datetime.now().strftime("razor-%Y%m%d-%H%M%S"))
+    if (args.speed or args.faults or args.seed is not None or args.chip_ppm is not None) and not args.emulate:
+        raise RazorError("--speed, --faults, --seed and --chip-ppm are for --emulate")
+    if args.nvm and not args.emulate:
+        raise RazorError("--nvm is for --emulate (a board keeps its own flash)")
+    return LogSettings(out_base=base, duration_s=duration, params=_params(args),
+                       fsync_interval_s=fsync_interval, resume=bool(args.resume))
 
+
+def open_device(args, settings: LogSettings):
+    """The device to log from: its port, its source (as the manifest records it), the emulator
+    when it is one (started here) and, for a board found on USB, the resolver that finds it again."""
+    base = settings.out_base
+    recorded = _recorded(base) if args.resume else {}
+    source = _source(args, recorded.get("source"), settings.manifest)
+    if source["kind"] == "emulator":
+        uptime, at = _emulated_uptime(base, recorded, source["speed"]) if args.resume else (0.0, None)
+        emulator = EmulatorProcess(source["scenario"], source["speed"], source["faults"], source["seed"],
+                                   uptime, uptime_at=at, chip_ppm=source.get("chip_ppm"), nvm=source.get("nvm"))
+        return emulator.port, source, emulator, None
+    if args.port:
+        return args.port, source, None, None
+    port, serial_number = find_razor()
+    return port, source, None, resolver(serial_number)
+
+
+def new_logger(port: str, settings: LogSettings, source: dict, resolve, emulator, view) -> Logger:
+    """The logger, its notices and announcements printed, the emulator's counters and health
+    watched, the viewer shown the logger's health."""
     logger = Logger(port, settings, source=source, resolve=resolve,
                     emulator=emulator.stats if emulator else None,
                     device_alive=(lambda: emulator.alive() or f"the emulator stopped: {emulator.last_error()}")
@@ -277,6 +276,11 @@ def main(argv=None) -> int:
                     announce=lambda text: print(f"{PROG}: {text}", file=sys.stderr))
     if view is not None:
         view.health = logger.health
+    return logger
+
+
+def stop_on_signals(logger: Logger) -> list:
+    """SIGINT and SIGTERM stop the logger, saying why; the signals received, in order."""
     signals = {signal.SIGINT: "interrupted by SIGINT", signal.SIGTERM: "terminated by SIGTERM"}
     got = []
 
@@ -287,22 +291,20 @@ def main(argv=None) -> int:
 
     for signum in signals:
         signal.signal(signum, on_signal)
-    progress = Progress(sys.stderr)
-    stats = None
-    try:
-        manifest = logger.run(progress=progress)
-    except (LoggerError, LinkError, HandshakeError, RazorError) as exc:
-        return fail(str(exc))
-    finally:
-        progress.close()
-        if view is not None:
-            view.stop()
-            view.stream.flush()
-        if emulator is not None:
-            stats = emulator.stop()
-    if stats is not None:
-        logger.amend_manifest(emulator=stats)
-    logger.release()
+    return got
+
+
+def close_devices(view, emulator) -> dict | None:
+    """The viewer flushed and stopped, the emulator stopped; its final counters (None: no emulator)."""
+    if view is not None:
+        view.stop()
+        view.stream.flush()
+    return emulator.stop() if emulator is not None else None
+
+
+def finish(logger: Logger, settings: LogSettings, manifest: dict, got: list) -> int:
+    """The recording's line, and the exit code: 1 for an error during the run, 128 + the signal
+    that stopped it, else 0."""
     if logger.manifest_error:  # the previous manifest stays: this line says what there is instead
         return fail(f"{logger.error}; {settings.tlog} holds {logger.acc.received} samples, whole to its "
                     f"last record, but {settings.manifest} could not be updated ({logger.manifest_error}): "
@@ -318,6 +320,36 @@ def main(argv=None) -> int:
     if got:
         return 128 + got[0]
     return 0
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a file size limit is an error, not a kill
+    emulator = view = None
+    try:
+        settings = log_settings(args)
+        port, source, emulator, resolve = open_device(args, settings)
+        if (args.params or args.filter) and not args.view:
+            raise RazorError("--params and --filter are for --view")
+        view = start_view(args, settings.out_base, emulator) if args.view else None
+    except RazorError as exc:
+        if emulator is not None:
+            emulator.stop()
+        return fail(str(exc))
+    logger = new_logger(port, settings, source, resolve, emulator, view)
+    got = stop_on_signals(logger)
+    progress = Progress(sys.stderr)
+    try:
+        manifest = logger.run(progress=progress)
+    except (LoggerError, LinkError, HandshakeError, RazorError) as exc:
+        return fail(str(exc))
+    finally:
+        progress.close()
+        stats = close_devices(view, emulator)
+    if stats is not None:
+        logger.amend_manifest(emulator=stats)
+    logger.release()
+    return finish(logger, settings, manifest, got)
 
 
 class Progress:
