@@ -21,6 +21,7 @@ import math
 import os
 import sys
 import time
+from dataclasses import replace
 from importlib.metadata import entry_points
 
 from host.ahrs import FILTERS, filter_named
@@ -113,17 +114,23 @@ def parser() -> argparse.ArgumentParser:
 
 
 def config_of(args) -> TuneConfig:
-    """The pipeline's configuration from the command line, its files read."""
-    name = filter_named(args.filter, args.nominal)
-    module = FILTERS[name]
+    """The pipeline's configuration from the command line, checked before any file is read (the
+    filter's defaults, no noise model, no bounds yet: ``with_files``)."""
     return TuneConfig(
-        filter=name, settings=module.read_settings(args.nominal) if args.nominal else module.Settings(),
-        nominal_path=args.nominal, noise=read_noise_model(args.noise) if args.noise else None,
-        noise_path=args.noise, bounds=read_bounds(args.bounds) if args.bounds else {}, span=args.span,
-        bounds_c=args.bounds_c, doe=args.doe, doe_factor=args.doe_factor, pop=args.pop, gens=args.gens,
-        seed=args.seed, fitness=args.fitness, reference=args.reference, smooth_hz=args.smooth_hz,
-        worst_share=None if args.worst_share < 0 else args.worst_share, cv=args.cv, simulate=args.simulate,
-        declination_deg=args.declination, dask=args.dask)
+        filter=filter_named(args.filter, args.nominal), nominal_path=args.nominal, noise_path=args.noise,
+        span=args.span, bounds_c=args.bounds_c, doe=args.doe, doe_factor=args.doe_factor, pop=args.pop,
+        gens=args.gens, seed=args.seed, fitness=args.fitness, reference=args.reference,
+        smooth_hz=args.smooth_hz, worst_share=None if args.worst_share < 0 else args.worst_share, cv=args.cv,
+        simulate=args.simulate, declination_deg=args.declination, dask=args.dask)
+
+
+def with_files(config: TuneConfig, bounds_path: str | None) -> TuneConfig:
+    """config with its files read: the nominal point, the noise model (checked as the config is
+    made), then the bounds."""
+    module = FILTERS[config.filter]
+    config = replace(config, settings=module.read_settings(config.nominal_path) if config.nominal_path
+                     else module.Settings(), noise=read_noise_model(config.noise_path) if config.noise_path else None)
+    return replace(config, bounds=read_bounds(bounds_path) if bounds_path else {})
 
 
 def simulator():
@@ -231,6 +238,7 @@ def main(argv=None) -> int:
         inputs = inputs_of(*user_paths, *args.validate, args.nominal, args.bounds, args.noise)
         check_folder(args.out, OUTPUTS, inputs)
         os.makedirs(args.out, exist_ok=True)
+        config = with_files(config, args.bounds)
         train = [load_trial(p, config, note=_note, warn=_warn) for p in user_paths]
         check_search(config, train, _note)
         sim_paths = (simulate_training(config, os.path.join(args.out, SIM_FOLDER), inputs, train[0].board)
