@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 from host.ahrs.mekf import MEKF  # noqa: E402
 from host.ahrs.metrics import BROAD  # noqa: E402
 from host.ahrs.thesis_ekf import THESIS_EKF  # noqa: E402
-from host.cli.ahrs import recording_score_mask  # noqa: E402
+from host.ahrs.site import recording_score_mask  # noqa: E402
 from host.tuning.fitness import Fitness  # noqa: E402
 from host.tuning.ga import run_ga  # noqa: E402
 from host.tuning.space import SearchSpace  # noqa: E402

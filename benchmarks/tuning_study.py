@@ -18,7 +18,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from firmware_emu.cli import simulate  # noqa: E402
+from firmware_emu.simulate import simulate  # noqa: E402
 from host.ahrs.thesis_ekf import THESIS_EKF  # noqa: E402
 from host.ahrs.metrics import THESIS  # noqa: E402
 from host.ahrs.settings import ThesisSettings  # noqa: E402

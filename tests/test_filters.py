@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from firmware_emu.cli import simulate
+from firmware_emu.simulate import simulate
 from host.ahrs import FILTERS
 from host.ahrs.filter import N_SUMS, Filter
 from host.ahrs.magcal import fit_hard_iron

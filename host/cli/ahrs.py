@@ -19,7 +19,6 @@ import json
 import math
 import os
 import sys
-import warnings
 
 import numpy as np
 
@@ -27,13 +26,13 @@ from host.ahrs import FILTERS, filter_named
 from host.ahrs.magcal import fit_hard_iron
 from host.ahrs.metrics import attitude_errors
 from host.ahrs.quaternion import to_euler
+from host.ahrs.site import filter_settings, load_recording, recording_score_mask, recording_site
 from host.cli.helptext import doc_parser
-from protocol import RazorError, Recording, TlogWarning
-from protocol.manifest import json_finite, manifest_path, read_manifest, score_mask, write_atomic
+from protocol import RazorError, Recording
+from protocol.manifest import json_finite, write_atomic
 from protocol.files import replacing, save_figure
 from protocol.outputs import check_folder, check_outputs, inputs_of
 from protocol.recording import MAG_FIELDS, MAG_UNITS
-from protocol.screen import screened
 
 PROG = "razor-ahrs"
 MAX_PLOT_POINTS = 20_000
@@ -43,130 +42,8 @@ def _note(text: str) -> None:
     print(f"{PROG}: note: {text}", file=sys.stderr)
 
 
-@dataclasses.dataclass(frozen=True)
-class Site:
-    """A place's and a board's constants, which come with a recording, never from tuned
-    parameters: the declination (deg, magnetic north east of true north) and the magnetometer's
-    hard iron (gauss); None: the recording does not say."""
-
-    declination_deg: float | None = None
-    hard_iron_gauss: tuple[float, float, float] | None = None
-
-
-def recording_manifest(tlog_path) -> dict | None:
-    """The manifest beside a tlog, validated (``protocol.manifest.SCHEMA``); None when there is
-    none. A manifest that is there but malformed is ManifestError, one line naming the field."""
-    path = manifest_path(tlog_path)
-    if not os.path.exists(path):
-        return None
-    return read_manifest(path)
-
-
-def recording_site(tlog_path) -> Site:
-    """What the manifest beside a tlog says of its site (``site``: razor-sim and razor-import write
-    it; for an emulated recording without one, the simulated field's). A real board's log does not
-    know its place: --declination gives it."""
-    manifest = recording_manifest(tlog_path)
-    if manifest is None:
-        return Site()
-    emulated = emulator_site(manifest.get("emulator"))
-    site = manifest.get("site", {})
-    declination = float(site["declination_deg"]) if "declination_deg" in site else emulated.declination_deg
-    return Site(declination, _triad(site.get("hard_iron_gauss")) or emulated.hard_iron_gauss)
-
-
-def _finite(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
-def _triad(value) -> tuple[float, float, float] | None:
-    if isinstance(value, (list, tuple)) and len(value) == 3 and all(_finite(v) for v in value):
-        return tuple(float(v) for v in value)
-    return None
-
-
-def emulator_site(stats) -> Site:
-    """The emulated board's site, from its counters (--stats) or a manifest's ``emulator``: its
-    simulated field's declination and its simulated magnetometer's hard iron."""
-    try:
-        model = stats["sensor_model"]
-    except (KeyError, TypeError):
-        return Site()
-    try:
-        declination = model["earth_field"]["declination_deg"]
-    except (KeyError, TypeError):
-        declination = None
-    try:
-        hard_iron = _triad(model["mag"]["hard_iron_gauss"])
-    except (KeyError, TypeError):
-        hard_iron = None
-    return Site(float(declination) if _finite(declination) else None, hard_iron)
-
-
-def load_recording(path: str, prog: str) -> Recording:
-    """A tlog as a Recording, its loader's warnings printed as one line each, without the samples
-    no sensor could have given (``protocol.screen``: out of range, not finite, impossible times),
-    which are named in one line."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", TlogWarning)
-        rec = Recording.from_tlog(path)
-    for w in caught:
-        print(f"{prog}: warning: {w.message}", file=sys.stderr)
-    rec, found = screened(rec)
-    if found.line():
-        print(f"{prog}: warning: {path}: {found.line()}", file=sys.stderr)
-    if len(rec) == 0:
-        raise RazorError(f"{path}: no sample a sensor could have given ({found.line()})")
-    return rec
-
-
-def filter_settings(module, params_path: str | None, declination_deg: float | None,
-                    site: Site, note, where: str = "the recording"):
-    """The filter's settings: the parameter file, else the filter's defaults. The declination
-    and the hard iron, constants of a place and a board and not of the filter: the command line's
-    declination, else the recording's own (its ``site``), else the parameter file's; each choice
-    that overrides or assumes one says so in one line (declination still None: not given, heading
-    magnetic)."""
-    settings = module.read_settings(params_path) if params_path else module.Settings()
-    return with_site(settings, params_path, declination_deg, site, note, where)
-
-
-def with_site(settings, params_path: str | None, declination_deg: float | None, site: Site, note,
-              where: str = "the recording"):
-    """settings (read from params_path, or None) with the site's constants, as ``filter_settings``
-    chooses them."""
-    in_file = None if settings.declination_rad is None else math.degrees(settings.declination_rad)
-    chosen = in_file
-    if declination_deg is not None:
-        chosen = declination_deg
-        if site.declination_deg is not None and abs(site.declination_deg - declination_deg) > 0.05:
-            note(f"{where} says declination {site.declination_deg:g} deg; using the {declination_deg:g} deg "
-                 "given by --declination")
-    elif site.declination_deg is not None:
-        chosen = site.declination_deg
-        if in_file is not None and abs(in_file - site.declination_deg) > 0.05:
-            note(f"declination {site.declination_deg:g} deg from {where}, not the {in_file:g} deg of "
-                 f"{params_path} (a place's declination comes with its recording)")
-        elif in_file is None:
-            note(f"declination {site.declination_deg:g} deg from {where}")
-    elif in_file is not None:
-        note(f"{where} does not say its declination: assuming the {in_file:g} deg of {params_path} "
-             "(give --declination DEG for this place)")
-    changes = {}
-    if chosen != in_file:
-        changes["declination_rad"] = math.radians(chosen)
-    if site.hard_iron_gauss is not None and tuple(site.hard_iron_gauss) != tuple(settings.mag_hard_iron_gauss):
-        if any(settings.mag_hard_iron_gauss):
-            note(f"hard iron from {where}, not the one of {params_path}")
-        changes["mag_hard_iron_gauss"] = tuple(site.hard_iron_gauss)
-    return dataclasses.replace(settings, **changes) if changes else settings
-
-
-def recording_score_mask(tlog_path: str, rec: Recording):
-    """The samples that count in the error, from the manifest beside the tlog (an imported
-    dataset's ``score_mask``, such as BROAD's movement phase); None: all of them. A malformed
-    manifest is ManifestError (one line)."""
-    return score_mask(recording_manifest(tlog_path), rec.time_usec)
+def _warn(text: str) -> None:
+    print(f"{PROG}: warning: {text}", file=sys.stderr)
 
 
 def field_norm_spread(rec: Recording, hard_iron_gauss) -> float | None:
@@ -313,58 +190,56 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv=None) -> int:
-    args = parser().parse_args(argv)
-    try:
-        args.filter = filter_named(args.filter, args.params)
-        module = FILTERS[args.filter]
-        if args.smooth and args.filter != "mekf":
-            given = (f"{args.params} holds the {args.filter} filter's settings" if args.params
-                     else f"--filter {args.filter}")
-            raise RazorError(f"--smooth: the smoother is the MEKF's, and {given}; run it with the MEKF's "
-                             "settings, or without --smooth")
-        for path, what in ((args.json, "JSON"), (args.estimate, "estimate")):
-            if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
-                raise RazorError(f"cannot write the {what} to {path}: its folder does not exist")
-        if args.estimate and not args.estimate.endswith((".csv", ".npz")):
-            raise RazorError(f"--estimate {args.estimate}: name it .csv or .npz")
-        inputs = inputs_of(args.recording, args.params)
-        check_outputs([args.json, args.estimate], inputs)
-        if args.plots:
-            check_folder(args.plots, PLOTS, inputs)
-        rec = load_recording(args.recording, PROG)
-        mask = recording_score_mask(args.recording, rec) if rec.has_truth else None
-        if not args.params:
-            _note(f"no --params: {module.Settings.DEFAULTS}")
-        settings = filter_settings(module, args.params, args.declination,
-                                   recording_site(args.recording), _note)
-        changes = {}
-        if args.latitude is not None:
-            if not hasattr(settings, "latitude_rad"):
-                raise RazorError(f"--latitude: the {args.filter} filter has no Earth-rate compensation (the thesis "
-                                 "EKF has: add --filter thesis)")
-            changes["latitude_rad"] = math.radians(args.latitude)
-        if args.fit_hard_iron:
-            fit = fit_hard_iron(rec)
-            changes["mag_hard_iron_gauss"] = fit.offset_gauss
-            print(f"hard iron {', '.join(f'{v:+.4f}' for v in fit.offset_gauss)} gauss (field "
-                  f"{fit.radius_gauss:.3f} gauss, residual {fit.residual_gauss * 1e3:.1f} mG, "
-                  f"{fit.samples} samples, spread {fit.spread:.2f})")
-        if changes:
-            settings = dataclasses.replace(settings, **changes)
-        if settings.declination_rad is None:
-            _note("no declination given: heading is magnetic (use --declination)")
+def check_args(args) -> None:
+    """RazorError for options that do not go together or outputs that cannot be written."""
+    if args.smooth and args.filter != "mekf":
+        given = (f"{args.params} holds the {args.filter} filter's settings" if args.params
+                 else f"--filter {args.filter}")
+        raise RazorError(f"--smooth: the smoother is the MEKF's, and {given}; run it with the MEKF's "
+                         "settings, or without --smooth")
+    for path, what in ((args.json, "JSON"), (args.estimate, "estimate")):
+        if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
+            raise RazorError(f"cannot write the {what} to {path}: its folder does not exist")
+    if args.estimate and not args.estimate.endswith((".csv", ".npz")):
+        raise RazorError(f"--estimate {args.estimate}: name it .csv or .npz")
+    inputs = inputs_of(args.recording, args.params)
+    check_outputs([args.json, args.estimate], inputs)
+    if args.plots:
+        check_folder(args.plots, PLOTS, inputs)
 
-        if args.smooth:
-            compile_s = module.compile_seconds("smooth")
-            est = module.run(rec, settings, smooth=True)
-        else:
-            compile_s = module.compile_seconds("run")
-            est = module.run(rec, settings)
-    except (RazorError, OSError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
 
+def settings_for(args, module, rec: Recording):
+    """The filter's settings for this recording: the parameter file's (or the defaults) with the
+    site, --latitude and a hard iron fitted to the recording (--fit-hard-iron, printed)."""
+    if not args.params:
+        _note(f"no --params: {module.Settings.DEFAULTS}")
+    settings = filter_settings(module, args.params, args.declination, recording_site(args.recording), _note)
+    changes = {}
+    if args.latitude is not None:
+        if not hasattr(settings, "latitude_rad"):
+            raise RazorError(f"--latitude: the {args.filter} filter has no Earth-rate compensation (the thesis "
+                             "EKF has: add --filter thesis)")
+        changes["latitude_rad"] = math.radians(args.latitude)
+    if args.fit_hard_iron:
+        fit = fit_hard_iron(rec)
+        changes["mag_hard_iron_gauss"] = fit.offset_gauss
+        print(f"hard iron {', '.join(f'{v:+.4f}' for v in fit.offset_gauss)} gauss (field "
+              f"{fit.radius_gauss:.3f} gauss, residual {fit.residual_gauss * 1e3:.1f} mG, "
+              f"{fit.samples} samples, spread {fit.spread:.2f})")
+    if changes:
+        settings = dataclasses.replace(settings, **changes)
+    if settings.declination_rad is None:
+        _note("no declination given: heading is magnetic (use --declination)")
+    return settings
+
+
+LOST = ("gyro_not_finite", "time_not_increasing", "gaps_bridged", "no_tilt", "tilt_only_skipped_near_vertical",
+        "update_rejected", "before_initialisation")  # the counters of samples not used in full
+
+
+def usage_notes(rec: Recording, est, settings) -> None:
+    """Notes on what the filter could not use: no magnetometer, a magnetometer whose norm varies,
+    samples not used in full."""
     c = est.counters
     if not est.heading_measured:
         _note("no usable magnetometer: tilt only; heading is free (not observable) and drifts with "
@@ -374,66 +249,95 @@ def main(argv=None) -> int:
         if spread is not None and spread > 0.1:
             _note(f"the magnetometer's norm varies by {100 * spread:.0f} %: an uncorrected hard iron? "
                   "(--fit-hard-iron, or [magnetometer] hard_iron_gauss in the parameters)")
-    lost = {k: v for k, v in c.items() if k in ("gyro_not_finite", "time_not_increasing", "gaps_bridged",
-                                                "no_tilt", "tilt_only_skipped_near_vertical",
-                                                "update_rejected", "before_initialisation") and v}
+    lost = {k: v for k, v in c.items() if k in LOST and v}
     if lost:
         _note("samples not used in full: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in lost.items())
               + (f" ({est.bridged_s:.2f} s bridged)" if c["gaps_bridged"] else ""))
+
+
+def print_summary(args, module, rec: Recording, est, compile_s: float, mask):
+    """The run's summary, its final attitude and, with truth, the error table; the errors (or None)."""
     rate = len(rec) / est.elapsed_s if est.elapsed_s > 0 else math.inf
     print(f"{args.recording}: {len(rec):,} samples, {rec.duration_s:.1f} s; {est.filter} filter in "
           f"{est.elapsed_s * 1e3:.1f} ms ({rate / 1e6:.1f} M samples/s"
           + (f"; compiled in {compile_s:.1f} s" if compile_s > 0.5 else "") + ")")
-    print(f"updates: {module.updates_line(c)}")
+    print(f"updates: {module.updates_line(est.counters)}")
     final = est.q[np.flatnonzero(np.isfinite(est.q).all(axis=1))[-1]] if np.isfinite(est.q).any() else None
     if final is not None:
         r, p, y = np.degrees(to_euler(final))
         b = np.degrees(est.bias[-1])
         print(f"final attitude roll {r:.2f}, pitch {p:.2f}, heading {y:.2f} deg; gyro bias "
               f"{b[0]:+.4f}, {b[1]:+.4f}, {b[2]:+.4f} deg/s")
-    err = None
-    if rec.has_truth:
-        err = attitude_errors(est.q, rec.truth_q, mask)
-        if mask is not None:
-            _note(f"errors over the manifest's score mask ({int(mask.sum()):,} of {len(rec):,} samples)")
-        print(error_table(err) + ("" if est.heading_measured else "   (heading free)"))
-        if err.coverage < 0.99:
-            _note(f"errors over {err.samples:,} samples with truth ({100 * err.coverage:.1f} %)")
-    else:
+    if not rec.has_truth:
         _note("no ground truth in the recording: no error table")
+        return None
+    err = attitude_errors(est.q, rec.truth_q, mask)
+    if mask is not None:
+        _note(f"errors over the manifest's score mask ({int(mask.sum()):,} of {len(rec):,} samples)")
+    print(error_table(err) + ("" if est.heading_measured else "   (heading free)"))
+    if err.coverage < 0.99:
+        _note(f"errors over {err.samples:,} samples with truth ({100 * err.coverage:.1f} %)")
+    return err
+
+
+def result_dict(args, rec: Recording, est, err, settings, compile_s: float) -> dict:
+    """--json: the run, its errors and the settings it ran with."""
     nis = est.nis[np.isfinite(est.nis)]
     dof = est.nis_dof[np.isfinite(est.nis)]
+    return {
+        "filter": args.filter, "smoothed": args.smooth, "recording": os.path.abspath(args.recording),
+        "rmse_deg": err.rmse_deg() if err else None,
+        "error_deg": err.error_deg() if err else None,
+        "samples": len(rec), "samples_scored": err.samples if err else 0,
+        "samples_left_out": rec.meta.get("screen"),
+        "elapsed_s": est.elapsed_s, "compile_s": compile_s,
+        "heading_measured": est.heading_measured, "counters": est.counters, "bridged_s": est.bridged_s,
+        "nis": {"mean": float(nis.mean()) if nis.size else None,
+                "expected": float(dof.mean()) if dof.size else None},
+        "final_bias_deg_s": [float(v) for v in np.degrees(est.bias[-1])] if len(rec) else None,
+        "settings": {"tunable": settings.tunables_in_units(),
+                     "declination_deg": math.degrees(settings.declination_rad or 0.0),
+                     "latitude_deg": None if getattr(settings, "latitude_rad", None) is None
+                     else math.degrees(settings.latitude_rad),
+                     "mag_hard_iron_gauss": list(settings.mag_hard_iron_gauss)},
+    }
 
+
+def write_outputs(args, rec: Recording, est, err, settings, compile_s: float) -> None:
+    """--estimate, --plots and --json, each said in a line."""
+    if args.estimate:
+        write_estimate(args.estimate, est)
+        print(f"wrote the estimate to {args.estimate}")
+    if args.plots:
+        title = f"{os.path.basename(args.recording)}: {est.filter} filter"
+        if err is not None:
+            title += f", overall RMSE {err.overall:.3f} deg"
+        written = plot(rec, est, args.plots, title)
+        print(f"wrote {', '.join(written)}")
+    if args.json:
+        write_atomic(args.json, json.dumps(json_finite(result_dict(args, rec, est, err, settings, compile_s)),
+                                           indent=1) + "\n")
+        print(f"wrote {args.json}")
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     try:
-        if args.estimate:
-            write_estimate(args.estimate, est)
-            print(f"wrote the estimate to {args.estimate}")
-        if args.plots:
-            title = f"{os.path.basename(args.recording)}: {est.filter} filter"
-            if err is not None:
-                title += f", overall RMSE {err.overall:.3f} deg"
-            written = plot(rec, est, args.plots, title)
-            print(f"wrote {', '.join(written)}")
-        if args.json:
-            result = {
-                "filter": args.filter, "smoothed": args.smooth, "recording": os.path.abspath(args.recording),
-                "rmse_deg": err.rmse_deg() if err else None,
-                "error_deg": err.error_deg() if err else None,
-                "samples": len(rec), "samples_scored": err.samples if err else 0,
-                "samples_left_out": rec.meta.get("screen"),
-                "elapsed_s": est.elapsed_s, "compile_s": compile_s,
-                "heading_measured": est.heading_measured, "counters": c, "bridged_s": est.bridged_s,
-                "nis": {"mean": float(nis.mean()) if nis.size else None,
-                        "expected": float(dof.mean()) if dof.size else None},
-                "final_bias_deg_s": [float(v) for v in np.degrees(est.bias[-1])] if len(rec) else None,
-                "settings": {"tunable": settings.tunables_in_units(),
-                             "declination_deg": math.degrees(settings.declination_rad or 0.0),
-                             "latitude_deg": None if getattr(settings, "latitude_rad", None) is None
-                             else math.degrees(settings.latitude_rad),
-                             "mag_hard_iron_gauss": list(settings.mag_hard_iron_gauss)},
-            }
-            write_atomic(args.json, json.dumps(json_finite(result), indent=1) + "\n")
-            print(f"wrote {args.json}")
+        args.filter = filter_named(args.filter, args.params)
+        module = FILTERS[args.filter]
+        check_args(args)
+        rec = load_recording(args.recording, _warn)
+        mask = recording_score_mask(args.recording, rec) if rec.has_truth else None
+        settings = settings_for(args, module, rec)
+        compile_s = module.compile_seconds("smooth" if args.smooth else "run")
+        est = module.run(rec, settings, smooth=True) if args.smooth else module.run(rec, settings)
+    except (RazorError, OSError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    usage_notes(rec, est, settings)
+    err = print_summary(args, module, rec, est, compile_s, mask)
+    try:
+        write_outputs(args, rec, est, err, settings, compile_s)
     except (RazorError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
