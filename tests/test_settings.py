@@ -4,7 +4,6 @@ emulated board driven directly (stores, loads, resets, boots on every kind of ro
 with the row in a real file across power cycles, and razor-log's manifest."""
 
 import json
-import os
 import signal
 import subprocess
 import time
@@ -15,7 +14,6 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_emu import nvm
-from firmware_emu.sources import SimSource
 from helpers import Bench, of_type, script
 from protocol import params
 from protocol.codec import HOST_COMPONENT, HOST_SYSTEM

@@ -196,7 +196,7 @@ def test_the_rest_threshold_floor_is_where_a_resting_board_is_seen_at_rest():
     mekf = FILTERS["mekf"]
     still = ideal_recording(angles=(0.1, -0.05, 0.0), duration_s=120.0)
     still.accel = still.accel + rng.normal(0.0, sigma, still.accel.shape)
-    updates = {f: MEKF.run(still, replace(MekfSettings(declination_rad=0.0), rest_accel=f * floor)).counters["rest_updates"]
+    updates = {f: mekf.run(still, replace(MekfSettings(declination_rad=0.0), rest_accel=f * floor)).counters["rest_updates"]
                for f in (0.8, 1.25)}
     assert updates[1.25] > 0.8 * 118 * rate and updates[0.8] < 0.1 * updates[1.25], updates
     space = SearchSpace.around(MekfSettings().tunable_vector(), 10.0, MekfSettings.TUNABLE).with_floor({"rest_accel": floor})
