@@ -1,11 +1,81 @@
+"""Fixtures the whole suite shares: a small synthetic recording, the simulator's recordings built
+once per session, and the firmware's ARM image built once per run. Under pytest-xdist a session
+is one worker's; the ARM image is shared by the workers too (built by the first, under a lock)."""
+
+import copy
+import fcntl
+import os
+import pickle
+import shutil
+import subprocess
+
 import pytest
 
-from helpers import make_recording
+from helpers import make_recording, script
 
 
 @pytest.fixture
 def recording():
     return make_recording()
+
+
+@pytest.fixture(scope="session")
+def simulated():
+    """simulated(scenario, duration_s, seed=...) -> (Recording, description): what
+    ``simulate(scenario, duration_s, seed=seed)`` returns, simulated once per session for each
+    (scenario, duration, seed) and handed out as a copy each time (tests edit theirs)."""
+    from firmware_emu.cli import simulate
+
+    built = {}
+
+    def get(scenario: str, duration_s: float, *, seed: int):
+        key = (scenario, float(duration_s), seed)
+        if key not in built:
+            built[key] = simulate(scenario, duration_s, seed=seed)
+        return copy.deepcopy(built[key])
+    return get
+
+
+@pytest.fixture(scope="session")
+def thesis_tlog(tmp_path_factory):
+    """``razor-sim thesis --duration 20 --out R.tlog``: a folder with R.tlog and its manifest R.json,
+    to read only (a test that writes beside them links or copies them into a folder of its own)."""
+    folder = tmp_path_factory.mktemp("thesis_tlog")
+    done = subprocess.run(script("razor-sim") + ["thesis", "--duration", "20", "--out", str(folder / "R.tlog")],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    return folder
+
+
+def _run_folder(tmp_path_factory):
+    """A folder shared by every worker of this run (the workers' own base folders are in it)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+@pytest.fixture(scope="session")
+def arm_image(tmp_path_factory):
+    """The firmware cross-compiled for the SAMD21 (firmware_emu.arm.build_image), built once for
+    the whole run. Skips without arm-none-eabi-gcc and its newlib, or fails under RAZOR_REQUIRE_ARM."""
+    from firmware_emu import arm
+
+    gcc = shutil.which(arm.ARM_GCC)
+    newlib = gcc and os.path.isabs(subprocess.run([gcc, "-print-file-name=nano.specs"], capture_output=True,
+                                                  text=True).stdout.strip())
+    if not newlib:
+        if os.environ.get("RAZOR_REQUIRE_ARM"):
+            pytest.fail(f"{arm.ARM_GCC} is required here (RAZOR_REQUIRE_ARM)")
+        pytest.skip(f"{arm.ARM_GCC} or its newlib is not installed (apt-get install gcc-arm-none-eabi "
+                    "libnewlib-arm-none-eabi); CI installs it")
+    root = _run_folder(tmp_path_factory)
+    built = root / "arm" / "image.pickle"
+    with open(root / "arm.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # the other workers wait for the first one's build
+        if not built.exists():
+            (root / "arm").mkdir(exist_ok=True)
+            image = arm.build_image(str(root / "arm"))
+            built.write_bytes(pickle.dumps(image))
+    return pickle.loads(built.read_bytes())
 
 
 def pytest_addoption(parser):

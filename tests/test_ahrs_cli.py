@@ -8,7 +8,6 @@ import subprocess
 import numpy as np
 import pytest
 
-from firmware_emu.cli import simulate
 from helpers import REPO, script
 from host.ahrs import filter_named
 from host.cli.ahrs import main
@@ -42,8 +41,8 @@ def test_program_on_a_shipped_recording(tmp_path):
     np.testing.assert_allclose(est["t_s"], rec.t_s, atol=1e-6)
 
 
-def test_recording_without_truth_saves_the_estimate(tmp_path, capsys):
-    rec, _ = simulate("thesis", 10.0, seed=1)
+def test_recording_without_truth_saves_the_estimate(tmp_path, capsys, simulated):
+    rec, _ = simulated("thesis", 10.0, seed=1)
     rec.truth_q = None
     path = tmp_path / "notruth.tlog"
     rec.to_tlog(path)
@@ -56,8 +55,8 @@ def test_recording_without_truth_saves_the_estimate(tmp_path, capsys):
     assert e["q"].shape == (1000, 4) and np.isfinite(e["q"]).all()
 
 
-def test_recording_without_magnetometer_is_tilt_only(tmp_path, capsys):
-    rec, _ = simulate("thesis", 10.0, seed=1)
+def test_recording_without_magnetometer_is_tilt_only(tmp_path, capsys, simulated):
+    rec, _ = simulated("thesis", 10.0, seed=1)
     rec.fields_updated = rec.fields_updated & ~np.uint16(MAG_FIELDS)
     path = tmp_path / "nomag.tlog"
     rec.to_tlog(path)
@@ -69,8 +68,8 @@ def test_recording_without_magnetometer_is_tilt_only(tmp_path, capsys):
     assert result["error_deg"]["inclination"] < 0.5
 
 
-def test_bad_samples_and_gaps_are_reported(tmp_path, capsys):
-    rec, _ = simulate("thesis", 10.0, seed=1)
+def test_bad_samples_and_gaps_are_reported(tmp_path, capsys, simulated):
+    rec, _ = simulated("thesis", 10.0, seed=1)
     rec.gyro[100:105] = np.nan
     keep = np.ones(len(rec), bool)
     keep[300:400] = False
@@ -86,8 +85,8 @@ def test_bad_samples_and_gaps_are_reported(tmp_path, capsys):
     assert result["samples_left_out"]["gyro"] == 5 and result["counters"]["gaps_bridged"] == 1
 
 
-def test_uncalibrated_magnetometer_is_flagged_and_fitted(tmp_path, capsys):
-    rec, _ = simulate("heading-wrap", 120.0, seed=4)
+def test_uncalibrated_magnetometer_is_flagged_and_fitted(tmp_path, capsys, simulated):
+    rec, _ = simulated("heading-wrap", 120.0, seed=4)
     path = tmp_path / "hw.tlog"
     rec.to_tlog(path)
     # no manifest beside this tlog: the simulator's declination is given by hand

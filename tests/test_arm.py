@@ -2,10 +2,6 @@
 size against a budget, and the ARM image run in the loop under unicorn on the same emulated
 hardware as the host build, sending the very bytes the host build sends."""
 
-import os
-import shutil
-import subprocess
-
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -20,19 +16,6 @@ FLASH_BUDGET = 64 * 1024  # the core's image: a quarter of the flash, the rest f
 STATIC_RAM_BUDGET = 18 * 1024  # the core's .data and .bss (the 14 KB transmit ring in it), stack apart
 STACK_BUDGET = 2 * 1024  # the deepest the stack goes in the loop, of the 4 KB the image reserves
 # 32 KB = 18 KB static + 4 KB stack + about 3 KB of the Arduino core's own, leaving 7 KB spare
-
-
-@pytest.fixture(scope="module")
-def image(tmp_path_factory):
-    gcc = shutil.which(arm.ARM_GCC)
-    newlib = gcc and os.path.isabs(subprocess.run([gcc, "-print-file-name=nano.specs"], capture_output=True,
-                                                  text=True).stdout.strip())
-    if not newlib:
-        if os.environ.get("RAZOR_REQUIRE_ARM"):
-            pytest.fail(f"{arm.ARM_GCC} is required here (RAZOR_REQUIRE_ARM)")
-        pytest.skip(f"{arm.ARM_GCC} or its newlib is not installed (apt-get install gcc-arm-none-eabi "
-                    "libnewlib-arm-none-eabi); CI installs it")
-    return arm.build_image(str(tmp_path_factory.mktemp("arm")))
 
 
 def arm_bench(image, **kw):
@@ -77,19 +60,19 @@ def session(bench):
     return bytes(bench.wire)
 
 
-def test_the_arm_image_fits_its_budget(image):
-    bench, cpu = arm_bench(image, stream_on_boot=True, params={"IMU_ODR_HZ": 1000})
+def test_the_arm_image_fits_its_budget(arm_image):
+    bench, cpu = arm_bench(arm_image, stream_on_boot=True, params={"IMU_ODR_HZ": 1000})
     bench.run(2.0)
-    stack = image.bss - (cpu.stack_top - cpu.stack_bottom)  # the reservation is in .bss
-    assert image.flash <= FLASH_BUDGET, image
-    assert image.data + stack <= STATIC_RAM_BUDGET, image
+    stack = arm_image.bss - (cpu.stack_top - cpu.stack_bottom)  # the reservation is in .bss
+    assert arm_image.flash <= FLASH_BUDGET, arm_image
+    assert arm_image.data + stack <= STATIC_RAM_BUDGET, arm_image
     assert 0 < cpu.stack_used() <= STACK_BUDGET
 
 
-def test_the_arm_image_and_the_host_build_send_the_same_bytes(image):
+def test_the_arm_image_and_the_host_build_send_the_same_bytes(arm_image):
     host_bench = Bench(seed=7)
     host = session(host_bench)
-    bench, cpu = arm_bench(image, seed=7)
+    bench, cpu = arm_bench(arm_image, seed=7)
     board = session(bench)
     assert len(host) > 20_000
     assert board == host
@@ -100,8 +83,8 @@ def test_the_arm_image_and_the_host_build_send_the_same_bytes(image):
     assert bench.native.reboots == 1 and cpu.stack_used() <= STACK_BUDGET
 
 
-def test_a_sample_costs_the_arm_firmware_under_a_third_of_the_cpu_at_1_khz(image):
-    bench, cpu = arm_bench(image, params={"IMU_ODR_HZ": 1000}, stream_on_boot=True)
+def test_a_sample_costs_the_arm_firmware_under_a_third_of_the_cpu_at_1_khz(arm_image):
+    bench, cpu = arm_bench(arm_image, params={"IMU_ODR_HZ": 1000}, stream_on_boot=True)
     bench.run(0.5)
     cpu.counting(True)
     before = bench.native.counters()["samples_sent"]
@@ -113,7 +96,7 @@ def test_a_sample_costs_the_arm_firmware_under_a_third_of_the_cpu_at_1_khz(image
     assert abs(samples - per_second) <= 8 and 0.0 < load < 0.30, (cpu.cost, samples)
 
 
-def test_what_a_received_message_costs_the_arm_firmware(image):
+def test_what_a_received_message_costs_the_arm_firmware(arm_image):
     """Counted instructions (deterministic) and their M0+ cycles per message received: a
     parameter read answered, a command acknowledged, a byte of garbage skipped. Budgets: each
     answered message under 0.5 ms of the CPU (24,000 cycles), a garbage byte under 500 cycles,
@@ -121,7 +104,7 @@ def test_what_a_received_message_costs_the_arm_firmware(image):
     budgets = {"a byte of garbage": 500}
     for name, (data, count) in received_messages(10).items():
         budget = budgets.get(name, 24_000)
-        cycles, instructions = arm_message_cost(image, data)
+        cycles, instructions = arm_message_cost(arm_image, data)
         assert 0 < instructions <= cycles <= budget * count, (cycles, instructions, count)
 
 
@@ -149,9 +132,9 @@ def storage_session(bench):
     return bytes(bench.wire), stored, bench.native.nvm_row()
 
 
-def test_the_arm_image_keeps_its_settings_in_flash_as_the_host_build_does(image):
+def test_the_arm_image_keeps_its_settings_in_flash_as_the_host_build_does(arm_image):
     host = storage_session(Bench(seed=3))
-    bench, cpu = arm_bench(image, seed=3)
+    bench, cpu = arm_bench(arm_image, seed=3)
     board = storage_session(bench)
     assert board == host and board[2] == b"\xff" * 256  # erased by the reset
     assert bench.native.nvm_counters()["stall_ns"] == 8_500_000 + 6_000_000 and cpu.stack_used() <= STACK_BUDGET

@@ -289,13 +289,11 @@ def test_naive_firmware_clock_wraps_at_32_bits():
 
 
 @pytest.mark.parametrize("start_after_s", [0.0, 0.1, 1.5])
-def test_replay_streams_the_recording(tmp_path, start_after_s):
+def test_replay_streams_the_recording(tmp_path, start_after_s, simulated):
     """Whenever the host starts the stream (as the board boots, with the AK8963 not yet measuring
     at 0.1 s, or later, with the two chips' grids in another phase), every recorded sample plays,
     each recorded magnetometer reading with it."""
-    from firmware_emu.cli import simulate
-
-    rec, _ = simulate("thesis", 5.0, seed=1)
+    rec, _ = simulated("thesis", 5.0, seed=1)
     rec.to_tlog(tmp_path / "r.tlog")
     source = ReplaySource(Recording.from_tlog(tmp_path / "r.tlog"), path=str(tmp_path / "r.tlog"))
     with emulated_board(source, speed="max") as emu:

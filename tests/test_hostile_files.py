@@ -16,22 +16,12 @@ from protocol.files import UnsafePathError, check_names, create, open_append, re
 PRECIOUS = b"precious: must never be overwritten\n"
 
 
-@pytest.fixture(scope="module")
-def recording(tmp_path_factory):
-    """A short simulated recording R.tlog (with R.json) to read."""
-    folder = tmp_path_factory.mktemp("rec")
-    done = subprocess.run(script("razor-sim") + ["thesis", "--duration", "20", "--out", str(folder / "R.tlog")],
-                          capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr
-    return folder
-
-
 @pytest.fixture
-def work(tmp_path, recording):
+def work(tmp_path, thesis_tlog):
     """A folder of its own with the recording linked in by hard link (read, never written), a stock
     log to import, and a file someone cares about, victim.txt."""
     for name in ("R.tlog", "R.json"):
-        os.link(recording / name, tmp_path / name)
+        os.link(thesis_tlog / name, tmp_path / name)
     (tmp_path / "LOG0.TXT").write_text(STOCK_LINES)
     (tmp_path / "victim.txt").write_bytes(PRECIOUS)
     (tmp_path / "out").mkdir()

@@ -11,7 +11,6 @@ from pymavlink.dialects.v20 import common as mavlink
 from firmware_emu import arm
 from helpers import Bench, of_type
 from protocol.sensors import gyro_scale
-from test_arm import image  # noqa: F401  (the ARM image fixture: skips without arm-none-eabi-gcc)
 
 FLOOD = 300
 
@@ -21,7 +20,7 @@ def flooded(build, request, name, walk, last):
     leaving it at `last`; what it sent in the next 1.5 s."""
     bench = Bench()
     if build == "arm":
-        arm.ArmCpu(request.getfixturevalue("image"), bench.native)
+        arm.ArmCpu(request.getfixturevalue("arm_image"), bench.native)  # skips without arm-none-eabi-gcc
     bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 105, 0, seconds=0.5)
     values = (walk * FLOOD)[:FLOOD - 1] + [last]
     bench.send(*[mavlink.MAVLink_param_set_message(1, 200, name.encode(), v, mavlink.MAV_PARAM_TYPE_UINT16)

@@ -4,6 +4,7 @@ with one line before it computes anything, and the files are as they were."""
 import hashlib
 import json
 import os
+import shutil
 import subprocess
 
 import pytest
@@ -14,13 +15,11 @@ from protocol.outputs import check_folder, check_outputs, inputs_of, recording_o
 
 
 @pytest.fixture(scope="module")
-def recording(tmp_path_factory):
-    """A short simulated recording R.tlog with its manifest R.json, and a tuned.toml."""
+def recording(tmp_path_factory, thesis_tlog):
+    """A short simulated recording R.tlog with its manifest R.json (copies), and a tuned.toml."""
     folder = tmp_path_factory.mktemp("rec")
-    out = folder / "R.tlog"
-    done = subprocess.run(script("razor-sim") + ["thesis", "--duration", "20", "--out", str(out)],
-                          capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr
+    for name in ("R.tlog", "R.json"):
+        shutil.copy2(thesis_tlog / name, folder / name)
     (folder / "tuned").mkdir()
     (folder / "tuned" / "tuned.toml").write_text("# settings\n")
     return folder

@@ -5,7 +5,6 @@ register check and configured again with its gap counted, a brown-out restarts e
 a host that connects after a reset learns its cause. The host build and the ARM image under
 unicorn are checked alike where it matters."""
 
-import os
 import time
 
 import pytest
@@ -117,20 +116,14 @@ def test_the_resets_are_counted_since_power_on_and_a_reboot_is_one():
     assert (c["resets_watchdog"], c["resets_software"], c["reset_cause"]) == (2, 1, 0x40)
 
 
-def test_the_arm_image_is_reset_by_the_watchdog_the_same_way(tmp_path):
+def test_the_arm_image_is_reset_by_the_watchdog_the_same_way(arm_image):
     from firmware_emu import arm
 
-    try:
-        img = arm.build_image(str(tmp_path))
-    except arm.ArmError as exc:
-        if os.environ.get("RAZOR_REQUIRE_ARM"):
-            raise
-        pytest.skip(str(exc))
     runs = []
     for use_arm in (False, True):
         bench = Bench(faults=parse_faults("hang=1s"))
         if use_arm:
-            arm.ArmCpu(img, bench.native)
+            arm.ArmCpu(arm_image, bench.native)
         bench.command(*STREAM)
         msgs = bench.run(1.6)
         runs.append((texts(msgs), bench.native.counters()["resets_watchdog"], bench.native.reboots))

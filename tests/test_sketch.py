@@ -43,8 +43,14 @@ def build(builder, tmp_path, sketch):
         capture_output=True, text=True, timeout=600), out
 
 
-def test_the_sketch_builds_with_arduinos_library_discovery(builder, tmp_path):
-    result, out = build(builder, tmp_path, os.path.join(ROOT, "firmware", "razor_m0", "razor_m0.ino"))
+@pytest.fixture(scope="module")
+def sketch(builder, tmp_path_factory):
+    """The sketch as the README builds it, once for the tests that read its build: (result, build folder)."""
+    return build(builder, tmp_path_factory.mktemp("sketch"), os.path.join(ROOT, "firmware", "razor_m0", "razor_m0.ino"))
+
+
+def test_the_sketch_builds_with_arduinos_library_discovery(sketch):
+    result, out = sketch
     assert result.returncode == 0, result.stdout + result.stderr
     assert "Using library core" in result.stdout and "Using library razor-generated" in result.stdout
     assert (out / "razor_m0.ino.elf").stat().st_size > 0
@@ -68,12 +74,12 @@ def test_without_the_generated_header_named_the_discovery_fails(builder, tmp_pat
     assert "common/mavlink.h: No such file or directory" in result.stdout + result.stderr
 
 
-def test_the_sketchs_interrupt_handlers_take_their_slots_in_the_exception_table(builder, tmp_path):
+def test_the_sketchs_interrupt_handlers_take_their_slots_in_the_exception_table(sketch, tmp_path):
     """board.c's NMI_Handler (the MPU-9250's INT line) and i2c_sercom.c's SERCOM3_Handler (the I2C
     master) replace the core's weak aliases of Dummy_Handler, as they must on the real core: one
     compiled as C++ (a mangled name) or misspelt would leave Dummy_Handler in its slot, and the
     board would hang at its first interrupt. Slots: the NMI 2, SERCOM3 16 + 12."""
-    result, out = build(builder, tmp_path, os.path.join(ROOT, "firmware", "razor_m0", "razor_m0.ino"))
+    result, out = sketch
     assert result.returncode == 0, result.stdout + result.stderr
     elf = str(out / "razor_m0.ino.elf")
     nm = subprocess.run(["arm-none-eabi-nm", elf], capture_output=True, text=True, check=True).stdout

@@ -10,7 +10,6 @@ import sys
 import numpy as np
 import pytest
 
-from firmware_emu.cli import simulate
 from firmware_emu.motion import EarthField
 from helpers import REPO, ideal_recording, script
 from host.ahrs import mekf
@@ -41,14 +40,14 @@ def test_the_gain_is_p_f_transposed_over_the_predicted_covariance():
 
 
 @pytest.mark.parametrize("scenario", ["handheld", "heading-wrap"])
-def test_smoothing_beats_the_forward_pass_on_noisy_motion(scenario):
+def test_smoothing_beats_the_forward_pass_on_noisy_motion(scenario, simulated):
     """With the MPU-9250's noise and a turn-on bias the smoother, seeing the whole recording, is
     more accurate in tilt than the forward pass and no less accurate in all (within 3 %), and ends
     where it ends (the last sample has no future). (Its heading is not better everywhere: on the
     hand-held motion it is 0.47 against 0.40 degrees, the forward heading-only gain being one the
     backward pass does not model, and in all 0.502 against 0.497 in this realization: the emulated
     board's timing decides the noise drawn.)"""
-    rec, desc = simulate(scenario, 120.0, seed=4)
+    rec, desc = simulated(scenario, 120.0, seed=4)
     model = desc["sensor_model"]
     settings = mekf.Settings(declination_rad=np.radians(model["earth_field"]["declination_deg"]),
                              mag_hard_iron_gauss=tuple(model["mag"]["hard_iron_gauss"]))

@@ -10,7 +10,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from firmware_emu.cli import simulate
 from helpers import ideal_recording, script
 from host.ahrs import thesis_ekf as te
 from host.ahrs.metrics import attitude_errors
@@ -27,8 +26,8 @@ NOMINAL = SETTINGS.tunable_vector()
 
 
 @pytest.fixture(scope="module")
-def short_sim():
-    rec, _ = simulate("thesis", 60.0, seed=11)
+def short_sim(simulated):
+    rec, _ = simulated("thesis", 60.0, seed=11)
     return te.prepare_for(rec, SETTINGS)
 
 
@@ -73,10 +72,10 @@ def test_screening_runs_the_design_around_the_nominal_point(short_sim):
     assert np.all(np.isfinite(s.effects)) and set(s.as_dict()["effects"]) == {t.name for t in TUNABLE}
 
 
-def test_screening_gives_each_recordings_effects_and_their_agreement(short_sim):
+def test_screening_gives_each_recordings_effects_and_their_agreement(short_sim, simulated):
     """Oracle: each recording's error from a plain filter run at every design point, its ln ratio to
     the nominal point's, the thesis's main effect of that, and the signs counted by hand."""
-    rec2, _ = simulate("heading-wrap", 60.0, seed=13)
+    rec2, _ = simulated("heading-wrap", 60.0, seed=13)
     recs = [short_sim, te.prepare_for(rec2, SETTINGS)]
     f = Fitness(recs, SETTINGS, "broad")
     s = screen(f, NOMINAL, "fractional", 2.0)
@@ -236,8 +235,8 @@ def test_ga_beats_the_nominal_point_on_the_thesis_simulation(short_sim):
 # --- fitness ----------------------------------------------------------------------------------------
 
 
-def test_fitness_is_the_mean_over_recordings_and_nis_needs_no_truth(short_sim):
-    rec2, _ = simulate("thesis", 60.0, seed=12)
+def test_fitness_is_the_mean_over_recordings_and_nis_needs_no_truth(short_sim, simulated):
+    rec2, _ = simulated("thesis", 60.0, seed=12)
     m2 = te.prepare_for(rec2, SETTINGS)
     thetas = np.stack([NOMINAL, NOMINAL * 2])
     both = Fitness([short_sim, m2], SETTINGS, worst_share=None)(thetas)
@@ -252,9 +251,9 @@ def test_fitness_is_the_mean_over_recordings_and_nis_needs_no_truth(short_sim):
     assert np.all(np.isfinite(nis))
 
 
-def test_robust_fitness_is_the_log_ratio_mean_plus_a_share_of_the_worst(short_sim):
+def test_robust_fitness_is_the_log_ratio_mean_plus_a_share_of_the_worst(short_sim, simulated):
     """Oracle: each recording's error from a plain filter run, then mean(ln(f / f_nominal)) + W max(...)."""
-    rec2, _ = simulate("heading-wrap", 60.0, seed=13)
+    rec2, _ = simulated("heading-wrap", 60.0, seed=13)
     s2 = ThesisSettings(declination_rad=math.radians(5.0))
     recs = [short_sim, te.prepare_for(rec2, s2)]
     thetas = np.stack([NOMINAL, NOMINAL * 0.5, NOMINAL * np.r_[np.ones(6) * 3, np.ones(3) * 0.3]])
@@ -273,10 +272,10 @@ def test_robust_fitness_is_the_log_ratio_mean_plus_a_share_of_the_worst(short_si
         Fitness(recs, SETTINGS, worst_share=-1.0)
 
 
-def test_each_recording_is_scored_with_its_own_site(short_sim):
+def test_each_recording_is_scored_with_its_own_site(short_sim, simulated):
     """A recording made at declination -10 deg, scored with its own site, is the plain filter run with
     that declination, whatever the shared settings say."""
-    rec, _ = simulate("heading-wrap", 60.0, seed=14)
+    rec, _ = simulated("heading-wrap", 60.0, seed=14)
     site = ThesisSettings(declination_rad=math.radians(-10.0))
     m = te.prepare_for(rec, site)
     got = Fitness([m], ThesisSettings(), "broad", worst_share=None, per_recording=[site])(NOMINAL)[0]
