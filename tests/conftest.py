@@ -1,6 +1,7 @@
 """Fixtures the whole suite shares: a small synthetic recording, the simulator's recordings built
 once per session, and the firmware's ARM image built once per run. Under pytest-xdist a session
-is one worker's; the ARM image is shared by the workers too (built by the first, under a lock)."""
+is one worker's; the ARM image is shared by the workers too (built by the first, under a lock).
+And the run's order: the slow tests first, so that the workers share them from the start."""
 
 import copy
 import fcntl
@@ -76,6 +77,23 @@ def arm_image(tmp_path_factory):
             image = arm.build_image(str(root / "arm"))
             built.write_bytes(pickle.dumps(image))
     return pickle.loads(built.read_bytes())
+
+
+# slow tests in the modules the filters' rework rewrites (tests/test_ahrs.py, tests/test_mekf.py),
+# marked here rather than there until it lands
+SLOW_ELSEWHERE = {"tests/test_ahrs.py::test_step_batch_and_kernel_agree",
+                  "tests/test_ahrs.py::test_ideal_sensors_give_near_exact_attitude",
+                  "tests/test_mekf.py::test_the_tools_select_it"}
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m selects by marker
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.nodeid.split("[")[0] in SLOW_ELSEWHERE:
+            item.add_marker(pytest.mark.slow)
+    # the slow tests first: xdist hands the first quarter out one test at a time, in turn, so the
+    # long ones run side by side from the start instead of one of them last on its own
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 def pytest_addoption(parser):

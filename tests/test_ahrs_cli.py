@@ -17,6 +17,7 @@ from protocol.recording import MAG_FIELDS
 THESIS_20S = os.path.join(REPO, "recordings", "thesis_20s.tlog")
 
 
+@pytest.mark.slow
 def test_program_on_a_shipped_recording(tmp_path):
     out = tmp_path / "r.json"
     proc = subprocess.run(script("razor-ahrs") + [THESIS_20S, "--json", str(out), "--plots",
@@ -158,6 +159,7 @@ def _write(path, data: bytes) -> str:
     return str(path)
 
 
+@pytest.mark.slow
 def test_a_place_s_declination_comes_with_the_recording(tmp_path):
     """A parameter file's declination does not override the recording's own (its manifest's site);
     the command line does; each choice that overrides or assumes one says so in one line."""

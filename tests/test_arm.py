@@ -9,6 +9,8 @@ from firmware_emu import arm
 from helpers import Bench, arm_message_cost, received_messages
 from protocol import decode_all, params
 
+pytestmark = pytest.mark.arm
+
 # Budgets (the SAMD21G18: 256 KB of flash less the 8 KB bootloader, 32 KB of RAM). The sketch adds
 # the Arduino SAMD core (its USB CDC, Wire, start-up: about 11 KB of flash and 3 KB of RAM) to the
 # core's image, and the stack needs room beside the static RAM.
@@ -83,6 +85,7 @@ def test_the_arm_image_and_the_host_build_send_the_same_bytes(arm_image):
     assert bench.native.reboots == 1 and cpu.stack_used() <= STACK_BUDGET
 
 
+@pytest.mark.slow
 def test_a_sample_costs_the_arm_firmware_under_a_third_of_the_cpu_at_1_khz(arm_image):
     bench, cpu = arm_bench(arm_image, params={"IMU_ODR_HZ": 1000}, stream_on_boot=True)
     bench.run(0.5)
@@ -96,6 +99,7 @@ def test_a_sample_costs_the_arm_firmware_under_a_third_of_the_cpu_at_1_khz(arm_i
     assert abs(samples - per_second) <= 8 and 0.0 < load < 0.30, (cpu.cost, samples)
 
 
+@pytest.mark.slow
 def test_what_a_received_message_costs_the_arm_firmware(arm_image):
     """Counted instructions (deterministic) and their M0+ cycles per message received: a
     parameter read answered, a command acknowledged, a byte of garbage skipped. Budgets: each
@@ -140,6 +144,7 @@ def test_the_arm_image_keeps_its_settings_in_flash_as_the_host_build_does(arm_im
     assert bench.native.nvm_counters()["stall_ns"] == 8_500_000 + 6_000_000 and cpu.stack_used() <= STACK_BUDGET
 
 
+@pytest.mark.slow
 def test_a_firmware_with_another_table_boots_on_its_defaults(tmp_path, monkeypatch):
     """A row the firmware of this table wrote, on a firmware whose table has another default (so
     another digest): not loaded, and said once."""

@@ -50,6 +50,7 @@ def fake_trial(path, n=2000, rate=285.714, drop=None, keys=None):
     return d
 
 
+@pytest.mark.slow
 def test_import_round_trips_truth_frames_and_mask(tmp_path):
     src = fake_trial(tmp_path / "trial.mat", drop=slice(700, 760))
     out = tmp_path / "trial.tlog"
@@ -157,6 +158,7 @@ def test_comparison_estimators_frames(name):
     assert e.total < 1.0, (name, e)
 
 
+@pytest.mark.broad
 @needs_broad
 def test_real_trial_imports_and_the_filter_scores_on_its_movement_phase(tmp_path):
     out = tmp_path / "t01.tlog"
@@ -179,6 +181,8 @@ def test_real_trial_imports_and_the_filter_scores_on_its_movement_phase(tmp_path
     assert r["error_deg"]["total"] < 15  # undisturbed: about 7 deg at the nominal point; a frame error is 90 or 180
 
 
+@pytest.mark.slow
+@pytest.mark.broad
 @needs_broad
 def test_the_smoother_beats_offline_vqf_on_broad(tmp_path):
     """razor-ahrs --smooth's figure (issue 19): over the twenty trials, at the MEKF's defaults, the

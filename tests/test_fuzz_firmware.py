@@ -10,6 +10,8 @@ import pytest
 
 from helpers import REPO
 
+pytestmark = pytest.mark.arm
+
 SECONDS = 30
 
 
@@ -20,6 +22,7 @@ def _fuzz_build():
     return module
 
 
+@pytest.mark.slow
 def test_the_firmware_input_path_survives_a_short_fuzzing_pass(tmp_path):
     fuzz = _fuzz_build()
     if fuzz.clang() is None:

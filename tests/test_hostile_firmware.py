@@ -31,7 +31,7 @@ def flooded(build, request, name, walk, last):
     return bench, msgs
 
 
-@pytest.mark.parametrize("build", ["host", "arm"])
+@pytest.mark.parametrize("build", ["host", pytest.param("arm", marks=pytest.mark.arm)])
 def test_a_gyro_range_flood_leaves_the_chip_at_the_range_the_samples_are_scaled_by(build, request):
     bench, msgs = flooded(build, request, "IMU_GYRO_FSR", [2000, 1000, 500], 250)
     assert bench.native.chip_config().gyro_scale == pytest.approx(gyro_scale(250), rel=1e-6)  # the chip model keeps it in float32
@@ -41,7 +41,7 @@ def test_a_gyro_range_flood_leaves_the_chip_at_the_range_the_samples_are_scaled_
     assert bench.board.params_in_force()["IMU_GYRO_FSR"] == 250
 
 
-@pytest.mark.parametrize("build", ["host", "arm"])
+@pytest.mark.parametrize("build", ["host", pytest.param("arm", marks=pytest.mark.arm)])
 def test_a_rate_flood_leaves_the_chip_at_the_rate_the_samples_are_timed_by(build, request):
     bench, msgs = flooded(build, request, "IMU_ODR_HZ", [100, 200, 50], 125)
     assert bench.native.chip_config().imu_nominal_usec == 8000

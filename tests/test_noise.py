@@ -164,6 +164,7 @@ def test_autocorrelation_is_the_direct_sum_at_every_lag(n, max_lag):
     np.testing.assert_allclose(autocorrelation(x, max_lag), direct / direct[0], rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_razor_noise_writes_results_plots_and_nominal_point(tmp_path):
     sim = tmp_path / "still.tlog"
     subprocess.run(script("razor-sim") + ["stationary", "--duration", "1800", "--out", str(sim)],

@@ -116,6 +116,7 @@ def test_the_resets_are_counted_since_power_on_and_a_reboot_is_one():
     assert (c["resets_watchdog"], c["resets_software"], c["reset_cause"]) == (2, 1, 0x40)
 
 
+@pytest.mark.arm
 def test_the_arm_image_is_reset_by_the_watchdog_the_same_way(arm_image):
     from firmware_emu import arm
 

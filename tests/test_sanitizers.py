@@ -11,6 +11,8 @@ import pytest
 
 from helpers import REPO
 
+pytestmark = pytest.mark.arm
+
 HOSTILE = ["tests/test_firmware.py", "-k", "garbage or hostile or accepts_exactly or longer_than or reboot"]
 
 
@@ -21,6 +23,7 @@ def _script():
     return module
 
 
+@pytest.mark.slow
 def test_the_hostile_input_tests_pass_on_the_sanitized_firmware(tmp_path):
     script = _script()
     preload = script.runtime()

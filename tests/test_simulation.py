@@ -209,6 +209,7 @@ def test_simulation_is_reproducible_by_seed():
     assert not np.array_equal(a.gyro, c.gyro)
 
 
+@pytest.mark.slow
 def test_thesis_simulation_has_the_thesis_noise():
     rec, desc = simulate("thesis", 500)
     # 100 Hz on the emulated chip's own clock (DEFAULT_CHIP_PPM against the board's crystal)
@@ -255,6 +256,7 @@ def test_handheld_is_drawn_from_the_seed_and_rests():
         assert 0.15 < np.mean(rate < 0.3) < 0.45 and 80 < rate.max() < 250
 
 
+@pytest.mark.slow
 def test_razor_sim_noise_model_turn_on_bias_and_declination(tmp_path):
     """--noise sets the gyro's and accelerometer's white noise and bias wander (the mean of the axes)
     and the magnetometer's noise from the heading noise; --turn-on-bias draws a new gyro bias per

@@ -13,6 +13,8 @@ import pytest
 
 from protocol import firmware_tables
 
+pytestmark = pytest.mark.arm
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STANDIN = os.path.join(ROOT, "tests", "data", "arduino_standin")
 

@@ -115,6 +115,7 @@ def test_nothing_in_a_pass_waits_so_sys_status_load_reads_no_waits():
         assert bench.native.hw_counters()["usb_refused_sends"] == 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("ppm", [-10_000, 10_000])
 def test_the_logger_follows_a_chip_1_percent_fast_or_slow(tmp_path, ppm):
     """razor-log against the emulated board at 1 kHz, its MPU-9250 1 % off the board's crystal: 20 s

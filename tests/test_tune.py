@@ -290,6 +290,7 @@ def test_a_diverging_parameter_set_gets_a_large_fitness(short_sim):
     assert np.isfinite(value)
 
 
+@pytest.mark.slow
 def test_dask_cluster_gives_the_local_result(short_sim):
     distributed = pytest.importorskip("dask.distributed")
     cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
@@ -334,6 +335,7 @@ def sims(tmp_path_factory):
     return d, paths
 
 
+@pytest.mark.slow
 def test_razor_tune_end_to_end(sims):
     d, (train, more, other) = sims
     out = d / "out"
@@ -383,6 +385,7 @@ def test_the_nominal_point_is_recommended_when_tuning_does_not_hold():
     assert failed_checks([("cross-validation", {"nominal_mean": 1.0, "tuned_mean": 1.3})]) == ["cross-validation"]
 
 
+@pytest.mark.slow
 def test_razor_tune_cross_validation_and_simulated_training(sims, tmp_path):
     """--cv 3 over three recordings plus two simulated runs (a noise model, a new turn-on bias and
     declination each): every recording scored by a set tuned without it, and the recommendation the
@@ -427,6 +430,7 @@ def test_razor_tune_cross_validation_and_simulated_training(sims, tmp_path):
     assert gyro["white_density"] == pytest.approx(math.radians(0.006)) and gyro["gm_tau_s"] == pytest.approx(150.0)
 
 
+@pytest.mark.slow
 def test_razor_tune_without_truth_smoothed_and_nis(sims, tmp_path):
     from protocol import Recording
 
@@ -470,6 +474,7 @@ def test_razor_tune_lists_take_every_recording_after_them(capsys):
                       "takes every recording after it): give REC.tlog before --train and --validate"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args, message", [
     (["--pop", "1"], "makes no sense"),
     (["--gens", "0"], "makes no sense"),

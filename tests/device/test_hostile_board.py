@@ -12,12 +12,15 @@ import subprocess
 import time
 
 import numpy as np
+import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from devicekit import read_json, wait_for
 from helpers import script
 from protocol import Recording
 from protocol.sensors import gyro_scale
+
+pytestmark = pytest.mark.device
 
 OTHER = mavlink.MAVLink(None, srcSystem=254, srcComponent=190)  # another ground station
 
@@ -82,6 +85,7 @@ def reconciles_with_the_board(manifest, emu):
     assert sum(g["samples"] for g in manifest["gaps"] if g.get("samples") is not None) == lost["total"]
 
 
+@pytest.mark.slow
 def test_a_stream_stopped_by_another_program_is_asked_for_again(device_factory, tmp_path):
     """SET_MESSAGE_INTERVAL(HIGHRES_IMU, -1) from another program: the board's HEARTBEAT says it is
     not streaming, razor-log asks for the stream again, and the samples of the stop are lost as
@@ -103,6 +107,7 @@ def test_a_stream_stopped_by_another_program_is_asked_for_again(device_factory, 
     reconciles_with_the_board(manifest, emu)
 
 
+@pytest.mark.slow
 def test_a_board_that_goes_quiet_stops_the_run_with_one_line(device_factory, tmp_path):
     """The board goes quiet with its port open (the emulator's process stopped, SIGSTOP: no
     HEARTBEAT, no answer): razor-log asks for the stream a few times, then stops with one line and
@@ -122,6 +127,7 @@ def test_a_board_that_goes_quiet_stops_the_run_with_one_line(device_factory, tmp
     assert 10 < waited < 40
 
 
+@pytest.mark.slow
 def test_a_board_unplugged_for_good_stops_the_run_with_one_line(device_factory, tmp_path):
     """The board unplugged 3 s into a 6 s recording (its clock from 995 s, the cable out at 1000 s
     for 999 s) and never plugged again: razor-log waits for
@@ -141,6 +147,7 @@ def test_a_board_unplugged_for_good_stops_the_run_with_one_line(device_factory, 
     assert REPLUG_GRACE_S < waited < REPLUG_GRACE_S + 30
 
 
+@pytest.mark.slow
 def test_a_reboot_by_another_program_is_seen_and_the_run_goes_on(device_factory, tmp_path):
     """PREFLIGHT_REBOOT from another program: the board says why it reset, razor-log counts the
     reboot and its gap (device_reboot) and streams again."""
@@ -160,6 +167,7 @@ def test_a_reboot_by_another_program_is_seen_and_the_run_goes_on(device_factory,
     assert manifest["samples_received"] + lost["total"] == math.ceil(10e6 / period - 0.25)
 
 
+@pytest.mark.slow
 def test_a_rate_changed_by_another_program_is_followed(device_factory, tmp_path):
     """IMU_ODR_HZ set to 50 by another program mid-log: the manifest records the change with its
     time, the accounting counts the rest of the recording at 50 Hz, and the losses and the gap
@@ -192,6 +200,7 @@ def test_a_rate_changed_by_another_program_is_followed(device_factory, tmp_path)
     reconciles_with_the_board(manifest, emu)
 
 
+@pytest.mark.slow
 def test_a_param_set_flood_changing_the_gyro_range_is_followed(device_factory, tmp_path):
     """Three hundred PARAM_SETs at once from another program, walking IMU_GYRO_FSR through its
     ranges and leaving it at 250 deg/s: the board applies them (the data's step becomes 250 deg/s'
@@ -221,6 +230,7 @@ def test_a_param_set_flood_changing_the_gyro_range_is_followed(device_factory, t
     reconciles_with_the_board(manifest, emu)
 
 
+@pytest.mark.slow
 def test_gap_host_times_span_the_gap(device_factory, tmp_path):
     """Bit errors at speed 1: every gap whose device span is > 0 has a host start before its end
     (samples of one read share the read's host time: 3 gaps in 12 had start == end)."""

@@ -25,6 +25,8 @@ from host.acquire.accounting import MAX_GAP_RECORDS
 from protocol import Recording, TlogWarning, read_index
 from protocol.recording import HIGHRES_IMU
 
+pytestmark = pytest.mark.device
+
 
 def one_line_error(result, code=2):
     assert result.returncode == code, (result.returncode, result.stderr)
@@ -64,6 +66,7 @@ def test_a_port_that_does_not_exist(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_a_port_without_permission(tmp_path, fake_port, request):
     path, _ = fake_port
     if os.geteuid() != 0:
@@ -160,6 +163,7 @@ def file_size_limit(limit):
     return lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("when", ["early", "midway"])
 def test_a_disk_that_fills_while_logging(small_disk, when):
     out = str(small_disk / "full")
@@ -177,6 +181,7 @@ def test_a_disk_that_fills_while_logging(small_disk, when):
         assert len(rec) > 10_000
 
 
+@pytest.mark.slow
 def test_a_disk_that_fills_at_the_last_record(tmp_path):
     """A file size limit (ulimit -f) a few records short of what a run writes (1,000 bytes, about
     twelve samples: a run at real time on a loaded machine may record a heartbeat or two more or
@@ -192,6 +197,7 @@ def test_a_disk_that_fills_at_the_last_record(tmp_path):
     assert whole - 30 <= len(rec) < whole and os.path.getsize(out + ".tlog") <= limit
 
 
+@pytest.mark.slow
 def test_a_file_size_limit_midway(tmp_path):
     out = str(tmp_path / "full")
     limit = 3_000_000
@@ -201,6 +207,7 @@ def test_a_file_size_limit_midway(tmp_path):
     assert len(rec) > 10_000 and os.path.getsize(out + ".tlog") <= limit
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("limit", [5120, 7168])
 def test_a_file_size_limit_below_the_manifests_size(tmp_path, limit):
     """ulimit -f 5 and 7: the final manifest (about 7 KB with the emulator's counters) does not
@@ -278,6 +285,7 @@ def test_bad_arguments(tmp_path, argv, message):
     assert message in one_line_error(run_log(argv + ["--out", str(tmp_path / "x")]))
 
 
+@pytest.mark.slow
 def test_existing_recordings_are_never_overwritten_and_complete_ones_not_resumed(tmp_path):
     out = str(tmp_path / "r")
     ok = run_log(["--emulate", "stationary", "--speed", "max", "--seconds", "30", "--out", out])
@@ -291,6 +299,7 @@ def test_existing_recordings_are_never_overwritten_and_complete_ones_not_resumed
     assert "does not exist" in one_line_error(run_log(["--emulate", "stationary", "--resume", str(tmp_path / "none")]))
 
 
+@pytest.mark.slow
 def test_a_resume_must_agree_with_the_recordings_source(tmp_path):
     """The manifest records the device (the emulator and its options here): a --port or --emulate
     given to --resume that says otherwise is one line naming both, and nothing is touched. (This
@@ -350,6 +359,7 @@ def test_the_logger_stops_when_its_emulator_dies(tmp_path):
     assert len(Recording.from_tlog(out + ".tlog")) == manifest["samples_received"]
 
 
+@pytest.mark.slow
 def test_a_logger_killed_during_the_handshake_can_be_resumed(tmp_path):
     """kill -9 before the first sample: the manifest was written before the tlog, so --resume
     goes on with the duration and settings the recording was started with."""
@@ -375,6 +385,7 @@ def test_a_logger_killed_during_the_handshake_can_be_resumed(tmp_path):
     assert manifest["samples_received"] >= 120 * rate - 2
 
 
+@pytest.mark.slow
 def test_a_logger_killed_before_its_tlog_was_created_can_be_resumed(tmp_path, fake_port, device_factory):
     """kill -9 between the first manifest and the tlog's creation (made here by killing it while
     it waits for a board that never answers, and deleting the tlog it had just created): the
@@ -415,6 +426,7 @@ def killed_after(out, duration, samples):
     proc.wait()
 
 
+@pytest.mark.slow
 def test_the_gap_list_is_capped_across_resumed_sessions(tmp_path):
     """Gaps past MAX_GAP_RECORDS, of all sessions together, are counted in gaps_unlisted: a
     recording whose manifest lists that many already lists no more after --resume."""
@@ -433,6 +445,7 @@ def test_the_gap_list_is_capped_across_resumed_sessions(tmp_path):
     assert manifest["gaps_unlisted"] >= 8  # the earlier 7 and the time the logger was down
 
 
+@pytest.mark.slow
 def test_a_recording_that_lost_its_manifest_is_rebuilt_from_its_tlog(tmp_path):
     """(Five minutes: the board's clock runs on, 20 times real time, while the logger is down.)"""
     out = str(tmp_path / "lost")

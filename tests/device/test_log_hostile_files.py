@@ -13,6 +13,8 @@ from devicekit import read_json, run_log, wait_for
 from test_log_bad_input import one_line_error
 from protocol import read_index
 
+pytestmark = pytest.mark.device
+
 PRECIOUS = b"precious: must never be overwritten\n"
 
 
@@ -30,6 +32,7 @@ def started(out, *argv):
     return proc
 
 
+@pytest.mark.slow
 def test_a_recording_being_written_is_locked_against_resume_and_a_second_writer(tmp_path):
     """N1: --resume of a recording another razor-log is writing (and a second --out of it) is one
     line naming that process, and writes nothing; the first goes on and its manifest counts what

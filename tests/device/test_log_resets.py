@@ -7,9 +7,12 @@ but for what the transmit ring held when the MCU restarted)."""
 import math
 
 import numpy as np
+import pytest
 
 from devicekit import read_json, run_log
 from protocol import Recording
+
+pytestmark = pytest.mark.device
 
 
 def log(tmp_path, faults, seconds, speed="max"):
@@ -73,6 +76,7 @@ def test_a_brownout_is_recovered(tmp_path):
     assert len(gaps) == 3 and all(g["end_device_s"] - g["start_device_s"] < 1.0 for g in gaps)
 
 
+@pytest.mark.slow
 def test_a_hang_at_a_set_speed(tmp_path):
     """At a set speed the board's clock runs with the host's (the logger's own latency counts in
     device time); the recording starts after the handshake, so it meets two or three hangs."""

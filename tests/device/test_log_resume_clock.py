@@ -7,12 +7,17 @@ import signal
 import subprocess
 import time
 
+import pytest
+
 from helpers import script
 from devicekit import read_json, run_log, wait_for
+
+pytestmark = pytest.mark.device
 
 RATE_PPM_LIMIT = 300  # a fresh run at speed 1 measures some -10 ppm; the fault gave -33,083
 
 
+@pytest.mark.slow
 def test_a_resumed_run_at_speed_1_keeps_the_device_clock(tmp_path):
     out = str(tmp_path / "r")
     proc = subprocess.Popen(script("razor-log") + ["--emulate", "stationary", "--rate", "50", "--seconds", "40",

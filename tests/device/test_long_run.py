@@ -17,10 +17,13 @@ from helpers import script
 from devicekit import read_json, run_log, wait_for
 from protocol import Recording
 
+pytestmark = pytest.mark.device
+
 SPEED = 200  # 7 h of device time in about 2 minutes (20,000 samples/s)
 READ_CHUNK_FRAMES = 4096 // 60 + 1  # what a killed logger can hold undecoded: one read
 
 
+@pytest.mark.slow
 def test_seven_emulated_hours_with_faults_and_a_crash(device_factory, tmp_path):
     dev = device_factory(sim="stationary", speed=SPEED, seed=3, needs_emulator=True,
                          faults="flip=1e-6,unplug=3600s/2s")
@@ -77,6 +80,7 @@ def test_seven_emulated_hours_with_faults_and_a_crash(device_factory, tmp_path):
     assert count == len(rec)
 
 
+@pytest.mark.slow
 def test_kill_and_resume_with_the_emulator_in_tow(tmp_path):
     """razor-log --emulate: the emulated board dies with the killed logger; on --resume (no
     --emulate: the manifest says which emulator) a new one starts where the board's clock would
@@ -120,6 +124,7 @@ def test_kill_and_resume_with_the_emulator_in_tow(tmp_path):
     assert manifest["gaps_unlisted"] == 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("speed", ["max", "1"])
 def test_the_requested_duration_is_the_duration_logged(tmp_path, speed):
     """--seconds 2 is 2 s of device time at any speed (at 100 Hz on the chip's own clock, 200 samples

@@ -9,6 +9,8 @@ from devicekit import read_json, run_log
 from protocol import Recording
 from protocol.recording import MAG_FIELDS
 
+pytestmark = pytest.mark.device
+
 
 def test_a_board_without_its_imu_is_named_in_one_line(tmp_path):
     out = tmp_path / "r"
@@ -34,6 +36,7 @@ def test_a_board_without_its_magnetometer_logs_the_rest(tmp_path):
     assert read_json(out + ".json")["device"]["missing_sensors"] == ["AK8963 magnetometer"]
 
 
+@pytest.mark.slow
 def test_samples_lost_to_the_i2c_bus_are_counted_by_their_own_cause(tmp_path):
     out = str(tmp_path / "r")
     result = run_log(["--emulate", "stationary", "--faults", "i2c=2e-3", "--rate", "1000",

@@ -12,6 +12,8 @@ from host.acquire.link import Link, LinkError, open_port
 from host.acquire.session import DeviceSession
 from protocol import ParamError, params
 
+pytestmark = pytest.mark.device
+
 
 def test_handshake_configuration_and_timesync(device_factory):
     dev = device_factory()

@@ -7,6 +7,7 @@ import math
 import time
 
 import numpy as np
+import pytest
 import serial
 
 from devicekit import run_log
@@ -14,6 +15,8 @@ from helpers import script
 from protocol import Recording, sensors
 
 import subprocess
+
+pytestmark = pytest.mark.device
 
 
 def test_razor_log_recognises_a_stock_board_and_sends_it_nothing(device_factory, tmp_path):
