@@ -9,6 +9,7 @@ import os
 import pickle
 import shutil
 import subprocess
+import sys
 
 import pytest
 
@@ -85,6 +86,15 @@ SLOW_ELSEWHERE = {"tests/test_ahrs.py::test_step_batch_and_kernel_agree",
                   "tests/test_ahrs.py::test_ideal_sensors_give_near_exact_attitude",
                   "tests/test_mekf.py::test_the_tools_select_it"}
 
+# the filters' machine code into numba's on-disk cache (compile_seconds: each kind once)
+WARM_FILTERS = """
+from host.ahrs import FILTERS
+for module in FILTERS.values():
+    for kind in ("run", "smooth", "evaluate", "step"):
+XX
+            module.compile_seconds(kind)
+"""
+
 
 @pytest.hookimpl(tryfirst=True)  # before -m selects by marker
 def pytest_collection_modifyitems(config, items):
@@ -94,6 +104,25 @@ def pytest_collection_modifyitems(config, items):
     # the slow tests first: xdist hands the first quarter out one test at a time, in turn, so the
     # long ones run side by side from the start instead of one of them last on its own
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
+def pytest_sessionstart(session):
+    """Under xdist, the run's controller compiles the filters into numba's cache once, beside the
+    workers' start, rather than each worker (and the programs the tests start) compiling the same
+    code at once on a fresh checkout. Numba writes its cache files whole (a temporary file renamed),
+    so a worker that compiles meanwhile is only slower."""
+    config = session.config
+    if getattr(config.option, "numprocesses", None) and not hasattr(config, "workerinput"):
+        config._razor_warm = subprocess.Popen([sys.executable, "-c", WARM_FILTERS], stdout=subprocess.DEVNULL,
+                                              stderr=subprocess.PIPE)
+
+
+def pytest_sessionfinish(session):
+    warm = getattr(session.config, "_razor_warm", None)
+    if warm is not None:
+        _, err = warm.communicate()
+        if warm.returncode:  # a test that needs the filters says why too; this says where
+            print(f"\nthe filters' warm-up failed ({warm.returncode}): {err.decode()[-2000:]}", file=sys.stderr)
 
 
 def pytest_addoption(parser):

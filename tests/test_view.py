@@ -259,6 +259,7 @@ def _listening_on(port: int) -> list[str]:
 LOOPBACK = {"0100007F", "00000000000000000000000001000000"}  # 127.0.0.1, ::1
 
 
+@pytest.mark.xdist_group("rerun_ports")  # rerun's fixed ports: one test at a time holds them (--dist loadgroup)
 @pytest.mark.skipif(not os.path.exists("/proc/net/tcp"), reason="reads the listening sockets from /proc/net")
 def test_serve_offers_the_recording_to_this_machine_only_and_its_server_ends_with_it(thesis_rec, tmp_path):
     """razor-view --serve: rerun's server listens on the loopback address only, the web viewer's

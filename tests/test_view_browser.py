@@ -67,6 +67,7 @@ def test_the_board_moving_is_measured():
     assert vib.check(moved, still)["moved_px"] > 500
 
 
+@pytest.mark.xdist_group("rerun_ports")  # razor-view --serve on rerun's fixed ports, as test_view's
 @pytest.mark.skipif(vib.find_chromium() is None,
                     reason="chromium is not installed (Debian: apt-get install chromium); "
                            "scripts/view_in_browser.py needs a browser")
