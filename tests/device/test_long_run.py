@@ -19,7 +19,7 @@ from protocol import Recording
 
 pytestmark = pytest.mark.device
 
-SPEED = 200  # 7 h of device time in about 2 minutes (20,000 samples/s)
+SPEED = "max"  # 7 h of device time as fast as the logger takes it (the 2 s unplugs run on meanwhile)
 READ_CHUNK_FRAMES = 4096 // 60 + 1  # what a killed logger can hold undecoded: one read
 
 
@@ -37,8 +37,8 @@ def test_seven_emulated_hours_with_faults_and_a_crash(device_factory, tmp_path):
     before = Recording.from_tlog(out + ".tlog", warn=False)  # readable after the crash
     at_kill = read_json(out + ".json")  # the last manifest the killed logger wrote
     # every sample it had counted is on disk, but for what it held in its last read; how many were
-    # lost on the way depends on how busy the machine is (at 200x, a loaded machine drops some,
-    # each counted): the accounting below holds whatever the load
+    # lost on the way depends on the faults and on how busy the machine is (each one counted): the
+    # accounting below holds whatever the load
     assert len(before) >= at_kill["samples_received"] - READ_CHUNK_FRAMES
     assert len(before) + at_kill["samples_lost"]["total"] > 0.99 * 3.2 * 3600 * 100
     assert len(before) > 0.5 * 3.2 * 3600 * 100  # however loaded, most of it arrived
