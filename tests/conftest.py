@@ -88,10 +88,11 @@ SLOW_ELSEWHERE = {"tests/test_ahrs.py::test_step_batch_and_kernel_agree",
 
 # the filters' machine code into numba's on-disk cache (compile_seconds: each kind once)
 WARM_FILTERS = """
+import inspect
 from host.ahrs import FILTERS
 for module in FILTERS.values():
     for kind in ("run", "smooth", "evaluate", "step"):
-XX
+        if kind != "smooth" or "smooth" in inspect.signature(module.run).parameters:  # the MEKF's
             module.compile_seconds(kind)
 """
 
