@@ -10,6 +10,7 @@ import pickle
 import shutil
 import subprocess
 import sys
+import tempfile
 
 import pytest
 
@@ -114,16 +115,18 @@ def pytest_sessionstart(session):
     so a worker that compiles meanwhile is only slower."""
     config = session.config
     if getattr(config.option, "numprocesses", None) and not hasattr(config, "workerinput"):
+        err = tempfile.TemporaryFile()  # not a pipe nobody reads until the end
         config._razor_warm = subprocess.Popen([sys.executable, "-c", WARM_FILTERS], stdout=subprocess.DEVNULL,
-                                              stderr=subprocess.PIPE)
+                                              stderr=err), err
 
 
 def pytest_sessionfinish(session):
-    warm = getattr(session.config, "_razor_warm", None)
+    warm, err = getattr(session.config, "_razor_warm", (None, None))
     if warm is not None:
-        _, err = warm.communicate()
-        if warm.returncode:  # a test that needs the filters says why too; this says where
-            print(f"\nthe filters' warm-up failed ({warm.returncode}): {err.decode()[-2000:]}", file=sys.stderr)
+        if warm.wait():  # a test that needs the filters says why too; this says where
+            err.seek(0)
+            print(f"\nthe filters' warm-up failed ({warm.returncode}): {err.read().decode()[-2000:]}", file=sys.stderr)
+        err.close()
 
 
 def pytest_addoption(parser):
