@@ -1,11 +1,122 @@
+"""Fixtures the whole suite shares: a small synthetic recording, the simulator's recordings built
+once per session, and the firmware's ARM image built once per run. Under pytest-xdist a session
+is one worker's; the ARM image is shared by the workers too (built by the first, under a lock).
+And the run's order: the slow tests first, so that the workers share them from the start."""
+
+import copy
+import fcntl
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import tempfile
+
 import pytest
 
-from helpers import make_recording
+from helpers import make_recording, script
 
 
 @pytest.fixture
 def recording():
     return make_recording()
+
+
+@pytest.fixture(scope="session")
+def simulated():
+    """simulated(scenario, duration_s, seed=...) -> (Recording, description): what
+    ``simulate(scenario, duration_s, seed=seed)`` returns, simulated once per session for each
+    (scenario, duration, seed) and handed out as a copy each time (tests edit theirs)."""
+    from firmware_emu.simulate import simulate
+
+    built = {}
+
+    def get(scenario: str, duration_s: float, *, seed: int):
+        key = (scenario, float(duration_s), seed)
+        if key not in built:
+            built[key] = simulate(scenario, duration_s, seed=seed)
+        return copy.deepcopy(built[key])
+    return get
+
+
+@pytest.fixture(scope="session")
+def thesis_tlog(tmp_path_factory):
+    """``razor-sim thesis --duration 20 --out R.tlog``: a folder with R.tlog and its manifest R.json,
+    to read only (a test that writes beside them links or copies them into a folder of its own)."""
+    folder = tmp_path_factory.mktemp("thesis_tlog")
+    done = subprocess.run(script("razor-sim") + ["thesis", "--duration", "20", "--out", str(folder / "R.tlog")],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    return folder
+
+
+def _run_folder(tmp_path_factory):
+    """A folder shared by every worker of this run (the workers' own base folders are in it)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+@pytest.fixture(scope="session")
+def arm_image(tmp_path_factory):
+    """The firmware cross-compiled for the SAMD21 (firmware_emu.arm.build_image), built once for
+    the whole run. Skips without arm-none-eabi-gcc and its newlib, or fails under RAZOR_REQUIRE_ARM."""
+    from firmware_emu import arm
+
+    gcc = shutil.which(arm.ARM_GCC)
+    newlib = gcc and os.path.isabs(subprocess.run([gcc, "-print-file-name=nano.specs"], capture_output=True,
+                                                  text=True).stdout.strip())
+    if not newlib:
+        if os.environ.get("RAZOR_REQUIRE_ARM"):
+            pytest.fail(f"{arm.ARM_GCC} is required here (RAZOR_REQUIRE_ARM)")
+        pytest.skip(f"{arm.ARM_GCC} or its newlib is not installed (apt-get install gcc-arm-none-eabi "
+                    "libnewlib-arm-none-eabi); CI installs it")
+    root = _run_folder(tmp_path_factory)
+    built = root / "arm" / "image.pickle"
+    with open(root / "arm.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # the other workers wait for the first one's build
+        if not built.exists():
+            (root / "arm").mkdir(exist_ok=True)
+            image = arm.build_image(str(root / "arm"))
+            built.write_bytes(pickle.dumps(image))
+    return pickle.loads(built.read_bytes())
+
+
+# the filters' machine code into numba's on-disk cache (compile_seconds: each kind once)
+WARM_FILTERS = """
+from host.ahrs import FILTERS
+for f in FILTERS.values():
+    for kind in ("run", "smooth", "evaluate", "step"):
+        if kind != "smooth" or f.smoother() is not None:  # the MEKF's
+            f.compile_seconds(kind)
+"""
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m selects by marker
+def pytest_collection_modifyitems(config, items):
+    # the slow tests first: xdist hands the first quarter out one test at a time, in turn, so the
+    # long ones run side by side from the start instead of one of them last on its own
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
+def pytest_sessionstart(session):
+    """Under xdist, the run's controller compiles the filters into numba's cache once, beside the
+    workers' start, rather than each worker (and the programs the tests start) compiling the same
+    code at once on a fresh checkout. Numba writes its cache files whole (a temporary file renamed),
+    so a worker that compiles meanwhile is only slower."""
+    config = session.config
+    if getattr(config.option, "numprocesses", None) and not hasattr(config, "workerinput"):
+        err = tempfile.TemporaryFile()  # not a pipe nobody reads until the end
+        config._razor_warm = subprocess.Popen([sys.executable, "-c", WARM_FILTERS], stdout=subprocess.DEVNULL,
+                                              stderr=err), err
+
+
+def pytest_sessionfinish(session):
+    warm, err = getattr(session.config, "_razor_warm", (None, None))
+    if warm is not None:
+        if warm.wait():  # a test that needs the filters says why too; this says where
+            err.seek(0)
+            print(f"\nthe filters' warm-up failed ({warm.returncode}): {err.read().decode()[-2000:]}", file=sys.stderr)
+        err.close()
 
 
 def pytest_addoption(parser):

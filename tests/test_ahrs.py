@@ -9,7 +9,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from firmware_emu.motion import EarthField
-from firmware_emu.simulate import simulate
 from helpers import ideal_recording
 from host.ahrs import quaternion as Q
 from host.ahrs import thesis_ekf as te
@@ -173,11 +172,12 @@ NOMINAL = ThesisSettings(declination_rad=math.radians(5.0))  # the simulator's f
 
 
 @pytest.fixture(scope="module")
-def thesis_sim():
-    rec, _ = simulate("thesis", 500.0, seed=3)
+def thesis_sim(simulated):
+    rec, _ = simulated("thesis", 500.0, seed=3)
     return rec
 
 
+@pytest.mark.slow
 def test_ideal_sensors_give_near_exact_attitude():
     rec = ideal_recording("thesis", 120.0)
     est = THESIS_EKF.run(rec, NOMINAL)
@@ -196,13 +196,13 @@ def test_thesis_simulation_nominal_point(thesis_sim):
     assert np.isfinite(est.nis[1:]).all() and np.all(est.nis_dof[1:] == 3)
 
 
-def test_hard_iron_fit_recovers_the_simulated_offset():
-    rec, description = simulate("heading-wrap", 300.0, seed=2)
+def test_hard_iron_fit_recovers_the_simulated_offset(simulated):
+    rec, description = simulated("heading-wrap", 300.0, seed=2)
     fit = fit_hard_iron(rec)
     np.testing.assert_allclose(fit.offset_gauss, description["sensor_model"]["mag"]["hard_iron_gauss"],
                                atol=0.003)
     assert fit.radius_gauss == pytest.approx(0.5, rel=0.01) and fit.spread > 0.3
-    rest, _ = simulate("stationary", 30.0, seed=1)  # noise in every direction, but no turns
+    rest, _ = simulated("stationary", 30.0, seed=1)  # noise in every direction, but no turns
     level_turn = ideal_recording(angles=(0.0, 0.0, 0.0), duration_s=10.0)
     level_turn.mag = Q.rotate(Q.from_euler(np.column_stack([0 * level_turn.t_s, 0 * level_turn.t_s,
                                                               level_turn.t_s])), level_turn.mag)
@@ -211,8 +211,8 @@ def test_hard_iron_fit_recovers_the_simulated_offset():
             fit_hard_iron(rec)
 
 
-def test_heading_wrap_stays_bounded():
-    rec, _ = simulate("heading-wrap", 300.0, seed=2)
+def test_heading_wrap_stays_bounded(simulated):
+    rec, _ = simulated("heading-wrap", 300.0, seed=2)
     settings = replace(NOMINAL, mag_hard_iron_gauss=fit_hard_iron(rec).offset_gauss)
     est = THESIS_EKF.run(rec, settings)
     err = attitude_errors(est.q, rec.truth_q)

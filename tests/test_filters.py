@@ -7,7 +7,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from firmware_emu.simulate import simulate
 from host.ahrs import FILTERS
 from host.ahrs.filter import N_SUMS, Filter
 from host.ahrs.magcal import fit_hard_iron
@@ -28,10 +27,10 @@ CASES = {
 
 
 @pytest.fixture(scope="module")
-def difficult():
+def difficult(simulated):
     """40 s of heading across +-180 degrees at steep pitch, with 3 non-finite gyro samples, 200
     samples without a fresh field and a 0.5 s gap."""
-    rec, _ = simulate("heading-wrap", 40.0, seed=5)
+    rec, _ = simulated("heading-wrap", 40.0, seed=5)
     rec.gyro[500:503] = np.nan
     rec.fields_updated[1000:1400:2] &= ~np.uint16(MAG_FIELDS)
     keep = np.ones(len(rec), bool)
@@ -46,6 +45,7 @@ def test_every_filter_is_one():
         assert f.TUNABLE is f.Settings.TUNABLE and len(f.COUNTERS) == len(set(f.COUNTERS))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_step_batch_and_kernel_agree(name, difficult):
     f, case = FILTERS[name], CASES[name]

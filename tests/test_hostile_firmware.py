@@ -11,7 +11,6 @@ from pymavlink.dialects.v20 import common as mavlink
 from firmware_emu import arm
 from helpers import Bench, of_type
 from protocol.sensors import gyro_scale
-from test_arm import image  # noqa: F401  (the ARM image fixture: skips without arm-none-eabi-gcc)
 
 FLOOD = 300
 
@@ -21,7 +20,7 @@ def flooded(build, request, name, walk, last):
     leaving it at `last`; what it sent in the next 1.5 s."""
     bench = Bench()
     if build == "arm":
-        arm.ArmCpu(request.getfixturevalue("image"), bench.native)
+        arm.ArmCpu(request.getfixturevalue("arm_image"), bench.native)  # skips without arm-none-eabi-gcc
     bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 105, 0, seconds=0.5)
     values = (walk * FLOOD)[:FLOOD - 1] + [last]
     bench.send(*[mavlink.MAVLink_param_set_message(1, 200, name.encode(), v, mavlink.MAV_PARAM_TYPE_UINT16)
@@ -32,7 +31,7 @@ def flooded(build, request, name, walk, last):
     return bench, msgs
 
 
-@pytest.mark.parametrize("build", ["host", "arm"])
+@pytest.mark.parametrize("build", ["host", pytest.param("arm", marks=pytest.mark.arm)])
 def test_a_gyro_range_flood_leaves_the_chip_at_the_range_the_samples_are_scaled_by(build, request):
     bench, msgs = flooded(build, request, "IMU_GYRO_FSR", [2000, 1000, 500], 250)
     assert bench.native.chip_config().gyro_scale == pytest.approx(gyro_scale(250), rel=1e-6)  # the chip model keeps it in float32
@@ -42,7 +41,7 @@ def test_a_gyro_range_flood_leaves_the_chip_at_the_range_the_samples_are_scaled_
     assert bench.board.params_in_force()["IMU_GYRO_FSR"] == 250
 
 
-@pytest.mark.parametrize("build", ["host", "arm"])
+@pytest.mark.parametrize("build", ["host", pytest.param("arm", marks=pytest.mark.arm)])
 def test_a_rate_flood_leaves_the_chip_at_the_rate_the_samples_are_timed_by(build, request):
     bench, msgs = flooded(build, request, "IMU_ODR_HZ", [100, 200, 50], 125)
     assert bench.native.chip_config().imu_nominal_usec == 8000

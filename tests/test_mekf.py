@@ -286,6 +286,7 @@ def test_settings_round_trip_and_bad_keys(tmp_path):
     assert FILTERS["mekf"] is MEKF and MEKF.Settings is MekfSettings
 
 
+@pytest.mark.slow
 def test_the_tools_select_it(tmp_path):
     rec20 = os.path.join(REPO, "recordings", "thesis_20s.tlog")
     proc = subprocess.run(script("razor-ahrs") + [rec20, "--filter", "mekf", "--json", str(tmp_path / "a.json")],
