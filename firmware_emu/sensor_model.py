@@ -25,8 +25,7 @@ from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
-from scipy.signal import lfilter
-from scipy.spatial.transform import Rotation
+from numba import njit
 
 from firmware_emu.motion import EarthField, Scenario, euler_to_quat, kinematics
 from protocol import sensors
@@ -34,6 +33,31 @@ from protocol.recording import ACCEL_FIELDS, GYRO_FIELDS, MAG_FIELDS, TEMP_FIELD
 
 DEG = math.pi / 180.0
 
+
+
+# The emulator starts in a fresh process for every run: these two stand in for scipy.signal's
+# lfilter and scipy.spatial's Rotation, whose imports took 1.6 s of its 1.9 s start.
+@njit(cache=True)
+def first_order(b, c, x, z):
+    """Each column of x through y[n] = b x[n] + c y[n-1], z = c y[-1] the state before x[0]: what
+    scipy.signal.lfilter([b], [1, -c], x, axis=0, zi=z) computes, to the bit."""
+    y = np.empty_like(x)
+    for j in range(x.shape[1]):
+        state = z[j]
+        for i in range(x.shape[0]):
+            y[i, j] = b * x[i, j] + state
+            state = c * y[i, j]
+    return y
+
+
+def rotvec_matrix(v) -> np.ndarray:
+    """The rotation matrix of the rotation vector v (rad), by Rodrigues' formula."""
+    angle = float(np.linalg.norm(v))
+    if angle == 0.0:
+        return np.eye(3)
+    kx, ky, kz = np.asarray(v, dtype=np.float64) / angle
+    k = np.array([[0.0, -kz, ky], [kz, 0.0, -kx], [-ky, kx, 0.0]])
+    return np.eye(3) + math.sin(angle) * k + (1.0 - math.cos(angle)) * (k @ k)
 
 @dataclass(frozen=True)
 class TriadErrors:
@@ -231,7 +255,7 @@ class SensorSimulator:
         self._dlpf: dict[str, np.ndarray | None] = {"gyro": None, "accel": None}
         self._mag_index = -1
         self._mag_value = np.zeros(3)
-        self._mag_dcm = Rotation.from_rotvec(np.radians(model.mag.misalignment_deg)).as_matrix()
+        self._mag_dcm = rotvec_matrix(np.radians(model.mag.misalignment_deg))
 
     def _gauss_markov(self, name: str, n: int, dt: float) -> np.ndarray:
         errors: TriadErrors = getattr(self.model, name)
@@ -240,7 +264,7 @@ class SensorSimulator:
         a = math.exp(-dt / errors.gm_tau_s)
         gain = errors.gm_sigma * math.sqrt(1 - a * a)
         w = self.rng.standard_normal((n, 3))
-        out, zf = lfilter([gain], [1.0, -a], w, axis=0, zi=(a * self._gm[name])[None, :])
+        out = first_order(gain, a, w, a * self._gm[name])
         self._gm[name] = out[-1]
         return out
 
@@ -257,8 +281,7 @@ class SensorSimulator:
             state = self._dlpf[name]
             if state is None:
                 state = value[0]
-            value, _ = lfilter([alpha], [1.0, alpha - 1.0], value, axis=0,
-                               zi=((1 - alpha) * state)[None, :])
+            value = first_order(alpha, -(alpha - 1.0), value, (1 - alpha) * state)
         self._dlpf[name] = value[-1]
         return value
 

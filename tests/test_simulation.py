@@ -9,19 +9,33 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from scipy.signal import lfilter
 from scipy.spatial.transform import Rotation
 
 from helpers import script
 from firmware_emu.motion import SCENARIOS, EarthField, Scenario, kinematics
 from firmware_emu.native import DEFAULT_CHIP_PPM
 from firmware_emu.sensor_model import (MagErrors, SensorConfig, SensorModel, SensorSimulator,
-                                       Thermal, TriadErrors)
+                                       Thermal, TriadErrors, first_order, rotvec_matrix)
 from firmware_emu.simulate import simulate
 from firmware_emu.sources import SimSource, SourceError
 from protocol import Recording, sensors
 from protocol.recording import MAG_FIELDS
 
 DEG = math.pi / 180
+
+
+def test_the_sensor_models_filters_and_rotations_are_scipys():
+    """The first-order filters (Gauss-Markov, the chips' low-pass) equal scipy.signal.lfilter to the
+    bit, and the misalignment's matrix scipy's Rotation."""
+    rng = np.random.default_rng(4)
+    x = rng.standard_normal((500, 3))
+    for b, c in ((0.3, 0.7), (0.01, 0.99995), (1.0, 0.0)):
+        z = rng.standard_normal(3)
+        expected, _ = lfilter([b], [1.0, -c], x, axis=0, zi=z[None, :])
+        np.testing.assert_array_equal(first_order(b, c, x, z), expected)
+    for v in (np.zeros(3), np.radians([0.5, -0.3, 1.0]), np.array([2.0, -1.0, 0.5])):
+        np.testing.assert_allclose(rotvec_matrix(v), Rotation.from_rotvec(v).as_matrix(), atol=1e-15)
 
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
