@@ -7,7 +7,8 @@ Each is a template over the names a filter module defines (``FILTER_NAMES``):
   ``aux`` among them;
 - ``_sample(inputs, i)``: sample i of its input arrays; ``_raw_sample(coef, t, gyro, accel, mag,
   fresh)``: a raw sample, as the live path gets one;
-- ``_step(s, coef, sample, record)``: one sample through the filter, its status bits;
+- ``_step(s, coef, sample, record)``: one sample through the filter, its status bits (record:
+  keep what a smoother needs);
 - ``_attitude(s)``, ``_bias(s)``: tuples; ``_likelihood_updates(diag)``: what one step's NIS sum
   counts as updates;
 - ``AUX``: its aux offsets, ``initialised`` and ``bridged_s`` among them.

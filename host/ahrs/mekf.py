@@ -77,11 +77,23 @@ AUX_SLOTS = Slots("MekfAux", """
 """)
 AUX = AUX_SLOTS.at
 
-# One filter's arrays: the attitude, the bias, the error state's covariance P and mean x; scratch
-# for the covariance's propagation (R P_bb, R P_ba) and for a scalar update (its gain, the row H P);
-# what the smoother keeps of the last update (the predicted covariance, the attitude's rotation,
-# the interval and the bias's decay over it); aux, counts, and the step's diagnostics.
-MekfState = namedtuple("MekfState", "q b P x r_pbb r_pba gain hp p_pred r_update interval aux counts diag")
+# Scratch, by name (matrices by rows); in one array, since every array of the state is passed to
+# each step (each one costs the batch run about 2 % of its speed).
+WORK_SLOTS = Slots("MekfWork", """
+    r_pbb[9]      R P_bb, in the covariance's propagation
+    r_pba[9]      R P_ba, likewise
+    gain[6]       a scalar update's gain
+    hp[6]         and its row H P
+    p_pred[36]    for the smoother: the covariance predicted to the last update
+    r_update[9]   the attitude's rotation there
+    du            the interval since the update before
+    decay         the bias's decay over it
+""")
+W = WORK_SLOTS.at
+
+# One filter's arrays: the attitude, the bias, the error state's covariance P and mean x, the
+# scratch, aux, counts, and the step's diagnostics.
+MekfState = namedtuple("MekfState", "q b P x work aux counts diag")
 
 REF_TAU_S = 30.0  # the reference field's norm and dip follow accepted samples this slowly
 REST_LP_S = 0.5  # low-pass time constant of the rest detector's gyro and accelerometer
@@ -167,27 +179,27 @@ def _predict(q, w0, w1, w2, dt):
 
 
 @njit(**STEP)
-def _propagate(P, r_pbb, r_pba, R, coef, dt, w2dt):
+def _propagate(P, w, R, coef, dt, w2dt):
     """The covariance over dt, the time since its last propagation (the update period), with the
     attitude R at its end; w2dt: the integral of |w|^2 over dt, for the rate's share of the noise
     (the gyro's scale factor and cross-axis errors grow with the rate)."""
     e = math.exp(-dt / coef[K.bias_tau])
     for i in range(3):
         for j in range(3):
-            r_pbb[i, j] = R[i][0] * P[3, 3 + j] + R[i][1] * P[4, 3 + j] + R[i][2] * P[5, 3 + j]
-            r_pba[i, j] = R[i][0] * P[3, j] + R[i][1] * P[4, j] + R[i][2] * P[5, j]
+            w[W.r_pbb + 3 * i + j] = R[i][0] * P[3, 3 + j] + R[i][1] * P[4, 3 + j] + R[i][2] * P[5, 3 + j]
+            w[W.r_pba + 3 * i + j] = R[i][0] * P[3, j] + R[i][1] * P[4, j] + R[i][2] * P[5, j]
     qa = coef[K.gyro_noise] * coef[K.gyro_noise] * dt + coef[K.rate_noise] * coef[K.rate_noise] * w2dt
     for i in range(3):
         for j in range(i, 3):
-            rpr = r_pbb[i, 0] * R[j][0] + r_pbb[i, 1] * R[j][1] + r_pbb[i, 2] * R[j][2]
-            v = P[i, j] - dt * (r_pba[i, j] + r_pba[j, i]) + dt * dt * rpr
+            rpr = w[W.r_pbb + 3 * i] * R[j][0] + w[W.r_pbb + 3 * i + 1] * R[j][1] + w[W.r_pbb + 3 * i + 2] * R[j][2]
+            v = P[i, j] - dt * (w[W.r_pba + 3 * i + j] + w[W.r_pba + 3 * j + i]) + dt * dt * rpr
             if i == j:
                 v += qa
             P[i, j] = v
             P[j, i] = v
     for i in range(3):
         for j in range(3):
-            v = (P[i, 3 + j] - dt * r_pbb[i, j]) * e
+            v = (P[i, 3 + j] - dt * w[W.r_pbb + 3 * i + j]) * e
             P[i, 3 + j] = v
             P[3 + j, i] = v
     qb = coef[K.bias_sigma] * coef[K.bias_sigma] * (1.0 - e * e)
@@ -211,7 +223,7 @@ def _clipped(innov, s, diag):
 
 
 @njit(**STEP)
-def _scalar_update(x, P, gain, hp, idx, sign, y, r, bias_gain, diag):
+def _scalar_update(x, P, w, idx, sign, y, r, bias_gain, diag):
     """Measurement y of sign * x[idx] with variance r (a unit row of H): x and P updated, the
     innovation clipped (``_clipped``). bias_gain False keeps the bias out of it (the gain's bias
     rows zeroed, Joseph form since that gain is not the optimal one): a tilt measurement that may
@@ -220,25 +232,25 @@ def _scalar_update(x, P, gain, hp, idx, sign, y, r, bias_gain, diag):
     s = P[idx, idx] + r
     innov = _clipped(y - sign * x[idx], s, diag)
     for i in range(6):
-        gain[i] = sign * P[i, idx] / s
-        hp[i] = sign * P[idx, i]
+        w[W.gain + i] = sign * P[i, idx] / s
+        w[W.hp + i] = sign * P[idx, i]
     if not bias_gain:
         for i in range(3, 6):
-            gain[i] = 0.0
+            w[W.gain + i] = 0.0
     for i in range(6):
-        x[i] += gain[i] * innov
+        x[i] += w[W.gain + i] * innov
     for i in range(6):  # P - k (h P) - (h P)^T k^T + s k k^T (= P - k (h P) for the optimal gain)
         for j in range(i, 6):
-            v = P[i, j] - gain[i] * hp[j]
+            v = P[i, j] - w[W.gain + i] * w[W.hp + j]
             if not bias_gain:
-                v += s * gain[i] * gain[j] - hp[i] * gain[j]
+                v += s * w[W.gain + i] * w[W.gain + j] - w[W.hp + i] * w[W.gain + j]
             P[i, j] = v
             P[j, i] = v
     return innov
 
 
 @njit(**STEP)
-def _heading_row_update(x, P, hp, h0, h1, y, r, counts, diag):
+def _heading_row_update(x, P, w, h0, h1, y, r, counts, diag):
     """The field's heading as a measurement of H x with H = [h0, h1, 1, 0, 0, 0]: the heading
     error plus the share of the tilt error the field's dip turns into heading (h0, h1 =
     -tan(dip) along the field's horizontal direction). Only the gain's heading row is kept
@@ -247,19 +259,19 @@ def _heading_row_update(x, P, hp, h0, h1, y, r, counts, diag):
     estimate later); but its innovation and its weight count the tilt's uncertainty: a steep
     field seen through an uncertain tilt is a poor heading. Clipped like the others."""
     for i in range(6):
-        hp[i] = h0 * P[0, i] + h1 * P[1, i] + P[2, i]
-    s = h0 * hp[0] + h1 * hp[1] + hp[2] + r
+        w[W.hp + i] = h0 * P[0, i] + h1 * P[1, i] + P[2, i]
+    s = h0 * w[W.hp + 0] + h1 * w[W.hp + 1] + w[W.hp + 2] + r
     raw = y - (h0 * x[0] + h1 * x[1] + x[2])
     if raw * raw > CLIP_SIGMA ** 2 * s:
         counts[C.mag_innovation_clipped] += 1  # an outlier: clipped
     innov = _clipped(raw, s, diag)
-    k = hp[2] / s
+    k = w[W.hp + 2] / s
     x[2] += k * innov
     for j in range(6):  # (I - k H) P (I - k H)^T + k r k^T with k nonzero in row 2 only: row and
-        v = P[2, j] - k * hp[j]  # column 2 less k (H P), and the corner less it twice, plus s k^2
+        v = P[2, j] - k * w[W.hp + j]  # column 2 less k (H P), and the corner less it twice, plus s k^2
         P[2, j] = v
         P[j, 2] = v
-    P[2, 2] += s * k * k - k * hp[2]
+    P[2, 2] += s * k * k - k * w[W.hp + 2]
     return innov
 
 
@@ -269,14 +281,15 @@ def _heading_row_update(x, P, hp, h0, h1, y, r, counts, diag):
 def _record_update(s, R, du, coef):
     """For the smoother: the predicted covariance, the attitude's rotation at the update, the
     interval since the last update and the bias's decay over it."""
+    w = s.work
     for i in range(6):
         for j in range(6):
-            s.p_pred[i, j] = s.P[i, j]
+            w[W.p_pred + 6 * i + j] = s.P[i, j]
     for i in range(3):
         for j in range(3):
-            s.r_update[i, j] = R[i][j]
-    s.interval[0] = du
-    s.interval[1] = math.exp(-du / coef[K.bias_tau])
+            w[W.r_update + 3 * i + j] = R[i][j]
+    w[W.du] = du
+    w[W.decay] = math.exp(-du / coef[K.bias_tau])
 
 
 @njit(**STEP, inline="always")
@@ -420,8 +433,8 @@ def _gravity_update(s, coef, du):
         if sx * sx + sy * sy < ax * ax + ay * ay:  # the slow average stands in
             ax, ay, d = sx, sy, abs(ls / G - 1.0)
     r = coef[K.accel_sigma] * coef[K.accel_sigma] * (1.0 + (d / coef[K.accel_gate]) ** 2)
-    diag[2] = _scalar_update(s.x, s.P, s.gain, s.hp, 1, 1.0, ax, r, learn, diag)
-    diag[3] = _scalar_update(s.x, s.P, s.gain, s.hp, 0, -1.0, ay, r, learn, diag)
+    diag[2] = _scalar_update(s.x, s.P, s.work, 1, 1.0, ax, r, learn, diag)
+    diag[3] = _scalar_update(s.x, s.P, s.work, 0, -1.0, ay, r, learn, diag)
     counts[C.accel_updates] += 1
     if not learn:
         counts[C.accel_bias_protected] += 1
@@ -462,7 +475,7 @@ def _heading_update(s, coef, R, mag, du):
     y = wrap_pi(coef[K.declination] - math.atan2(my, mx))
     r = (coef[K.mag_sigma] * norm / h) ** 2 * (1.0 + dn * dn + dd * dd)  # less weight as it departs
     tan_dip = mz / h
-    diag[4] = _heading_row_update(s.x, s.P, s.hp, -tan_dip * mx / h, -tan_dip * my / h, y, r, counts, diag)
+    diag[4] = _heading_row_update(s.x, s.P, s.work, -tan_dip * mx / h, -tan_dip * my / h, y, r, counts, diag)
     counts[C.mag_updates] += 1
     aux[AUX.mag_disturbed_s] = 0.0
     f = min(1.0, du / REF_TAU_S)
@@ -479,7 +492,7 @@ def _rest_update(s, coef):
         return 0
     r = coef[K.gyro_noise] * coef[K.gyro_noise] / (2.0 * REST_LP_S)
     for i in range(3):
-        _scalar_update(s.x, s.P, s.gain, s.hp, 3 + i, 1.0, s.aux[AUX.gyro_lp + i] - s.b[i], r, True, s.diag)
+        _scalar_update(s.x, s.P, s.work, 3 + i, 1.0, s.aux[AUX.gyro_lp + i] - s.b[i], r, True, s.diag)
     s.counts[C.rest_updates] += 1
     return REST
 
@@ -545,7 +558,7 @@ def _step(s, coef, sample, record):
         return status
     du = aux[AUX.since_update_s]
     aux[AUX.since_update_s] = 0.0
-    _propagate(s.P, s.r_pbb, s.r_pba, R, coef, du, aux[AUX.rate2_dt])
+    _propagate(s.P, s.work, R, coef, du, aux[AUX.rate2_dt])
     aux[AUX.rate2_dt] = 0.0
     if record:
         _record_update(s, R, du, coef)
@@ -564,7 +577,7 @@ def _step(s, coef, sample, record):
 
 # --- what host.ahrs.kernels builds the shared loops from -----------------------------------------
 
-N_AUX, N_COUNTS = AUX_SLOTS.size, COUNTS.size  # (numba reads module constants, not attributes)
+N_AUX, N_COUNTS, N_WORK = AUX_SLOTS.size, COUNTS.size, WORK_SLOTS.size  # (numba reads module constants)
 
 
 @njit(**JIT)
@@ -573,8 +586,7 @@ def _new_state(coef):
     aux[AUX.mag_norm] = np.nan
     aux[AUX.mag_dip] = np.nan
     return MekfState(q=np.array([1.0, 0.0, 0.0, 0.0]), b=np.zeros(3), P=np.zeros((6, 6)), x=np.zeros(6),
-                     r_pbb=np.zeros((3, 3)), r_pba=np.zeros((3, 3)), gain=np.zeros(6), hp=np.zeros(6),
-                     p_pred=np.zeros((6, 6)), r_update=np.zeros((3, 3)), interval=np.zeros(2), aux=aux,
+                     work=np.zeros(N_WORK), aux=aux,
                      counts=np.zeros(N_COUNTS, np.int64), diag=np.zeros(N_DIAG))
 
 
@@ -616,10 +628,10 @@ _outputs = KERNELS.outputs
 # --- the smoother --------------------------------------------------------------------------------
 
 @njit(**STEP)
-def _rts_gain(pf, pp, R, du, dec, W):
-    """The smoother's gain C_j = P_j F^T P_{j+1|j}^-1 into W[1] (W: four 6 x 6 work matrices),
+def _rts_gain(pf, pp, R, du, dec, mats):
+    """The smoother's gain C_j = P_j F^T P_{j+1|j}^-1 into mats[1] (mats: four 6 x 6 work matrices),
     with F = [[I, -du R], [0, dec I]] and P_{j+1|j} by its Cholesky factor (positive definite)."""
-    FP, Cj, L = W[0], W[1], W[2]
+    FP, Cj, L = mats[0], mats[1], mats[2]
     for r in range(3):
         for c in range(6):
             FP[r, c] = pf[r, c] - du * (R[r, 0] * pf[3, c] + R[r, 1] * pf[4, c] + R[r, 2] * pf[5, c])
@@ -675,14 +687,14 @@ def _smooth(coef, inputs, q_out, bias_out, pdiag_out, diag_out, status_out):
             at[k] = i
             for r in range(6):
                 for c in range(6):
-                    p_pred[k, r, c] = s.p_pred[r, c]
+                    p_pred[k, r, c] = s.work[W.p_pred + 6 * r + c]
                     p_filt[k, r, c] = s.P[r, c]
                 made[k, r] = s.x[r]
             for r in range(3):
                 for c in range(3):
-                    rot[k, r, c] = s.r_update[r, c]
-            interval[k, 0] = s.interval[0]
-            interval[k, 1] = s.interval[1]
+                    rot[k, r, c] = s.work[W.r_update + 3 * r + c]
+            interval[k, 0] = s.work[W.du]
+            interval[k, 1] = s.work[W.decay]
             k += 1
     if k == 0:
         return s.counts, s.aux[AUX.bridged_s]
@@ -693,10 +705,10 @@ def _smooth(coef, inputs, q_out, bias_out, pdiag_out, diag_out, status_out):
     sdiag = np.empty((k, 6))
     for c in range(6):
         sdiag[k - 1, c] = ps[c, c]
-    W = np.empty((4, 6, 6))  # F P_j, then C_j (C_j^T solved in place), L, C_j D
+    mats = np.empty((4, 6, 6))  # F P_j, then C_j (C_j^T solved in place), L, C_j D
     for j in range(k - 2, -1, -1):
-        _rts_gain(p_filt[j], p_pred[j + 1], rot[j + 1], interval[j + 1, 0], interval[j + 1, 1], W)
-        Cj = W[1]
+        _rts_gain(p_filt[j], p_pred[j + 1], rot[j + 1], interval[j + 1, 0], interval[j + 1, 1], mats)
+        Cj = mats[1]
         for r in range(6):
             v[r] = e[r] + made[j + 1, r]
         for r in range(6):
@@ -705,7 +717,7 @@ def _smooth(coef, inputs, q_out, bias_out, pdiag_out, diag_out, status_out):
                 acc += Cj[r, c] * v[c]
             e[r] = acc
         # P^s_j = P_j + C_j (P^s_{j+1} - P_{j+1|j}) C_j^T
-        CD = W[3]
+        CD = mats[3]
         for r in range(6):
             for c in range(6):
                 acc = 0.0

@@ -497,7 +497,7 @@ def _step(s, coef, sample, record):
 
 # --- what host.ahrs.kernels builds the shared loops from -----------------------------------------
 
-N_AUX, N_COUNTS = AUX_SLOTS.size, COUNTS.size  # (numba reads module constants, not attributes)
+N_AUX, N_COUNTS = AUX_SLOTS.size, COUNTS.size  # (numba reads module constants)
 
 
 @njit(**JIT)
