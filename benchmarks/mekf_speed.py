@@ -5,10 +5,10 @@ thesis EKF in the same run: one filter over a trial, the parallel kernel, and a 
     python benchmarks/mekf_speed.py [--broad ../shared/datasets/broad] [--repeat 21] [--seeds 3]
                                     [--against REV]
 
---against REV: the MEKF of an earlier git revision (its host/ahrs/mekf.py, one with the filter
-contract of host/ahrs/filter.py), loaded beside the working tree's and run interleaved with it over
-the same trial: the before-and-after of a change, in one run. Compile time is reported apart. The
-figures and their goals: docs/benchmarks.md.
+--against REV: the MEKF and the thesis EKF of an earlier git revision (its host package, imported
+beside the working tree's), run interleaved with today's over the same trial: the before-and-after
+of a change, in one run. Compile time is reported apart. The figures and their goals:
+docs/benchmarks.md.
 """
 
 import os
@@ -16,6 +16,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import re  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import sysconfig  # noqa: E402
@@ -42,48 +43,55 @@ FIVE = ("01_undisturbed_slow_rotation_A", "06_undisturbed_fast_rotation_A",
         "32_disturbed_attached_magnet_1cm")
 
 
-def _revision_module(rev: str):
-    """host/ahrs/mekf.py as it was at git revision rev, imported beside today's."""
-    import importlib.util
+def _revision_filters(rev: str) -> dict:
+    """The filters of git revision rev, its whole host package imported beside today's as
+    ``host_before`` (each filter as that revision offers it: a Filter, or a module of the same
+    entry points)."""
+    import importlib
 
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    source = subprocess.run(["git", "-C", repo, "show", f"{rev}:host/ahrs/mekf.py"], capture_output=True, text=True)
-    if source.returncode != 0:
-        raise SystemExit(f"--against {rev}: {source.stderr.strip()}")
     folder = tempfile.mkdtemp()
-    path = os.path.join(folder, "mekf_before.py")
-    with open(path, "w") as f:
-        f.write(source.stdout)
-    spec = importlib.util.spec_from_file_location("host.ahrs.mekf_before", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    archive = subprocess.run(["git", "-C", repo, "archive", rev, "host"], capture_output=True)
+    if archive.returncode != 0:
+        raise SystemExit(f"--against {rev}: {archive.stderr.decode().strip()}")
+    subprocess.run(["tar", "-x", "-C", folder], input=archive.stdout, check=True)
+    os.rename(os.path.join(folder, "host"), os.path.join(folder, "host_before"))
+    for root, _, files in os.walk(os.path.join(folder, "host_before")):
+        for name in (f for f in files if f.endswith(".py")):
+            path = os.path.join(root, name)
+            with open(path) as f:
+                text = f.read()
+            text = re.sub(r"\b(from|import) host\b", r"\1 host_before", text)
+            with open(path, "w") as f:
+                f.write(text)
+    sys.path.insert(0, folder)
+    return importlib.import_module("host_before.ahrs").FILTERS
 
 
 def against(rev: str, rec, mask, repeat: int) -> None:
-    """Today's MEKF and revision rev's, interleaved: one filter, and the kernel with 8 sets."""
-    before = _revision_module(rev)
-    times = {"before": [], "now": [], "kernel before": [], "kernel now": []}
-    pair = {"before": before.MEKF, "now": MEKF}
-    prepared = {}
-    for k, module in pair.items():
-        st = module.Settings(declination_rad=0.0)
-        prepared[k] = (st, module.prepare_for(rec, st), np.tile(st.tunable_vector(), (8, 1)))
-        module.run(prepared[k][1], st)
-        module.kernel_sums(prepared[k][1], prepared[k][2], st, mask, BROAD)
-    for _ in range(repeat):
-        for k, module in pair.items():
-            st, m, thetas = prepared[k]
-            times[k].append(module.run(m, st).elapsed_s)
-            s = time.perf_counter()
-            module.kernel_sums(m, thetas, st, mask, BROAD)
-            times["kernel " + k].append(time.perf_counter() - s)
-    ratio = np.median(np.array(times["before"]) / np.array(times["now"]))
-    kratio = np.median(np.array(times["kernel before"]) / np.array(times["kernel now"]))
-    print(f"against {rev} (interleaved, median of {repeat}): one filter {len(rec) / np.median(times['before']) / 1e6:.2f} "
-          f"then, {len(rec) / np.median(times['now']) / 1e6:.2f} M samples/s now ({ratio:.2f}x); the kernel "
-          f"{kratio:.2f}x")
+    """Today's filters and revision rev's, interleaved: one filter, and the kernel with 8 sets."""
+    before = _revision_filters(rev)
+    for name, now in (("mekf", MEKF), ("thesis", THESIS_EKF)):
+        times = {"before": [], "now": [], "kernel before": [], "kernel now": []}
+        pair = {"before": before[name], "now": now}
+        prepared = {}
+        for k, f in pair.items():
+            st = f.Settings(declination_rad=0.0)
+            prepared[k] = (st, f.prepare_for(rec, st), np.tile(st.tunable_vector(), (8, 1)))
+            f.run(prepared[k][1], st)
+            f.kernel_sums(prepared[k][1], prepared[k][2], st, mask, BROAD)
+        for _ in range(repeat):
+            for k, f in pair.items():
+                st, m, thetas = prepared[k]
+                times[k].append(f.run(m, st).elapsed_s)
+                s = time.perf_counter()
+                f.kernel_sums(m, thetas, st, mask, BROAD)
+                times["kernel " + k].append(time.perf_counter() - s)
+        ratio = np.median(np.array(times["before"]) / np.array(times["now"]))
+        kratio = np.median(np.array(times["kernel before"]) / np.array(times["kernel now"]))
+        print(f"{name} against {rev} (interleaved, median of {repeat}): one filter "
+              f"{len(rec) / np.median(times['before']) / 1e6:.2f} then, {len(rec) / np.median(times['now']) / 1e6:.2f} "
+              f"M samples/s now ({ratio:.2f}x, the median of the paired ratios); the kernel {kratio:.2f}x")
 
 
 def main():
@@ -91,7 +99,7 @@ def main():
     ap.add_argument("--broad", default=DEFAULT_BROAD)
     ap.add_argument("--repeat", type=int, default=21)
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--against", metavar="REV", help="time an earlier revision's MEKF beside today's")
+    ap.add_argument("--against", metavar="REV", help="time an earlier revision's filters beside today's")
     args = ap.parse_args()
     t0 = time.perf_counter()
     compile_s = {k: MEKF.compile_seconds(k) for k in ("run", "evaluate", "step")}
