@@ -129,15 +129,15 @@ def test_a_board_that_goes_quiet_stops_the_run_with_one_line(device_factory, tmp
 
 @pytest.mark.slow
 def test_a_board_unplugged_for_good_stops_the_run_with_one_line(device_factory, tmp_path):
-    """The board unplugged 3 s into a 6 s recording (its clock from 995 s, the cable out at 1000 s
-    for 999 s) and never plugged again: razor-log waits for
-    it as long as the rest of the recording would take and REPLUG_GRACE_S more, then stops with one
-    line and a manifest that says so (it waited for ever)."""
+    """The board unplugged partway into a 12 s recording (its clock from 990 s, the cable out at
+    1000 s for 999 s: the 10 s leave a loaded machine time to start razor-log) and never plugged
+    again: razor-log waits for it as long as the rest of the recording would take and
+    REPLUG_GRACE_S more, then stops with one line and a manifest that says so (it waited for ever)."""
     from host.acquire.logger import REPLUG_GRACE_S
 
-    dev = device_factory(speed="1", faults="unplug=1000s/999s", args=["--uptime", "995"], needs_emulator=True)
+    dev = device_factory(speed="1", faults="unplug=1000s/999s", args=["--uptime", "990"], needs_emulator=True)
     out = str(tmp_path / "u")
-    proc = start_log(dev, out, 6)
+    proc = start_log(dev, out, 12)
     once_logging(out, 100)
     wait_for(lambda: not os.path.lexists(dev.port), 30, "the board unplugged")
     gone = time.monotonic()

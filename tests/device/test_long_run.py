@@ -21,6 +21,9 @@ pytestmark = pytest.mark.device
 
 SPEED = "max"  # 7 h of device time as fast as the logger takes it (the 2 s unplugs run on meanwhile)
 READ_CHUNK_FRAMES = 4096 // 60 + 1  # what a killed logger can hold undecoded: one read
+# what the pty's kernel side holds at the kill, which the resumed logger flushes on opening it:
+# a tty's flip buffers (Linux's TTYB_DEFAULT_MEM_LIMIT, 64 KiB) and n_tty's read buffer (4 KiB)
+PTY_HELD_FRAMES = (64 * 1024 + 4096) // 60 + 1
 
 
 @pytest.mark.slow
@@ -68,9 +71,10 @@ def test_seven_emulated_hours_with_faults_and_a_crash(device_factory, tmp_path):
     assert emulator["faults"]["bits_flipped"] > 0 and manifest["crc_errors"] > 0 and lost["crc"] > 0
     assert lost["disconnected"] > 0  # unplugs and the logger's own downtime
     assert len(manifest["sessions"]) == 2
-    # what the emulator wrote whole is in the tlog, but for what the killed logger held unread and
-    # what it sent past the recording's end
-    assert 0 <= emulator["samples_sent"] - len(rec) <= READ_CHUNK_FRAMES + manifest["after_end_discarded"]
+    # what the emulator wrote whole is in the tlog, but for what the killed logger held unread (its
+    # last read and the pty's buffers) and what it sent past the recording's end
+    assert 0 <= emulator["samples_sent"] - len(rec) <= (READ_CHUNK_FRAMES + PTY_HELD_FRAMES
+                                                        + manifest["after_end_discarded"])
 
     # pymavlink reads the whole file too
     conn = mavutil.mavlink_connection(out + ".tlog")
