@@ -11,7 +11,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
 
 from helpers import script
 from devicekit import read_json, run_log, wait_for
@@ -76,12 +76,29 @@ def test_seven_emulated_hours_with_faults_and_a_crash(device_factory, tmp_path):
     assert 0 <= emulator["samples_sent"] - len(rec) <= (READ_CHUNK_FRAMES + PTY_HELD_FRAMES
                                                         + manifest["after_end_discarded"])
 
-    # pymavlink reads the whole file too
-    conn = mavutil.mavlink_connection(out + ".tlog")
-    count = 0
-    while conn.recv_match(type="HIGHRES_IMU") is not None:
-        count += 1
-    assert count == len(rec)
+    # pymavlink's parser takes every record of the file as one whole MAVLink message, and its
+    # HIGHRES_IMU are ours to the microsecond
+    imu = [m.time_usec for m in pymavlink_messages(out + ".tlog") if m.get_type() == "HIGHRES_IMU"]
+    assert np.array_equal(np.array(imu, dtype=np.int64), rec.time_usec)
+
+
+def pymavlink_messages(path):
+    """Each record of a tlog (an 8-byte time, then one frame) given to pymavlink's parser on its
+    own: it checks the frame's magic, length and CRC and decodes it, and a record must make one
+    message. (mavutil's tlog reader does the same at about a ninth of the speed: for this file,
+    a fifth of the whole suite's CPU time.)"""
+    data = memoryview(open(path, "rb").read())
+    mav = mavlink.MAVLink(None)
+    pos = 0
+    while pos < len(data):
+        frame = pos + 8
+        length = (12 + data[frame + 1] + (13 if data[frame + 2] & mavlink.MAVLINK_IFLAG_SIGNED else 0)
+                  if data[frame] == mavlink.PROTOCOL_MARKER_V2 else 8 + data[frame + 1])
+        pos = frame + length
+        messages = mav.parse_buffer(data[frame:pos])
+        assert messages is not None and len(messages) == 1, f"record at byte {frame - 8}"
+        yield messages[0]
+    assert pos == len(data)  # no record cut short
 
 
 @pytest.mark.slow
