@@ -1,7 +1,8 @@
 """Fixtures the whole suite shares: a small synthetic recording, the simulator's recordings built
 once per session, and the firmware's ARM image built once per run. Under pytest-xdist a session
-is one worker's; the ARM image is shared by the workers too (built by the first, under a lock).
-And the run's order: the slow tests first, so that the workers share them from the start."""
+is one worker's; the ARM image is shared by the workers too (built by the first, under a lock),
+and numba's cache is filled before they start. And the run's order: the slow tests first, so
+that the workers share them from the start."""
 
 import copy
 import fcntl
@@ -81,16 +82,6 @@ def arm_image(tmp_path_factory):
     return pickle.loads(built.read_bytes())
 
 
-# the filters' machine code into numba's on-disk cache (compile_seconds: each kind once)
-WARM_FILTERS = """
-from host.ahrs import FILTERS
-for f in FILTERS.values():
-    for kind in ("run", "smooth", "evaluate", "step"):
-        if kind != "smooth" or f.smoother() is not None:  # the MEKF's
-            f.compile_seconds(kind)
-"""
-
-
 @pytest.hookimpl(tryfirst=True)  # before -m selects by marker
 def pytest_collection_modifyitems(config, items):
     # the slow tests first: xdist hands the first quarter out one test at a time, in turn, so the
@@ -99,23 +90,30 @@ def pytest_collection_modifyitems(config, items):
 
 
 def pytest_sessionstart(session):
-    """Under xdist, the run's controller compiles the filters into numba's cache once, beside the
-    workers' start, rather than each worker (and the programs the tests start) compiling the same
-    code at once on a fresh checkout. Numba writes its cache files whole (a temporary file renamed),
-    so a worker that compiles meanwhile is only slower."""
+    """Under xdist, the run's controller fills numba's cache before the workers start
+    (tests/warm_up.py, its parts side by side on the two cores), rather than each worker, and
+    each program the tests start, compiling the same kernels at once on a fresh checkout. A part
+    that fails is reported here; the tests that need its kernels fail on their own."""
     config = session.config
-    if getattr(config.option, "numprocesses", None) and not hasattr(config, "workerinput"):
-        err = tempfile.TemporaryFile()  # not a pipe nobody reads until the end
-        config._razor_warm = subprocess.Popen([sys.executable, "-c", WARM_FILTERS], stdout=subprocess.DEVNULL,
-                                              stderr=err), err
+    if not getattr(config.option, "numprocesses", None) or hasattr(config, "workerinput"):
+        return
+    warm_up = os.path.join(os.path.dirname(__file__), "warm_up.py")
+    from warm_up import PARTS
 
-
-def pytest_sessionfinish(session):
-    warm, err = getattr(session.config, "_razor_warm", (None, None))
-    if warm is not None:
-        if warm.wait():  # a test that needs the filters says why too; this says where
+    parts = []
+    for part in range(len(PARTS)):
+        err = tempfile.TemporaryFile()  # not a pipe, which a busy part could fill
+        parts.append((subprocess.Popen([sys.executable, warm_up, str(part)], stdout=subprocess.DEVNULL,
+                                       stderr=err), err))
+    for part, (proc, err) in enumerate(parts):
+        try:
+            failed = proc.wait(timeout=900)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            failed = "timed out"
+        if failed:
             err.seek(0)
-            print(f"\nthe filters' warm-up failed ({warm.returncode}): {err.read().decode()[-2000:]}", file=sys.stderr)
+            print(f"\nnumba's warm-up, part {part}, failed ({failed}): {err.read().decode()[-2000:]}", file=sys.stderr)
         err.close()
 
 

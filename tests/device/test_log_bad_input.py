@@ -364,7 +364,7 @@ def test_a_logger_killed_during_the_handshake_can_be_resumed(tmp_path):
     """kill -9 before the first sample: the manifest was written before the tlog, so --resume
     goes on with the duration and settings the recording was started with."""
     out = str(tmp_path / "early")
-    proc = subprocess.Popen(script("razor-log") + ["--emulate", "stationary", "--speed", "100",
+    proc = subprocess.Popen(script("razor-log") + ["--emulate", "stationary", "--speed", "max",
                                                    "--rate", "50", "--minutes", "2", "--out", out],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     wait_for(lambda: os.path.exists(out + ".tlog"), 60, "the tlog")
@@ -375,7 +375,7 @@ def test_a_logger_killed_during_the_handshake_can_be_resumed(tmp_path):
     assert first["requested_params"] == [["IMU_ODR_HZ", 50.0]]
     assert "exists: continue it with --resume" in one_line_error(
         run_log(["--emulate", "stationary", "--seconds", "5", "--out", out]))
-    resumed = run_log(["--emulate", "stationary", "--speed", "100", "--resume", out], timeout=120)
+    resumed = run_log(["--emulate", "stationary", "--speed", "max", "--resume", out], timeout=120)
     assert resumed.returncode == 0, resumed.stderr
     manifest = read_json(out + ".json")
     assert manifest["complete"] and manifest["rate_hz"] == 50
