@@ -89,32 +89,40 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
-def pytest_sessionstart(session):
-    """Under xdist, the run's controller fills numba's cache before the workers start
-    (tests/warm_up.py, its parts side by side on the two cores), rather than each worker, and
-    each program the tests start, compiling the same kernels at once on a fresh checkout. A part
-    that fails is reported here; the tests that need its kernels fail on their own."""
-    config = session.config
-    if not getattr(config.option, "numprocesses", None) or hasattr(config, "workerinput"):
-        return
-    warm_up = os.path.join(os.path.dirname(__file__), "warm_up.py")
-    from warm_up import PARTS
+def warm_up(part: str) -> tuple:
+    err = tempfile.TemporaryFile()  # not a pipe, which a busy part could fill
+    return subprocess.Popen([sys.executable, os.path.join(os.path.dirname(__file__), "warm_up.py"), part],
+                            stdout=subprocess.DEVNULL, stderr=err), err
 
-    parts = []
-    for part in range(len(PARTS)):
-        err = tempfile.TemporaryFile()  # not a pipe, which a busy part could fill
-        parts.append((subprocess.Popen([sys.executable, warm_up, str(part)], stdout=subprocess.DEVNULL,
-                                       stderr=err), err))
-    for part, (proc, err) in enumerate(parts):
-        try:
-            failed = proc.wait(timeout=900)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            failed = "timed out"
-        if failed:
-            err.seek(0)
-            print(f"\nnumba's warm-up, part {part}, failed ({failed}): {err.read().decode()[-2000:]}", file=sys.stderr)
-        err.close()
+
+def warmed_up(part: str, proc, err) -> None:
+    """Waits for a part of the warm-up; one that failed is reported here (the tests that need its
+    kernels fail on their own)."""
+    try:
+        failed = proc.wait(timeout=900)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        failed = "timed out"
+    if failed:
+        err.seek(0)
+        print(f"\nnumba's warm-up ({part}) failed ({failed}): {err.read().decode()[-2000:]}", file=sys.stderr)
+    err.close()
+
+
+def pytest_sessionstart(session):
+    """Under xdist, the run's controller fills numba's cache (tests/warm_up.py): the programs'
+    kernels before the workers start, the filters' beside the first tests, rather than each worker,
+    and each program the tests start, compiling the same kernels at once on a fresh checkout."""
+    config = session.config
+    if getattr(config.option, "numprocesses", None) and not hasattr(config, "workerinput"):
+        warmed_up("programs", *warm_up("programs"))
+        config._razor_warm = warm_up("filters")
+
+
+def pytest_sessionfinish(session):
+    warm = getattr(session.config, "_razor_warm", None)
+    if warm is not None:
+        warmed_up("filters", *warm)
 
 
 def pytest_addoption(parser):

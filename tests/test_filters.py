@@ -127,3 +127,30 @@ def test_the_declarations_are_whole(name):
     assert state.counts.shape == (f.COUNTS.size,) and state.P.shape == (6, 6)
     coefs = f.COEFFICIENTS
     assert all(any(c.field == t.field for c in coefs.coefs) for t in f.TUNABLE)
+
+
+def test_processes_that_compile_at_once_take_turns(tmp_path):
+    """Filter.compile_seconds holds one_compiler's lock: a second process enters only once the
+    first has left (and numba's cache holds what it compiled)."""
+    import subprocess
+    import sys
+    import time
+
+    from host.ahrs.filter import one_compiler
+
+    what = f"{tmp_path}:run"  # a key of this test's own
+    log = tmp_path / "log"
+    first = subprocess.Popen([sys.executable, "-c", f"""
+import pathlib, time
+from host.ahrs.filter import one_compiler
+log = pathlib.Path({str(log)!r})
+with one_compiler({what!r}):
+    log.write_text("entered ")
+    time.sleep(0.5)
+    log.write_text("entered left")
+"""])
+    while not log.exists() and first.poll() is None:
+        time.sleep(0.01)
+    with one_compiler(what):
+        assert log.read_text() == "entered left"
+    assert first.wait() == 0

@@ -1,7 +1,9 @@
-"""numba's on-disk cache filled before a pytest-xdist run's workers start (conftest.py runs the
-parts side by side and waits): ``python tests/warm_up.py N`` compiles, or on a warm checkout only
-loads, part N of PARTS. Without it every worker, and every program the tests start, compiles the
-same kernels at the same time on a fresh checkout."""
+"""numba's on-disk cache filled for a pytest-xdist run (conftest.py): ``python tests/warm_up.py
+programs`` compiles (or on a warm checkout only loads) what razor-log and the emulator run, which
+nearly every test needs, before the workers start; ``python tests/warm_up.py filters`` the filters'
+kernels, beside the first tests (a test's program that needs a kernel meanwhile waits for it:
+Filter.compile_seconds takes turns). Without it every worker, and every program the tests start,
+compiles the same kernels at the same time on a fresh checkout."""
 
 import subprocess
 import sys
@@ -22,24 +24,14 @@ def programs():
         Recording.from_tlog(out + ".tlog")
 
 
-# (filter, kind) as Filter.compile_seconds takes them; the two parts take about as long (some 30 s
-# each on a fresh checkout)
-PARTS = (
-    (programs, ("thesis", "run"), ("thesis", "step"), ("mekf", "step")),
-    (("thesis", "evaluate"), ("mekf", "run"), ("mekf", "smooth"), ("mekf", "evaluate")),
-)
-
-
-def main(part: int) -> None:
+def filters():
     from host.ahrs import FILTERS
 
-    for task in PARTS[part]:
-        if callable(task):
-            task()
-        else:
-            name, kind = task
-            FILTERS[name].compile_seconds(kind)
+    for f in FILTERS.values():
+        for kind in ("run", "smooth", "evaluate", "step"):
+            if kind != "smooth" or f.smoother() is not None:  # the MEKF's
+                f.compile_seconds(kind)
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]))
+    {"programs": programs, "filters": filters}[sys.argv[1]]()

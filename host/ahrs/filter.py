@@ -9,7 +9,13 @@ differs; ``host.ahrs.FILTERS`` holds one instance of each.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import hashlib
 import math
+import os
+import sys
+import tempfile
 import time
 from abc import ABC, abstractmethod
 from typing import ClassVar
@@ -143,10 +149,17 @@ class Filter(ABC):
     def compile_seconds(self, kind: str = "run") -> float:
         """Load (from the on-disk cache) or compile the machine code for ``run``, ``smooth``,
         ``evaluate`` or ``step`` on a tiny input, once per process; the seconds it took (0 once
-        done), so that the filter's timings can exclude it."""
+        done), so that the filter's timings can exclude it. Processes started at once on a fresh
+        install take turns (``one_compiler``): the first compiles, the others load its work."""
         if kind in self._compiled:
             return 0.0
         start = time.perf_counter()
+        with one_compiler(f"{sys.modules[type(self).__module__].__file__}:{kind}"):
+            self._compile(kind)
+        self._compiled[kind] = time.perf_counter() - start
+        return self._compiled[kind]
+
+    def _compile(self, kind: str) -> None:
         n = 3
         m = Measurements(t_s=np.arange(n) * 0.01, gyro=np.zeros((n, 3)), accel=np.tile([0.0, 0, -9.8], (n, 1)),
                          mag=np.tile([0.2, 0, 0.4], (n, 1)), flags=np.full(n, TILT | HEADING, np.uint8),
@@ -159,8 +172,23 @@ class Filter(ABC):
             self.online().step(0.0, m.gyro[0], m.accel[0], m.mag[0], True)
         else:
             self.kernel_sums(m, self.Settings().tunable_vector(), which=BOTH | LIKELIHOOD)
-        self._compiled[kind] = time.perf_counter() - start
-        return self._compiled[kind]
+
+
+@contextlib.contextmanager
+def one_compiler(what: str):
+    """A lock for the machine while ``what`` (a filter's source and a kind) is compiled into, or
+    loaded from, numba's on-disk cache: a second process waits for the first to write the cache,
+    then loads it instead of compiling the same code at the same time. Where the lock file cannot
+    be opened (another user's), each compiles on its own, as numba does."""
+    key = hashlib.sha1(f"{sys.version_info[:2]}:{what}".encode()).hexdigest()[:16]
+    try:
+        lock = open(os.path.join(tempfile.gettempdir(), f"razor-compile-{key}.lock"), "a")
+    except OSError:
+        yield
+        return
+    with lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
 
 
 class OnlineFilter:
