@@ -40,7 +40,7 @@ def test_a_board_without_its_magnetometer_logs_the_rest(tmp_path):
 def test_samples_lost_to_the_i2c_bus_are_counted_by_their_own_cause(tmp_path):
     out = str(tmp_path / "r")
     result = run_log(["--emulate", "stationary", "--faults", "i2c=2e-3", "--rate", "1000",
-                      "--speed", "5", "--seconds", "60", "--out", out], timeout=300)
+                      "--speed", "max", "--seconds", "60", "--out", out], timeout=300)
     assert result.returncode == 0, result.stderr
     manifest = read_json(out + ".json")
     emulator = manifest["emulator"]
