@@ -20,8 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from pyDOE3 import ff2n, fracfact_by_res
-from scipy.stats import t as student_t
 
 from host.ahrs.settings import TUNABLE
 from host.tuning.space import TuningError
@@ -33,6 +31,8 @@ DEFAULT_FACTOR = 2.0
 
 def design(kind: str = "fractional", n_factors: int = len(TUNABLE)) -> np.ndarray:
     """Coded design (runs, n_factors) of -1 and +1."""
+    from pyDOE3 import ff2n, fracfact_by_res  # here, not at import: with scipy.stats, 1 s of every program's start
+
     if kind == "fractional":
         return fracfact_by_res(n_factors, 4).astype(np.float64)
     if kind == "full":
@@ -48,6 +48,8 @@ def main_effects(coded: np.ndarray, response: np.ndarray) -> np.ndarray:
 
 def lenth(effects: np.ndarray, confidence: float = 0.95) -> tuple[float, float]:
     """Lenth's pseudo standard error and margin of error of unreplicated effects."""
+    from scipy.stats import t as student_t  # here, not at import (see design)
+
     a = np.abs(np.asarray(effects, dtype=np.float64))
     s0 = 1.5 * np.median(a)
     trimmed = a[a < 2.5 * s0]

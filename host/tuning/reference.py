@@ -16,7 +16,6 @@ translation: fast motion is smoothed away with the noise.
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import butter, filtfilt
 
 from host.ahrs.mekf import MEKF
 from host.ahrs.measurement import HEADING, prepare
@@ -28,6 +27,8 @@ DEFAULT_CUTOFF_HZ = 1.0
 
 def _smooth(values: np.ndarray, ok: np.ndarray, b, a) -> np.ndarray:
     """Zero-phase low-pass of the rows where ok, over the gaps by linear interpolation."""
+    from scipy.signal import filtfilt  # here, not at import: scipy.signal is 0.6 s of razor-tune's start
+
     idx = np.flatnonzero(ok)
     filled = np.empty_like(values)
     for k in range(values.shape[1]):
@@ -48,6 +49,8 @@ def smoothed_reference(rec: Recording, declination_rad: float = 0.0, hard_iron_g
     mag_ok = rec.fresh(MAG_FIELDS) & np.isfinite(rec.mag).all(axis=1)
     if acc_ok.sum() < 20 or mag_ok.sum() < 20:
         raise RecordingError("a smoothed reference needs accelerometer and magnetometer samples")
+    from scipy.signal import butter  # (see _smooth)
+
     b, a = butter(2, cutoff_hz, fs=rate)
     smooth = Recording(time_usec=rec.time_usec, gyro=rec.gyro, accel=_smooth(rec.accel, acc_ok, b, a),
                        mag=_smooth(rec.mag, mag_ok, b, a), temperature=rec.temperature,

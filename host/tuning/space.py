@@ -23,7 +23,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
 
 from host.ahrs.settings import TUNABLE, SettingsError
 from protocol.sensors import STANDARD_GRAVITY
@@ -151,6 +150,8 @@ def rest_accel_floor(sigma_m_s2: float, rate_hz: float, rest_time_s: float) -> f
     chi-square with 3 degrees of freedom; n = rest_time_s * rate_hz samples in a row must pass, so
     each must with probability 0.5^(1/n). Below this a resting board is more often declared moving
     than at rest."""
+    from scipy.stats import chi2  # here, not at import: scipy.stats is half a second of razor-tune's start
+
     n = max(1.0, rest_time_s * rate_hz)
     per_sample = -math.expm1(math.log(0.5) / n)  # 1 - 0.5^(1/n), exact for small values
     return sigma_m_s2 * math.sqrt(float(chi2.isf(per_sample, 3))) / STANDARD_GRAVITY
