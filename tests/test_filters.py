@@ -2,13 +2,16 @@
 and its tuning kernel agree; its declarations (coefficients, state slots, counters) are whole."""
 
 import math
+import subprocess
+import sys
+import time
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from host.ahrs import FILTERS
-from host.ahrs.filter import N_SUMS, Filter
+from host.ahrs.filter import N_SUMS, Filter, one_compiler
 from host.ahrs.magcal import fit_hard_iron
 from host.ahrs.measurement import TILT
 from host.ahrs.metrics import BROAD, LIKELIHOOD, N_ERRORS, THESIS, attitude_errors
@@ -132,12 +135,6 @@ def test_the_declarations_are_whole(name):
 def test_processes_that_compile_at_once_take_turns(tmp_path):
     """Filter.compile_seconds holds one_compiler's lock: a second process enters only once the
     first has left (and numba's cache holds what it compiled)."""
-    import subprocess
-    import sys
-    import time
-
-    from host.ahrs.filter import one_compiler
-
     what = f"{tmp_path}:run"  # a key of this test's own
     log = tmp_path / "log"
     first = subprocess.Popen([sys.executable, "-c", f"""

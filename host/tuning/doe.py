@@ -31,7 +31,7 @@ DEFAULT_FACTOR = 2.0
 
 def design(kind: str = "fractional", n_factors: int = len(TUNABLE)) -> np.ndarray:
     """Coded design (runs, n_factors) of -1 and +1."""
-    from pyDOE3 import ff2n, fracfact_by_res  # here, not at import: with scipy.stats, 1 s of every program's start
+    from pyDOE3 import ff2n, fracfact_by_res  # here, not at import: razor-tune's start goes without them
 
     if kind == "fractional":
         return fracfact_by_res(n_factors, 4).astype(np.float64)
@@ -48,7 +48,7 @@ def main_effects(coded: np.ndarray, response: np.ndarray) -> np.ndarray:
 
 def lenth(effects: np.ndarray, confidence: float = 0.95) -> tuple[float, float]:
     """Lenth's pseudo standard error and margin of error of unreplicated effects."""
-    from scipy.stats import t as student_t  # here, not at import (see design)
+    from scipy.stats import t as student_t  # (see design)
 
     a = np.abs(np.asarray(effects, dtype=np.float64))
     s0 = 1.5 * np.median(a)

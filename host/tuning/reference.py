@@ -27,7 +27,7 @@ DEFAULT_CUTOFF_HZ = 1.0
 
 def _smooth(values: np.ndarray, ok: np.ndarray, b, a) -> np.ndarray:
     """Zero-phase low-pass of the rows where ok, over the gaps by linear interpolation."""
-    from scipy.signal import filtfilt  # here, not at import: scipy.signal is 0.6 s of razor-tune's start
+    from scipy.signal import filtfilt  # here, not at import: razor-tune's start goes without scipy.signal
 
     idx = np.flatnonzero(ok)
     filled = np.empty_like(values)

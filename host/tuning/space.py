@@ -150,7 +150,7 @@ def rest_accel_floor(sigma_m_s2: float, rate_hz: float, rest_time_s: float) -> f
     chi-square with 3 degrees of freedom; n = rest_time_s * rate_hz samples in a row must pass, so
     each must with probability 0.5^(1/n). Below this a resting board is more often declared moving
     than at rest."""
-    from scipy.stats import chi2  # here, not at import: scipy.stats is half a second of razor-tune's start
+    from scipy.stats import chi2  # here, not at import: razor-tune's start goes without scipy.stats
 
     n = max(1.0, rest_time_s * rate_hz)
     per_sample = -math.expm1(math.log(0.5) / n)  # 1 - 0.5^(1/n), exact for small values

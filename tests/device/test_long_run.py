@@ -85,8 +85,9 @@ def test_seven_emulated_hours_with_faults_and_a_crash(device_factory, tmp_path):
 def pymavlink_messages(path):
     """Each record of a tlog (an 8-byte time, then one frame) given to pymavlink's parser on its
     own: it checks the frame's magic, length and CRC and decodes it, and a record must make one
-    message. (mavutil's tlog reader does the same at about a ninth of the speed: for this file,
-    a fifth of the whole suite's CPU time.)"""
+    message. The records are framed here from the MAVLink header, not by protocol.tlog, so that
+    the check does not lean on the reader it checks. (mavutil's tlog reader does the same at about
+    a ninth of the speed: for this file, a fifth of the whole suite's CPU time.)"""
     data = memoryview(open(path, "rb").read())
     mav = mavlink.MAVLink(None)
     pos = 0
