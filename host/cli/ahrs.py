@@ -330,7 +330,7 @@ def main(argv=None) -> int:
         mask = recording_score_mask(args.recording, rec) if rec.has_truth else None
         settings = settings_for(args, module, rec)
         compile_s = module.compile_seconds("smooth" if args.smooth else "run")
-        est = module.run(rec, settings, smooth=True) if args.smooth else module.run(rec, settings)
+        est = module.run(rec, settings, smooth=args.smooth)
     except (RazorError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2

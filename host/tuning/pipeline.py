@@ -27,6 +27,7 @@ from protocol.manifest import json_finite
 from protocol.schema import TOML, List, Num, Table, check
 
 MAX_SIMULATED_RUNS = 100
+RUN_ONLY = ("history", "evaluations", "elapsed_s", "generations_to_1pct")  # a search's entry, not the best's
 
 
 @dataclass(frozen=True)
@@ -304,20 +305,20 @@ def tune(trials: Trials, config: TuneConfig, started: float | None = None) -> Tu
         if all(t.m.truth_q is not None for t in train):
             e.update(_mean_report([rmse_report(t.m, theta, t.settings, t.mask) for t in train]))
         if result is not None:
-            e.update({"history": result.history, "evaluations": result.evaluations, "elapsed_s": result.elapsed_s,
-                      "generations_to_1pct": result.generations_to_within(0.01)})
+            e.update(zip(RUN_ONLY, (result.history, result.evaluations, result.elapsed_s,
+                                    result.generations_to_within(0.01))))
         return e
 
-    ga_doe = runs.get("GA with DoE")
+    by_run = {label: entry(r.best, r.best_fitness, r) for label, r in runs.items()}  # each filter pass once
     return TuneResult(
         config=config, fitness_unit=unit,
         train=[os.path.abspath(t.path) for t in user], simulated=[os.path.abspath(t.path) for t in sims],
         sites={t.name: {"declination_deg": math.degrees(t.settings.declination_rad),
                         "hard_iron_gauss": list(t.settings.mag_hard_iron_gauss)} for t in train + validate},
         nominal=entry(nominal, nominal_f),
-        best={"run": best_label, **entry(best.best, best.best_fitness)},
-        ga=entry(runs["GA"].best, runs["GA"].best_fitness, runs["GA"]),
-        ga_doe=entry(ga_doe.best, ga_doe.best_fitness, ga_doe) if doe else None,
+        best={"run": best_label, **{k: v for k, v in by_run[best_label].items() if k not in RUN_ONLY}},
+        ga=by_run["GA"],
+        ga_doe=by_run.get("GA with DoE"),
         doe=doe.as_dict() if doe else None,
         bounds={"GA": space.in_units(), **({"GA with DoE": doe_space.in_units()} if doe else {})},
         per_recording={t.name: {"nominal": objective_of(t, nominal, config),
