@@ -34,9 +34,8 @@ from protocol.recording import ACCEL_FIELDS, GYRO_FIELDS, MAG_FIELDS, TEMP_FIELD
 DEG = math.pi / 180.0
 
 
-
 # The emulator starts in a fresh process for every run: these two stand in for scipy.signal's
-# lfilter and scipy.spatial's Rotation, whose imports took 1.6 s of its 1.9 s start.
+# lfilter and scipy.spatial's Rotation, whose imports were most of its start (docs/emulator.md).
 @njit(cache=True)
 def first_order(b, c, x, z):
     """Each column of x through y[n] = b x[n] + c y[n-1], z = c y[-1] the state before x[0]: what
@@ -58,6 +57,7 @@ def rotvec_matrix(v) -> np.ndarray:
     kx, ky, kz = np.asarray(v, dtype=np.float64) / angle
     k = np.array([[0.0, -kz, ky], [kz, 0.0, -kx], [-ky, kx, 0.0]])
     return np.eye(3) + math.sin(angle) * k + (1.0 - math.cos(angle)) * (k @ k)
+
 
 @dataclass(frozen=True)
 class TriadErrors:
