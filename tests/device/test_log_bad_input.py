@@ -447,14 +447,16 @@ def test_the_gap_list_is_capped_across_resumed_sessions(tmp_path):
 
 @pytest.mark.slow
 def test_a_recording_that_lost_its_manifest_is_rebuilt_from_its_tlog(tmp_path):
-    """(Five minutes: the board's clock runs on, 20 times real time, while the logger is down.)"""
+    """(Ten minutes: the board's clock runs on, 20 times real time, while the logger is down and
+    while the next two razor-logs start, which on a loaded machine took more than the 13 s of wall
+    time that five minutes left.)"""
     out = str(tmp_path / "lost")
-    killed_after(out, ["--minutes", "5"], 500)
+    killed_after(out, ["--minutes", "10"], 500)
     before = len(Recording.from_tlog(out + ".tlog", warn=False))
     os.unlink(out + ".json")
     line = one_line_error(run_log(["--emulate", "stationary", "--resume", out]))
     assert "without its manifest" in line and "give the duration" in line
-    resumed = run_log(["--emulate", "stationary", "--speed", "20", "--resume", out, "--minutes", "5"],
+    resumed = run_log(["--emulate", "stationary", "--speed", "20", "--resume", out, "--minutes", "10"],
                       timeout=120)
     assert resumed.returncode == 0, resumed.stderr
     manifest = read_json(out + ".json")
@@ -462,5 +464,5 @@ def test_a_recording_that_lost_its_manifest_is_rebuilt_from_its_tlog(tmp_path):
     assert manifest["complete"] and manifest["rate_hz"] == 50  # the tlog's own setting, again
     assert len(rec) == manifest["samples_received"] > before
     rate = manifest["clock"]["sample_rate_hz"]  # 50 Hz on the chip's own clock
-    assert manifest["samples_received"] + manifest["samples_lost"]["total"] == pytest.approx(5 * 60 * rate, abs=1)
+    assert manifest["samples_received"] + manifest["samples_lost"]["total"] == pytest.approx(10 * 60 * rate, abs=1)
     assert (np.diff(rec.time_usec) > 0).all()
