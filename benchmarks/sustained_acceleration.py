@@ -46,6 +46,7 @@ def scores(rec, desc):
         est = module.run(rec, settings)
         out[name] = attitude_errors(est.q, rec.truth_q, mask).total
         if name == "mekf":
+            out["mekf_bias_end"] = est.bias[-1]
             updates = max(1, est.counters["accel_updates"])
             out["protected"] = est.counters["accel_bias_protected"] / updates
             out["rejected"] = est.counters["accel_rejected"] / updates

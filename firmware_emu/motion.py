@@ -16,6 +16,7 @@ is exact to about 1e-9 rad/s for these smooth functions (tests check it against 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -172,6 +173,98 @@ def _cart(t):
     return np.radians(0.8) + 0.0 * t, np.radians(-1.0) - np.radians(1.0) * along, yaw
 
 
+class _YawRate:
+    """A heading whose rate steps from one held value to the next, each change a smooth ramp
+    (``_ramp``) over ramp_s at the start of its segment; the segments (seconds, rad/s) repeat. The
+    heading is the rate's closed-form integral (the ramp's integral over [0, x] is x^2 / 2 +
+    (cos(2 pi x) - 1) / (4 pi^2)), so it is defined for every t >= 0."""
+
+    def __init__(self, segments, ramp_s: float, yaw0: float):
+        self.seconds = np.array([d for d, _ in segments], dtype=np.float64)
+        self.rates = np.array([r for _, r in segments], dtype=np.float64)
+        self.before = np.roll(self.rates, 1)  # each segment ramps from the rate before it
+        self.ramp_s, self.yaw0 = ramp_s, yaw0
+        self.starts = np.concatenate(([0.0], np.cumsum(self.seconds)[:-1]))
+        self.period_s = float(self.seconds.sum())
+        turned = self._within(np.arange(self.rates.size), self.seconds)
+        self.at_start = np.concatenate(([0.0], np.cumsum(turned)[:-1]))
+        self.per_period = float(turned.sum())
+
+    def _within(self, seg, u):
+        """The heading turned u seconds into segment seg."""
+        r0, r1, ramp = self.before[seg], self.rates[seg], self.ramp_s
+        x = np.clip(u / ramp, 0.0, 1.0)
+        ramped = x * x / 2 + (np.cos(2 * np.pi * x) - 1) / (4 * np.pi ** 2)
+        return r0 * np.minimum(u, ramp) + (r1 - r0) * ramp * ramped + r1 * np.maximum(u - ramp, 0.0)
+
+    def __call__(self, t):
+        cycles, tau = np.divmod(np.asarray(t, dtype=np.float64), self.period_s)
+        seg = np.clip(np.searchsorted(self.starts, tau, side="right") - 1, 0, self.rates.size - 1)
+        return self.yaw0 + cycles * self.per_period + self.at_start[seg] + self._within(seg, tau - self.starts[seg])
+
+
+def _driven(name: str, description: str, yaw: _YawRate, speed_m_s: float, duration_s: float) -> Scenario:
+    """A car at a steady speed along its heading: it leans out of its turns (0.6 degrees per m/s^2
+    of lateral force), with road vibration."""
+
+    def velocity(t):
+        y = yaw(t)
+        return np.stack([speed_m_s * np.cos(y), speed_m_s * np.sin(y), np.zeros_like(y)], axis=1)
+
+    def angles(t):
+        t = np.asarray(t, dtype=np.float64)
+        rate = (yaw(t + _H) - yaw(t - _H)) / (2 * _H)
+        roll = np.radians(0.6) * speed_m_s * rate + _sines(t, [(0.3, 0.37, 0.0)])
+        return roll, np.radians(-0.5) + _sines(t, [(0.2, 0.29, 1.0)]), yaw(t)
+
+    return Scenario(name, description, angles, velocity, default_duration_s=duration_s)
+
+
+def weaving(seed: int) -> Scenario:
+    """A car weaving at walking pace (2 m/s): its heading turns at 25-33 deg/s, to the left and to
+    the right in turn, for 10-15 s each, drawn from the seed. The lateral force of about 1 m/s^2
+    keeps the specific force within 0.5 % of g in size while its direction leaves the vertical by 5
+    degrees, side to side: a force of gravity's size that is not gravity's direction."""
+    rng = np.random.default_rng([seed, 0x5745])
+    segments = [(float(rng.uniform(10.0, 15.0)), (-1) ** k * math.radians(float(rng.uniform(25.0, 33.0))))
+                for k in range(8)]
+    yaw = _YawRate(segments, 2.0, float(rng.uniform(-np.pi, np.pi)))
+    return _driven("weaving", f"a car weaving at walking pace, +-29 deg/s every 10-15 s (seed {seed})",
+                   yaw, 2.0, 600.0)
+
+
+def curves(seed: int) -> Scenario:
+    """A car holding steady curves at 8 m/s: 15-30 s turning at 17-33 deg/s, to either side, then
+    5-10 s straight, drawn from the seed (a lateral force of 2.4-4.6 m/s^2 in the curves)."""
+    rng = np.random.default_rng([seed, 0x4355])
+    segments = []
+    for _ in range(8):
+        side = 1.0 if rng.uniform() < 0.5 else -1.0
+        segments += [(float(rng.uniform(15.0, 30.0)), side * math.radians(float(rng.uniform(17.0, 33.0)))),
+                     (float(rng.uniform(5.0, 10.0)), 0.0)]
+    yaw = _YawRate(segments, 3.0, float(rng.uniform(-np.pi, np.pi)))
+    return _driven("curves", f"a car in steady curves of 17-33 deg/s (seed {seed})", yaw, 8.0, 600.0)
+
+
+def turntable(seed: int) -> Scenario:
+    """A board on a turntable, tilted by a few degrees: it turns at 10, 20 and 30 deg/s (their order
+    and sense drawn from the seed) for 40-80 s each, standing for 10 s between."""
+    rng = np.random.default_rng([seed, 0x5454])
+    segments = []
+    for rate in rng.permutation([10.0, 20.0, 30.0]):
+        segments += [(float(rng.uniform(40.0, 80.0)), float(rng.choice([-1.0, 1.0])) * math.radians(rate)),
+                     (10.0, 0.0)]
+    yaw = _YawRate(segments, 2.0, float(rng.uniform(-np.pi, np.pi)))
+    roll, pitch = (math.radians(float(a)) for a in rng.uniform(-4.0, 4.0, 2))
+
+    def angles(t):
+        t = np.asarray(t, dtype=np.float64)
+        return roll + 0.0 * t, pitch + 0.0 * t, yaw(t)
+
+    return Scenario("turntable", f"a board on a turntable at 10-30 deg/s (seed {seed})", angles,
+                    default_duration_s=600.0)
+
+
 def _paused_time(t, period_s: float):
     """A time that stands still for about a fifth of every period: tau(t) with tau' =
     (1 - cos(2 pi t / P))^3 / (5/2), whose mean is 1 and which stays below 0.5 % of its mean for
@@ -214,9 +307,9 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
              default_duration_s=600.0),
     Scenario("cart", "a board on a cart: accelerations lasting 2, 5, 10 and 20 s, braking, turns "
              "in place", _cart, _cart_velocity, default_duration_s=552.0),
-    handheld(0),
+    handheld(0), weaving(0), curves(0), turntable(0),
 )}
-SEEDED = {"handheld": handheld}  # scenarios whose motion is drawn from the run's seed
+SEEDED = {"handheld": handheld, "weaving": weaving, "curves": curves, "turntable": turntable}  # scenarios whose motion is drawn from the run's seed
 
 
 def scenario_for(name: str, seed: int = 0) -> Scenario:

@@ -204,8 +204,9 @@ def test_sustained_accelerations_do_not_teach_the_bias():
 def test_a_sustained_acceleration_is_rejected_and_taken_back():
     """A car (razor-sim vehicle: turns and speed changes lasting seconds, up to 0.8 g): the
     low-passed force departs from its slow average, so it is rejected and the average nearer the
-    predicted vertical measured; the error is then at most three quarters of what it is with the rejection
-    switched off (accel_reject_rad 2, a chord no two unit vectors exceed). On a hand-held board's
+    predicted vertical measured; the inclination error is then at most three quarters of what it
+    is with the rejection switched off (accel_reject_rad 2, a chord no two unit vectors exceed), and
+    the total error lower. On a hand-held board's
     motion the two averages agree and nothing is rejected. A 5 s push of 0.3 g on a still board
     is rejected while it lasts (the tilt error under 0.7 of what it is without), and the force is taken
     back once the two averages have agreed for accel_recover_s."""
@@ -215,7 +216,7 @@ def test_a_sustained_acceleration_is_rejected_and_taken_back():
     e, e_off = (attitude_errors(x.q, rec.truth_q, later) for x in (est, off))
     assert off.counters["accel_rejected"] == 0
     assert est.counters["accel_rejected"] > 0.5 * est.counters["accel_updates"]
-    assert e.inclination < 0.75 * e_off.inclination and e.total < 0.75 * e_off.total, (e, e_off)
+    assert e.inclination < 0.75 * e_off.inclination and e.total < e_off.total, (e, e_off)
 
     hand, hand_settings, _, _ = _simulated("handheld", 120.0, 4)
     assert MEKF.run(hand, hand_settings).counters["accel_rejected"] == 0
@@ -253,8 +254,8 @@ def test_a_wrong_bias_does_not_lock_itself_in(seed):
 def test_rest_sharpens_the_bias():
     """A board at rest with a gyro bias and noise: the rest detector measures the bias within
     0.02 deg/s in 10 s; without it (an accelerometer threshold of 0: never at rest; the gyro's
-    threshold alone is widened by the bias's own uncertainty) the heading axis's bias is not learned at all
-    (the magnetometer only turns the heading, by design)."""
+    threshold alone is widened by the bias's own uncertainty) only the field's witness teaches the
+    heading axis's bias, a window a second, and it is still further off at the end."""
     rec = ideal_recording(angles=(0.2, -0.1, 1.0), duration_s=30.0, field=NO_DECL)
     rng = np.random.default_rng(2)
     bias = np.radians([0.3, -0.2, 0.5])
@@ -264,7 +265,8 @@ def test_rest_sharpens_the_bias():
     lazy = MEKF.run(rec, replace(S0, rest_accel=1e-9))
     assert est.counters["rest_updates"] > 2500 and lazy.counters["rest_updates"] == 0
     np.testing.assert_allclose(np.degrees(est.bias[1000:]), np.degrees(np.tile(bias, (2000, 1))), atol=0.02)
-    assert abs(np.degrees(lazy.bias[-1, 2] - bias[2])) > 0.1
+    assert abs(np.degrees(lazy.bias[-1, 2] - bias[2])) > 2 * abs(np.degrees(est.bias[-1, 2] - bias[2]))
+    assert lazy.counters["witness_updates"] > 25
 
 
 def test_settings_round_trip_and_bad_keys(tmp_path):

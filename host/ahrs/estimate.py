@@ -24,9 +24,10 @@ STATUS = {
     "RECHARTED": 128,  # the thesis EKF: its Euler chart moved away from gimbal lock
     "REST": 256,  # the MEKF: the board at rest, its gyro a measurement of the bias
     "MAG_REJECTED": 512,  # the MEKF: the field rejected (its norm or dip departs from the reference)
+    "WITNESS": 1024,  # the MEKF: the field's rotation in the body frame measured the gyro's bias
 }
 (INITIALISED, PREDICTED, BRIDGED, SKIPPED, ACCEL_UPDATE, MAG_UPDATE, TILT_ONLY, RECHARTED, REST,
- MAG_REJECTED) = STATUS.values()
+ MAG_REJECTED, WITNESS) = STATUS.values()
 
 
 @dataclass(frozen=True)

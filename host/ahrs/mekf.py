@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 
 from host.ahrs.estimate import (ACCEL_UPDATE, BRIDGED, INITIALISED, MAG_REJECTED, MAG_UPDATE, PREDICTED, REST,
-                                SKIPPED)
+                                SKIPPED, WITNESS)
 from host.ahrs.filter import N_DIAG, Filter
 from host.ahrs.kernels import JIT, STEP, compile_for
 from host.ahrs.layout import Coef, Coefficients, Slots, counters
@@ -33,7 +33,7 @@ COUNTS = counters(
     "MekfCounts", "samples", "predicted", "accel_updates", "accel_skipped_motion", "accel_bias_protected",
     "accel_rejected", "mag_updates", "mag_rejected_norm", "mag_rejected_dip", "mag_innovation_clipped",
     "mag_references_reset", "rest_updates", "gyro_not_finite", "time_not_increasing", "gaps_bridged",
-    "before_initialisation")
+    "before_initialisation", "witness_updates", "witness_refused", "bias_bounded", "heading_reacquired")
 C = COUNTS.at
 
 COEFFICIENTS = Coefficients(
@@ -48,7 +48,8 @@ COEFFICIENTS = Coefficients(
     Coef("rest_time", "rest_time_s"), Coef("mag_recover", "mag_recover_s"),
     Coef("hard_iron", "mag_hard_iron_gauss", 3), Coef("update_period", "update_period_s"),
     Coef("gyro_delay", "gyro_delay_s"), Coef("still_dev", "accel_still_dev"),
-    Coef("accel_reject", "accel_reject_rad"), Coef("accel_recover", "accel_recover_s"))
+    Coef("accel_reject", "accel_reject_rad"), Coef("accel_recover", "accel_recover_s"),
+    Coef("bias_bound", "bias_bound_rad_s"), Coef("witness_sigma", "witness_sigma_rad_s"))
 K = COEFFICIENTS.at
 
 # The auxiliary state, by name ([3]: a vector of three).
@@ -73,7 +74,20 @@ AUX_SLOTS = Slots("MekfAux", """
     force_slow[3]      and second
     accel_rejected     1 while the low-passed force is rejected (it departs from its slow average)
     accel_agreed_s     seconds the two have agreed again since (the recovery clock)
-    gravity_norm_s     seconds the specific force has kept gravity's size (the estimate plays no part)
+    field_lp[3]        the field in the body frame, low-passed over WITNESS_LP_S and turned by the bias-corrected gyro
+    field_t            the time of the last fresh field sample in it (NaN: none yet)
+    field_var          the variance per axis of a field sample about field_lp (gauss^2)
+    field_alpha        the low-pass's last gain
+    field_start[3]     the witness: the field (field_lp) at its window's start
+    witness_q[4]       the bias-corrected gyro's rotation since then (the window's start to now)
+    witness_s          seconds into the witness's window (-1: none open)
+    witness_norm       the field's norm at the window's start
+    witness_rate2      the integral of |w|^2 dt over the window
+    witness_r          the variance of its last update
+    witness_nis        its NIS per component, averaged over TRUST_TAU_S (1: the field turns as the gyro says)
+    field_rate         the field's rotation rate in the body frame over the last window (rad/s; NaN: none)
+    clipped_s          seconds the heading's innovation has been clipped in a row
+    mag_trust          the log of the heading's variance scale, learned from its NIS (0: mag_sigma as given)
 """)
 AUX = AUX_SLOTS.at
 
@@ -100,10 +114,18 @@ REST_LP_S = 0.5  # low-pass time constant of the rest detector's gyro and accele
 CLIP_SIGMA = 3.0  # innovations are clipped at this many standard deviations
 STILL_S = 0.5  # the specific force must have looked like gravity alone this long to teach the bias
 RESID_MAX = 1.0 * math.pi / 180  # and its direction within this of the predicted vertical
-# A force that has kept gravity's size this long is gravity, whatever the estimate says (the other
-# tests see the force through the estimate, so a wrong bias would stop its own correction).
-GRAVITY_NORM_S = 60.0
 SLOW_TAU = 5.0  # the slow average of the force in NED, for sustained accelerations: tau_a times this
+# The witness: the field's rotation in the body frame over WITNESS_S against the bias-corrected gyro
+# (a field fixed in NED turns in the body frame by the true rate alone: no estimate plays a part),
+# where the field's norm holds within WITNESS_NORM over the window (a turn does not change it; a
+# disturbance or a hard iron left in does).
+WITNESS_S = 1.0
+WITNESS_NORM = 0.01
+WITNESS_LP_S = 0.1  # the field's low-pass (turned with the gyro, so it does not lag a turn)
+WITNESS_SCALE = 0.02  # the witness's noise grows with the rate: the gyro's scale-factor and axis errors
+REOPEN_S = 10.0  # a heading clipped this long in a row: the bias re-opened, the heading taken anew
+TRUST_TAU_S = 30.0  # the heading's variance scale follows its NIS this slowly
+TRUST_RANGE = math.log(16.0)  # within 1/16 to 16 times mag_sigma's variance
 
 
 @njit(**STEP, inline="always")
@@ -151,7 +173,6 @@ def _acquire(s, coef, accel, mag, use_mag):
     aux[AUX.accel_agreed_s] = 0.0
     aux[AUX.reacquire] = 0.0
     aux[AUX.still_s] = 0.0  # the force's low-pass starts here: no history of stillness yet
-    aux[AUX.gravity_norm_s] = 0.0
 
 
 @njit(**STEP)
@@ -171,11 +192,12 @@ def _initialise(s, coef, gyro, accel, mag, use_mag):
 
 @njit(**STEP)
 def _predict(q, w0, w1, w2, dt):
-    """The mean over one sample: the exact rotation (the bias is held)."""
+    """The mean over one sample: the exact rotation (the bias is held); returns the rotation."""
     dq = q_from_rotvec(w0 * dt, w1 * dt, w2 * dt)
     n = q_normalise(q_mul((q[0], q[1], q[2], q[3]), dq))
     for k in range(4):
         q[k] = n[k]
+    return dq
 
 
 @njit(**STEP)
@@ -262,7 +284,8 @@ def _heading_row_update(x, P, w, h0, h1, y, r, counts, diag):
         w[W.hp + i] = h0 * P[0, i] + h1 * P[1, i] + P[2, i]
     s = h0 * w[W.hp + 0] + h1 * w[W.hp + 1] + w[W.hp + 2] + r
     raw = y - (h0 * x[0] + h1 * x[1] + x[2])
-    if raw * raw > CLIP_SIGMA ** 2 * s:
+    clipped = raw * raw > CLIP_SIGMA ** 2 * s
+    if clipped:
         counts[C.mag_innovation_clipped] += 1  # an outlier: clipped
     innov = _clipped(raw, s, diag)
     k = w[W.hp + 2] / s
@@ -272,7 +295,28 @@ def _heading_row_update(x, P, w, h0, h1, y, r, counts, diag):
         P[2, j] = v
         P[j, 2] = v
     P[2, 2] += s * k * k - k * w[W.hp + 2]
-    return innov
+    return innov, clipped, raw, raw * raw / s
+
+
+@njit(**STEP)
+def _bias_row_update(x, P, w, h0, h1, h2, y, r, diag):
+    """Measurement y of h . (the bias error) with variance r (h a unit vector): the optimal gain
+    on every state (a measure of the bias alone, whose correlation with the attitude corrects that
+    too), the innovation clipped (``_clipped``)."""
+    for i in range(6):
+        w[W.hp + i] = h0 * P[3, i] + h1 * P[4, i] + h2 * P[5, i]
+    s = h0 * w[W.hp + 3] + h1 * w[W.hp + 4] + h2 * w[W.hp + 5] + r
+    raw = y - (h0 * x[3] + h1 * x[4] + h2 * x[5])
+    innov = _clipped(raw, s, diag)
+    for i in range(6):
+        w[W.gain + i] = w[W.hp + i] / s
+        x[i] += w[W.gain + i] * innov
+    for i in range(6):
+        for j in range(i, 6):
+            v = P[i, j] - w[W.gain + i] * w[W.hp + j]
+            P[i, j] = v
+            P[j, i] = v
+    return raw
 
 
 # --- one sample, in named parts ------------------------------------------------------------------
@@ -310,8 +354,9 @@ def _time_step(s, coef, t):
             P[i, i] += coef[K.p0_attitude] ** 2
         aux[AUX.rest_s] = 0.0
         aux[AUX.still_s] = 0.0
-        aux[AUX.gravity_norm_s] = 0.0
         aux[AUX.reacquire] = 1.0
+        aux[AUX.witness_s] = -1.0  # the field's rotation over a gap is unknown
+        aux[AUX.field_t] = np.nan
         return dt, True
     return dt, False
 
@@ -332,8 +377,20 @@ def _mean_propagation(s, coef, gyro, dt, bridged):
         w0 = gyro[0] + c * (gyro[0] - aux[AUX.gyro]) - b[0]
         w1 = gyro[1] + c * (gyro[1] - aux[AUX.gyro + 1]) - b[1]
         w2 = gyro[2] + c * (gyro[2] - aux[AUX.gyro + 2]) - b[2]
-        _predict(q, w0, w1, w2, dt)
+        dq = _predict(q, w0, w1, w2, dt)
         aux[AUX.rate2_dt] += (w0 * w0 + w1 * w1 + w2 * w2) * dt  # the rate squared over time, for its noise
+        at = AUX.field_lp  # a field fixed in NED turns in the body frame as m' = m x w
+        p0, p1, p2 = aux[at], aux[at + 1], aux[at + 2]
+        aux[at] += dt * (p1 * w2 - p2 * w1)
+        aux[at + 1] += dt * (p2 * w0 - p0 * w2)
+        aux[at + 2] += dt * (p0 * w1 - p1 * w0)
+        if aux[AUX.witness_s] >= 0.0:
+            at = AUX.witness_q
+            n = q_mul((aux[at], aux[at + 1], aux[at + 2], aux[at + 3]), dq)
+            for k in range(4):
+                aux[at + k] = n[k]
+            aux[AUX.witness_s] += dt
+            aux[AUX.witness_rate2] += (w0 * w0 + w1 * w1 + w2 * w2) * dt
     for i in range(3):
         aux[AUX.gyro + i] = gyro[i]
 
@@ -342,7 +399,11 @@ def _mean_propagation(s, coef, gyro, dt, bridged):
 def _rest_detection(s, coef, dt, gyro, accel, tilt_ok):
     """The rest clock: the low-passed gyro less the bias within the threshold (widened by twice the
     bias's own uncertainty, at most doubled: a turning board is never at rest), and a specific
-    force of g's size that stays with its low-passed value (no vibration, no tilting)."""
+    force of g's size that stays with its low-passed value (no vibration, no tilting). Neither test
+    alone can tell a wrong bias that matches a steady turn from rest, so two more come from outside
+    the estimate: the low-passed gyro itself within the sensor's bias bound (plus the threshold),
+    and the field's rotation in the body frame over the witness's last window within the threshold
+    (plus three times the witness's noise, ``_witness_update``): a field that turns is not rest."""
     b, P, aux = s.b, s.P, s.aux
     a_lp = min(1.0, dt / REST_LP_S)
     for i in range(3):
@@ -357,8 +418,11 @@ def _rest_detection(s, coef, dt, gyro, accel, tilt_ok):
         w = math.sqrt((aux[AUX.gyro_lp] - b[0]) ** 2 + (aux[AUX.gyro_lp + 1] - b[1]) ** 2
                       + (aux[AUX.gyro_lp + 2] - b[2]) ** 2)
         widen = min(2.0 * math.sqrt(max(P[3, 3], P[4, 4], P[5, 5])), coef[K.rest_gyro])
+        raw = math.sqrt(aux[AUX.gyro_lp] ** 2 + aux[AUX.gyro_lp + 1] ** 2 + aux[AUX.gyro_lp + 2] ** 2)
+        turning = aux[AUX.field_rate] > coef[K.rest_gyro] + 3.0 * math.sqrt(aux[AUX.witness_r])  # (NaN: no field)
         rest = (w < coef[K.rest_gyro] + widen and math.sqrt(dev) < coef[K.rest_accel] * G
-                and abs(fn / G - 1.0) < coef[K.rest_accel])
+                and abs(fn / G - 1.0) < coef[K.rest_accel] and raw < coef[K.bias_bound] + coef[K.rest_gyro]
+                and not turning)
     if rest:
         aux[AUX.rest_s] += dt
     else:
@@ -386,10 +450,6 @@ def _still(aux, coef, f, dt):
         aux[AUX.still_s] += dt
     else:
         aux[AUX.still_s] = 0.0
-    if abs(fn / G - 1.0) < coef[K.still_dev]:
-        aux[AUX.gravity_norm_s] += dt
-    else:
-        aux[AUX.gravity_norm_s] = 0.0
 
 
 @njit(**STEP, inline="always")
@@ -397,8 +457,8 @@ def _gravity_update(s, coef, du):
     """The direction of the low-passed specific force in NED as gravity's (two scalar updates):
     noisier as its norm departs from g, skipped beyond the gate. It teaches the bias only where the
     force has looked like gravity alone for STILL_S (``_still``) and agrees with the predicted
-    vertical within RESID_MAX, or has kept gravity's size for GRAVITY_NORM_S: a bias learned from a
-    sustained acceleration's tilt would turn the attitude long after. Where the low-passed force's
+    vertical within RESID_MAX: a bias learned from a sustained acceleration's tilt would turn the
+    attitude long after (the witness, ``_witness_update``, teaches it from outside the estimate). Where the low-passed force's
     direction departs from its slow average by more than accel_reject_rad (a sustained
     acceleration), it is rejected until the two have agreed for accel_recover_s; meanwhile the bias
     is kept out and the average nearer the predicted vertical is measured. Both averages are in
@@ -411,15 +471,12 @@ def _gravity_update(s, coef, du):
         counts[C.accel_skipped_motion] += 1
         return 0
     ax, ay = aux[AUX.force_ned] / ln, aux[AUX.force_ned + 1] / ln
-    gravity = aux[AUX.gravity_norm_s] >= GRAVITY_NORM_S
-    learn = gravity or (aux[AUX.still_s] >= STILL_S and ax * ax + ay * ay < RESID_MAX ** 2)
+    learn = aux[AUX.still_s] >= STILL_S and ax * ax + ay * ay < RESID_MAX ** 2
     ls = math.sqrt(aux[AUX.force_slow] ** 2 + aux[AUX.force_slow + 1] ** 2 + aux[AUX.force_slow + 2] ** 2)
     apart = 0.0  # the chord between the two averages' directions (the angle, for small ones)
     for i in range(3):
         apart += (aux[AUX.force_ned + i] / ln - aux[AUX.force_slow + i] / ls) ** 2
-    if gravity:
-        aux[AUX.accel_rejected] = 0.0
-    elif not apart <= coef[K.accel_reject] ** 2:  # (a slow average of norm 0 gives NaN: rejected)
+    if not apart <= coef[K.accel_reject] ** 2:  # (a slow average of norm 0 gives NaN: rejected)
         aux[AUX.accel_rejected] = 1.0
         aux[AUX.accel_agreed_s] = 0.0
     elif aux[AUX.accel_rejected] != 0.0:
@@ -473,15 +530,127 @@ def _heading_update(s, coef, R, mag, du):
     if not h > 1e-3 * norm:
         return 0
     y = wrap_pi(coef[K.declination] - math.atan2(my, mx))
-    r = (coef[K.mag_sigma] * norm / h) ** 2 * (1.0 + dn * dn + dd * dd)  # less weight as it departs
+    r = (coef[K.mag_sigma] * norm / h) ** 2 * (1.0 + dn * dn + dd * dd) * math.exp(aux[AUX.mag_trust])
     tan_dip = mz / h
-    diag[4] = _heading_row_update(s.x, s.P, s.work, -tan_dip * mx / h, -tan_dip * my / h, y, r, counts, diag)
+    diag[4], clipped, raw, nis = _heading_row_update(s.x, s.P, s.work, -tan_dip * mx / h, -tan_dip * my / h, y,
+                                                     r, counts, diag)
+    t = aux[AUX.mag_trust] + min(1.0, du / TRUST_TAU_S) * (min(nis, CLIP_SIGMA ** 2) - 1.0)
+    aux[AUX.mag_trust] = max(-TRUST_RANGE, min(TRUST_RANGE, t))
+    aux[AUX.clipped_s] = aux[AUX.clipped_s] + du if clipped else 0.0
+    if aux[AUX.clipped_s] > REOPEN_S:  # the field keeps disagreeing with the gyro's heading: start again
+        _reopen(s, coef, raw - diag[4])
     counts[C.mag_updates] += 1
     aux[AUX.mag_disturbed_s] = 0.0
     f = min(1.0, du / REF_TAU_S)
     aux[AUX.mag_norm] += f * (norm - aux[AUX.mag_norm])
     aux[AUX.mag_dip] += f * (dip - aux[AUX.mag_dip])
     return MAG_UPDATE
+
+
+@njit(**STEP, inline="always")
+def _reopen(s, coef, rest):
+    """The heading taken from the field (the innovation's part the clip held back, ``rest``), its
+    variance the initial one and no longer correlated; the bias's covariance the initial one, not
+    correlated with the attitude: a bias that has kept the heading from the field is learned anew."""
+    x, P = s.x, s.P
+    x[2] += rest
+    for j in range(6):
+        P[2, j] = 0.0
+        P[j, 2] = 0.0
+    P[2, 2] = coef[K.p0_attitude] ** 2
+    for i in range(3, 6):
+        for j in range(6):
+            P[i, j] = 0.0
+            P[j, i] = 0.0
+        P[i, i] = coef[K.p0_bias] ** 2
+    s.aux[AUX.clipped_s] = 0.0
+    s.counts[C.heading_reacquired] += 1
+
+
+@njit(**STEP, inline="always")
+def _field_low_pass(aux, t, mag):
+    """A fresh field sample into the field's low-pass (turned with the gyro between samples), and
+    its spread about it into the field's variance (over REF_TAU_S)."""
+    if not aux[AUX.field_t] == aux[AUX.field_t]:  # the first
+        for i in range(3):
+            aux[AUX.field_lp + i] = mag[i]
+        aux[AUX.field_t] = t
+        return
+    a = min(1.0, (t - aux[AUX.field_t]) / WITNESS_LP_S)
+    dev = 0.0
+    for i in range(3):
+        e = mag[i] - aux[AUX.field_lp + i]
+        dev += e * e
+        aux[AUX.field_lp + i] += a * e
+    v = dev / 3.0
+    if not aux[AUX.field_var] > 0.0:
+        aux[AUX.field_var] = v
+    aux[AUX.field_var] += min(1.0, (t - aux[AUX.field_t]) / REF_TAU_S) * (v - aux[AUX.field_var])
+    aux[AUX.field_alpha] = a
+    aux[AUX.field_t] = t
+
+
+@njit(**STEP, inline="always")
+def _witness_update(s, coef):
+    """The witness (``WITNESS_S``): at a window's end, the field now against the field at its start
+    turned by the bias-corrected gyro's rotation over the window, R: e = m_end - R^T m_start. A
+    field fixed in NED turns in the body frame by the true rotation alone, so e shows what the
+    estimate gets wrong about the rotation, the field played no part in: with the bias error b_e,
+    e / |m| = W (b_e x u) over the window W (u the field's direction), which along two unit vectors
+    e1, e2 = u x e1 perpendicular to u measures b_e . e2 = e1 . e / (W |m|) and -b_e . e1 = e2 .
+    e / (W |m|) (two scalar updates; the bias's component along the field is not seen). The field
+    is its low-pass (``_field_low_pass``); the updates' variance is what its samples' spread leaves
+    in it, at the ends of the window (at least witness_sigma, plus WITNESS_SCALE of the window's
+    rate): learned from the recording. A window whose field's norm did not hold (WITNESS_NORM, the
+    field) teaches the bias nothing. The next window starts here."""
+    aux, counts = s.aux, s.counts
+    m0, m1, m2 = aux[AUX.field_lp], aux[AUX.field_lp + 1], aux[AUX.field_lp + 2]
+    n = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+    if not n > 0.0:
+        return 0
+    status = 0
+    window = aux[AUX.witness_s]
+    if window >= WITNESS_S:
+        wq = aux[AUX.witness_q:AUX.witness_q + 4]
+        Rt = _rot((wq[0], -wq[1], -wq[2], -wq[3]))  # R^T (a product of unit quaternions: of unit norm)
+        ms = (aux[AUX.field_start], aux[AUX.field_start + 1], aux[AUX.field_start + 2])
+        p = _apply(Rt, ms)
+        e0, e1_, e2_ = m0 - p[0], m1 - p[1], m2 - p[2]
+        a = aux[AUX.field_alpha]
+        r = (max(coef[K.witness_sigma] ** 2, 2.0 * aux[AUX.field_var] / (n * n) * a / (2.0 - a) / (window * window))
+             + WITNESS_SCALE ** 2 * aux[AUX.witness_rate2] / window)
+        u0, u1, u2 = m0 / n, m1 / n, m2 / n
+        if abs(n / aux[AUX.witness_norm] - 1.0) < WITNESS_NORM:
+            # e1: the unit vector perpendicular to u in the plane of u and its smallest axis
+            if abs(u0) <= abs(u1) and abs(u0) <= abs(u2):
+                a0, a1, a2 = 1.0 - u0 * u0, -u0 * u1, -u0 * u2
+            elif abs(u1) <= abs(u2):
+                a0, a1, a2 = -u1 * u0, 1.0 - u1 * u1, -u1 * u2
+            else:
+                a0, a1, a2 = -u2 * u0, -u2 * u1, 1.0 - u2 * u2
+            an = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+            a0, a1, a2 = a0 / an, a1 / an, a2 / an
+            b0, b1, b2 = u1 * a2 - u2 * a1, u2 * a0 - u0 * a2, u0 * a1 - u1 * a0
+            z1 = (a0 * e0 + a1 * e1_ + a2 * e2_) / (window * n)
+            z2 = (b0 * e0 + b1 * e1_ + b2 * e2_) / (window * n)
+            y1 = _bias_row_update(s.x, s.P, s.work, b0, b1, b2, z1, r, s.diag)
+            y2 = _bias_row_update(s.x, s.P, s.work, -a0, -a1, -a2, z2, r, s.diag)
+            nis = min((y1 * y1 + y2 * y2) / (2.0 * r), CLIP_SIGMA ** 2)
+            aux[AUX.witness_nis] += min(1.0, window / TRUST_TAU_S) * (nis - aux[AUX.witness_nis])
+            aux[AUX.witness_r] = r
+            counts[C.witness_updates] += 1
+            status = WITNESS
+        else:
+            counts[C.witness_refused] += 1
+        aux[AUX.field_rate] = math.sqrt(e0 * e0 + e1_ * e1_ + e2_ * e2_) / (window * n)
+    elif window >= 0.0:
+        return 0  # the window goes on
+    aux[AUX.field_start], aux[AUX.field_start + 1], aux[AUX.field_start + 2] = m0, m1, m2
+    aux[AUX.witness_q], aux[AUX.witness_q + 1], aux[AUX.witness_q + 2], aux[AUX.witness_q + 3] = 1.0, 0.0, 0.0, 0.0
+    aux[AUX.witness_norm] = n
+    aux[AUX.witness_s] = 0.0
+    aux[AUX.witness_rate2] = 0.0
+    return status
 
 
 @njit(**STEP, inline="always")
@@ -498,7 +667,7 @@ def _rest_update(s, coef):
 
 
 @njit(**STEP, inline="always")
-def _fold(s):
+def _fold(s, coef):
     """The error state into q and b (the low-passed force turns with the frame)."""
     q, b, x, aux = s.q, s.b, s.x, s.aux
     dq = q_from_rotvec(x[0], x[1], x[2])
@@ -509,8 +678,14 @@ def _fold(s):
         v = q_rotate(dq, (aux[at], aux[at + 1], aux[at + 2]))
         for i in range(3):
             aux[at + i] = v[i]
+    bound = coef[K.bias_bound]
     for i in range(3):
         b[i] += x[3 + i]
+        excess = abs(b[i]) - bound
+        if excess > 0.0:  # beyond what the sensor can have: at the bound, as uncertain as the excess
+            b[i] = math.copysign(bound, b[i])
+            s.P[3 + i, 3 + i] = max(s.P[3 + i, 3 + i], excess * excess)
+            s.counts[C.bias_bounded] += 1
 
 
 @njit(**STEP)
@@ -543,6 +718,8 @@ def _step(s, coef, sample, record):
         _acquire(s, coef, accel, mag, mag_ok)  # after a gap: the board may have turned unseen
     counts[C.predicted] += 1
     status = PREDICTED | (BRIDGED if bridged else 0)
+    if mag_ok:
+        _field_low_pass(aux, t, mag)
     for i in range(6):
         s.x[i] = 0.0
     R = _rot(s.q)
@@ -566,10 +743,15 @@ def _step(s, coef, sample, record):
     if tilt_ok:
         status |= _gravity_update(s, coef, du)
     if mag_ok:
-        status |= _heading_update(s, coef, R, mag, du)
+        heading = _heading_update(s, coef, R, mag, du)
+        status |= heading
+        if heading & MAG_REJECTED:
+            aux[AUX.witness_s] = -1.0  # a disturbed field: the window starts again once it is accepted
+        else:
+            status |= _witness_update(s, coef)
     status |= _rest_update(s, coef)
     if diag[1] > 0.0:
-        _fold(s)
+        _fold(s, coef)
     else:
         diag[0] = np.nan
     return status
@@ -585,6 +767,10 @@ def _new_state(coef):
     aux = np.zeros(N_AUX)
     aux[AUX.mag_norm] = np.nan
     aux[AUX.mag_dip] = np.nan
+    aux[AUX.witness_s] = -1.0
+    aux[AUX.field_rate] = np.nan
+    aux[AUX.field_t] = np.nan
+    aux[AUX.witness_nis] = 1.0
     return MekfState(q=np.array([1.0, 0.0, 0.0, 0.0]), b=np.zeros(3), P=np.zeros((6, 6)), x=np.zeros(6),
                      work=np.zeros(N_WORK), aux=aux,
                      counts=np.zeros(N_COUNTS, np.int64), diag=np.zeros(N_DIAG))

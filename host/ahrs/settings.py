@@ -308,7 +308,10 @@ class MekfSettings(FilterSettings):
     most this often), gyro_delay_s (the gyro's group delay behind its time stamps: 5.9 ms at the
     firmware's default 41 Hz low-pass, datasheet register map DLPF_CFG = 3; 0 for point samples),
     accel_still_dev, accel_reject_rad and accel_recover_s (when the accelerometer may teach the
-    bias, and when a sustained acceleration is rejected; docs/filters.md)."""
+    bias, and when a sustained acceleration is rejected; docs/filters.md), bias_bound_rad_s (the
+    gyro's largest bias per axis: the MPU-9250's initial zero-rate tolerance, +-5 deg/s, datasheet
+    table 1) and witness_sigma_rad_s (the noise of the field's rotation in the body frame, over a
+    second, as a measure of the bias-corrected rate)."""
 
     FILTER: ClassVar[str] = "mekf"
     DEFAULTS: ClassVar[str] = "the MEKF's defaults (gyro 0.01 deg/s/rtHz, accelerometer 1 deg, magnetometer 2 deg)"
@@ -346,4 +349,6 @@ class MekfSettings(FilterSettings):
     accel_still_dev: float = param(0.02, "accelerometer", "still_dev")
     accel_reject_rad: float = param(5.0 * DEG, "accelerometer", "reject_deg", DEG)
     accel_recover_s: float = param(8.0, "accelerometer", "recover_s")
+    bias_bound_rad_s: float = param(5.0 * DEG, "gyro_bias", "bound_deg_s", DEG)
+    witness_sigma_rad_s: float = param(0.5 * DEG, "magnetometer", "witness_sigma_deg_s", DEG)
 
