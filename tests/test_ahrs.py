@@ -13,7 +13,7 @@ from helpers import ideal_recording
 from host.ahrs import quaternion as Q
 from host.ahrs import thesis_ekf as te
 from host.ahrs.thesis_ekf import THESIS_EKF
-from host.ahrs.magcal import CalibrationError, fit_hard_iron
+from host.ahrs.magcal import fit_hard_iron
 from host.ahrs.measurement import HEADING, TILT, prepare
 from host.ahrs.metrics import attitude_errors, per_sample_errors
 from host.ahrs.settings import (DEG, TUNABLE, TUNABLE_NAMES, SettingsError, ThesisSettings,
@@ -201,14 +201,7 @@ def test_hard_iron_fit_recovers_the_simulated_offset(simulated):
     fit = fit_hard_iron(rec)
     np.testing.assert_allclose(fit.offset_gauss, description["sensor_model"]["mag"]["hard_iron_gauss"],
                                atol=0.003)
-    assert fit.radius_gauss == pytest.approx(0.5, rel=0.01) and fit.spread > 0.3
-    rest, _ = simulated("stationary", 30.0, seed=1)  # noise in every direction, but no turns
-    level_turn = ideal_recording(angles=(0.0, 0.0, 0.0), duration_s=10.0)
-    level_turn.mag = Q.rotate(Q.from_euler(np.column_stack([0 * level_turn.t_s, 0 * level_turn.t_s,
-                                                              level_turn.t_s])), level_turn.mag)
-    for rec in (rest, level_turn):
-        with pytest.raises(CalibrationError, match="not turned through enough directions"):
-            fit_hard_iron(rec)
+    assert fit.radius_gauss == pytest.approx(0.5, rel=0.01) and fit.spread > 0.3  # refusals: test_magcal.py
 
 
 def test_heading_wrap_stays_bounded(simulated):

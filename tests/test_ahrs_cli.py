@@ -10,6 +10,7 @@ import pytest
 
 from helpers import REPO, script
 from host.ahrs import filter_named
+from host.ahrs.settings import MekfSettings, settings_toml
 from host.cli.ahrs import main
 from protocol import Recording
 from protocol.recording import MAG_FIELDS
@@ -95,12 +96,112 @@ def test_uncalibrated_magnetometer_is_flagged_and_fitted(tmp_path, capsys, simul
     assert "uncorrected hard iron" in capsys.readouterr().err
     assert main([str(path), "--declination", "5", "--fit-hard-iron", "--json", str(tmp_path / "fit.json")]) == 0
     out = capsys.readouterr()
-    assert "hard iron" in out.out and "uncorrected" not in out.err
+    assert "hard iron offset" in out.out and ": applied" in out.out and "uncorrected" not in out.err
     raw = json.loads((tmp_path / "raw.json").read_text())["error_deg"]["total"]
-    fitted = json.loads((tmp_path / "fit.json").read_text())["error_deg"]["total"]
+    result = json.loads((tmp_path / "fit.json").read_text())
+    fit, fitted = result["magnetometer_fit"], result["error_deg"]["total"]
+    assert fit["kind"] == "hard iron" and fit["applied"] and fit["verdict"] == "explains the field"
+    assert fit["check"]["norm_after_gauss"] < 0.1 * fit["check"]["norm_before_gauss"]
+    assert result["settings"]["mag_hard_iron_gauss"] == fit["offset_gauss"]
     # the fitted error of one 120 s realization spreads from 1.0 to 2.4 degrees over seeds 1-5 (the
     # emulated board's timing decides the noise drawn): the fit must take most of the error away
     assert fitted < 2.5 and fitted < raw / 3, (fitted, raw)
+
+
+SOFT = np.array([[1.08, 0.04, -0.03], [0.04, 0.95, 0.02], [-0.03, 0.02, 1.02]])  # a board's soft iron
+
+
+def test_soft_iron_fit_is_applied_to_the_readings(tmp_path, capsys, simulated):
+    rec, description = simulated("heading-wrap", 120.0, seed=4)
+    hard = np.asarray(description["sensor_model"]["mag"]["hard_iron_gauss"])
+    rec.mag = (rec.mag - hard) @ SOFT.T + hard
+    path = tmp_path / "board.tlog"
+    rec.to_tlog(path)
+    assert main([str(path), "--declination", "5", "--fit-hard-iron", "--json", str(tmp_path / "hard.json")]) == 0
+    assert main([str(path), "--declination", "5", "--fit-soft-iron", "--json", str(tmp_path / "soft.json")]) == 0
+    assert "soft iron offset" in capsys.readouterr().out
+    hard, soft = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("hard", "soft"))
+    fit = soft["magnetometer_fit"]
+    assert fit["kind"] == "soft iron" and fit["applied"] and np.shape(fit["matrix"]) == (3, 3)
+    assert fit["check"]["norm_after_gauss"] < 0.5 * hard["magnetometer_fit"]["check"]["norm_after_gauss"]
+    assert soft["settings"]["mag_hard_iron_gauss"] == [0.0, 0.0, 0.0]  # the offset went with the matrix
+    assert soft["error_deg"]["total"] < hard["error_deg"]["total"], (soft["error_deg"], hard["error_deg"])
+
+
+def test_a_fit_that_does_not_explain_the_field_is_not_applied(tmp_path, capsys, simulated):
+    """A calibrated board that carries a magnet for the middle third of the recording: the fit
+    pulls the field where no offset fixed to the board is, and would make the heading worse."""
+    rec, description = simulated("heading-wrap", 120.0, seed=4)
+    n = len(rec)
+    rec.mag = rec.mag - np.asarray(description["sensor_model"]["mag"]["hard_iron_gauss"])
+    rec.mag[n // 3:2 * n // 3] += [0.1, 0.05, -0.15]
+    path = tmp_path / "magnet.tlog"
+    rec.to_tlog(path)
+    assert main([str(path), "--declination", "5", "--json", str(tmp_path / "raw.json")]) == 0
+    capsys.readouterr()
+    for option in ("--fit-hard-iron", "--fit-soft-iron"):
+        assert main([str(path), "--declination", "5", option, "--json", str(tmp_path / "fit.json")]) == 0
+        out = capsys.readouterr()
+        assert ": not applied" in out.out and "norm spread" in out.out and "dip spread" in out.out
+        warnings = [line for line in out.err.splitlines() if line.startswith("razor-ahrs: warning:")]
+        assert len(warnings) == 1 and "does not explain the field" in warnings[0], out.err
+        result = json.loads((tmp_path / "fit.json").read_text())
+        fit = result["magnetometer_fit"]
+        assert not fit["applied"] and fit["check"]["norm_after_gauss"] > 0.5 * fit["check"]["norm_before_gauss"]
+        assert result["settings"]["mag_hard_iron_gauss"] == [0.0, 0.0, 0.0]
+        raw = json.loads((tmp_path / "raw.json").read_text())
+        assert result["error_deg"] == raw["error_deg"]  # the filter ran on the readings as they are
+    # what applying it would have done
+    fitted = run_with_hard_iron(path, fit["offset_gauss"], tmp_path)
+    assert fitted["error_deg"]["total"] > raw["error_deg"]["total"] + 0.5
+
+
+def run_with_hard_iron(path, offset, folder) -> dict:
+    """razor-ahrs's JSON for path with this hard iron given in a parameter file."""
+    params = folder / "hard.toml"
+    params.write_text(settings_toml(MekfSettings(mag_hard_iron_gauss=tuple(offset))))
+    assert main([str(path), "--declination", "5", "--params", str(params), "--json", str(folder / "h.json")]) == 0
+    return json.loads((folder / "h.json").read_text())
+
+
+def test_gyro_delay_comes_from_the_recording_s_low_pass(tmp_path, capsys):
+    """At IMU_DLPF_HZ 20 the chip's gyro lags 9.9 ms (register map 4.5): razor-ahrs takes it from the
+    recording, and the handheld board is integrated better than with the 41 Hz filter's 5.9 ms,
+    which a parameter file may still impose (with a note)."""
+    tlog = tmp_path / "hh20.tlog"
+    done = subprocess.run(script("razor-sim") + ["handheld", "--duration", "60", "--dlpf", "20", "--seed", "1",
+                                                 "--out", str(tlog)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert main([str(tlog), "--json", str(tmp_path / "own.json")]) == 0
+    out = capsys.readouterr()
+    assert "gyro delay 9.90 ms, from the recording's IMU_DLPF_HZ 20 Hz" in out.out
+    own = json.loads((tmp_path / "own.json").read_text())
+    assert own["settings"]["gyro_delay_s"] == pytest.approx(9.9e-3)
+    params = tmp_path / "p.toml"
+    params.write_text(settings_toml(MekfSettings()).replace("[sensor]\n", "[sensor]\ndelay_s = 0.0059\n"))
+    assert main([str(tlog), "--params", str(params), "--json", str(tmp_path / "file.json")]) == 0
+    out = capsys.readouterr()
+    notes = [line for line in out.err.splitlines() if "gyro delay" in line]
+    assert notes == [f"razor-ahrs: note: gyro delay 5.90 ms from {params}, not the 9.90 ms of the recording's "
+                     "20 Hz low-pass (IMU_DLPF_HZ, MPU-9250 datasheet)"]
+    assert f"gyro delay 5.90 ms, from {params}" in out.out
+    imposed = json.loads((tmp_path / "file.json").read_text())
+    assert imposed["settings"]["gyro_delay_s"] == pytest.approx(5.9e-3)
+    for angle in ("total", "inclination"):
+        assert own["error_deg"][angle] < imposed["error_deg"][angle], (own["error_deg"], imposed["error_deg"])
+
+
+def test_a_recording_that_does_not_say_its_low_pass_keeps_the_default_delay(tmp_path, capsys):
+    rec = Recording.from_tlog(THESIS_20S)
+    rec.meta["params"] = {k: v for k, v in rec.meta["params"].items() if k != "IMU_DLPF_HZ"}
+    path = tmp_path / "nodlpf.tlog"
+    rec.to_tlog(path)
+    assert Recording.from_tlog(path).meta["params"].get("IMU_DLPF_HZ") is None
+    assert main([str(path), "--declination", "5", "--json", str(tmp_path / "r.json")]) == 0
+    assert "gyro delay 5.90 ms, from the default: the recording does not say its IMU_DLPF_HZ" in capsys.readouterr().out
+    settings = json.loads((tmp_path / "r.json").read_text())["settings"]
+    assert settings["gyro_delay_s"] == pytest.approx(MekfSettings().gyro_delay_s)
+    assert "does not say" in settings["gyro_delay_from"]
 
 
 def test_params_file_is_used_and_declination_overrides(tmp_path, capsys):
@@ -135,6 +236,7 @@ def test_params_file_is_used_and_declination_overrides(tmp_path, capsys):
     (lambda d: [THESIS_20S, "--estimate", str(d / "e.txt")], "name it .csv or .npz"),
     (lambda d: [os.path.join(REPO, "recordings", "stationary_20s.tlog"), "--fit-hard-iron"],
      "not turned through enough directions"),
+    (lambda d: [THESIS_20S, "--fit-hard-iron", "--fit-soft-iron"], "not allowed with argument"),
 ])
 def test_bad_input_gets_one_line_and_exit_2(tmp_path, setup, message):
     proc = subprocess.run(script("razor-ahrs") + setup(tmp_path), capture_output=True, text=True,

@@ -200,3 +200,24 @@ def test_the_smoother_beats_offline_vqf_on_broad(tmp_path):
         ours.append(attitude_errors(est.q, rec.truth_q, mask).total)
         theirs.append(attitude_errors(others.vqf_offline_9d(rec), rec.truth_q, mask).total)
     assert len(ours) == 20 and np.mean(ours) < np.mean(theirs), (np.mean(ours), np.mean(theirs))
+
+
+@pytest.mark.broad
+@needs_broad
+def test_the_hard_iron_fit_of_an_attached_magnet_trial_is_not_applied(tmp_path):
+    """BROAD's trial 32 carries a magnet 1 cm from the IMU for its middle minute only: an offset
+    fitted to the whole recording turns the heading by tens of degrees; the check says so and
+    razor-ahrs runs on the readings as they are (docs/filters.md, the magnetometer)."""
+    trial = os.path.join(BROAD_DIR, "32_disturbed_attached_magnet_1cm.mat")
+    out = tmp_path / "t32.tlog"
+    proc = run(script("razor-import") + ["broad", trial, "--out", str(out)])
+    assert proc.returncode == 0, proc.stderr
+    results = {}
+    for name, extra in (("raw", []), ("fit", ["--fit-hard-iron"])):
+        proc = run(script("razor-ahrs") + [str(out), "--json", str(tmp_path / f"{name}.json")] + extra)
+        assert proc.returncode == 0, proc.stderr
+        results[name] = json.load(open(tmp_path / f"{name}.json"))
+    assert "does not explain the field" in proc.stderr and ": not applied" in proc.stdout
+    fit = results["fit"]["magnetometer_fit"]
+    assert not fit["applied"] and fit["check"]["norm_after_gauss"] > fit["check"]["norm_before_gauss"]
+    assert results["fit"]["error_deg"] == results["raw"]["error_deg"]

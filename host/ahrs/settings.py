@@ -260,17 +260,21 @@ def read_settings(path, cls=None) -> FilterSettings:
     return settings_from_dict(read_toml(path), str(path), cls)
 
 
+FROM_RECORDING = ("mag_hard_iron_gauss", "gyro_delay_s")  # a board's constants: written only when set
+
+
 def settings_toml(settings: FilterSettings, comment: str = "") -> str:
     """The settings as TOML in the units of ``read_settings`` (round-trips exactly to 1e-12)."""
     schema = type(settings).SCHEMA
     by_field = {f.name: getattr(settings, f.name) for f in fields(settings)}
+    default = {f.name: f.default for f in fields(settings)}
     lines = [f"# {line}" for line in comment.splitlines()] if comment else []
     for section, keys in schema.items():
         body = []
         for key, (name, scale, length, _) in keys.items():
             value = by_field[name]
-            if value is None or (name == "mag_hard_iron_gauss" and not any(value)):
-                continue  # not given (a zero hard iron is the default)
+            if value is None or (name in FROM_RECORDING and value == default[name]):
+                continue  # not given: the recording's own (host/ahrs/site.py) is taken
             if length > 1:
                 body.append(f"{key} = [{', '.join(repr(v / scale) for v in value)}]")
             else:
@@ -306,7 +310,9 @@ class MekfSettings(FilterSettings):
     rest_time_s (rest this long before the bias is measured), mag_recover_s (rejections this long
     adopt the current field), mag_hard_iron_gauss, update_period_s (the measurement updates run at
     most this often), gyro_delay_s (the gyro's group delay behind its time stamps: 5.9 ms at the
-    firmware's default 41 Hz low-pass, datasheet register map DLPF_CFG = 3; 0 for point samples),
+    firmware's default 41 Hz low-pass, datasheet register map DLPF_CFG = 3; the programs take the
+    recording's own IMU_DLPF_HZ's unless a parameter file gives it, host/ahrs/site.py; 0 for point
+    samples),
     accel_still_dev, accel_reject_rad and accel_recover_s (when the accelerometer may teach the
     bias, and when a sustained acceleration is rejected; docs/filters.md)."""
 

@@ -1,6 +1,7 @@
-"""A recording's site and the filter settings for it: the place's declination and the board's hard
-iron come with a recording (its manifest), never from tuned parameters; and the recording loaded
-as every analysis program loads it (screened, its warnings said through a callback).
+"""A recording's site and the filter settings for it: the place's declination, the board's hard
+iron (its manifest) and the board's low-pass filter (its parameters) come with a recording, never
+from tuned parameters; and the recording loaded as every analysis program loads it (screened, its
+warnings said through a callback).
 """
 
 from __future__ import annotations
@@ -10,19 +11,30 @@ import math
 import os
 import warnings
 
+from host.ahrs.settings import read_toml
 from protocol import RazorError, Recording, TlogWarning
 from protocol.manifest import manifest_path, read_manifest, score_mask
 from protocol.screen import screened
+from protocol.sensors import GYRO_DLPF_DELAY_S
 
 
 @dataclasses.dataclass(frozen=True)
 class Site:
     """A place's and a board's constants, which come with a recording, never from tuned
-    parameters: the declination (deg, magnetic north east of true north) and the magnetometer's
-    hard iron (gauss); None: the recording does not say."""
+    parameters: the declination (deg, magnetic north east of true north), the magnetometer's
+    hard iron (gauss) and the gyro's low-pass bandwidth (``IMU_DLPF_HZ``, Hz), whose group delay
+    the MEKF compensates; None: the recording does not say."""
 
     declination_deg: float | None = None
     hard_iron_gauss: tuple[float, float, float] | None = None
+    dlpf_hz: float | None = None
+
+    @property
+    def gyro_delay_s(self) -> float | None:
+        """The gyro's group delay at the board's low-pass (the MPU-9250 register map's table,
+        ``protocol.sensors.GYRO_DLPF_DELAY_S``); None when the recording does not say it, or
+        says a bandwidth the table does not have."""
+        return None if self.dlpf_hz is None else GYRO_DLPF_DELAY_S.get(float(self.dlpf_hz))
 
 
 def recording_manifest(tlog_path) -> dict | None:
@@ -34,17 +46,20 @@ def recording_manifest(tlog_path) -> dict | None:
     return read_manifest(path)
 
 
-def recording_site(tlog_path) -> Site:
+def recording_site(tlog_path, rec: Recording) -> Site:
     """What the manifest beside a tlog says of its site (``site``: razor-sim and razor-import write
-    it; for an emulated recording without one, the simulated field's). A real board's log does not
-    know its place: --declination gives it."""
+    it; for an emulated recording without one, the simulated field's), and the board's low-pass
+    from the recording's own parameters (rec, loaded from that tlog: its PARAM_VALUEs). A real
+    board's log does not know its place: --declination gives it."""
+    dlpf = (rec.meta.get("params") or {}).get("IMU_DLPF_HZ")
+    dlpf = float(dlpf) if _finite(dlpf) else None
     manifest = recording_manifest(tlog_path)
     if manifest is None:
-        return Site()
+        return Site(dlpf_hz=dlpf)
     emulated = emulator_site(manifest.get("emulator"))
     site = manifest.get("site", {})
     declination = float(site["declination_deg"]) if "declination_deg" in site else emulated.declination_deg
-    return Site(declination, _triad(site.get("hard_iron_gauss")) or emulated.hard_iron_gauss)
+    return Site(declination, _triad(site.get("hard_iron_gauss")) or emulated.hard_iron_gauss, dlpf)
 
 
 def _finite(value) -> bool:
@@ -94,9 +109,10 @@ def load_recording(path: str, warn) -> Recording:
 
 def filter_settings(module, params_path: str | None, declination_deg: float | None,
                     site: Site, note, where: str = "the recording"):
-    """The filter's settings: the parameter file, else the filter's defaults. The declination
-    and the hard iron, constants of a place and a board and not of the filter: the command line's
-    declination, else the recording's own (its ``site``), else the parameter file's; each choice
+    """The filter's settings: the parameter file, else the filter's defaults. The declination,
+    the hard iron and the gyro delay, constants of a place and a board and not of the filter: the
+    command line's declination, else the recording's own (its ``site``), else the parameter file's;
+    the parameter file's gyro delay, else the recording's low-pass's (``gyro_delay``); each choice
     that overrides or assumes one says so in one line (declination still None: not given, heading
     magnetic)."""
     settings = module.read_settings(params_path) if params_path else module.Settings()
@@ -131,7 +147,28 @@ def with_site(settings, params_path: str | None, declination_deg: float | None, 
         if any(settings.mag_hard_iron_gauss):
             note(f"hard iron from {where}, not the one of {params_path}")
         changes["mag_hard_iron_gauss"] = tuple(site.hard_iron_gauss)
+    if hasattr(settings, "gyro_delay_s"):
+        delay, source = gyro_delay(settings, params_path, site, where)
+        board = site.gyro_delay_s
+        if source == params_path and board is not None and not math.isclose(delay, board, abs_tol=1e-6):
+            note(f"gyro delay {delay * 1e3:.2f} ms from {params_path}, not the {board * 1e3:.2f} ms of "
+                 f"{where}'s {site.dlpf_hz:g} Hz low-pass (IMU_DLPF_HZ, MPU-9250 datasheet)")
+        if delay != settings.gyro_delay_s:
+            changes["gyro_delay_s"] = delay
     return dataclasses.replace(settings, **changes) if changes else settings
+
+
+def gyro_delay(settings, params_path: str | None, site: Site, where: str = "the recording") -> tuple[float, str]:
+    """The gyro delay (s) for settings that have one, and where it comes from: the parameter file
+    when it gives ``[sensor] delay_s``, else the datasheet's at the recording's low-pass
+    (``IMU_DLPF_HZ``), else the settings' default (the firmware's default 41 Hz low-pass's)."""
+    section, key = next((section, key) for section, keys in type(settings).SCHEMA.items()
+                        for key, (name, *_) in keys.items() if name == "gyro_delay_s")
+    if params_path and key in read_toml(params_path).get(section, {}):
+        return settings.gyro_delay_s, params_path
+    if site.gyro_delay_s is not None:
+        return site.gyro_delay_s, f"{where}'s IMU_DLPF_HZ {site.dlpf_hz:g} Hz (MPU-9250 datasheet)"
+    return settings.gyro_delay_s, f"the default: {where} does not say its IMU_DLPF_HZ"
 
 
 def recording_score_mask(tlog_path: str, rec: Recording):

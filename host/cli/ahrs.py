@@ -2,13 +2,19 @@
 
     razor-ahrs REC.tlog [--params P.toml] [--filter mekf|thesis] [--json OUT.json] [--plots DIR]
                         [--estimate OUT.csv|OUT.npz] [--declination DEG] [--latitude DEG]
-                        [--fit-hard-iron] [--smooth]
+                        [--fit-hard-iron | --fit-soft-iron] [--smooth]
 
 Prints a summary and, when the recording has truth, the error table: the thesis's roll, pitch and
 heading RMSE and their root-sum-square (overall), and BROAD's total, heading and inclination error
 angles, all in degrees. The declination, a constant of the place, comes from --declination, else the
 recording's manifest (``site``, or a simulated recording's field), else the parameter file (with a
-note), else 0 (heading is then magnetic).
+note), else 0 (heading is then magnetic). The MEKF's gyro delay is the parameter file's, else the
+datasheet's at the recording's own low-pass (IMU_DLPF_HZ), else 5.9 ms (the firmware's default).
+
+--fit-hard-iron (an offset) and --fit-soft-iron (an ellipsoid: a matrix and an offset) fit the
+magnetometer's calibration to the recording's turns and print the field's spread before and after;
+a fit that does not explain the field (it must halve the spread of both the field's norm and its
+dip) is not applied, with a warning, and the filter runs on the readings as they are.
 """
 
 from __future__ import annotations
@@ -23,10 +29,10 @@ import sys
 import numpy as np
 
 from host.ahrs import FILTERS, filter_named
-from host.ahrs.magcal import fit_hard_iron
+from host.ahrs.magcal import HardIronFit, fit_hard_iron, fit_soft_iron
 from host.ahrs.metrics import attitude_errors
 from host.ahrs.quaternion import to_euler
-from host.ahrs.site import filter_settings, load_recording, recording_score_mask, recording_site
+from host.ahrs.site import filter_settings, gyro_delay, load_recording, recording_score_mask, recording_site
 from host.cli.helptext import doc_parser
 from protocol import RazorError, Recording
 from protocol.manifest import json_finite, write_atomic
@@ -181,8 +187,13 @@ def parser() -> argparse.ArgumentParser:
                     help="magnetic declination, degrees east of true north")
     ap.add_argument("--latitude", type=float, metavar="DEG",
                     help="compensate the Earth's rotation (the thesis EKF: with --filter thesis)")
-    ap.add_argument("--fit-hard-iron", action="store_true",
-                    help="fit the magnetometer's hard-iron offset to this recording's turns")
+    fit = ap.add_mutually_exclusive_group()
+    fit.add_argument("--fit-hard-iron", action="store_true",
+                     help="fit the magnetometer's hard-iron offset to this recording's turns (applied when "
+                          "it explains the field)")
+    fit.add_argument("--fit-soft-iron", action="store_true",
+                     help="fit the magnetometer's soft and hard iron (an ellipsoid: a matrix and an offset) to "
+                          "this recording's turns (applied when it explains the field)")
     ap.add_argument("--smooth", action="store_true",
                     help="the MEKF forward, then backward over the whole recording (a Rauch-Tung-Striebel "
                          "smoother): every attitude from all of the data, for analysis after the fact "
@@ -208,24 +219,40 @@ def check_args(args) -> None:
         check_folder(args.plots, PLOTS, inputs)
 
 
-def settings_for(args, module, rec: Recording):
+def fit_magnetometer(args, rec: Recording):
+    """--fit-hard-iron or --fit-soft-iron: the fit (None without either), printed with its check;
+    one that does not explain the field is said in a warning (and not applied, ``settings_for``)."""
+    if not (args.fit_hard_iron or args.fit_soft_iron):
+        return None
+    fit = fit_hard_iron(rec) if args.fit_hard_iron else fit_soft_iron(rec)
+    what = "hard iron" if isinstance(fit, HardIronFit) else "soft iron"
+    line = f"{what} offset {', '.join(f'{v:+.4f}' for v in fit.offset_gauss)} gauss"
+    if not isinstance(fit, HardIronFit):
+        line += ", matrix " + "; ".join(", ".join(f"{v:.4f}" for v in row) for row in fit.matrix)
+        line += f" (axis ratio {fit.axis_ratio:.3f})"
+    print(f"{line}; field {fit.radius_gauss:.3f} gauss, residual {fit.residual_gauss * 1e3:.1f} mG, "
+          f"{fit.samples} samples, spread {fit.spread:.2f}; {fit.check.line()}: "
+          + ("applied" if fit.check.explains else "not applied"))
+    if not fit.check.explains:
+        _warn(f"the {what} fit {fit.check.verdict()}: not applied")
+    return fit
+
+
+def settings_for(args, module, site, fit):
     """The filter's settings for this recording: the parameter file's (or the defaults) with the
-    site, --latitude and a hard iron fitted to the recording (--fit-hard-iron, printed)."""
+    recording's site, --latitude and the magnetometer's fit where it explains the field (a soft-iron fit is
+    applied to the recording, ``corrected``: the settings then have no hard iron)."""
     if not args.params:
         _note(f"no --params: {module.Settings.DEFAULTS}")
-    settings = filter_settings(module, args.params, args.declination, recording_site(args.recording), _note)
+    settings = filter_settings(module, args.params, args.declination, site, _note)
     changes = {}
     if args.latitude is not None:
         if not hasattr(settings, "latitude_rad"):
             raise RazorError(f"--latitude: the {args.filter} filter has no Earth-rate compensation (the thesis "
                              "EKF has: add --filter thesis)")
         changes["latitude_rad"] = math.radians(args.latitude)
-    if args.fit_hard_iron:
-        fit = fit_hard_iron(rec)
-        changes["mag_hard_iron_gauss"] = fit.offset_gauss
-        print(f"hard iron {', '.join(f'{v:+.4f}' for v in fit.offset_gauss)} gauss (field "
-              f"{fit.radius_gauss:.3f} gauss, residual {fit.residual_gauss * 1e3:.1f} mG, "
-              f"{fit.samples} samples, spread {fit.spread:.2f})")
+    if fit is not None and fit.check.explains:
+        changes["mag_hard_iron_gauss"] = fit.offset_gauss if isinstance(fit, HardIronFit) else (0.0, 0.0, 0.0)
     if changes:
         settings = dataclasses.replace(settings, **changes)
     if settings.declination_rad is None:
@@ -233,13 +260,29 @@ def settings_for(args, module, rec: Recording):
     return settings
 
 
+def corrected(rec: Recording, fit) -> Recording:
+    """rec with a soft-iron fit that explains the field applied to its magnetometer."""
+    if fit is None or isinstance(fit, HardIronFit) or not fit.check.explains:
+        return rec
+    return fit.corrected(rec)
+
+
+def fit_dict(fit) -> dict | None:
+    """--json's account of the magnetometer's fit: its figures, its check and whether it was applied."""
+    if fit is None:
+        return None
+    return {"kind": "hard iron" if isinstance(fit, HardIronFit) else "soft iron", **dataclasses.asdict(fit),
+            "applied": fit.check.explains, "verdict": fit.check.verdict()}
+
+
 LOST = ("gyro_not_finite", "time_not_increasing", "gaps_bridged", "no_tilt", "tilt_only_skipped_near_vertical",
         "update_rejected", "before_initialisation")  # the counters of samples not used in full
 
 
-def usage_notes(rec: Recording, est, settings) -> None:
-    """Notes on what the filter could not use: no magnetometer, a magnetometer whose norm varies,
-    samples not used in full."""
+def usage_notes(rec: Recording, est, settings, fit) -> None:
+    """Notes on what the filter could not use: no magnetometer, a magnetometer whose norm varies
+    (an uncorrected hard iron, or where a fit did not explain it a disturbed field), samples not
+    used in full."""
     c = est.counters
     if not est.heading_measured:
         _note("no usable magnetometer: tilt only; heading is free (not observable) and drifts with "
@@ -247,20 +290,25 @@ def usage_notes(rec: Recording, est, settings) -> None:
     else:
         spread = field_norm_spread(rec, settings.mag_hard_iron_gauss)
         if spread is not None and spread > 0.1:
-            _note(f"the magnetometer's norm varies by {100 * spread:.0f} %: an uncorrected hard iron? "
-                  "(--fit-hard-iron, or [magnetometer] hard_iron_gauss in the parameters)")
+            _note(f"the magnetometer's norm varies by {100 * spread:.0f} %: "
+                  + ("a disturbed field, which the fit did not explain" if fit is not None and not fit.check.explains
+                     else "an uncorrected hard iron? (--fit-hard-iron, or [magnetometer] hard_iron_gauss in "
+                          "the parameters)"))
     lost = {k: v for k, v in c.items() if k in LOST and v}
     if lost:
         _note("samples not used in full: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in lost.items())
               + (f" ({est.bridged_s:.2f} s bridged)" if c["gaps_bridged"] else ""))
 
 
-def print_summary(args, module, rec: Recording, est, compile_s: float, mask):
-    """The run's summary, its final attitude and, with truth, the error table; the errors (or None)."""
+def print_summary(args, module, rec: Recording, est, compile_s: float, mask, delay):
+    """The run's summary, its gyro delay, its final attitude and, with truth, the error table; the
+    errors (or None)."""
     rate = len(rec) / est.elapsed_s if est.elapsed_s > 0 else math.inf
     print(f"{args.recording}: {len(rec):,} samples, {rec.duration_s:.1f} s; {est.filter} filter in "
           f"{est.elapsed_s * 1e3:.1f} ms ({rate / 1e6:.1f} M samples/s"
           + (f"; compiled in {compile_s:.1f} s" if compile_s > 0.5 else "") + ")")
+    if delay is not None:
+        print(f"gyro delay {delay[0] * 1e3:.2f} ms, from {delay[1]}")
     print(f"updates: {module.updates_line(est.counters)}")
     final = est.q[np.flatnonzero(np.isfinite(est.q).all(axis=1))[-1]] if np.isfinite(est.q).any() else None
     if final is not None:
@@ -280,8 +328,9 @@ def print_summary(args, module, rec: Recording, est, compile_s: float, mask):
     return err
 
 
-def result_dict(args, rec: Recording, est, err, settings, compile_s: float) -> dict:
-    """--json: the run, its errors and the settings it ran with."""
+def result_dict(args, rec: Recording, est, err, settings, compile_s: float, fit, delay) -> dict:
+    """--json: the run, its errors, the settings it ran with (the gyro delay and where it came
+    from) and the magnetometer's fit."""
     nis = est.nis[np.isfinite(est.nis)]
     dof = est.nis_dof[np.isfinite(est.nis)]
     return {
@@ -299,11 +348,14 @@ def result_dict(args, rec: Recording, est, err, settings, compile_s: float) -> d
                      "declination_deg": math.degrees(settings.declination_rad or 0.0),
                      "latitude_deg": None if getattr(settings, "latitude_rad", None) is None
                      else math.degrees(settings.latitude_rad),
-                     "mag_hard_iron_gauss": list(settings.mag_hard_iron_gauss)},
+                     "mag_hard_iron_gauss": list(settings.mag_hard_iron_gauss),
+                     "gyro_delay_s": None if delay is None else delay[0],
+                     "gyro_delay_from": None if delay is None else delay[1]},
+        "magnetometer_fit": fit_dict(fit),
     }
 
 
-def write_outputs(args, rec: Recording, est, err, settings, compile_s: float) -> None:
+def write_outputs(args, rec: Recording, est, err, settings, compile_s: float, fit, delay) -> None:
     """--estimate, --plots and --json, each said in a line."""
     if args.estimate:
         write_estimate(args.estimate, est)
@@ -315,7 +367,7 @@ def write_outputs(args, rec: Recording, est, err, settings, compile_s: float) ->
         written = plot(rec, est, args.plots, title)
         print(f"wrote {', '.join(written)}")
     if args.json:
-        write_atomic(args.json, json.dumps(json_finite(result_dict(args, rec, est, err, settings, compile_s)),
+        write_atomic(args.json, json.dumps(json_finite(result_dict(args, rec, est, err, settings, compile_s, fit, delay)),
                                            indent=1) + "\n")
         print(f"wrote {args.json}")
 
@@ -328,16 +380,20 @@ def main(argv=None) -> int:
         check_args(args)
         rec = load_recording(args.recording, _warn)
         mask = recording_score_mask(args.recording, rec) if rec.has_truth else None
-        settings = settings_for(args, module, rec)
+        fit = fit_magnetometer(args, rec)
+        site = recording_site(args.recording, rec)
+        settings = settings_for(args, module, site, fit)
+        delay = gyro_delay(settings, args.params, site) if hasattr(settings, "gyro_delay_s") else None
+        rec = corrected(rec, fit)
         compile_s = module.compile_seconds("smooth" if args.smooth else "run")
         est = module.run(rec, settings, smooth=args.smooth)
     except (RazorError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
-    usage_notes(rec, est, settings)
-    err = print_summary(args, module, rec, est, compile_s, mask)
+    usage_notes(rec, est, settings, fit)
+    err = print_summary(args, module, rec, est, compile_s, mask, delay)
     try:
-        write_outputs(args, rec, est, err, settings, compile_s)
+        write_outputs(args, rec, est, err, settings, compile_s, fit, delay)
     except (RazorError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2

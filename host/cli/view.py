@@ -173,7 +173,7 @@ def play(args, module, settings) -> int:
     rec = load_recording(args.recording, _warn)
     if len(rec) == 0:
         raise RazorError(f"{args.recording}: no IMU samples to show")
-    settings = _site_settings(args, module, settings, recording_site(args.recording), _note, "the recording")
+    settings = _site_settings(args, module, settings, recording_site(args.recording, rec), _note, "the recording")
     if args.seconds is not None:
         rec = rec[rec.t_s - rec.t_s[0] < args.seconds]  # N seconds: N x rate samples, as razor-log's
     est = module.run(rec, settings)

@@ -54,15 +54,15 @@ class Trial:
 
 def load_trial(path: str, config, *, prefer_truth: bool = False, simulated: bool = False,
                note=_quiet, warn=_quiet) -> Trial:
-    """One recording with its own site (declination, hard iron; ``with_site``'s choices said
+    """One recording with its own site (declination, hard iron, gyro delay; ``with_site``'s choices said
     through note, the loader's warnings through warn) and config's reference as its truth
     (prefer_truth: the recording's own truth where it has one, as for validation, which then
     needs one)."""
-    settings = with_site(config.settings, config.nominal_path, config.declination_deg, recording_site(path),
+    rec = load_recording(path, warn)
+    settings = with_site(config.settings, config.nominal_path, config.declination_deg, recording_site(path, rec),
                          note, os.path.basename(path))
     if settings.declination_rad is None:
         settings = replace(settings, declination_rad=0.0)
-    rec = load_recording(path, warn)
     reference = config.reference
     if reference == "smoother" and not (prefer_truth and rec.has_truth):
         rec.truth_q = smoother_reference(rec, settings.declination_rad, settings.mag_hard_iron_gauss)
