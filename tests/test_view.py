@@ -25,6 +25,7 @@ from host.view import scene
 from host.view.live import LiveView
 from protocol import Recording
 from protocol.recording import IMU_FIELDS, MAG_FIELDS
+from protocol.sensors import GYRO_DLPF_DELAY_S
 
 ESTIMATE_PATHS = ["/world/board", "/attitude/roll/estimate", "/attitude/pitch/estimate",
                   "/attitude/heading/estimate", "/imu/gyro", "/imu/accel", "/imu/mag", "/filter/bias",
@@ -93,8 +94,9 @@ def test_playback_logs_every_sample_as_the_filter_computed_it(thesis_rec, tmp_pa
     for path in ESTIMATE_PATHS + ["/world/truth", "/attitude/roll/truth"]:
         assert path in data or path in static, path
     # the board's orientation is the batch filter's output (the default filter, the MEKF), sample by
-    # sample (float32 on disk)
-    est = MEKF.run(rec, MekfSettings(declination_rad=math.radians(5.0)))  # razor-sim's field
+    # sample (float32 on disk), with razor-sim's field and the gyro delay of the recording's low-pass
+    delay = GYRO_DLPF_DELAY_S[rec.meta["params"]["IMU_DLPF_HZ"]]
+    est = MEKF.run(rec, MekfSettings(declination_rad=math.radians(5.0), gyro_delay_s=delay))
     t, q_xyzw = data["/world/board"]
     assert len(t) == n
     np.testing.assert_allclose(t, rec.t_s, atol=1e-6)
