@@ -6,8 +6,9 @@ VQF, each seed a new power-on (its own turn-on bias).
 
 Scenarios (``razor-sim``'s, the MPU-9250 model on the emulated board's timed hardware): `weaving`
 (a car at walking pace turning +-29 deg/s every 10-15 s: a force of gravity's size that is not
-gravity's direction), `vehicle`, `cart`, `turntable` (10-30 deg/s) and `curves` (steady curves
-of 17-33 deg/s). Every estimator at its defaults, given the site's declination and the hard iron,
+gravity's direction), `vehicle`, `cart`, `turntable` (10-30 deg/s), `curves` (steady curves
+of 17-33 deg/s) and `heading-wrap` (turns through 75 degrees of pitch, where a wrong bias once
+locked itself in). Every estimator at its defaults, given the site's declination and the hard iron,
 as ``sustained_acceleration.py`` runs them. Per run: the total error angle's RMSE after the first
 30 s (degrees), and the MEKF's final gyro bias against the truth's (the largest axis's error,
 deg/s; the truth: the turn-on bias plus the temperature's share at the end, the Gauss-Markov
@@ -29,7 +30,7 @@ from firmware_emu.simulate import sensor_model, simulate  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import sustained_acceleration as sa  # noqa: E402
 
-SCENARIOS = ("weaving", "vehicle", "cart", "turntable", "curves")
+SCENARIOS = ("weaving", "vehicle", "cart", "turntable", "curves", "heading-wrap")
 BIAS_LIMIT_DEG_S = 0.5  # issue 32's bound on the final bias error
 DEG = np.pi / 180
 

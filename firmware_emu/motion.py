@@ -203,39 +203,52 @@ class _YawRate:
         return self.yaw0 + cycles * self.per_period + self.at_start[seg] + self._within(seg, tau - self.starts[seg])
 
 
-def _driven(name: str, description: str, yaw: _YawRate, speed_m_s: float, duration_s: float) -> Scenario:
-    """A car at a steady speed along its heading: it leans out of its turns (0.6 degrees per m/s^2
-    of lateral force), with road vibration."""
+_DRIVE_START_S = 10.0  # a driven car starts from a standstill, up to speed over this, then turns
+
+
+def _driven(name: str, description: str, turns: _YawRate, speed_m_s: float, duration_s: float) -> Scenario:
+    """A car that starts from a standstill, reaches speed_m_s along its heading in _DRIVE_START_S
+    and then turns as ``turns`` says (whose segments end with a straight one, so the turning starts
+    from a rate of 0): it leans out of its turns (0.6 degrees per m/s^2 of lateral force), with
+    road vibration that grows with the speed."""
+
+    def yaw(t):
+        return turns(np.maximum(np.asarray(t, dtype=np.float64) - _DRIVE_START_S, 0.0))
+
+    def speed(t):
+        return speed_m_s * _ramp(np.asarray(t, dtype=np.float64) / _DRIVE_START_S)
 
     def velocity(t):
-        y = yaw(t)
-        return np.stack([speed_m_s * np.cos(y), speed_m_s * np.sin(y), np.zeros_like(y)], axis=1)
+        y, v = yaw(t), speed(t)
+        return np.stack([v * np.cos(y), v * np.sin(y), np.zeros_like(y)], axis=1)
 
     def angles(t):
         t = np.asarray(t, dtype=np.float64)
         rate = (yaw(t + _H) - yaw(t - _H)) / (2 * _H)
-        roll = np.radians(0.6) * speed_m_s * rate + _sines(t, [(0.3, 0.37, 0.0)])
-        return roll, np.radians(-0.5) + _sines(t, [(0.2, 0.29, 1.0)]), yaw(t)
+        v = speed(t)
+        shake = v / speed_m_s  # the road's vibration grows with the speed
+        roll = np.radians(0.6) * v * rate + shake * _sines(t, [(0.3, 0.37, 0.0)])
+        return roll, np.radians(-0.5) + shake * _sines(t, [(0.2, 0.29, 1.0)]), yaw(t)
 
     return Scenario(name, description, angles, velocity, default_duration_s=duration_s)
 
 
 def weaving(seed: int) -> Scenario:
     """A car weaving at walking pace (2 m/s): its heading turns at 25-33 deg/s, to the left and to
-    the right in turn, for 10-15 s each, drawn from the seed. The lateral force of about 1 m/s^2
+    the right in turn, for 10-15 s each, drawn from the seed, 5 s straight after every eight. The lateral force of about 1 m/s^2
     keeps the specific force within 0.5 % of g in size while its direction leaves the vertical by 5
     degrees, side to side: a force of gravity's size that is not gravity's direction."""
     rng = np.random.default_rng([seed, 0x5745])
     segments = [(float(rng.uniform(10.0, 15.0)), (-1) ** k * math.radians(float(rng.uniform(25.0, 33.0))))
-                for k in range(8)]
+                for k in range(8)] + [(5.0, 0.0)]
     yaw = _YawRate(segments, 2.0, float(rng.uniform(-np.pi, np.pi)))
     return _driven("weaving", f"a car weaving at walking pace, +-29 deg/s every 10-15 s (seed {seed})",
                    yaw, 2.0, 600.0)
 
 
 def curves(seed: int) -> Scenario:
-    """A car holding steady curves at 8 m/s: 15-30 s turning at 17-33 deg/s, to either side, then
-    5-10 s straight, drawn from the seed (a lateral force of 2.4-4.6 m/s^2 in the curves)."""
+    """A car holding steady curves at 5 m/s: 15-30 s turning at 17-33 deg/s, to either side, then
+    5-10 s straight, drawn from the seed (a lateral force of 1.5-2.9 m/s^2 in the curves)."""
     rng = np.random.default_rng([seed, 0x4355])
     segments = []
     for _ in range(8):
@@ -243,7 +256,7 @@ def curves(seed: int) -> Scenario:
         segments += [(float(rng.uniform(15.0, 30.0)), side * math.radians(float(rng.uniform(17.0, 33.0)))),
                      (float(rng.uniform(5.0, 10.0)), 0.0)]
     yaw = _YawRate(segments, 3.0, float(rng.uniform(-np.pi, np.pi)))
-    return _driven("curves", f"a car in steady curves of 17-33 deg/s (seed {seed})", yaw, 8.0, 600.0)
+    return _driven("curves", f"a car in steady curves of 17-33 deg/s (seed {seed})", yaw, 5.0, 600.0)
 
 
 def turntable(seed: int) -> Scenario:

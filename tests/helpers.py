@@ -39,8 +39,9 @@ def script(name):
 
 def ideal_recording(scenario="thesis", duration_s=60.0, rate_hz=100.0, field=None, mag=True,
                     angles=None):
-    """Noise-free sensors (inverse kinematics of a firmware_emu scenario, or of constant angles
-    (roll, pitch, yaw) in rad) with truth: the oracle for the measurement models and filters."""
+    """Noise-free sensors (inverse kinematics of a firmware_emu scenario, by name or itself, or of
+    constant angles (roll, pitch, yaw) in rad) with truth: the oracle for the measurement models
+    and filters."""
     from firmware_emu.motion import SCENARIOS, EarthField, Scenario, kinematics
 
     field = field or EarthField()
@@ -50,7 +51,7 @@ def ideal_recording(scenario="thesis", duration_s=60.0, rate_hz=100.0, field=Non
             return z + a[0], z + a[1], z + a[2]
         sc = Scenario("constant", "constant attitude", const)
     else:
-        sc = SCENARIOS[scenario]
+        sc = scenario if isinstance(scenario, Scenario) else SCENARIOS[scenario]
     n = int(round(duration_s * rate_hz))
     t_usec = np.round(np.arange(n) * 1e6 / rate_hz).astype(np.int64)
     k = kinematics(sc, t_usec * 1e-6, field)

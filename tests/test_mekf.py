@@ -360,3 +360,116 @@ def test_a_turning_board_is_never_at_rest():
     still = ideal_recording(angles=(0.1, -0.05, 0.0), duration_s=60.0, field=NO_DECL)
     still.gyro = still.gyro + np.radians([0.6, -0.5, 0.55])
     assert MEKF.run(still, s).counters["rest_updates"] > 3000
+
+
+# --- what teaches the bias comes from outside the estimate -------------------------------------
+
+def _steady_turn(rate_deg_s, duration_s, mag=True):
+    """A board a little off level turning steadily about the vertical, noise-free."""
+    from firmware_emu.motion import Scenario
+
+    def angles(t):
+        z = np.zeros_like(t)
+        return z + 0.02, z - 0.01, 0.5 + math.radians(rate_deg_s) * t
+
+    return ideal_recording(Scenario("turn", "a steady turn", angles), duration_s=duration_s, field=NO_DECL, mag=mag)
+
+
+def test_a_bias_that_cancels_a_steady_turn_is_not_rest():
+    """A board turning at 3 deg/s whose gyro's bias cancels the turn: the gyro reads nothing but
+    its noise. Without a field, a rest test through the estimate (the low-passed gyro less a bias of
+    0) takes that for rest and teaches the bias 0. With one, the field turns in the body frame, so
+    it is not rest, and the witness (the field's rotation against the bias-corrected gyro) finds
+    the bias: the heading follows the turn."""
+    rng = np.random.default_rng(5)
+    runs = []
+    for field in (True, False):
+        rec = _steady_turn(3.0, 120.0, mag=field)
+        bias = -rec.gyro.mean(axis=0)
+        rec.gyro = rec.gyro + bias + rng.normal(0, 0.02 * DEG, rec.gyro.shape)
+        assert np.abs(np.degrees(rec.gyro)).max() < 0.2  # the gyro sees no turn
+        runs.append((rec, bias, MEKF.run(rec, S0)))
+    (rec, bias, est), (_, _, blind) = runs
+    assert est.counters["rest_updates"] == 0 and est.counters["witness_updates"] > 100
+    np.testing.assert_allclose(np.degrees(est.bias[-1]), np.degrees(bias), atol=0.05)
+    assert attitude_errors(est.q, rec.truth_q, rec.t_s > 60).total < 0.5
+    assert blind.counters["rest_updates"] > 5000 and abs(np.degrees(blind.bias[-1, 2])) < 0.2
+
+
+def test_the_bias_is_held_within_its_bound_and_stays_uncertain_there():
+    """Told the gyro's bias can be at most 0.2 deg/s (``bias_bound_rad_s``), a gyro whose x bias is
+    0.6 deg/s gets an estimate held at the bound, counted, whose variance stays at least the
+    excess's square (it is not sure of a value the data keep pushing past), while the other axes
+    are learned as usual."""
+    rec = ideal_recording("heading-wrap", duration_s=120.0, field=NO_DECL)
+    bias = np.radians([0.6, -0.1, 0.05])
+    rec.gyro = rec.gyro + bias
+    est = MEKF.run(rec, replace(S0, bias_bound_rad_s=0.2 * DEG))
+    assert np.abs(est.bias).max() <= 0.2 * DEG * (1 + 1e-12)
+    assert est.counters["bias_bounded"] > 100
+    np.testing.assert_allclose(np.degrees(est.bias[-1, 1:]), np.degrees(bias[1:]), atol=0.05)
+    sd = np.degrees(np.sqrt(est.p_diag[-1, 3:]))
+    assert sd[0] > 5 * max(sd[1], sd[2]), sd
+    free = MEKF.run(rec, S0)  # the datasheet's bound (5 deg/s): nothing held
+    assert free.counters["bias_bounded"] == 0
+    np.testing.assert_allclose(np.degrees(free.bias[-1]), np.degrees(bias), atol=0.05)
+
+
+def test_a_heading_that_keeps_disagreeing_is_taken_anew():
+    """The field turns by 60 degrees in NED after a minute, keeping its norm and dip (a board
+    carried to another place, a compass swung): no gate rejects it, and its heading disagrees with
+    the gyro's for good, its innovation clipped at every update. After REOPEN_S of that the
+    heading is taken from the field and the bias re-opened, instead of the field being clipped for
+    ever: within 15 s the estimate is where the new field puts it."""
+    from host.ahrs.mekf import REOPEN_S
+    from host.ahrs.quaternion import multiply
+
+    rec = ideal_recording("heading-wrap", duration_s=150.0, field=NO_DECL)
+    turned = ideal_recording("heading-wrap", duration_s=150.0, field=EarthField(declination_deg=60.0))
+    late = rec.t_s >= 60.0
+    rec.mag[late] = turned.mag[late]
+    est = MEKF.run(rec, S0)
+    assert est.counters["heading_reacquired"] == 1
+    assert est.counters["mag_rejected_norm"] + est.counters["mag_rejected_dip"] == 0
+    assert 100 * REOPEN_S <= est.counters["mag_innovation_clipped"] < 100 * (REOPEN_S + 1)
+    where = multiply(np.array([math.cos(-30 * DEG), 0.0, 0.0, math.sin(-30 * DEG)]), rec.truth_q)
+    assert attitude_errors(est.q, where, rec.t_s > 75).total < 0.1
+    assert attitude_errors(est.q, rec.truth_q, rec.t_s < 60).total < 0.05
+
+
+def test_the_heading_trust_is_learned_from_the_recording():
+    """The heading's variance is mag_sigma_deg's scaled by what its innovations say (their NIS):
+    a clean field is trusted more than mag_sigma_deg says, a field whose direction jitters by 15
+    degrees less."""
+    from scipy.spatial.transform import Rotation
+
+    clean = ideal_recording("heading-wrap", duration_s=120.0, field=NO_DECL)
+    noisy = ideal_recording("heading-wrap", duration_s=120.0, field=NO_DECL)
+    rng = np.random.default_rng(8)
+    noisy.mag = Rotation.from_rotvec(rng.normal(0, 15 * DEG / math.sqrt(3), (len(noisy), 3))).apply(noisy.mag)
+    a, b = (MEKF.run(r, S0).counters for r in (clean, noisy))
+    assert a["mag_trusted_more"] > 10 * max(1, a["mag_trusted_less"])
+    assert b["mag_trusted_less"] > 10 * max(1, b["mag_trusted_more"])
+
+
+def test_a_weaving_car_keeps_its_bias():
+    """razor-sim weaving (a car at walking pace turning +-29 deg/s every 10-15 s: a force of
+    gravity's size that is not gravity's direction), a new power-on's bias: the final bias within
+    0.3 deg/s of the truth and the total error below the thesis EKF's (the MEKF's bias learned
+    there -28 deg/s before the witness)."""
+    from firmware_emu.simulate import sensor_model
+
+    model = sensor_model("weaving", turn_on_bias_deg_s=1.0, seed=7)
+    rec, desc = simulate("weaving", 300.0, seed=7, model=model)
+    site = desc["sensor_model"]
+    settings = MekfSettings(declination_rad=math.radians(site["earth_field"]["declination_deg"]),
+                            mag_hard_iron_gauss=tuple(site["mag"]["hard_iron_gauss"]))
+    later = rec.t_s - rec.t_s[0] > 30
+    est = MEKF.run(rec, settings)
+    truth = np.asarray(model.gyro.bias) + (model.thermal.at(rec.t_s[-1:])[0] - model.thermal.reference_degc) \
+        * np.asarray(model.gyro.temp_coeff)
+    assert np.abs(np.degrees(est.bias[-1] - truth)).max() < 0.3
+    thesis = FILTERS["thesis"]
+    other = thesis.run(rec, replace(thesis.Settings(), declination_rad=settings.declination_rad,
+                                    mag_hard_iron_gauss=settings.mag_hard_iron_gauss))
+    assert attitude_errors(est.q, rec.truth_q, later).total < attitude_errors(other.q, rec.truth_q, later).total

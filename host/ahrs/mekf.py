@@ -33,7 +33,8 @@ COUNTS = counters(
     "MekfCounts", "samples", "predicted", "accel_updates", "accel_skipped_motion", "accel_bias_protected",
     "accel_rejected", "mag_updates", "mag_rejected_norm", "mag_rejected_dip", "mag_innovation_clipped",
     "mag_references_reset", "rest_updates", "gyro_not_finite", "time_not_increasing", "gaps_bridged",
-    "before_initialisation", "witness_updates", "witness_refused", "bias_bounded", "heading_reacquired")
+    "before_initialisation", "witness_updates", "witness_refused", "bias_bounded", "heading_reacquired",
+    "mag_trusted_more", "mag_trusted_less", "rest_refused_turning")
 C = COUNTS.at
 
 COEFFICIENTS = Coefficients(
@@ -61,6 +62,7 @@ AUX_SLOTS = Slots("MekfAux", """
     mag_dip            and its dip
     mag_disturbed_s    seconds the field has been rejected
     gyro_lp[3]         the gyro, low-passed for the rest test
+    gyro_dev2          the gyro's squared departure from gyro_lp, low-passed likewise (a vibration's rate)
     rest_s             seconds at rest
     force_ned[3]       the specific force in NED, low-passed with tau_a (the second stage)
     since_update_s     seconds since the last measurement update
@@ -87,6 +89,7 @@ AUX_SLOTS = Slots("MekfAux", """
     witness_nis        its NIS per component, averaged over TRUST_TAU_S (1: the field turns as the gyro says)
     field_rate         the field's rotation rate in the body frame over the last window (rad/s; NaN: none)
     clipped_s          seconds the heading's innovation has been clipped in a row
+    bias_push[3]       how far the updates have pushed the bias past its bound while it is held there
     mag_trust          the log of the heading's variance scale, learned from its NIS (0: mag_sigma as given)
 """)
 AUX = AUX_SLOTS.at
@@ -126,6 +129,7 @@ WITNESS_SCALE = 0.02  # the witness's noise grows with the rate: the gyro's scal
 REOPEN_S = 10.0  # a heading clipped this long in a row: the bias re-opened, the heading taken anew
 TRUST_TAU_S = 30.0  # the heading's variance scale follows its NIS this slowly
 TRUST_RANGE = math.log(16.0)  # within 1/16 to 16 times mag_sigma's variance
+TRUST_COUNTED = math.log(2.0)  # heading updates at more than twice, or less than half, that variance are counted
 
 
 @njit(**STEP, inline="always")
@@ -402,12 +406,17 @@ def _rest_detection(s, coef, dt, gyro, accel, tilt_ok):
     force of g's size that stays with its low-passed value (no vibration, no tilting). Neither test
     alone can tell a wrong bias that matches a steady turn from rest, so two more come from outside
     the estimate: the low-passed gyro itself within the sensor's bias bound (plus the threshold),
-    and the field's rotation in the body frame over the witness's last window within the threshold
+    the gyro's own departures from it within twice the threshold (a vibration's rate averages out
+    of the low-pass, not out of the gyro: a car's body rolling on the road is not at rest), and the
+    field's rotation in the body frame over the witness's last window within the threshold
     (plus three times the witness's noise, ``_witness_update``): a field that turns is not rest."""
     b, P, aux = s.b, s.P, s.aux
     a_lp = min(1.0, dt / REST_LP_S)
+    dev_g = 0.0
     for i in range(3):
         aux[AUX.gyro_lp + i] += a_lp * (gyro[i] - aux[AUX.gyro_lp + i])
+        dev_g += (gyro[i] - aux[AUX.gyro_lp + i]) ** 2
+    aux[AUX.gyro_dev2] += a_lp * (dev_g - aux[AUX.gyro_dev2])
     rest = False
     if tilt_ok:
         dev = 0.0
@@ -421,8 +430,11 @@ def _rest_detection(s, coef, dt, gyro, accel, tilt_ok):
         raw = math.sqrt(aux[AUX.gyro_lp] ** 2 + aux[AUX.gyro_lp + 1] ** 2 + aux[AUX.gyro_lp + 2] ** 2)
         turning = aux[AUX.field_rate] > coef[K.rest_gyro] + 3.0 * math.sqrt(aux[AUX.witness_r])  # (NaN: no field)
         rest = (w < coef[K.rest_gyro] + widen and math.sqrt(dev) < coef[K.rest_accel] * G
-                and abs(fn / G - 1.0) < coef[K.rest_accel] and raw < coef[K.bias_bound] + coef[K.rest_gyro]
-                and not turning)
+                and abs(fn / G - 1.0) < coef[K.rest_accel])
+        shaking = not aux[AUX.gyro_dev2] < (2.0 * coef[K.rest_gyro]) ** 2
+        if rest and (turning or shaking or not raw < coef[K.bias_bound] + coef[K.rest_gyro]):
+            rest = False  # still to the estimate, but not in absolute terms
+            s.counts[C.rest_refused_turning] += 1
     if rest:
         aux[AUX.rest_s] += dt
     else:
@@ -530,7 +542,12 @@ def _heading_update(s, coef, R, mag, du):
     if not h > 1e-3 * norm:
         return 0
     y = wrap_pi(coef[K.declination] - math.atan2(my, mx))
-    r = (coef[K.mag_sigma] * norm / h) ** 2 * (1.0 + dn * dn + dd * dd) * math.exp(aux[AUX.mag_trust])
+    trust = aux[AUX.mag_trust]
+    if trust < -TRUST_COUNTED:
+        counts[C.mag_trusted_more] += 1
+    elif trust > TRUST_COUNTED:
+        counts[C.mag_trusted_less] += 1
+    r = (coef[K.mag_sigma] * norm / h) ** 2 * (1.0 + dn * dn + dd * dd) * math.exp(trust)
     tan_dip = mz / h
     diag[4], clipped, raw, nis = _heading_row_update(s.x, s.P, s.work, -tan_dip * mx / h, -tan_dip * my / h, y,
                                                      r, counts, diag)
@@ -682,10 +699,13 @@ def _fold(s, coef):
     for i in range(3):
         b[i] += x[3 + i]
         excess = abs(b[i]) - bound
-        if excess > 0.0:  # beyond what the sensor can have: at the bound, as uncertain as the excess
-            b[i] = math.copysign(bound, b[i])
-            s.P[3 + i, 3 + i] = max(s.P[3 + i, 3 + i], excess * excess)
+        if excess > 0.0:  # beyond what the sensor can have: held at the bound, as uncertain as the
+            b[i] = math.copysign(bound, b[i])  # updates have pushed it past since it was held there
+            aux[AUX.bias_push + i] += excess
+            s.P[3 + i, 3 + i] = max(s.P[3 + i, 3 + i], aux[AUX.bias_push + i] ** 2)
             s.counts[C.bias_bounded] += 1
+        else:
+            aux[AUX.bias_push + i] = 0.0
 
 
 @njit(**STEP)
@@ -962,7 +982,11 @@ class Mekf(Filter):
                 f"{c['accel_bias_protected']:,} kept from the bias), "
                 f"magnetometer {c['mag_updates']:,} (rejected {c['mag_rejected_norm']:,} by norm and "
                 f"{c['mag_rejected_dip']:,} by dip, {c['mag_innovation_clipped']:,} clipped, reference adopted "
-                f"{c['mag_references_reset']:,} times), rest {c['rest_updates']:,}")
+                f"{c['mag_references_reset']:,} times; trusted more than mag_sigma_deg says {c['mag_trusted_more']:,} "
+                f"times, less {c['mag_trusted_less']:,}; heading re-acquired {c['heading_reacquired']:,} times), "
+                f"rest {c['rest_updates']:,} ({c['rest_refused_turning']:,} samples refused: the gyro or the field "
+                f"turning), field's witness {c['witness_updates']:,} ({c['witness_refused']:,} refused: the field's "
+                f"norm changed), bias held at its bound {c['bias_bounded']:,} times")
 
 
 MEKF = Mekf()
