@@ -438,18 +438,20 @@ def test_a_heading_that_keeps_disagreeing_is_taken_anew():
 
 
 def test_the_heading_trust_is_learned_from_the_recording():
-    """The heading's variance is mag_sigma_deg's scaled by what its innovations say (their NIS):
-    a clean field is trusted more than mag_sigma_deg says, a field whose direction jitters by 15
-    degrees less."""
+    """The heading's variance is mag_sigma_deg's scaled by what its innovations say (their NIS),
+    never below it: a clean field keeps mag_sigma_deg's trust, a field whose heading jitters by 8
+    degrees (turned about the vertical: its norm and dip unchanged) is trusted less."""
     from scipy.spatial.transform import Rotation
 
     clean = ideal_recording("heading-wrap", duration_s=120.0, field=NO_DECL)
     noisy = ideal_recording("heading-wrap", duration_s=120.0, field=NO_DECL)
     rng = np.random.default_rng(8)
-    noisy.mag = Rotation.from_rotvec(rng.normal(0, 15 * DEG / math.sqrt(3), (len(noisy), 3))).apply(noisy.mag)
+    body = Rotation.from_quat(noisy.truth_q, scalar_first=True)
+    jitter = Rotation.from_rotvec(np.outer(rng.normal(0, 8 * DEG, len(noisy)), [0.0, 0.0, 1.0]))
+    noisy.mag = body.inv().apply(jitter.apply(body.apply(noisy.mag)))
     a, b = (MEKF.run(r, S0).counters for r in (clean, noisy))
-    assert a["mag_trusted_more"] > 10 * max(1, a["mag_trusted_less"])
-    assert b["mag_trusted_less"] > 10 * max(1, b["mag_trusted_more"])
+    assert a["mag_trusted_less"] == 0
+    assert b["mag_trusted_less"] > 0.5 * b["mag_updates"]
 
 
 def test_a_weaving_car_keeps_its_bias():

@@ -34,7 +34,7 @@ COUNTS = counters(
     "accel_rejected", "mag_updates", "mag_rejected_norm", "mag_rejected_dip", "mag_innovation_clipped",
     "mag_references_reset", "rest_updates", "gyro_not_finite", "time_not_increasing", "gaps_bridged",
     "before_initialisation", "witness_updates", "witness_refused", "bias_bounded", "heading_reacquired",
-    "mag_trusted_more", "mag_trusted_less", "rest_refused_turning")
+    "mag_trusted_less", "rest_refused_turning")
 C = COUNTS.at
 
 COEFFICIENTS = Coefficients(
@@ -90,7 +90,7 @@ AUX_SLOTS = Slots("MekfAux", """
     field_rate         the field's rotation rate in the body frame over the last window (rad/s; NaN: none)
     clipped_s          seconds the heading's innovation has been clipped in a row
     bias_push[3]       how far the updates have pushed the bias past its bound while it is held there
-    mag_trust          the log of the heading's variance scale, learned from its NIS (0: mag_sigma as given)
+    mag_trust          the log of the heading's variance scale, learned from its NIS (0: mag_sigma's, the least)
 """)
 AUX = AUX_SLOTS.at
 
@@ -128,8 +128,8 @@ WITNESS_LP_S = 0.1  # the field's low-pass (turned with the gyro, so it does not
 WITNESS_SCALE = 0.02  # the witness's noise grows with the rate: the gyro's scale-factor and axis errors
 REOPEN_S = 10.0  # a heading clipped this long in a row: the bias re-opened, the heading taken anew
 TRUST_TAU_S = 30.0  # the heading's variance scale follows its NIS this slowly
-TRUST_RANGE = math.log(16.0)  # within 1/16 to 16 times mag_sigma's variance
-TRUST_COUNTED = math.log(2.0)  # heading updates at more than twice, or less than half, that variance are counted
+TRUST_RANGE = math.log(16.0)  # within 1 to 16 times mag_sigma's variance (mag_sigma: the most it is trusted)
+TRUST_COUNTED = math.log(2.0)  # heading updates at more than twice that variance are counted
 
 
 @njit(**STEP, inline="always")
@@ -543,16 +543,14 @@ def _heading_update(s, coef, R, mag, du):
         return 0
     y = wrap_pi(coef[K.declination] - math.atan2(my, mx))
     trust = aux[AUX.mag_trust]
-    if trust < -TRUST_COUNTED:
-        counts[C.mag_trusted_more] += 1
-    elif trust > TRUST_COUNTED:
+    if trust > TRUST_COUNTED:
         counts[C.mag_trusted_less] += 1
     r = (coef[K.mag_sigma] * norm / h) ** 2 * (1.0 + dn * dn + dd * dd) * math.exp(trust)
     tan_dip = mz / h
     diag[4], clipped, raw, nis = _heading_row_update(s.x, s.P, s.work, -tan_dip * mx / h, -tan_dip * my / h, y,
                                                      r, counts, diag)
     t = aux[AUX.mag_trust] + min(1.0, du / TRUST_TAU_S) * (min(nis, CLIP_SIGMA ** 2) - 1.0)
-    aux[AUX.mag_trust] = max(-TRUST_RANGE, min(TRUST_RANGE, t))
+    aux[AUX.mag_trust] = max(0.0, min(TRUST_RANGE, t))
     aux[AUX.clipped_s] = aux[AUX.clipped_s] + du if clipped else 0.0
     if aux[AUX.clipped_s] > REOPEN_S:  # the field keeps disagreeing with the gyro's heading: start again
         _reopen(s, coef, raw - diag[4])
@@ -581,6 +579,7 @@ def _reopen(s, coef, rest):
             P[j, i] = 0.0
         P[i, i] = coef[K.p0_bias] ** 2
     s.aux[AUX.clipped_s] = 0.0
+    s.aux[AUX.mag_trust] = 0.0  # what the field's disagreement taught its trust is resolved here
     s.counts[C.heading_reacquired] += 1
 
 
@@ -982,8 +981,8 @@ class Mekf(Filter):
                 f"{c['accel_bias_protected']:,} kept from the bias), "
                 f"magnetometer {c['mag_updates']:,} (rejected {c['mag_rejected_norm']:,} by norm and "
                 f"{c['mag_rejected_dip']:,} by dip, {c['mag_innovation_clipped']:,} clipped, reference adopted "
-                f"{c['mag_references_reset']:,} times; trusted more than mag_sigma_deg says {c['mag_trusted_more']:,} "
-                f"times, less {c['mag_trusted_less']:,}; heading re-acquired {c['heading_reacquired']:,} times), "
+                f"{c['mag_references_reset']:,} times; trusted less than mag_sigma_deg says "
+                f"{c['mag_trusted_less']:,} times; heading re-acquired {c['heading_reacquired']:,} times), "
                 f"rest {c['rest_updates']:,} ({c['rest_refused_turning']:,} samples refused: the gyro or the field "
                 f"turning), field's witness {c['witness_updates']:,} ({c['witness_refused']:,} refused: the field's "
                 f"norm changed), bias held at its bound {c['bias_bounded']:,} times")
