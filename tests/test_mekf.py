@@ -454,15 +454,17 @@ def test_the_heading_trust_is_learned_from_the_recording():
     assert b["mag_trusted_less"] > 0.5 * b["mag_updates"]
 
 
-def test_a_weaving_car_keeps_its_bias():
+@pytest.mark.parametrize("scenario", ["weaving", "curves", "turntable"])
+def test_motion_that_fooled_the_bias_keeps_it(scenario):
     """razor-sim weaving (a car at walking pace turning +-29 deg/s every 10-15 s: a force of
-    gravity's size that is not gravity's direction), a new power-on's bias: the final bias within
-    0.3 deg/s of the truth and the total error below the thesis EKF's (the MEKF's bias learned
-    there -28 deg/s before the witness)."""
+    gravity's size that is not gravity's direction; the MEKF's bias learned -28 deg/s there before
+    the witness), curves (steady curves of 17-33 deg/s) and turntable (10-30 deg/s), a new
+    power-on's bias (seed 7, a seed the model's choices never saw): the final bias within 0.3
+    deg/s of the truth and the total error below the thesis EKF's."""
     from firmware_emu.simulate import sensor_model
 
-    model = sensor_model("weaving", turn_on_bias_deg_s=1.0, seed=7)
-    rec, desc = simulate("weaving", 300.0, seed=7, model=model)
+    model = sensor_model(scenario, turn_on_bias_deg_s=1.0, seed=7)
+    rec, desc = simulate(scenario, 300.0, seed=7, model=model)
     site = desc["sensor_model"]
     settings = MekfSettings(declination_rad=math.radians(site["earth_field"]["declination_deg"]),
                             mag_hard_iron_gauss=tuple(site["mag"]["hard_iron_gauss"]))

@@ -1,10 +1,12 @@
 """The MEKF: a multiplicative EKF for attitude and gyro bias, robust to linear accelerations and
-magnetic disturbances (the thesis's own next step; the default filter).
+magnetic disturbances (the thesis's own next step; the default filter). What teaches the bias
+comes from outside the estimate: the field's rotation in the body frame against the gyro (the
+witness), rest judged in absolute terms, and the sensor's bias bound.
 
 State: the attitude q (body FRD -> NED) and the gyro bias b, with a 6-vector error state [dtheta,
 db] (a small rotation in NED, the bias error): no Euler angles, so no attitude is singular. The
 mean is propagated on every sample with the rate at the step's middle (the gyro's group delay
-compensated); the covariance, and the gravity, heading and rest updates (scalar updates on the 6 x
+compensated); the covariance, and the gravity, heading, witness and rest updates (scalar updates on the 6 x
 6 covariance), at most every ``update_period_s``. docs/filters.md gives the equations, the
 reasons behind each choice and the figures; ``tests/test_filters.py`` shows that the step, the
 batch run and the kernel agree.
@@ -86,7 +88,6 @@ AUX_SLOTS = Slots("MekfAux", """
     witness_norm       the field's norm at the window's start
     witness_rate2      the integral of |w|^2 dt over the window
     witness_r          the variance of its last update
-    witness_nis        its NIS per component, averaged over TRUST_TAU_S (1: the field turns as the gyro says)
     field_rate         the field's rotation rate in the body frame over the last window (rad/s; NaN: none)
     clipped_s          seconds the heading's innovation has been clipped in a row
     bias_push[3]       how far the updates have pushed the bias past its bound while it is held there
@@ -320,7 +321,6 @@ def _bias_row_update(x, P, w, h0, h1, h2, y, r, diag):
             v = P[i, j] - w[W.gain + i] * w[W.hp + j]
             P[i, j] = v
             P[j, i] = v
-    return raw
 
 
 # --- one sample, in named parts ------------------------------------------------------------------
@@ -649,10 +649,8 @@ def _witness_update(s, coef):
             b0, b1, b2 = u1 * a2 - u2 * a1, u2 * a0 - u0 * a2, u0 * a1 - u1 * a0
             z1 = (a0 * e0 + a1 * e1_ + a2 * e2_) / (window * n)
             z2 = (b0 * e0 + b1 * e1_ + b2 * e2_) / (window * n)
-            y1 = _bias_row_update(s.x, s.P, s.work, b0, b1, b2, z1, r, s.diag)
-            y2 = _bias_row_update(s.x, s.P, s.work, -a0, -a1, -a2, z2, r, s.diag)
-            nis = min((y1 * y1 + y2 * y2) / (2.0 * r), CLIP_SIGMA ** 2)
-            aux[AUX.witness_nis] += min(1.0, window / TRUST_TAU_S) * (nis - aux[AUX.witness_nis])
+            _bias_row_update(s.x, s.P, s.work, b0, b1, b2, z1, r, s.diag)
+            _bias_row_update(s.x, s.P, s.work, -a0, -a1, -a2, z2, r, s.diag)
             aux[AUX.witness_r] = r
             counts[C.witness_updates] += 1
             status = WITNESS
@@ -789,7 +787,6 @@ def _new_state(coef):
     aux[AUX.witness_s] = -1.0
     aux[AUX.field_rate] = np.nan
     aux[AUX.field_t] = np.nan
-    aux[AUX.witness_nis] = 1.0
     return MekfState(q=np.array([1.0, 0.0, 0.0, 0.0]), b=np.zeros(3), P=np.zeros((6, 6)), x=np.zeros(6),
                      work=np.zeros(N_WORK), aux=aux,
                      counts=np.zeros(N_COUNTS, np.int64), diag=np.zeros(N_DIAG))
