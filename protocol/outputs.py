@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
 
 from protocol.errors import RazorError
 from protocol.files import check_names, replaced_names
@@ -63,11 +64,29 @@ def inputs_of(*paths) -> list[str]:
     return out
 
 
+def check_writable(path) -> None:
+    """RazorError (one line) unless a file can be made at path: its folder, or the nearest one of
+    its parents that exists (the program makes the rest), takes a file. Tried with a file made and
+    removed there: os.access says yes to root where a read-only file system says no."""
+    folder = os.path.dirname(os.path.abspath(os.fspath(path)))
+    while not os.path.isdir(folder):
+        if os.path.exists(folder):
+            raise RazorError(f"cannot write {path}: {folder} is a file, not a folder")
+        parent = os.path.dirname(folder)
+        if parent == folder:
+            break
+        folder = parent
+    try:
+        tempfile.NamedTemporaryFile(dir=folder, prefix=".razor-probe-").close()
+    except OSError as exc:
+        raise RazorError(f"cannot write {path}: folder {folder} is not writable ({exc.strerror or exc})") from None
+
+
 def check_outputs(outputs, inputs=(), *, replace_recordings: bool = False) -> None:
     """RazorError (one line) when an output file would overwrite an input of the run or a
     recording (unless replace_recordings: a program whose output is a recording, told to
-    replace it), is a symbolic link, or has a name too long (``files.check_names``). outputs: paths
-    (None is skipped); inputs: from ``inputs_of``."""
+    replace it), is a symbolic link, has a name too long (``files.check_names``), or cannot be
+    made (``check_writable``). outputs: paths (None is skipped); inputs: from ``inputs_of``."""
     inputs = set(inputs)
     for out in outputs:
         if not out:
@@ -82,6 +101,7 @@ def check_outputs(outputs, inputs=(), *, replace_recordings: bool = False) -> No
             raise RazorError(f"{out} is an input of this run: choose another output")
         if os.path.isdir(p):
             raise RazorError(f"{out} is a folder: name a file")
+        check_writable(out)
 
 
 def check_folder(folder, names, inputs=()) -> list[str]:

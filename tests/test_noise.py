@@ -16,7 +16,7 @@ from host.noise.allan import edf_simple
 from host.noise.analysis import analyse
 from host.noise.terms import (BI_FACTOR, GaussMarkov, NoiseTerms, autocorrelation, first_minimum, gm_avar,
                               gm_left_out, noise_terms)
-from protocol import Recording, RecordingError
+from protocol import RazorError, Recording, RecordingError
 
 allantools = pytest.importorskip("allantools", reason="the comparison extra: pip install -e '.[test]'")
 DEG = math.pi / 180
@@ -151,7 +151,9 @@ def test_motion_gaps_nan_and_missing_sensors_are_reported():
     report = analyse(rec)
     notes = " ".join(report.notes)
     assert "not stationary: motion at" in notes and report.motion_s
-    assert "longest clean stretch" in notes and report.used == (0, 70_000)
+    assert "longest clean stretch" in notes and "analysed the longest still stretch" in notes
+    lo, hi = report.used  # the still part of the clean stretch (0 to 70,000) before the turn
+    assert lo == 0 and 39_000 <= hi <= 40_000
     assert "no accelerometer data" in notes
     assert {a.sensor for a in report.axes} == {"gyro"}
 
@@ -293,3 +295,26 @@ def test_plots_without_matplotlib_warnings(tmp_path):
         plot_autocorr(report, rec, str(tmp_path / "autocorr.png"))
         plot_allan(report, "gyro", str(tmp_path / "allan_gyro.png"))
     assert (tmp_path / "autocorr.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_recording_that_moves_most_of_the_time_is_refused():
+    """razor-sim thesis moves all the time: its one-second means spread as widely as its motion,
+    which a spread taken from them alone would call stationary; against the gyro's own white
+    noise the motion stands out, and the analysis refuses in one line saying so."""
+    from firmware_emu.simulate import simulate
+
+    rec, _ = simulate("thesis", 300.0, seed=1)
+    with pytest.raises(RecordingError, match="not stationary: the board moved for"):
+        analyse(rec)
+
+
+def test_no_settings_file_is_written_with_a_value_that_is_not_finite():
+    """nominal.toml with a NaN would be refused by every filter that reads it, far from the cause:
+    razor-noise says so and writes nothing."""
+    from host.cli.noise import nominal_toml
+
+    nominal = {"r_deg": {"roll": float("nan"), "pitch": 0.5, "heading": 2.0},
+               "gyro_white_deg_s_rt_hz": [0.01, 0.01, 0.01]}
+    assert "r_pitch_deg = 0.5" in nominal_toml({**nominal, "r_deg": {**nominal["r_deg"], "roll": 0.5}}, "x")
+    with pytest.raises(RazorError, match="no finite r_roll_deg: nominal.toml not written"):
+        nominal_toml(nominal, "x")

@@ -123,3 +123,49 @@ def test_razor_import_names_the_file_that_exists_and_force_replaces_an_earlier_o
     assert done.returncode == 0, done.stderr
     assert json.loads((tmp_path / "X.json").read_text())["tlog"] == "X.tlog"
     assert (tmp_path / "LOG0.TXT").read_bytes() == STOCK_LINES.encode()
+
+
+def _read_only_place() -> str:
+    """A folder no file can be made in, even by root: /sys (a read-only place in a container)."""
+    import tempfile
+
+    try:
+        tempfile.NamedTemporaryFile(dir="/sys").close()
+    except OSError:
+        return "/sys"
+    pytest.skip("/sys takes files here: no read-only place to write into")
+
+
+@pytest.mark.parametrize("argv, output", [  # folders the program makes, and files in a folder that is there
+    (["razor-ahrs", "R.tlog", "--plots", "{ro}/razor-plots"], "{ro}/razor-plots/attitude.png"),
+    (["razor-ahrs", "R.tlog", "--json", "{ro}/a.json"], "{ro}/a.json"),
+    (["razor-noise", "R.tlog", "--out", "{ro}/razor-noise"], "{ro}/razor-noise/noise.json"),
+    (["razor-view", "R.tlog", "--save", "{ro}/v.rrd"], "{ro}/v.rrd"),
+    (["razor-sim", "thesis", "--out", "{ro}/s.tlog"], "{ro}/s.tlog"),
+    (["razor-tune", "R.tlog", "--out", "{ro}/razor-tuned"], "{ro}/razor-tuned/tuned.toml"),
+])
+def test_an_output_that_cannot_be_made_is_refused_before_any_work(recording, argv, output):
+    """An output in a place that takes no file: one line in razor-log's words, before any work
+    (nothing on stdout: no table printed, no filter run), no traceback, no raw errno."""
+    ro = _read_only_place()
+    line = refused(script(argv[0]) + [a.format(ro=ro) for a in argv[1:]], recording)
+    assert f"cannot write {output.format(ro=ro)}: folder {ro} is not writable" in line, line
+    assert "Errno" not in line
+
+
+def test_check_writable_names_the_file_in_the_way(tmp_path):
+    from protocol.outputs import check_writable
+
+    (tmp_path / "f").write_text("")
+    with pytest.raises(RazorError, match="f is a file, not a folder"):
+        check_writable(tmp_path / "f" / "out.json")
+    check_writable(tmp_path / "new" / "deeper" / "out.json")  # made by the program: its parent takes files
+    assert not (tmp_path / "new").exists()
+
+
+def test_razor_import_names_the_file_it_was_asked_for_when_it_cannot_be_made(tmp_path):
+    """Not its temporary (s.tlog.part), which the user never named."""
+    ro = _read_only_place()
+    (tmp_path / "LOG0.TXT").write_text(STOCK_LINES)
+    line = refused(script("razor-import") + ["sparkfun", "LOG0.TXT", "--out", f"{ro}/s.tlog"], tmp_path)
+    assert f"cannot write {ro}/s.tlog: folder {ro} is not writable" in line and ".part" not in line, line

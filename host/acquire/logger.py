@@ -18,7 +18,6 @@ import errno
 import os
 import resource
 import shutil
-import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -30,7 +29,7 @@ from host.acquire.accounting import MAX_GAP_RECORDS, Accounting, LinkMarks
 from host.acquire.link import Link
 from host.acquire.session import DeviceSession, HandshakeError
 from host.acquire.stream import link_health
-from protocol import Recording, RazorError, files, params as param_table, read_index
+from protocol import Recording, RazorError, files, outputs, params as param_table, read_index
 from protocol.manifest import new_manifest, read_manifest, write_manifest
 from protocol.recording import HIGHRES_IMU, unwrap_micros32
 from protocol.resets import parse_reset_text
@@ -202,12 +201,10 @@ class Logger:
         # every file made beside the recording: none a link, none with a name too long
         files.check_names(s.tlog, s.manifest, s.reserve, files.lock_name(s.tlog),
                           files.replaced_names(s.manifest)[1], made_from=s.out_base)
-        try:  # os.access says yes to root even where a file cannot be created: try it
-            probe = tempfile.NamedTemporaryFile(dir=folder, prefix=".razor-log-probe-")
-            probe.close()
-        except OSError as exc:
-            raise LoggerError(f"cannot write {s.tlog}: folder {folder} is not writable "
-                              f"({exc.strerror or exc})") from None
+        try:
+            outputs.check_writable(s.tlog)
+        except RazorError as exc:
+            raise LoggerError(str(exc)) from None
         try:  # another writer, or --resume, is refused
             self._lock_fd = files.lock(s.tlog, "razor-log")
         except OSError as exc:
@@ -216,6 +213,9 @@ class Logger:
             self._load_for_resume()
         else:
             if os.path.exists(s.tlog):
+                if self._complete():
+                    raise LoggerError(f"{s.tlog} exists, a complete recording ({s.manifest} says so): "
+                                      "choose another --out")
                 raise LoggerError(f"{s.tlog} exists: continue it with --resume {s.out_base}, or choose "
                                   "another --out")
             if self._not_started():
@@ -257,6 +257,13 @@ class Logger:
         except RazorError:
             return False
         return {"accounting", "requested_s"} <= manifest.keys() and manifest["accounting"] is None
+
+    def _complete(self) -> bool:
+        """The manifest beside the tlog says the recording is complete (it cannot be resumed)."""
+        try:
+            return bool(read_manifest(self.settings.manifest).get("complete"))
+        except RazorError:
+            return False  # none, or not readable: --resume says what then
 
     def _load_for_resume(self) -> None:
         s = self.settings

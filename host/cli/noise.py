@@ -40,6 +40,12 @@ def nominal_toml(nominal: dict, source: str) -> str:
         return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
 
     r = nominal["r_deg"]
+    values = {**{f"r_{k}_deg": v for k, v in r.items()},
+              **{f"{k}[{i}]": x for k in ("gm_tau_s", "gm_sigma_deg_s", "gyro_white_deg_s_rt_hz")
+                 for i, x in enumerate(nominal.get(k, ()))}}
+    bad = [k for k, v in values.items() if not math.isfinite(v)]
+    if bad:  # (a settings file must never hold one: every filter would refuse it, far from the cause)
+        raise RazorError(f"the recording gives no finite {', '.join(bad)}: nominal.toml not written")
     if "gm_tau_s" in nominal:
         bias = f"first-order Gauss-Markov per axis (x, y, z), by {nominal['gm_method']}"
         section = ("[gyro_bias]\n"

@@ -20,6 +20,11 @@ from protocol.sensors import STANDARD_GRAVITY
 DEG = 180.0 / math.pi
 AVERAGE_S = 60.0  # window for the bias-temperature correlation
 MOTION_Z = 8.0  # a one-second mean this many robust sigmas off the median is motion
+# The sigma is the one-second means' own spread, but at most MOTION_NOISE times what the gyro's
+# white noise (from its sample-to-sample differences) leaves in a one-second mean: a recording that
+# moves most of the time spreads its means as widely as its motion, which would hide the motion.
+MOTION_NOISE = 20.0
+MOSTLY_MOVING = 0.5  # a recording moving more than this share of its time is refused
 MIN_STRETCH_S = 60.0  # shorter, and not even the white noise is measured (1/sqrt(2 (N - 1)) at tau = 1 s)
 
 
@@ -61,21 +66,30 @@ def _longest_clean_stretch(rec: Recording, period: float) -> tuple[int, int]:
     return int(edges[k]), int(edges[k + 1])
 
 
-def detect_motion(t_s: np.ndarray, gyro: np.ndarray, rate_hz: float) -> list[tuple[float, float]]:
-    """Stretches (start, end in s) whose one-second gyro means stand out from the rest."""
+def motion_ranges(gyro: np.ndarray, rate_hz: float) -> list[tuple[int, int]]:
+    """Sample ranges [start, end) whose one-second gyro means stand out from the rest: more than
+    MOTION_Z robust sigmas off their median, the sigma capped at MOTION_NOISE times the white
+    noise's share of a one-second mean."""
     block = max(1, int(round(rate_hz)))
     n = gyro.shape[0] // block
     if n < 10:
         return []
     means = gyro[: n * block].reshape(n, block, 3).mean(axis=1)
     med = np.median(means, axis=0)
-    spread = 1.4826 * np.median(np.abs(means - med), axis=0) + 1e-12
+    spread = 1.4826 * np.median(np.abs(means - med), axis=0)
+    white = 1.4826 * np.median(np.abs(np.diff(gyro, axis=0) - np.median(np.diff(gyro, axis=0), axis=0)), axis=0)
+    spread = np.minimum(spread, MOTION_NOISE * white / math.sqrt(2.0 * block)) + 1e-12
     moving = (np.abs(means - med) / spread > MOTION_Z).any(axis=1)
-    out = []
     edges = np.flatnonzero(np.diff(np.concatenate(([0], moving.astype(int), [0]))))
-    for lo, hi in zip(edges[::2], edges[1::2]):
-        out.append((float(t_s[lo * block]), float(t_s[min(hi * block, len(t_s) - 1)])))
-    return out
+    return [(int(lo * block), int(min(hi * block, gyro.shape[0]))) for lo, hi in zip(edges[::2], edges[1::2])]
+
+
+def _longest_still(n: int, moving: list[tuple[int, int]]) -> tuple[int, int]:
+    """The longest sample range [start, end) of n between the motion ranges."""
+    starts = [0] + [hi for _, hi in moving]
+    ends = [lo for lo, _ in moving] + [n]
+    k = int(np.argmax([e - s for s, e in zip(starts, ends)]))
+    return starts[k], ends[k]
 
 
 def _temp_relation(temp: np.ndarray, x: np.ndarray, rate_hz: float):
@@ -110,11 +124,23 @@ def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
             f"clean stationary data (white noise, read at tau = 1 s, from {MIN_STRETCH_S:g} clusters: "
             f"+-9 %); bias instability needs far longer, a Gauss-Markov term {GM_MIN_SPAN} times its "
             "time constant")
-    motion = detect_motion(part.t_s - part.t_s[0], part.gyro, rate)
-    if motion:
-        where = ", ".join(f"{a:.0f}-{b:.0f} s" for a, b in motion[:5])
-        notes.append(f"not stationary: motion at {where}{' and more' if len(motion) > 5 else ''}; "
-                     "the noise figures include it")
+    moving = motion_ranges(part.gyro, rate)
+    t0 = rec.t_s[0]
+    motion = [(float(part.t_s[a] - t0), float(part.t_s[b - 1] - t0)) for a, b in moving]
+    if moving:
+        where = ", ".join(f"{a:.0f}-{b:.0f} s" for a, b in motion[:5]) + (" and more" if len(motion) > 5 else "")
+        moved = sum(b - a for a, b in moving) / rate
+        still_lo, still_hi = _longest_still(n, moving)
+        if moved > MOSTLY_MOVING * n / rate or (still_hi - still_lo) / rate < MIN_STRETCH_S:
+            raise RecordingError(
+                f"not stationary: the board moved for {moved:.0f} s of the {n / rate:.0f} s (at {where}), "
+                f"and the longest still stretch is {(still_hi - still_lo) / rate:.0f} s: a noise analysis "
+                f"needs the board at rest for at least {MIN_STRETCH_S:g} s (record it standing still)")
+        notes.append(f"not stationary: motion at {where}; analysed the longest still stretch, "
+                     f"{part.t_s[still_lo] - t0:.0f}-{part.t_s[still_hi - 1] - t0:.0f} s")
+        lo, hi = lo + still_lo, lo + still_hi
+        part = rec[lo:hi]
+        n = len(part)
     sensors = []
     if (rec.fields_updated & GYRO_FIELDS).any():
         sensors.append(("gyro", part.gyro))

@@ -292,7 +292,7 @@ def test_existing_recordings_are_never_overwritten_and_complete_ones_not_resumed
     assert ok.returncode == 0, ok.stderr
     before = open(out + ".tlog", "rb").read()
     again = one_line_error(run_log(["--emulate", "stationary", "--seconds", "5", "--out", out]))
-    assert "exists: continue it with --resume" in again
+    assert "exists, a complete recording" in again and "--resume" not in again  # not advice it then refuses
     assert "says the recording is complete" in one_line_error(
         run_log(["--emulate", "stationary", "--resume", out]))
     assert open(out + ".tlog", "rb").read() == before
