@@ -378,7 +378,7 @@ class Progress:
 
     @staticmethod
     def _hms(seconds: float) -> str:
-        seconds = int(seconds)
+        seconds = int(round(seconds))  # (a recording of whole samples ends within a period of its request)
         return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
 
     def _line(self, s: dict) -> str:
