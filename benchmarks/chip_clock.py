@@ -2,7 +2,7 @@
 
     python benchmarks/chip_clock.py [--minutes 5] [--ppm 10000] [--json FILE]
 
-For each sign, `razor-log --emulate stationary --rate 1000 --chip-ppm +-PPM --minutes M --speed max`
+For each sign, `razor-log --scenario stationary --rate 1000 --chip-ppm +-PPM --minutes M --speed max`
 (the emulated board on its timed hardware model, firmware_emu/hw/emu_hw.h), then from its manifest
 and tlog: the samples lost (by cause) and the firmware's FIFO resets (the emulator's counters,
 as `razor-emu --stats` names them), the recording's sample period against the chip's own (a
@@ -28,7 +28,7 @@ from protocol import Recording  # noqa: E402
 
 def run(ppm: float, minutes: float, folder: str) -> dict:
     out = os.path.join(folder, f"chip_{ppm:+.0f}")
-    argv = [os.path.join(os.path.dirname(sys.executable), "razor-log"), "--emulate", "stationary",
+    argv = [os.path.join(os.path.dirname(sys.executable), "razor-log"), "--scenario", "stationary",
             "--rate", "1000", "--chip-ppm", repr(ppm), "--minutes", repr(minutes), "--speed", "max",
             "--out", out]
     start = time.perf_counter()

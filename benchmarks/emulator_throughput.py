@@ -24,7 +24,7 @@ from protocol.codec import HOST_COMPONENT, HOST_SYSTEM
 
 def start_emulator(rate):
     exe = os.path.join(sysconfig.get_path("scripts"), "razor-emu")
-    proc = subprocess.Popen([exe, "--sim", "stationary", "--speed", "max", "--rate", str(rate)],
+    proc = subprocess.Popen([exe, "--scenario", "stationary", "--speed", "max", "--rate", str(rate)],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     return proc, proc.stdout.readline().strip()
 

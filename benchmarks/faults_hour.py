@@ -38,7 +38,7 @@ def main():
     with tempfile.TemporaryDirectory(prefix="razor-faults-") as folder:
         out = os.path.join(folder, "log")
         t0 = time.perf_counter()
-        result = subprocess.run([script("razor-log"), "--emulate", "stationary", "--hours", str(args.hours),
+        result = subprocess.run([script("razor-log"), "--scenario", "stationary", "--hours", str(args.hours),
                                  "--speed", args.speed, "--faults", args.faults, "--out", out],
                                 capture_output=True, text=True)
         wall = time.perf_counter() - t0

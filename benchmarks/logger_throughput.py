@@ -29,7 +29,7 @@ SCRIPTS = sysconfig.get_path("scripts")
 
 def emulator(speed, rate, folder):
     link = os.path.join(folder, "tty")
-    proc = subprocess.Popen([os.path.join(SCRIPTS, "razor-emu"), "--sim", "stationary", "--speed",
+    proc = subprocess.Popen([os.path.join(SCRIPTS, "razor-emu"), "--scenario", "stationary", "--speed",
                              str(speed), "--rate", str(rate), "--link", link],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     assert proc.stdout.readline().strip() == link

@@ -3,7 +3,7 @@ peak memory (the child process's maximum resident set) and its wall time, each o
 
     python benchmarks/noise_memory.py [--hours 7] [--repeat 3]
 
-The log is the README's main job, razor-log --emulate stationary --hours 7 --speed max. The
+The log is the README's main job, razor-log --scenario stationary --hours 7 --speed max. The
 figures and their goal: docs/benchmarks.md.
 """
 
@@ -24,7 +24,7 @@ def main():
     args = ap.parse_args()
     folder = tempfile.mkdtemp(prefix="razor-noise-memory-")
     tlog = os.path.join(folder, "stationary.tlog")
-    subprocess.run([os.path.join(BIN, "razor-log"), "--emulate", "stationary", "--speed", "max",
+    subprocess.run([os.path.join(BIN, "razor-log"), "--scenario", "stationary", "--speed", "max",
                     "--hours", str(args.hours), "--out", tlog[:-5]], check=True,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     peaks, walls = [], []

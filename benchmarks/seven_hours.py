@@ -3,7 +3,7 @@ the same seven hours simulated straight to a tlog with no link at all (razor-sim
 
     python benchmarks/seven_hours.py [--hours 7] [--repeat 1]
 
-The logger's run is razor-log --emulate stationary --hours 7 --speed max, the C firmware in the
+The logger's run is razor-log --scenario stationary --hours 7 --speed max, the C firmware in the
 loop; it must lose nothing. The figures and their goal: docs/benchmarks.md.
 """
 
@@ -40,15 +40,15 @@ def main():
     for k in range(args.repeat):
         with tempfile.TemporaryDirectory(prefix="razor-7h-") as folder:
             out = os.path.join(folder, "log")
-            logged.append(timed([script("razor-log"), "--emulate", "stationary", "--hours", str(args.hours),
+            logged.append(timed([script("razor-log"), "--scenario", "stationary", "--hours", str(args.hours),
                                  "--speed", "max", "--out", out]))
             manifest = json.load(open(out + ".json"))
             assert manifest["complete"] and manifest["samples_lost"]["total"] == 0, manifest["samples_lost"]
             received = manifest["samples_received"]
-            simulated.append(timed([script("razor-sim"), "stationary", "--duration", str(args.hours * 3600),
+            simulated.append(timed([script("razor-sim"), "--scenario", "stationary", "--seconds", str(args.hours * 3600),
                                     "--out", os.path.join(folder, "sim.tlog")]))
     print(f"{args.hours:g} emulated hours at 100 Hz ({received:,} samples, 0 lost), {args.repeat} run(s)")
-    print(f"razor-log --emulate stationary --speed max (C firmware in the loop, pty, logger): "
+    print(f"razor-log --scenario stationary --speed max (C firmware in the loop, pty, logger): "
           f"median {np.median(logged):.1f} s (runs: {', '.join(f'{x:.1f}' for x in logged)})")
     print(f"razor-sim stationary (the same board, no link): median {np.median(simulated):.1f} s")
     print(f"ratio: {np.median(logged) / np.median(simulated):.2f}x")

@@ -137,7 +137,7 @@ def simulated(folder, count):
     recs = []
     for i in range(count):
         path = os.path.join(folder, f"sim{i}.tlog")
-        subprocess.run([bc.tool("razor-sim"), "handheld", "--out", path, "--duration", "300", "--seed",
+        subprocess.run([bc.tool("razor-sim"), "--scenario", "handheld", "--out", path, "--seconds", "300", "--seed",
                         str(500 + i), "--turn-on-bias", "2", "--declination", "0"], check=True,
                        capture_output=True)
         recs.append(Recording.from_tlog(path))

@@ -60,9 +60,9 @@ def main():
     work = args.work or tempfile.mkdtemp(prefix="razor-generalise-")
     os.makedirs(work, exist_ok=True)
     train = os.path.join(work, "train.tlog")
-    tool("razor-sim", "thesis", "--seed", 1, "--out", train, "--force")
+    tool("razor-sim", "--scenario", "thesis", "--seed", 1, "--out", train, "--force")
     still = os.path.join(work, "still.tlog")
-    tool("razor-sim", "stationary", "--sensor", "thesis", "--duration", 7200, "--seed", 7, "--out", still, "--force")
+    tool("razor-sim", "--scenario", "stationary", "--sensor", "thesis", "--seconds", 7200, "--seed", 7, "--out", still, "--force")
     tool("razor-noise", still, "--out", os.path.join(work, "noise"))
     noise = os.path.join(work, "noise", "noise.json")
     filt = ["--filter", args.filter]

@@ -26,6 +26,7 @@ from protocol import RazorError, Recording
 from protocol.manifest import manifest_path, write_atomic
 from protocol.noise_model import read_noise_model
 from protocol.outputs import check_outputs, inputs_of
+from protocol.programs import Deprecated, add_common, add_duration, deprecated, duration_of
 
 STATS_PERIOD_S = 1.0
 
@@ -33,6 +34,11 @@ STATS_PERIOD_S = 1.0
 def _fail(prog: str, message: str) -> int:
     print(f"{prog}: error: {message}", file=sys.stderr)
     return 2
+
+
+def check_scenario(name: str) -> None:
+    if name not in SCENARIOS:
+        raise RazorError(f"unknown scenario {name}; choose one of {', '.join(SCENARIOS)}")
 
 
 def _param_overrides(args) -> dict:
@@ -79,12 +85,14 @@ def _model_options(args) -> dict:
 # --- razor-emu ----------------------------------------------------------------------------------
 
 def emu_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = add_common(argparse.ArgumentParser(
         prog="razor-emu",
         description="Run the emulated Razor M0 behind a pseudo-terminal. Prints the port path as "
-                    "the first line of stdout, then runs until SIGINT or SIGTERM.")
+                    "the first line of stdout, then runs until SIGINT or SIGTERM."))
     src = ap.add_mutually_exclusive_group(required=True)
-    src.add_argument("--sim", metavar="SCENARIO", help=f"simulate: {', '.join(SCENARIOS)}")
+    src.add_argument("--scenario", metavar="SCENARIO",
+                     help=f"simulate this motion: {', '.join(SCENARIOS)}")
+    src.add_argument("--sim", dest="scenario", metavar="SCENARIO", action=Deprecated, use="--scenario")
     src.add_argument("--replay", metavar="FILE", help="replay a recording (any tlog)")
     _add_sensor_options(ap)
     ap.add_argument("--speed", default="1",
@@ -111,7 +119,7 @@ def emu_parser() -> argparse.ArgumentParser:
                     help="stream samples from boot (default: off until a host sends SET_MESSAGE_INTERVAL)")
     ap.add_argument("--firmware", choices=("razor", "stock"), default="razor",
                     help="the board's firmware: the project's (default), or SparkFun's stock firmware, "
-                         "which prints lines of text (with --sim only)")
+                         "which prints lines of text (with --scenario only)")
     ap.add_argument("--stats", metavar="FILE", help="write the counters here as JSON (every second and at exit)")
     ap.add_argument("--nvm", metavar="FILE",
                     help="the board's flash row, where PREFLIGHT_STORAGE keeps its parameters: read from "
@@ -122,23 +130,22 @@ def emu_parser() -> argparse.ArgumentParser:
 
 
 def build_emulator(args) -> Emulator:
-    """The Emulator an argument namespace asks for (shared with razor-log --emulate)."""
+    """The Emulator razor-emu's arguments ask for."""
     firmware = getattr(args, "firmware", "razor")
     if firmware == "stock":
         spec = parse_faults(args.faults)
         chip = [k for k in ("naive", "imu", "mag", "i2c", "hofl") if getattr(spec, k) not in (False, "ok", 0.0)]
         if (getattr(args, "replay", None) or _param_overrides(args) or getattr(args, "stream", False) or chip
                 or getattr(args, "nvm", None)):
-            raise RazorError("--firmware stock plays --sim scenarios with faults on the line only: "
+            raise RazorError("--firmware stock plays --scenario motions with faults on the line only: "
                              "--replay, --rate, --gyro-fsr, --accel-fsr, --stream, --nvm and the faults "
                              f"{', '.join(chip) or 'naive, imu, mag, i2c, hofl'} are for the project's firmware")
     if getattr(args, "replay", None):
         source = ReplaySource(Recording.from_tlog(args.replay), path=args.replay)
     else:
-        if args.sim not in SCENARIOS:
-            raise RazorError(f"unknown scenario {args.sim!r}; choose one of {', '.join(SCENARIOS)}")
-        model = sensor_model(args.sim, sensor=args.sensor, seed=args.seed, **_model_options(args))
-        source = SimSource(args.sim, model=model, seed=args.seed, sensor=args.sensor)
+        check_scenario(args.scenario)
+        model = sensor_model(args.scenario, sensor=args.sensor, seed=args.seed, **_model_options(args))
+        source = SimSource(args.scenario, model=model, seed=args.seed, sensor=args.sensor)
     try:
         speed = parse_speed(args.speed)
     except ValueError as exc:
@@ -153,6 +160,14 @@ def build_emulator(args) -> Emulator:
                     uptime_s=args.uptime, uptime_at=args.uptime_at, stream_on_boot=getattr(args, "stream", False), firmware=firmware,
                     chip_ppm=getattr(args, "chip_ppm", None), mag_ppm=getattr(args, "mag_ppm", None),
                     nvm=getattr(args, "nvm", None))
+
+
+def source_text(source: dict) -> str:
+    """A source's ``describe()`` in words: 'scenario thesis, seed 3' or 'replay of R.tlog, 6000
+    samples at 100 Hz'."""
+    if source["kind"] == "replay":
+        return f"replay of {source['path']}, {source['samples']} samples at {source['rate_hz']:g} Hz"
+    return f"scenario {source['scenario']}, seed {source['seed']}"
 
 
 def stats_text(stats: dict) -> str:
@@ -218,7 +233,7 @@ def emu_main(argv=None) -> int:
         emu.stop()
         return _fail("razor-emu", f"cannot write {args.stats}: {stats.failed.strerror or stats.failed}")
     print(emu.path, flush=True)
-    print(f"razor-emu: {emu.source.describe()} at speed {args.speed}, "
+    print(f"razor-emu: {source_text(emu.source.describe())} at speed {args.speed}, "
           f"faults: {args.faults or 'none'}", file=sys.stderr)
     try:
         while not stop.wait(STATS_PERIOD_S) and emu.running:
@@ -238,17 +253,21 @@ def emu_main(argv=None) -> int:
 # --- razor-sim ----------------------------------------------------------------------------------
 
 def sim_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = add_common(argparse.ArgumentParser(
         prog="razor-sim",
         description="Write a simulated recording with ground truth (ATT_POS_MOCAP) straight to a "
-                    "tlog, with its manifest (NAME.json) describing the simulation.")
-    ap.add_argument("scenario", help=f"one of {', '.join(SCENARIOS)}")
+                    "tlog, with its manifest (NAME.json) describing the simulation."))
+    which = ap.add_mutually_exclusive_group(required=True)
+    which.add_argument("--scenario", metavar="SCENARIO",
+                       help=f"the motion to simulate: {', '.join(SCENARIOS)}")
+    which.add_argument("old_scenario", nargs="?", metavar="SCENARIO", help=argparse.SUPPRESS)
     ap.add_argument("--out", required=True, metavar="FILE.tlog",
                     help="the recording to write (its manifest beside it, FILE.json)")
     ap.add_argument("--force", action="store_true", help="replace the recording at --out if there is one")
-    ap.add_argument("--duration", type=float, metavar="S",
-                    help="seconds (default: the scenario's, 500 s for thesis)")
+    add_duration(ap, "the recording's length (default: the scenario's, 500 s for thesis)", deprecated_seconds="--duration")
     _add_sensor_options(ap)
+    # the group is required, not its one shown member: argparse would show [--scenario SCENARIO]
+    ap.usage = ap.format_usage().removeprefix("usage: ").replace("[--scenario SCENARIO]", "--scenario SCENARIO", 1)
     return ap
 
 
@@ -265,16 +284,24 @@ def check_sim_out(out: str, force: bool, noise: str | None) -> None:
     check_outputs([out, manifest_path(out)], inputs_of(noise), replace_recordings=force)
 
 
+def sim_scenario(prog: str, args) -> str:
+    """--scenario, or the positional scenario of before (deprecated, with its note)."""
+    if args.old_scenario is None:
+        return args.scenario
+    deprecated(prog, f"the scenario as a positional argument ({args.old_scenario})", f"--scenario {args.old_scenario}")
+    return args.old_scenario
+
+
 def sim_main(argv=None) -> int:
     args = sim_parser().parse_args(argv)
+    scenario = sim_scenario("razor-sim", args)
     try:
         check_sim_out(args.out, args.force, args.noise)
-        if args.scenario not in SCENARIOS:
-            raise RazorError(f"unknown scenario {args.scenario!r}; choose one of {', '.join(SCENARIOS)}")
-        rec = record(args.out, args.scenario, args.duration, seed=args.seed, params=_param_overrides(args),
+        check_scenario(scenario)
+        rec = record(args.out, scenario, duration_of(args), seed=args.seed, params=_param_overrides(args),
                      sensor=args.sensor, **_model_options(args))
     except (RazorError, OSError) as exc:
         return _fail("razor-sim", str(exc))
     print(f"{args.out}: {len(rec)} samples, {rec.duration_s:.1f} s at {rec.rate_hz:g} Hz, "
-          f"scenario {args.scenario}, seed {args.seed}")
+          f"scenario {scenario}, seed {args.seed}")
     return 0

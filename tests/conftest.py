@@ -42,10 +42,10 @@ def simulated():
 
 @pytest.fixture(scope="session")
 def thesis_tlog(tmp_path_factory):
-    """``razor-sim thesis --duration 20 --out R.tlog``: a folder with R.tlog and its manifest R.json,
+    """``razor-sim --scenario thesis --seconds 20 --out R.tlog``: a folder with R.tlog and its manifest R.json,
     to read only (a test that writes beside them links or copies them into a folder of its own)."""
     folder = tmp_path_factory.mktemp("thesis_tlog")
-    done = subprocess.run(script("razor-sim") + ["thesis", "--duration", "20", "--out", str(folder / "R.tlog")],
+    done = subprocess.run(script("razor-sim") + ["--scenario", "thesis", "--seconds", "20", "--out", str(folder / "R.tlog")],
                           capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     return folder

@@ -169,7 +169,7 @@ def test_gyro_delay_comes_from_the_recording_s_low_pass(tmp_path, capsys):
     recording, and the handheld board is integrated better than with the 41 Hz filter's 5.9 ms,
     which a parameter file may still impose (with a note)."""
     tlog = tmp_path / "hh20.tlog"
-    done = subprocess.run(script("razor-sim") + ["handheld", "--duration", "60", "--dlpf", "20", "--seed", "1",
+    done = subprocess.run(script("razor-sim") + ["--scenario", "handheld", "--seconds", "60", "--dlpf", "20", "--seed", "1",
                                                  "--out", str(tlog)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert main([str(tlog), "--json", str(tmp_path / "own.json")]) == 0
@@ -266,7 +266,7 @@ def test_a_place_s_declination_comes_with_the_recording(tmp_path):
     """A parameter file's declination does not override the recording's own (its manifest's site);
     the command line does; each choice that overrides or assumes one says so in one line."""
     rec_path = tmp_path / "r.tlog"
-    subprocess.run(script("razor-sim") + ["heading-wrap", "--duration", "30", "--declination", "0", "--seed", "3",
+    subprocess.run(script("razor-sim") + ["--scenario", "heading-wrap", "--seconds", "30", "--declination", "0", "--seed", "3",
                                           "--out", str(rec_path)], check=True, capture_output=True)
     params = tmp_path / "p.toml"
     params.write_text("[gyro_bias]\ngm_tau_s = [100, 100, 100]\ngm_sigma_deg_s = [0.01, 0.01, 0.01]\n"

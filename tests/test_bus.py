@@ -52,7 +52,7 @@ def test_a_bad_stuck_bus_spec_gets_one_line(spec):
 
 def test_razor_log_through_stuck_buses_is_complete_and_reconciles(tmp_path):
     out = str(tmp_path / "stuck")
-    done = subprocess.run(script("razor-log") + ["--emulate", "stationary", "--speed", "max", "--seconds", "20",
+    done = subprocess.run(script("razor-log") + ["--scenario", "stationary", "--speed", "max", "--seconds", "20",
                                                 "--faults", "i2c_stuck=3s/5ms", "--out", out],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr

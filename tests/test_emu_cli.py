@@ -26,7 +26,7 @@ def test_help(name):
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_emu_prints_the_port_streams_and_exits_cleanly(tmp_path, sig):
     stats_path = tmp_path / "stats.json"
-    proc = subprocess.Popen(script("razor-emu") + ["--sim", "stationary", "--speed", "5", "--stream",
+    proc = subprocess.Popen(script("razor-emu") + ["--scenario", "stationary", "--speed", "5", "--stream",
                                                    "--stats", str(stats_path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -50,17 +50,17 @@ def test_emu_prints_the_port_streams_and_exits_cleanly(tmp_path, sig):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--sim", "loop"], "unknown scenario 'loop'"),
+    (["--scenario", "loop"], "unknown scenario loop"),
     (["--replay", "/nonexistent/r.tlog"], "cannot read"),
-    (["--sim", "stationary", "--faults", "flip=lots"], "fault 'flip=lots'"),
-    (["--sim", "stationary", "--faults", "unplug=10s"], "PERIOD/DURATION"),
-    (["--sim", "stationary", "--faults", "wobble=1"], "unknown fault 'wobble'"),
-    (["--sim", "stationary", "--faults", "hang=soon"], "fault 'hang=soon'"),
-    (["--sim", "stationary", "--link", "/nonexistent/dir/tty"], "cannot create link"),
-    (["--sim", "stationary", "--rate", "33"], "IMU_ODR_HZ = 33 is not allowed"),
-    (["--sim", "stationary", "--speed", "fast"], "speed 'fast'"),
-    (["--sim", "stationary", "--chip-ppm", "nan"], "--chip-ppm nan: give a clock error within +-50000 ppm"),
-    (["--sim", "stationary", "--mag-ppm", "-60000"], "--mag-ppm -60000: give a clock error within"),
+    (["--scenario", "stationary", "--faults", "flip=lots"], "fault 'flip=lots'"),
+    (["--scenario", "stationary", "--faults", "unplug=10s"], "PERIOD/DURATION"),
+    (["--scenario", "stationary", "--faults", "wobble=1"], "unknown fault 'wobble'"),
+    (["--scenario", "stationary", "--faults", "hang=soon"], "fault 'hang=soon'"),
+    (["--scenario", "stationary", "--link", "/nonexistent/dir/tty"], "cannot create link"),
+    (["--scenario", "stationary", "--rate", "33"], "IMU_ODR_HZ = 33 is not allowed"),
+    (["--scenario", "stationary", "--speed", "fast"], "speed 'fast'"),
+    (["--scenario", "stationary", "--chip-ppm", "nan"], "--chip-ppm nan: give a clock error within +-50000 ppm"),
+    (["--scenario", "stationary", "--mag-ppm", "-60000"], "--mag-ppm -60000: give a clock error within"),
 ])
 def test_emu_bad_input_gets_one_line(argv, message):
     result = run(script("razor-emu") + argv, timeout=30)
@@ -78,10 +78,10 @@ def test_emu_replay_of_a_file_that_is_not_a_tlog(tmp_path):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["loop", "--out", "{tmp}/x.tlog"], "unknown scenario 'loop'"),
-    (["thesis", "--out", "/nonexistent/x.tlog"], "does not exist"),
-    (["thesis", "--out", "{tmp}/x.tlog", "--duration", "-3"], "duration must be positive"),
-    (["thesis", "--out", "{tmp}/x.tlog", "--gyro-fsr", "300"], "IMU_GYRO_FSR = 300"),
+    (["--scenario", "loop", "--out", "{tmp}/x.tlog"], "unknown scenario loop; choose one of stationary, thesis"),
+    (["--scenario", "thesis", "--out", "/nonexistent/x.tlog"], "does not exist"),
+    (["--scenario", "thesis", "--out", "{tmp}/x.tlog", "--seconds", "-3"], "duration must be positive"),
+    (["--scenario", "thesis", "--out", "{tmp}/x.tlog", "--gyro-fsr", "300"], "IMU_GYRO_FSR = 300"),
 ])
 def test_sim_bad_input_gets_one_line(tmp_path, argv, message):
     result = run(script("razor-sim") + [a.format(tmp=tmp_path) for a in argv])

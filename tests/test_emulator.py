@@ -322,7 +322,7 @@ def test_a_ground_station_that_never_asks_gets_the_stream_with_razor_emu_stream(
 
     from helpers import script
 
-    proc = subprocess.Popen(script("razor-emu") + ["--sim", "stationary", "--stream"],
+    proc = subprocess.Popen(script("razor-emu") + ["--scenario", "stationary", "--stream"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         path = proc.stdout.readline().strip()

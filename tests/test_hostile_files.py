@@ -56,8 +56,8 @@ LINKED_OUTPUTS = [  # (argv, the output a link is planted at)
     (["razor-noise", "R.tlog", "--out", "out"], "out/allan_gyro.png"),
     (["razor-noise", "R.tlog", "--out", "out"], "out/noise.json"),
     (["razor-tune", "R.tlog", "--out", "out"], "out/tune.json"),
-    (["razor-sim", "thesis", "--duration", "5", "--out", "S.tlog"], "S.tlog"),
-    (["razor-sim", "thesis", "--duration", "5", "--out", "S.tlog"], "S.json"),
+    (["razor-sim", "--scenario", "thesis", "--seconds", "5", "--out", "S.tlog"], "S.tlog"),
+    (["razor-sim", "--scenario", "thesis", "--seconds", "5", "--out", "S.tlog"], "S.json"),
     (["razor-import", "sparkfun", "LOG0.TXT", "--out", "X.tlog"], "X.tlog"),
     (["razor-import", "sparkfun", "LOG0.TXT", "--out", "X.tlog"], "X.json"),
     (["razor-view", "R.tlog", "--save", "V.rrd"], "V.rrd"),
@@ -107,7 +107,7 @@ def test_an_output_name_too_long_is_refused_naming_it(work, length, too_long):
     """ENAMETOOLONG is checked before anything is computed: one line naming the file whose name is
     too long (the output, or the temporary made from it), never a traceback."""
     name = "a" * (length - len(".json")) + ".json"
-    for argv in (["razor-ahrs", "R.tlog", "--json", name], ["razor-sim", "thesis", "--duration", "5", "--out",
+    for argv in (["razor-ahrs", "R.tlog", "--json", name], ["razor-sim", "--scenario", "thesis", "--seconds", "5", "--out",
                                                              name[:-len(".json")] + ".tlog"]):
         before = listing(work)
         done = run(argv, work)

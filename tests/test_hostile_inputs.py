@@ -58,7 +58,7 @@ def stopped_log(tmp_path_factory):
     """A recording of razor-log (the emulator, 3 s), its manifest made that of a run that stopped."""
     folder = tmp_path_factory.mktemp("stopped")
     out = str(folder / "run")
-    proc = subprocess.run(script("razor-log") + ["--emulate", "stationary", "--speed", "max", "--seconds", "3",
+    proc = subprocess.run(script("razor-log") + ["--scenario", "stationary", "--speed", "max", "--seconds", "3",
                                                  "--out", out], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     edit_manifest(out + ".tlog", lambda m: m.update(complete=False, stop_reason="killed"))

@@ -167,7 +167,7 @@ def test_autocorrelation_is_the_direct_sum_at_every_lag(n, max_lag):
 @pytest.mark.slow
 def test_razor_noise_writes_results_plots_and_nominal_point(tmp_path):
     sim = tmp_path / "still.tlog"
-    subprocess.run(script("razor-sim") + ["stationary", "--duration", "1800", "--out", str(sim)],
+    subprocess.run(script("razor-sim") + ["--scenario", "stationary", "--seconds", "1800", "--out", str(sim)],
                    check=True, capture_output=True)
     out = tmp_path / "noise"
     run = subprocess.run(script("razor-noise") + [str(sim), "--out", f"{out}/"], capture_output=True,

@@ -52,7 +52,7 @@ def refused(argv, cwd):
     (["razor-tune", "R.tlog", "--nominal", "tuned/tuned.toml", "--out", "tuned"], "is an input of this run"),
     (["razor-view", "R.tlog", "--save", "R.rrd", "--stats", "R.json"], "the manifest of the recording R.tlog"),
     (["razor-emu", "--replay", "R.tlog", "--stats", "R.json"], "the manifest of the recording R.tlog"),
-    (["razor-sim", "thesis", "--duration", "5", "--out", "R.tlog"], "R.tlog exists: give --force"),
+    (["razor-sim", "--scenario", "thesis", "--seconds", "5", "--out", "R.tlog"], "R.tlog exists: give --force"),
 ])
 def test_an_output_that_would_destroy_an_input_or_a_recording_is_refused(recording, argv, says):
     assert says in refused(script(argv[0]) + argv[1:], recording)
@@ -80,7 +80,7 @@ def test_links_and_relative_paths_name_the_same_file(recording, tmp_path):
 
 def test_razor_sim_replaces_a_recording_only_when_told(recording, tmp_path):
     out = tmp_path / "S.tlog"
-    argv = script("razor-sim") + ["stationary", "--duration", "2", "--out", str(out)]
+    argv = script("razor-sim") + ["--scenario", "stationary", "--seconds", "2", "--out", str(out)]
     assert subprocess.run(argv, capture_output=True).returncode == 0
     assert subprocess.run(argv, capture_output=True).returncode == 2
     assert subprocess.run(argv + ["--force"], capture_output=True).returncode == 0
@@ -88,7 +88,7 @@ def test_razor_sim_replaces_a_recording_only_when_told(recording, tmp_path):
 
 def test_razor_log_never_takes_a_manifest_that_is_there(tmp_path):
     (tmp_path / "L.json").write_text('{"something": "else"}\n')
-    done = subprocess.run(script("razor-log") + ["--emulate", "stationary", "--seconds", "2", "--out",
+    done = subprocess.run(script("razor-log") + ["--scenario", "stationary", "--seconds", "2", "--out",
                                                  str(tmp_path / "L")], capture_output=True, text=True)
     assert done.returncode == 2 and "L.json exists" in done.stderr
     assert (tmp_path / "L.json").read_text() == '{"something": "else"}\n'

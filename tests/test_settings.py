@@ -222,7 +222,7 @@ class Emu:
     def __init__(self, tmp_path, *args):
         self.link = str(tmp_path / f"tty{time.monotonic_ns()}")
         self.stats = str(tmp_path / "stats.json")
-        self.proc = subprocess.Popen(script("razor-emu") + ["--sim", "stationary", "--link", self.link,
+        self.proc = subprocess.Popen(script("razor-emu") + ["--scenario", "stationary", "--link", self.link,
                                                            "--stats", self.stats, *args],
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         port = self.proc.stdout.readline().strip()
@@ -340,8 +340,8 @@ def test_bad_nvm_input_gets_one_line(tmp_path, what, message):
     path = {"missing folder": tmp_path / "nowhere" / "x.nvm", "a folder": tmp_path,
             "wrong size": tmp_path / "short.nvm", "a recording": tmp_path / "r.tlog",
             "unwritable": "/proc/self/board.nvm"}[what]  # a folder nobody, root neither, can add a file to
-    for argv, prog in ((script("razor-emu") + ["--sim", "stationary", "--nvm", str(path)], "razor-emu"),
-                       (script("razor-log") + ["--emulate", "stationary", "--seconds", "1", "--out",
+    for argv, prog in ((script("razor-emu") + ["--scenario", "stationary", "--nvm", str(path)], "razor-emu"),
+                       (script("razor-log") + ["--scenario", "stationary", "--seconds", "1", "--out",
                                                str(tmp_path / "out"), "--nvm", str(path)], "razor-log")):
         result = subprocess.run(argv, capture_output=True, text=True, timeout=60)
         lines = result.stderr.strip().splitlines()
@@ -363,7 +363,7 @@ def test_the_manifest_says_where_the_settings_came_from(tmp_path, row, rate, sou
     row_file = tmp_path / "board.nvm"
     if row == "stored":
         row_file.write_bytes(nvm.encode_row({"IMU_ODR_HZ": 200}))
-    argv = script("razor-log") + ["--emulate", "stationary", "--seconds", "1", "--speed", "max",
+    argv = script("razor-log") + ["--scenario", "stationary", "--seconds", "1", "--speed", "max",
                                   "--out", str(tmp_path / "run"), "--nvm", str(row_file)]
     if rate:
         argv += ["--rate", rate]

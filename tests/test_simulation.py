@@ -243,8 +243,8 @@ def test_unknown_scenario_is_refused():
 
 def test_razor_sim_writes_a_self_describing_tlog_with_truth(tmp_path):
     out = tmp_path / "t.tlog"
-    run = subprocess.run(script("razor-sim") + ["heading-wrap", "--out", str(out),
-                                                "--duration", "30", "--rate", "50", "--seed", "2"],
+    run = subprocess.run(script("razor-sim") + ["--scenario", "heading-wrap", "--out", str(out),
+                                                "--seconds", "30", "--rate", "50", "--seed", "2"],
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     rec = Recording.from_tlog(out)
@@ -283,7 +283,7 @@ def test_razor_sim_noise_model_turn_on_bias_and_declination(tmp_path):
     biases = []
     for seed in (1, 2):
         out = tmp_path / f"s{seed}.tlog"
-        run = subprocess.run(script("razor-sim") + ["handheld", "--out", str(out), "--duration", "20", "--seed",
+        run = subprocess.run(script("razor-sim") + ["--scenario", "handheld", "--out", str(out), "--seconds", "20", "--seed",
                                                     str(seed), "--noise", str(noise), "--turn-on-bias", "2",
                                                     "--declination", "-12.5"],
                              capture_output=True, text=True, timeout=120)
@@ -305,7 +305,7 @@ def test_razor_sim_noise_model_turn_on_bias_and_declination(tmp_path):
                           (["--noise", str(tmp_path / "none.json")], "cannot read"),
                           (["--turn-on-bias", "-1"], "--turn-on-bias -1"),
                           (["--declination", "200"], "--declination 200")):
-        run = subprocess.run(script("razor-sim") + ["thesis", "--out", str(tmp_path / "x.tlog"), "--duration", "5",
+        run = subprocess.run(script("razor-sim") + ["--scenario", "thesis", "--out", str(tmp_path / "x.tlog"), "--seconds", "5",
                                                     *args], capture_output=True, text=True, timeout=120)
         assert run.returncode == 2 and message in run.stderr and "Traceback" not in run.stderr
         assert not (tmp_path / "x.tlog").exists()

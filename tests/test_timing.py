@@ -130,7 +130,7 @@ def test_the_logger_follows_a_chip_1_percent_fast_or_slow(tmp_path, ppm):
     from protocol import Recording
 
     out = str(tmp_path / "chip")
-    done = subprocess.run(script("razor-log") + ["--emulate", "stationary", "--rate", "1000", "--chip-ppm",
+    done = subprocess.run(script("razor-log") + ["--scenario", "stationary", "--rate", "1000", "--chip-ppm",
                                                  str(ppm), "--seconds", "20", "--speed", "max", "--out", out],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr

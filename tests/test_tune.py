@@ -329,7 +329,7 @@ def sims(tmp_path_factory):
     paths = []
     for seed in (21, 22, 23):
         p = d / f"t{seed}.tlog"
-        subprocess.run(script("razor-sim") + ["thesis", "--duration", "60", "--seed", str(seed),
+        subprocess.run(script("razor-sim") + ["--scenario", "thesis", "--seconds", "60", "--seed", str(seed),
                                               "--out", str(p)], check=True, capture_output=True)
         paths.append(str(p))
     return d, paths

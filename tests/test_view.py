@@ -77,7 +77,7 @@ def headless_env():
 @pytest.fixture(scope="module")
 def thesis_rec(tmp_path_factory):
     path = tmp_path_factory.mktemp("view") / "thesis.tlog"
-    proc = run(script("razor-sim") + ["thesis", "--duration", "60", "--seed", "3", "--out", str(path)])
+    proc = run(script("razor-sim") + ["--scenario", "thesis", "--seconds", "60", "--seed", "3", "--out", str(path)])
     assert proc.returncode == 0, proc.stderr
     return path
 
@@ -127,7 +127,7 @@ def test_log_view_streams_what_it_records(tmp_path):
     """razor-log --view: the viewer gets every recorded sample, the board drawn with the same
     quaternions as the batch filter over the finished tlog."""
     base = tmp_path / "lv"
-    proc = run(script("razor-log") + ["--emulate", "thesis", "--seconds", "12", "--speed", "3",
+    proc = run(script("razor-log") + ["--scenario", "thesis", "--seconds", "12", "--speed", "3",
                                       "--view", "--out", str(base)], env=headless_env())
     assert proc.returncode == 0, proc.stderr
     assert f"saving to {base}.rrd" in proc.stderr
@@ -150,7 +150,7 @@ def test_log_view_streams_what_it_records(tmp_path):
 
 def test_live_view_shows_a_lost_port_and_carries_on(tmp_path):
     out, stats = tmp_path / "unplug.rrd", tmp_path / "stats.json"
-    proc = run(script("razor-view") + ["--emulate", "stationary", "--faults", "unplug=3s/1.5s",
+    proc = run(script("razor-view") + ["--scenario", "stationary", "--faults", "unplug=3s/1.5s",
                                        "--seconds", "7", "--save", str(out), "--stats", str(stats)])
     assert proc.returncode == 0, proc.stderr
     s = json.load(open(stats))
@@ -231,7 +231,7 @@ def test_logger_recording_does_not_depend_on_its_observer(tmp_path):
     (["THESIS", "--save", "x.txt"], ".rrd"),
     (["THESIS", "--port", "/dev/ttyACM0"], "one source"),
     (["THESIS", "--params", "missing.toml", "--save", "x.rrd"], "missing.toml"),
-    (["--emulate", "nowhere", "--save", "x.rrd"], "nowhere"),
+    (["--scenario", "nowhere", "--save", "x.rrd"], "nowhere"),
     (["THESIS", "--bind", "0.0.0.0"], "--bind is for --serve"),
     (["THESIS", "--serve", "--bind", "localhost:80"], "give an IP address"),
 ])

@@ -19,7 +19,7 @@ def programs():
 
     with tempfile.TemporaryDirectory() as folder:
         out = f"{folder}/warm"
-        subprocess.run(script("razor-log") + ["--emulate", "stationary", "--speed", "max", "--seconds", "1",
+        subprocess.run(script("razor-log") + ["--scenario", "stationary", "--speed", "max", "--seconds", "1",
                                               "--out", out], check=True, capture_output=True)
         Recording.from_tlog(out + ".tlog")
 

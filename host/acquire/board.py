@@ -19,7 +19,7 @@ def find_razor() -> tuple[str, str | None]:
         raise RazorError(f"a Razor is in its bootloader on {loader[0].device} (1B4F:9D0E): "
                          "press reset once (or flash the firmware), then try again")
     raise RazorError("no Razor found on USB (1B4F:9D0F); connect one, give --port PORT, "
-                     "or try --emulate stationary")
+                     "or try --scenario stationary")
 
 
 def resolver(serial_number: str | None):

@@ -29,7 +29,7 @@ class EmulatorProcess:
         self.dir = tempfile.mkdtemp(prefix="razor-log-emu-")
         self.link = os.path.join(self.dir, "ttyRAZOR0")
         self.stats_path = os.path.join(self.dir, "stats.json")
-        argv = [sys.executable, "-m", "firmware_emu", "--sim", scenario, "--speed", speed or "1",
+        argv = [sys.executable, "-m", "firmware_emu", "--scenario", scenario, "--speed", speed or "1",
                 "--seed", str(seed), "--link", self.link, "--stats", self.stats_path,
                 "--uptime", f"{uptime_s:.6f}"]
         if uptime_at is not None:

@@ -1,7 +1,7 @@
 """The programs' --help from their module docstrings: the first paragraph is the description and the
 paragraphs after the synopsis are the epilog. Each paragraph is wrapped to the terminal like the
 options' help, no line is broken at a hyphen (razor-view, heading-wrap, razor-YYYYMMDD-HHMMSS stay
-whole), and the docstrings' reStructuredText literals (``--emulate --speed 100``) are shown without
+whole), and the docstrings' reStructuredText literals (``--scenario --speed 100``) are shown without
 their backticks and never broken across lines.
 """
 
@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import re
 import textwrap
+
+from protocol.programs import add_common
 
 LITERAL = re.compile(r"``(.+?)``", re.S)
 NO_BREAK = "\xa0"  # textwrap and argparse split at ASCII whitespace only
@@ -33,7 +35,9 @@ class HelpFormatter(argparse.HelpFormatter):
 
 def doc_parser(prog: str, doc: str) -> argparse.ArgumentParser:
     """An ArgumentParser whose help is the program's docstring doc: its first paragraph, then the
-    options, then the paragraphs after the synopsis (the second paragraph, the usage argparse writes)."""
+    options, then the paragraphs after the synopsis (the second paragraph, the usage argparse writes),
+    then the exit codes every program shares; with --version."""
     paragraphs = doc.strip().split("\n\n")
-    return argparse.ArgumentParser(prog=prog, description=paragraphs[0],
-                                   epilog="\n\n".join(paragraphs[2:]) or None, formatter_class=HelpFormatter)
+    return add_common(argparse.ArgumentParser(prog=prog, description=paragraphs[0],
+                                              epilog="\n\n".join(paragraphs[2:]) or None,
+                                              formatter_class=HelpFormatter))

@@ -15,8 +15,8 @@ two printed decimals cost and every skipped line counted in the manifest's prove
 are told from the number of values a line has; give --columns (letters of tagmqeh, time first)
 when that is not enough.
 
-Existing files are not replaced without --force, and an input of the run never is. Exit codes:
-0 all imported, 2 bad input (one line per file that could not be imported; the others are).
+Existing files are not replaced without --force, and an input of the run never is. Each file that
+cannot be imported gets one line and the exit code is 2; the others are imported.
 """
 
 from __future__ import annotations

@@ -1,18 +1,17 @@
 """razor-log: acquire from a Razor M0 or the emulator to PATH.tlog + PATH.json.
 
-    razor-log [--port PORT | --emulate SCENARIO] (--hours H | --minutes M | --seconds S)
+    razor-log [--port PORT | --scenario SCENARIO] (--hours H | --minutes M | --seconds S)
               [--rate HZ] [--gyro-fsr DPS] [--accel-fsr G] [--speed X] [--faults SPEC]
               [--nvm FILE] [--out PATH] [--resume PATH] [--view [--params P.toml] [--filter NAME]]
 
 With --view the samples also go to the rerun viewer (razor-view's live display, the filter on every
 sample; without a display, to PATH.rrd); the recording never waits for the viewer and does not
 depend on it. Durations are of device time, and exact: ``--seconds 2`` at 100 Hz is 200 samples,
-received or lost (with ``--emulate --speed 100``, seven hours of data take 4.2 minutes). Exit codes:
-0 finished, 1 stopped by an error during the run (the manifest says why; all data written is
-intact), 2 bad input (one line, nothing recorded), 130 / 143 stopped by SIGINT / SIGTERM (the
-recording is kept, ``complete`` false). --resume PATH goes on from the device the recording was made
+received or lost (with ``--scenario thesis --speed 100``, seven hours of data take 4.2 minutes). A run
+stopped by an error or a signal keeps its recording, whole to its last record, and its manifest says
+why (``complete`` false). --resume PATH goes on from the device the recording was made
 from (its manifest's ``source``): the emulator with the same scenario, speed, faults, seed and flash
-row file, or a board (by --port, or found on USB); a --port or --emulate given must agree. The
+row file, or a board (by --port, or found on USB); a --port or --scenario given must agree. The
 manifest's ``settings`` says whether the recorded parameters came from the board's flash, its
 defaults, or a host.
 """
@@ -32,9 +31,11 @@ from host.acquire.emulated import EmulatorProcess
 from host.acquire.link import LinkError
 from host.acquire.logger import Logger, LoggerError, LogSettings, out_base
 from host.acquire.session import HandshakeError
+from host.ahrs import FILTERS
 from host.cli.helptext import doc_parser
 from protocol import RazorError, Recording, params as param_table
 from protocol.manifest import read_manifest
+from protocol.programs import SCENARIO_NAMES, Deprecated, add_duration, duration_of
 
 PROG = "razor-log"
 
@@ -48,24 +49,21 @@ def parser() -> argparse.ArgumentParser:
     ap = doc_parser(PROG, __doc__)
     src = ap.add_mutually_exclusive_group()
     src.add_argument("--port", help="serial port or pyserial URL (default: find the Razor on USB)")
-    src.add_argument("--emulate", metavar="SCENARIO",
-                     help="run the emulated board (razor-emu) as the device: stationary, thesis, "
-                          "heading-wrap, vehicle, cart, handheld")
-    dur = ap.add_mutually_exclusive_group()
-    dur.add_argument("--hours", type=float, metavar="H", help="record H hours of device time")
-    dur.add_argument("--minutes", type=float, metavar="M", help="record M minutes of device time")
-    dur.add_argument("--seconds", type=float, metavar="S", help="record S seconds of device time")
+    src.add_argument("--scenario", dest="emulate", metavar="SCENARIO",
+                     help=f"run the emulated board (razor-emu) as the device, with this motion: {', '.join(SCENARIO_NAMES)}")
+    src.add_argument("--emulate", dest="emulate", metavar="SCENARIO", action=Deprecated, use="--scenario")
+    add_duration(ap, "record this much device time")
     ap.add_argument("--rate", type=float, help="output data rate to set, Hz")
     ap.add_argument("--gyro-fsr", type=float, metavar="DPS", help="gyro full scale to set, deg/s")
     ap.add_argument("--accel-fsr", type=float, metavar="G", help="accelerometer full scale to set, g")
-    ap.add_argument("--speed", default=None, help="with --emulate: time factor or 'max' (default 1)")
-    ap.add_argument("--faults", default=None, metavar="SPEC", help="with --emulate: faults to inject")
-    ap.add_argument("--seed", type=int, default=None, help="with --emulate: random seed (default 0)")
+    ap.add_argument("--speed", default=None, help="with --scenario: time factor or 'max' (default 1)")
+    ap.add_argument("--faults", default=None, metavar="SPEC", help="with --scenario: faults to inject")
+    ap.add_argument("--seed", type=int, default=None, help="with --scenario: random seed (default 0)")
     ap.add_argument("--chip-ppm", type=float, default=None, metavar="PPM",
-                    help="with --emulate: the MPU-9250's sample clock against the board's crystal, ppm "
+                    help="with --scenario: the MPU-9250's sample clock against the board's crystal, ppm "
                          "(default: razor-emu's, a chip 0.18 %% slow; a real one is within +-1 %%)")
     ap.add_argument("--nvm", metavar="FILE",
-                    help="with --emulate: the emulated board's flash row, where it keeps its stored "
+                    help="with --scenario: the emulated board's flash row, where it keeps its stored "
                          "parameters, read from and written to FILE (razor-emu --nvm)")
     ap.add_argument("--out", metavar="PATH", help="writes PATH.tlog and PATH.json "
                                                   "(default razor-YYYYMMDD-HHMMSS here)")
@@ -73,8 +71,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--view", action="store_true",
                     help="also stream to the rerun viewer while logging (as razor-view does)")
     ap.add_argument("--params", metavar="P.toml", help="with --view: the filter's settings")
-    ap.add_argument("--filter", help="with --view: the filter, mekf or thesis (default mekf, or the filter "
-                                      "whose settings --params holds)")
+    ap.add_argument("--filter", choices=sorted(FILTERS),
+                    help="with --view: the filter (default mekf, or the filter whose settings --params holds)")
     ap.add_argument("--fsync-interval", type=float, default=5.0, metavar="S",
                     help="force data to disk at least this often (default 5 s)")
     return ap
@@ -107,7 +105,7 @@ def _describe(source: dict) -> str:
     faults = f" --faults {source['faults']}" if source["faults"] else ""
     chip = f" --chip-ppm {source['chip_ppm']:g}" if source.get("chip_ppm") is not None else ""
     nvm = f" --nvm {source['nvm']}" if source.get("nvm") else ""
-    return f"--emulate {source['scenario']} --speed {source['speed']}{faults} --seed {source['seed']}{chip}{nvm}"
+    return f"--scenario {source['scenario']} --speed {source['speed']}{faults} --seed {source['seed']}{chip}{nvm}"
 
 
 def _source(args, recorded: dict | None, manifest: str) -> dict:
@@ -130,7 +128,7 @@ def _source(args, recorded: dict | None, manifest: str) -> dict:
         del source["nvm"]  # no flash row file: the emulator's row is forgotten, as before there was one
     if recorded is not None and source != recorded:
         raise RazorError(f"{manifest} records {_describe(recorded)}, not {_describe(source)}: resume "
-                         "with the same, or with neither --port nor --emulate")
+                         "with the same, or with neither --port nor --scenario")
     return source
 
 
@@ -155,22 +153,6 @@ def _emulated_uptime(base: str, recorded: dict, speed: str) -> tuple[float, floa
     now = time.time()
     factor = 1.0 if speed == "max" else float(speed)
     return last[0] * 1e-6 + max(0.0, now - last[1] * 1e-6) * factor, now
-
-
-MAX_DURATION_S = 2**63 * 1e-6  # what the board's 64-bit clock of microseconds counts (292,000 years)
-
-
-def _duration(args) -> float | None:
-    for value, unit, name in ((args.hours, 3600.0, "hours"), (args.minutes, 60.0, "minutes"),
-                              (args.seconds, 1.0, "seconds")):
-        if value is not None:
-            if not value > 0:
-                raise RazorError("the duration must be positive")
-            if not value * unit <= MAX_DURATION_S:
-                raise RazorError(f"--{name} {value:g}: the duration must be finite, within what the "
-                                 f"board's 64-bit clock counts ({MAX_DURATION_S / unit:.3g} {name})")
-            return value * unit
-    return None
 
 
 def _fsync_interval(value: float) -> float:
@@ -202,15 +184,13 @@ def _params(args) -> tuple:
 
 def start_view(args, base: str, emulator):
     """razor-view's live display as the logger's observer (imported only with --view)."""
-    from host.ahrs import FILTERS, filter_named
+    from host.ahrs import filter_named
     from host.ahrs.site import Site, emulator_site, filter_settings
     from host.view import scene
     from host.view.live import LiveView
     from host.view.sink import open_sink
 
     name = filter_named(args.filter, args.params)
-    if name not in FILTERS:
-        raise RazorError(f"--filter {name}: not one of {', '.join(sorted(FILTERS))}")
     module = FILTERS[name]
     note = lambda text: print(f"{PROG}: note: {text}", file=sys.stderr)
     fs = filter_settings(module, args.params, None,
@@ -227,7 +207,7 @@ def start_view(args, base: str, emulator):
 def log_settings(args) -> LogSettings:
     """The recording to make, or to resume, from the command line; RazorError for options that
     do not go together."""
-    duration = _duration(args)
+    duration = duration_of(args)
     fsync_interval = _fsync_interval(args.fsync_interval)
     if args.resume:
         base = out_base(args.resume)
@@ -241,9 +221,9 @@ def log_settings(args) -> LogSettings:
             raise RazorError("give a duration: --hours H, --minutes M or --seconds S")
         base = out_base(args.out or dt.datetime.now().strftime("razor-%Y%m%d-%H%M%S"))
     if (args.speed or args.faults or args.seed is not None or args.chip_ppm is not None) and not args.emulate:
-        raise RazorError("--speed, --faults, --seed and --chip-ppm are for --emulate")
+        raise RazorError("--speed, --faults, --seed and --chip-ppm are for --scenario")
     if args.nvm and not args.emulate:
-        raise RazorError("--nvm is for --emulate (a board keeps its own flash)")
+        raise RazorError("--nvm is for --scenario (a board keeps its own flash)")
     return LogSettings(out_base=base, duration_s=duration, params=_params(args),
                        fsync_interval_s=fsync_interval, resume=bool(args.resume))
 

@@ -1,16 +1,17 @@
 """razor-view: live attitude in the rerun viewer, from a board, the emulator or a recording.
 
-    razor-view (--port PORT | --emulate SCENARIO | REC.tlog) [--params P.toml] [--filter NAME]
-               [--save OUT.rrd | --serve [--bind ADDR]] [--seconds S] [--rate HZ] [--speed X] [--faults SPEC]
-               [--declination DEG] [--draw-hz HZ] [--stats OUT.json]
+    razor-view (--port PORT | --scenario SCENARIO | REC.tlog) [--params P.toml] [--filter NAME]
+               [--save OUT.rrd | --serve [--bind ADDR]] [--hours H | --minutes M | --seconds S]
+               [--rate HZ] [--speed X] [--faults SPEC] [--declination DEG] [--draw-hz HZ] [--stats OUT.json]
 
 With no source it looks for a Razor on USB. The filter runs on every sample. By default the rerun
 viewer is spawned (without a display, or without the viewer binary, the data goes to an .rrd file,
 beside the recording, and the program says where); --serve serves the web viewer (ports 9090 and
 9876) to this machine only, or on --bind's address (0.0.0.0: every interface, for other
-machines); --save writes an .rrd and opens nothing. Live runs go on until Ctrl-C or --seconds (wall time); a recording is played
-whole, or its first --seconds (device time, as razor-log's durations are). A lost port is shown as a disconnect and the view carries on when
-it returns. Exit codes: 0 done (also after Ctrl-C), 1 the device was lost for good, 2 bad input.
+machines); --save writes an .rrd and opens nothing. Live runs go on until Ctrl-C or the duration
+(--hours, --minutes or --seconds: wall time); a recording is played whole, or its first part of that
+duration (device time, as razor-log's durations are). A lost port is shown as a disconnect and the
+view carries on when it returns; a device lost for good ends it with exit code 1.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from host.view.sink import check_writable, open_sink
 from protocol import RazorError, params as param_table
 from protocol.manifest import json_finite, manifest_path, read_manifest, write_atomic
 from protocol.outputs import check_outputs, inputs_of
+from protocol.programs import SCENARIO_NAMES, Deprecated, add_duration, duration_of
 from protocol.recording import MAG_FIELDS, MAG_UNITS
 
 PROG = "razor-view"
@@ -59,8 +61,9 @@ def parser() -> argparse.ArgumentParser:
     ap = doc_parser(PROG, __doc__)
     ap.add_argument("recording", nargs="?", metavar="REC.tlog", help="play a recording")
     ap.add_argument("--port", help="serial port or pyserial URL of a board")
-    ap.add_argument("--emulate", metavar="SCENARIO",
-                    help="the emulated board, live: stationary, thesis, heading-wrap, vehicle, cart, handheld")
+    ap.add_argument("--scenario", dest="emulate", metavar="SCENARIO",
+                    help=f"the emulated board, live, with this motion: {', '.join(SCENARIO_NAMES)}")
+    ap.add_argument("--emulate", dest="emulate", metavar="SCENARIO", action=Deprecated, use="--scenario")
     ap.add_argument("--params", metavar="P.toml", help="filter settings (default: the filter's defaults)")
     ap.add_argument("--filter", choices=sorted(FILTERS), help=FILTER_HELP)
     out = ap.add_mutually_exclusive_group()
@@ -70,13 +73,12 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--bind", metavar="ADDR",
                     help="with --serve: the address to serve on (default 127.0.0.1, this machine only; "
                          "0.0.0.0 for every interface)")
-    ap.add_argument("--seconds", type=float, metavar="S",
-                    help="live: stop after S seconds of wall time; a recording: its first S seconds of device "
-                         "time (razor-log's --hours, --minutes and --seconds are device time)")
+    add_duration(ap, "live: stop after this much wall time; a recording: its first part of this much device time")
     ap.add_argument("--rate", type=float, help="live: output data rate to set on the board, Hz")
-    ap.add_argument("--speed", default=None, help="with --emulate: time factor (default 1, real time)")
-    ap.add_argument("--faults", default=None, metavar="SPEC", help="with --emulate: faults to inject")
-    ap.add_argument("--seed", type=int, default=0, help="with --emulate: random seed")
+    ap.add_argument("--speed", default=None, help="with --scenario: time factor, or 'max' for as fast as the viewer "
+                                                       "reads (default 1, real time)")
+    ap.add_argument("--faults", default=None, metavar="SPEC", help="with --scenario: faults to inject")
+    ap.add_argument("--seed", type=int, default=0, help="with --scenario: random seed")
     ap.add_argument("--declination", type=float, metavar="DEG",
                     help="magnetic declination, degrees east of true north")
     ap.add_argument("--draw-hz", type=float, default=50.0, metavar="HZ",
@@ -120,13 +122,12 @@ def _site_settings(args, module, settings, site: Site, note, where: str):
 def _check_args(args) -> None:
     sources = [s for s in (args.recording, args.port, args.emulate) if s]
     if len(sources) > 1:
-        raise RazorError("give one source: --port PORT, --emulate SCENARIO or REC.tlog")
+        raise RazorError("give one source: --port PORT, --scenario SCENARIO or REC.tlog")
     if (args.speed or args.faults) and not args.emulate:
-        raise RazorError("--speed and --faults are for --emulate")
+        raise RazorError("--speed and --faults are for --scenario")
     if args.recording and args.rate:
         raise RazorError("--rate sets a live board's rate; a recording plays at its own")
-    if args.seconds is not None and not args.seconds > 0:
-        raise RazorError("--seconds must be positive")
+    args.duration_s = duration_of(args)
     if not args.draw_hz > 0:
         raise RazorError("--draw-hz must be positive")
     if args.bind is not None and not args.serve:
@@ -174,8 +175,8 @@ def play(args, module, settings) -> int:
     if len(rec) == 0:
         raise RazorError(f"{args.recording}: no IMU samples to show")
     settings = _site_settings(args, module, settings, recording_site(args.recording, rec), _note, "the recording")
-    if args.seconds is not None:
-        rec = rec[rec.t_s - rec.t_s[0] < args.seconds]  # N seconds: N x rate samples, as razor-log's
+    if args.duration_s is not None:
+        rec = rec[rec.t_s - rec.t_s[0] < args.duration_s]  # N seconds: N x rate samples, as razor-log's
     est = module.run(rec, settings)
     try:
         manifest = read_manifest(manifest_path(args.recording))
@@ -286,7 +287,7 @@ def live(args, module, settings) -> int:
         code = 0
         while not stop.wait(0.2):
             stream.poll()
-            if args.seconds is not None and time.monotonic() - started >= args.seconds:
+            if args.duration_s is not None and time.monotonic() - started >= args.duration_s:
                 break
             if emulator is not None and not emulator.alive():
                 print(f"{PROG}: error: the emulator stopped: {emulator.last_error()}", file=sys.stderr)

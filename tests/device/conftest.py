@@ -43,7 +43,7 @@ def device_factory(request, tmp_path):
             return Device(real, emulated=False)
         link = str(tmp_path / f"ttyRAZOR{len(started)}")
         stats = str(tmp_path / f"emu{len(started)}.json")
-        argv = script("razor-emu") + ["--sim", sim, "--speed", str(speed), "--seed", str(seed),
+        argv = script("razor-emu") + ["--scenario", sim, "--speed", str(speed), "--seed", str(seed),
                                       "--link", link, "--stats", stats]
         if faults:
             argv += ["--faults", faults]

@@ -167,7 +167,7 @@ def file_size_limit(limit):
 @pytest.mark.parametrize("when", ["early", "midway"])
 def test_a_disk_that_fills_while_logging(small_disk, when):
     out = str(small_disk / "full")
-    proc = subprocess.Popen(script("razor-log") + ["--emulate", "stationary", "--speed", "max",
+    proc = subprocess.Popen(script("razor-log") + ["--scenario", "stationary", "--speed", "max",
                                                    "--rate", "1000", "--seconds", "30", "--out", out],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     # early: the first samples are on disk (the handshake's records before them are about 1.2 KB)
@@ -187,7 +187,7 @@ def test_a_disk_that_fills_at_the_last_record(tmp_path):
     twelve samples: a run at real time on a loaded machine may record a heartbeat or two more or
     less than the reference run)."""
     reference = str(tmp_path / "reference")
-    argv = ["--emulate", "stationary", "--seconds", "5"]
+    argv = ["--scenario", "stationary", "--seconds", "5"]
     assert run_log(argv + ["--out", reference]).returncode == 0
     limit = os.path.getsize(reference + ".tlog") - 1000
     out = str(tmp_path / "full")
@@ -201,7 +201,7 @@ def test_a_disk_that_fills_at_the_last_record(tmp_path):
 def test_a_file_size_limit_midway(tmp_path):
     out = str(tmp_path / "full")
     limit = 3_000_000
-    result = run_log(["--emulate", "stationary", "--speed", "max", "--rate", "1000", "--minutes", "30",
+    result = run_log(["--scenario", "stationary", "--speed", "max", "--rate", "1000", "--minutes", "30",
                       "--out", out], timeout=300, preexec_fn=file_size_limit(limit))
     rec = assert_stopped_at_the_full_disk(result, out, "disk full (file size limit)")
     assert len(rec) > 10_000 and os.path.getsize(out + ".tlog") <= limit
@@ -216,7 +216,7 @@ def test_a_file_size_limit_below_the_manifests_size(tmp_path, limit):
     counts what the tlog holds. (The limit holds for the emulator too, whose own counters file,
     about 4.3 KB, must fit.)"""
     out = str(tmp_path / "full")
-    result = run_log(["--emulate", "stationary", "--seconds", "25", "--out", out],
+    result = run_log(["--scenario", "stationary", "--seconds", "25", "--out", out],
                      preexec_fn=file_size_limit(limit))
     assert_stopped_at_the_full_disk(result, out, "disk full (file size limit)")
     assert os.path.getsize(out + ".json") <= limit
@@ -248,14 +248,14 @@ def test_a_file_size_limit_below_even_an_abridged_manifest(device_factory, tmp_p
 
 def test_a_disk_too_small_for_the_manifest_is_refused(small_disk):
     fill(small_disk / "filler")
-    line = one_line_error(run_log(["--emulate", "stationary", "--seconds", "1",
+    line = one_line_error(run_log(["--scenario", "stationary", "--seconds", "1",
                                    "--out", str(small_disk / "x")]))
     assert "not enough disk" in line
     assert sorted(os.listdir(small_disk)) == ["filler"]  # nothing left behind
 
 
 def test_not_enough_disk_is_refused_before_starting(tmp_path):
-    line = one_line_error(run_log(["--emulate", "stationary", "--hours", "1e7", "--out", str(tmp_path / "x")]))
+    line = one_line_error(run_log(["--scenario", "stationary", "--hours", "1e7", "--out", str(tmp_path / "x")]))
     assert "not enough disk" in line
 
 
@@ -265,20 +265,20 @@ def test_not_enough_disk_is_refused_before_starting(tmp_path):
     ("/proc/x", "cannot write"),
 ])
 def test_an_output_folder_that_cannot_be_written(out, message):
-    assert message in one_line_error(run_log(["--emulate", "stationary", "--seconds", "5", "--out", out]))
+    assert message in one_line_error(run_log(["--scenario", "stationary", "--seconds", "5", "--out", out]))
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--emulate", "stationary"], "give a duration"),
-    (["--emulate", "stationary", "--seconds", "-4"], "must be positive"),
-    (["--port", "/dev/null", "--seconds", "4", "--speed", "3"], "--speed, --faults, --seed and --chip-ppm are for --emulate"),
-    (["--port", "/dev/null", "--seconds", "4", "--seed", "3"], "--speed, --faults, --seed and --chip-ppm are for --emulate"),
-    (["--port", "/dev/null", "--seconds", "4", "--chip-ppm", "5"], "--speed, --faults, --seed and --chip-ppm are for --emulate"),
-    (["--emulate", "stationary", "--seconds", "4", "--chip-ppm", "1e6"], "--chip-ppm 1e+06: give a clock error within +-50000 ppm"),
-    (["--emulate", "stationary", "--seconds", "4", "--rate", "33"], "IMU_ODR_HZ = 33 is not allowed"),
-    (["--emulate", "nowhere", "--seconds", "4"], "unknown scenario 'nowhere'"),
-    (["--emulate", "stationary", "--seconds", "4", "--speed", "fast"], "--speed fast: not a number or 'max'"),
-    (["--emulate", "stationary", "--seconds", "4", "--faults", "flip=two"], "fault 'flip=two'"),
+    (["--scenario", "stationary"], "give a duration"),
+    (["--scenario", "stationary", "--seconds", "-4"], "must be positive"),
+    (["--port", "/dev/null", "--seconds", "4", "--speed", "3"], "--speed, --faults, --seed and --chip-ppm are for --scenario"),
+    (["--port", "/dev/null", "--seconds", "4", "--seed", "3"], "--speed, --faults, --seed and --chip-ppm are for --scenario"),
+    (["--port", "/dev/null", "--seconds", "4", "--chip-ppm", "5"], "--speed, --faults, --seed and --chip-ppm are for --scenario"),
+    (["--scenario", "stationary", "--seconds", "4", "--chip-ppm", "1e6"], "--chip-ppm 1e+06: give a clock error within +-50000 ppm"),
+    (["--scenario", "stationary", "--seconds", "4", "--rate", "33"], "IMU_ODR_HZ = 33 is not allowed"),
+    (["--scenario", "nowhere", "--seconds", "4"], "unknown scenario nowhere"),
+    (["--scenario", "stationary", "--seconds", "4", "--speed", "fast"], "--speed fast: not a number or 'max'"),
+    (["--scenario", "stationary", "--seconds", "4", "--faults", "flip=two"], "fault 'flip=two'"),
     (["--seconds", "4"], "no Razor found on USB (1B4F:9D0F)"),
 ])
 def test_bad_arguments(tmp_path, argv, message):
@@ -288,37 +288,37 @@ def test_bad_arguments(tmp_path, argv, message):
 @pytest.mark.slow
 def test_existing_recordings_are_never_overwritten_and_complete_ones_not_resumed(tmp_path):
     out = str(tmp_path / "r")
-    ok = run_log(["--emulate", "stationary", "--speed", "max", "--seconds", "30", "--out", out])
+    ok = run_log(["--scenario", "stationary", "--speed", "max", "--seconds", "30", "--out", out])
     assert ok.returncode == 0, ok.stderr
     before = open(out + ".tlog", "rb").read()
-    again = one_line_error(run_log(["--emulate", "stationary", "--seconds", "5", "--out", out]))
+    again = one_line_error(run_log(["--scenario", "stationary", "--seconds", "5", "--out", out]))
     assert "exists: continue it with --resume" in again
     assert "says the recording is complete" in one_line_error(
-        run_log(["--emulate", "stationary", "--resume", out]))
+        run_log(["--scenario", "stationary", "--resume", out]))
     assert open(out + ".tlog", "rb").read() == before
-    assert "does not exist" in one_line_error(run_log(["--emulate", "stationary", "--resume", str(tmp_path / "none")]))
+    assert "does not exist" in one_line_error(run_log(["--scenario", "stationary", "--resume", str(tmp_path / "none")]))
 
 
 @pytest.mark.slow
 def test_a_resume_must_agree_with_the_recordings_source(tmp_path):
-    """The manifest records the device (the emulator and its options here): a --port or --emulate
+    """The manifest records the device (the emulator and its options here): a --port or --scenario
     given to --resume that says otherwise is one line naming both, and nothing is touched. (This
     recording is complete: the source is checked first.)"""
     out = str(tmp_path / "r")
-    ok = run_log(["--emulate", "stationary", "--speed", "max", "--seconds", "1", "--out", out])
+    ok = run_log(["--scenario", "stationary", "--speed", "max", "--seconds", "1", "--out", out])
     assert ok.returncode == 0, ok.stderr
     assert read_json(out + ".json")["source"] == {"kind": "emulator", "scenario": "stationary",
                                                   "speed": "max", "faults": None, "seed": 0, "chip_ppm": None}
     before = [open(out + ext, "rb").read() for ext in (".tlog", ".json")]
-    for argv, given in ((["--emulate", "vehicle"], "--emulate vehicle --speed max --seed 0"),
-                        (["--emulate", "stationary", "--speed", "5"], "--emulate stationary --speed 5 --seed 0"),
-                        (["--emulate", "stationary", "--seed", "3"], "--emulate stationary --speed max --seed 3"),
-                        (["--emulate", "stationary", "--chip-ppm", "100"],
-                         "--emulate stationary --speed max --seed 0 --chip-ppm 100"),
+    for argv, given in ((["--scenario", "vehicle"], "--scenario vehicle --speed max --seed 0"),
+                        (["--scenario", "stationary", "--speed", "5"], "--scenario stationary --speed 5 --seed 0"),
+                        (["--scenario", "stationary", "--seed", "3"], "--scenario stationary --speed max --seed 3"),
+                        (["--scenario", "stationary", "--chip-ppm", "100"],
+                         "--scenario stationary --speed max --seed 0 --chip-ppm 100"),
                         (["--port", "/dev/null"], "a board (by --port or found on USB)")):
         line = one_line_error(run_log(argv + ["--resume", out]))
-        assert (f"{out}.json records --emulate stationary --speed max --seed 0, not {given}: resume "
-                "with the same, or with neither --port nor --emulate") in line, line
+        assert (f"{out}.json records --scenario stationary --speed max --seed 0, not {given}: resume "
+                "with the same, or with neither --port nor --scenario") in line, line
     assert [open(out + ext, "rb").read() for ext in (".tlog", ".json")] == before
 
 
@@ -326,7 +326,7 @@ def test_a_resume_must_agree_with_the_recordings_source(tmp_path):
                                                 (signal.SIGTERM, 143, "terminated by SIGTERM")])
 def test_signals_finish_cleanly(tmp_path, sig, code, reason):
     out = str(tmp_path / "s")
-    proc = subprocess.Popen(script("razor-log") + ["--emulate", "stationary", "--speed", "20",
+    proc = subprocess.Popen(script("razor-log") + ["--scenario", "stationary", "--speed", "20",
                                                    "--hours", "1", "--out", out],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     wait_for(lambda: (read_json(out + ".json") or {}).get("samples_received", 0) > 500, 60, "samples")
@@ -344,7 +344,7 @@ def test_signals_finish_cleanly(tmp_path, sig, code, reason):
 
 def test_the_logger_stops_when_its_emulator_dies(tmp_path):
     out = str(tmp_path / "d")
-    proc = subprocess.Popen(script("razor-log") + ["--emulate", "stationary", "--speed", "5",
+    proc = subprocess.Popen(script("razor-log") + ["--scenario", "stationary", "--speed", "5",
                                                    "--hours", "1", "--out", out],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     wait_for(lambda: (read_json(out + ".json") or {}).get("samples_received", 0) > 200, 60, "samples")
@@ -364,7 +364,7 @@ def test_a_logger_killed_during_the_handshake_can_be_resumed(tmp_path):
     """kill -9 before the first sample: the manifest was written before the tlog, so --resume
     goes on with the duration and settings the recording was started with."""
     out = str(tmp_path / "early")
-    proc = subprocess.Popen(script("razor-log") + ["--emulate", "stationary", "--speed", "max",
+    proc = subprocess.Popen(script("razor-log") + ["--scenario", "stationary", "--speed", "max",
                                                    "--rate", "50", "--minutes", "2", "--out", out],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     wait_for(lambda: os.path.exists(out + ".tlog"), 60, "the tlog")
@@ -374,8 +374,8 @@ def test_a_logger_killed_during_the_handshake_can_be_resumed(tmp_path):
     assert first["accounting"] is None and first["requested_s"] == 120
     assert first["requested_params"] == [["IMU_ODR_HZ", 50.0]]
     assert "exists: continue it with --resume" in one_line_error(
-        run_log(["--emulate", "stationary", "--seconds", "5", "--out", out]))
-    resumed = run_log(["--emulate", "stationary", "--speed", "max", "--resume", out], timeout=120)
+        run_log(["--scenario", "stationary", "--seconds", "5", "--out", out]))
+    resumed = run_log(["--scenario", "stationary", "--speed", "max", "--resume", out], timeout=120)
     assert resumed.returncode == 0, resumed.stderr
     manifest = read_json(out + ".json")
     assert manifest["complete"] and manifest["rate_hz"] == 50
@@ -403,7 +403,7 @@ def test_a_logger_killed_before_its_tlog_was_created_can_be_resumed(tmp_path, fa
     before = open(out + ".json").read()
     assert read_json(out + ".json")["accounting"] is None
     assert f"start it with --resume {out}" in one_line_error(
-        run_log(["--emulate", "stationary", "--seconds", "5", "--out", out]))
+        run_log(["--scenario", "stationary", "--seconds", "5", "--out", out]))
     assert open(out + ".json").read() == before and not os.path.exists(out + ".tlog")
     dev = device_factory(sim="stationary", speed=20)
     resumed = run_log(["--port", dev.port, "--resume", out], timeout=120)
@@ -418,7 +418,7 @@ def test_a_logger_killed_before_its_tlog_was_created_can_be_resumed(tmp_path, fa
 def killed_after(out, duration, samples):
     """razor-log of the emulated board (50 Hz, 20 times real time) killed with SIGKILL once its
     manifest counts more than `samples`."""
-    proc = subprocess.Popen(script("razor-log") + ["--emulate", "stationary", "--speed", "20", "--rate", "50",
+    proc = subprocess.Popen(script("razor-log") + ["--scenario", "stationary", "--speed", "20", "--rate", "50",
                                                    *duration, "--out", out],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     wait_for(lambda: (read_json(out + ".json") or {}).get("samples_received", 0) > samples, 60, "samples")
@@ -438,7 +438,7 @@ def test_the_gap_list_is_capped_across_resumed_sessions(tmp_path):
     manifest.update(gaps=listed, gaps_unlisted=7)
     with open(out + ".json", "w") as f:
         json.dump(manifest, f)
-    resumed = run_log(["--emulate", "stationary", "--speed", "20", "--resume", out], timeout=120)
+    resumed = run_log(["--scenario", "stationary", "--speed", "20", "--resume", out], timeout=120)
     assert resumed.returncode == 0, resumed.stderr
     manifest = read_json(out + ".json")
     assert manifest["complete"] and manifest["gaps"] == listed
@@ -454,9 +454,9 @@ def test_a_recording_that_lost_its_manifest_is_rebuilt_from_its_tlog(tmp_path):
     killed_after(out, ["--minutes", "10"], 500)
     before = len(Recording.from_tlog(out + ".tlog", warn=False))
     os.unlink(out + ".json")
-    line = one_line_error(run_log(["--emulate", "stationary", "--resume", out]))
+    line = one_line_error(run_log(["--scenario", "stationary", "--resume", out]))
     assert "without its manifest" in line and "give the duration" in line
-    resumed = run_log(["--emulate", "stationary", "--speed", "20", "--resume", out, "--minutes", "10"],
+    resumed = run_log(["--scenario", "stationary", "--speed", "20", "--resume", out, "--minutes", "10"],
                       timeout=120)
     assert resumed.returncode == 0, resumed.stderr
     manifest = read_json(out + ".json")

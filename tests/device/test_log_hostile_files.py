@@ -26,7 +26,7 @@ def listing(folder) -> dict:
 
 def started(out, *argv):
     """razor-log of the emulated board at speed 1, once its manifest counts samples."""
-    proc = subprocess.Popen(script("razor-log") + ["--emulate", "stationary", *argv, "--out", out],
+    proc = subprocess.Popen(script("razor-log") + ["--scenario", "stationary", *argv, "--out", out],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     wait_for(lambda: (read_json(out + ".json") or {}).get("samples_received", 0) > 100, 60, "samples")
     return proc
@@ -39,8 +39,8 @@ def test_a_recording_being_written_is_locked_against_resume_and_a_second_writer(
     its tlog holds, with no corrupt region. Killed with -9, the lock goes with it: --resume works."""
     out = str(tmp_path / "r")
     first = started(out, "--seconds", "120")
-    for argv in (["--resume", out], ["--emulate", "stationary", "--resume", out],
-                 ["--emulate", "stationary", "--seconds", "5", "--out", out]):
+    for argv in (["--resume", out], ["--scenario", "stationary", "--resume", out],
+                 ["--scenario", "stationary", "--seconds", "5", "--out", out]):
         line = one_line_error(run_log(argv, timeout=120))
         assert f"{out}.tlog is being written by razor-log (pid {first.pid})" in line, line
     first.send_signal(signal.SIGINT)
@@ -71,7 +71,7 @@ def test_a_link_planted_beside_a_new_recording_is_refused(tmp_path, at, dangling
     (tmp_path / "victim.txt").write_bytes(PRECIOUS)
     os.symlink(tmp_path / ("nothing-here" if dangling else "victim.txt"), tmp_path / at)
     before = listing(tmp_path)
-    line = one_line_error(run_log(["--emulate", "stationary", "--speed", "max", "--seconds", "2",
+    line = one_line_error(run_log(["--scenario", "stationary", "--speed", "max", "--seconds", "2",
                                    "--out", str(tmp_path / "r")], timeout=120))
     assert f"{tmp_path / at} is a symbolic link" in line, line
     assert listing(tmp_path) == before and (tmp_path / "victim.txt").read_bytes() == PRECIOUS
@@ -108,7 +108,7 @@ def test_an_output_name_too_long_is_refused_naming_the_file(tmp_path, length, na
     """N17: the names of every file made from --out are checked first: one line naming the one
     too long (not the tlog when it is the temporary that fails), nothing written."""
     name = "r" * length
-    line = one_line_error(run_log(["--emulate", "stationary", "--speed", "max", "--seconds", "2",
+    line = one_line_error(run_log(["--scenario", "stationary", "--speed", "max", "--seconds", "2",
                                    "--out", str(tmp_path / name)], timeout=120))
     assert "file name too long" in line, line
     shown = os.path.basename(line.split("file name too long", 1)[1].split(", made from")[0])
@@ -134,7 +134,7 @@ def test_resume_of_nothing_says_what_is_wrong(tmp_path):
     (["--fsync-interval", "0"], "--fsync-interval 0: give a positive number of seconds"),
 ])
 def test_a_bad_fsync_interval_is_refused(tmp_path, argv, says):
-    line = one_line_error(run_log(["--emulate", "stationary", "--seconds", "2", *argv,
+    line = one_line_error(run_log(["--scenario", "stationary", "--seconds", "2", *argv,
                                    "--out", str(tmp_path / "x")]))
     assert says in line, line
     assert os.listdir(tmp_path) == []
@@ -146,6 +146,6 @@ def test_a_bad_fsync_interval_is_refused(tmp_path, argv, says):
     (["--minutes", "nan"], "the duration must be positive"),
 ])
 def test_an_absurd_duration_is_refused(tmp_path, argv, says):
-    line = one_line_error(run_log(["--emulate", "stationary", *argv, "--out", str(tmp_path / "x")]))
+    line = one_line_error(run_log(["--scenario", "stationary", *argv, "--out", str(tmp_path / "x")]))
     assert says in line and "GB" not in line, line
     assert os.listdir(tmp_path) == []

@@ -17,7 +17,7 @@ pytestmark = pytest.mark.device
 
 def log(tmp_path, faults, seconds, speed="max"):
     out = str(tmp_path / "r")
-    result = run_log(["--emulate", "stationary", "--faults", faults, "--speed", speed, "--seconds",
+    result = run_log(["--scenario", "stationary", "--faults", faults, "--speed", speed, "--seconds",
                       str(seconds), "--out", out], timeout=300)
     assert result.returncode == 0, result.stderr
     return read_json(out + ".json"), Recording.from_tlog(out + ".tlog"), result.stderr

@@ -20,7 +20,7 @@ RATE_PPM_LIMIT = 300  # a fresh run at speed 1 measures some -10 ppm; the fault 
 @pytest.mark.slow
 def test_a_resumed_run_at_speed_1_keeps_the_device_clock(tmp_path):
     out = str(tmp_path / "r")
-    proc = subprocess.Popen(script("razor-log") + ["--emulate", "stationary", "--rate", "50", "--seconds", "40",
+    proc = subprocess.Popen(script("razor-log") + ["--scenario", "stationary", "--rate", "50", "--seconds", "40",
                                                    "--out", out],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     wait_for(lambda: (read_json(out + ".json") or {}).get("samples_received", 0) > 300, 60, "6 s of samples")

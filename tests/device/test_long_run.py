@@ -104,11 +104,11 @@ def pymavlink_messages(path):
 
 @pytest.mark.slow
 def test_kill_and_resume_with_the_emulator_in_tow(tmp_path):
-    """razor-log --emulate: the emulated board dies with the killed logger; on --resume (no
-    --emulate: the manifest says which emulator) a new one starts where the board's clock would
+    """razor-log --scenario: the emulated board dies with the killed logger; on --resume (no
+    --scenario: the manifest says which emulator) a new one starts where the board's clock would
     be, so device time runs on and the downtime is a gap."""
     out = str(tmp_path / "emu")
-    first = subprocess.Popen(script("razor-log") + ["--emulate", "stationary", "--speed", "20",
+    first = subprocess.Popen(script("razor-log") + ["--scenario", "stationary", "--speed", "20",
                                                     "--minutes", "20", "--out", out],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     wait_for(lambda: (read_json(out + ".json") or {}).get("samples_received", 0) > 3000, 120, "samples")
@@ -154,7 +154,7 @@ def test_the_requested_duration_is_the_duration_logged(tmp_path, speed):
     stops is past the end, neither written nor lost (after_end_discarded). Emulated time at a
     speed other than 1 has no clock rate or TIMESYNC beside the host's, and a note says why."""
     out = str(tmp_path / "two")
-    result = run_log(["--emulate", "stationary", "--speed", speed, "--seconds", "2", "--out", out],
+    result = run_log(["--scenario", "stationary", "--speed", speed, "--seconds", "2", "--out", out],
                      timeout=120)
     assert result.returncode == 0, result.stderr
     manifest = read_json(out + ".json")

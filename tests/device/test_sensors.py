@@ -14,7 +14,7 @@ pytestmark = pytest.mark.device
 
 def test_a_board_without_its_imu_is_named_in_one_line(tmp_path):
     out = tmp_path / "r"
-    result = run_log(["--emulate", "stationary", "--faults", "imu=absent", "--seconds", "5",
+    result = run_log(["--scenario", "stationary", "--faults", "imu=absent", "--seconds", "5",
                       "--out", str(out)], timeout=60)
     assert result.returncode == 2, result.stderr
     errors = [l for l in result.stderr.splitlines() if "error:" in l]
@@ -25,7 +25,7 @@ def test_a_board_without_its_imu_is_named_in_one_line(tmp_path):
 
 def test_a_board_without_its_magnetometer_logs_the_rest(tmp_path):
     out = str(tmp_path / "r")
-    result = run_log(["--emulate", "stationary", "--faults", "mag=wrong", "--speed", "20",
+    result = run_log(["--scenario", "stationary", "--faults", "mag=wrong", "--speed", "20",
                       "--seconds", "20", "--out", out], timeout=120)
     assert result.returncode == 0, result.stderr
     warning = [l for l in result.stderr.splitlines() if "warning:" in l]
@@ -39,7 +39,7 @@ def test_a_board_without_its_magnetometer_logs_the_rest(tmp_path):
 @pytest.mark.slow
 def test_samples_lost_to_the_i2c_bus_are_counted_by_their_own_cause(tmp_path):
     out = str(tmp_path / "r")
-    result = run_log(["--emulate", "stationary", "--faults", "i2c=2e-3", "--rate", "1000",
+    result = run_log(["--scenario", "stationary", "--faults", "i2c=2e-3", "--rate", "1000",
                       "--speed", "max", "--seconds", "60", "--out", out], timeout=300)
     assert result.returncode == 0, result.stderr
     manifest = read_json(out + ".json")

@@ -1,0 +1,84 @@
+"""What every program's command line shares, host's and the emulator's alike (neither imports the
+other; both import protocol): the exit-code list that ends every --help, --version, the duration
+options and the old spellings kept for a release.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from importlib.metadata import PackageNotFoundError, version
+
+from protocol.errors import RazorError
+
+# one paragraph, no hyphens: each program's formatter wraps it as it wraps the rest of its help
+EXIT_CODES = ("Exit codes: 0 done; 1 an error during the run (what was written so far is kept, and "
+              "says why); 2 bad input (one line says what is wrong, before any work); 130 / 143 "
+              "interrupted by SIGINT / SIGTERM (a program that runs until it is stopped ends with 0 then).")
+
+MAX_DURATION_S = 2**63 * 1e-6  # what the board's 64-bit clock of microseconds counts (292,000 years)
+UNITS = (("hours", 3600.0), ("minutes", 60.0), ("seconds", 1.0))
+
+
+def package_version() -> str:
+    try:
+        return version("razor-toolkit")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown (not installed)"
+
+
+def add_common(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """ap with --version and the shared exit-code list at the end of its help."""
+    ap.epilog = f"{ap.epilog}\n\n{EXIT_CODES}" if ap.epilog else EXIT_CODES
+    ap.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
+    return ap
+
+
+class Deprecated(argparse.Action):
+    """An old spelling, kept for a release: stores into the new option's dest and says once, on
+    stderr, what to use instead (``use``)."""
+
+    def __init__(self, option_strings, dest, use: str, **kwargs):
+        self.use = use
+        super().__init__(option_strings, dest, help=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        deprecated(parser.prog, option_string, self.use)
+        setattr(namespace, self.dest, values)
+
+
+def deprecated(prog: str, old: str, use: str) -> None:
+    print(f"{prog}: note: {old} is deprecated and will be removed in the next release; use {use}",
+          file=sys.stderr)
+
+
+def add_duration(ap: argparse.ArgumentParser, what: str, deprecated_seconds: str | None = None):
+    """--hours H, --minutes M and --seconds S (one of them), each help 'what' in its unit;
+    deprecated_seconds: an old spelling of --seconds. The group, to which more may be added."""
+    group = ap.add_mutually_exclusive_group()
+    for name, _ in UNITS:
+        group.add_argument(f"--{name}", type=float, metavar=name[0].upper(), help=f"{what} ({name})")
+    if deprecated_seconds:
+        group.add_argument(deprecated_seconds, dest="seconds", type=float, action=Deprecated, use="--seconds")
+    return group
+
+
+def duration_of(args) -> float | None:
+    """The duration --hours, --minutes or --seconds gives, in seconds (None: none given);
+    RazorError unless it is positive and within what the board's clock counts."""
+    for name, unit in UNITS:
+        value = getattr(args, name)
+        if value is not None:
+            if not value > 0:
+                raise RazorError(f"--{name} {value:g}: the duration must be positive")
+            if not value * unit <= MAX_DURATION_S:
+                raise RazorError(f"--{name} {value:g}: the duration must be finite, within what the "
+                                 f"board's 64-bit clock counts ({MAX_DURATION_S / unit:.3g} {name})")
+            return value * unit
+    return None
+
+
+# the emulator's scenarios (firmware_emu.motion.SCENARIOS, which tests/test_emu_cli.py checks this
+# against), for the host programs' --scenario: host never imports firmware_emu
+SCENARIO_NAMES = ("stationary", "thesis", "heading-wrap", "vehicle", "cart", "handheld", "weaving", "curves",
+                  "turntable")
