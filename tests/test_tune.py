@@ -442,6 +442,7 @@ def test_razor_tune_without_truth_smoothed_and_nis(sims, tmp_path):
     proc = subprocess.run(script("razor-tune") + [str(bare), "--out", str(tmp_path / "a")],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2 and "has no ground truth" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "a").exists()  # a refused run leaves no folder behind
     for extra in (["--reference", "smoothed"], ["--reference", "smoother"], ["--fitness", "nis"]):
         out = tmp_path / extra[1]
         proc = subprocess.run(script("razor-tune") + [str(bare), "--declination", "5", "--pop", "6",
@@ -480,7 +481,8 @@ def test_razor_tune_lists_take_every_recording_after_them(capsys):
     (["--gens", "0"], "makes no sense"),
     (["--nominal", "{bad_nominal}"], "unknown key 'r_yaw_deg' in [measurement]"),
     (["--filter", "thesis", "--bounds", "{bad_bounds}"], "exclude the nominal point"),
-    (["--cv", "2"], "cross-validation needs 2 to 1 folds"),
+    (["--cv", "2"], "--cv 2: each fold holds out a training recording of its own, and there is 1: add "
+                    "training recordings with --train MORE.tlog"),
     (["--noise", "{bad_noise}"], "not a noise model of razor-noise"),
     (["--simulate", "-1"], "give 0 to 100 runs"),
 ])
@@ -498,3 +500,35 @@ def test_razor_tune_bad_input(sims, tmp_path, args, message):
     assert proc.returncode == 2
     errors = [line for line in proc.stderr.splitlines() if line.startswith("razor-tune: error:")]
     assert len(errors) == 1 and message in errors[0], proc.stderr
+
+
+def test_usage_shows_the_recording_required():
+    usage = tune_parser().format_usage()
+    assert " REC.tlog" in usage and "[REC.tlog]" not in usage
+
+
+@pytest.mark.parametrize("k, recordings, says", [
+    (3, 1, "--cv 3: each fold holds out a training recording of its own, and there is 1: add training "
+           "recordings with --train MORE.tlog (--simulate's runs are never held out), or leave out --cv"),
+    (5, 3, "--cv 5: each fold holds out a training recording of its own, and there are 3: give --cv from "
+           "2 to 3, or add training recordings with --train"),
+    (1, 3, "--cv 1: each fold holds out a training recording of its own, and there are 3: give --cv from 2 to 3"),
+])
+def test_cv_says_what_is_wrong_and_what_to_do(k, recordings, says):
+    from host.tuning.pipeline import check_folds
+
+    with pytest.raises(TuningError) as error:
+        check_folds(k, recordings)
+    assert str(error.value).startswith(says)
+    check_folds(2, 2)  # as many folds as recordings is fine
+
+
+def test_a_refused_run_leaves_no_folder(tmp_path, capsys, simulated):
+    rec, _ = simulated("thesis", 10.0, seed=1)
+    rec.truth_q = None
+    bare = tmp_path / "bare.tlog"
+    rec.to_tlog(bare)
+    out = tmp_path / "tuned"
+    assert tune_main([str(bare), "--out", str(out)]) == 2
+    assert "has no ground truth" in capsys.readouterr().err
+    assert not out.exists()

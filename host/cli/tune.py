@@ -110,6 +110,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--dask", metavar="ADDRESS", help="evaluate on a Dask distributed scheduler")
     ap.add_argument("--out", required=True, metavar="DIR",
                     help="the folder for tuned.toml, candidate.toml, tune.json and the plots")
+    # optional to argparse only so that --train and --validate, which take every recording after them,
+    # may come first (``missing_recording``): it is required
+    ap.usage = ap.format_usage().removeprefix("usage: ").replace("[REC.tlog]", "REC.tlog", 1)
     return ap
 
 
@@ -237,10 +240,10 @@ def main(argv=None) -> int:
         check_held_out(args.validate, user_paths)
         inputs = inputs_of(*user_paths, *args.validate, args.nominal, args.bounds, args.noise)
         check_folder(args.out, OUTPUTS, inputs)
-        os.makedirs(args.out, exist_ok=True)
         config = with_files(config, args.bounds)
         train = [load_trial(p, config, note=_note, warn=_warn) for p in user_paths]
         check_search(config, train, _note)
+        os.makedirs(args.out, exist_ok=True)  # once the inputs are accepted: a refused run leaves no folder
         sim_paths = (simulate_training(config, os.path.join(args.out, SIM_FOLDER), inputs, train[0].board)
                      if config.simulate else [])
         if config.simulate and config.noise is None:

@@ -91,9 +91,14 @@ def read_bounds(path: str) -> dict:
 
 def check_folds(k: int | None, recordings: int) -> None:
     """TuningError unless K-fold cross-validation (k None: none) has a training recording or more per fold."""
-    if k is not None and not 2 <= k <= recordings:
-        raise TuningError(f"--cv {k}: cross-validation needs 2 to {recordings} folds (one "
-                          f"training recording or more per fold; there are {recordings})")
+    if k is None or 2 <= k <= recordings:
+        return
+    given = f"--cv {k}: each fold holds out a training recording of its own, and there " + (
+        "is 1" if recordings == 1 else f"are {recordings}")
+    if recordings < 2:
+        raise TuningError(f"{given}: add training recordings with --train MORE.tlog (--simulate's "
+                          "runs are never held out), or leave out --cv")
+    raise TuningError(f"{given}: give --cv from 2 to {recordings}, or add training recordings with --train")
 
 
 def _floor(config: TuneConfig, train: list[Trial]) -> dict:
