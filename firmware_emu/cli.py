@@ -26,7 +26,7 @@ from protocol import RazorError, Recording
 from protocol.manifest import manifest_path, write_atomic
 from protocol.noise_model import read_noise_model
 from protocol.outputs import check_outputs, inputs_of
-from protocol.programs import Deprecated, add_common, add_duration, deprecated, duration_of
+from protocol.programs import Deprecated, add_common, add_duration, deprecated, duration_of, usage_requiring
 
 STATS_PERIOD_S = 1.0
 
@@ -266,8 +266,7 @@ def sim_parser() -> argparse.ArgumentParser:
     ap.add_argument("--force", action="store_true", help="replace the recording at --out if there is one")
     add_duration(ap, "the recording's length (default: the scenario's, 500 s for thesis)", deprecated_seconds="--duration")
     _add_sensor_options(ap)
-    # the group is required, not its one shown member: argparse would show [--scenario SCENARIO]
-    ap.usage = ap.format_usage().removeprefix("usage: ").replace("[--scenario SCENARIO]", "--scenario SCENARIO", 1)
+    usage_requiring(ap, "--scenario SCENARIO")  # the group is required, not its one shown member
     return ap
 
 

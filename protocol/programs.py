@@ -34,6 +34,13 @@ def add_common(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return ap
 
 
+def usage_requiring(ap: argparse.ArgumentParser, shown: str) -> None:
+    """ap's usage line with shown (an argument as the usage writes it, '--scenario SCENARIO') as
+    required: for an argument argparse cannot require itself (one of a required group, a positional
+    a list option before it may take), checked by the program."""
+    ap.usage = ap.format_usage().removeprefix("usage: ").replace(f"[{shown}]", shown, 1)
+
+
 class Deprecated(argparse.Action):
     """An old spelling, kept for a release: stores into the new option's dest and says once, on
     stderr, what to use instead (``use``)."""

@@ -39,6 +39,7 @@ from protocol.manifest import manifest_path, write_atomic
 from protocol.files import save_figure
 from protocol.noise_model import read_noise_model
 from protocol.outputs import check_folder, check_outputs, inputs_of
+from protocol.programs import usage_requiring
 
 PROG = "razor-tune"
 OUTPUTS = ("tuned.toml", "candidate.toml", "tune.json", "convergence.png", "pareto.png")  # into --out
@@ -112,7 +113,7 @@ def parser() -> argparse.ArgumentParser:
                     help="the folder for tuned.toml, candidate.toml, tune.json and the plots")
     # optional to argparse only so that --train and --validate, which take every recording after them,
     # may come first (``missing_recording``): it is required
-    ap.usage = ap.format_usage().removeprefix("usage: ").replace("[REC.tlog]", "REC.tlog", 1)
+    usage_requiring(ap, "REC.tlog")
     return ap
 
 
