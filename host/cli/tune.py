@@ -39,6 +39,7 @@ from protocol.manifest import manifest_path, write_atomic
 from protocol.files import save_figure
 from protocol.noise_model import read_noise_model
 from protocol.outputs import check_folder, check_outputs, inputs_of
+from protocol.programs import usage_requiring
 
 PROG = "razor-tune"
 OUTPUTS = ("tuned.toml", "candidate.toml", "tune.json", "convergence.png", "pareto.png")  # into --out
@@ -110,6 +111,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--dask", metavar="ADDRESS", help="evaluate on a Dask distributed scheduler")
     ap.add_argument("--out", required=True, metavar="DIR",
                     help="the folder for tuned.toml, candidate.toml, tune.json and the plots")
+    # optional to argparse only so that --train and --validate, which take every recording after them,
+    # may come first (``missing_recording``): it is required
+    usage_requiring(ap, "REC.tlog")
     return ap
 
 
@@ -237,10 +241,10 @@ def main(argv=None) -> int:
         check_held_out(args.validate, user_paths)
         inputs = inputs_of(*user_paths, *args.validate, args.nominal, args.bounds, args.noise)
         check_folder(args.out, OUTPUTS, inputs)
-        os.makedirs(args.out, exist_ok=True)
         config = with_files(config, args.bounds)
         train = [load_trial(p, config, note=_note, warn=_warn) for p in user_paths]
         check_search(config, train, _note)
+        os.makedirs(args.out, exist_ok=True)  # once the inputs are accepted: a refused run leaves no folder
         sim_paths = (simulate_training(config, os.path.join(args.out, SIM_FOLDER), inputs, train[0].board)
                      if config.simulate else [])
         if config.simulate and config.noise is None:
