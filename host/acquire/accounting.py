@@ -114,12 +114,10 @@ class Accounting:
 
     @property
     def logged_s(self) -> float:
-        """Device time the samples span, the last one's period included: the sample periods from the
-        first to the last, counted (not the difference of their time stamps, which jitter and which
-        a resumed recording's new session restarts), at the measured period."""
+        """Device time the samples span, the last one's period included: N samples, N periods."""
         if self.first_usec is None:
             return 0.0
-        return (self._last_slot + 1) * self.sample_period_usec * 1e-6
+        return (self.last_usec - self.first_usec + self.sample_period_usec) * 1e-6
 
     @property
     def left_s(self) -> float:
