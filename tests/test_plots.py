@@ -1,6 +1,7 @@
 """The plots, read off their figures before the plotting functions close them."""
 
 import dataclasses
+import json
 import math
 from types import SimpleNamespace
 
@@ -8,7 +9,8 @@ import numpy as np
 import pytest
 
 from helpers import ideal_recording, make_recording
-from host.cli.ahrs import BIAS_SETTLE_S, plot, wrap_breaks
+from host.cli import ahrs
+from host.cli.ahrs import SETTLE_S, plot, wrap_breaks
 from host.cli.noise import plot_autocorr
 from host.cli.tune import plot_convergence
 from host.noise.analysis import analyse
@@ -32,6 +34,86 @@ def figures(monkeypatch):
         plt.close(fig)
 
 
+def legend_apart(fig, legend) -> None:
+    """The legend is drawn off every axes and clear of the figure's edges (2 px at least)."""
+    renderer = fig.canvas.get_renderer()
+    box = legend.get_window_extent(renderer)
+    for ax in fig.axes:
+        assert not box.overlaps(ax.get_window_extent(renderer)), f"the legend covers {ax.get_ylabel()!r}"
+    edge = fig.bbox
+    assert (box.x0 >= edge.x0 + 2 and box.y0 >= edge.y0 + 2 and box.x1 <= edge.x1 - 2
+            and box.y1 <= edge.y1 - 2), f"the legend {box} touches the figure's edge {edge}"
+
+
+def settled_limits(t, curves):
+    """What attitude.png's and bias.png's rule gives: the range of the curves from SETTLE_S on,
+    a tenth wider each side."""
+    settled = np.asarray(t) >= SETTLE_S
+    lo = min(np.nanmin(np.asarray(c)[settled]) for c in curves)
+    hi = max(np.nanmax(np.asarray(c)[settled]) for c in curves)
+    return lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo)
+
+
+@pytest.fixture(scope="module")
+def stationary_tlog(tmp_path_factory):
+    """A simulated 90 s stationary recording of the MPU-9250 model (a turn-on bias, a temperature
+    drift), as razor-sim writes it: R.tlog and its manifest."""
+    from firmware_emu.simulate import record
+
+    path = tmp_path_factory.mktemp("stationary") / "R.tlog"
+    record(str(path), "stationary", 90.0, seed=5)
+    return path
+
+
+def test_the_smoothed_bias_starts_where_it_settles_and_is_drawn_with_its_truth(stationary_tlog, tmp_path, figures):
+    """razor-ahrs --smooth --plots on a simulated recording: the smoother's first sample is no
+    prior of 0 (no vertical line at t = 0), the title claims no clipping when nothing is clipped,
+    and the truth the manifest knows is drawn, the legend saying what it is."""
+    assert ahrs.main([str(stationary_tlog), "--smooth", "--plots", str(tmp_path)]) == 0
+    attitude, errors, bias_plot = figures
+    ax = bias_plot.axes[0]
+    estimates = [ln for ln in ax.get_lines() if ln.get_label().startswith("b_")]
+    truths = [ln for ln in ax.get_lines() if ln.get_linestyle() == "--"]
+    assert len(estimates) == len(truths) == 3
+    lo, hi = ax.get_ylim()
+    for line in estimates:
+        y = np.asarray(line.get_ydata())
+        assert abs(y[0] - y[1]) < 0.01 * (hi - lo), "a step at t = 0"
+        assert lo < y.min() and y.max() < hi
+    manifest = json.loads(stationary_tlog.with_suffix(".json").read_text())
+    gyro = manifest["emulator"]["sensor_model"]["gyro"]
+    for line, turn_on in zip(truths, gyro["bias"]):  # the turn-on bias and a drift of the temperature's
+        y = np.asarray(line.get_ydata())
+        assert lo < y.min() and y.max() < hi
+        assert abs(np.median(y) - math.degrees(turn_on)) < 0.05
+    assert "clipped" not in ax.get_title() and "gyro bias" in ax.get_ylabel() and ax.get_xlabel() == "time (s)"
+    legend = bias_plot.legends[0]
+    texts = [t.get_text() for t in legend.get_texts()]
+    assert texts[:3] == ["b_x", "b_y", "b_z"] and "truth" in texts[3] and "turn-on bias" in texts[3]
+    legend_apart(bias_plot, legend)
+
+
+def test_attitude_and_bias_share_one_scale_rule_and_the_legend_covers_no_curve(stationary_tlog, tmp_path, figures):
+    """razor-ahrs --plots (the forward filter): each attitude axis and the bias take the range of
+    what is drawn from SETTLE_S on (as the bias does: the test above), the start-up transient
+    clipped and said so in the title only when it is, and the legends sit off the axes."""
+    assert ahrs.main([str(stationary_tlog), "--plots", str(tmp_path)]) == 0
+    attitude, errors, bias_plot = figures
+    transient = False
+    for ax in attitude.axes:
+        lines = ax.get_lines()
+        assert [ln.get_label() for ln in lines] == ["estimate", "truth"]
+        t = lines[0].get_xdata()
+        expected = settled_limits(t, [ln.get_ydata() for ln in lines])
+        np.testing.assert_allclose(ax.get_ylim(), expected, rtol=1e-9)
+        early = np.concatenate([np.asarray(ln.get_ydata())[np.asarray(t) < SETTLE_S] for ln in lines])
+        transient |= bool(((early < expected[0]) | (early > expected[1])).any())
+    assert ("start-up transient is clipped" in attitude.axes[0].get_title()) == transient
+    assert attitude.axes[-1].get_xlabel() == "time (s)" and attitude.axes[0].get_ylabel() == "roll (deg)"
+    legend_apart(attitude, attitude.legends[0])
+    legend_apart(bias_plot, bias_plot.legends[0])
+
+
 def test_an_angle_breaks_where_it_wraps():
     t = np.arange(6.0)
     heading = np.array([150.0, 175.0, -175.0, -150.0, 170.0, 179.0])  # wraps up, then down
@@ -41,7 +123,7 @@ def test_an_angle_breaks_where_it_wraps():
 
 
 def test_attitude_heading_breaks_at_wraps_and_the_bias_scale_is_the_settled_one(tmp_path, figures):
-    rec = ideal_recording("heading-wrap", duration_s=3 * BIAS_SETTLE_S)
+    rec = ideal_recording("heading-wrap", duration_s=3 * SETTLE_S)
     t = rec.t_s - rec.t_s[0]
     bias = np.radians(np.column_stack([0.2 + 0.01 * np.sin(t), 0.4 + 0 * t, 0.6 + 0 * t]))
     bias[t < 5] = np.radians(1.0)  # a start-up transient far off the settled estimate

@@ -936,25 +936,32 @@ def _smooth(coef, inputs, q_out, bias_out, pdiag_out, diag_out, status_out):
         for c in range(6):
             corr[j, c] = e[c]
             sdiag[j, c] = ps[c, c]
+    # the samples before the first update hold the prior (a bias of 0): they take the correction the
+    # first update folded in and the smoothed one at it, carried back to them
     j = -1
     for i in range(n):
         while j + 1 < k and at[j + 1] <= i:
             j += 1
-        if j < 0 or not q_out[i, 0] == q_out[i, 0]:
+        if not q_out[i, 0] == q_out[i, 0]:
             continue
+        u = max(j, 0)
+        e0, e1, e2, e3, e4, e5 = corr[u, 0], corr[u, 1], corr[u, 2], corr[u, 3], corr[u, 4], corr[u, 5]
+        if j < 0:  # the prior, before the first update's correction was folded in
+            e0, e1, e2 = e0 + made[0, 0], e1 + made[0, 1], e2 + made[0, 2]
+            e3, e4, e5 = e3 + made[0, 3], e4 + made[0, 4], e5 + made[0, 5]
         qi = (q_out[i, 0], q_out[i, 1], q_out[i, 2], q_out[i, 3])
         R = _rot(qi)
-        dt = t[i] - t[at[j]]
-        db = (corr[j, 3], corr[j, 4], corr[j, 5])
+        dt = t[i] - t[at[u]]
+        db = (e3, e4, e5)
         rdb = _apply(R, db)
-        dq = q_from_rotvec(corr[j, 0] - dt * rdb[0], corr[j, 1] - dt * rdb[1], corr[j, 2] - dt * rdb[2])
+        dq = q_from_rotvec(e0 - dt * rdb[0], e1 - dt * rdb[1], e2 - dt * rdb[2])
         qs = q_normalise(q_mul(dq, qi))
         for c in range(4):
             q_out[i, c] = qs[c]
         for c in range(3):
             bias_out[i, c] += db[c]
         for c in range(6):
-            pdiag_out[i, c] = sdiag[j, c]
+            pdiag_out[i, c] = sdiag[u, c]
     return s.counts, s.aux[AUX.bridged_s]
 
 

@@ -11,6 +11,8 @@ import math
 import os
 import warnings
 
+import numpy as np
+
 from host.ahrs.settings import read_toml
 from protocol import RazorError, Recording, TlogWarning
 from protocol.manifest import manifest_path, read_manifest, score_mask
@@ -88,6 +90,39 @@ def emulator_site(stats) -> Site:
     except (KeyError, TypeError):
         hard_iron = None
     return Site(float(declination) if _finite(declination) else None, hard_iron)
+
+
+@dataclasses.dataclass(frozen=True)
+class TruthBias:
+    """The gyro bias an emulated board's sensor model gave its recording: ``rad_s`` (N, 3), its
+    turn-on bias plus its temperature coefficients times the recorded temperature's distance from
+    the model's reference; ``wander_rad_s``, the standard deviation of the Gauss-Markov wander on
+    top of it, which the recording does not keep."""
+
+    rad_s: np.ndarray
+    wander_rad_s: float
+
+
+def emulator_gyro_bias(stats, temperature_degc: np.ndarray) -> TruthBias | None:
+    """The gyro bias of an emulated board (its counters or a manifest's ``emulator``: its sensor
+    model) at the recorded temperatures; None when there is no complete sensor model."""
+    try:
+        model = stats["sensor_model"]
+        gyro, reference = model["gyro"], model["thermal"]["reference_degc"]
+        bias, coeff, wander = _triad(gyro["bias"]), _triad(gyro["temp_coeff"]), gyro["gm_sigma"]
+    except (KeyError, TypeError):
+        return None
+    if bias is None or coeff is None or not (_finite(reference) and _finite(wander)):
+        return None
+    drift = np.outer(np.asarray(temperature_degc, dtype=np.float64) - reference, coeff)
+    return TruthBias(np.asarray(bias) + drift, float(wander))
+
+
+def recording_truth_bias(tlog_path, rec: Recording) -> TruthBias | None:
+    """The gyro bias the manifest beside a tlog knows (a simulated or emulated recording's), at
+    rec's temperatures (rec: loaded from that tlog); None for a real board's."""
+    manifest = recording_manifest(tlog_path)
+    return None if manifest is None else emulator_gyro_bias(manifest.get("emulator"), rec.temperature)
 
 
 def load_recording(path: str, warn) -> Recording:

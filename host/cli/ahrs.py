@@ -32,7 +32,8 @@ from host.ahrs import FILTERS, filter_named
 from host.ahrs.magcal import HardIronFit, fit_hard_iron, fit_soft_iron
 from host.ahrs.metrics import attitude_errors
 from host.ahrs.quaternion import to_euler
-from host.ahrs.site import filter_settings, gyro_delay, load_recording, recording_score_mask, recording_site
+from host.ahrs.site import (TruthBias, filter_settings, gyro_delay, load_recording, recording_score_mask,
+                            recording_site, recording_truth_bias)
 from host.cli.helptext import doc_parser
 from protocol import RazorError, Recording
 from protocol.manifest import json_finite, write_atomic
@@ -86,7 +87,7 @@ def write_estimate(path: str, est) -> None:
 
 
 PLOTS = ("attitude.png", "errors.png", "bias.png")  # what --plots writes
-BIAS_SETTLE_S = 30.0  # bias.png's y range is the estimate's from then on: the start-up transient is clipped
+SETTLE_S = 30.0  # attitude.png's and bias.png's y ranges: what is drawn from then on (the start-up transient clipped)
 
 
 def wrap_breaks(t: np.ndarray, angle_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -96,11 +97,34 @@ def wrap_breaks(t: np.ndarray, angle_deg: np.ndarray) -> tuple[np.ndarray, np.nd
     return np.insert(t, at, np.nan), np.insert(angle_deg, at, np.nan)
 
 
-def plot(rec: Recording, est, out: str, title: str) -> list[str]:
+def settled_scale(ax, t: np.ndarray, curves: list, bound: float = math.inf) -> bool:
+    """The one rule of attitude.png's and bias.png's y ranges: on a recording of 2 SETTLE_S or more,
+    ax's y range is that of the curves (arrays along t) from SETTLE_S on, a tenth wider each side
+    (within +-bound); whether a sample before SETTLE_S is then off the scale (clipped)."""
+    if t[-1] < 2 * SETTLE_S:
+        return False
+    settled = t >= SETTLE_S
+    lo = min(np.nanmin(c[settled]) for c in curves)
+    hi = max(np.nanmax(c[settled]) for c in curves)
+    if not hi > lo:
+        return False
+    lo, hi = max(lo - 0.1 * (hi - lo), -bound), min(hi + 0.1 * (hi - lo), bound)
+    ax.set_ylim(lo, hi)
+    return any(((c[~settled] < lo) | (c[~settled] > hi)).any() for c in curves)
+
+
+def clipped_note(clipped: bool) -> str:
+    return f"\n(the y scale is that of t ≥ {SETTLE_S:g} s: the start-up transient is clipped)" if clipped else ""
+
+
+def plot(rec: Recording, est, out: str, title: str, truth_bias: TruthBias | None = None) -> list[str]:
+    """attitude.png (with the truth when the recording has it), errors.png (with truth) and
+    bias.png (with truth_bias, the gyro bias a simulated recording's manifest knows) into out."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     os.makedirs(out, exist_ok=True)
     step = max(1, len(rec) // MAX_PLOT_POINTS)
@@ -110,17 +134,19 @@ def plot(rec: Recording, est, out: str, title: str) -> list[str]:
     names = ("roll", "pitch", "heading")
     written = []
 
-    fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
+    fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True, layout="constrained")
+    clipped = False
     for i, ax in enumerate(axes):
         ax.plot(*wrap_breaks(t, euler[:, i]), lw=0.8, label="estimate")
         if truth is not None:
             ax.plot(*wrap_breaks(t, truth[:, i]), lw=0.8, ls="--", label="truth")
+        drawn = [euler[:, i]] + ([truth[:, i]] if truth is not None else [])
+        clipped |= settled_scale(ax, t, drawn, bound=180.0)
         ax.set_ylabel(f"{names[i]} (deg)")
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper right", fontsize=8)
-    axes[0].set_title(title, fontsize=9)
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="outside right upper", fontsize=8)
+    axes[0].set_title(title + clipped_note(clipped), fontsize=9)
     axes[-1].set_xlabel("time (s)")
-    fig.tight_layout()
     written.append(os.path.join(out, PLOTS[0]))
     save_figure(fig, written[-1])
     plt.close(fig)
@@ -141,28 +167,28 @@ def plot(rec: Recording, est, out: str, title: str) -> list[str]:
         save_figure(fig, written[-1])
         plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(11, 4.5))
+    fig, ax = plt.subplots(figsize=(11, 4.5), layout="constrained")
     bias = np.degrees(est.bias[::step])
     sd = np.degrees(np.sqrt(np.abs(est.p_diag[::step, 3:])))
     low, high = bias - sd, bias + sd
+    true = None if truth_bias is None else np.degrees(truth_bias.rad_s[::step])
     for i, (axis, color) in enumerate(zip("xyz", ("C0", "C1", "C2"))):
         ax.plot(t, bias[:, i], color=color, lw=0.9, label=f"b_{axis}")
         ax.fill_between(t, low[:, i], high[:, i], color=color, alpha=0.15)
-    bias_title = title + ": gyro bias estimate and its ±1σ band"
-    settled = t >= BIAS_SETTLE_S
-    if t[-1] >= 2 * BIAS_SETTLE_S:  # the scale from the settled estimate, robust to a few outliers
-        lo, hi = np.nanpercentile(low[settled], 0.5), np.nanpercentile(high[settled], 99.5)
-        lo, hi = lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo)
-        if hi > lo:
-            ax.set_ylim(lo, hi)
-            if ((low[~settled] < lo) | (high[~settled] > hi)).any():
-                bias_title += f"\n(the scale is that of t ≥ {BIAS_SETTLE_S:g} s: the start-up transient is clipped)"
+        if true is not None:
+            ax.plot(t, true[:, i], color=color, lw=1.2, ls="--")
+    handles, _ = ax.get_legend_handles_labels()
+    if true is not None:
+        handles.append(Line2D([], [], color="k", lw=1.2, ls="--",
+                              label="truth (the simulated turn-on bias and temperature drift; its Gauss-Markov "
+                                    f"wander, σ {math.degrees(truth_bias.wander_rad_s):.2g} deg/s, is not recorded)"))
+    drawn = [low, high] + ([true] if true is not None else [])
+    clipped = settled_scale(ax, t, drawn)
     ax.set_ylabel("gyro bias estimate (deg/s), ±1σ")
     ax.set_xlabel("time (s)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, ncol=3)
-    ax.set_title(bias_title, fontsize=9)
-    fig.tight_layout()
+    fig.legend(handles=handles, fontsize=8, ncol=len(handles), loc="outside lower center")
+    ax.set_title(title + ": gyro bias estimate and its ±1σ band" + clipped_note(clipped), fontsize=9)
     written.append(os.path.join(out, PLOTS[2]))
     save_figure(fig, written[-1])
     plt.close(fig)
@@ -364,7 +390,7 @@ def write_outputs(args, rec: Recording, est, err, settings, compile_s: float, fi
         title = f"{os.path.basename(args.recording)}: {est.filter} filter"
         if err is not None:
             title += f", overall RMSE {err.overall:.3f} deg"
-        written = plot(rec, est, args.plots, title)
+        written = plot(rec, est, args.plots, title, recording_truth_bias(args.recording, rec))
         print(f"wrote {', '.join(written)}")
     if args.json:
         write_atomic(args.json, json.dumps(json_finite(result_dict(args, rec, est, err, settings, compile_s, fit, delay)),
