@@ -11,11 +11,13 @@ import pytest
 from helpers import ideal_recording, make_recording
 from host.cli import ahrs
 from host.cli.ahrs import SETTLE_S, plot, wrap_breaks
-from host.cli.noise import plot_autocorr
+from host.cli.noise import plot_allan, plot_autocorr
 from host.cli.tune import plot_convergence
 from host.noise.analysis import analyse
 from host.noise.terms import GaussMarkov
 from host.tuning.doe import Screening, lenth, pareto_chart
+from host.tuning.fitness import DIVERGED
+from protocol import Recording
 
 
 @pytest.fixture
@@ -37,9 +39,12 @@ def figures(monkeypatch):
 def legend_apart(fig, legend) -> None:
     """The legend is drawn off every axes and clear of the figure's edges (2 px at least)."""
     renderer = fig.canvas.get_renderer()
+    fig.draw_without_rendering()  # the layout's final positions
     box = legend.get_window_extent(renderer)
     for ax in fig.axes:
-        assert not box.overlaps(ax.get_window_extent(renderer)), f"the legend covers {ax.get_ylabel()!r}"
+        for part in (ax, ax.title, ax.xaxis.label):
+            if part is ax or part.get_text():
+                assert not box.overlaps(part.get_window_extent(renderer)), f"the legend covers {part}"
     edge = fig.bbox
     assert (box.x0 >= edge.x0 + 2 and box.y0 >= edge.y0 + 2 and box.x1 <= edge.x1 - 2
             and box.y1 <= edge.y1 - 2), f"the legend {box} touches the figure's edge {edge}"
@@ -150,7 +155,27 @@ def test_convergence_has_whole_generations_and_the_final_fitness(tmp_path, figur
     lo, hi = ax.get_xlim()
     ticks = [x for x in ax.get_xticks() if lo <= x <= hi]
     assert ticks == [1, 2, 3]
-    assert "GA: best, final 0.1688" in [t.get_text() for t in ax.get_legend().get_texts()]
+    assert "GA: best, final 0.1688" in [t.get_text() for t in figures[0].legends[0].get_texts()]
+    assert ax.get_yscale() == "log" and ax.get_xlabel() == "generation"
+    legend_apart(figures[0], figures[0].legends[0])
+
+
+def test_a_fitness_relative_to_the_nominal_point_reads_on_a_plain_axis(tmp_path, figures):
+    """Several recordings' fitness is a log ratio to the nominal point's, negative when better: a
+    plain axis over all but a diverged set, with 0 (the nominal point) marked, not a symmetric-log
+    one whose ticks run 10^1, 0, -10^0."""
+    history = [{"generation": g, "best": b, "mean": m, "worst": w}
+               for g, b, m, w in ((1, -0.05, 1.2, 9.0), (2, -0.21, 0.4, DIVERGED), (3, -0.34, -0.1, 2.5))]
+    plot_convergence({"GA": SimpleNamespace(history=history)}, str(tmp_path / "c.png"), "vs nominal, ln ratio")
+    fig = figures[0]
+    ax = fig.axes[0]
+    assert ax.get_yscale() == "linear"
+    lo, hi = ax.get_ylim()
+    assert lo < -0.34 and 9.0 < hi < 10  # every value but the diverged one
+    zero = [ln for ln in ax.get_lines() if np.allclose(ln.get_ydata(), 0.0)]
+    assert len(zero) == 1 and "nominal" in zero[0].get_label()
+    assert "lower is better" in ax.get_ylabel() and "ln ratio" in ax.get_ylabel()
+    legend_apart(fig, fig.legends[0])
 
 
 def test_the_lenth_margin_is_on_the_left_axis_apart_from_the_100_percent_line(tmp_path, figures):
@@ -165,8 +190,31 @@ def test_the_lenth_margin_is_on_the_left_axis_apart_from_the_100_percent_line(tm
     # where the margin sits on the right axis's scale: well below its 100 %
     share = np.interp(margin, left.get_ylim(), right.get_ylim())
     assert share < 90
-    legend = [t.get_text() for t in left.get_legend().get_texts()]
-    assert len(legend) == 2 and "right axis" in legend[1]
+    legend = [t.get_text() for t in figures[0].legends[0].get_texts()]
+    assert len(legend) == 4 and "right axis" in legend[3]
+
+
+def test_pareto_says_both_colours_and_keeps_the_sign_counts_off_the_bars_and_line(tmp_path, figures):
+    """With several recordings each effect's k/n is in its name on the axis, where neither the bars
+    nor the cumulative line can run through it; the legend explains the red and the blue and covers
+    neither."""
+    effects = np.array([0.23, -0.21, 0.035, -0.012, -0.005])
+    pse, margin = lenth(effects)
+    per_recording = np.array([effects, effects * [1, 1, -1, 1, 1], effects * [1, -1, 1, 1, -1]])
+    s = Screening("fractional", 2.0, tuple(f"p{i}" for i in range(5)), np.ones((8, 5)), np.ones((8, 5)),
+                  np.zeros(8), effects, pse, margin, np.abs(effects) > margin, per_recording)
+    pareto_chart(s, str(tmp_path / "p.png"))
+    fig = figures[0]
+    left, right = fig.axes
+    ticks = [t.get_text() for t in left.get_xticklabels()]
+    assert ticks == ["p0 (3/3)", "p1 (2/3)", "p2 (2/3)", "p3 (3/3)", "p4 (2/3)"]
+    assert [t for t in left.texts if "/" in t.get_text()] == []  # no count over a bar, under the line
+    legend = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert "error grows with the parameter" in legend and "error falls as the parameter grows" in legend
+    colours = {tuple(p.get_facecolor()) for p in left.patches}
+    assert len(colours) == 2
+    assert "|main effect|" in left.get_ylabel() and "(%)" in right.get_ylabel() and right.get_ylim() == (0, 105)
+    legend_apart(fig, fig.legends[0])
 
 
 def test_autocorrelation_curves_end_at_one_lag_and_say_what_they_are(tmp_path, figures):
@@ -185,3 +233,40 @@ def test_autocorrelation_curves_end_at_one_lag_and_say_what_they_are(tmp_path, f
     assert len(ends) == 5 and set(ends.values()) == {50.0}  # 5 T of the slowest fit, for all three axes
     assert any(label.startswith("z: 1 s means") and "no Gauss-Markov term" in label for label in ends)
     assert "not one Gauss-Markov process" in means.get_legend().get_title().get_text()
+    for ax in (raw, means):
+        legend_apart(fig, ax.get_legend())
+
+
+def test_allan_fits_are_drawn_over_the_data_and_the_legend_off_it(stationary_tlog, tmp_path, figures):
+    """allan_gyro.png of a simulated recording: every fitted line and read-off point above every
+    axis's data and band, opaque; log-log axes with their labels; the legend off the curves."""
+    rec = Recording.from_tlog(str(stationary_tlog))
+    plot_allan(analyse(rec), "gyro", str(tmp_path / "allan_gyro.png"))
+    fig = figures[0]
+    ax = fig.axes[0]
+    data = [ln for ln in ax.get_lines() if ln.get_label() in ("x", "y", "z")]
+    fits = [ln for ln in ax.get_lines() if ln not in data]
+    assert len(data) == 3 and fits
+    below = max(a.get_zorder() for a in data + list(ax.collections))
+    for line in fits:
+        assert line.get_zorder() > below and line.get_alpha() in (None, 1.0)
+    assert ax.get_xscale() == ax.get_yscale() == "log"
+    assert ax.get_xlabel() == "cluster time τ (s)" and ax.get_ylabel() == "Allan deviation (deg/s)"
+    legend_apart(fig, fig.legends[0])
+
+
+def test_autocorrelation_without_a_fit_does_not_speak_of_one(stationary_tlog, tmp_path, figures):
+    """autocorr.png of a short simulated recording (no Gauss-Markov term it can support): no fit
+    drawn, so no legend that tells where data and fit part; both legends clear of the edges."""
+    rec = Recording.from_tlog(str(stationary_tlog))
+    report = analyse(rec)
+    assert not any(a.gm for a in report.axes if a.sensor == "gyro")
+    plot_autocorr(report, rec, str(tmp_path / "autocorr.png"))
+    fig = figures[0]
+    raw, means = fig.axes[:2]
+    assert not any("fit" in ln.get_label() for ln in means.get_lines())
+    assert means.get_legend().get_title().get_text() == ""
+    assert "no axis has a Gauss-Markov term" in means.get_title()
+    for ax in (raw, means):
+        assert ax.get_xlabel() == "lag (s)" and ax.get_ylabel() == "normalised autocorrelation"
+        legend_apart(fig, ax.get_legend())

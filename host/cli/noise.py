@@ -31,6 +31,7 @@ from protocol.outputs import check_folder, inputs_of
 
 PROG = "razor-noise"
 OUTPUTS = ("noise.json", "nominal.toml", "allan_gyro.png", "allan_accel.png", "autocorr.png")  # into --out
+FIT_ZORDER = 3  # the plots' fitted lines and read-off points, over the data (lines at matplotlib's 2)
 
 
 def nominal_toml(nominal: dict, source: str) -> str:
@@ -70,38 +71,40 @@ def plot_allan(report: NoiseReport, sensor: str, path: str) -> None:
     scale, unit = (DEG, "deg/s") if sensor == "gyro" else (1.0, "m/s²")
     confidence = 100 * report.axes[0].allan.confidence
     key = {"band": Patch(color="k", alpha=0.2, label=f"{confidence:.0f} % confidence band"),
-           "white": Line2D([], [], color="k", ls="--", lw=0.8, marker="o", label="white noise (● read at τ = 1 s)"),
+           "white": Line2D([], [], color="k", ls="--", lw=1.2, marker="o", label="white noise (● read at τ = 1 s)"),
            "floor": Line2D([], [], color="k", ls="", marker="s", label="bias-instability floor"),
-           "rrw": Line2D([], [], color="k", ls=":", lw=0.8, marker="^", label="rate random walk (▲ read at τ = 3 s)"),
-           "gm": Line2D([], [], color="k", lw=0.6, alpha=0.6, label="white + Gauss-Markov fit")}
+           "rrw": Line2D([], [], color="k", ls=":", lw=1.2, marker="^", label="rate random walk (▲ read at τ = 3 s)"),
+           "gm": Line2D([], [], color="k", lw=1.2, label="white + Gauss-Markov fit")}
     shown = {"band"}
-    fig, ax = plt.subplots(figsize=(8, 5.5))
+    fig, ax = plt.subplots(figsize=(10, 5.5), layout="constrained")
+    fit = {"lw": 1.2, "zorder": FIT_ZORDER}  # the fitted terms over every axis's data and band
     for a, color in zip([a for a in report.axes if a.sensor == sensor], ("C0", "C1", "C2")):
         al, t = a.allan, a.terms
-        ax.loglog(al.taus_s, al.adev * scale, color=color, label=f"{a.axis}")
-        ax.fill_between(al.taus_s, al.ci_low * scale, al.ci_high * scale, color=color, alpha=0.2)
+        ax.loglog(al.taus_s, al.adev * scale, color=color, lw=1.0, alpha=0.6, label=f"{a.axis}")
+        ax.fill_between(al.taus_s, al.ci_low * scale, al.ci_high * scale, color=color, alpha=0.15, lw=0)
         if t.white:
-            ax.loglog(al.taus_s, t.white.at(al.taus_s) * scale, "--", color=color, lw=0.8)
-            ax.plot([1.0], [t.white.value * scale], "o", color=color)
+            ax.loglog(al.taus_s, t.white.at(al.taus_s) * scale, "--", color=color, **fit)
+            ax.plot([1.0], [t.white.value * scale], "o", color=color, zorder=FIT_ZORDER)
             shown.add("white")
         if t.bias_instability:
-            ax.plot([t.bias_instability_tau_s], [t.bias_instability * 0.664 * scale], "s", color=color)
+            ax.plot([t.bias_instability_tau_s], [t.bias_instability * 0.664 * scale], "s", color=color,
+                    zorder=FIT_ZORDER)
             shown.add("floor")
         if t.rate_random_walk:
-            ax.loglog(al.taus_s, t.rate_random_walk.at(al.taus_s) * scale, ":", color=color, lw=0.8)
-            ax.plot([3.0], [t.rate_random_walk.value * scale], "^", color=color)
+            ax.loglog(al.taus_s, t.rate_random_walk.at(al.taus_s) * scale, ":", color=color, **fit)
+            ax.plot([3.0], [t.rate_random_walk.value * scale], "^", color=color, zorder=FIT_ZORDER)
             shown.add("rrw")
         if a.gm:
             model = np.sqrt(a.gm.white ** 2 / al.taus_s + gm_avar(al.taus_s, a.gm.sigma, a.gm.tau_s))
-            ax.loglog(al.taus_s, model * scale, "-", color=color, lw=0.6, alpha=0.6)
+            ax.loglog(al.taus_s, model * scale, "-", color=color, **fit)
             shown.add("gm")
     ax.set_xlabel("cluster time τ (s)")
     ax.set_ylabel(f"Allan deviation ({unit})")
     ax.set_title(f"{sensor}: Allan deviation of each axis, with its noise terms", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     axis_lines, _ = ax.get_legend_handles_labels()
-    ax.legend(handles=axis_lines + [h for name, h in key.items() if name in shown], fontsize=8)
-    fig.tight_layout()
+    fig.legend(handles=axis_lines + [h for name, h in key.items() if name in shown], fontsize=8,
+               loc="outside right upper")
     save_figure(fig, path)
     plt.close(fig)
 
@@ -120,7 +123,7 @@ def plot_autocorr(report: NoiseReport, rec: Recording, path: str) -> None:
     slowest = max((a.gm.tau_s for a in gyro_axes if a.gm), default=None)
     # every axis to one lag: five time constants of the slowest fit, or a tenth of the record without one
     lags = min(n - 1, int(5 * slowest) if slowest else n // 10)
-    fig, axes = plt.subplots(1, 2, figsize=(13, 6))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 6.5), layout="constrained")
     for i, (a, color) in enumerate(zip(gyro_axes, ("C0", "C1", "C2"))):
         raw = autocorrelation(gyro[:, i], 200)
         axes[0].plot(np.arange(raw.size) / report.rate_hz, raw, color=color, label=a.axis)
@@ -134,7 +137,7 @@ def plot_autocorr(report: NoiseReport, rec: Recording, path: str) -> None:
             if a.gm:
                 white_var = (a.gm.white or 0.0) ** 2 / (decimate / report.rate_hz)
                 share = a.gm.sigma ** 2 / (a.gm.sigma ** 2 + white_var)
-                axes[1].plot(t, share * np.exp(-t / a.gm.tau_s), "--", color=color, lw=1.5, zorder=3,
+                axes[1].plot(t, share * np.exp(-t / a.gm.tau_s), "--", color=color, lw=1.5, zorder=FIT_ZORDER,
                              label=f"{a.axis}: white + Gauss-Markov fit, T = {a.gm.tau_s:.0f} s")
     axes[0].axhline(1 / math.e, color="k", lw=0.8, ls="-.", label="1/e: the thesis's read-off of T")
     axes[0].set_title(f"raw {report.rate_hz:g} Hz samples: white noise takes it to 0 in one sample\n"
@@ -147,9 +150,10 @@ def plot_autocorr(report: NoiseReport, rec: Recording, path: str) -> None:
         else:
             axes[1].set_title("1 s means (the white noise averaged out), from a lag of 1 s to a tenth of the\n"
                               "record: no axis has a Gauss-Markov term to fit", fontsize=9)
+        parting = ("where data and fit part, the bias is not one Gauss-Markov process: it drifts with\n"
+                   "the temperature (r), or it wanders more slowly than the record can resolve") if slowest else None
         axes[1].legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, title_fontsize=8,
-                       title="where data and fit part, the bias is not one Gauss-Markov process: it drifts with\n"
-                             "the temperature (r), or it wanders more slowly than the record can resolve")
+                       title=parting)
     else:
         axes[1].set_title("1 s means (the white noise averaged out)", fontsize=9)
         axes[1].text(0.5, 0.5, "too short for the 1 s means' autocorrelation", ha="center",
@@ -159,8 +163,7 @@ def plot_autocorr(report: NoiseReport, rec: Recording, path: str) -> None:
         ax.set_xlabel("lag (s)")
         ax.set_ylabel("normalised autocorrelation")
         ax.grid(True, alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
+    axes[0].legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2)
     save_figure(fig, path)
     plt.close(fig)
 

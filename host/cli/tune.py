@@ -29,7 +29,7 @@ from host.ahrs.settings import settings_toml
 from host.cli.ahrs import FILTER_HELP
 from host.cli.helptext import doc_parser
 from host.tuning.doe import DEFAULT_FACTOR, DESIGNS, pareto_chart
-from host.tuning.fitness import DEFAULT_WORST_SHARE, OBJECTIVES
+from host.tuning.fitness import DEFAULT_WORST_SHARE, DIVERGED, OBJECTIVES
 from host.tuning.pipeline import TuneConfig, TuneResult, Trials, check_folds, check_search, read_bounds, tune
 from host.tuning.reference import DEFAULT_CUTOFF_HZ
 from host.tuning.space import DEFAULT_SPAN
@@ -190,7 +190,7 @@ def plot_convergence(runs: dict, path: str, unit: str) -> None:
     import matplotlib.pyplot as plt
     from matplotlib.ticker import MaxNLocator
 
-    fig, ax = plt.subplots(figsize=(9, 5))
+    fig, ax = plt.subplots(figsize=(10, 5), layout="constrained")
     for (label, result), color in zip(runs.items(), ("C0", "C1")):
         g = [h["generation"] for h in result.history]
         best = [h["best"] for h in result.history]
@@ -198,17 +198,20 @@ def plot_convergence(runs: dict, path: str, unit: str) -> None:
         ax.plot(g[-1], best[-1], "o", color=color)
         ax.plot(g, [h["mean"] for h in result.history], color=color, ls="--", lw=0.9, label=f"{label}: mean")
         ax.plot(g, [h["worst"] for h in result.history], color=color, ls=":", lw=0.9, label=f"{label}: worst")
-    if all(h["best"] > 0 for r in runs.values() for h in r.history):
+    values = [h[k] for r in runs.values() for h in r.history for k in ("best", "mean", "worst")]
+    if min(values) > 0:
         ax.set_yscale("log")
-    else:
-        ax.set_yscale("symlog", linthresh=0.01)
+    else:  # a fitness relative to the nominal point's (0), better below: a plain axis, 0 marked
+        shown = [v for v in values if v < DIVERGED]  # a diverged set's worst off the top
+        pad = 0.05 * (max(shown) - min(shown)) or 0.1
+        ax.set_ylim(min(shown) - pad, max(shown) + pad)
+        ax.axhline(0.0, color="k", lw=0.8, label="0: the nominal point")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("generation")
-    ax.set_ylabel(f"fitness ({unit})")
+    ax.set_ylabel(f"fitness ({unit}), lower is better")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    fig.legend(fontsize=8, loc="outside right upper")
     ax.set_title("GA convergence: best, mean and worst of each generation", fontsize=9)
-    fig.tight_layout()
     save_figure(fig, path)
     plt.close(fig)
 

@@ -141,19 +141,18 @@ def pareto_chart(s: Screening, path: str, unit: str = "deg") -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
 
     order = np.argsort(-np.abs(s.effects))
     names = [s.names[i] for i in order]
     values = np.abs(s.effects[order])
     colors = ["C3" if s.effects[i] > 0 else "C0" for i in order]
-    fig, ax = plt.subplots(figsize=(9, 4.8))
+    fig, ax = plt.subplots(figsize=(10, 4.8), layout="constrained")
     ax.bar(range(len(names)), values, color=colors)
     several = s.recording_effects is not None and s.recording_effects.shape[0] > 1
-    if several:  # how many recordings share each effect's sign
+    if several:  # how many recordings share each effect's sign: under its name, clear of the bars and lines
         agreeing = s.agreeing
-        for x, i in enumerate(order):
-            ax.annotate(f"{agreeing[i]}/{s.recording_effects.shape[0]}", (x, values[x]), xytext=(0, 2),
-                        textcoords="offset points", ha="center", fontsize=7)
+        names = [f"{name} ({agreeing[i]}/{s.recording_effects.shape[0]})" for name, i in zip(names, order)]
     # the margin is an effect size, read on the left axis: its own style, and headroom above it so that
     # it does not sit on the right axis's 100 %
     margin = ax.axhline(s.margin, color="C2", ls="-.", lw=1.5,
@@ -170,11 +169,10 @@ def pareto_chart(s: Screening, path: str, unit: str = "deg") -> None:
     ax.set_xticks(range(len(names)))
     ax.set_xticklabels(names, rotation=40, ha="right", fontsize=8)
     ax.set_ylabel(f"|main effect| ({unit})")
-    ax.set_title(f"DoE screening, {s.kind} design, {s.coded.shape[0]} runs, levels nominal x/÷ "
-                 f"{s.factor:g} (red: error grows with the parameter"
-                 + ("; k/n: recordings sharing the sign" if several else "") + ")",
-                 fontsize=9)
-    ax.legend(handles=[margin, cumulative], fontsize=8, loc="center right")
-    fig.tight_layout()
+    ax.set_title(f"DoE screening, {s.kind} design, {s.coded.shape[0]} runs, levels nominal x/÷ {s.factor:g}"
+                 + (" (k/n: recordings sharing the effect's sign)" if several else ""), fontsize=9)
+    signs = [Patch(color="C3", label="error grows with the parameter"),
+             Patch(color="C0", label="error falls as the parameter grows")]
+    fig.legend(handles=signs + [margin, cumulative], fontsize=8, loc="outside right upper")
     save_figure(fig, path)
     plt.close(fig)
