@@ -29,17 +29,48 @@ def test_ci_runs_the_readme_test_command():
     assert line.strip() in (ROOT / "README.md").read_text()
 
 
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def anchors(page: pathlib.Path) -> set[str]:
+    """The anchors GitHub makes of a page's headings (outside code blocks): lower case, the
+    punctuation but hyphens dropped, spaces as hyphens, a repeated one numbered."""
+    made: dict[str, int] = {}
+    fenced = False
+    for line in page.read_text().splitlines():
+        if line.startswith("```"):
+            fenced = not fenced
+        elif not fenced and (heading := re.match(r"#{1,6} +(.*?) *#* *$", line)):
+            slug = re.sub(r"[^\w\- ]", "", heading.group(1).lower()).replace(" ", "-")
+            made[slug] = made.get(slug, -1) + 1
+            if made[slug]:
+                made[f"{slug}-{made[slug]}"] = 0
+    return set(made)
+
+
 def test_every_page_is_linked_from_the_readme_and_every_link_resolves():
     readme = (ROOT / "README.md").read_text()
-    pages = sorted((ROOT / "docs").glob("*.md"))
+    pages = DOCS[1:]
     assert pages
     for page in pages:
         assert f"docs/{page.name}" in readme, f"README does not link docs/{page.name}"
-    for doc in [ROOT / "README.md", *pages]:
-        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", doc.read_text()):
-            if "://" in target:
+    for doc in DOCS:
+        for target, anchor in re.findall(r"\]\(([^)#\s]*)(?:#([^)\s]*))?\)", doc.read_text()):
+            if "://" in target or target.startswith("mailto:"):
                 continue
-            assert (doc.parent / target).exists(), f"{doc.name} links {target}, which is not there"
+            linked = doc.parent / target if target else doc
+            assert linked.exists(), f"{doc.name} links {target}, which is not there"
+            if anchor and linked.suffix == ".md":
+                assert anchor in anchors(linked), f"{doc.name} links {target}#{anchor}: no such heading"
+
+
+def test_every_page_named_in_the_text_is_there():
+    """A page named in prose (``as DESIGN.md has it``), not a link's words, is one that exists, by
+    that name, beside the page or from the project folder."""
+    for doc in DOCS:
+        prose = re.sub(r"\[[^\]]*\]\([^)]*\)", "", doc.read_text())
+        for name in re.findall(r"(?<![\w./-])([\w./-]+\.md)\b", prose):
+            assert (doc.parent / name).exists() or (ROOT / name).exists(), f"{doc.name} names {name}, which is not there"
 
 
 @pytest.mark.parametrize("name", sorted(PARSERS))
