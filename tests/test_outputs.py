@@ -52,7 +52,7 @@ def refused(argv, cwd):
     (["razor-tune", "R.tlog", "--nominal", "tuned/tuned.toml", "--out", "tuned"], "is an input of this run"),
     (["razor-view", "R.tlog", "--save", "R.rrd", "--stats", "R.json"], "the manifest of the recording R.tlog"),
     (["razor-emu", "--replay", "R.tlog", "--stats", "R.json"], "the manifest of the recording R.tlog"),
-    (["razor-sim", "thesis", "--duration", "5", "--out", "R.tlog"], "R.tlog exists: give --force"),
+    (["razor-sim", "--scenario", "thesis", "--seconds", "5", "--out", "R.tlog"], "R.tlog exists: give --force"),
 ])
 def test_an_output_that_would_destroy_an_input_or_a_recording_is_refused(recording, argv, says):
     assert says in refused(script(argv[0]) + argv[1:], recording)
@@ -80,7 +80,7 @@ def test_links_and_relative_paths_name_the_same_file(recording, tmp_path):
 
 def test_razor_sim_replaces_a_recording_only_when_told(recording, tmp_path):
     out = tmp_path / "S.tlog"
-    argv = script("razor-sim") + ["stationary", "--duration", "2", "--out", str(out)]
+    argv = script("razor-sim") + ["--scenario", "stationary", "--seconds", "2", "--out", str(out)]
     assert subprocess.run(argv, capture_output=True).returncode == 0
     assert subprocess.run(argv, capture_output=True).returncode == 2
     assert subprocess.run(argv + ["--force"], capture_output=True).returncode == 0
@@ -88,7 +88,7 @@ def test_razor_sim_replaces_a_recording_only_when_told(recording, tmp_path):
 
 def test_razor_log_never_takes_a_manifest_that_is_there(tmp_path):
     (tmp_path / "L.json").write_text('{"something": "else"}\n')
-    done = subprocess.run(script("razor-log") + ["--emulate", "stationary", "--seconds", "2", "--out",
+    done = subprocess.run(script("razor-log") + ["--scenario", "stationary", "--seconds", "2", "--out",
                                                  str(tmp_path / "L")], capture_output=True, text=True)
     assert done.returncode == 2 and "L.json exists" in done.stderr
     assert (tmp_path / "L.json").read_text() == '{"something": "else"}\n'
@@ -123,3 +123,49 @@ def test_razor_import_names_the_file_that_exists_and_force_replaces_an_earlier_o
     assert done.returncode == 0, done.stderr
     assert json.loads((tmp_path / "X.json").read_text())["tlog"] == "X.tlog"
     assert (tmp_path / "LOG0.TXT").read_bytes() == STOCK_LINES.encode()
+
+
+def _read_only_place() -> str:
+    """A folder no file can be made in, even by root: /sys (a read-only place in a container)."""
+    import tempfile
+
+    try:
+        tempfile.NamedTemporaryFile(dir="/sys").close()
+    except OSError:
+        return "/sys"
+    pytest.skip("/sys takes files here: no read-only place to write into")
+
+
+@pytest.mark.parametrize("argv, output", [  # folders the program makes, and files in a folder that is there
+    (["razor-ahrs", "R.tlog", "--plots", "{ro}/razor-plots"], "{ro}/razor-plots/attitude.png"),
+    (["razor-ahrs", "R.tlog", "--json", "{ro}/a.json"], "{ro}/a.json"),
+    (["razor-noise", "R.tlog", "--out", "{ro}/razor-noise"], "{ro}/razor-noise/noise.json"),
+    (["razor-view", "R.tlog", "--save", "{ro}/v.rrd"], "{ro}/v.rrd"),
+    (["razor-sim", "--scenario", "thesis", "--out", "{ro}/s.tlog"], "{ro}/s.tlog"),
+    (["razor-tune", "R.tlog", "--out", "{ro}/razor-tuned"], "{ro}/razor-tuned/tuned.toml"),
+])
+def test_an_output_that_cannot_be_made_is_refused_before_any_work(recording, argv, output):
+    """An output in a place that takes no file: one line in razor-log's words, before any work
+    (nothing on stdout: no table printed, no filter run), no traceback, no raw errno."""
+    ro = _read_only_place()
+    line = refused(script(argv[0]) + [a.format(ro=ro) for a in argv[1:]], recording)
+    assert f"cannot write {output.format(ro=ro)}: folder {ro} is not writable" in line, line
+    assert "Errno" not in line
+
+
+def test_check_writable_names_the_file_in_the_way(tmp_path):
+    from protocol.outputs import check_writable
+
+    (tmp_path / "f").write_text("")
+    with pytest.raises(RazorError, match="f is a file, not a folder"):
+        check_writable(tmp_path / "f" / "out.json")
+    check_writable(tmp_path / "new" / "deeper" / "out.json")  # made by the program: its parent takes files
+    assert not (tmp_path / "new").exists()
+
+
+def test_razor_import_names_the_file_it_was_asked_for_when_it_cannot_be_made(tmp_path):
+    """Not its temporary (s.tlog.part), which the user never named."""
+    ro = _read_only_place()
+    (tmp_path / "LOG0.TXT").write_text(STOCK_LINES)
+    line = refused(script("razor-import") + ["sparkfun", "LOG0.TXT", "--out", f"{ro}/s.tlog"], tmp_path)
+    assert f"cannot write {ro}/s.tlog: folder {ro} is not writable" in line and ".part" not in line, line
