@@ -10,7 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from helpers import ideal_recording, script
+from helpers import REPO, ideal_recording, script
 from host.ahrs.thesis_ekf import THESIS_EKF
 from host.ahrs.metrics import attitude_errors
 from host.ahrs.settings import TUNABLE, TUNABLE_NAMES, MekfSettings, ThesisSettings, read_settings
@@ -532,3 +532,18 @@ def test_a_refused_run_leaves_no_folder(tmp_path, capsys, simulated):
     assert tune_main([str(bare), "--out", str(out)]) == 2
     assert "has no ground truth" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_razor_tune_says_its_plan_first_and_then_every_generation(tmp_path):
+    """Before any work: one line with what it will do and roughly how long; then a line (a bar on
+    a terminal) at every generation of every GA run, each with the time to go."""
+    rec = os.path.join(REPO, "recordings", "thesis_20s.tlog")
+    done = subprocess.run(script("razor-tune") + [rec, "--out", str(tmp_path / "t"), "--pop", "6", "--gens", "4"],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    lines = [x for x in done.stderr.splitlines() if "note:" not in x]
+    assert lines[0].startswith("razor-tune: tuning the MEKF's 12 parameters on 1 recording(s)")
+    assert "about 24 parameter sets, each run over 1 recording(s): roughly" in lines[0]
+    gens = [x for x in lines if ": GA: generation " in x]
+    assert [x.split("generation ")[1].split(",")[0] for x in gens] == [f"{n} of 4" for n in range(1, 5)]
+    assert all("to go" in x for x in gens)

@@ -220,6 +220,70 @@ def plot_convergence(runs: dict, path: str, unit: str) -> None:
     plt.close(fig)
 
 
+ROUGH_RATE = 5e6  # filter-samples/s of the parallel kernel on two cores (docs/benchmarks.md: 7 M), for the plan
+
+
+def plan_line(config: TuneConfig, trials: list, sims: list) -> str:
+    """What the run will do and roughly how long it will take, said before any of it: the GA
+    runs (with --doe a second, and one per fold of --cv), their filter runs and the samples each
+    passes over, at ROUGH_RATE; the first run on a fresh install compiles the kernel first."""
+    searches = 1 + bool(config.doe) + (config.cv or 0)
+    runs = searches * config.pop * config.gens
+    samples = sum(len(t.m.t_s) for t in trials)
+    simulated = len(sims)
+    parts = [f"{config.pop} x {config.gens} generations"] + (["a DoE screening and a second GA"] if config.doe else []) \
+        + ([f"{config.cv} folds of cross-validation"] if config.cv else [])
+    seconds = runs * (samples + sum(len(t.m.t_s) for t in sims)) / ROUGH_RATE
+    return (f"{PROG}: tuning the {FILTERS[config.filter].label}'s {len(FILTERS[config.filter].TUNABLE)} parameters on "
+            f"{len(trials)} recording(s) ({samples:,} samples{f', and {simulated} simulated' if simulated else ''}): "
+            f"GA of {', '.join(parts)}, about {runs:,} parameter sets, each run over "
+            f"{len(trials) + simulated} recording(s): roughly {_duration(seconds)} "
+            "(plus the kernel's compile on a first run)")
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.0f} min"
+
+
+class GenerationProgress:
+    """One progress bar per GA run (rich, on a terminal: the generations done, elapsed and to go),
+    or, when stderr is not a terminal, a line per generation with the same figures."""
+
+    def __init__(self, stream=sys.stderr):
+        self.stream = stream
+        self.bar = None
+        if stream.isatty():
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
+                TimeRemainingColumn
+
+            self.bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                                TextColumn("best {task.fields[best]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+                                console=Console(file=stream), transient=False)
+
+    def __call__(self, label: str, gens: int):
+        """The callable the GA run ``label`` tells each of its gens generations to."""
+        started = time.perf_counter()
+        if self.bar is not None:
+            if not self.bar.live.is_started:
+                self.bar.start()
+            task = self.bar.add_task(label, total=gens, best="-")
+
+            def generation(n: int, best: float) -> None:
+                self.bar.update(task, completed=n, best=f"{best:.4g}")
+            return generation
+
+        def line(n: int, best: float) -> None:
+            spent = time.perf_counter() - started
+            print(f"{PROG}: {label}: generation {n} of {gens}, best {best:.4g}, {spent:.0f} s, about "
+                  f"{_duration(spent / n * (gens - n))} to go", file=self.stream, flush=True)
+        return line
+
+    def close(self) -> None:
+        if self.bar is not None and self.bar.live.is_started:
+            self.bar.stop()
+
+
 def missing_recording(args) -> str:
     """The error for a command line without REC.tlog: what --train and --validate took (each takes
     every recording after it, REC.tlog too when it comes later)."""
@@ -254,7 +318,12 @@ def main(argv=None) -> int:
             _note("--simulate without --noise: the simulator's MPU-9250 noise model, not this sensor's")
         sims = [load_trial(p, config, prefer_truth=True, simulated=True, note=_note, warn=_warn) for p in sim_paths]
         validate = [load_trial(p, config, prefer_truth=True, note=_note, warn=_warn) for p in args.validate]
-        result = tune(Trials(train, sims, validate), config, started=start)
+        print(plan_line(config, train, sims), file=sys.stderr, flush=True)
+        progress = GenerationProgress()
+        try:
+            result = tune(Trials(train, sims, validate), config, started=start, progress=progress)
+        finally:
+            progress.close()
         write_results(result, args.out)
     except (RazorError, OSError, ValueError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)

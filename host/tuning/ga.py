@@ -32,14 +32,19 @@ class _Problem(Problem):
 
 
 class _History(Callback):
-    def __init__(self):
+    """Each generation's best, mean and worst, told to progress(generation, best) as it ends."""
+
+    def __init__(self, progress=None):
         super().__init__()
         self.rows = []
+        self.progress = progress
 
     def notify(self, algorithm):
         f = algorithm.pop.get("F")[:, 0]
         self.rows.append({"generation": int(algorithm.n_gen), "best": float(f.min()),
                           "mean": float(f.mean()), "worst": float(f.max())})
+        if self.progress is not None:
+            self.progress(int(algorithm.n_gen), float(f.min()))
 
 
 @dataclass(frozen=True)
@@ -60,8 +65,9 @@ class GAResult:
         return next(h["generation"] for h in self.history if h["best"] <= target)
 
 
-def run_ga(fitness, space: SearchSpace, pop: int = 50, gens: int = 20, seed: int = 0) -> GAResult:
-    """Minimise ``fitness`` ((K, 9) SI -> (K,)) over ``space``."""
+def run_ga(fitness, space: SearchSpace, pop: int = 50, gens: int = 20, seed: int = 0, progress=None) -> GAResult:
+    """Minimise ``fitness`` ((K, 9) SI -> (K,)) over ``space``; progress(generation, best), if
+    given, as each generation ends."""
     if pop < 4:
         raise TuningError(f"a population of {pop} makes no sense; use at least 4")
     if gens < 1:
@@ -71,7 +77,7 @@ def run_ga(fitness, space: SearchSpace, pop: int = 50, gens: int = 20, seed: int
     first[0] = space.to_genes(space.nominal)
     algorithm = GA(pop_size=pop, sampling=first, crossover=SBX(prob=0.9, eta=15),
                    mutation=PM(eta=20), eliminate_duplicates=True)
-    history = _History()
+    history = _History(progress)
     start = time.perf_counter()
     before = getattr(fitness, "evaluations", 0)
     res = minimize(_Problem(fitness, space), algorithm, ("n_gen", gens), seed=seed,

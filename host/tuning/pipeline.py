@@ -173,9 +173,15 @@ def failed_checks(checks: list) -> list[str]:
     return [label for label, c in checks if not c["tuned_mean"] < c["nominal_mean"]]
 
 
-def cross_validate(trials: list[Trial], sims: list[Trial], config: TuneConfig, space: SearchSpace, settings) -> dict:
+def _no_progress(label: str, gens: int):
+    return None
+
+
+def cross_validate(trials: list[Trial], sims: list[Trial], config: TuneConfig, space: SearchSpace, settings,
+                   progress=_no_progress) -> dict:
     """K folds over the (non-simulated) training recordings, in turn (recording i in fold i mod K):
-    each fold tuned on the others and the simulated runs, then scored where it was not tuned."""
+    each fold tuned on the others and the simulated runs, then scored where it was not tuned.
+    progress: as ``tune``'s."""
     k = config.cv
     folds = []
     for j in range(k):
@@ -183,7 +189,8 @@ def cross_validate(trials: list[Trial], sims: list[Trial], config: TuneConfig, s
         train = [t for i, t in enumerate(trials) if i % k != j] + sims
         fitness = _fitness(train, config, settings)
         try:
-            run = run_ga(fitness, space, config.pop, config.gens, config.seed)
+            run = run_ga(fitness, space, config.pop, config.gens, config.seed,
+                         progress(f"cross-validation, fold {j + 1} of {k}", config.gens))
         finally:
             fitness.close()
         rows = _held_out_rows(held, space.nominal, run.best, config)
@@ -268,10 +275,11 @@ class TuneResult:
         return json.dumps(json_finite(self.as_dict()), indent=1) + "\n"
 
 
-def tune(trials: Trials, config: TuneConfig, started: float | None = None) -> TuneResult:
+def tune(trials: Trials, config: TuneConfig, started: float | None = None, progress=_no_progress) -> TuneResult:
     """The whole tuning of config on trials; started: the ``time.perf_counter()`` the work began
-    (default: now), from which elapsed_s counts. TuningError when a validation recording is not
-    held out or the search makes no sense."""
+    (default: now), from which elapsed_s counts; progress(label, generations) before each GA run
+    gives the callable its generations are told to (or None). TuningError when a validation
+    recording is not held out or the search makes no sense."""
     started = time.perf_counter() if started is None else started
     check_folds(config.cv, len(trials.train))
     check_held_out_samples(trials.validate, trials.train)
@@ -287,19 +295,20 @@ def tune(trials: Trials, config: TuneConfig, started: float | None = None) -> Tu
     try:
         FILTERS[config.filter].compile_seconds("evaluate")
         nominal_f = float(fitness(nominal)[0])
-        runs = {"GA": run_ga(fitness, space, config.pop, config.gens, config.seed)}
+        runs = {"GA": run_ga(fitness, space, config.pop, config.gens, config.seed, progress("GA", config.gens))}
         doe = doe_space = None
         if config.doe:
             doe = screen(fitness, nominal, config.doe, config.doe_factor)
             doe_space = _shaped(SearchSpace.from_effects(nominal, doe.effects, config.span, config.bounds_c,
                                                          settings.TUNABLE), config, floor)
-            runs["GA with DoE"] = run_ga(fitness, doe_space, config.pop, config.gens, config.seed)
+            runs["GA with DoE"] = run_ga(fitness, doe_space, config.pop, config.gens, config.seed,
+                                         progress("GA with DoE", config.gens))
         evaluations, unit = fitness.evaluations, fitness.unit
     finally:
         fitness.close()
     best_label = min(runs, key=lambda k: runs[k].best_fitness)  # with --doe, the better of the two
     best = runs[best_label]
-    cv = cross_validate(user, sims, config, space, settings) if config.cv else None
+    cv = cross_validate(user, sims, config, space, settings, progress) if config.cv else None
     validation = _held_out_rows(validate, nominal, best.best, config)
     checks = ([("cross-validation", cv)] if cv else []) + ([("validation", _summary(validation))] if validation else [])
     failed = failed_checks(checks)
