@@ -324,7 +324,9 @@ def test_storing_at_1_khz_over_the_pty_loses_nothing(tmp_path):
     period = stats["hardware_model"]["imu_period_us"]
     assert len(samples) > 1500 and np.abs(np.diff(t) - period).max() <= 25
     assert (np.diff(seqs) % 256 == 1).all()  # no frame lost on the way either
-    assert stats["samples_dropped"]["total"] == 0 and stats["samples_damaged"] == 0
+    dropped = stats["samples_dropped"]  # none on the board: neither the FIFO nor the ring lost one;
+    assert dropped["sensor"] == dropped["overflow"] == 0 and stats["samples_damaged"] == 0
+    assert dropped["total"] == dropped["disconnected"]  # only what the pty held unread when the test unplugged it
 
 
 @pytest.mark.parametrize("what, message", [
