@@ -31,9 +31,10 @@ from protocol.programs import Deprecated, add_common, add_duration, deprecated, 
 STATS_PERIOD_S = 1.0
 
 
-def _fail(prog: str, message: str) -> int:
+def _fail(prog: str, message: str, code: int = 2) -> int:
+    """One line, and the exit code: 2 for bad input (the default), 1 for an error during the run."""
     print(f"{prog}: error: {message}", file=sys.stderr)
-    return 2
+    return code
 
 
 def check_scenario(name: str) -> None:
@@ -244,7 +245,7 @@ def emu_main(argv=None) -> int:
         if link_dir:
             shutil.rmtree(link_dir, ignore_errors=True)
     if emu.error is not None:
-        return _fail("razor-emu", f"emulator stopped: {emu.error}")
+        return _fail("razor-emu", f"emulator stopped: {emu.error}", 1)  # during the run: the shared list's 1
     print(f"razor-emu: {counters['samples_emitted']} samples emitted, {counters['samples_sent']} sent, "
           f"{counters['samples_dropped']['total']} dropped", file=sys.stderr)
     return 0

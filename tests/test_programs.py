@@ -123,3 +123,11 @@ def test_emu_says_its_source_in_words():
     assert port.startswith("/dev/"), line + rest
     assert line == "razor-emu: scenario thesis, seed 3 at speed 1, faults: none"
     assert not any(c in line for c in "{}'")
+
+
+def test_razor_log_shows_a_whole_recording_as_its_request():
+    """A 10-minute recording of whole samples at a chip 1,800 ppm slow spans 599.998 s (59,892
+    periods of 10.018 ms): shown to the nearest second, not cut to 0:09:59."""
+    from host.cli.log import Progress
+
+    assert Progress._hms(599.998) == "0:10:00" and Progress._hms(3599.4) == "0:59:59"
