@@ -34,7 +34,7 @@ from host.tuning.pipeline import TuneConfig, TuneResult, Trials, check_folds, ch
 from host.tuning.reference import DEFAULT_CUTOFF_HZ
 from host.tuning.space import DEFAULT_SPAN
 from host.tuning.trials import SIM_DEFAULT_RUNS, SIM_MOTIONS, check_held_out, load_trial, sim_runs
-from protocol import RazorError
+from protocol import RazorError, params as param_table
 from protocol.manifest import manifest_path, write_atomic
 from protocol.files import save_figure
 from protocol.noise_model import read_noise_model
@@ -224,16 +224,18 @@ ROUGH_RATE = 5e6  # filter-samples/s of the parallel kernel on two cores (docs/b
 
 
 def plan_line(config: TuneConfig, trials: list, sims: list) -> str:
-    """What the run will do and roughly how long it will take, said before any of it: the GA
-    runs (with --doe a second, and one per fold of --cv), their filter runs and the samples each
-    passes over, at ROUGH_RATE; the first run on a fresh install compiles the kernel first."""
+    """What the run will do and roughly how long it will take, said before any of it (the
+    simulated runs too: sims, ``sim_runs``'s, not made yet): the GA runs (with --doe a second, and
+    one per fold of --cv), their filter runs and the samples each passes over, at ROUGH_RATE; the
+    first run on a fresh install compiles the kernel first."""
     searches = 1 + bool(config.doe) + (config.cv or 0)
     runs = searches * config.pop * config.gens
     samples = sum(len(t.m.t_s) for t in trials)
     simulated = len(sims)
     parts = [f"{config.pop} x {config.gens} generations"] + (["a DoE screening and a second GA"] if config.doe else []) \
         + ([f"{config.cv} folds of cross-validation"] if config.cv else [])
-    seconds = runs * (samples + sum(len(t.m.t_s) for t in sims)) / ROUGH_RATE
+    default_rate = param_table.get("IMU_ODR_HZ").default
+    seconds = runs * (samples + sum(r.duration_s * r.params.get("IMU_ODR_HZ", default_rate) for r in sims)) / ROUGH_RATE
     return (f"{PROG}: tuning the {FILTERS[config.filter].label}'s {len(FILTERS[config.filter].TUNABLE)} parameters on "
             f"{len(trials)} recording(s) ({samples:,} samples{f', and {simulated} simulated' if simulated else ''}): "
             f"GA of {', '.join(parts)}, about {runs:,} parameter sets, each run over "
@@ -311,6 +313,8 @@ def main(argv=None) -> int:
         config = with_files(config, args.bounds)
         train = [load_trial(p, config, note=_note, warn=_warn) for p in user_paths]
         check_search(config, train, _note)
+        print(plan_line(config, train, sim_runs(config.simulate, config.seed, train[0].board)),
+              file=sys.stderr, flush=True)
         os.makedirs(args.out, exist_ok=True)  # once the inputs are accepted: a refused run leaves no folder
         sim_paths = (simulate_training(config, os.path.join(args.out, SIM_FOLDER), inputs, train[0].board)
                      if config.simulate else [])
@@ -318,7 +322,6 @@ def main(argv=None) -> int:
             _note("--simulate without --noise: the simulator's MPU-9250 noise model, not this sensor's")
         sims = [load_trial(p, config, prefer_truth=True, simulated=True, note=_note, warn=_warn) for p in sim_paths]
         validate = [load_trial(p, config, prefer_truth=True, note=_note, warn=_warn) for p in args.validate]
-        print(plan_line(config, train, sims), file=sys.stderr, flush=True)
         progress = GenerationProgress()
         try:
             result = tune(Trials(train, sims, validate), config, started=start, progress=progress)
