@@ -11,8 +11,8 @@ of 17-33 deg/s) and `heading-wrap` (turns through 75 degrees of pitch, where a w
 locked itself in). Every estimator at its defaults, given the site's declination and the hard iron,
 as ``sustained_acceleration.py`` runs them. Per run: the total error angle's RMSE after the first
 30 s (degrees), and the MEKF's final gyro bias against the truth's (the largest axis's error,
-deg/s; the truth: the turn-on bias plus the temperature's share at the end, the Gauss-Markov
-wander of 0.005 deg/s left out). The figures: docs/filters.md.
+deg/s; the truth: ``host.ahrs.site.emulator_gyro_bias``, the turn-on bias plus the temperature's
+share at the last sample, the Gauss-Markov wander of 0.005 deg/s left out). The figures: docs/filters.md.
 """
 
 import os
@@ -26,6 +26,7 @@ import sys  # noqa: E402
 import numpy as np  # noqa: E402
 
 from firmware_emu.simulate import sensor_model, simulate  # noqa: E402
+from host.ahrs.site import emulator_gyro_bias  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import sustained_acceleration as sa  # noqa: E402
@@ -35,17 +36,11 @@ BIAS_LIMIT_DEG_S = 0.5  # issue 32's bound on the final bias error
 DEG = np.pi / 180
 
 
-def truth_bias(model, t_end_s: float) -> np.ndarray:
-    """The gyro's bias at t_end_s: its turn-on value plus the temperature's share (rad/s)."""
-    temp = float(model.thermal.at(np.array([t_end_s]))[0])
-    return np.asarray(model.gyro.bias) + (temp - model.thermal.reference_degc) * np.asarray(model.gyro.temp_coeff)
-
-
 def run(scenario: str, seed: int, minutes: float, turn_on_bias: float) -> dict:
     model = sensor_model(scenario, turn_on_bias_deg_s=turn_on_bias, seed=seed)
     rec, desc = simulate(scenario, minutes * 60.0, seed=seed, model=model)
-    out = sa.scores(rec, desc)
-    truth = truth_bias(model, float(rec.t_s[-1]))
+    out = sa.scores(rec, desc, rejection_off=False)
+    truth = emulator_gyro_bias(desc, rec.temperature[-1:]).rad_s[0]
     out["bias_error_deg_s"] = float(np.abs(out.pop("mekf_bias_end") - truth).max() / DEG)
     out["truth_bias_deg_s"] = [float(v / DEG) for v in truth]
     return out

@@ -34,7 +34,9 @@ import others  # noqa: E402
 SKIP_S = 30.0
 
 
-def scores(rec, desc):
+def scores(rec, desc, rejection_off: bool = True):
+    """Each estimator's total error after SKIP_S; rejection_off: the MEKF once more without its
+    rejection of sustained accelerations."""
     model = desc["sensor_model"]
     dec = np.radians(model["earth_field"]["declination_deg"])
     hard_iron = tuple(model["mag"]["hard_iron_gauss"])
@@ -50,8 +52,9 @@ def scores(rec, desc):
             updates = max(1, est.counters["accel_updates"])
             out["protected"] = est.counters["accel_bias_protected"] / updates
             out["rejected"] = est.counters["accel_rejected"] / updates
-            off = module.run(rec, replace(settings, accel_reject_rad=2.0))
-            out["mekf_off"] = attitude_errors(off.q, rec.truth_q, mask).total
+            if rejection_off:
+                off = module.run(rec, replace(settings, accel_reject_rad=2.0))
+                out["mekf_off"] = attitude_errors(off.q, rec.truth_q, mask).total
     calibrated = copy.copy(rec)
     calibrated.mag = rec.mag - np.array(hard_iron)
     turn = np.array([np.cos(dec / 2), 0.0, 0.0, np.sin(dec / 2)])

@@ -462,6 +462,7 @@ def test_motion_that_fooled_the_bias_keeps_it(scenario):
     power-on's bias (seed 7, a seed the model's choices never saw): the final bias within 0.3
     deg/s of the truth and the total error below the thesis EKF's."""
     from firmware_emu.simulate import sensor_model
+    from host.ahrs.site import emulator_gyro_bias
 
     model = sensor_model(scenario, turn_on_bias_deg_s=1.0, seed=7)
     rec, desc = simulate(scenario, 300.0, seed=7, model=model)
@@ -470,8 +471,7 @@ def test_motion_that_fooled_the_bias_keeps_it(scenario):
                             mag_hard_iron_gauss=tuple(site["mag"]["hard_iron_gauss"]))
     later = rec.t_s - rec.t_s[0] > 30
     est = MEKF.run(rec, settings)
-    truth = np.asarray(model.gyro.bias) + (model.thermal.at(rec.t_s[-1:])[0] - model.thermal.reference_degc) \
-        * np.asarray(model.gyro.temp_coeff)
+    truth = emulator_gyro_bias(desc, rec.temperature[-1:]).rad_s[0]
     assert np.abs(np.degrees(est.bias[-1] - truth)).max() < 0.3
     thesis = FILTERS["thesis"]
     other = thesis.run(rec, replace(thesis.Settings(), declination_rad=settings.declination_rad,

@@ -77,7 +77,8 @@ def motion_ranges(gyro: np.ndarray, rate_hz: float) -> list[tuple[int, int]]:
     means = gyro[: n * block].reshape(n, block, 3).mean(axis=1)
     med = np.median(means, axis=0)
     spread = 1.4826 * np.median(np.abs(means - med), axis=0)
-    white = 1.4826 * np.median(np.abs(np.diff(gyro, axis=0) - np.median(np.diff(gyro, axis=0), axis=0)), axis=0)
+    steps = np.diff(gyro, axis=0)
+    white = 1.4826 * np.median(np.abs(steps - np.median(steps, axis=0)), axis=0)
     spread = np.minimum(spread, MOTION_NOISE * white / math.sqrt(2.0 * block)) + 1e-12
     moving = (np.abs(means - med) / spread > MOTION_Z).any(axis=1)
     edges = np.flatnonzero(np.diff(np.concatenate(([0], moving.astype(int), [0]))))
