@@ -55,8 +55,17 @@ class Deprecated(argparse.Action):
 
 
 def deprecated(prog: str, old: str, use: str) -> None:
-    print(f"{prog}: note: {old} is deprecated and will be removed in the next release; use {use}",
-          file=sys.stderr)
+    note(prog, f"{old} is deprecated and will be removed in the next release; use {use}")
+
+
+def note(prog: str, text: str) -> None:
+    """A program's note on stderr: something the user may want to know; the run goes on."""
+    print(f"{prog}: note: {text}", file=sys.stderr)
+
+
+def warning(prog: str, text: str) -> None:
+    """A program's warning on stderr: something is likely not what the user meant; the run goes on."""
+    print(f"{prog}: warning: {text}", file=sys.stderr)
 
 
 def add_duration(ap: argparse.ArgumentParser, what: str, deprecated_seconds: str | None = None):

@@ -25,6 +25,7 @@ import json
 import math
 import os
 import sys
+from functools import partial
 
 import numpy as np
 
@@ -40,17 +41,14 @@ from protocol.manifest import json_finite, write_atomic
 from protocol.files import replacing, save_figure
 from protocol.outputs import check_folder, check_outputs, inputs_of
 from protocol.recording import MAG_FIELDS, MAG_UNITS
+from protocol.programs import note, warning
 
 PROG = "razor-ahrs"
 MAX_PLOT_POINTS = 20_000
 
 
-def _note(text: str) -> None:
-    print(f"{PROG}: note: {text}", file=sys.stderr)
-
-
-def _warn(text: str) -> None:
-    print(f"{PROG}: warning: {text}", file=sys.stderr)
+_note = partial(note, PROG)
+_warn = partial(warning, PROG)
 
 
 def field_norm_spread(rec: Recording, hard_iron_gauss) -> float | None:

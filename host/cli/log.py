@@ -25,6 +25,7 @@ import os
 import signal
 import sys
 import time
+from functools import partial
 
 from host.acquire.board import find_razor, resolver
 from host.acquire.emulated import EmulatorProcess
@@ -35,9 +36,11 @@ from host.ahrs import FILTERS
 from host.cli.helptext import doc_parser
 from protocol import RazorError, Recording, params as param_table
 from protocol.manifest import read_manifest
-from protocol.programs import SCENARIO_NAMES, Deprecated, add_duration, duration_of
+from protocol.programs import SCENARIO_NAMES, Deprecated, add_duration, duration_of, note, warning
 
 PROG = "razor-log"
+_note = partial(note, PROG)
+_warn = partial(warning, PROG)
 
 
 def fail(message: str, code: int = 2) -> int:
@@ -192,9 +195,8 @@ def start_view(args, base: str, emulator):
 
     name = filter_named(args.filter, args.params)
     module = FILTERS[name]
-    note = lambda text: print(f"{PROG}: note: {text}", file=sys.stderr)
     fs = filter_settings(module, args.params, None,
-                         emulator_site(emulator.stats()) if emulator else Site(), note,
+                         emulator_site(emulator.stats()) if emulator else Site(), _note,
                          "the emulated board")
     module.compile_seconds("step")
     sink = open_sink("spawn", None, base + ".rrd", live=True, recording_name=os.path.basename(base))
@@ -252,7 +254,7 @@ def new_logger(port: str, settings: LogSettings, source: dict, resolve, emulator
                     emulator=emulator.stats if emulator else None,
                     device_alive=(lambda: emulator.alive() or f"the emulator stopped: {emulator.last_error()}")
                     if emulator else None, observer=view,
-                    notice=lambda text: print(f"{PROG}: warning: {text}", file=sys.stderr),
+                    notice=_warn,
                     announce=lambda text: print(f"{PROG}: {text}", file=sys.stderr))
     if view is not None:
         view.health = logger.health

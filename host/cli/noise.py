@@ -17,6 +17,7 @@ import json
 import math
 import os
 import sys
+from functools import partial
 
 import numpy as np
 
@@ -28,6 +29,7 @@ from protocol import RazorError, Recording
 from protocol.manifest import write_atomic
 from protocol.files import save_figure
 from protocol.outputs import check_folder, inputs_of
+from protocol.programs import note, warning
 
 PROG = "razor-noise"
 OUTPUTS = ("noise.json", "nominal.toml", "allan_gyro.png", "allan_accel.png", "autocorr.png")  # into --out
@@ -206,9 +208,7 @@ def parser() -> argparse.ArgumentParser:
                          "(default), or the thesis's 1/e point of the raw autocorrelation")
     return ap
 
-
-def _warn(text: str) -> None:
-    print(f"{PROG}: warning: {text}", file=sys.stderr)
+_warn = partial(warning, PROG)
 
 
 def main(argv=None) -> int:
@@ -229,11 +229,11 @@ def main(argv=None) -> int:
     except (RazorError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
-    for note in report.notes:
-        print(f"{PROG}: note: {note}", file=sys.stderr)
+    for text in report.notes:
+        note(PROG, text)
     if "gm_tau_s" not in nominal:
-        print(f"{PROG}: note: nominal.toml has no gyro bias Gauss-Markov term: razor-ahrs and razor-tune "
-              "use the filter's defaults for it", file=sys.stderr)
+        note(PROG, "nominal.toml has no gyro bias Gauss-Markov term: razor-ahrs and razor-tune use the "
+             "filter's defaults for it")
     print(f"{args.recording}: {report.duration_s / 3600:.2f} h at {report.rate_hz:g} Hz, temperature "
           f"{report.temperature['min_degc']:.1f} to {report.temperature['max_degc']:.1f} °C")
     print(summary(report))

@@ -21,6 +21,7 @@ import math
 import os
 import sys
 import time
+from functools import partial
 from dataclasses import replace
 from importlib.metadata import entry_points
 
@@ -39,7 +40,7 @@ from protocol.manifest import manifest_path, write_atomic
 from protocol.files import save_figure
 from protocol.noise_model import read_noise_model
 from protocol.outputs import check_folder, check_outputs, inputs_of
-from protocol.programs import usage_requiring
+from protocol.programs import note, usage_requiring, warning
 
 PROG = "razor-tune"
 OUTPUTS = ("tuned.toml", "candidate.toml", "tune.json", "convergence.png", "pareto.png")  # into --out
@@ -47,12 +48,8 @@ SIM_FOLDER = "simulated"  # --simulate's recordings, in --out
 SITE_LINE = "site constants (declination, hard iron) come with each recording"
 
 
-def _note(text: str) -> None:
-    print(f"{PROG}: note: {text}", file=sys.stderr)
-
-
-def _warn(text: str) -> None:
-    print(f"{PROG}: warning: {text}", file=sys.stderr)
+_note = partial(note, PROG)
+_warn = partial(warning, PROG)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -376,8 +373,8 @@ def print_result(result: TuneResult, out: str) -> None:
         print(f"held out ({label}): {metric} {h['nominal_mean']:.4f} nominal, {h['tuned_mean']:.4f} tuned{unit}, "
               f"tuned better on {h['better']} of {h['recordings']}")
     if not result.held_out:
-        print(f"{PROG}: note: no held-out check (give --cv K or --validate OTHER.tlog): the figures "
-              "above are on the training data", file=sys.stderr)
+        _note("no held-out check (give --cv K or --validate OTHER.tlog): the figures above are on the "
+              "training data")
     if result.recommendation == "nominal":
         print("the tuned set is not better than the nominal point on held-out data: tuned.toml is the "
               "nominal point (the tuned set is in candidate.toml)")

@@ -25,6 +25,7 @@ import signal
 import sys
 import threading
 import time
+from functools import partial
 
 import numpy as np
 
@@ -43,18 +44,14 @@ from host.view.sink import check_writable, open_sink
 from protocol import RazorError, params as param_table
 from protocol.manifest import json_finite, manifest_path, read_manifest, write_atomic
 from protocol.outputs import check_outputs, inputs_of
-from protocol.programs import SCENARIO_NAMES, Deprecated, add_duration, duration_of
+from protocol.programs import SCENARIO_NAMES, Deprecated, add_duration, duration_of, note, warning
 from protocol.recording import MAG_FIELDS, MAG_UNITS
 
 PROG = "razor-view"
 
 
-def _note(text: str) -> None:
-    print(f"{PROG}: note: {text}", file=sys.stderr)
-
-
-def _warn(text: str) -> None:
-    print(f"{PROG}: warning: {text}", file=sys.stderr)
+_note = partial(note, PROG)
+_warn = partial(warning, PROG)
 
 
 def parser() -> argparse.ArgumentParser:
