@@ -15,6 +15,7 @@ HEADER_V2 = 10
 HEADER_V1 = 6
 SIGNATURE_LEN = 13
 TLOG_STAMP = 8
+MAX_FRAME = HEADER_V2 + 255 + 2 + SIGNATURE_LEN  # the longest MAVLink frame, bytes
 
 # status codes of _frame_at
 OK = 0
@@ -89,8 +90,20 @@ def _frame_at(data, f, crc_extra, payload_len, table):
     return OK, length
 
 
+# slots of scan_tlog's state: where the scan goes on, records and corrupt regions found, and the
+# corrupt region it is in (whether, from where) and the offset of a truncated tail (-1 none)
+T_POS, T_RECORDS, T_BAD, T_IN_BAD, T_BAD_FROM, T_TRUNCATED = range(6)
+
+
+def scan_state() -> np.ndarray:
+    """A fresh state for scan_tlog (the scan at byte 0, nothing found)."""
+    state = np.zeros(6, dtype=np.int64)
+    state[T_TRUNCATED] = -1
+    return state
+
+
 @njit(cache=True, nogil=True)
-def scan_tlog(data, crc_extra, payload_len, table):
+def scan_tlog(data, stop, state, offsets, lengths, stamps, msgids, header, bad, crc_extra, payload_len, table):
     """Walk a tlog: 8-byte big-endian timestamp, then one MAVLink frame, repeated.
 
     A record is accepted when its frame has a valid CRC, or when its message id is unknown to the
@@ -98,24 +111,18 @@ def scan_tlog(data, crc_extra, payload_len, table):
     record is well formed. Anything else starts a corrupt region, which is rescanned one byte at a
     time so that no intact record is lost.
 
-    Returns per record (offset, frame length, host stamp, msgid, sysid, compid, seq), the corrupt
-    regions as (offset, nbytes) rows, and the offset of a truncated last record or -1.
+    The walk goes from state[T_POS] on to the first record that starts at or after stop, and may be
+    resumed there (a window at a time over a mapped file, the same records as in one walk; it
+    looks past stop only as far as a record's frame and the next one's header). Per record it
+    writes (offset, frame length, host stamp, msgid, sysid, compid, seq) into the arrays from
+    slot state[T_RECORDS] on, and the corrupt regions as (offset, nbytes) rows of bad; at stop ==
+    data.size it closes the corrupt region it is in. A truncated last record's offset ends in
+    state[T_TRUNCATED] (-1: none).
     """
     n = data.size
-    cap = n // 16 + 1
-    offsets = np.empty(cap, dtype=np.int64)
-    lengths = np.empty(cap, dtype=np.int32)
-    stamps = np.empty(cap, dtype=np.uint64)
-    msgids = np.empty(cap, dtype=np.uint32)
-    header = np.empty((cap, 3), dtype=np.uint8)  # sysid, compid, seq
-    bad = np.empty((cap, 2), dtype=np.int64)
-    nrec = 0
-    nbad = 0
-    in_bad = False
-    bad_from = 0
-    truncated = -1
-    p = 0
-    while p < n:
+    p, nrec, nbad = state[T_POS], state[T_RECORDS], state[T_BAD]
+    in_bad, bad_from, truncated = state[T_IN_BAD] != 0, state[T_BAD_FROM], state[T_TRUNCATED]
+    while p < stop:
         status, length = _frame_at(data, p + TLOG_STAMP, crc_extra, payload_len, table)
         if status == UNKNOWN:
             # no CRC to check: accept when the file ends here or a well-formed record follows
@@ -159,12 +166,13 @@ def scan_tlog(data, crc_extra, payload_len, table):
             if status == SHORT:
                 truncated = p
         p += 1
-    if in_bad and truncated < 0:
+    if stop >= n and in_bad and truncated < 0:
         bad[nbad, 0] = bad_from
         bad[nbad, 1] = n - bad_from
         nbad += 1
-    return (offsets[:nrec].copy(), lengths[:nrec].copy(), stamps[:nrec].copy(),
-            msgids[:nrec].copy(), header[:nrec].copy(), bad[:nbad].copy(), truncated)
+        in_bad = False
+    state[T_POS], state[T_RECORDS], state[T_BAD] = p, nrec, nbad
+    state[T_IN_BAD], state[T_BAD_FROM], state[T_TRUNCATED] = 1 if in_bad else 0, bad_from, truncated
 
 
 @njit(cache=True, nogil=True)

@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from protocol import codec, files, params as params_table
 from protocol.errors import ManifestError, RecordingError, TlogWarning
 from protocol.manifest import manifest_path, read_manifest
-from protocol.tlog import STAMP_BACK_TOLERANCE_US, TlogWriter, host_now_usec, offsets_text, read_index
+from protocol.tlog import STAMP_BACK_TOLERANCE_US, TlogWriter, host_now_usec, offsets_text, payloads, read_index
 
 HIGHRES_IMU = mavlink.MAVLINK_MSG_ID_HIGHRES_IMU
 ATT_POS_MOCAP = mavlink.MAVLINK_MSG_ID_ATT_POS_MOCAP
@@ -58,11 +58,16 @@ def unwrap_micros32(time_usec: np.ndarray) -> tuple[np.ndarray, int]:
     return out, int(wrap.sum())
 
 
-def _vec3(p, names):
-    out = np.empty((p.size, 3))
-    for i, name in enumerate(names):
-        out[:, i] = p[name]
-    return out
+VECTORS = {"gyro": ("xgyro", "ygyro", "zgyro"), "accel": ("xacc", "yacc", "zacc"),
+           "mag": ("xmag", "ymag", "zmag")}  # HIGHRES_IMU's fields of each vector, x y z
+LOAD_CHUNK = 1 << 18  # samples whose payloads are gathered from the file at a time (16 MB of them)
+
+
+def _floats(value) -> np.ndarray:
+    """float32 arrays as they are (a tlog's samples as the wire carries them: exact), anything else
+    as float64."""
+    value = np.asarray(value)
+    return value if value.dtype == np.float32 else value.astype(np.float64, copy=False)
 
 
 @dataclass
@@ -70,7 +75,8 @@ class Recording:
     """IMU samples (N of them) with optional ground truth and metadata.
 
     time_usec (N,) int64 device time since boot, 64-bit; gyro (N, 3) rad/s; accel (N, 3) m/s^2;
-    mag (N, 3) in ``mag_unit``; temperature (N,) degC; fields_updated (N,) uint16 HIGHRES_IMU
+    mag (N, 3) in ``mag_unit``; temperature (N,) degC (these four float64, or float32 when given so:
+    ``from_tlog(float32=True)``); fields_updated (N,) uint16 HIGHRES_IMU
     fresh-field bits; truth_q (N, 4) or None; host_usec (N,) int64 host Unix time or None;
     meta: JSON-able dict (``device``, ``params``, ``statustext``, ``source``, ``load``, ...).
     """
@@ -92,11 +98,11 @@ class Recording:
             raise RecordingError("time_usec must be one-dimensional")
         self.time_usec = np.asarray(self.time_usec, dtype=np.int64)
         for name in ("gyro", "accel", "mag"):
-            value = np.asarray(getattr(self, name), dtype=np.float64)
+            value = _floats(getattr(self, name))
             if value.shape != (n, 3):
                 raise RecordingError(f"{name} has shape {value.shape}, expected ({n}, 3)")
             setattr(self, name, value)
-        self.temperature = np.asarray(self.temperature, dtype=np.float64)
+        self.temperature = _floats(self.temperature)
         self.fields_updated = np.asarray(self.fields_updated, dtype=np.uint16)
         for name in ("temperature", "fields_updated"):
             if getattr(self, name).shape != (n,):
@@ -156,8 +162,11 @@ class Recording:
     # --- files ------------------------------------------------------------------------------
 
     @classmethod
-    def from_tlog(cls, path, *, warn: bool = True) -> "Recording":
-        """Load a tlog written by this toolkit or by any MAVLink tool.
+    def from_tlog(cls, path, *, warn: bool = True, float32: bool = False) -> "Recording":
+        """Load a tlog written by this toolkit or by any MAVLink tool; float32: the samples' floats
+        kept as the wire's float32 (exact, half the memory: for long logs, by programs whose
+        arithmetic widens them where it needs to), else float64. The file is read a window at a
+        time (``read_index``, ``TlogIndex.payloads``), never all in memory at once.
 
         Corrupt records are skipped and a truncated last record ignored, with a TlogWarning naming
         the file and byte offsets (``meta["load"]`` keeps the details); device time going back is
@@ -176,12 +185,8 @@ class Recording:
         keys, counts = np.unique(source_key[is_imu], return_counts=True)
         main = keys[np.argmax(counts)]
         rows = np.flatnonzero(is_imu & (source_key == main))
-        p = index.payloads(rows, HIGHRES_IMU)
-        time_usec, wraps = unwrap_micros32(p["time_usec"])
-        if warn:
-            for line in _device_time_back(index, rows, time_usec):
-                warnings.warn(TlogWarning(line), stacklevel=2)
-
+        records = index.offset[rows]
+        host_usec = index.host_usec.view(np.int64)[rows]  # (a damaged stamp past 2^63: the same bits)
         meta = {
             "source": os.path.abspath(index.path),
             "system": int(main // 256), "component": int(main % 256),
@@ -192,20 +197,19 @@ class Recording:
                 "unknown_records": int((~index.known).sum()),
                 "other_imu_sources": {f"{k // 256}/{k % 256}": int(c)
                                       for k, c in zip(keys, counts) if k != main},
-                "time_wraps_undone": wraps,
             },
         }
         meta.update(_metadata(index, int(main // 256), int(main % 256)))
-        truth = _truth(index, time_usec)
-        host_usec = index.host_usec[rows].astype(np.int64)
-        del index  # the file's bytes, gone before the payloads become float64 arrays (a 7-hour log: 200 MB)
-        return cls(time_usec=time_usec,
-                   gyro=_vec3(p, ("xgyro", "ygyro", "zgyro")),
-                   accel=_vec3(p, ("xacc", "yacc", "zacc")),
-                   mag=_vec3(p, ("xmag", "ymag", "zmag")),
-                   temperature=p["temperature"].astype(np.float64),
-                   fields_updated=p["fields_updated"].copy(),  # a view would keep every payload
-                   truth_q=truth, host_usec=host_usec, mag_unit="gauss", meta=meta)
+        truth_samples = _truth_samples(index)
+        data, path = index.data, index.path
+        del index  # every record's arrays, gone before the samples are gathered
+        samples = _samples(data, records, np.float32 if float32 else np.float64)
+        time_usec, meta["load"]["time_wraps_undone"] = unwrap_micros32(samples.pop("time_usec"))
+        if warn:
+            for line in _device_time_back(path, records, host_usec, time_usec):
+                warnings.warn(TlogWarning(line), stacklevel=2)
+        return cls(time_usec=time_usec, **samples, truth_q=_truth(truth_samples, time_usec), host_usec=host_usec,
+                   mag_unit="gauss", meta=meta)
 
     def to_tlog(self, path, *, system: int = codec.BOARD_SYSTEM,
                 component: int = codec.BOARD_COMPONENT, start_host_usec: int | None = None,
@@ -271,19 +275,36 @@ class Recording:
         return rows, msgids, stamps
 
 
-def _device_time_back(index, rows: np.ndarray, time_usec: np.ndarray) -> list[str]:
-    """The load warning (none, or one line) naming where the device time of the samples (at
-    records rows) goes back: the board restarted, or logs were joined end to end. Not where the
-    host time goes back too (read_index says so), nor when the manifest beside the tlog counts as
-    many reboots of the board (razor-log goes on through a reboot, and counts it)."""
+def _samples(data: np.ndarray, records: np.ndarray, floats) -> dict:
+    """The HIGHRES_IMU records at byte offsets records of a tlog's bytes data as Recording's arrays
+    (time_usec as sent, floats of dtype floats), gathered LOAD_CHUNK samples at a time: no copy
+    of every payload at once."""
+    n = records.size
+    out = {"time_usec": np.empty(n, np.uint64), **{name: np.empty((n, 3), floats) for name in VECTORS},
+           "temperature": np.empty(n, floats), "fields_updated": np.empty(n, np.uint16)}
+    for lo in range(0, n, LOAD_CHUNK):
+        p = payloads(data, records[lo:lo + LOAD_CHUNK], HIGHRES_IMU)
+        for name in ("time_usec", "temperature", "fields_updated"):
+            out[name][lo:lo + p.size] = p[name]
+        for name, fields in VECTORS.items():
+            for i, f in enumerate(fields):
+                out[name][lo:lo + p.size, i] = p[f]
+    return out
+
+
+def _device_time_back(path: str, records: np.ndarray, host_usec: np.ndarray, time_usec: np.ndarray) -> list[str]:
+    """The load warning (none, or one line) naming where the device time of the samples (in the
+    records at byte offsets records of the tlog at path, stamped host_usec) goes back: the board
+    restarted, or logs were joined end to end. Not where the host time goes back too
+    (read_index says so), nor when the manifest beside the tlog counts as many reboots of the
+    board (razor-log goes on through a reboot, and counts it)."""
     step = np.diff(time_usec)
-    host_step = np.diff(index.host_usec[rows].astype(np.int64))
-    back = np.flatnonzero((step < -DEVICE_BACK_TOLERANCE_US) & (host_step >= -STAMP_BACK_TOLERANCE_US))
-    if back.size == 0 or back.size <= _reboots_recorded(index.path):
+    back = np.flatnonzero((step < -DEVICE_BACK_TOLERANCE_US) & (np.diff(host_usec) >= -STAMP_BACK_TOLERANCE_US))
+    if back.size == 0 or back.size <= _reboots_recorded(path):
         return []
-    return [f"{index.path}: device time goes back {back.size} time(s), by up to "
+    return [f"{path}: device time goes back {back.size} time(s), by up to "
             f"{-step[back].min() * 1e-6:.3g} s (a board reboot, or logs joined end to end?), at byte offset "
-            f"{offsets_text(index.offset[rows[back + 1]])}"]
+            f"{offsets_text(records[back + 1])}"]
 
 
 def _reboots_recorded(tlog_path) -> int:
@@ -296,9 +317,8 @@ def _reboots_recorded(tlog_path) -> int:
     return reboots if isinstance(reboots, int) else 0
 
 
-def _truth(index, time_usec: np.ndarray) -> np.ndarray | None:
-    """ATT_POS_MOCAP quaternions aligned to the IMU samples by device time (exact or within half a
-    sample period); NaN where no truth sample matches."""
+def _truth_samples(index) -> tuple[np.ndarray, np.ndarray] | None:
+    """The ATT_POS_MOCAP samples: device times (unwrapped, in order) and quaternions; None without."""
     rows = np.flatnonzero(index.msgid == ATT_POS_MOCAP)
     if rows.size == 0:
         return None
@@ -306,7 +326,15 @@ def _truth(index, time_usec: np.ndarray) -> np.ndarray | None:
     t_truth, _ = unwrap_micros32(p["time_usec"])
     q = p["q"].astype(np.float64)
     order = np.argsort(t_truth, kind="stable")
-    t_truth, q = t_truth[order], q[order]
+    return t_truth[order], q[order]
+
+
+def _truth(truth_samples, time_usec: np.ndarray) -> np.ndarray | None:
+    """The truth's quaternions (``_truth_samples``) aligned to the IMU samples by device time
+    (exact or within half a sample period); NaN where no truth sample matches."""
+    if truth_samples is None:
+        return None
+    t_truth, q = truth_samples
     out = np.full((time_usec.size, 4), np.nan)
     if time_usec.size == 0:
         return out

@@ -2,13 +2,15 @@
 microseconds followed by one raw MAVLink frame. This is the format of MAVProxy, Mission Planner and
 QGroundControl, and pymavlink's ``mavutil.mavlink_connection("x.tlog")`` reads it.
 
-There is one reader: ``read_index`` walks the whole file with a compiled kernel and returns a
-``TlogIndex`` (record offsets, host stamps and header fields as arrays). The bulk loader of
-``Recording`` and the message iterator ``TlogIndex.messages`` are both built on it.
+There is one reader: ``read_index`` walks the whole file (mapped, a window at a time) with a
+compiled kernel and returns a ``TlogIndex`` (record offsets, host stamps and header fields as
+arrays). The bulk loader of ``Recording`` and the message iterator ``TlogIndex.messages`` are both
+built on it.
 """
 
 from __future__ import annotations
 
+import mmap
 import os
 import time
 import warnings
@@ -120,7 +122,7 @@ class TlogIndex:
     """
 
     path: str
-    data: np.ndarray  # the file's bytes, uint8
+    data: np.ndarray  # the file's bytes, uint8, read-only (a map of the file)
     offset: np.ndarray  # record start, int64
     frame_len: np.ndarray  # int32
     host_usec: np.ndarray  # uint64
@@ -152,12 +154,7 @@ class TlogIndex:
 
     def payloads(self, rows: np.ndarray, msgid: int) -> np.ndarray:
         """Payloads of the records ``rows`` (all of message ``msgid``) as a structured array."""
-        from protocol.codec import wire_dtype
-
-        dtype = wire_dtype(msgid)
-        frames = self.offset[rows] + STAMP
-        raw = _kernels.gather_payloads(self.data, frames, dtype.itemsize)
-        return raw.view(dtype).reshape(-1)
+        return payloads(self.data, self.offset[rows], msgid)
 
     def messages(self, msgids=None) -> Iterator[tuple[int, mavlink.MAVLink_message]]:
         """(host_usec, pymavlink message) for the known records, optionally of some ids only."""
@@ -208,40 +205,87 @@ class TlogIndex:
         return damaged, fine[1:][back], -step[back]
 
 
+def payloads(data: np.ndarray, records: np.ndarray, msgid: int) -> np.ndarray:
+    """Payloads of the records at byte offsets records of a tlog's bytes data (all of message
+    msgid) as a structured array; the file's pages they were read from are released."""
+    from protocol.codec import wire_dtype
+
+    dtype = wire_dtype(msgid)
+    frames = records + STAMP
+    raw = _kernels.gather_payloads(data, frames, dtype.itemsize)
+    if frames.size:
+        release(data, int(frames.min()), int(frames.max()) + _kernels.MAX_FRAME)
+    return raw.view(dtype).reshape(-1)
+
+
 def offsets_text(offsets: np.ndarray, shown: int = 5) -> str:
     """The first few byte offsets, as the load warnings list them."""
     more = f" and {offsets.size - shown} more" if offsets.size > shown else ""
     return ", ".join(str(int(o)) for o in offsets[:shown]) + more
 
 
-def _load_bytes(path) -> tuple[str, np.ndarray]:
+SCAN_WINDOW = 1 << 24  # bytes of a mapped tlog walked between releases of its pages (16 MiB)
+
+
+def _map_bytes(path) -> tuple[str, np.ndarray]:
+    """The file's bytes, read-only and memory-mapped: pages are read as the scan reaches them and
+    let go behind it (``release``), so a long log is never all in memory."""
     path = os.fspath(path)
     if os.path.isdir(path):
         raise TlogError(f"{path}: is a folder, not a tlog file")
     try:
-        data = np.fromfile(path, dtype=np.uint8)
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            if size == 0:
+                return path, np.zeros(0, dtype=np.uint8)
+            data = np.frombuffer(mmap.mmap(f.fileno(), size, access=mmap.ACCESS_READ), dtype=np.uint8)
     except OSError as exc:
         raise TlogError(f"{path}: cannot read: {exc.strerror or exc}") from None
     return path, data
 
 
+def release(data: np.ndarray, start: int, stop: int) -> None:
+    """Let the pages of a mapped file's bytes data[start:stop] go (they are read again if needed):
+    what a long log's walk has passed stops counting in the process's memory. Nothing for bytes
+    that are not a map."""
+    mapped = getattr(data.base, "obj", None)  # np.frombuffer's memoryview of the map
+    if not isinstance(mapped, mmap.mmap):
+        return
+    lo = start // mmap.PAGESIZE * mmap.PAGESIZE
+    hi = min(-(-stop // mmap.PAGESIZE) * mmap.PAGESIZE, data.size)
+    if hi > lo:
+        mapped.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
+
+
 def read_index(path, *, warn: bool = True) -> TlogIndex:
     """Index every record of a tlog. Raises TlogError for an empty or unreadable file and for one
-    with no MAVLink record in it; warns (TlogWarning) about skipped regions, keeping the rest."""
-    path, data = _load_bytes(path)
+    with no MAVLink record in it; warns (TlogWarning) about skipped regions, keeping the rest.
+    The file is mapped and walked a window (SCAN_WINDOW) at a time, the pages behind released."""
+    path, data = _map_bytes(path)
     if data.size == 0:
         raise TlogError(f"{path}: empty file, not a tlog")
-    offsets, lengths, stamps, msgids, header, bad, truncated = _kernels.scan_tlog(
-        data, CRC_EXTRA, PAYLOAD_LENGTHS, _kernels.CRC_TABLE)
-    if offsets.size == 0:
+    cap = data.size // 16 + 1  # the shortest record: a stamp and a MAVLink 1 frame without payload
+    offsets, lengths = np.empty(cap, np.int64), np.empty(cap, np.int32)
+    stamps, msgids = np.empty(cap, np.uint64), np.empty(cap, np.uint32)
+    header, bad = np.empty((cap, 3), np.uint8), np.empty((cap, 2), np.int64)  # sysid, compid, seq
+    state = _kernels.scan_state()
+    for stop in range(SCAN_WINDOW, data.size + SCAN_WINDOW, SCAN_WINDOW):
+        start = int(state[_kernels.T_POS])
+        _kernels.scan_tlog(data, min(stop, data.size), state, offsets, lengths, stamps, msgids, header, bad,
+                           CRC_EXTRA, PAYLOAD_LENGTHS, _kernels.CRC_TABLE)
+        release(data, start, int(state[_kernels.T_POS]))
+    nrec, nbad, truncated = (int(state[k]) for k in (_kernels.T_RECORDS, _kernels.T_BAD, _kernels.T_TRUNCATED))
+    if nrec == 0:
         head = data[:16].tobytes()
         raise TlogError(f"{path}: not a tlog: no MAVLink record found in {data.size} bytes "
                         f"(starts with {head!r})")
+    for a in (offsets, lengths, stamps, msgids, header):  # in place: the unused capacity is handed back
+        a.resize((nrec,) + a.shape[1:], refcheck=False)
     index = TlogIndex(
         path=path, data=data, offset=offsets, frame_len=lengths, host_usec=stamps, msgid=msgids,
         sysid=header[:, 0], compid=header[:, 1], seq=header[:, 2],
-        corrupt=tuple((int(o), int(n)) for o, n in bad),
-        truncated=None if truncated < 0 else (int(truncated), int(data.size - truncated)),
+        corrupt=tuple((int(o), int(n)) for o, n in bad[:nbad]),
+        truncated=None if truncated < 0 else (truncated, int(data.size - truncated)),
     )
     if warn:
         for line in index.problems():

@@ -367,3 +367,51 @@ def test_logs_joined_in_time_order_warn_where_device_time_goes_back(tmp_path):
     (line,) = load_warnings(back)
     assert "host time goes back 1 time(s)" in line
     assert load_warnings(g) == load_warnings(k) == []
+
+
+def joined_log(tmp_path):
+    """A log of everything a long recording meets: truth, a gap, a resumed segment with a
+    parameter changed, a board reboot, corrupt bytes between records and a truncated tail."""
+    path = tmp_path / "long.tlog"
+    first = make_recording(n=700, seed=1, meta={"params": {"IMU_ODR_HZ": 100.0, "IMU_GYRO_FSR": 2000.0}})
+    first[np.r_[0:300, 340:700]].to_tlog(path, start_host_usec=10**15)  # a gap of 40 samples
+    resumed = make_recording(n=600, seed=2, t0_usec=int(first.time_usec[-1]) + 10_000,
+                             meta={"params": {"IMU_ODR_HZ": 100.0, "IMU_GYRO_FSR": 500.0}})
+    resumed.to_tlog(path, append=True, start_host_usec=10**15 + 8 * 10**6)
+    rebooted = make_recording(n=500, seed=3, truth=False, t0_usec=2_000_000)
+    rebooted.to_tlog(path, append=True, start_host_usec=10**15 + 20 * 10**6)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2:len(data) // 2 + 7] = b"garbage"
+    path.write_bytes(bytes(data[:-9]))
+    return path
+
+
+def loaded(path, **kw):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", TlogWarning)
+        rec = Recording.from_tlog(path, **kw)
+    return rec, [str(w.message) for w in caught]
+
+
+def test_a_windowed_mapped_read_gives_the_whole_file_read(tmp_path, monkeypatch):
+    """The tlog walked a few hundred bytes at a time (its pages released behind) and its samples
+    gathered a few at a time: the same records, regions, arrays, metadata and warnings as one
+    walk and one gather; float32 storage holds the very same values."""
+    path = joined_log(tmp_path)
+    whole, whole_warnings = loaded(path)
+    index = read_index(path, warn=False)
+    assert whole.meta["params_seen"]["IMU_GYRO_FSR"] == [2000.0, 500.0] and index.corrupt and index.truncated
+    assert any("device time goes back" in w for w in whole_warnings)
+    monkeypatch.setattr("protocol.tlog.SCAN_WINDOW", 333)
+    monkeypatch.setattr("protocol.recording.LOAD_CHUNK", 37)
+    windowed = read_index(path, warn=False)
+    for name in ("offset", "frame_len", "host_usec", "msgid", "sysid", "compid", "seq"):
+        np.testing.assert_array_equal(getattr(windowed, name), getattr(index, name), err_msg=name)
+    assert (windowed.corrupt, windowed.truncated) == (index.corrupt, index.truncated)
+    for kw in ({}, {"float32": True}):
+        rec, lines = loaded(path, **kw)
+        assert lines == whole_warnings and rec.meta == whole.meta
+        for name in ("time_usec", "gyro", "accel", "mag", "temperature", "fields_updated", "truth_q", "host_usec"):
+            a, b = getattr(rec, name), getattr(whole, name)
+            assert a.dtype == (np.float32 if kw and name in ("gyro", "accel", "mag", "temperature") else b.dtype)
+            np.testing.assert_array_equal(a, b, err_msg=name)
