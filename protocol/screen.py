@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from protocol.recording import DEVICE_BACK_TOLERANCE_US, MAG_FIELDS, MAG_UNITS, Recording
 from protocol.sensors import FULL_SCALE_MARGIN, GAUSS_PER_UT, STANDARD_GRAVITY, full_scale
@@ -73,28 +74,48 @@ class Screen:
         return text
 
 
-def _time_flags(t: np.ndarray) -> np.ndarray:
+@njit(cache=True, nogil=True)
+def _time_flags(t):
     """Samples whose time is no sample's: lone leaps ahead (more than DEVICE_BACK_TOLERANCE_US
     past the sample before, and the next one comes back), then every one not after all earlier
-    kept times."""
-    step = np.diff(t)
-    leap = np.zeros(t.size, bool)
-    leap[1:-1] = (step[:-1] > DEVICE_BACK_TOLERANCE_US) & (step[1:] < 0)
-    lowest = np.iinfo(np.int64).min
-    before = np.maximum.accumulate(np.concatenate(([lowest], np.where(leap, lowest, t)[:-1])))
-    return leap | (t <= before)
+    kept times. One pass, no copies of t."""
+    n = t.size
+    out = np.zeros(n, np.bool_)
+    latest = np.iinfo(np.int64).min  # the latest time of the samples before that are not leaps
+    for i in range(n):
+        leap = 0 < i < n - 1 and t[i] - t[i - 1] > DEVICE_BACK_TOLERANCE_US and t[i + 1] - t[i] < 0
+        out[i] = leap or t[i] <= latest
+        if not leap:
+            latest = max(latest, t[i])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _within(v, i, limit, scale):
+    """Every axis of v[i] finite and its size (times scale, in float64) within limit."""
+    return abs(v[i, 0]) * scale <= limit and abs(v[i, 1]) * scale <= limit and abs(v[i, 2]) * scale <= limit
+
+
+@njit(cache=True, nogil=True)
+def _range_flags(gyro, accel, mag, fields, gyro_limit, accel_limit, mag_limit, mag_scale, flags):
+    """GYRO_BAD, ACCEL_BAD and MAG_BAD (a fresh field's) into flags, one pass over the samples
+    (float32 or float64; compared in float64)."""
+    for i in range(flags.size):
+        if not _within(gyro, i, gyro_limit, 1.0):
+            flags[i] |= GYRO_BAD
+        if not _within(accel, i, accel_limit, 1.0):
+            flags[i] |= ACCEL_BAD
+        if (fields[i] & MAG_FIELDS) == MAG_FIELDS and not _within(mag, i, mag_limit, mag_scale):
+            flags[i] |= MAG_BAD
 
 
 def screen(rec: Recording) -> Screen:
     """The flags of rec's samples against the full scales of its parameters (``rec.meta['params']``)."""
     limits = full_scale(rec.meta.get("params"), rec.meta.get("params_seen"))
     m = FULL_SCALE_MARGIN
-    with np.errstate(invalid="ignore", over="ignore"):
-        flags = np.zeros(len(rec), np.uint8)
-        flags[~(np.abs(rec.gyro) <= limits["gyro"] * m).all(axis=1)] |= GYRO_BAD
-        flags[~(np.abs(rec.accel) <= limits["accel"] * m).all(axis=1)] |= ACCEL_BAD
-        mag_ut = np.abs(rec.mag) * (MAG_UNITS[rec.mag_unit] / GAUSS_PER_UT)
-        flags[rec.fresh(MAG_FIELDS) & ~(mag_ut <= limits["mag_ut"] * m).all(axis=1)] |= MAG_BAD
+    flags = np.zeros(len(rec), np.uint8)
+    _range_flags(rec.gyro, rec.accel, rec.mag, rec.fields_updated, limits["gyro"] * m, limits["accel"] * m,
+                 limits["mag_ut"] * m, MAG_UNITS[rec.mag_unit] / GAUSS_PER_UT, flags)
     flags[_time_flags(rec.time_usec)] |= TIME_BAD
     return Screen(flags, limits)
 
