@@ -88,6 +88,29 @@ def test_step_batch_and_kernel_agree(name, difficult):
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
+def test_a_run_a_part_at_a_time_is_the_run_in_one(name, difficult, monkeypatch):
+    """The recording prepared and filtered 333 samples at a time (the state carried on), from the
+    recording or its prepared measurements: every output the very same as in one part; every
+    n-th sample's outputs (and the last's) are those samples' rows."""
+    f = FILTERS[name]
+    settings = CASES[name]["settings"](f.Settings())
+    whole = f.run(difficult, settings)
+    monkeypatch.setattr("host.ahrs.filter.RUN_CHUNK", 333)
+    fields = ("t_s", "q", "bias", "p_diag", "nis", "nis_dof", "innovation", "log_det_s", "status")
+    for parts in (f.run(difficult, settings), f.run(f.prepare_for(difficult, settings), settings)):
+        for name_ in fields:
+            np.testing.assert_array_equal(getattr(parts, name_), getattr(whole, name_), err_msg=name_)
+        assert (parts.counters, parts.bridged_s, parts.heading_measured) == (
+            whole.counters, whole.bridged_s, whole.heading_measured)
+    kept = f.run(difficult, settings, every=100)
+    rows = np.union1d(np.arange(0, len(difficult), 100), [len(difficult) - 1])
+    np.testing.assert_array_equal(kept.rows, rows)
+    for name_ in fields:
+        np.testing.assert_array_equal(getattr(kept, name_), getattr(whole, name_)[rows], err_msg=name_)
+    assert kept.counters == whole.counters
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
 def test_kernel_likelihood_equals_the_batch_diagnostics(name, difficult):
     f = FILTERS[name]
     settings = CASES[name]["settings"](f.Settings())

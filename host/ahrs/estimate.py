@@ -51,7 +51,8 @@ class Estimate:
     starts); bias (N, 3) rad/s; p_diag (N, 6) state covariance diagonal; nis (N,), nis_dof (N,)
     (NaN where no update); innovation (N, 3); log_det_s (N,) log det of the innovation covariance;
     status (N,) bits; counters; bridged_s (time spent in bridged gaps); heading_measured (False:
-    no usable magnetometer, heading is free); elapsed_s."""
+    no usable magnetometer, heading is free); elapsed_s; rows: the samples of the recording whose
+    outputs these are, when not every sample's (``Filter.run(every=...)``)."""
 
     filter: str
     t_s: np.ndarray
@@ -67,6 +68,7 @@ class Estimate:
     bridged_s: float
     heading_measured: bool
     elapsed_s: float
+    rows: np.ndarray | None = None
 
 
 def reference(m: Measurements, mask=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -10,6 +10,7 @@ differs; ``host.ahrs.FILTERS`` holds one instance of each.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import hashlib
 import math
@@ -32,6 +33,7 @@ from protocol.recording import Recording
 
 N_DIAG = 6  # a step's diagnostics: nis, degrees of freedom, innovation (3), log det S
 N_SUMS = N_ERRORS + 3  # the kernel's sums: 6 squared errors, samples counted, NIS + log det S, updates
+RUN_CHUNK = 1 << 16  # samples prepared and filtered at a time by a forward run
 
 
 class Filter(ABC):
@@ -72,7 +74,8 @@ class Filter(ABC):
 
     def prepare_for(self, rec: Recording, settings: FilterSettings) -> Measurements:
         """The recording's measurements with the settings' declination and hard iron."""
-        return prepare(rec, settings.declination_rad or 0.0, settings.mag_hard_iron_gauss)
+        return prepare(rec, settings.declination_rad or 0.0, settings.mag_hard_iron_gauss,
+                       angles="angles" in self.INPUTS)
 
     def check_prepared(self, m: Measurements, settings: FilterSettings) -> None:
         """ValueError unless m was prepared for these settings (``prepare_for``)."""
@@ -88,33 +91,68 @@ class Filter(ABC):
 
     def smoother(self):
         """The compiled forward-backward pass, if the filter has one (None: it has not); it takes
-        the arguments of ``kernels.run``."""
+        the arguments of ``kernels.run`` after the state (it starts its own)."""
         return None
 
     def run(self, rec: Recording | Measurements, settings: FilterSettings | None = None,
-            smooth: bool = False) -> Estimate:
+            smooth: bool = False, every: int = 1) -> Estimate:
         """The filter over a whole recording (or its prepared measurements), diagnostics per
         sample, timed apart from its compile; smooth: forward and then backward (the filter's
-        ``smoother``: every attitude from every sample, for analysis after the fact)."""
+        ``smoother``: every attitude from every sample, for analysis after the fact). Forward
+        only, the recording is prepared and filtered RUN_CHUNK samples at a time, and every > 1
+        keeps the outputs of every every-th sample and the last one only (``Estimate.rows``):
+        what a summary and a plot of a long recording need."""
         settings = self.Settings() if settings is None else settings
-        kernel = self.smoother() if smooth else self.kernels.run
-        if kernel is None:
-            raise ValueError(f"the {self.label} has no smoother")
-        m = rec if isinstance(rec, Measurements) else self.prepare_for(rec, settings)
-        self.check_prepared(m, settings)
+        if isinstance(rec, Measurements):
+            self.check_prepared(rec, settings)
         self.compile_seconds("smooth" if smooth else "run")
         coef = self.coefficients(settings)
-        n = len(m)
-        q, bias, pdiag, diag = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 6)), np.empty((n, N_DIAG))
-        status = np.zeros(n, np.uint16)
-        start = time.perf_counter()
-        counts, bridged = kernel(coef, self._inputs(m), q, bias, pdiag, diag, status)
-        elapsed = time.perf_counter() - start
-        return Estimate(filter=self.name + (" smoother" if smooth else ""), t_s=m.t_s, q=q, bias=bias,
-                        p_diag=pdiag, nis=diag[:, 0], nis_dof=np.where(np.isfinite(diag[:, 0]), diag[:, 1], np.nan),
-                        innovation=diag[:, 2:5], log_det_s=diag[:, 5], status=status,
+        if smooth:
+            smoother = self.smoother()
+            if smoother is None:
+                raise ValueError(f"the {self.label} has no smoother")
+            m = rec if isinstance(rec, Measurements) else self.prepare_for(rec, settings)
+            out = _outputs(len(m))
+            start = time.perf_counter()
+            counts, bridged = smoother(coef, self._inputs(m), *out)
+            return self._estimate(" smoother", m.t_s, out, counts, bridged, m.heading_measured,
+                                  time.perf_counter() - start)
+        n = len(rec)
+        rows = None if every == 1 else np.union1d(np.arange(0, n, every), np.arange(max(n - 1, 0), n))
+        out, t_s = _outputs(n if rows is None else rows.size), np.empty(n if rows is None else rows.size)
+        s = self.kernels.new_state(coef)
+        elapsed, heading = 0.0, False
+        for lo in range(0, max(n, 1), RUN_CHUNK):
+            hi = min(lo + RUN_CHUNK, n)
+            m = self._part(rec, settings, lo, hi)
+            part = [a[lo:hi] for a in out] if rows is None else _outputs(hi - lo)
+            start = time.perf_counter()
+            counts, bridged = self.kernels.run(s, coef, self._inputs(m), *part)
+            elapsed += time.perf_counter() - start
+            heading |= m.heading_measured
+            if rows is None:
+                t_s[lo:hi] = m.t_s
+                continue
+            at = slice(*np.searchsorted(rows, (lo, hi)))
+            for whole, a in zip(out, part):
+                whole[at] = a[rows[at] - lo]
+            t_s[at] = m.t_s[rows[at] - lo]
+        return self._estimate("", t_s, out, counts, bridged, heading, elapsed, rows)
+
+    def _part(self, rec: Recording | Measurements, settings: FilterSettings, lo: int, hi: int) -> Measurements:
+        """Samples lo:hi of rec prepared (``prepare_for``), or of prepared measurements."""
+        if isinstance(rec, Recording):
+            return self.prepare_for(rec[lo:hi], settings)
+        values = {f.name: getattr(rec, f.name) for f in dataclasses.fields(rec)}
+        return Measurements(**{k: v[lo:hi] if isinstance(v, np.ndarray) else v for k, v in values.items()})
+
+    def _estimate(self, kind: str, t_s, out, counts, bridged, heading: bool, elapsed: float, rows=None) -> Estimate:
+        q, bias, pdiag, diag, status = out
+        return Estimate(filter=self.name + kind, t_s=t_s, q=q, bias=bias, p_diag=pdiag, nis=diag[:, 0],
+                        nis_dof=np.where(np.isfinite(diag[:, 0]), diag[:, 1], np.nan), innovation=diag[:, 2:5],
+                        log_det_s=diag[:, 5], status=status,
                         counters=dict(zip(self.COUNTERS, (int(c) for c in counts))), bridged_s=float(bridged),
-                        heading_measured=m.heading_measured, elapsed_s=elapsed)
+                        heading_measured=heading, elapsed_s=elapsed, rows=rows)
 
     def kernel_sums(self, m: Measurements, thetas, settings: FilterSettings | None = None, mask=None,
                     which: int = BOTH) -> np.ndarray:
@@ -189,6 +227,11 @@ def one_compiler(what: str):
     with lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         yield
+
+
+def _outputs(n: int) -> tuple:
+    """A run's output arrays for n samples: q, bias, p_diag, diagnostics (N_DIAG) and status."""
+    return np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 6)), np.empty((n, N_DIAG)), np.zeros(n, np.uint16)
 
 
 class OnlineFilter:

@@ -72,9 +72,10 @@ def run_loop(s, coef, inputs, q_out, bias_out, pdiag_out, diag_out, status_out):
         _outputs(i, s, q_out, bias_out, pdiag_out, diag_out)
 
 
-def run(coef, inputs, q_out, bias_out, pdiag_out, diag_out, status_out):
-    """The filter over every sample of inputs, its outputs per sample; (counts, seconds bridged)."""
-    s = _new_state(coef)
+def run(s, coef, inputs, q_out, bias_out, pdiag_out, diag_out, status_out):
+    """The filter from state s (``new_state``, or where the run over the samples before stopped:
+    a long recording a part at a time) over every sample of inputs, its outputs per sample;
+    (counts, seconds bridged) so far."""
     _run_loop(s, coef, inputs, q_out, bias_out, pdiag_out, diag_out, status_out)
     return s.counts, s.aux[AUX.bridged_s]
 

@@ -72,11 +72,14 @@ def measure(accel, mag, mag_fresh, declination):
 
 
 @njit(cache=True)
-def _prepare(accel, mag, mag_fresh, declination, flags, angles, z4, jac):
+def _prepare(accel, mag, mag_fresh, declination, flags, full, angles, z4, jac):
+    """flags per sample and, if full, the angles, quaternions and Jacobians (else not touched)."""
     for i in range(accel.shape[0]):
         f, roll, pitch, heading = measure((accel[i, 0], accel[i, 1], accel[i, 2]),
                                           (mag[i, 0], mag[i, 1], mag[i, 2]), mag_fresh[i], declination)
         flags[i] = f
+        if not full:
+            continue
         angles[i, 0], angles[i, 1], angles[i, 2] = roll, pitch, heading
         if f & HEADING:
             q = euler_to_q(roll, pitch, heading)
@@ -92,7 +95,7 @@ class Measurements:
     """A recording prepared for the filters: t_s (N,) s; gyro (N, 3) rad/s; flags (N,) uint8 of
     TILT / HEADING; angles (N, 3) measured roll, pitch, heading (rad, NaN where not measured);
     z4 (N, 4), jac (N, 12) the quaternion measurement and its Jacobian
-    (``euler_to_q_jacobian``'s order; where HEADING); truth_q
+    (``euler_to_q_jacobian``'s order; where HEADING), these three None when not prepared; truth_q
     (N, 4) body -> NED or None; accel (N, 3), mag (N, 3) (less the hard iron, in the recording's
     unit) for filters that read the raw vectors; the declination and hard iron used."""
 
@@ -101,9 +104,9 @@ class Measurements:
     accel: np.ndarray
     mag: np.ndarray
     flags: np.ndarray
-    angles: np.ndarray
-    z4: np.ndarray
-    jac: np.ndarray
+    angles: np.ndarray | None
+    z4: np.ndarray | None
+    jac: np.ndarray | None
     truth_q: np.ndarray | None
     declination_rad: float
     hard_iron_gauss: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -123,21 +126,22 @@ class Measurements:
 
 
 def prepare(rec: Recording, declination_rad: float = 0.0,
-            hard_iron_gauss=(0.0, 0.0, 0.0)) -> Measurements:
+            hard_iron_gauss=(0.0, 0.0, 0.0), angles: bool = True) -> Measurements:
     """Measured angles and quaternions for every sample of rec (magnetometer read where its
-    fields_updated bits say it is fresh, less the hard-iron offset)."""
+    fields_updated bits say it is fresh, less the hard-iron offset), the vectors in float64;
+    angles False: without the angles, z4 and jac (None), for a filter that reads the raw vectors."""
     n = len(rec)
-    accel = np.ascontiguousarray(rec.accel)
+    accel = np.ascontiguousarray(rec.accel, dtype=np.float64)
     hard_iron = np.asarray(hard_iron_gauss, dtype=np.float64) / MAG_UNITS[rec.mag_unit]
     mag = np.ascontiguousarray(rec.mag - hard_iron)
     flags = np.zeros(n, np.uint8)
-    angles = np.empty((n, 3))
-    z4 = np.full((n, 4), np.nan)
-    jac = np.zeros((n, 12))
-    _prepare(accel, mag, rec.fresh(MAG_FIELDS), float(declination_rad), flags, angles, z4, jac)
+    size = n if angles else 0
+    measured, z4, jac = np.empty((size, 3)), np.full((size, 4), np.nan), np.zeros((size, 12))
+    _prepare(accel, mag, rec.fresh(MAG_FIELDS), float(declination_rad), flags, angles, measured, z4, jac)
     truth = None if rec.truth_q is None else np.ascontiguousarray(rec.truth_q)
     return Measurements(t_s=rec.t_s,
-                        gyro=np.ascontiguousarray(rec.gyro), accel=accel, mag=mag, flags=flags,
-                        angles=angles, z4=z4, jac=jac, truth_q=truth,
+                        gyro=np.ascontiguousarray(rec.gyro, dtype=np.float64), accel=accel, mag=mag, flags=flags,
+                        angles=measured if angles else None, z4=z4 if angles else None,
+                        jac=jac if angles else None, truth_q=truth,
                         declination_rad=float(declination_rad),
                         hard_iron_gauss=tuple(float(v) for v in hard_iron_gauss))
