@@ -292,7 +292,7 @@ def test_plots_without_matplotlib_warnings(tmp_path):
     report = dataclasses.replace(report, axes=tuple(dataclasses.replace(a, gm=short) for a in report.axes))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        plot_autocorr(report, rec, str(tmp_path / "autocorr.png"))
+        plot_autocorr(report, rec.gyro[slice(*report.used)], str(tmp_path / "autocorr.png"))
         plot_allan(report, "gyro", str(tmp_path / "allan_gyro.png"))
     assert (tmp_path / "autocorr.png").read_bytes()[:4] == b"\x89PNG"
 

@@ -133,7 +133,7 @@ def test_attitude_heading_breaks_at_wraps_and_the_bias_scale_is_the_settled_one(
     bias = np.radians(np.column_stack([0.2 + 0.01 * np.sin(t), 0.4 + 0 * t, 0.6 + 0 * t]))
     bias[t < 5] = np.radians(1.0)  # a start-up transient far off the settled estimate
     p_diag = np.full((len(rec), 6), np.radians(0.005) ** 2)
-    est = SimpleNamespace(t_s=rec.t_s, q=rec.truth_q, bias=bias, p_diag=p_diag)
+    est = SimpleNamespace(t_s=rec.t_s, q=rec.truth_q, bias=bias, p_diag=p_diag, rows=None)
     written = plot(rec, est, str(tmp_path), "R.tlog: thesis filter")
     assert [p.rsplit("/", 1)[-1] for p in written] == ["attitude.png", "errors.png", "bias.png"]
     attitude, _, bias_plot = figures
@@ -224,7 +224,7 @@ def test_autocorrelation_curves_end_at_one_lag_and_say_what_they_are(tmp_path, f
             "y": GaussMarkov(0.01, 10.0, 0.1, 0.1, 0.1, "allan-fit"), "z": None}
     report = dataclasses.replace(report, axes=tuple(dataclasses.replace(a, gm=fits[a.axis]) if a.sensor == "gyro"
                                                     else a for a in report.axes))
-    plot_autocorr(report, rec, str(tmp_path / "autocorr.png"))
+    plot_autocorr(report, rec.gyro[slice(*report.used)], str(tmp_path / "autocorr.png"))
     fig = figures[0]
     raw, means = fig.axes[:2]
     assert "gyro" in fig.get_suptitle() and all(ax.get_ylabel() for ax in (raw, means))
@@ -261,7 +261,7 @@ def test_autocorrelation_without_a_fit_does_not_speak_of_one(stationary_tlog, tm
     rec = Recording.from_tlog(str(stationary_tlog))
     report = analyse(rec)
     assert not any(a.gm for a in report.axes if a.sensor == "gyro")
-    plot_autocorr(report, rec, str(tmp_path / "autocorr.png"))
+    plot_autocorr(report, rec.gyro[slice(*report.used)], str(tmp_path / "autocorr.png"))
     fig = figures[0]
     raw, means = fig.axes[:2]
     assert not any("fit" in ln.get_label() for ln in means.get_lines())

@@ -198,11 +198,11 @@ def _usable(rec: Recording, what: str) -> tuple[np.ndarray, np.ndarray]:
     """The fresh, finite magnetometer readings (gauss, (N, 3)) and the specific force of the same
     samples (NaN where not fresh); CalibrationError when too few for a fit."""
     use = rec.fresh(MAG_FIELDS) & np.isfinite(rec.mag).all(axis=1) & (np.abs(rec.mag).sum(axis=1) > 0)
-    m = rec.mag[use] * MAG_UNITS[rec.mag_unit]
+    m = rec.mag[use].astype(np.float64) * MAG_UNITS[rec.mag_unit]  # (a long log's are float32)
     if m.shape[0] < MIN_SAMPLES:
         raise CalibrationError(f"only {m.shape[0]} usable magnetometer samples; a {what} fit needs "
                                f"at least {MIN_SAMPLES}")
-    accel = np.where(rec.fresh(ACCEL_FIELDS)[use, None], rec.accel[use], np.nan)
+    accel = np.where(rec.fresh(ACCEL_FIELDS)[use, None], rec.accel[use].astype(np.float64), np.nan)
     return m, accel
 
 

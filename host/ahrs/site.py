@@ -125,13 +125,14 @@ def recording_truth_bias(tlog_path, rec: Recording) -> TruthBias | None:
     return None if manifest is None else emulator_gyro_bias(manifest.get("emulator"), rec.temperature)
 
 
-def load_recording(path: str, warn) -> Recording:
+def load_recording(path: str, warn, float32: bool = False) -> Recording:
     """A tlog as a Recording without the samples no sensor could have given (``protocol.screen``:
     out of range, not finite, impossible times); its loader's warnings and a line naming what was
-    left out go to warn, one line each. RazorError when no sample is left."""
+    left out go to warn, one line each. RazorError when no sample is left. float32: the samples as
+    the wire's float32 (``Recording.from_tlog``)."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", TlogWarning)
-        rec = Recording.from_tlog(path)
+        rec = Recording.from_tlog(path, float32=float32)
     for w in caught:
         warn(str(w.message))
     rec, found = screened(rec)

@@ -45,6 +45,7 @@ from protocol.programs import note, warning
 
 PROG = "razor-ahrs"
 MAX_PLOT_POINTS = 20_000
+NORM_CHUNK = 1 << 18  # field_norm_spread's samples at a time (a long log's field, widened to float64)
 
 
 _note = partial(note, PROG)
@@ -54,10 +55,12 @@ _warn = partial(warning, PROG)
 def field_norm_spread(rec: Recording, hard_iron_gauss) -> float | None:
     """Relative standard deviation of the magnetometer's norm (after the hard iron): a few percent
     for a calibrated magnetometer that is turned; tens of percent with an uncorrected hard iron."""
-    use = rec.fresh(MAG_FIELDS) & np.isfinite(rec.mag).all(axis=1)
-    if use.sum() < 50:
+    use = np.flatnonzero(rec.fresh(MAG_FIELDS) & np.isfinite(rec.mag).all(axis=1))
+    if use.size < 50:
         return None
-    norm = np.linalg.norm(rec.mag[use] * MAG_UNITS[rec.mag_unit] - np.asarray(hard_iron_gauss), axis=1)
+    offset = np.asarray(hard_iron_gauss)
+    norm = np.concatenate([np.linalg.norm(rec.mag[part].astype(np.float64) * MAG_UNITS[rec.mag_unit] - offset, axis=1)
+                           for part in np.split(use, np.arange(NORM_CHUNK, use.size, NORM_CHUNK))])
     return float(norm.std() / norm.mean()) if norm.mean() > 0 else None
 
 
@@ -115,6 +118,19 @@ def clipped_note(clipped: bool) -> str:
     return f"\n(the y scale is that of t ≥ {SETTLE_S:g} s: the start-up transient is clipped)" if clipped else ""
 
 
+def plot_step(samples: int) -> int:
+    """The plots draw every plot_step-th sample (at most about MAX_PLOT_POINTS)."""
+    return max(1, samples // MAX_PLOT_POINTS)
+
+
+def kept_every(args, rec: Recording) -> int:
+    """The filter's outputs the run keeps (``Filter.run``'s every): every sample's for --estimate,
+    --json, --smooth and the errors against truth; else what --plots draws, or only the last's."""
+    if args.estimate or args.json or args.smooth or rec.has_truth:
+        return 1
+    return plot_step(len(rec)) if args.plots else max(len(rec), 1)
+
+
 def plot(rec: Recording, est, out: str, title: str, truth_bias: TruthBias | None = None) -> list[str]:
     """attitude.png (with the truth when the recording has it), errors.png (with truth) and
     bias.png (with truth_bias, the gyro bias a simulated recording's manifest knows) into out."""
@@ -125,9 +141,10 @@ def plot(rec: Recording, est, out: str, title: str, truth_bias: TruthBias | None
     from matplotlib.lines import Line2D
 
     os.makedirs(out, exist_ok=True)
-    step = max(1, len(rec) // MAX_PLOT_POINTS)
-    t = est.t_s[::step] - est.t_s[0]
-    euler = np.degrees(to_euler(est.q[::step]))
+    step = plot_step(len(rec))
+    rows = slice(None, None, step) if est.rows is None else np.searchsorted(est.rows, np.arange(0, len(rec), step))
+    t = est.t_s[rows] - est.t_s[0]
+    euler = np.degrees(to_euler(est.q[rows]))
     truth = np.degrees(to_euler(rec.truth_q[::step])) if rec.has_truth else None
     names = ("roll", "pitch", "heading")
     written = []
@@ -166,8 +183,8 @@ def plot(rec: Recording, est, out: str, title: str, truth_bias: TruthBias | None
         plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(11, 4.5), layout="constrained")
-    bias = np.degrees(est.bias[::step])
-    sd = np.degrees(np.sqrt(np.abs(est.p_diag[::step, 3:])))
+    bias = np.degrees(est.bias[rows])
+    sd = np.degrees(np.sqrt(np.abs(est.p_diag[rows, 3:])))
     low, high = bias - sd, bias + sd
     true = None if truth_bias is None else np.degrees(truth_bias.rad_s[::step])
     for i, (axis, color) in enumerate(zip("xyz", ("C0", "C1", "C2"))):
@@ -402,7 +419,7 @@ def main(argv=None) -> int:
         args.filter = filter_named(args.filter, args.params)
         module = FILTERS[args.filter]
         check_args(args)
-        rec = load_recording(args.recording, _warn)
+        rec = load_recording(args.recording, _warn, float32=True)
         mask = recording_score_mask(args.recording, rec) if rec.has_truth else None
         fit = fit_magnetometer(args, rec)
         site = recording_site(args.recording, rec)
@@ -410,7 +427,7 @@ def main(argv=None) -> int:
         delay = gyro_delay(settings, args.params, site) if hasattr(settings, "gyro_delay_s") else None
         rec = corrected(rec, fit)
         compile_s = module.compile_seconds("smooth" if args.smooth else "run")
-        est = module.run(rec, settings, smooth=args.smooth)
+        est = module.run(rec, settings, smooth=args.smooth, every=kept_every(args, rec))
     except (RazorError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2

@@ -117,14 +117,13 @@ def plot_allan(report: NoiseReport, sensor: str, path: str) -> None:
     plt.close(fig)
 
 
-def plot_autocorr(report: NoiseReport, rec: Recording, path: str) -> None:
+def plot_autocorr(report: NoiseReport, gyro: np.ndarray, path: str) -> None:
+    """autocorr.png from the analysed stretch's gyro (report.used's samples, (N, 3) rad/s)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    lo, hi = report.used
-    gyro = rec.gyro[lo:hi]
     gyro_axes = [a for a in report.axes if a.sensor == "gyro"]
     decimate = max(1, int(round(report.rate_hz)))  # one-second means: the white noise averages out
     n = gyro.shape[0] // decimate
@@ -133,10 +132,11 @@ def plot_autocorr(report: NoiseReport, rec: Recording, path: str) -> None:
     lags = min(n - 1, int(5 * slowest) if slowest else n // 10)
     fig, axes = plt.subplots(1, 2, figsize=(13, 6.5), layout="constrained")
     for i, (a, color) in enumerate(zip(gyro_axes, ("C0", "C1", "C2"))):
-        raw = autocorrelation(gyro[:, i], 200)
+        samples = gyro[:, i].astype(np.float64)  # (a long log's samples are float32)
+        raw = autocorrelation(samples, 200)
         axes[0].plot(np.arange(raw.size) / report.rate_hz, raw, color=color, label=a.axis)
         if lags > 2:
-            means = gyro[: n * decimate, i].reshape(n, decimate).mean(axis=1)
+            means = samples[: n * decimate].reshape(n, decimate).mean(axis=1)
             t = np.arange(1, lags + 1) * decimate / report.rate_hz  # from lag 1: lag 0 is 1 by definition
             temp = "" if a.temp_corr is None else f", r = {a.temp_corr:+.2f} with temperature"
             fit = "" if a.gm else " (no Gauss-Markov term)"
@@ -215,8 +215,10 @@ def main(argv=None) -> int:
     args = parser().parse_args(argv)
     try:
         check_folder(args.out, OUTPUTS, inputs_of(args.recording))
-        rec = load_recording(args.recording, _warn)
+        rec = load_recording(args.recording, _warn, float32=True)
         report = analyse(rec)
+        gyro = rec.gyro[slice(*report.used)].copy()  # what the plots read; the rest of the recording let go
+        del rec
         os.makedirs(args.out, exist_ok=True)
         result = report_dict(report, os.path.abspath(args.recording))
         write_atomic(os.path.join(args.out, "noise.json"), json.dumps(result, indent=1) + "\n")
@@ -225,7 +227,7 @@ def main(argv=None) -> int:
         for sensor in ("gyro", "accel"):
             if any(a.sensor == sensor for a in report.axes):
                 plot_allan(report, sensor, os.path.join(args.out, f"allan_{sensor}.png"))
-        plot_autocorr(report, rec, os.path.join(args.out, "autocorr.png"))
+        plot_autocorr(report, gyro, os.path.join(args.out, "autocorr.png"))
     except (RazorError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2

@@ -26,6 +26,7 @@ MOTION_Z = 8.0  # a one-second mean this many robust sigmas off the median is mo
 MOTION_NOISE = 20.0
 MOSTLY_MOVING = 0.5  # a recording moving more than this share of its time is refused
 MIN_STRETCH_S = 60.0  # shorter, and not even the white noise is measured (1/sqrt(2 (N - 1)) at tau = 1 s)
+WIDEN_BLOCKS = 4096  # one-second blocks of a float32 recording widened to float64 at a time
 
 
 @dataclass(frozen=True)
@@ -74,15 +75,20 @@ def motion_ranges(gyro: np.ndarray, rate_hz: float) -> list[tuple[int, int]]:
     n = gyro.shape[0] // block
     if n < 10:
         return []
-    means = gyro[: n * block].reshape(n, block, 3).mean(axis=1)
+    means = np.concatenate([np.asarray(gyro[lo * block:min(lo + WIDEN_BLOCKS, n) * block], np.float64)
+                            .reshape(-1, block, 3).mean(axis=1) for lo in range(0, n, WIDEN_BLOCKS)])
     med = np.median(means, axis=0)
     spread = 1.4826 * np.median(np.abs(means - med), axis=0)
-    steps = np.diff(gyro, axis=0)
-    white = 1.4826 * np.median(np.abs(steps - np.median(steps, axis=0)), axis=0)
+    white = np.array([_mad(np.diff(np.asarray(gyro[:, i], np.float64))) for i in range(3)])
     spread = np.minimum(spread, MOTION_NOISE * white / math.sqrt(2.0 * block)) + 1e-12
     moving = (np.abs(means - med) / spread > MOTION_Z).any(axis=1)
     edges = np.flatnonzero(np.diff(np.concatenate(([0], moving.astype(int), [0]))))
     return [(int(lo * block), int(min(hi * block, gyro.shape[0]))) for lo, hi in zip(edges[::2], edges[1::2])]
+
+
+def _mad(x: np.ndarray) -> float:
+    """The median absolute deviation, scaled to a normal distribution's sigma."""
+    return 1.4826 * np.median(np.abs(x - np.median(x)))
 
 
 def _longest_still(n: int, moving: list[tuple[int, int]]) -> tuple[int, int]:
@@ -94,6 +100,8 @@ def _longest_still(n: int, moving: list[tuple[int, int]]) -> tuple[int, int]:
 
 
 def _temp_relation(temp: np.ndarray, x: np.ndarray, rate_hz: float):
+    """The correlation of the minute means of temp (float64) and x, and x's slope against temp."""
+    x = np.asarray(x, np.float64)
     w = max(1, int(AVERAGE_S * rate_hz))
     n = x.size // w
     if n < 5 or np.ptp(temp) < 0.05:
@@ -106,7 +114,8 @@ def _temp_relation(temp: np.ndarray, x: np.ndarray, rate_hz: float):
 
 
 def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
-    """Characterise every gyro and accelerometer axis of a stationary recording."""
+    """Characterise every gyro and accelerometer axis of a stationary recording (float64 or
+    float32 samples: the arithmetic is float64, one axis widened at a time)."""
     notes: list[str] = []
     if len(rec) < 100:
         raise RecordingError(f"{len(rec)} samples: far too short for an Allan analysis")
@@ -157,6 +166,7 @@ def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
         raise RecordingError(f"{', '.join(constant)}: the same value in every sample of the {n / rate:.0f} s "
                              "analysed: no noise to measure (a stuck sensor, or a channel that is not "
                              "recorded); a noise model needs readings that vary")
+    temp = np.asarray(part.temperature, np.float64)  # (a long log's samples are float32: arithmetic in float64)
     axes = []
     for name, data in sensors:
         for i, axis in enumerate("xyz"):
@@ -164,20 +174,19 @@ def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
             terms = noise_terms(allan)
             for note in terms.notes:
                 notes.append(f"{name} {axis}: {note}")
-            corr, coeff = _temp_relation(part.temperature, data[:, i], rate)
+            corr, coeff = _temp_relation(temp, data[:, i], rate)
             gm = fit_gauss_markov(allan, terms)
             why = gm_left_out(gm, allan, terms)
             if why:
                 notes.append(f"{name} {axis}: Gauss-Markov term left out: {why}")
             axes.append(AxisNoise(name, axis, allan, terms, None if why else gm,
                                   gauss_markov_autocorr(data[:, i], rate, max_lag_s=3600.0), corr, coeff))
-    temp = part.temperature
     temperature = {"min_degc": float(temp.min()), "max_degc": float(temp.max()),
                    "range_degc": float(np.ptp(temp))}
     heading = None
     fresh = part.fresh(MAG_FIELDS)
     if fresh.sum() > 100:
-        mag = part.mag[fresh, :2] * MAG_UNITS[part.mag_unit]  # the horizontal field's
+        mag = np.multiply(part.mag[fresh, :2], MAG_UNITS[part.mag_unit], dtype=np.float64)  # the horizontal field's
         horizontal = float(np.hypot(*mag.mean(axis=0)))
         if horizontal > 0:
             heading = float(np.degrees(np.sqrt(np.var(mag[:, 0]) + np.var(mag[:, 1])) / horizontal / math.sqrt(2)))

@@ -221,7 +221,8 @@ def gauss_markov_autocorr(samples: np.ndarray, rate_hz: float, max_lag_s: float 
 def autocorrelation(samples: np.ndarray, max_lag: int) -> np.ndarray:
     """Normalised (biased) autocorrelation at lags 0..max_lag, by FFT: zero-padded to at least
     n + max_lag (no wrapped product falls on these lags), one transform held at a time."""
-    x = np.asarray(samples, dtype=np.float64) - np.mean(samples)
+    x = np.asarray(samples, dtype=np.float64)
+    x = x - x.mean()
     size = 1 << int(math.ceil(math.log2(x.size + max_lag)))
     spectrum = np.fft.rfft(x, size)
     del x
