@@ -25,12 +25,16 @@ SHORT = 3
 
 
 def _crc_table():
-    table = np.zeros(256, dtype=np.uint16)
+    """The byte table of the CRC (row 0) and the table of a byte followed by a zero byte (row 1):
+    with both, two bytes a step (the table is linear, T[a ^ b] = T[a] ^ T[b], so the second
+    byte's lookup and the first's carry split into T0[high] ^ T1[low])."""
+    table = np.zeros((2, 256), dtype=np.uint16)
     for i in range(256):
         crc = i
         for _ in range(8):
             crc = (crc >> 1) ^ 0x8408 if crc & 1 else crc >> 1
-        table[i] = crc
+        table[0, i] = crc
+    table[1] = (table[0] >> 8) ^ table[0, table[0] & 0xFF]
     return table
 
 
@@ -39,11 +43,17 @@ CRC_TABLE = _crc_table()
 
 @njit(cache=True, nogil=True)
 def crc16(data, start, stop, extra, table):
-    """CRC-16/MCRF4XX of data[start:stop] followed by the byte ``extra``."""
-    crc = 0xFFFF
-    for i in range(start, stop):
-        crc = (crc >> 8) ^ table[(crc ^ data[i]) & 0xFF]
-    crc = (crc >> 8) ^ table[(crc ^ extra) & 0xFF]
+    """CRC-16/MCRF4XX of data[start:stop] followed by the byte ``extra``, two bytes a step."""
+    t0, t1 = table[0], table[1]
+    crc = np.int64(0xFFFF)
+    i = start
+    while i + 1 < stop:
+        x = crc ^ (np.int64(data[i]) | (np.int64(data[i + 1]) << 8))
+        crc = np.int64(t1[x & 0xFF]) ^ np.int64(t0[x >> 8])
+        i += 2
+    if i < stop:
+        crc = (crc >> 8) ^ np.int64(t0[(crc ^ data[i]) & 0xFF])
+    crc = (crc >> 8) ^ np.int64(t0[(crc ^ extra) & 0xFF])
     return crc
 
 
