@@ -25,7 +25,7 @@ from host.ahrs.site import load_recording
 from host.cli.helptext import doc_parser
 from host.noise.analysis import DEG, NoiseReport, analyse, nominal_point, report_dict
 from host.noise.terms import autocorrelation, gm_avar
-from protocol import RazorError, Recording
+from protocol import RazorError
 from protocol.manifest import write_atomic
 from protocol.files import save_figure
 from protocol.outputs import check_folder, inputs_of
@@ -216,6 +216,7 @@ def main(argv=None) -> int:
     try:
         check_folder(args.out, OUTPUTS, inputs_of(args.recording))
         rec = load_recording(args.recording, _warn, float32=True)
+        rec.host_usec = None  # the analysis reads no host time: its memory back
         report = analyse(rec)
         gyro = rec.gyro[slice(*report.used)].copy()  # what the plots read; the rest of the recording let go
         del rec
