@@ -232,6 +232,51 @@ def test_a_range_changed_during_the_recording_judges_by_the_widest_it_had():
     assert screen(rec).flags[100] & GYRO_BAD
 
 
+def test_the_compiled_screen_flags_what_the_array_expressions_did():
+    """The screen's one compiled pass against the revision before's numpy (the oracle): range flags
+    at the full scales' edges, non-finite values, stale magnetometers, and device times going
+    back, repeating and leaping ahead; float32 samples as their float64 values."""
+    from protocol.recording import DEVICE_BACK_TOLERANCE_US, MAG_FIELDS, MAG_UNITS
+    from protocol.screen import ACCEL_BAD, GYRO_BAD, MAG_BAD, TIME_BAD, screen
+    from protocol.sensors import FULL_SCALE_MARGIN, GAUSS_PER_UT
+
+    def oracle(rec, limits):
+        m, flags = FULL_SCALE_MARGIN, np.zeros(len(rec), np.uint8)
+        with np.errstate(invalid="ignore", over="ignore"):
+            gyro, accel, mag = (np.asarray(v, np.float64) for v in (rec.gyro, rec.accel, rec.mag))
+            flags[~(np.abs(gyro) <= limits["gyro"] * m).all(axis=1)] |= GYRO_BAD
+            flags[~(np.abs(accel) <= limits["accel"] * m).all(axis=1)] |= ACCEL_BAD
+            mag_ut = np.abs(mag) * (MAG_UNITS[rec.mag_unit] / GAUSS_PER_UT)
+            flags[rec.fresh(MAG_FIELDS) & ~(mag_ut <= limits["mag_ut"] * m).all(axis=1)] |= MAG_BAD
+        t = rec.time_usec
+        step = np.diff(t)
+        leap = np.zeros(t.size, bool)
+        leap[1:-1] = (step[:-1] > DEVICE_BACK_TOLERANCE_US) & (step[1:] < 0)
+        lowest = np.iinfo(np.int64).min
+        before = np.maximum.accumulate(np.concatenate(([lowest], np.where(leap, lowest, t)[:-1])))
+        flags[leap | (t <= before)] |= TIME_BAD
+        return flags
+
+    rng = np.random.default_rng(34)
+    for k in range(200):
+        n = int(rng.integers(1, 60))
+        rec = make_recording(n=n, truth=False, seed=k)
+        limits = screen(rec).limits
+        edges = [limits["gyro"] * FULL_SCALE_MARGIN, limits["accel"] * FULL_SCALE_MARGIN, math.inf, math.nan]
+        for name in ("gyro", "accel", "mag"):
+            values = getattr(rec, name)
+            hit = rng.random(values.shape) < 0.1
+            values[hit] = rng.choice(edges + [np.nextafter(edges[0], 0), 1e3], hit.sum()) * rng.choice([-1, 1], hit.sum())
+        rec.time_usec[:] = rec.time_usec[0] + np.cumsum(
+            rng.choice([10_000, 0, -5_000, DEVICE_BACK_TOLERANCE_US + 1, -3 * DEVICE_BACK_TOLERANCE_US], n,
+                       p=[0.6, 0.1, 0.1, 0.1, 0.1]))
+        for kind in (np.float64, np.float32):
+            same = rec[:]
+            for name in ("gyro", "accel", "mag"):
+                setattr(same, name, getattr(rec, name).astype(kind))
+            np.testing.assert_array_equal(screen(same).flags, oracle(same, limits))
+
+
 def test_an_accelerometer_beyond_its_range_and_a_lone_time_leap_are_left_out(tmp_path, capsys):
     clean, _ = _rmse(copy_recording(THESIS, tmp_path / "clean"), capsys)
     rec = Recording.from_tlog(THESIS)
