@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import mmap
 import os
+import stat
 import time
 import warnings
 from dataclasses import dataclass
@@ -229,16 +230,19 @@ SCAN_WINDOW = 1 << 24  # bytes of a mapped tlog walked between releases of its p
 
 def _map_bytes(path) -> tuple[str, np.ndarray]:
     """The file's bytes, read-only and memory-mapped: pages are read as the scan reaches them and
-    let go behind it (``release``), so a long log is never all in memory."""
+    let go behind it (``release``), so a long log is never all in memory. What is not a regular
+    file (a pipe) is read whole."""
     path = os.fspath(path)
     if os.path.isdir(path):
         raise TlogError(f"{path}: is a folder, not a tlog file")
     try:
         with open(path, "rb") as f:
-            size = os.fstat(f.fileno()).st_size
-            if size == 0:
+            info = os.fstat(f.fileno())
+            if not stat.S_ISREG(info.st_mode):
+                return path, np.frombuffer(f.read(), dtype=np.uint8)
+            if info.st_size == 0:
                 return path, np.zeros(0, dtype=np.uint8)
-            data = np.frombuffer(mmap.mmap(f.fileno(), size, access=mmap.ACCESS_READ), dtype=np.uint8)
+            data = np.frombuffer(mmap.mmap(f.fileno(), info.st_size, access=mmap.ACCESS_READ), dtype=np.uint8)
     except OSError as exc:
         raise TlogError(f"{path}: cannot read: {exc.strerror or exc}") from None
     return path, data
