@@ -7,12 +7,21 @@ razor-view and razor-log --view select with ``--filter NAME`` (``filter_named``)
 
 from __future__ import annotations
 
-from host.ahrs.mekf import MEKF
 from host.ahrs.settings import read_toml
-from host.ahrs.thesis_ekf import THESIS_EKF
 
-FILTERS = {"thesis": THESIS_EKF, "mekf": MEKF}
 DEFAULT_FILTER = "mekf"  # docs/filters.md compares the two
+
+
+def __getattr__(name: str):
+    """``FILTERS`` made on first use: importing a part of host.ahrs (its site or settings, as
+    razor-noise does) does not load both filters' modules and their compiled kernels."""
+    if name == "FILTERS":
+        from host.ahrs.mekf import MEKF
+        from host.ahrs.thesis_ekf import THESIS_EKF
+
+        globals()["FILTERS"] = filters = {"thesis": THESIS_EKF, "mekf": MEKF}
+        return filters
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def filter_named(name: str | None, params_path: str | None = None) -> str:
@@ -25,7 +34,7 @@ def filter_named(name: str | None, params_path: str | None = None) -> str:
         return name
     if params_path:
         doc = read_toml(params_path)
-        schemas = {n: f.Settings.SCHEMA for n, f in FILTERS.items()}
+        schemas = {n: f.Settings.SCHEMA for n, f in __getattr__("FILTERS").items()}
         by_sections = [n for n, sc in schemas.items() if all(section in sc for section in doc)]
         by_keys = [n for n in by_sections if all(not isinstance(keys, dict) or set(keys) <= set(schemas[n][section])
                                                   for section, keys in doc.items())]
