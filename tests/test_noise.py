@@ -46,7 +46,7 @@ def test_equals_allantools_on_mixed_noise():
     ours = allan_deviation(data, 100.0)
     taus, theirs, _, _ = allantools.oadev(data, rate=100.0, data_type="freq", taus=ours.taus_s)
     np.testing.assert_allclose(taus, ours.taus_s)
-    np.testing.assert_allclose(ours.adev, theirs, rtol=1e-9)
+    np.testing.assert_allclose(ours.adev, theirs, rtol=1e-12)
 
 
 @pytest.mark.parametrize("alpha", [2, 1, 0, -1, -2])

@@ -56,17 +56,45 @@ def cluster_sizes(n_samples: int, per_decade: int = 10, min_clusters: int = 10) 
     return m[(m >= 1) & (m <= m_max)]
 
 
+_BLOCK = 4096  # phase points per block: 32 kB, held in L1 while every cluster size visits it
+
+
+@njit(cache=True, nogil=True)
+def _phase(y, mean, tau0, x):
+    """The phase x[0] = 0, x[k] = tau0 sum_{i<k} (y_i - mean), shape (N + 1,), in one pass and with
+    the roundings of numpy's subtract, multiply and cumsum (no fastmath)."""
+    x[0] = 0.0
+    acc = 0.0
+    for i in range(y.size):
+        acc += (y[i] - mean) * tau0
+        x[i + 1] = acc
+
+
 @njit(cache=True, parallel=True, nogil=True, fastmath=True)
 def _avar_sums(x, ms):
-    out = np.empty(ms.size)
-    for j in prange(ms.size):
-        m = ms[j]
-        acc = 0.0
-        for k in range(x.size - 2 * m):
-            d = x[k + 2 * m] - 2.0 * x[k + m] + x[k]
-            acc += d * d
-        out[j] = acc
-    return out
+    """sum_k (x[k+2m] - 2 x[k+m] + x[k])^2 for each cluster size m in ms. One pass over x in blocks of
+    k that every m visits in turn, so x comes from memory once, not once per m; the cores take the
+    blocks in halves, in one parallel region. Slices, not x[k + m], so the loop vectorises."""
+    n_blocks = -(-x.size // _BLOCK)
+    part = np.empty((n_blocks, ms.size))
+    for b in prange(n_blocks):
+        lo = b * _BLOCK
+        for j in range(ms.size):
+            m = ms[j]
+            n = min(_BLOCK, x.size - 2 * m - lo)
+            acc = 0.0
+            if n > 0:
+                x0, x1, x2 = x[lo:lo + n], x[lo + m:lo + m + n], x[lo + 2 * m:lo + 2 * m + n]
+                for i in range(n):
+                    d = x2[i] - 2.0 * x1[i] + x0[i]
+                    acc += d * d
+            part[b, j] = acc
+    sums = np.empty(ms.size)
+    for j in range(ms.size):
+        sums[j] = 0.0
+        for b in range(n_blocks):
+            sums[j] += part[b, j]
+    return sums
 
 
 def local_slope(taus: np.ndarray, dev: np.ndarray, width: int = 2) -> np.ndarray:
@@ -108,7 +136,9 @@ def allan_deviation(samples, rate_hz: float, taus_s=None, *,
         raise ValueError(f"samples must be one-dimensional, not shape {y.shape}")
     if y.size < 3:
         raise ValueError(f"need at least 3 samples, not {y.size}")
-    if not np.isfinite(y).all():
+    with np.errstate(invalid="ignore"):  # inf - inf: the one line below says it
+        mean = y.mean()  # not finite if any sample is not: the full check only then
+    if not math.isfinite(mean) and not np.isfinite(y).all():
         raise ValueError("samples contain NaN or infinity")
     tau0 = 1.0 / rate_hz
     if taus_s is None:
@@ -116,11 +146,8 @@ def allan_deviation(samples, rate_hz: float, taus_s=None, *,
     else:
         m = np.unique(np.round(np.asarray(taus_s, dtype=np.float64) / tau0).astype(np.int64))
         m = m[(m >= 1) & (m <= (y.size - 1) // 2)]
-    x = np.empty(y.size + 1)  # the phase, in place: no more than one copy of the samples
-    x[0] = 0.0
-    np.subtract(y, y.mean(), out=x[1:])  # the mean drops out of every second difference
-    x[1:] *= tau0
-    np.cumsum(x[1:], out=x[1:])
+    x = np.empty(y.size + 1)  # no more than one copy of the samples
+    _phase(y, mean, tau0, x)  # the mean drops out of every second difference
     terms = x.size - 2 * m
     avar = _avar_sums(x, m) / (2.0 * m * m * tau0 * tau0 * terms)
     adev = np.sqrt(avar)
