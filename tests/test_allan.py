@@ -21,7 +21,8 @@ def test_blocked_sums_equal_a_plain_sum(n_phase):
     x = np.cumsum(np.random.default_rng(1).normal(size=n_phase))
     ms = np.unique([1, 2, _BLOCK - 1, _BLOCK, _BLOCK + 1, n_phase // 3, (n_phase - 2) // 2])
     plain = [np.sum((x[2 * m:] - 2 * x[m:-m] + x[:-2 * m]) ** 2) for m in ms]
-    np.testing.assert_allclose(_avar_sums(x, ms), plain, rtol=1e-12)
+    for k in (ms.size, ms.size - 1):  # the sizes go in pairs: an odd count and an even one
+        np.testing.assert_allclose(_avar_sums(x, ms[:k]), plain[:k], rtol=1e-12)
 
 
 def test_a_column_is_its_copy():

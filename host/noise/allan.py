@@ -70,30 +70,45 @@ def _phase(y, mean, tau0, x):
         x[i + 1] = acc
 
 
+@njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _pair_sums(x0, a1, a2, b1, b2):
+    """sum (a2 - 2 a1 + x0)^2 and sum (b2 - 2 b1 + x0)^2: two cluster sizes share the loads of x0,
+    and two sums give the core more to do at once."""
+    sa = sb = 0.0
+    for i in range(x0.size):
+        da = a2[i] - 2.0 * a1[i] + x0[i]
+        db = b2[i] - 2.0 * b1[i] + x0[i]
+        sa += da * da
+        sb += db * db
+    return sa, sb
+
+
 @njit(cache=True, parallel=True, nogil=True, fastmath=True)
 def _avar_sums(x, ms):
-    """sum_k (x[k+2m] - 2 x[k+m] + x[k])^2 for each cluster size m in ms. One pass over x in blocks of
-    k that every m visits in turn, so x comes from memory once, not once per m; the cores take the
-    blocks in halves, in one parallel region. Slices, not x[k + m], so the loop vectorises."""
+    """sum_k (x[k+2m] - 2 x[k+m] + x[k])^2 for each cluster size m in ms (ascending). One pass over x
+    in blocks of k that every m visits in turn, two at a time, so x comes from memory once, not once
+    per m; the cores take the blocks in halves, in one parallel region. Slices, not x[k + m], so the
+    loop vectorises."""
     n_blocks = -(-x.size // _BLOCK)
     part = np.empty((n_blocks, ms.size))
-    for b in prange(n_blocks):
-        lo = b * _BLOCK
-        for j in range(ms.size):
-            m = ms[j]
-            n = min(_BLOCK, x.size - 2 * m - lo)
-            acc = 0.0
-            if n > 0:
-                x0, x1, x2 = x[lo:lo + n], x[lo + m:lo + m + n], x[lo + 2 * m:lo + 2 * m + n]
-                for i in range(n):
-                    d = x2[i] - 2.0 * x1[i] + x0[i]
-                    acc += d * d
-            part[b, j] = acc
+    for blk in prange(n_blocks):
+        lo = blk * _BLOCK
+        for j in range(0, ms.size, 2):
+            a, b = ms[j], ms[min(j + 1, ms.size - 1)]  # b = a when ms.size is odd
+            na = max(0, min(_BLOCK, x.size - 2 * a - lo))
+            nb = max(0, min(_BLOCK, x.size - 2 * b - lo))  # nb <= na: the phase's end
+            sa, sb = _pair_sums(x[lo:lo + nb], x[lo + a:lo + a + nb], x[lo + 2 * a:lo + 2 * a + nb],
+                                x[lo + b:lo + b + nb], x[lo + 2 * b:lo + 2 * b + nb])
+            x0, x1, x2 = x[lo + nb:lo + na], x[lo + a + nb:lo + a + na], x[lo + 2 * a + nb:lo + 2 * a + na]
+            tail, _ = _pair_sums(x0, x1, x2, x1, x2)  # a's terms beyond b's
+            part[blk, j] = sa + tail
+            if j + 1 < ms.size:
+                part[blk, j + 1] = sb
     sums = np.empty(ms.size)
     for j in range(ms.size):
         sums[j] = 0.0
-        for b in range(n_blocks):
-            sums[j] += part[b, j]
+        for blk in range(n_blocks):
+            sums[j] += part[blk, j]
     return sums
 
 
