@@ -151,7 +151,7 @@ def allan_deviation(samples, rate_hz: float, taus_s=None, *,
         raise ValueError(f"samples must be one-dimensional, not shape {y.shape}")
     if y.size < 3:
         raise ValueError(f"need at least 3 samples, not {y.size}")
-    with np.errstate(invalid="ignore"):  # inf - inf: the one line below says it
+    with np.errstate(invalid="ignore"):  # no warning for inf - inf: the error below says it
         mean = y.mean()  # not finite if any sample is not: the full check only then
     if not math.isfinite(mean) and not np.isfinite(y).all():
         raise ValueError("samples contain NaN or infinity")
