@@ -14,11 +14,14 @@ The figures and their goals: docs/benchmarks.md.
 """
 
 import argparse
+import importlib.util
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
+import time
 
 import numpy as np
 
@@ -27,18 +30,18 @@ NAMES = {"ours": "host.noise.allan_deviation", "ours-1": "  the same on one thre
          "before": "the revision before", "allantools": "allantools.oadev"}
 
 
-def cluster_sizes(n, n_taus):
+def benchmark_sizes(n, n_taus):
     """The benchmark's cluster sizes: n_taus log-spaced from one sample to n / 10."""
     return np.unique(np.round(np.logspace(0, np.log10(n // 10), n_taus))).astype(np.int64)
 
 
 def implementation(which, before):
-    """adev(samples, taus_s) of one implementation."""
+    """adev(samples, taus_s) of one implementation. Imported in the child only, as numba is: a child's
+    ru_maxrss starts from its parent's."""
     if which == "allantools":
         import allantools
         return lambda c, taus: allantools.oadev(c, rate=RATE, data_type="freq", taus=taus)[1]
     if which == "before":
-        import importlib.util
         spec = importlib.util.spec_from_file_location("allan_before", os.path.join(before, "host/noise/allan.py"))
         module = sys.modules["allan_before"] = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
@@ -49,12 +52,10 @@ def implementation(which, before):
 
 def run(which, args, out):
     """One run in this process: the first call, then all six channels; times, peak memory, adev."""
-    import resource
-    import time
     n = int(args.hours * 3600 * RATE)
     rng = np.random.default_rng(0)
     channels = [rng.normal(0, 1e-3, n) + np.cumsum(rng.normal(0, 1e-7, n)) for _ in range(6)]
-    taus = cluster_sizes(n, args.taus) / RATE
+    taus = benchmark_sizes(n, args.taus) / RATE
     adev = implementation(which, args.before)
     t0 = time.perf_counter()
     adev(channels[0][:10_000], taus[:5])  # ours and the revision before: compile, or load the cache
@@ -71,8 +72,6 @@ def limits():
     Allan kernel's rate on one thread (second differences per CPU-second, 64 cluster sizes over
     65,536 phase points: every block in L1 or L2; CPU time, so that a loaded machine's time share
     does not count)."""
-    import time
-
     import numba
     from numba import njit, prange
 
@@ -143,7 +142,7 @@ def main():
         adev = {w: np.load(os.path.join(tmp, f"{w}.npy")) for w in which}
 
     n = int(args.hours * 3600 * RATE)
-    m = cluster_sizes(n, args.taus)
+    m = benchmark_sizes(n, args.taus)
     diffs = 6 * int(np.sum(n + 1 - 2 * m))
     t = {w: np.median([r["run_s"] for r in runs[w]]) for w in which}
     threads = max(int(k.split("_")[1]) for k in runs["limits"][0] if k.startswith("bandwidth_"))
