@@ -56,17 +56,60 @@ def cluster_sizes(n_samples: int, per_decade: int = 10, min_clusters: int = 10) 
     return m[(m >= 1) & (m <= m_max)]
 
 
+_BLOCK = 4096  # phase points per block: 32 kB, held in L1 while every cluster size visits it
+
+
+@njit(cache=True, nogil=True)
+def _phase(y, mean, tau0, x):
+    """The phase x[0] = 0, x[k] = tau0 sum_{i<k} (y_i - mean), shape (N + 1,), in one pass and with
+    the roundings of numpy's subtract, multiply and cumsum (no fastmath)."""
+    x[0] = 0.0
+    acc = 0.0
+    for i in range(y.size):
+        acc += (y[i] - mean) * tau0
+        x[i + 1] = acc
+
+
+@njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _pair_sums(x0, a1, a2, b1, b2):
+    """sum (a2 - 2 a1 + x0)^2 and sum (b2 - 2 b1 + x0)^2: two cluster sizes share the loads of x0,
+    and two sums give the core more to do at once."""
+    sa = sb = 0.0
+    for i in range(x0.size):
+        da = a2[i] - 2.0 * a1[i] + x0[i]
+        db = b2[i] - 2.0 * b1[i] + x0[i]
+        sa += da * da
+        sb += db * db
+    return sa, sb
+
+
 @njit(cache=True, parallel=True, nogil=True, fastmath=True)
 def _avar_sums(x, ms):
-    out = np.empty(ms.size)
-    for j in prange(ms.size):
-        m = ms[j]
-        acc = 0.0
-        for k in range(x.size - 2 * m):
-            d = x[k + 2 * m] - 2.0 * x[k + m] + x[k]
-            acc += d * d
-        out[j] = acc
-    return out
+    """sum_k (x[k+2m] - 2 x[k+m] + x[k])^2 for each cluster size m in ms (ascending). One pass over x
+    in blocks of k that every m visits in turn, two at a time, so x comes from memory once, not once
+    per m; the cores take the blocks in halves, in one parallel region. Slices, not x[k + m], so the
+    loop vectorises."""
+    n_blocks = -(-x.size // _BLOCK)
+    part = np.empty((n_blocks, ms.size))
+    for blk in prange(n_blocks):
+        lo = blk * _BLOCK
+        for j in range(0, ms.size, 2):
+            a, b = ms[j], ms[min(j + 1, ms.size - 1)]  # b = a when ms.size is odd
+            na = max(0, min(_BLOCK, x.size - 2 * a - lo))
+            nb = max(0, min(_BLOCK, x.size - 2 * b - lo))  # nb <= na: the phase's end
+            sa, sb = _pair_sums(x[lo:lo + nb], x[lo + a:lo + a + nb], x[lo + 2 * a:lo + 2 * a + nb],
+                                x[lo + b:lo + b + nb], x[lo + 2 * b:lo + 2 * b + nb])
+            x0, x1, x2 = x[lo + nb:lo + na], x[lo + a + nb:lo + a + na], x[lo + 2 * a + nb:lo + 2 * a + na]
+            tail, _ = _pair_sums(x0, x1, x2, x1, x2)  # a's terms beyond b's
+            part[blk, j] = sa + tail
+            if j + 1 < ms.size:
+                part[blk, j + 1] = sb
+    sums = np.empty(ms.size)
+    for j in range(ms.size):
+        sums[j] = 0.0
+        for blk in range(n_blocks):
+            sums[j] += part[blk, j]
+    return sums
 
 
 def local_slope(taus: np.ndarray, dev: np.ndarray, width: int = 2) -> np.ndarray:
@@ -108,7 +151,9 @@ def allan_deviation(samples, rate_hz: float, taus_s=None, *,
         raise ValueError(f"samples must be one-dimensional, not shape {y.shape}")
     if y.size < 3:
         raise ValueError(f"need at least 3 samples, not {y.size}")
-    if not np.isfinite(y).all():
+    with np.errstate(invalid="ignore"):  # no warning for inf - inf: the error below says it
+        mean = y.mean()  # not finite if any sample is not: the full check only then
+    if not math.isfinite(mean) and not np.isfinite(y).all():
         raise ValueError("samples contain NaN or infinity")
     tau0 = 1.0 / rate_hz
     if taus_s is None:
@@ -116,11 +161,8 @@ def allan_deviation(samples, rate_hz: float, taus_s=None, *,
     else:
         m = np.unique(np.round(np.asarray(taus_s, dtype=np.float64) / tau0).astype(np.int64))
         m = m[(m >= 1) & (m <= (y.size - 1) // 2)]
-    x = np.empty(y.size + 1)  # the phase, in place: no more than one copy of the samples
-    x[0] = 0.0
-    np.subtract(y, y.mean(), out=x[1:])  # the mean drops out of every second difference
-    x[1:] *= tau0
-    np.cumsum(x[1:], out=x[1:])
+    x = np.empty(y.size + 1)  # no more than one copy of the samples
+    _phase(y, mean, tau0, x)  # the mean drops out of every second difference
     terms = x.size - 2 * m
     avar = _avar_sums(x, m) / (2.0 * m * m * tau0 * tau0 * terms)
     adev = np.sqrt(avar)
