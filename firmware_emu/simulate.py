@@ -2,20 +2,27 @@
 side (no pty), as a Recording with truth, or written to a tlog with its manifest (razor-sim).
 
 ``record`` is also the ``razor.simulator`` entry point, through which a host program (razor-tune
---simulate) runs it in its own process without importing the device side.
+--simulate) runs it in its own process without importing the device side; given a cache folder,
+it makes a run once and copies it from there afterwards.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import datetime as dt
+import functools
+import hashlib
+import json
 import math
 import os
+import shutil
+from pathlib import Path
 
 import numpy as np
 
 from pymavlink.dialects.v20 import common as mavlink
 
+import protocol
 from firmware_emu.board import Board
 from firmware_emu.motion import kinematics
 from firmware_emu.sensor_model import SensorModel
@@ -26,6 +33,7 @@ from protocol.manifest import manifest_path, new_manifest, write_manifest
 from protocol.recording import HIGHRES_IMU
 
 STEP_USEC = 1_000_000  # the board runs a second of device time between reads of its output
+CACHE_RUNS = 32  # the runs a cache folder keeps, the most recently used
 
 
 def sensor_model(scenario: str, *, sensor: str | None = None, noise: dict | None = None,
@@ -105,9 +113,17 @@ def simulate(scenario: str, duration_s: float | None = None, *, seed: int = 0,
 
 
 def record(path: str, scenario: str, duration_s: float | None = None, *, seed: int = 0,
-           params: dict | None = None, sensor: str | None = None, **model) -> Recording:
+           params: dict | None = None, sensor: str | None = None, cache: str | None = None,
+           **model) -> Recording:
     """``simulate`` written to the tlog at path (host times from now), with its manifest beside it
-    (its ``site``: the simulated declination and hard iron); model: ``sensor_model``'s options."""
+    (its ``site``: the simulated declination and hard iron); model: ``sensor_model``'s options.
+    cache: a folder of earlier runs: one made with the same options and the same simulator
+    (``source_digest``) is copied from it, manifest and all, instead of made again."""
+    if cache is not None:
+        stored = os.path.join(cache, _cache_key(os.path.basename(path), scenario, duration_s, seed,
+                                                params, sensor, model))
+        if _copy_run(stored, path):
+            return Recording.from_tlog(path)
     start = dt.datetime.now(dt.timezone.utc)
     rec, description = simulate(scenario, duration_s, seed=seed, params=params, sensor=sensor,
                                 model=sensor_model(scenario, sensor=sensor, seed=seed, **model))
@@ -121,4 +137,58 @@ def record(path: str, scenario: str, duration_s: float | None = None, *, seed: i
         site={"declination_deg": sensors["earth_field"]["declination_deg"],
               "hard_iron_gauss": list(sensors["mag"]["hard_iron_gauss"])})
     write_manifest(manifest_path(path), manifest)
+    if cache is not None:
+        _store_run(path, stored)
     return rec
+
+
+@functools.cache
+def source_digest() -> str:
+    """What decides a simulated run besides its options, as a hash: the device side's sources and
+    compiled firmware, and protocol's (the tlog, the parameters); any edit or rebuild changes it."""
+    h = hashlib.sha256()
+    for folder in (Path(__file__).parent, Path(protocol.__file__).parent):
+        for f in sorted(folder.rglob("*")):
+            if f.suffix in (".py", ".c", ".h", ".so") and "__pycache__" not in f.parts:
+                h.update(f"{f.relative_to(folder.parent)}\n".encode())
+                h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def _cache_key(name: str, scenario: str, duration_s, seed: int, params, sensor, model: dict) -> str:
+    """A run's name in a cache folder: the hash of its options (the noise model's numbers among
+    them) and of ``source_digest``."""
+    options = json.dumps({"name": name, "scenario": scenario, "duration_s": duration_s, "seed": seed,
+                          "params": params, "sensor": sensor, "model": model}, sort_keys=True, default=repr)
+    return hashlib.sha256(f"{source_digest()}\n{options}".encode()).hexdigest()[:32]
+
+
+def _copy_run(stored: str, path: str) -> bool:
+    """The stored run (stored.tlog and its manifest stored.json) copied to path; False if there is none."""
+    try:
+        shutil.copyfile(stored + ".tlog", path)
+        shutil.copyfile(stored + ".json", manifest_path(path))
+    except FileNotFoundError:
+        return False
+    for f in (stored + ".tlog", stored + ".json"):
+        os.utime(f)  # recently used: kept longest
+    return True
+
+
+def _store_run(path: str, stored: str) -> None:
+    """The run at path kept in the cache folder (each file renamed into place whole, so a run
+    started at the same time never copies half of one), the least recently used beyond
+    CACHE_RUNS removed. A folder that cannot be written keeps nothing: the run is made again."""
+    folder = os.path.dirname(stored)
+    try:
+        os.makedirs(folder, exist_ok=True)
+        for src, dst in ((manifest_path(path), stored + ".json"), (path, stored + ".tlog")):
+            part = f"{dst}.{os.getpid()}.part"
+            shutil.copyfile(src, part)
+            os.replace(part, dst)
+        runs = sorted(Path(folder).glob("*.tlog"), key=lambda f: f.stat().st_mtime, reverse=True)
+        for old in runs[CACHE_RUNS:]:
+            old.unlink(missing_ok=True)
+            old.with_suffix(".json").unlink(missing_ok=True)
+    except OSError:
+        return

@@ -396,10 +396,11 @@ def test_razor_tune_cross_validation_and_simulated_training(sims, tmp_path):
     acc = {"white_noise_m_s2_rt_hz": 0.0005, "gm_sigma_m_s2": 0.0004, "gm_tau_s": 300.0}
     noise.write_text(json.dumps({"gyro": {a: axis for a in "xyz"}, "accel": {a: acc for a in "xyz"}}))
     out = tmp_path / "cv"
+    cache = tmp_path / "cache"
     proc = subprocess.run(script("razor-tune") + [paths[0], "--train", *paths[1:], "--filter", "thesis", "--cv", "3", "--simulate", "2",
                                                   "--noise", str(noise), "--pop", "6", "--gens", "2",
                                                   "--fitness", "broad", "--out", str(out)],
-                          capture_output=True, text=True, timeout=900)
+                          capture_output=True, text=True, timeout=900, env={**os.environ, "RAZOR_CACHE": str(cache)})
     assert proc.returncode == 0, proc.stderr
     result = json.loads((out / "tune.json").read_text())
     cv = result["cv"]
@@ -428,6 +429,36 @@ def test_razor_tune_cross_validation_and_simulated_training(sims, tmp_path):
     assert sites[0] != sites[1] and biases[0] != biases[1]
     gyro = json.loads(open(sims_made[0][:-5] + ".json").read())["emulator"]["sensor_model"]["gyro"]
     assert gyro["white_density"] == pytest.approx(math.radians(0.006)) and gyro["gm_tau_s"] == pytest.approx(150.0)
+    kept = sorted((cache / "simulated").glob("*.tlog"))  # $RAZOR_CACHE/simulated: made once, for the next run
+    assert len(kept) == 2 and sorted(p.read_bytes() for p in kept) == sorted(open(p, "rb").read() for p in sims_made)
+
+
+def test_a_simulated_run_is_made_once_and_copied_from_the_cache(tmp_path, monkeypatch):
+    """record(cache=): a run with the same options is copied (its host times, the first run's,
+    show it was not made again); another seed or noise model is another run; the folder keeps the
+    CACHE_RUNS most recently used."""
+    from firmware_emu import simulate as sim
+
+    cache = tmp_path / "cache"
+    options = dict(seed=3, turn_on_bias_deg_s=2.0, declination_deg=4.0)
+
+    def run(name, **changed):
+        path = tmp_path / name
+        rec = sim.record(str(path), "thesis", 5.0, cache=str(cache), **{**options, **changed})
+        return path.read_bytes(), (tmp_path / name).with_suffix(".json").read_text(), rec
+
+    first, manifest, made = run("a.tlog")
+    again, manifest_again, copied = run("a.tlog")
+    assert again == first and manifest_again == manifest
+    np.testing.assert_array_equal(copied.gyro, made.gyro)
+    assert not np.array_equal(run("a.tlog", seed=4)[2].gyro, made.gyro)
+    noise = {"gyro": {a: {"white_noise_rad_s_rt_hz": 1e-4, "gm_sigma_deg_s": 0.01, "gm_tau_s": 100.0} for a in "xyz"}}
+    other_noise, _, noisy = run("a.tlog", noise=noise)
+    assert other_noise != first and not np.array_equal(noisy.gyro, made.gyro)
+    assert len(list(cache.glob("*.tlog"))) == 3 and not list(cache.glob("*.part"))
+    monkeypatch.setattr(sim, "CACHE_RUNS", 2)
+    run("b.tlog")  # a new run: the least recently used of the three goes
+    assert len(list(cache.glob("*.tlog"))) == 2 and len(list(cache.glob("*.json"))) == 2
 
 
 @pytest.mark.slow

@@ -34,7 +34,7 @@ from host.tuning.fitness import DEFAULT_WORST_SHARE, DIVERGED, OBJECTIVES
 from host.tuning.pipeline import TuneConfig, TuneResult, Trials, check_folds, check_search, read_bounds, tune
 from host.tuning.reference import DEFAULT_CUTOFF_HZ
 from host.tuning.space import DEFAULT_SPAN
-from host.tuning.trials import SIM_DEFAULT_RUNS, SIM_MOTIONS, check_held_out, load_trial, sim_runs
+from host.tuning.trials import SIM_DEFAULT_RUNS, SIM_MOTIONS, check_held_out, load_trial, sim_cache, sim_runs
 from protocol import RazorError, params as param_table
 from protocol.manifest import manifest_path, write_atomic
 from protocol.files import save_figure
@@ -147,8 +147,9 @@ def simulator():
 def simulate_training(config: TuneConfig, folder: str, inputs: list, board: dict) -> list[str]:
     """--simulate: the pipeline's simulated runs (``sim_runs``) written into folder, each with its
     manifest (its declination and hard iron), from the noise model and the first training
-    recording's board settings. They run in this process, one after another: a child process
-    for each kept the device side out of the host's imports, which the entry point does too."""
+    recording's board settings; each made once and copied from the simulator's cache (``sim_cache``)
+    afterwards. They run in this process, one after another: a child process for each kept the
+    device side out of the host's imports, which the entry point does too."""
     record = simulator()
     noise = {"noise": config.noise, "noise_name": config.noise_path} if config.noise is not None else {}
     os.makedirs(folder, exist_ok=True)
@@ -157,7 +158,7 @@ def simulate_training(config: TuneConfig, folder: str, inputs: list, board: dict
         path = os.path.join(folder, run.name)
         check_outputs([path, manifest_path(path)], inputs, replace_recordings=True)
         try:
-            record(path, run.motion, run.duration_s, seed=run.seed, params=run.params,
+            record(path, run.motion, run.duration_s, seed=run.seed, params=run.params, cache=sim_cache(),
                    turn_on_bias_deg_s=run.turn_on_bias_deg_s, declination_deg=run.declination_deg, **noise)
         except (RazorError, OSError, ValueError) as exc:
             raise RazorError(f"the simulated training run {i + 1} failed: {exc}") from None

@@ -27,6 +27,8 @@ SIM_TURN_ON_BIAS_DEG_S = 2.0
 SIM_DECLINATION_DEG = 15.0
 SIM_BOARD = ("IMU_ODR_HZ", "IMU_GYRO_FSR", "IMU_ACCEL_FSR", "IMU_DLPF_HZ")  # copied from the recording
 
+SIM_CACHE_ENV = "RAZOR_CACHE"  # the folder of the simulated runs made before, if not the user's cache
+
 SHARED_SHARE = 0.01  # a validation recording with this share of the training samples is not held out
 
 
@@ -115,6 +117,15 @@ def sim_runs(runs: int, seed: int, board: dict) -> list[SimRun]:
         declination = float(np.round(rng.uniform(-SIM_DECLINATION_DEG, SIM_DECLINATION_DEG), 1))
         out.append(SimRun(f"sim{i + 1:02d}_{motion}.tlog", motion, 10_000 + 100 * seed + i, declination, params))
     return out
+
+
+def sim_cache() -> str:
+    """Where the simulated training runs are kept once made (the simulator's cache folder, its
+    runs keyed by everything that decides them): $RAZOR_CACHE, else $XDG_CACHE_HOME/razor-toolkit,
+    else ~/.cache/razor-toolkit; then simulated/."""
+    root = os.environ.get(SIM_CACHE_ENV) or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "razor-toolkit")
+    return os.path.join(root, "simulated")
 
 
 def _digest(path: str) -> str:
