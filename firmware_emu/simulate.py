@@ -114,16 +114,17 @@ def simulate(scenario: str, duration_s: float | None = None, *, seed: int = 0,
 
 def record(path: str, scenario: str, duration_s: float | None = None, *, seed: int = 0,
            params: dict | None = None, sensor: str | None = None, cache: str | None = None,
-           **model) -> Recording:
+           **model) -> Recording | None:
     """``simulate`` written to the tlog at path (host times from now), with its manifest beside it
-    (its ``site``: the simulated declination and hard iron); model: ``sensor_model``'s options.
-    cache: a folder of earlier runs: one made with the same options and the same simulator
-    (``source_digest``) is copied from it, manifest and all, instead of made again."""
+    (its ``site``: the simulated declination and hard iron), and returned; model:
+    ``sensor_model``'s options. cache: a folder of earlier runs: one made with the same options and
+    the same simulator (``source_digest``) is copied from it, manifest and all, instead of made
+    again (None returned: the file is the recording, and not read back for nothing)."""
     if cache is not None:
         stored = os.path.join(cache, _cache_key(os.path.basename(path), scenario, duration_s, seed,
                                                 params, sensor, model))
         if _copy_run(stored, path):
-            return Recording.from_tlog(path)
+            return None
     start = dt.datetime.now(dt.timezone.utc)
     rec, description = simulate(scenario, duration_s, seed=seed, params=params, sensor=sensor,
                                 model=sensor_model(scenario, sensor=sensor, seed=seed, **model))

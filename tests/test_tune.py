@@ -438,6 +438,7 @@ def test_a_simulated_run_is_made_once_and_copied_from_the_cache(tmp_path, monkey
     show it was not made again); another seed or noise model is another run; the folder keeps the
     CACHE_RUNS most recently used."""
     from firmware_emu import simulate as sim
+    from protocol import Recording
 
     cache = tmp_path / "cache"
     options = dict(seed=3, turn_on_bias_deg_s=2.0, declination_deg=4.0)
@@ -449,8 +450,8 @@ def test_a_simulated_run_is_made_once_and_copied_from_the_cache(tmp_path, monkey
 
     first, manifest, made = run("a.tlog")
     again, manifest_again, copied = run("a.tlog")
-    assert again == first and manifest_again == manifest
-    np.testing.assert_array_equal(copied.gyro, made.gyro)
+    assert again == first and manifest_again == manifest and copied is None
+    np.testing.assert_array_equal(Recording.from_tlog(tmp_path / "a.tlog").gyro, made.gyro)
     assert not np.array_equal(run("a.tlog", seed=4)[2].gyro, made.gyro)
     noise = {"gyro": {a: {"white_noise_rad_s_rt_hz": 1e-4, "gm_sigma_deg_s": 0.01, "gm_tau_s": 100.0} for a in "xyz"}}
     other_noise, _, noisy = run("a.tlog", noise=noise)
