@@ -50,3 +50,15 @@ def test_asked_taus_rounded_to_samples_and_bounded():
 def test_refused(bad, message):
     with pytest.raises(ValueError, match=message):
         allan_deviation(bad, 100.0)
+
+
+def test_confidence_intervals_are_scipy_stats_chi2s():
+    # the oracle: the chi-squared interval computed with scipy.stats, which allan.py does not import
+    from scipy.stats import chi2
+
+    y = np.random.default_rng(3).normal(0.0, 1e-3, 20_000)
+    for confidence in (0.683, 0.95):
+        r = allan_deviation(y, 100.0, confidence=confidence)
+        lo, hi = chi2.ppf((1 + confidence) / 2, r.edf), chi2.ppf((1 - confidence) / 2, r.edf)
+        np.testing.assert_array_equal(r.ci_low, r.adev * np.sqrt(r.edf / lo))
+        np.testing.assert_array_equal(r.ci_high, r.adev * np.sqrt(r.edf / hi))

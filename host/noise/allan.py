@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit, prange
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 ONE_SIGMA = 0.6826894921370859  # a +-1 sigma interval
 
@@ -170,7 +170,8 @@ def allan_deviation(samples, rate_hz: float, taus_s=None, *,
     slope = local_slope(taus, adev) if taus.size >= 2 else np.full(taus.size, -0.5)
     alpha = np.clip(np.rint(-2.0 * np.nan_to_num(slope, nan=-0.5) - 1.0), -2, 2).astype(int)
     edf = np.array([max(1.0, edf_simple(x.size, int(mi), int(a))) for mi, a in zip(m, alpha)])
-    lo_q, hi_q = chi2.ppf((1 + confidence) / 2, edf), chi2.ppf((1 - confidence) / 2, edf)
+    # chi-squared quantiles as scipy.stats.chi2.ppf computes them, without importing scipy.stats (1 s)
+    lo_q, hi_q = 2 * gammaincinv(edf / 2, (1 + confidence) / 2), 2 * gammaincinv(edf / 2, (1 - confidence) / 2)
     return AllanResult(taus_s=taus, adev=adev, m=m, n_terms=terms, alpha=alpha, edf=edf,
                        ci_low=adev * np.sqrt(edf / lo_q), ci_high=adev * np.sqrt(edf / hi_q),
                        confidence=confidence, rate_hz=float(rate_hz), n_samples=int(y.size))
