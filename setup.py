@@ -15,6 +15,7 @@ their first use loads them (docs/benchmarks.md, "First use"). That needs the pro
 dependencies in the build's environment (``setup_requires``, from pyproject.toml).
 """
 
+import concurrent.futures
 import glob
 import os
 import shlex
@@ -37,18 +38,23 @@ FLAGS = ["-std=c11", "-O2", "-Wall", "-Wextra", "-Werror", "-Wpedantic", "-Wshad
          "-Wno-address-of-packed-member"]
 # The programs' first runs, made by the build (and by tests/warm_up.py) with a temporary folder
 # for {d}: every kernel the programs compile, each program's own and every filter's
-# (Filter.compile_all, which razor-view's and razor-log --view's live step is among), compiled
-# into numba's cache. One run after another: numba's index of a source file is read, added to
-# and written back by the process that compiles, so two at once can lose one's entries.
+# (Filter.compile_all: razor-view's and razor-log --view's live step among them), into numba's
+# cache. In stages, each stage's lanes side by side on the cores, a lane's runs one after another.
+# Lanes never compile the same source file at once: numba's index of a file is read, added to and
+# written back by the process that compiles, so two at once could lose one's entries.
 FIRST_RUNS = (
-    ("razor-sim", "--scenario", "thesis", "--seconds", "20", "--out", "{d}/thesis.tlog"),
-    ("razor-sim", "--scenario", "stationary", "--seconds", "70", "--out", "{d}/still.tlog"),
-    ("razor-log", "--scenario", "stationary", "--speed", "max", "--seconds", "1", "--out", "{d}/log"),
-    ("filters",),
-    ("razor-ahrs", "{d}/thesis.tlog"),
-    ("razor-noise", "{d}/still.tlog", "--out", "{d}/noise"),
-    ("razor-tune", "{d}/thesis.tlog", "--filter", "thesis", "--doe", "--pop", "4", "--gens", "1",
-     "--out", "{d}/tune"),
+    (  # the emulator's kernels, then the logger's and the noise analysis's; beside them the filters'
+        (("razor-sim", "--scenario", "thesis", "--seconds", "20", "--out", "{d}/thesis.tlog"),
+         ("razor-sim", "--scenario", "stationary", "--seconds", "70", "--out", "{d}/still.tlog"),
+         ("razor-log", "--scenario", "stationary", "--speed", "max", "--seconds", "1", "--out", "{d}/log"),
+         ("razor-noise", "{d}/still.tlog", "--out", "{d}/noise")),
+        (("filters",),),
+    ),
+    (  # then what the programs that run a filter compile of their own
+        (("razor-ahrs", "{d}/thesis.tlog"),
+         ("razor-tune", "{d}/thesis.tlog", "--filter", "thesis", "--doe", "--pop", "4", "--gens", "1",
+          "--out", "{d}/tune")),
+    ),
 )
 FILTERS = "from host.ahrs import FILTERS\nfor f in FILTERS.values(): f.compile_all()"
 
@@ -96,15 +102,26 @@ def first_run(run: tuple, tree: str, folder: str, env=None) -> subprocess.Comple
                           stdin=subprocess.DEVNULL, capture_output=True, text=True)
 
 
-def warm_up(tree: str, env=None) -> list[str]:
-    """FIRST_RUNS with the packages in tree; what failed, one line each."""
-    failed = []
-    with tempfile.TemporaryDirectory() as folder:
-        for run in FIRST_RUNS:
+def warm_up(tree: str, stages=FIRST_RUNS, folder=None, env=None) -> list[str]:
+    """The stages of FIRST_RUNS with the packages in tree (folder: {d}, a temporary one if None);
+    what failed, one line each."""
+    if folder is None:
+        with tempfile.TemporaryDirectory() as temporary:
+            return warm_up(tree, stages, temporary, env)
+
+    def lane(runs) -> list[str]:
+        failed = []
+        for run in runs:
             done = first_run(run, tree, folder, env)
             if done.returncode:
                 last = (done.stderr.strip().splitlines() or ["no message"])[-1]
                 failed.append(f"{' '.join(run[:2])}: exit {done.returncode}: {last}")
+        return failed
+
+    failed = []
+    for stage in stages:
+        with concurrent.futures.ThreadPoolExecutor(len(stage)) as pool:
+            failed += [line for lines in pool.map(lane, stage) for line in lines]
     return failed
 
 
