@@ -138,7 +138,7 @@ class BuildFirmware(build_ext):
             ext.include_dirs += [generated]
             ext.sources += tables
         super().run()
-        tree = HERE if self.inplace else self.build_lib  # inplace: an editable install
+        tree = HERE if self.inplace else os.path.abspath(self.build_lib)  # inplace: an editable install
         if os.path.exists(os.path.join(tree, "host", "__init__.py")):  # not a bare build_ext
             failed = warm_up(tree)
             for line in failed:

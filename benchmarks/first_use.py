@@ -8,7 +8,8 @@ of the newer one. Wall time, CPU time and peak memory (ru_maxrss) of each child.
 
 The runs, in each fresh install: razor-sim --scenario thesis --seconds 500 (its first run), then
 razor-ahrs on it, razor-log --scenario stationary --speed max --seconds 60, razor-sim --scenario
-stationary --seconds 120 and razor-noise on that. The figures: docs/benchmarks.md, "First use".
+stationary --seconds 120 and razor-noise on that; then razor-ahrs and razor-noise again, which
+compile nothing in either revision. The figures: docs/benchmarks.md, "First use".
 """
 
 import os
@@ -29,6 +30,8 @@ FIRST_USE = (
     ("razor-log", "--scenario", "stationary", "--speed", "max", "--seconds", "60", "--out", "log"),
     ("razor-sim", "--scenario", "stationary", "--seconds", "120", "--out", "still.tlog"),
     ("razor-noise", "still.tlog", "--out", "noise"),
+    ("razor-ahrs", "thesis.tlog"),  # a second run: what the first's would be with nothing compiled
+    ("razor-noise", "still.tlog", "--out", "noise2"),
 )
 
 
