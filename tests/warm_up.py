@@ -58,7 +58,8 @@ def main(part: str, folder: str) -> int:
     stages = ((first,),) if part == "first" else (tuple(beside),) + setup.FIRST_RUNS[1:]
     with one_compiler(WARM_UP_LOCK):
         failed = setup.warm_up(REPO, stages, folder)
-    print("\n".join(failed), file=sys.stderr)
+    for line in failed:
+        print(line, file=sys.stderr)
     return 1 if failed else 0
 
 
