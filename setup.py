@@ -20,8 +20,8 @@ import glob
 import os
 import shlex
 import shutil
-import sys
 import subprocess
+import sys
 import sysconfig
 import tempfile
 import tomllib
@@ -56,7 +56,7 @@ FIRST_RUNS = (
           "--out", "{d}/tune")),
     ),
 )
-FILTERS = "from host.ahrs import FILTERS\nfor f in FILTERS.values(): f.compile_all()"
+COMPILE_FILTERS = "from host.ahrs import FILTERS\nfor f in FILTERS.values(): f.compile_all()"
 
 
 def _fail(message: str):
@@ -92,7 +92,7 @@ def first_run(run: tuple, tree: str, folder: str, env=None) -> subprocess.Comple
     [project.scripts]) in a Python of its own, as its command runs it."""
     name, *args = run
     if name == "filters":
-        code = FILTERS
+        code = COMPILE_FILTERS
     else:
         module, function = _pyproject()["project"]["scripts"][name].split(":")
         code = f"import sys; from {module} import {function}; sys.argv[0] = {name!r}; sys.exit({function}())"
