@@ -16,6 +16,11 @@ per-sample standard deviation N sqrt(f_s), and an Allan deviation N / sqrt(tau) 
 The Gauss-Markov bias b' = -b / tau + w is discretised exactly:
 b[k+1] = exp(-dt / tau) b[k] + sigma sqrt(1 - exp(-2 dt / tau)) w[k], started in its stationary
 distribution. Settings are frozen dataclasses in SI units; state lives in ``SensorSimulator``.
+
+The emulator asks for a few hundred samples at a time; so that this costs little per sample, the
+normal numbers are drawn in large blocks (``NormalStream``: the same numbers in the same order)
+and the motion is worked out for the chip's sample grid well ahead (``ahead``: the same values, as
+the motion is computed time by time), so recordings are those of one call per block.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ from protocol import sensors
 from protocol.recording import ACCEL_FIELDS, GYRO_FIELDS, MAG_FIELDS, TEMP_FIELD, Recording
 
 DEG = math.pi / 180.0
+NORMALS_BLOCK = 1 << 16  # normal numbers drawn at a time
 
 
 # The emulator starts in a fresh process for every run: these two stand in for scipy.signal's
@@ -242,6 +248,48 @@ def _dlpf(bandwidth_hz: float, delay_s: float, rate_hz: float) -> tuple[float, f
     return alpha, max(0.0, delay_s - (1.0 - alpha) / alpha / rate_hz)
 
 
+class NormalStream:
+    """Standard normal numbers from one Generator, drawn NORMALS_BLOCK at a time and handed out
+    in order: the very numbers, in the very order, that drawing each request from the generator
+    would give (``standard_normal`` fills its output one number after the other), in a fraction
+    of the calls."""
+
+    def __init__(self, rng: np.random.Generator):
+        self.rng = rng
+        self._block = np.zeros(0)
+        self._at = 0
+
+    def __call__(self, shape) -> np.ndarray:
+        n = math.prod(shape) if isinstance(shape, tuple) else int(shape)
+        if self._at + n > self._block.size:
+            self._block = np.concatenate([self._block[self._at:], self.rng.standard_normal(max(NORMALS_BLOCK, n))])
+            self._at = 0
+        out = self._block[self._at:self._at + n].reshape(shape)
+        self._at += n
+        return out
+
+
+class _Ahead:
+    """Values worked out for a run of times ahead (compute(times) -> arrays of rows per time),
+    handed out block by block while the blocks asked for are the run's next times under the same
+    key (the configuration); anything else is worked out anew, with its own run ahead."""
+
+    def __init__(self, compute):
+        self.compute = compute
+        self._key = None
+        self._times = np.zeros(0)
+        self._values: tuple = ()
+        self._at = 0
+
+    def take(self, key, t: np.ndarray, ahead: np.ndarray | None) -> tuple:
+        n, at = t.size, self._at
+        if not (key == self._key and at + n <= self._times.size and np.array_equal(self._times[at:at + n], t)):
+            run = ahead if ahead is not None and ahead.size >= n and np.array_equal(ahead[:n], t) else t
+            self._key, self._times, self._values, at = key, run, self.compute(key, run), 0
+        self._at = at + n
+        return tuple(v[at:at + n] for v in self._values)
+
+
 class SensorSimulator:
     """Turns a motion scenario into sensor samples, block after block, with continuous state
     (Gauss-Markov biases, DLPF memory, magnetometer hold) and one seeded random generator."""
@@ -249,13 +297,14 @@ class SensorSimulator:
     def __init__(self, scenario: Scenario, model: SensorModel, seed: int = 0):
         self.scenario = scenario
         self.model = model
-        self.rng = np.random.default_rng(seed)
-        self._gm = {name: self.rng.normal(0.0, 1.0, 3) * getattr(model, name).gm_sigma
-                    for name in ("gyro", "accel")}
+        self.normal = NormalStream(np.random.default_rng(seed))
+        self._gm = {name: self.normal(3) * getattr(model, name).gm_sigma for name in ("gyro", "accel")}
         self._dlpf: dict[str, np.ndarray | None] = {"gyro": None, "accel": None}
         self._mag_index = -1
         self._mag_value = np.zeros(3)
         self._mag_dcm = rotvec_matrix(np.radians(model.mag.misalignment_deg))
+        self._imu_motion = _Ahead(self._ideal_imu)
+        self._mag_motion = _Ahead(self._ideal_field)
 
     def _gauss_markov(self, name: str, n: int, dt: float) -> np.ndarray:
         errors: TriadErrors = getattr(self.model, name)
@@ -263,7 +312,7 @@ class SensorSimulator:
             return np.zeros((n, 3))
         a = math.exp(-dt / errors.gm_tau_s)
         gain = errors.gm_sigma * math.sqrt(1 - a * a)
-        w = self.rng.standard_normal((n, 3))
+        w = self.normal((n, 3))
         out = first_order(gain, a, w, a * self._gm[name])
         self._gm[name] = out[-1]
         return out
@@ -276,7 +325,7 @@ class SensorSimulator:
         value = (ideal + np.asarray(errors.bias) + self._gauss_markov(name, n, dt)
                  + np.outer(temp - self.model.thermal.reference_degc, errors.temp_coeff))
         if errors.white_density:
-            value += self.rng.standard_normal((n, 3)) * errors.white_density * math.sqrt(rate_hz)
+            value += self.normal((n, 3)) * errors.white_density * math.sqrt(rate_hz)
         if alpha < 1.0:
             state = self._dlpf[name]
             if state is None:
@@ -285,32 +334,46 @@ class SensorSimulator:
         self._dlpf[name] = value[-1]
         return value
 
-    def imu(self, time_usec: np.ndarray, cfg: SensorConfig) -> ImuBlock:
-        """Gyro, accelerometer and die temperature at device times time_usec (us, integers or
-        float64: the chip's clock need not tick in the MCU's whole microseconds; evenly spaced at
-        the configured rate), with the truth at those times. The motion is evaluated in one call,
-        at the times each triad's filter delays it to."""
-        t_s = np.asarray(time_usec, dtype=np.float64) * 1e-6
+    def _ideal_imu(self, cfg: "SensorConfig", t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The ideal gyro and accelerometer readings at times t_s, each at the time its filter's
+        delay puts it, in one call of the motion."""
         n = t_s.size
-        gyro_alpha, gyro_lag = _dlpf(cfg.gyro_dlpf_hz, cfg.gyro_delay_s, cfg.odr_hz)
-        accel_alpha, accel_lag = _dlpf(cfg.accel_dlpf_hz, cfg.accel_delay_s, cfg.odr_hz)
+        gyro_lag = _dlpf(cfg.gyro_dlpf_hz, cfg.gyro_delay_s, cfg.odr_hz)[1]
+        accel_lag = _dlpf(cfg.accel_dlpf_hz, cfg.accel_delay_s, cfg.odr_hz)[1]
         kin = kinematics(self.scenario, np.concatenate([t_s - gyro_lag, t_s - accel_lag]),
                          self.model.earth_field, self.model.gravity)
+        return kin.omega_body[:n], kin.specific_force[n:]
+
+    def _ideal_field(self, _, t_s: np.ndarray) -> tuple[np.ndarray]:
+        return (kinematics(self.scenario, t_s, self.model.earth_field, self.model.gravity).field_body,)
+
+    def imu(self, time_usec: np.ndarray, cfg: SensorConfig, ahead: np.ndarray | None = None) -> ImuBlock:
+        """Gyro, accelerometer and die temperature at device times time_usec (us, integers or
+        float64: the chip's clock need not tick in the MCU's whole microseconds; evenly spaced at
+        the configured rate), with the truth at those times. ahead: the chip's grid from
+        time_usec on, further (us): its motion is worked out now, for the calls that ask for the
+        next times (the result is the same without it)."""
+        t_s = np.asarray(time_usec, dtype=np.float64) * 1e-6
+        n = t_s.size
+        gyro_alpha = _dlpf(cfg.gyro_dlpf_hz, cfg.gyro_delay_s, cfg.odr_hz)[0]
+        accel_alpha = _dlpf(cfg.accel_dlpf_hz, cfg.accel_delay_s, cfg.odr_hz)[0]
+        omega, force = self._imu_motion.take(cfg, t_s, None if ahead is None else np.asarray(ahead, dtype=np.float64) * 1e-6)
         temp_true = self.model.thermal.at(t_s)
-        temp = temp_true + self.rng.standard_normal(n) * self.model.thermal.noise_degc
-        gyro = self._triad("gyro", kin.omega_body[:n], temp_true, cfg.odr_hz, gyro_alpha)
-        accel = self._triad("accel", kin.specific_force[n:], temp_true, cfg.odr_hz, accel_alpha)
+        temp = temp_true + self.normal(n) * self.model.thermal.noise_degc
+        gyro = self._triad("gyro", omega, temp_true, cfg.odr_hz, gyro_alpha)
+        accel = self._triad("accel", force, temp_true, cfg.odr_hz, accel_alpha)
         return ImuBlock(gyro=gyro, accel=accel, temperature=temp, scenario=self.scenario, t_s=t_s)
 
-    def mag(self, time_usec: np.ndarray) -> np.ndarray:
+    def mag(self, time_usec: np.ndarray, ahead: np.ndarray | None = None) -> np.ndarray:
         """AK8963 measurements (n, 3) in gauss, body FRD, at their own times (us, integers or
-        float64): the Earth's field through the axis misalignment, plus hard iron and noise."""
+        float64): the Earth's field through the axis misalignment, plus hard iron and noise;
+        ahead as for imu()."""
         t_s = np.asarray(time_usec, dtype=np.float64) * 1e-6
-        kin = kinematics(self.scenario, t_s, self.model.earth_field, self.model.gravity)
+        field_body, = self._mag_motion.take(None, t_s, None if ahead is None else np.asarray(ahead, dtype=np.float64) * 1e-6)
         m = self.model.mag
-        reading = kin.field_body @ self._mag_dcm.T + np.asarray(m.hard_iron_gauss)
+        reading = field_body @ self._mag_dcm.T + np.asarray(m.hard_iron_gauss)
         if m.noise_gauss:
-            reading += self.rng.standard_normal(reading.shape) * m.noise_gauss
+            reading += self.normal(reading.shape) * m.noise_gauss
         return reading
 
     def sample(self, time_usec: np.ndarray, cfg: SensorConfig) -> Recording:

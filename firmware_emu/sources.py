@@ -19,6 +19,7 @@ from protocol.recording import MAG_FIELDS
 
 FILL_S = 2.0  # device time given per fill, at least FILL_MIN and at most FILL_MAX samples (the
 FILL_MIN, FILL_MAX = 64, 1024  # chips' queues hold 4096 and 1024; a new configuration voids the rest)
+AHEAD_FILLS = 16  # fills whose motion a simulation works out at once (sensor_model: the same values)
 UT_PER_GAUSS = 100.0
 MAG_WAIT_USEC = 300_000  # as long as the firmware holds its stream back for the AK8963 at boot
 MAX_REPLAY_PPM = 20_000.0  # a recording further off its nominal rate is resampled instead
@@ -89,6 +90,8 @@ class SimSource:
         self.seed = seed
         self.default_params = dict(SENSOR_PARAMS.get(sensor, {}))
         self.simulator = SensorSimulator(self.scenario, self.model, seed)  # the sensors' signals, read by a firmware
+        self._chip: ChipConfig | None = None
+        self._cfg: SensorConfig | None = None
 
     def attach(self, native: NativeBoard) -> None:
         """A board is powered on with this source."""
@@ -97,15 +100,22 @@ class SimSource:
         """A simulated sensor samples all along."""
 
     def fill(self, native: NativeBoard, owed: int) -> None:
+        """The next block of each chip's samples owed; their motion worked out AHEAD_FILLS blocks
+        ahead on the chip's grid."""
         chip = native.chip_config()
-        cfg = SensorConfig.from_chip(chip)
+        if chip != self._chip:
+            self._chip, self._cfg = chip, SensorConfig.from_chip(chip)
         if owed & OWED_IMU:
-            times = native.owed_times(OWED_IMU, _count(chip.imu_period_usec))
-            block = self.simulator.imu(times * 1e-3, cfg)
+            count = _count(chip.imu_period_usec)
+            ahead = native.owed_times(OWED_IMU, AHEAD_FILLS * count)
+            times = ahead[:count]
+            block = self.simulator.imu(times * 1e-3, self._cfg, ahead=ahead * 1e-3)
             native.push_imu(imu_rows(times, block.gyro, block.accel, block.temperature))
         if owed & OWED_MAG:
-            times = native.owed_times(OWED_MAG, _count(chip.mag_period_usec))
-            native.push_mag(mag_rows(times, self.simulator.mag(times * 1e-3)))
+            count = _count(chip.mag_period_usec)
+            ahead = native.owed_times(OWED_MAG, AHEAD_FILLS * count)
+            times = ahead[:count]
+            native.push_mag(mag_rows(times, self.simulator.mag(times * 1e-3, ahead=ahead * 1e-3)))
 
     def describe(self) -> dict:
         return {"kind": "sim", "scenario": self.scenario.name, "seed": self.seed}

@@ -15,8 +15,8 @@ from scipy.spatial.transform import Rotation
 from helpers import script
 from firmware_emu.motion import SCENARIOS, EarthField, Scenario, kinematics
 from firmware_emu.native import DEFAULT_CHIP_PPM
-from firmware_emu.sensor_model import (MagErrors, SensorConfig, SensorModel, SensorSimulator,
-                                       Thermal, TriadErrors, first_order, rotvec_matrix)
+from firmware_emu.sensor_model import (NORMALS_BLOCK, MagErrors, NormalStream, SensorConfig, SensorModel,
+                                       SensorSimulator, Thermal, TriadErrors, first_order, rotvec_matrix)
 from firmware_emu.simulate import simulate
 from firmware_emu.sources import SimSource, SourceError
 from protocol import Recording, sensors
@@ -213,6 +213,29 @@ def test_temperature_drifts_and_drives_the_bias():
     minute = lambda x: x.reshape(120, -1).mean(axis=1)
     # the Gauss-Markov wander (0.005 deg/s) blurs the 0.004 deg/s/degC drift a little
     assert np.corrcoef(minute(block.temperature), minute(block.gyro[:, 2]))[0, 1] > 0.6
+
+
+def test_normals_drawn_in_blocks_are_the_generators_own():
+    """The stream hands out the numbers one call per request of the generator would, in order,
+    across the blocks' seams."""
+    stream, rng = NormalStream(np.random.default_rng(9)), np.random.default_rng(9)
+    for shape in [3, (200, 3), 200, (NORMALS_BLOCK - 500, 1), (2 * NORMALS_BLOCK, 3), 7]:
+        np.testing.assert_array_equal(stream(shape), rng.standard_normal(shape))
+
+
+@pytest.mark.parametrize("name", ["thesis", "vehicle", "cart", "stationary"])
+def test_motion_worked_out_ahead_is_the_same(name):
+    """Blocks whose motion was worked out ahead on the chip's grid, and a configuration that
+    changes on the way, give the numbers blocks worked out one at a time give."""
+    model, cfgs = SensorModel.mpu9250(), [SensorConfig(odr_hz=100), SensorConfig(odr_hz=100, gyro_dlpf_hz=5)]
+    grid = np.arange(1, 4001) * 10_018.0
+    ahead, alone = (SensorSimulator(SCENARIOS[name], model, 4) for _ in range(2))
+    for k in range(0, 4000, 200):
+        cfg, times = cfgs[k >= 2400], grid[k:k + 200]
+        a, b = ahead.imu(times, cfg, ahead=grid[k:k + 1600]), alone.imu(times, cfg)
+        for x, y in ((a.gyro, b.gyro), (a.accel, b.accel), (a.temperature, b.temperature),
+                     (ahead.mag(times, ahead=grid[k:]), alone.mag(times))):
+            np.testing.assert_array_equal(x, y)
 
 
 def test_simulation_is_reproducible_by_seed():
