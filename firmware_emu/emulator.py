@@ -29,8 +29,9 @@ import sys
 import threading
 import time
 import traceback
-from collections import deque
 from contextlib import contextmanager
+
+import numpy as np
 
 
 from firmware_emu.board import BACKLOG_SAMPLES, DEFAULT_SERIAL, Board
@@ -47,6 +48,8 @@ MAX_STEP_USEC = 2_000_000  # device time advanced per loop turn at most
 UNPLUG_MIN_WALL_S = 0.1  # an unplug lasts at least this long in wall time, whatever the speed
 TICK_S = (0.004, 0.02)  # shortest and longest wait of the loop (samples go out in small batches)
 HOST_BACKLOG = 1 << 30  # at a set speed, a run hands over only when the host's USB buffers fill
+SENT_KEPT = 4096  # ends of written frames kept: more than a pty holds unread
+_NO_ENDS = np.zeros(0, np.int64)
 
 
 def parse_speed(speed) -> float:
@@ -102,8 +105,8 @@ class Emulator:
         model = getattr(source, "model", None)  # a simulation's sensor model (its field, its errors)
         self._sensor_model = {"sensor_model": dataclasses.asdict(model)} if model is not None else {}
         self._pending = bytearray()
-        self._pending_ends: deque[int] = deque()  # absolute end offsets of intact IMU frames
-        self._sent_ends: deque[int] = deque(maxlen=4096)  # the same, written, maybe unread
+        self._pending_ends = _NO_ENDS  # absolute end offsets of intact IMU frames, ascending
+        self._sent_ends = _NO_ENDS  # the same, written, maybe unread (the last SENT_KEPT)
         self._written = 0  # bytes written since start (absolute offset of _pending[0])
         self._to_board = bytearray()  # host bytes the USB side could not take yet
         self.samples_sent = 0
@@ -316,13 +319,13 @@ class Emulator:
         """The port vanishes: frames not written, and frames written but still unread in the
         pty, never reach the host."""
         boundary = self._written - self.port.unread()
-        unread = sum(1 for end in self._sent_ends if end > boundary)
+        unread = int((self._sent_ends > boundary).sum())
         self.samples_sent -= unread
-        self.samples_cut += unread + len(self._pending_ends)
-        self._sent_ends.clear()
+        self.samples_cut += unread + self._pending_ends.size
+        self._sent_ends = _NO_ENDS
         self._written += len(self._pending)
         self._pending.clear()
-        self._pending_ends.clear()
+        self._pending_ends = _NO_ENDS
 
     def _write(self) -> None:
         """Move whole frames from the board's USB side to the pty until it is full or nothing is
@@ -338,14 +341,16 @@ class Emulator:
                 self.samples_damaged += int((damaged & is_imu).sum())
                 base = self._written
                 self._pending += data
-                self._pending_ends.extend((base + ends[is_imu & ~damaged]).tolist())
-            n = self.port.write(bytes(self._pending))
+                self._pending_ends = np.concatenate([self._pending_ends, base + ends[is_imu & ~damaged]])
+            n = self.port.write(self._pending)
             if n:
                 del self._pending[:n]
                 self._written += n
-                while self._pending_ends and self._pending_ends[0] <= self._written:
-                    self._sent_ends.append(self._pending_ends.popleft())
-                    self.samples_sent += 1
+                k = int(np.searchsorted(self._pending_ends, self._written, side="right"))
+                if k:
+                    self._sent_ends = np.concatenate([self._sent_ends, self._pending_ends[:k]])[-SENT_KEPT:]
+                    self._pending_ends = self._pending_ends[k:]
+                    self.samples_sent += k
             if self._pending:
                 return  # the port is full
 
@@ -398,7 +403,7 @@ class Emulator:
             "samples_damaged": self.samples_damaged,
             "samples_dropped": dropped,
             "samples_pending": (self.native.pending + self.native.usb_held_frames(HIGHRES_IMU)
-                                + len(self._pending_ends)),
+                                + self._pending_ends.size),
             "faults": self.fault_counts(hw),
             "fault_spec": _spec_dict(self.fault_spec),
             "bytes_written": self._written,
