@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Callable
 
 import numpy as np
@@ -55,14 +56,23 @@ class Scenario:
 
 @dataclass(frozen=True)
 class Kinematics:
-    """Ideal quantities at n instants: q (n, 4) [w, x, y, z] body -> NED; euler (n, 3) roll, pitch,
-    yaw in rad; omega_body (n, 3) rad/s; specific_force (n, 3) m/s^2; field_body (n, 3) gauss."""
+    """Ideal quantities at n instants: omega_body (n, 3) rad/s; specific_force (n, 3) m/s^2;
+    field_body (n, 3) gauss; and, worked out when first read (the emulated chips need neither),
+    q (n, 4) [w, x, y, z] body -> NED and euler (n, 3) roll, pitch, yaw in rad."""
 
-    q: np.ndarray
-    euler: np.ndarray
     omega_body: np.ndarray
     specific_force: np.ndarray
     field_body: np.ndarray
+    angles: tuple  # roll, pitch, yaw (n,) each, rad, unwrapped
+
+    @cached_property
+    def q(self) -> np.ndarray:
+        return euler_to_quat(*self.angles)
+
+    @cached_property
+    def euler(self) -> np.ndarray:
+        roll, pitch, yaw = self.angles
+        return np.stack([roll, pitch, (yaw + np.pi) % (2 * np.pi) - np.pi], axis=1)
 
 
 def _sines(t, terms):
@@ -341,21 +351,19 @@ def euler_to_quat(roll, pitch, yaw) -> np.ndarray:
     return q * np.where(q[..., :1] < 0, -1.0, 1.0)
 
 
-def _to_body(roll, pitch, yaw, v_ned: np.ndarray) -> np.ndarray:
-    """NED vectors (n, 3) in the body frame of ZYX Euler angles: C^T v, with C = Rz Ry Rx."""
-    cr, sr = np.cos(roll), np.sin(roll)
-    cp, sp = np.cos(pitch), np.sin(pitch)
-    cy, sy = np.cos(yaw), np.sin(yaw)
+def _to_body(trig, v_ned: np.ndarray) -> np.ndarray:
+    """NED vectors (n, 3) in the body frame of ZYX Euler angles: C^T v, with C = Rz Ry Rx; trig:
+    the angles' cosines and sines (cr, sr, cp, sp, cy, sy)."""
+    cr, sr, cp, sp, cy, sy = trig
     n, e, d = v_ned[:, 0], v_ned[:, 1], v_ned[:, 2]
     return np.stack([cp * cy * n + cp * sy * e - sp * d,
                      (sr * sp * cy - cr * sy) * n + (sr * sp * sy + cr * cy) * e + sr * cp * d,
                      (cr * sp * cy + sr * sy) * n + (cr * sp * sy - sr * cy) * e + cr * cp * d], axis=1)
 
 
-def body_rates(roll, pitch, droll, dpitch, dyaw) -> np.ndarray:
-    """Body angular rate (p, q, r) from ZYX Euler angles and their rates."""
-    sr, cr = np.sin(roll), np.cos(roll)
-    sp, cp = np.sin(pitch), np.cos(pitch)
+def body_rates(trig, droll, dpitch, dyaw) -> np.ndarray:
+    """Body angular rate (p, q, r) from ZYX Euler angle rates; trig as for _to_body."""
+    cr, sr, cp, sp = trig[:4]
     return np.stack([droll - dyaw * sp,
                      dpitch * cr + dyaw * sr * cp,
                      -dpitch * sr + dyaw * cr * cp], axis=1)
@@ -363,18 +371,17 @@ def body_rates(roll, pitch, droll, dpitch, dyaw) -> np.ndarray:
 
 def kinematics(scenario: Scenario, t_s: np.ndarray, field: EarthField = EarthField(),
                gravity: float = STANDARD_GRAVITY) -> Kinematics:
-    """Ideal attitude, rates, specific force and field at times t_s (s), by inverse kinematics."""
+    """Ideal attitude, rates, specific force and field at times t_s (s), by inverse kinematics
+    (each angle's cosine and sine worked out once)."""
     t = np.asarray(t_s, dtype=np.float64)
     roll, pitch, yaw = scenario.angles(t)
     r1, p1, y1 = scenario.angles(t + _H)
     r0, p0, y0 = scenario.angles(t - _H)
-    omega = body_rates(roll, pitch, (r1 - r0) / (2 * _H), (p1 - p0) / (2 * _H), (y1 - y0) / (2 * _H))
+    trig = (np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw))
+    omega = body_rates(trig, (r1 - r0) / (2 * _H), (p1 - p0) / (2 * _H), (y1 - y0) / (2 * _H))
     accel_ned = np.zeros((t.size, 3))
     if scenario.velocity is not None:
         accel_ned = (scenario.velocity(t + _H) - scenario.velocity(t - _H)) / (2 * _H)
-    force = _to_body(roll, pitch, yaw, accel_ned - np.array([0.0, 0.0, gravity]))
-    field_body = _to_body(roll, pitch, yaw, np.broadcast_to(field.ned(), (t.size, 3)))
-    wrapped_yaw = (yaw + np.pi) % (2 * np.pi) - np.pi
-    return Kinematics(q=euler_to_quat(roll, pitch, yaw),
-                      euler=np.stack([roll, pitch, wrapped_yaw], axis=1),
-                      omega_body=omega, specific_force=force, field_body=field_body)
+    force = _to_body(trig, accel_ned - np.array([0.0, 0.0, gravity]))
+    field_body = _to_body(trig, np.broadcast_to(field.ned(), (t.size, 3)))
+    return Kinematics(omega_body=omega, specific_force=force, field_body=field_body, angles=(roll, pitch, yaw))

@@ -270,9 +270,10 @@ class NormalStream:
 
 
 class _Ahead:
-    """Values worked out for a run of times ahead (compute(times) -> arrays of rows per time),
-    handed out block by block while the blocks asked for are the run's next times under the same
-    key (the configuration); anything else is worked out anew, with its own run ahead."""
+    """Values worked out for a run of times ahead (compute(key, times) -> arrays of rows per
+    time), handed out block by block while the blocks asked for are the run's next times under the
+    same key (the configuration); anything else is worked out anew, over the run ahead() gives
+    (times that start with the block's; the block alone without it)."""
 
     def __init__(self, compute):
         self.compute = compute
@@ -281,10 +282,11 @@ class _Ahead:
         self._values: tuple = ()
         self._at = 0
 
-    def take(self, key, t: np.ndarray, ahead: np.ndarray | None) -> tuple:
+    def take(self, key, t: np.ndarray, ahead=None) -> tuple:
         n, at = t.size, self._at
         if not (key == self._key and at + n <= self._times.size and np.array_equal(self._times[at:at + n], t)):
-            run = ahead if ahead is not None and ahead.size >= n and np.array_equal(ahead[:n], t) else t
+            run = np.asarray(ahead(), dtype=np.float64) * 1e-6 if ahead is not None else t
+            run = run if run.size >= n and np.array_equal(run[:n], t) else t
             self._key, self._times, self._values, at = key, run, self.compute(key, run), 0
         self._at = at + n
         return tuple(v[at:at + n] for v in self._values)
@@ -350,14 +352,14 @@ class SensorSimulator:
     def imu(self, time_usec: np.ndarray, cfg: SensorConfig, ahead: np.ndarray | None = None) -> ImuBlock:
         """Gyro, accelerometer and die temperature at device times time_usec (us, integers or
         float64: the chip's clock need not tick in the MCU's whole microseconds; evenly spaced at
-        the configured rate), with the truth at those times. ahead: the chip's grid from
-        time_usec on, further (us): its motion is worked out now, for the calls that ask for the
-        next times (the result is the same without it)."""
+        the configured rate), with the truth at those times. ahead: a function giving the chip's
+        grid from time_usec on, further (us), when the motion must be worked out: it is, for the
+        calls that ask for the next times (the result is the same without it)."""
         t_s = np.asarray(time_usec, dtype=np.float64) * 1e-6
         n = t_s.size
         gyro_alpha = _dlpf(cfg.gyro_dlpf_hz, cfg.gyro_delay_s, cfg.odr_hz)[0]
         accel_alpha = _dlpf(cfg.accel_dlpf_hz, cfg.accel_delay_s, cfg.odr_hz)[0]
-        omega, force = self._imu_motion.take(cfg, t_s, None if ahead is None else np.asarray(ahead, dtype=np.float64) * 1e-6)
+        omega, force = self._imu_motion.take(cfg, t_s, ahead)
         temp_true = self.model.thermal.at(t_s)
         temp = temp_true + self.normal(n) * self.model.thermal.noise_degc
         gyro = self._triad("gyro", omega, temp_true, cfg.odr_hz, gyro_alpha)
@@ -369,7 +371,7 @@ class SensorSimulator:
         float64): the Earth's field through the axis misalignment, plus hard iron and noise;
         ahead as for imu()."""
         t_s = np.asarray(time_usec, dtype=np.float64) * 1e-6
-        field_body, = self._mag_motion.take(None, t_s, None if ahead is None else np.asarray(ahead, dtype=np.float64) * 1e-6)
+        field_body, = self._mag_motion.take(None, t_s, ahead)
         m = self.model.mag
         reading = field_body @ self._mag_dcm.T + np.asarray(m.hard_iron_gauss)
         if m.noise_gauss:

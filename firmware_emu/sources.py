@@ -53,7 +53,7 @@ def sensor_by_name(name: str) -> SensorModel:
 
 
 def _count(period_usec: float) -> int:
-    return int(np.clip(round(FILL_S * 1e6 / period_usec), FILL_MIN, FILL_MAX))
+    return min(max(round(FILL_S * 1e6 / period_usec), FILL_MIN), FILL_MAX)
 
 
 def imu_rows(times_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, temp: np.ndarray) -> np.ndarray:
@@ -107,15 +107,15 @@ class SimSource:
             self._chip, self._cfg = chip, SensorConfig.from_chip(chip)
         if owed & OWED_IMU:
             count = _count(chip.imu_period_usec)
-            ahead = native.owed_times(OWED_IMU, AHEAD_FILLS * count)
-            times = ahead[:count]
-            block = self.simulator.imu(times * 1e-3, self._cfg, ahead=ahead * 1e-3)
+            times = native.owed_times(OWED_IMU, count)
+            ahead = lambda: native.owed_times(OWED_IMU, AHEAD_FILLS * count) * 1e-3  # noqa: E731
+            block = self.simulator.imu(times * 1e-3, self._cfg, ahead=ahead)
             native.push_imu(imu_rows(times, block.gyro, block.accel, block.temperature))
         if owed & OWED_MAG:
             count = _count(chip.mag_period_usec)
-            ahead = native.owed_times(OWED_MAG, AHEAD_FILLS * count)
-            times = ahead[:count]
-            native.push_mag(mag_rows(times, self.simulator.mag(times * 1e-3, ahead=ahead * 1e-3)))
+            times = native.owed_times(OWED_MAG, count)
+            ahead = lambda: native.owed_times(OWED_MAG, AHEAD_FILLS * count) * 1e-3  # noqa: E731
+            native.push_mag(mag_rows(times, self.simulator.mag(times * 1e-3, ahead=ahead)))
 
     def describe(self) -> dict:
         return {"kind": "sim", "scenario": self.scenario.name, "seed": self.seed}

@@ -232,9 +232,9 @@ def test_motion_worked_out_ahead_is_the_same(name):
     ahead, alone = (SensorSimulator(SCENARIOS[name], model, 4) for _ in range(2))
     for k in range(0, 4000, 200):
         cfg, times = cfgs[k >= 2400], grid[k:k + 200]
-        a, b = ahead.imu(times, cfg, ahead=grid[k:k + 1600]), alone.imu(times, cfg)
+        a, b = ahead.imu(times, cfg, ahead=lambda: grid[k:k + 1600]), alone.imu(times, cfg)
         for x, y in ((a.gyro, b.gyro), (a.accel, b.accel), (a.temperature, b.temperature),
-                     (ahead.mag(times, ahead=grid[k:]), alone.mag(times))):
+                     (ahead.mag(times, ahead=lambda: grid[k:]), alone.mag(times))):
             np.testing.assert_array_equal(x, y)
 
 
