@@ -18,6 +18,7 @@ exposed here as ``pack_records`` and ``wire_dtype``.
 
 from __future__ import annotations
 
+import functools
 import inspect
 import re
 from dataclasses import dataclass, field
@@ -281,10 +282,12 @@ _NUMPY_CODE = {"Q": "<u8", "q": "<i8", "I": "<u4", "i": "<i4", "H": "<u2", "h": 
                "B": "u1", "b": "i1", "f": "<f4", "d": "<f8", "c": "S1", "s": "S"}
 
 
+@functools.lru_cache(maxsize=None)
 def wire_dtype(msgid: int) -> np.dtype:
     """numpy structured dtype of a message's payload in wire order (fields sorted by size).
 
-    Built from pymavlink's own struct format, so the byte layout cannot drift from the codec.
+    Built from pymavlink's own struct format, so the byte layout cannot drift from the codec;
+    made once per message id (the logger asks for it at every read).
     """
     cls = mavlink.mavlink_map[msgid]
     fmt = cls.unpacker.format
