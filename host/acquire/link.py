@@ -26,7 +26,8 @@ HEARD_KEEP = 1024  # raw bytes kept to say what a port that is not a board is se
 # the stock firmware's longest lines (every column on, about 190 characters) with room to spare
 BACKOFF_S = (0.05, 1.0)
 READ_TIMEOUT_S = 0.02
-READ_CHUNK = 4096  # small reads: a crash of the logger loses at most one chunk it was decoding
+READ_CHUNK = 16384  # a crash of the logger loses at most one read it was decoding (a pty gives 4 KiB a
+# system call: a read of four of them costs the decoding, accounting and writing once)
 
 
 class LinkError(RazorError):

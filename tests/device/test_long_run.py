@@ -15,12 +15,13 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from helpers import script
 from devicekit import read_json, run_log, wait_for
+from host.acquire.link import READ_CHUNK
 from protocol import Recording
 
 pytestmark = pytest.mark.device
 
 SPEED = "max"  # 7 h of device time as fast as the logger takes it (the 2 s unplugs run on meanwhile)
-READ_CHUNK_FRAMES = 4096 // 60 + 1  # what a killed logger can hold undecoded: one read
+READ_CHUNK_FRAMES = READ_CHUNK // 60 + 1  # what a killed logger can hold undecoded: one read
 # what the pty's kernel side holds at the kill, which the resumed logger flushes on opening it:
 # a tty's flip buffers (Linux's TTYB_DEFAULT_MEM_LIMIT, 64 KiB) and n_tty's read buffer (4 KiB)
 PTY_HELD_FRAMES = (64 * 1024 + 4096) // 60 + 1
