@@ -1,10 +1,12 @@
-"""The README's main job: seven emulated hours at 100 Hz logged through the pty, timed, beside
-the same seven hours simulated straight to a tlog with no link at all (razor-sim), in the same run.
+"""The README's main job: seven emulated hours at 100 Hz logged through the pty, timed, beside the
+same job of another install (the revision before: its venv's bin folder), interleaved in one run.
 
-    python benchmarks/seven_hours.py [--hours 7] [--repeat 1]
+    python benchmarks/seven_hours.py [--hours 7] [--repeat 3] [--against OTHER_VENV/bin]
 
-The logger's run is razor-log --scenario stationary --hours 7 --speed max, the C firmware in the
-loop; it must lose nothing. The figures and their goal: docs/benchmarks.md.
+The job is razor-log --scenario stationary --hours 7 --speed max, the C firmware in the loop; it
+must lose nothing and hold every sample the board's clock gives (7 h: 2,515,464). Each run's wall
+time, CPU time (razor-log and the emulator it starts, os.wait4) and peak memory (ru_maxrss: the
+larger of the two processes); medians. The figures and their goal: docs/benchmarks.md.
 """
 
 import argparse
@@ -18,40 +20,51 @@ import time
 import numpy as np
 
 
-def script(name):
-    return os.path.join(sysconfig.get_path("scripts"), name)
-
-
-def timed(argv):
+def timed(razor_log, hours, folder):
+    """One main job: wall s, CPU s, peak MB, samples received."""
+    out = os.path.join(folder, "log")
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
     t0 = time.perf_counter()
-    result = subprocess.run(argv, capture_output=True, text=True)
-    elapsed = time.perf_counter() - t0
-    if result.returncode != 0:
-        raise SystemExit(f"{' '.join(argv)} failed: {result.stderr.strip().splitlines()[-1:]}")
-    return elapsed
+    proc = subprocess.Popen([razor_log, "--scenario", "stationary", "--hours", str(hours), "--speed", "max",
+                             "--out", out], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+    stderr = proc.stderr.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise SystemExit(f"{razor_log} failed: {stderr.strip().splitlines()[-1:]}")
+    manifest = json.load(open(out + ".json"))
+    assert manifest["complete"] and manifest["samples_lost"]["total"] == 0, manifest["samples_lost"]
+    for name in os.listdir(folder):
+        os.unlink(os.path.join(folder, name))
+    return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024, manifest["samples_received"]
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hours", type=float, default=7.0)
-    ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--against", metavar="BIN", help="another install's scripts folder (OTHER_VENV/bin)")
     args = ap.parse_args()
-    logged, simulated = [], []
-    for k in range(args.repeat):
-        with tempfile.TemporaryDirectory(prefix="razor-7h-") as folder:
-            out = os.path.join(folder, "log")
-            logged.append(timed([script("razor-log"), "--scenario", "stationary", "--hours", str(args.hours),
-                                 "--speed", "max", "--out", out]))
-            manifest = json.load(open(out + ".json"))
-            assert manifest["complete"] and manifest["samples_lost"]["total"] == 0, manifest["samples_lost"]
-            received = manifest["samples_received"]
-            simulated.append(timed([script("razor-sim"), "--scenario", "stationary", "--seconds", str(args.hours * 3600),
-                                    "--out", os.path.join(folder, "sim.tlog")]))
-    print(f"{args.hours:g} emulated hours at 100 Hz ({received:,} samples, 0 lost), {args.repeat} run(s)")
-    print(f"razor-log --scenario stationary --speed max (C firmware in the loop, pty, logger): "
-          f"median {np.median(logged):.1f} s (runs: {', '.join(f'{x:.1f}' for x in logged)})")
-    print(f"razor-sim stationary (the same board, no link): median {np.median(simulated):.1f} s")
-    print(f"ratio: {np.median(logged) / np.median(simulated):.2f}x")
+    installs = {"this revision": os.path.join(sysconfig.get_path("scripts"), "razor-log")}
+    if args.against:
+        installs["the other"] = os.path.join(args.against, "razor-log")
+    runs = {name: [] for name in installs}
+    with tempfile.TemporaryDirectory(prefix="razor-7h-") as folder:
+        for k in range(args.repeat):
+            order = list(installs) if k % 2 == 0 else list(installs)[::-1]  # interleaved, alternating
+            for name in order:
+                runs[name].append(timed(installs[name], args.hours, folder))
+                print(f"  run {k + 1}, {name}: {runs[name][-1][0]:.1f} s", flush=True)
+    received = {r[3] for rs in runs.values() for r in rs}
+    print(f"{args.hours:g} emulated hours at 100 Hz ({', '.join(f'{n:,}' for n in sorted(received))} samples, "
+          f"0 lost), {args.repeat} run(s) each, interleaved")
+    for name, rs in runs.items():
+        wall, cpu, peak, _ = (np.median(x) for x in zip(*rs))
+        print(f"{name:14s} ({installs[name]}): wall median {wall:.1f} s (runs: "
+              f"{', '.join(f'{r[0]:.1f}' for r in rs)}), CPU {cpu:.1f} s, peak {peak:.0f} MB")
+    if args.against:
+        this, other = (np.median([r[0] for r in runs[name]]) for name in installs)
+        print(f"ratio (the other / this): {other / this:.2f}x")
 
 
 if __name__ == "__main__":
