@@ -716,11 +716,11 @@ class Logger:
                     self.writer.close()
                 except OSError as exc:
                     self._write_failed(exc)
-            try:
-                trim_truncated_tail(self.settings.tlog)
-            except OSError:
-                pass  # the index below reads what is whole
-            if self.write_failed:
+            if self.write_failed:  # a record may be torn: only a failed write leaves one
+                try:
+                    trim_truncated_tail(self.settings.tlog)
+                except OSError:
+                    pass  # the index below reads what is whole
                 self._settle_to_file()
             if self.stop_reason is None:
                 self.stop_reason = "stopped"
