@@ -2,7 +2,7 @@
 ways in the same run:
 
 - per read, as razor-log runs it: ``StreamDecoder.feed_frames`` (the compiled scanner) hands each
-  4 KiB read's frames over as arrays, ``Accounting.add_samples`` takes the run of samples (its
+  read's frames (READ_CHUNK, 16 KiB) over as arrays, ``Accounting.add_samples`` takes the run of samples (its
   compiled loop for the plain ones), the new ones go to the tlog in one write;
 - per message: ``StreamDecoder.feed_iter`` makes a pymavlink message of each frame,
   ``Accounting.add`` takes each sample, each is written as its own record.
@@ -24,11 +24,12 @@ import numpy as np
 
 from common import stationary_recording
 from host.acquire.accounting import Accounting, LinkMarks
+from host.acquire.link import READ_CHUNK
 from host.acquire.session import DeviceSession
 from protocol import StreamDecoder, TlogWriter, read_index
 from protocol.recording import HIGHRES_IMU
 
-CHUNK = 4096  # the logger's read size (host.acquire.link.READ_CHUNK)
+CHUNK = READ_CHUNK  # the logger's read size
 HOST_USEC = 1_800_000_000_000_000
 
 
@@ -86,6 +87,8 @@ def main():
     times = {"read": [], "message": []}
     for _ in range(args.repeat):
         for name, fn in (("read", per_read), ("message", per_message)):
+            if os.path.exists(outs[name]):
+                os.unlink(outs[name])  # the run before's (the tlog writer never overwrites)
             t0 = time.perf_counter()
             acc = fn(stream, period, outs[name])
             times[name].append(time.perf_counter() - t0)
