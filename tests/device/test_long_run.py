@@ -128,7 +128,8 @@ def test_kill_and_resume_with_the_emulator_in_tow(tmp_path):
     lost_s = manifest["samples_lost"]["total"] / rate
     assert manifest["complete"] and 20 * 60 - lost_s - 0.011 <= manifest["logged_s"] <= 20 * 60 + 0.011
     assert manifest["samples_received"] + manifest["samples_lost"]["total"] == pytest.approx(20 * 60 * rate, abs=1)
-    assert manifest["samples_lost"]["disconnected"] > 0 and manifest["device_reboots"] == 0
+    assert manifest["samples_lost"]["disconnected"] > 0 and manifest["device_reboots"] == 0, \
+        (manifest["samples_lost"], manifest["gaps"], resumed.stderr[-2000:])  # what a rare failure shows
     assert len(rec) == manifest["samples_received"]
     assert [s["stop_reason"] for s in manifest["sessions"]] == [None, "finished"]
     # the logger's downtime is listed as the gap it was: from the last sample before the kill to
