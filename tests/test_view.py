@@ -311,7 +311,8 @@ def test_serve_offers_the_recording_to_this_machine_only_and_its_server_ends_wit
         late.wait(10)
         assert got == n
         view.send_signal(signal.SIGINT)
-        assert view.wait(30) == 0
+        code = view.wait(30)
+        assert code == 0, (code, view.stderr.read()[-2000:])
     finally:
         if view.poll() is None:
             view.kill()  # and its server with it (it asked for a SIGTERM when razor-view dies)

@@ -209,8 +209,8 @@ def play(args, module, settings) -> int:
 
 def _serve_until_interrupted(sink) -> None:
     """Serve until Ctrl-C (or until the server is ended from outside); the server ends with it."""
-    print(f"{PROG}: serving; Ctrl-C to stop", file=sys.stderr)
-    try:
+    try:  # the line inside: a Ctrl-C as soon as it is read still ends the server with razor-view
+        print(f"{PROG}: serving; Ctrl-C to stop", file=sys.stderr)
         while sink.server.poll() is None:
             time.sleep(0.5)
         print(f"{PROG}: the rerun server ended (exit code {sink.server.returncode})", file=sys.stderr)

@@ -40,7 +40,14 @@ class Sink:
     def close(self) -> None:
         """Flush what is logged; a served sink's server ends with it."""
         try:
-            self.stream.flush()
+            if self.server is None:
+                self.stream.flush()
+            else:  # flushed before serving began: a server that a late viewer left mid-transfer
+                try:  # gets a bounded wait, and ends with the sink either way
+                    self.stream.flush(timeout_sec=10.0)
+                except Exception as exc:  # rerun's timeout error has no public class
+                    print(f"rerun's server did not take the last data within 10 s ({exc}); ending it",
+                          file=sys.stderr)
         finally:
             if self.server is not None and self.server.poll() is None:
                 self.server.terminate()
