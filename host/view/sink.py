@@ -48,6 +48,7 @@ class Sink:
                 except Exception as exc:  # rerun's timeout error has no public class
                     print(f"rerun's server did not take the last data within 10 s ({exc}); ending it",
                           file=sys.stderr)
+                self.stream.disconnect()  # nothing left for the process's exit to send to it
         finally:
             if self.server is not None and self.server.poll() is None:
                 self.server.terminate()
