@@ -4,6 +4,7 @@ import json
 import math
 import os
 import subprocess
+import threading
 import time
 from collections import defaultdict
 
@@ -286,6 +287,10 @@ def test_serve_offers_the_recording_to_this_machine_only_and_its_server_ends_wit
             lines.append(line)
         assert any("web viewer at http://127.0.0.1:9090/?url=rerun+http://127.0.0.1:9876/proxy" in l
                    for l in lines), lines
+        # the rest of razor-view's stderr (and its rerun server's, which shares it) read as a terminal
+        # would: a pipe nobody reads fills and stops the server mid-log
+        rest = threading.Thread(target=lambda: lines.extend(view.stderr), daemon=True)
+        rest.start()
         for port in (GRPC_PORT, WEB_PORT):
             assert _listening_on(port) and set(_listening_on(port)) <= LOOPBACK, _listening_on(port)
         page = urllib.request.urlopen(f"http://127.0.0.1:{WEB_PORT}/", timeout=10).read().decode()
@@ -311,8 +316,9 @@ def test_serve_offers_the_recording_to_this_machine_only_and_its_server_ends_wit
         late.wait(10)
         assert got == n
         view.send_signal(signal.SIGINT)
-        code = view.wait(30)
-        assert code == 0, (code, view.stderr.read()[-2000:])
+        code = view.wait(60)
+        rest.join(10)
+        assert code == 0, (code, "".join(lines)[-2000:])
     finally:
         if view.poll() is None:
             view.kill()  # and its server with it (it asked for a SIGTERM when razor-view dies)

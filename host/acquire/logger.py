@@ -186,6 +186,7 @@ class Logger:
         self._changes_said: set = set()  # the parameters whose change was said on stderr
         self._following = False  # the board's PARAM_VALUEs update the values in force
         self._stream_seen_off = False  # a HEARTBEAT said the board is not streaming
+        self._stream_asked = False  # the stream was asked for and no sample has come since
         self._stream_tries = 0  # requests for the stream since the last sample
         self._next_stream_try = 0.0
         self._lock_fd: int | None = None  # the recording's lock (protocol.files.lock), while held
@@ -341,6 +342,7 @@ class Logger:
         """A read's samples: accounted, the new ones written as they came (one write), then shown."""
         self._last_sample_wall = time.monotonic()
         self._stream_tries, self._next_stream_try = 0, 0.0
+        self._stream_asked = False
         if not self.accepting or self.acc is None:  # no accounting before a resumed one knows the rate
             self.stale_discarded += len(samples)
             return
@@ -383,9 +385,11 @@ class Logger:
 
     def _watch_stream(self, msg) -> None:
         """A HEARTBEAT saying the board is not streaming (STANDBY) while the recording runs: someone
-        else turned the stream off; the run's loop asks for it again (_keep_streaming)."""
+        else turned the stream off; the run's loop asks for it again (_keep_streaming). Not one
+        sent before the board took the logger's own request (no sample since it asked): on a
+        resume that one would take the downtime's gap for a stream someone stopped."""
         if (msg.get_type() == "HEARTBEAT" and msg.system_status == mavlink.MAV_STATE_STANDBY
-                and self._following and not self.stop_event.is_set()):
+                and self._following and not self._stream_asked and not self.stop_event.is_set()):
             self._stream_seen_off = True
             self._wake.set()
 
@@ -611,6 +615,7 @@ class Logger:
         self.acc.board_status(sess.sys_status().errors_count2)  # its count before our stream
         self.accepting = True
         self._following = True
+        self._stream_asked = True
         sess.set_stream(0)
         self._last_sample_wall = time.monotonic()
 
@@ -637,6 +642,7 @@ class Logger:
             self.session.fetch_params()
         except HandshakeError:
             pass  # said again by the echoes of what is set, or the next time
+        self._stream_asked = True
         if self.session.restream(self.params_to_set):
             self._last_sample_wall = time.monotonic()
         else:
