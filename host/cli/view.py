@@ -202,22 +202,32 @@ def play(args, module, settings) -> int:
                         "sink": sink.kind, "where": sink.where})
     if sink.kind == "web":
         _serve_until_interrupted(sink)
+        # the server is ended and everything written: rerun's own exit handler can wait without
+        # end on its client of the server that is gone (seen once in five Ctrl-Cs), so end here
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
     if sink.kind == "file":
         stream.disconnect()
     return 0
 
 
 def _serve_until_interrupted(sink) -> None:
-    """Serve until Ctrl-C (or until the server is ended from outside); the server ends with it."""
-    try:  # the line inside: a Ctrl-C as soon as it is read still ends the server with razor-view
+    """Serve until Ctrl-C or SIGTERM (or until the server is ended from outside); the server ends
+    with it. The handlers are set here, as the live view sets them: a SIGINT its parent left
+    ignored (a shell's background job, a test runner's worker) would otherwise never end it."""
+    stop = threading.Event()
+    previous = {signum: signal.signal(signum, lambda *_: stop.set()) for signum in (signal.SIGINT, signal.SIGTERM)}
+    try:
         print(f"{PROG}: serving; Ctrl-C to stop", file=sys.stderr)
-        while sink.server.poll() is None:
-            time.sleep(0.5)
-        print(f"{PROG}: the rerun server ended (exit code {sink.server.returncode})", file=sys.stderr)
-    except KeyboardInterrupt:
-        pass
+        while sink.server.poll() is None and not stop.wait(0.5):
+            pass
+        if not stop.is_set():
+            print(f"{PROG}: the rerun server ended (exit code {sink.server.returncode})", file=sys.stderr)
     finally:
         sink.close()
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def _write_stats(args, stats: dict) -> None:

@@ -38,24 +38,20 @@ class Sink:
     server: subprocess.Popen | None = None  # the rerun server a served sink logs to
 
     def close(self) -> None:
-        """Flush what is logged; a served sink's server ends with it."""
-        try:
-            if self.server is None:
-                self.stream.flush()
-            else:  # flushed before serving began: a server that a late viewer left mid-transfer
-                try:  # gets a bounded wait, and ends with the sink either way
-                    self.stream.flush(timeout_sec=10.0)
-                except Exception as exc:  # rerun's timeout error has no public class
-                    print(f"rerun's server did not take the last data within 10 s ({exc}); ending it",
-                          file=sys.stderr)
-                self.stream.disconnect()  # nothing left for the process's exit to send to it
-        finally:
-            if self.server is not None and self.server.poll() is None:
-                self.server.terminate()
-                try:
-                    self.server.wait(5.0)
-                except subprocess.TimeoutExpired:
-                    self.server.kill()
+        """Flush what is logged; a served sink's server ends with it (its stream was flushed
+        before serving began: waiting on a server that a viewer left mid-transfer can take
+        minutes, so it is ended at once, then the stream let go)."""
+        if self.server is None:
+            self.stream.flush()
+            return
+        if self.server.poll() is None:
+            self.server.terminate()
+            try:
+                self.server.wait(5.0)
+            except subprocess.TimeoutExpired:
+                self.server.kill()
+        self.stream.flush(timeout_sec=0.0)  # started, not waited for: the server is gone
+        self.stream.disconnect()  # nothing left for the exit to send to it
 
 
 def _display_problem() -> str | None:
