@@ -501,3 +501,67 @@ def stamped_records(data, starts, lengths, host_usec):
             out[p + b] = data[s + b]
         p += lengths[k]
     return out
+
+
+@njit(cache=True, nogil=True)
+def stamp_anomalies(stamps, max_plausible, tolerance, damaged, back, by):
+    """TlogIndex.stamp_anomalies in one pass (no copy of the stamps): into damaged, the records
+    whose host stamp (uint64) is beyond max_plausible or a spike; into back and by, the records
+    more than tolerance before the undamaged one before them and by how much. The arrays have a
+    slot for every record; returns (damaged, back) counts, damaged not in order.
+
+    Over the plausible stamps t: back_j = t[j+1] - t[j] < -tolerance; a spike is an inner stamp k
+    with back_(k-1) or back_k while t[k+1] - t[k-1] >= -tolerance; a step back is reported at j + 1
+    unless a spike is on either side. A stamp's verdict needs the next plausible one, so the walk
+    keeps the last two (prev, cur) and settles cur's spike and the step into it when the next one
+    comes."""
+    nd = 0
+    nb = 0
+    seen = 0  # plausible stamps so far
+    t_prev = np.int64(0)
+    t_cur = np.int64(0)
+    p_cur = 0
+    back_prev = False  # the step into cur
+    spike_prev = False  # whether prev is a spike
+    for i in range(stamps.size):
+        s = stamps[i]
+        if s > max_plausible:
+            damaged[nd] = i
+            nd += 1
+            continue
+        t = np.int64(s)
+        if seen >= 1:
+            back_next = t - t_cur < -tolerance  # the step out of cur
+            spike_cur = seen >= 2 and (back_prev or back_next) and t - t_prev >= -tolerance
+            if spike_cur:
+                damaged[nd] = p_cur
+                nd += 1
+            if seen >= 2 and back_prev and not spike_prev and not spike_cur:
+                back[nb] = p_cur
+                by[nb] = t_prev - t_cur
+                nb += 1
+            back_prev = back_next
+            spike_prev = spike_cur
+        t_prev = t_cur
+        t_cur = t
+        p_cur = i
+        seen += 1
+    if seen >= 2 and back_prev and not spike_prev:  # the last step (the last stamp is no spike)
+        back[nb] = p_cur
+        by[nb] = t_prev - t_cur
+        nb += 1
+    return nd, nb
+
+
+@njit(cache=True, nogil=True)
+def device_steps_back(time_usec, host_usec, device_tolerance, host_tolerance, out):
+    """Into out, each j where the device time steps back more than device_tolerance from j to j + 1
+    while the host time does not step back more than host_tolerance (int64s, wrapping as numpy's
+    differences do); returns how many."""
+    n = 0
+    for j in range(time_usec.size - 1):
+        if (time_usec[j + 1] - time_usec[j] < -device_tolerance
+                and host_usec[j + 1] - host_usec[j] >= -host_tolerance):
+            out[n] = j
+            n += 1
+    return n

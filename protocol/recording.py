@@ -12,6 +12,8 @@ metadata messages (HEARTBEAT, AUTOPILOT_VERSION, PARAM_VALUE, STATUSTEXT) go thr
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import functools
 import os
 import warnings
 from dataclasses import dataclass, field, replace
@@ -19,7 +21,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from protocol import codec, files, params as params_table
+from protocol import _kernels, codec, files, params as params_table
 from protocol.errors import ManifestError, RecordingError, TlogWarning
 from protocol.manifest import manifest_path, read_manifest
 from protocol.tlog import STAMP_BACK_TOLERANCE_US, TlogWriter, host_now_usec, offsets_text, payloads, read_index
@@ -46,7 +48,7 @@ def unwrap_micros32(time_usec: np.ndarray) -> tuple[np.ndarray, int]:
     forward step of under 2^31 us once 2^32 is added. A 64-bit clock is returned as it is.
     Returns (int64 times, number of wraps undone).
     """
-    t = np.asarray(time_usec).astype(np.int64)
+    t = np.asarray(time_usec).astype(np.int64, copy=False)
     if t.size < 2 or t.max() >= WRAP_32:
         return t, 0
     prev, nxt = t[:-1], t[1:]
@@ -60,7 +62,20 @@ def unwrap_micros32(time_usec: np.ndarray) -> tuple[np.ndarray, int]:
 
 VECTORS = {"gyro": ("xgyro", "ygyro", "zgyro"), "accel": ("xacc", "yacc", "zacc"),
            "mag": ("xmag", "ymag", "zmag")}  # HIGHRES_IMU's fields of each vector, x y z
-LOAD_CHUNK = 1 << 18  # samples whose payloads are gathered from the file at a time (16 MB of them)
+LOAD_CHUNK = 1 << 16  # samples whose payloads are gathered from the file at a time (4 MB of them)
+
+
+@functools.cache
+def return_freed_arrays() -> None:
+    """Have glibc's malloc hand the memory of every array of 1 MiB or more back to the system when
+    it is freed. By default its threshold for that rises with the largest block freed, up to 32
+    MiB: once a long log's first big array is freed, the next ones (a 7-hour log's columns are
+    10 to 30 MB) come from the heap, whose freed space stays counted in the process (a 7-hour
+    load held 120 MB it no longer used, and the analysis after it added its own on top). Once per
+    process; nothing where the C library is not glibc."""
+    mallopt = getattr(ctypes.CDLL(None), "mallopt", None)
+    if mallopt is not None:
+        mallopt(-3, 1 << 20)  # M_MMAP_THRESHOLD (fixed: no longer adjusted)
 
 
 def _floats(value) -> np.ndarray:
@@ -174,6 +189,7 @@ class Recording:
         Raises TlogError for a file that is not a tlog, RecordingError for one without HIGHRES_IMU
         samples.
         """
+        return_freed_arrays()
         index = read_index(path, warn=warn)
         is_imu = index.msgid == HIGHRES_IMU
         if not is_imu.any():
@@ -202,7 +218,7 @@ class Recording:
         meta.update(_metadata(index, int(main // 256), int(main % 256)))
         truth_samples = _truth_samples(index)
         data, path = index.data, index.path
-        del index  # every record's arrays, gone before the samples are gathered
+        del index, is_imu, source_key, rows  # every record's arrays, gone before the samples are gathered
         samples = _samples(data, records, np.float32 if float32 else np.float64)
         time_usec, meta["load"]["time_wraps_undone"] = unwrap_micros32(samples.pop("time_usec"))
         if warn:
@@ -277,10 +293,10 @@ class Recording:
 
 def _samples(data: np.ndarray, records: np.ndarray, floats) -> dict:
     """The HIGHRES_IMU records at byte offsets records of a tlog's bytes data as Recording's arrays
-    (time_usec as sent, floats of dtype floats), gathered LOAD_CHUNK samples at a time: no copy
-    of every payload at once."""
+    (time_usec as sent, in int64: the same bits; floats of dtype floats), gathered LOAD_CHUNK
+    samples at a time: no copy of every payload at once."""
     n = records.size
-    out = {"time_usec": np.empty(n, np.uint64), **{name: np.empty((n, 3), floats) for name in VECTORS},
+    out = {"time_usec": np.empty(n, np.int64), **{name: np.empty((n, 3), floats) for name in VECTORS},
            "temperature": np.empty(n, floats), "fields_updated": np.empty(n, np.uint16)}
     for lo in range(0, n, LOAD_CHUNK):
         p = payloads(data, records[lo:lo + LOAD_CHUNK], HIGHRES_IMU)
@@ -298,12 +314,13 @@ def _device_time_back(path: str, records: np.ndarray, host_usec: np.ndarray, tim
     restarted, or logs were joined end to end. Not where the host time goes back too
     (read_index says so), nor when the manifest beside the tlog counts as many reboots of the
     board (razor-log goes on through a reboot, and counts it)."""
-    step = np.diff(time_usec)
-    back = np.flatnonzero((step < -DEVICE_BACK_TOLERANCE_US) & (np.diff(host_usec) >= -STAMP_BACK_TOLERANCE_US))
+    back = np.empty(max(time_usec.size - 1, 0), np.int64)  # (untouched: no memory)
+    back = back[:_kernels.device_steps_back(time_usec, host_usec, DEVICE_BACK_TOLERANCE_US, STAMP_BACK_TOLERANCE_US,
+                                            back)].copy()
     if back.size == 0 or back.size <= _reboots_recorded(path):
         return []
     return [f"{path}: device time goes back {back.size} time(s), by up to "
-            f"{-step[back].min() * 1e-6:.3g} s (a board reboot, or logs joined end to end?), at byte offset "
+            f"{-(time_usec[back + 1] - time_usec[back]).min() * 1e-6:.3g} s (a board reboot, or logs joined end to end?), at byte offset "
             f"{offsets_text(records[back + 1])}"]
 
 

@@ -194,16 +194,11 @@ class TlogIndex:
         (a flipped high bit), or a spike: a stamp out of line (ahead or behind by more than the
         tolerance) with the records either side of it, which are in line with each other (a
         flipped lower bit)."""
-        stamps = self.host_usec
-        fine = np.flatnonzero(stamps <= MAX_PLAUSIBLE_USEC)
-        t = stamps[fine].astype(np.int64)
-        step = np.diff(t)
-        back = step < -STAMP_BACK_TOLERANCE_US
-        spike = np.zeros(t.size, bool)
-        spike[1:-1] = (back[:-1] | back[1:]) & (t[2:] - t[:-2] >= -STAMP_BACK_TOLERANCE_US)
-        damaged = np.union1d(np.flatnonzero(stamps > MAX_PLAUSIBLE_USEC), fine[spike])
-        back &= ~spike[:-1] & ~spike[1:]
-        return damaged, fine[1:][back], -step[back]
+        n = self.host_usec.size
+        damaged, back, by = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)  # (untouched: no memory)
+        nd, nb = _kernels.stamp_anomalies(self.host_usec, np.uint64(MAX_PLAUSIBLE_USEC), STAMP_BACK_TOLERANCE_US,
+                                          damaged, back, by)
+        return np.sort(damaged[:nd]), back[:nb].copy(), by[:nb].copy()
 
 
 def payloads(data: np.ndarray, records: np.ndarray, msgid: int) -> np.ndarray:

@@ -14,8 +14,8 @@ from helpers import script
 from host.noise import allan_deviation
 from host.noise.allan import edf_simple
 from host.noise.analysis import analyse
-from host.noise.terms import (BI_FACTOR, GaussMarkov, NoiseTerms, autocorrelation, first_minimum, gm_avar,
-                              gm_left_out, noise_terms)
+from host.noise.terms import (AUTOCORR_BLOCK, BI_FACTOR, GaussMarkov, NoiseTerms, autocorrelation, first_minimum,
+                              gm_avar, gm_left_out, noise_terms)
 from protocol import RazorError, Recording, RecordingError
 
 allantools = pytest.importorskip("allantools", reason="the comparison extra: pip install -e '.[test]'")
@@ -158,7 +158,11 @@ def test_motion_gaps_nan_and_missing_sensors_are_reported():
     assert {a.sensor for a in report.axes} == {"gyro"}
 
 
-@pytest.mark.parametrize("n, max_lag", [(1000, 10), (1000, 999), (1025, 512), (2, 1)])
+@pytest.mark.parametrize("n, max_lag", [(1000, 10), (1000, 999), (1025, 512), (2, 1),
+                                        # in blocks (few lags, a long record): a last block cut short,
+                                        # whole blocks, the longest lag blocks take
+                                        (100_003, 200), (5 * (AUTOCORR_BLOCK - 100), 100),
+                                        (3 * AUTOCORR_BLOCK, AUTOCORR_BLOCK // 4 - 1)])
 def test_autocorrelation_is_the_direct_sum_at_every_lag(n, max_lag):
     x = np.random.default_rng(n).normal(size=n).cumsum()
     centred = x - x.mean()

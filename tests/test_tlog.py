@@ -15,8 +15,9 @@ from helpers import make_recording
 from protocol import Recording, RecordingError, TlogError, TlogWarning, TlogWriter, read_index
 from protocol.codec import Encoder
 from protocol.manifest import new_manifest, write_manifest
-from protocol.recording import MAG_FIELDS, unwrap_micros32
-from protocol.tlog import trim_truncated_tail
+from protocol import _kernels
+from protocol.recording import DEVICE_BACK_TOLERANCE_US, MAG_FIELDS, unwrap_micros32
+from protocol.tlog import MAX_PLAUSIBLE_USEC, STAMP_BACK_TOLERANCE_US, TlogIndex, trim_truncated_tail
 
 
 def f32(a):
@@ -415,3 +416,55 @@ def test_a_windowed_mapped_read_gives_the_whole_file_read(tmp_path, monkeypatch)
             a, b = getattr(rec, name), getattr(whole, name)
             assert a.dtype == (np.float32 if kw and name in ("gyro", "accel", "mag", "temperature") else b.dtype)
             np.testing.assert_array_equal(a, b, err_msg=name)
+
+
+def _stamp_anomalies_by_numpy(stamps):
+    """The host stamps' checks as whole-array numpy (the compiled walk's oracle)."""
+    fine = np.flatnonzero(stamps <= MAX_PLAUSIBLE_USEC)
+    t = stamps[fine].astype(np.int64)
+    step = np.diff(t)
+    back = step < -STAMP_BACK_TOLERANCE_US
+    spike = np.zeros(t.size, bool)
+    spike[1:-1] = (back[:-1] | back[1:]) & (t[2:] - t[:-2] >= -STAMP_BACK_TOLERANCE_US)
+    damaged = np.union1d(np.flatnonzero(stamps > MAX_PLAUSIBLE_USEC), fine[spike])
+    back &= ~spike[:-1] & ~spike[1:]
+    return damaged, fine[1:][back], -step[back]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.sampled_from(["step", "back", "spike_up", "spike_down", "damaged", "joined"]), max_size=40),
+       st.integers(0, 2**32))
+def test_the_host_stamps_checks_are_the_whole_array_ones(events, seed):
+    rng = np.random.default_rng(seed)
+    t, stamps = 1_700_000_000_000_000, []
+    for e in events:  # a 10 ms step, a step back, a spike either way, a flipped high bit, a clock back by hours
+        t += 10_000
+        if e == "back":
+            t -= int(rng.integers(1, 3)) * STAMP_BACK_TOLERANCE_US
+        elif e == "joined":
+            t -= 3_600 * 10**6
+        stamp = t
+        if e.startswith("spike"):
+            stamp = t + (1 if e == "spike_up" else -1) * int(rng.integers(2, 50)) * STAMP_BACK_TOLERANCE_US
+        elif e == "damaged":
+            stamp = t | (1 << 63)
+        stamps.append(stamp)
+    index = TlogIndex(path="x", data=np.zeros(0, np.uint8), offset=np.arange(len(stamps), dtype=np.int64),
+                      frame_len=np.zeros(len(stamps), np.int32), host_usec=np.array(stamps, np.uint64),
+                      msgid=np.zeros(len(stamps), np.uint32), sysid=np.zeros(len(stamps), np.uint8),
+                      compid=np.zeros(len(stamps), np.uint8), seq=np.zeros(len(stamps), np.uint8), corrupt=(),
+                      truncated=None)
+    for got, expected in zip(index.stamp_anomalies(), _stamp_anomalies_by_numpy(np.array(stamps, np.uint64))):
+        np.testing.assert_array_equal(got, expected)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.integers(-3 * 10**6, 3 * 10**6), st.integers(-3 * 10**6, 3 * 10**6)), max_size=30))
+def test_the_device_time_s_steps_back_are_the_whole_array_ones(steps):
+    device = np.cumsum([0] + [d for d, _ in steps]).astype(np.int64)
+    host = np.cumsum([0] + [h for _, h in steps]).astype(np.int64)
+    out = np.empty(max(device.size - 1, 0), np.int64)
+    n = _kernels.device_steps_back(device, host, DEVICE_BACK_TOLERANCE_US, STAMP_BACK_TOLERANCE_US, out)
+    expected = np.flatnonzero((np.diff(device) < -DEVICE_BACK_TOLERANCE_US)
+                              & (np.diff(host) >= -STAMP_BACK_TOLERANCE_US))
+    np.testing.assert_array_equal(out[:n], expected)

@@ -34,6 +34,10 @@ from protocol.programs import note, warning
 PROG = "razor-noise"
 OUTPUTS = ("noise.json", "nominal.toml", "allan_gyro.png", "allan_accel.png", "autocorr.png")  # into --out
 FIT_ZORDER = 3  # the plots' fitted lines and read-off points, over the data (lines at matplotlib's 2)
+# The figures' margins, fixed (figure fractions): room for the labels, titles and legends outside
+# the axes (the Allan figure's legend right of its axes, the autocorrelation's below each)
+ALLAN_MARGINS = dict(left=0.075, right=0.745, bottom=0.09, top=0.955)
+AUTOCORR_MARGINS = dict(left=0.05, right=0.99, bottom=0.25, top=0.87, wspace=0.14)
 
 
 def nominal_toml(nominal: dict, source: str) -> str:
@@ -84,7 +88,8 @@ def plot_allan(report: NoiseReport, sensor: str, path: str) -> None:
            "rrw": Line2D([], [], color="k", ls=":", lw=1.2, marker="^", label="rate random walk (▲ read at τ = 3 s)"),
            "gm": Line2D([], [], color="k", lw=1.2, label="white + Gauss-Markov fit")}
     shown = {"band"}
-    fig, ax = plt.subplots(figsize=(10, 5.5), layout="constrained")
+    fig, ax = plt.subplots(figsize=(10, 5.5))
+    fig.subplots_adjust(**ALLAN_MARGINS)  # fixed: matplotlib's constrained layout was half the figure's time
     fit = {"lw": 1.2, "zorder": FIT_ZORDER}  # the fitted terms over every axis's data and band
     for a, color in zip([a for a in report.axes if a.sensor == sensor], ("C0", "C1", "C2")):
         al, t = a.allan, a.terms
@@ -112,7 +117,7 @@ def plot_allan(report: NoiseReport, sensor: str, path: str) -> None:
     ax.grid(True, which="both", alpha=0.3)
     axis_lines, _ = ax.get_legend_handles_labels()
     fig.legend(handles=axis_lines + [h for name, h in key.items() if name in shown], fontsize=8,
-               loc="outside right upper")
+               loc="upper left", bbox_to_anchor=(ALLAN_MARGINS["right"] + 0.005, 0.99))
     save_figure(fig, path)
     plt.close(fig)
 
@@ -130,7 +135,8 @@ def plot_autocorr(report: NoiseReport, gyro: np.ndarray, path: str) -> None:
     slowest = max((a.gm.tau_s for a in gyro_axes if a.gm), default=None)
     # every axis to one lag: five time constants of the slowest fit, or a tenth of the record without one
     lags = min(n - 1, int(5 * slowest) if slowest else n // 10)
-    fig, axes = plt.subplots(1, 2, figsize=(13, 6.5), layout="constrained")
+    fig, axes = plt.subplots(1, 2, figsize=(13, 6.5))
+    fig.subplots_adjust(**AUTOCORR_MARGINS)
     for i, (a, color) in enumerate(zip(gyro_axes, ("C0", "C1", "C2"))):
         samples = gyro[:, i].astype(np.float64)  # (a long log's samples are float32)
         raw = autocorrelation(samples, 200)

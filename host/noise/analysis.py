@@ -79,7 +79,7 @@ def motion_ranges(gyro: np.ndarray, rate_hz: float) -> list[tuple[int, int]]:
                             .reshape(-1, block, 3).mean(axis=1) for lo in range(0, n, WIDEN_BLOCKS)])
     med = np.median(means, axis=0)
     spread = 1.4826 * np.median(np.abs(means - med), axis=0)
-    white = np.array([_mad(np.diff(np.asarray(gyro[:, i], np.float64))) for i in range(3)])
+    white = np.array([_mad(np.diff(np.asarray(gyro[:, i], np.float64))) for i in range(3)])  # (each diff a scratch)
     spread = np.minimum(spread, MOTION_NOISE * white / math.sqrt(2.0 * block)) + 1e-12
     moving = (np.abs(means - med) / spread > MOTION_Z).any(axis=1)
     edges = np.flatnonzero(np.diff(np.concatenate(([0], moving.astype(int), [0]))))
@@ -87,8 +87,11 @@ def motion_ranges(gyro: np.ndarray, rate_hz: float) -> list[tuple[int, int]]:
 
 
 def _mad(x: np.ndarray) -> float:
-    """The median absolute deviation, scaled to a normal distribution's sigma."""
-    return 1.4826 * np.median(np.abs(x - np.median(x)))
+    """The median absolute deviation, scaled to a normal distribution's sigma. x is scratch: it is
+    overwritten (no copy of a long recording's axis; the same figure)."""
+    centre = np.median(x, overwrite_input=True)
+    np.abs(np.subtract(x, centre, out=x), out=x)
+    return 1.4826 * np.median(x, overwrite_input=True)
 
 
 def _longest_still(n: int, moving: list[tuple[int, int]]) -> tuple[int, int]:
@@ -119,7 +122,7 @@ def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
     notes: list[str] = []
     if len(rec) < 100:
         raise RecordingError(f"{len(rec)} samples: far too short for an Allan analysis")
-    period = float(np.median(np.diff(rec.time_usec)))
+    period = float(np.median(np.diff(rec.time_usec), overwrite_input=True))
     rate = 1e6 / period
     lo, hi = _longest_clean_stretch(rec, period)
     if (lo, hi) != (0, len(rec)):
@@ -135,8 +138,8 @@ def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
             f"+-9 %); bias instability needs far longer, a Gauss-Markov term {GM_MIN_SPAN} times its "
             "time constant")
     moving = motion_ranges(part.gyro, rate)
-    t0 = rec.t_s[0]
-    motion = [(float(part.t_s[a] - t0), float(part.t_s[b - 1] - t0)) for a, b in moving]
+    t0 = rec.time_usec[0] * 1e-6  # (as t_s has them, without every sample's)
+    motion = [(float(part.time_usec[a] * 1e-6 - t0), float(part.time_usec[b - 1] * 1e-6 - t0)) for a, b in moving]
     if moving:
         where = ", ".join(f"{a:.0f}-{b:.0f} s" for a, b in motion[:5]) + (" and more" if len(motion) > 5 else "")
         moved = sum(b - a for a, b in moving) / rate
@@ -147,7 +150,7 @@ def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
                 f"and the longest still stretch is {(still_hi - still_lo) / rate:.0f} s: a noise analysis "
                 f"needs the board at rest for at least {MIN_STRETCH_S:g} s (record it standing still)")
         notes.append(f"not stationary: motion at {where}; analysed the longest still stretch, "
-                     f"{part.t_s[still_lo] - t0:.0f}-{part.t_s[still_hi - 1] - t0:.0f} s")
+                     f"{part.time_usec[still_lo] * 1e-6 - t0:.0f}-{part.time_usec[still_hi - 1] * 1e-6 - t0:.0f} s")
         lo, hi = lo + still_lo, lo + still_hi
         part = rec[lo:hi]
         n = len(part)
@@ -183,6 +186,7 @@ def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
                                   gauss_markov_autocorr(data[:, i], rate, max_lag_s=3600.0), corr, coeff))
     temperature = {"min_degc": float(temp.min()), "max_degc": float(temp.max()),
                    "range_degc": float(np.ptp(temp))}
+    del temp  # (its memory back before the field's)
     heading = None
     fresh = part.fresh(MAG_FIELDS)
     if fresh.sum() > 100:

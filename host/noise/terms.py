@@ -201,8 +201,8 @@ def gm_left_out(gm: GaussMarkov, a: AllanResult, terms: NoiseTerms) -> str | Non
 def gauss_markov_autocorr(samples: np.ndarray, rate_hz: float, max_lag_s: float | None = None) -> GaussMarkov:
     """The thesis's method: the lag where the normalised autocorrelation of the raw samples first
     falls below 1/e gives T; sigma is the samples' standard deviation."""
-    x = np.asarray(samples, dtype=np.float64)
-    x = x - x.mean()
+    x = np.array(samples, dtype=np.float64)  # a copy, centred in place
+    x -= x.mean()
     n = x.size
     limit = n // 2 if max_lag_s is None else min(n // 2, int(max_lag_s * rate_hz))
     energy = float(x @ x)
@@ -218,14 +218,39 @@ def gauss_markov_autocorr(samples: np.ndarray, rate_hz: float, max_lag_s: float 
     return GaussMarkov(float(x.std()), float(lag / rate_hz), None, None, None, "autocorr-1/e")
 
 
+AUTOCORR_BLOCK = 1 << 14  # the transforms' length when the lags are few against the record's length
+AUTOCORR_ROWS = 64  # blocks transformed together (on both cores): 8 MB a group
+
+
 def autocorrelation(samples: np.ndarray, max_lag: int) -> np.ndarray:
-    """Normalised (biased) autocorrelation at lags 0..max_lag, by FFT: zero-padded to at least
-    n + max_lag (no wrapped product falls on these lags; the next length of small prime factors,
-    not the next power of two: 1.7x faster on a 7-hour log), one transform held at a time."""
+    """Normalised (biased) autocorrelation at lags 0..max_lag, by FFT. When the lags are few
+    against the record (a raw 7-hour log's 200), the sum over blocks of AUTOCORR_BLOCK - max_lag
+    samples, each correlated with itself and the max_lag samples after it: the blocks' transforms
+    are short and stay in cache, and go on both cores, where one transform of the whole record
+    does neither. Otherwise one transform, zero-padded to at least n + max_lag (no wrapped product
+    falls on these lags; the next length of small prime factors, not the next power of two: 1.7x
+    faster on a 7-hour log). Either way no wrapped product falls on the lags asked for."""
     import scipy.fft
 
-    x = np.asarray(samples, dtype=np.float64)
-    x = x - x.mean()
+    x = np.array(samples, dtype=np.float64)  # a copy, centred in place
+    x -= x.mean()
+    m = AUTOCORR_BLOCK
+    if 4 * (max_lag + 1) <= m and x.size > 2 * m:
+        step = m - max_lag  # each block's own samples; its row holds the max_lag after them too
+        blocks = -(-x.size // step)
+        padded = np.zeros(blocks * step + max_lag)
+        padded[: x.size] = x
+        del x
+        rows = np.lib.stride_tricks.sliding_window_view(padded, m)[::step]
+        power = np.zeros(m // 2 + 1, dtype=np.complex128)
+        for b in range(0, blocks, AUTOCORR_ROWS):
+            following = rows[b: b + AUTOCORR_ROWS]
+            own = following.copy()
+            own[:, step:] = 0.0
+            power += (np.conj(scipy.fft.rfft(own, axis=1, workers=-1))
+                      * scipy.fft.rfft(following, axis=1, workers=-1)).sum(axis=0)
+        r = scipy.fft.irfft(power, m)[: max_lag + 1]
+        return r / r[0]
     size = scipy.fft.next_fast_len(x.size + max_lag, real=True)
     spectrum = scipy.fft.rfft(x, size)
     del x
