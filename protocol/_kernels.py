@@ -565,3 +565,23 @@ def device_steps_back(time_usec, host_usec, device_tolerance, host_tolerance, ou
             out[n] = j
             n += 1
     return n
+
+
+@njit(cache=True, nogil=True)
+def record_chain_at(data, start, limit, chain, crc_extra, payload_len, table):
+    """The first byte offset p in [start, limit) where ``chain`` records in a row check (each a
+    stamp and a frame of a known message with a valid CRC, each starting where the one before
+    ends); -1 if there is none. A guess at a record boundary, for a walk to start from: only a walk
+    from the file's start that arrives at p proves it one."""
+    for p in range(start, min(limit, data.size)):
+        q = p
+        k = 0
+        while k < chain:
+            status, length = _frame_at(data, q + TLOG_STAMP, crc_extra, payload_len, table)
+            if status != OK:
+                break
+            q += TLOG_STAMP + length
+            k += 1
+        if k == chain:
+            return p
+    return -1

@@ -13,6 +13,7 @@ from __future__ import annotations
 import mmap
 import os
 import stat
+import threading
 import time
 import warnings
 from dataclasses import dataclass
@@ -256,10 +257,72 @@ def release(data: np.ndarray, start: int, stop: int) -> None:
         mapped.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
 
 
+SPLIT_BYTES = 1 << 26  # a tlog at least this long is walked in two halves at once (64 MiB)
+SPLIT_CHAIN = 8  # records in a row that check where the second half's walk starts
+SPLIT_SEARCH = 1 << 20  # bytes after the middle searched for them
+
+
+def _walk(data, state, stop, arrays) -> None:
+    """scan_tlog from state[T_POS] on to stop, a window (SCAN_WINDOW) at a time, each window's
+    pages released behind it."""
+    for window_stop in range(int(state[_kernels.T_POS]) + SCAN_WINDOW, stop + SCAN_WINDOW, SCAN_WINDOW):
+        start = int(state[_kernels.T_POS])
+        _kernels.scan_tlog(data, min(window_stop, stop), state, *arrays, CRC_EXTRA, PAYLOAD_LENGTHS,
+                           _kernels.CRC_TABLE)
+        release(data, start, int(state[_kernels.T_POS]))
+
+
+def _move_down(a: np.ndarray, src: int, dst: int, n: int) -> None:
+    """a[dst:dst + n] = a[src:src + n] for dst < src, in pieces that do not overlap (no copy of it all)."""
+    piece = src - dst
+    for k in range(0, n, piece):
+        m = min(piece, n - k)
+        a[dst + k:dst + k + m] = a[src + k:src + k + m]
+
+
+def _walk_halves(data, state, arrays) -> None:
+    """The walk of the whole file, as ``_walk`` makes it, on two cores for a long file: the second
+    half from a record boundary after the middle (``record_chain_at``) beside the first half up to
+    it, its records then moved down after the first half's. The first half's walk must arrive at
+    that boundary, outside a corrupt region; if it does not, it goes on alone over the second half
+    (its results thrown away): either way, the records and regions of one walk (scan_tlog is
+    compiled without the GIL, so the threads run at once)."""
+    n = data.size
+    middle = -1
+    if n >= SPLIT_BYTES:
+        middle = _kernels.record_chain_at(data, n // 2, n // 2 + SPLIT_SEARCH, SPLIT_CHAIN, CRC_EXTRA,
+                                          PAYLOAD_LENGTHS, _kernels.CRC_TABLE)
+    if middle < 0:
+        _walk(data, state, n, arrays)
+        return
+    slot = middle // 16 + 1  # more records (and corrupt regions) than this cannot lie before the middle
+    second = _kernels.scan_state()
+    second[_kernels.T_POS], second[_kernels.T_RECORDS], second[_kernels.T_BAD] = middle, slot, slot
+    helper = threading.Thread(target=_walk, args=(data, second, n, arrays), name="tlog-second-half")
+    helper.start()
+    try:
+        _walk(data, state, middle, arrays)
+    finally:
+        helper.join()
+    if state[_kernels.T_POS] != middle or state[_kernels.T_IN_BAD]:
+        _walk(data, state, n, arrays)  # no boundary there after all: on alone, over the second half's slots
+        return
+    records, bad = int(second[_kernels.T_RECORDS]) - slot, int(second[_kernels.T_BAD]) - slot
+    for a in arrays[:-1]:
+        _move_down(a, slot, int(state[_kernels.T_RECORDS]), records)
+    _move_down(arrays[-1], slot, int(state[_kernels.T_BAD]), bad)
+    state[_kernels.T_RECORDS] += records
+    state[_kernels.T_BAD] += bad
+    state[_kernels.T_POS] = second[_kernels.T_POS]
+    state[_kernels.T_IN_BAD], state[_kernels.T_BAD_FROM] = second[_kernels.T_IN_BAD], second[_kernels.T_BAD_FROM]
+    state[_kernels.T_TRUNCATED] = second[_kernels.T_TRUNCATED]
+
+
 def read_index(path, *, warn: bool = True) -> TlogIndex:
     """Index every record of a tlog. Raises TlogError for an empty or unreadable file and for one
     with no MAVLink record in it; warns (TlogWarning) about skipped regions, keeping the rest.
-    The file is mapped and walked a window (SCAN_WINDOW) at a time, the pages behind released."""
+    The file is mapped and walked a window (SCAN_WINDOW) at a time, the pages behind released;
+    a long one in two halves at once (``_walk_halves``)."""
     path, data = _map_bytes(path)
     if data.size == 0:
         raise TlogError(f"{path}: empty file, not a tlog")
@@ -268,11 +331,7 @@ def read_index(path, *, warn: bool = True) -> TlogIndex:
     stamps, msgids = np.empty(cap, np.uint64), np.empty(cap, np.uint32)
     header, bad = np.empty((cap, 3), np.uint8), np.empty((cap, 2), np.int64)  # sysid, compid, seq
     state = _kernels.scan_state()
-    for stop in range(SCAN_WINDOW, data.size + SCAN_WINDOW, SCAN_WINDOW):
-        start = int(state[_kernels.T_POS])
-        _kernels.scan_tlog(data, min(stop, data.size), state, offsets, lengths, stamps, msgids, header, bad,
-                           CRC_EXTRA, PAYLOAD_LENGTHS, _kernels.CRC_TABLE)
-        release(data, start, int(state[_kernels.T_POS]))
+    _walk_halves(data, state, (offsets, lengths, stamps, msgids, header, bad))
     nrec, nbad, truncated = (int(state[k]) for k in (_kernels.T_RECORDS, _kernels.T_BAD, _kernels.T_TRUNCATED))
     if nrec == 0:
         head = data[:16].tobytes()

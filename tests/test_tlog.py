@@ -13,7 +13,7 @@ from pymavlink.generator.mavcrc import x25crc
 
 from helpers import make_recording
 from protocol import Recording, RecordingError, TlogError, TlogWarning, TlogWriter, read_index
-from protocol.codec import Encoder
+from protocol.codec import CRC_EXTRA, PAYLOAD_LENGTHS, Encoder
 from protocol.manifest import new_manifest, write_manifest
 from protocol import _kernels
 from protocol.recording import DEVICE_BACK_TOLERANCE_US, MAG_FIELDS, unwrap_micros32
@@ -468,3 +468,53 @@ def test_the_device_time_s_steps_back_are_the_whole_array_ones(steps):
     expected = np.flatnonzero((np.diff(device) < -DEVICE_BACK_TOLERANCE_US)
                               & (np.diff(host) >= -STAMP_BACK_TOLERANCE_US))
     np.testing.assert_array_equal(out[:n], expected)
+
+
+def _index_arrays(index):
+    return ([getattr(index, name) for name in ("offset", "frame_len", "host_usec", "msgid", "sysid", "compid", "seq")],
+            index.corrupt, index.truncated)
+
+
+@pytest.mark.parametrize("damage", ["none", "flip_near_middle", "garbage_at_middle", "truncated", "many"])
+def test_a_long_tlog_walked_in_two_halves_gives_the_one_walk(tmp_path, monkeypatch, damage):
+    """The two halves at once (the second from a record boundary found after the middle) give the
+    records, corrupt regions and truncated tail of one walk from the start, with damage where the
+    halves meet too (where the guessed boundary is none, the first half goes on alone)."""
+    path = tmp_path / "long.tlog"
+    make_recording(n=3000, seed=4).to_tlog(path, start_host_usec=1_700_000_000_000_000)
+    raw = bytearray(path.read_bytes())
+    middle = len(raw) // 2
+    rng = np.random.default_rng(len(damage))
+    if damage == "flip_near_middle":
+        for at in (middle - 40, middle + 3, middle + 90):
+            raw[at] ^= 0x5A
+    elif damage == "garbage_at_middle":
+        raw[middle:middle] = rng.integers(0, 256, 500, dtype=np.uint8).tobytes()
+    elif damage == "truncated":
+        del raw[-30:]
+    elif damage == "many":
+        for at in rng.integers(0, len(raw), 60):
+            raw[at] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    monkeypatch.setattr("protocol.tlog.SPLIT_BYTES", 1 << 62)
+    one = _index_arrays(read_index(path, warn=False))
+    monkeypatch.setattr("protocol.tlog.SPLIT_BYTES", 0)
+    for window in (1 << 24, 333):
+        monkeypatch.setattr("protocol.tlog.SCAN_WINDOW", window)
+        halves = _index_arrays(read_index(path, warn=False))
+        for a, b in zip(halves[0], one[0]):
+            np.testing.assert_array_equal(a, b)
+        assert halves[1:] == one[1:]
+    assert bool(one[1]) == (damage != "none" and damage != "truncated") and bool(one[2]) == (damage == "truncated")
+
+
+def test_the_second_half_starts_where_records_check(tmp_path):
+    path = tmp_path / "long.tlog"
+    make_recording(n=400, seed=5).to_tlog(path)
+    data = np.fromfile(path, np.uint8)
+    index = read_index(path, warn=False)
+    found = _kernels.record_chain_at(data, data.size // 2, data.size, 8, CRC_EXTRA, PAYLOAD_LENGTHS,
+                                     _kernels.CRC_TABLE)
+    assert found == index.offset[np.searchsorted(index.offset, data.size // 2)]  # the first record from there
+    assert _kernels.record_chain_at(np.zeros(5000, np.uint8), 0, 5000, 8, CRC_EXTRA, PAYLOAD_LENGTHS,
+                                    _kernels.CRC_TABLE) == -1
