@@ -3,13 +3,16 @@ offsets and matrices and against scipy's geometric least squares, and the check 
 explains the field, on simulated recordings with a hard iron and with disturbances that no offset
 fixed to the board explains."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from helpers import ideal_recording
+from helpers import ideal_recording, make_recording
 import host.ahrs.quaternion as Q
-from host.ahrs.magcal import CalibrationError, fit_ellipsoid, fit_hard_iron, fit_soft_iron, fit_sphere
+from host.ahrs.magcal import CalibrationError, field_norms, fit_ellipsoid, fit_hard_iron, fit_soft_iron, fit_sphere
+from protocol.recording import MAG_FIELDS, MAG_UNITS
 
 # a soft iron as a board's soft magnetic parts make one: symmetric, within about 10 % of the identity
 SOFT = np.array([[1.08, 0.04, -0.03], [0.04, 0.95, 0.02], [-0.03, 0.02, 1.02]])
@@ -104,3 +107,15 @@ def test_the_check_accepts_a_hard_iron_and_refuses_what_no_offset_explains(simul
         for fit in (fit_hard_iron(rec), fit_soft_iron(rec)):
             assert not fit.check.explains, (what, fit.check.line())
             assert "does not explain" in fit.check.verdict()
+
+
+def test_the_field_norms_are_numpy_s_over_the_fresh_finite_samples():
+    rec = make_recording(n=3000, seed=9)
+    rec.mag[5] = np.nan
+    rec.mag[8, 2] = np.inf
+    offset = np.array([0.02, -0.05, 0.1])
+    use = np.flatnonzero(rec.fresh(MAG_FIELDS) & np.isfinite(rec.mag).all(axis=1))
+    assert 0 < use.size < len(rec) - 2  # stale samples (the field at half rate) and the two not finite left out
+    for mag in (rec.mag, rec.mag.astype(np.float32)):
+        expected = np.linalg.norm(mag[use].astype(np.float64) * MAG_UNITS[rec.mag_unit] - offset, axis=1)
+        np.testing.assert_array_equal(field_norms(replace(rec, mag=mag), offset), expected)

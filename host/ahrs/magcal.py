@@ -36,6 +36,7 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
+from numba import njit
 
 from protocol.errors import RazorError
 from protocol.recording import ACCEL_FIELDS, MAG_FIELDS, MAG_UNITS, Recording
@@ -52,6 +53,31 @@ MAD_TO_SD = 1.4826  # the median absolute deviation of normal data times this is
 
 class CalibrationError(RazorError):
     """The magnetometer data cannot determine a calibration."""
+
+
+@njit(cache=True, nogil=True)
+def _field_norms(mag, fields, bits, unit, offset, out):
+    """Into out, |mag * unit - offset| (float64) of each sample whose ``bits`` are all fresh and
+    whose three components are finite, in order; returns how many (np.linalg.norm's sum order)."""
+    n = 0
+    for i in range(mag.shape[0]):
+        if fields[i] & bits != bits:
+            continue
+        x, y, z = np.float64(mag[i, 0]), np.float64(mag[i, 1]), np.float64(mag[i, 2])
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            continue
+        x, y, z = x * unit - offset[0], y * unit - offset[1], z * unit - offset[2]
+        out[n] = math.sqrt(x * x + y * y + z * z)
+        n += 1
+    return n
+
+
+def field_norms(rec: Recording, hard_iron_gauss) -> np.ndarray:
+    """The field's norm (gauss) after the hard iron, at every fresh, finite magnetometer sample."""
+    out = np.empty(len(rec))
+    n = _field_norms(rec.mag, rec.fields_updated, MAG_FIELDS, MAG_UNITS[rec.mag_unit],
+                     np.asarray(hard_iron_gauss, np.float64), out)
+    return out[:n]
 
 
 def robust_spread(x: np.ndarray) -> float:

@@ -30,7 +30,7 @@ from functools import partial
 import numpy as np
 
 from host.ahrs import FILTERS, filter_named
-from host.ahrs.magcal import HardIronFit, fit_hard_iron, fit_soft_iron
+from host.ahrs.magcal import HardIronFit, field_norms, fit_hard_iron, fit_soft_iron
 from host.ahrs.metrics import attitude_errors
 from host.ahrs.quaternion import to_euler
 from host.ahrs.site import (TruthBias, filter_settings, gyro_delay, load_recording, recording_score_mask,
@@ -40,12 +40,10 @@ from protocol import RazorError, Recording
 from protocol.manifest import json_finite, write_atomic
 from protocol.files import replacing, save_figure
 from protocol.outputs import check_folder, check_outputs, inputs_of
-from protocol.recording import MAG_FIELDS, MAG_UNITS
 from protocol.programs import note, warning
 
 PROG = "razor-ahrs"
 MAX_PLOT_POINTS = 20_000
-NORM_CHUNK = 1 << 18  # field_norm_spread's samples at a time (a long log's field, widened to float64)
 
 
 _note = partial(note, PROG)
@@ -55,12 +53,9 @@ _warn = partial(warning, PROG)
 def field_norm_spread(rec: Recording, hard_iron_gauss) -> float | None:
     """Relative standard deviation of the magnetometer's norm (after the hard iron): a few percent
     for a calibrated magnetometer that is turned; tens of percent with an uncorrected hard iron."""
-    use = np.flatnonzero(rec.fresh(MAG_FIELDS) & np.isfinite(rec.mag).all(axis=1))
-    if use.size < 50:
+    norm = field_norms(rec, hard_iron_gauss)
+    if norm.size < 50:
         return None
-    offset = np.asarray(hard_iron_gauss)
-    norm = np.concatenate([np.linalg.norm(rec.mag[part].astype(np.float64) * MAG_UNITS[rec.mag_unit] - offset, axis=1)
-                           for part in np.split(use, np.arange(NORM_CHUNK, use.size, NORM_CHUNK))])
     return float(norm.std() / norm.mean()) if norm.mean() > 0 else None
 
 
