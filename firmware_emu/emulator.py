@@ -49,6 +49,12 @@ UNPLUG_MIN_WALL_S = 0.1  # an unplug lasts at least this long in wall time, what
 TICK_S = (0.004, 0.02)  # shortest and longest wait of the loop (samples go out in small batches)
 HOST_BACKLOG = 1 << 30  # at a set speed, a run hands over only when the host's USB buffers fill
 SENT_KEPT = 4096  # ends of written frames kept: more than a pty holds unread
+# At --speed max the board runs on while the pty is full, its frames queued for the pty (a thread
+# of their own writes them as it takes them): the host's buffers of the USB model (emu_hw.h
+# EMU_USB_HOST_BYTES, 64 KiB while its program reads) less what a run of the board hands over at
+# most (EMU_USB_HANDOVER, 16 KiB) hold them
+QUEUE_BYTES = 48 * 1024
+SWITCH_INTERVAL_S = 1e-4  # the GIL handed to the writer thread within this (sys.setswitchinterval)
 _NO_ENDS = np.zeros(0, np.int64)
 
 
@@ -120,6 +126,14 @@ class Emulator:
         self.commands: dict[int, int] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        # --speed max: the pty written by a thread of its own while the board runs (_write_loop);
+        # the lock guards the queue and what counts it (_pending, its ends, _written, samples_sent)
+        self._lock = threading.Lock()
+        self._hand_off = False  # the writer thread may write (set by the board's loop each turn)
+        self._queued = threading.Event()  # frames queued: the writer looks
+        self._drained = threading.Event()  # frames written: the board's loop looks
+        self._writer: threading.Thread | None = None
+        self._writer_done = False
         self._wall0 = 0.0
         self._dev0 = 0
         self._unplugged_since: float | None = None
@@ -142,6 +156,25 @@ class Emulator:
         self._thread = threading.Thread(target=self._run, name="razor-emu", daemon=True)
         self._thread.start()
         return self
+
+    def _start_writer(self) -> None:
+        self._writer_done = False
+        if math.isinf(self.speed):
+            # the writer wakes when the pty has room and wants the GIL at once: with Python's 5 ms
+            # switch interval it waited behind the board's Python (its sensor model), the pty
+            # empty meanwhile (half the throughput, measured); 0.1 ms
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
+            self._writer = threading.Thread(target=self._write_loop, name="razor-emu-pty", daemon=True)
+            self._writer.start()
+
+    def _stop_writer(self) -> None:
+        with self._lock:
+            self._hand_off = False
+            self._writer_done = True
+        self._queued.set()
+        if self._writer is not None:
+            self._writer.join(timeout=10)
+            self._writer = None
 
     def halt(self) -> dict:
         """Stop the device but leave the port open, so a host can drain what was sent."""
@@ -183,10 +216,13 @@ class Emulator:
 
     def _run(self) -> None:
         try:
+            self._start_writer()
             self._loop()
         except Exception as exc:  # a bug: keep it visible, and let stop() and the CLI see it
             self.error = exc
             traceback.print_exc()
+        finally:
+            self._stop_writer()
 
     def _loop(self) -> None:
         self._wall0, self._dev0 = time.monotonic(), self.board.now_usec
@@ -201,13 +237,19 @@ class Emulator:
             if self.port.plugged:
                 self._from_host(self.port.read())
             # a host that takes what is written keeps its USB buffers drained: the run hands over
-            # when they fill; one that does not (the pty full) lets them throttle the board
-            reading = (self.port.plugged and not self._pending
+            # when they fill; one that does not (the pty full) lets them throttle the board; at
+            # --speed max a host that reads is one whatever the pty holds (it is the board that is
+            # fast: what the pty cannot take yet waits in the host's buffers, QUEUE_BYTES)
+            paced = self._paced_by_host()
+            reading = (self.port.plugged and (paced or not self._pending)
                        and not self.injector.stalled(self.board.now_usec))
             self.native.host_reading(reading)
-            backlog = BACKLOG_SAMPLES if self._paced_by_host() else (HOST_BACKLOG if reading else 0)
+            backlog = BACKLOG_SAMPLES if paced else (HOST_BACKLOG if reading else 0)
             result = self.board.run(target, backlog)
             self._save_nvm()
+            paced = self._paced_by_host()
+            with self._lock:  # the writer thread writes while the host paces the board, else this loop
+                self._hand_off = paced and self._writer is not None
             if self.port.plugged and not self.injector.stalled(self.board.now_usec):
                 self._write()
             self._wait(result == BACKLOG)
@@ -247,8 +289,8 @@ class Emulator:
             elif not self.native.streaming or getattr(self.source, "exhausted", False):
                 # nothing to stream (off, or a replay over): time goes at real speed
                 target = now + int((wall - self._last_wall) * 1e6)
-            elif self._pending:
-                return now  # the pty is full: the host reads first
+            elif len(self._pending) >= QUEUE_BYTES:
+                return now  # the pty and the host's buffers are full: the host reads first
             else:
                 target = now + MAX_STEP_USEC  # until the backlog stops it
         else:
@@ -278,6 +320,8 @@ class Emulator:
             return
         out = self.injector.unplugged(t_usec)
         if out and self.port.plugged:
+            with self._lock:
+                self._hand_off = False  # the writer thread stops writing: what is queued is counted here
             self._settle_pty()
             self._cut_pending()
             self.native.set_connected(False)
@@ -317,7 +361,7 @@ class Emulator:
 
     def _cut_pending(self) -> None:
         """The port vanishes: frames not written, and frames written but still unread in the
-        pty, never reach the host."""
+        pty, never reach the host (the writer thread is not writing: the loop has said so)."""
         boundary = self._written - self.port.unread()
         unread = int((self._sent_ends > boundary).sum())
         self.samples_sent -= unread
@@ -329,36 +373,80 @@ class Emulator:
 
     def _write(self) -> None:
         """Move whole frames from the board's USB side to the pty until it is full or nothing is
-        left; never blocks. Byte faults strike on the way."""
+        left; never blocks. Byte faults strike on the way. At --speed max the frames the pty cannot
+        take yet wait for it (QUEUE_BYTES), so that the board runs on meanwhile, and the writer
+        thread writes them."""
+        hand_off = self._hand_off  # only this loop sets it
+        queue = QUEUE_BYTES if hand_off else 1
         while True:
-            if not self._pending:
+            while len(self._pending) < queue:
                 data, ends, msgids, cut = self.native.take(WRITE_CHUNK)
                 if not ends.size:
-                    return
+                    break
                 is_imu = msgids == HIGHRES_IMU
                 data, damaged, ends = self.injector.corrupt(data, ends)
                 damaged = damaged | cut  # a reset of the USB device kept a part of it from the host
                 self.samples_damaged += int((damaged & is_imu).sum())
-                base = self._written
-                self._pending += data
-                self._pending_ends = np.concatenate([self._pending_ends, base + ends[is_imu & ~damaged]])
-            n = self.port.write(self._pending)
-            if n:
-                del self._pending[:n]
-                self._written += n
-                k = int(np.searchsorted(self._pending_ends, self._written, side="right"))
-                if k:
-                    self._sent_ends = np.concatenate([self._sent_ends, self._pending_ends[:k]])[-SENT_KEPT:]
-                    self._pending_ends = self._pending_ends[k:]
-                    self.samples_sent += k
+                with self._lock:
+                    base = self._written + len(self._pending)  # where these bytes start on the line
+                    self._pending += data
+                    self._pending_ends = np.concatenate([self._pending_ends, base + ends[is_imu & ~damaged]])
+                if hand_off:
+                    self._queued.set()
+            if hand_off or not self._pending:
+                return
+            with self._lock:
+                self._send()
             if self._pending:
                 return  # the port is full
+
+    def _send(self) -> None:
+        """One write of what is queued (what the pty takes of it), counted; under the lock."""
+        n = self.port.write(self._pending)
+        if n:
+            del self._pending[:n]
+            self._written += n
+            k = int(np.searchsorted(self._pending_ends, self._written, side="right"))
+            if k:
+                self._sent_ends = np.concatenate([self._sent_ends, self._pending_ends[:k]])[-SENT_KEPT:]
+                self._pending_ends = self._pending_ends[k:]
+                self.samples_sent += k
+
+    def _write_loop(self) -> None:
+        """The writer thread (--speed max): the queued frames to the pty as it takes them, while the
+        board's loop runs the board (the C code and the write both let go of the GIL)."""
+        while True:
+            self._queued.clear()
+            with self._lock:
+                if self._writer_done:
+                    return
+                fd = self.port.master if self._hand_off and self._pending else None
+            if fd is None:
+                self._queued.wait(TICK_S[1])
+                continue
+            try:
+                select.select([], [fd], [], TICK_S[1])
+            except (OSError, ValueError):
+                continue
+            with self._lock:
+                if self._hand_off and self.port.master == fd:
+                    self._send()
+            self._drained.set()
 
     def _wait(self, backlogged: bool) -> None:
         if not self.port.plugged:
             time.sleep(TICK_S[0] if math.isinf(self.speed) else TICK_S[1] / 4)
             return
         busy = bool(self._pending) or self.native.usb_collected > 0 or backlogged
+        if self._hand_off:  # the writer thread writes what is queued
+            if len(self._pending) >= QUEUE_BYTES:  # the host's buffers full: wait for it to write
+                self._drained.clear()
+                if len(self._pending) >= QUEUE_BYTES:
+                    self._drained.wait(TICK_S[0])
+                return
+            if self.native.streaming and not getattr(self.source, "exhausted", False):
+                return  # the board has more to give: on at once
+            busy = False  # nothing for this loop to write: it waits as an idle board does
         if math.isinf(self.speed):
             # as fast as the host reads: wait for room when busy, else go on at once; with the
             # stream off there is nothing to hurry for
@@ -387,6 +475,8 @@ class Emulator:
         return totals() if totals is not None else self.native.counters()
 
     def stats(self) -> dict:
+        with self._lock:  # the writer thread's counts, at one moment
+            sent, queued, written = self.samples_sent, self._pending_ends.size, self._written
         fw, hw, total = self.native.counters(), self.native.hw_counters(), self._totals()
         unplugged = self.overflow_unplugged
         if self._overflow_at_unplug is not None:
@@ -399,14 +489,14 @@ class Emulator:
         dropped["total"] = sum(dropped.values())
         return {
             "samples_emitted": total["samples_emitted"],  # over every boot
-            "samples_sent": self.samples_sent,
+            "samples_sent": sent,
             "samples_damaged": self.samples_damaged,
             "samples_dropped": dropped,
             "samples_pending": (self.native.pending + self.native.usb_held_frames(HIGHRES_IMU)
-                                + self._pending_ends.size),
+                                + queued),
             "faults": self.fault_counts(hw),
             "fault_spec": _spec_dict(self.fault_spec),
-            "bytes_written": self._written,
+            "bytes_written": written,
             "device_time_s": self.board.now_usec * 1e-6,
             "speed": "max" if math.isinf(self.speed) else self.speed,
             "seed": self.seed,

@@ -240,6 +240,36 @@ def test_fault_counters_reconcile_with_what_the_host_received(faults):
     assert 0 < lost_by_time <= stats["samples_damaged"] + dropped
 
 
+def test_at_max_speed_the_board_runs_ahead_of_a_slow_host_within_the_host_buffers():
+    """--speed max: while the pty is full the board runs on, its frames queued for the pty (a
+    thread writes them as the pty takes them) within the host's buffers of the USB model; a host
+    that reads a little at a time, with pauses, gets every sample, in order, none lost, damaged or
+    dropped, and the counts reconcile exactly."""
+    from firmware_emu.emulator import QUEUE_BYTES, WRITE_CHUNK
+    with emulated_board(SimSource("stationary"), speed="max") as emu:
+        port = open_streaming(emu.path)
+        decoder = StreamDecoder()
+        msgs, most = [], 0
+        end = time.time() + 3.0
+        while time.time() < end:
+            msgs += decoder.feed(port.read(4096))
+            most = max(most, len(emu._pending))
+            time.sleep(0.005)  # a slow host: the board waits for it, ahead by the queue at most
+        stats = emu.halt()
+        msgs += _drain(emu, port, decoder, 0.5)
+        msgs += decoder.finish()
+        port.close()
+    imu = [m for m in msgs if m.get_type() == "HIGHRES_IMU"]
+    assert stats["samples_dropped"]["total"] == 0 and stats["samples_damaged"] == 0
+    assert stats["samples_emitted"] == stats["samples_sent"] + stats["samples_pending"]
+    assert len(imu) == stats["samples_sent"] > 2_000
+    t = np.array([m.time_usec for m in imu])
+    assert (np.diff(t) > 0).all()
+    period = stats["hardware_model"]["imu_period_us"]
+    assert int(round((t[-1] - t[0]) / period)) + 1 == t.size  # no sample missing between
+    assert QUEUE_BYTES // 2 < most <= QUEUE_BYTES + WRITE_CHUNK  # it ran ahead, and no further
+
+
 def test_nothing_hangs_when_nobody_reads():
     with emulated_board(SimSource("stationary"), speed=20.0, stream_on_boot=True) as emu:
         time.sleep(1.5)

@@ -16,7 +16,7 @@ import subprocess
 import sys
 import tempfile
 
-from protocol import RazorError
+from protocol import RazorError, StreamDecoder
 
 
 class EmulatorProcess:
@@ -44,6 +44,9 @@ class EmulatorProcess:
         with open(self.stderr_path, "w") as err:  # a file, not a pipe nobody drains
             self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True,
                                          preexec_fn=_die_with_parent)
+        # while it starts (its imports, its board), the host's decoder's compiled kernels load
+        # from their cache here: the two overlap, on two cores, instead of one after the other
+        StreamDecoder()
         first = self.proc.stdout.readline().strip()
         if not first:
             self.proc.wait()

@@ -629,9 +629,8 @@ class Logger:
             time.sleep(0.05)
 
     def _emitted_counter(self) -> int | None:
-        """Samples emitted since boot, from the next HEARTBEAT (custom_mode)."""
-        hb = self.session.wait_for(lambda m: m.get_type() == "HEARTBEAT"
-                                   and m.get_srcSystem() == self.session.target[0], 2.5)
+        """Samples emitted since boot, from a HEARTBEAT asked for now (custom_mode)."""
+        hb = self.session.heartbeat_now(2.5)
         return None if hb is None else int(hb.custom_mode)
 
     def _restart_stream(self, retry: threading.Event | None = None) -> None:

@@ -237,6 +237,15 @@ class DeviceSession:
         info.params = self.fetch_params()
         return info
 
+    def heartbeat_now(self, timeout: float):
+        """The board's HEARTBEAT now: asked for (REQUEST_MESSAGE), else the next it sends of its
+        own (once a second); None when none comes within timeout."""
+        with self._cond:
+            self._inbox.clear()
+        self.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HEARTBEAT, wait=False)
+        return self._wait_more(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == self.target[0],
+                               timeout)
+
     def sys_status(self, match=lambda m: m.get_type() == "SYS_STATUS"):
         """The board's SYS_STATUS now (REQUEST_MESSAGE)."""
         return self._request(lambda: self.command(mavlink.MAV_CMD_REQUEST_MESSAGE,

@@ -187,6 +187,8 @@ def _params(args) -> tuple:
 
 def start_view(args, base: str, emulator):
     """razor-view's live display as the logger's observer (imported only with --view)."""
+    global _viewed
+    _viewed = True
     from host.ahrs import filter_named
     from host.ahrs.site import Site, emulator_site, filter_settings
     from host.view import scene
@@ -332,6 +334,22 @@ def main(argv=None) -> int:
         logger.amend_manifest(emulator=stats)
     logger.release()
     return finish(logger, settings, manifest, got)
+
+
+_viewed = False  # a live display was started (its viewer's exit handlers must run)
+
+
+def run() -> None:
+    """The razor-log program: ``main``, then the process ends at once, everything written (the
+    tlog closed, the manifest on disk, the emulator ended, the last line said): the interpreter's
+    teardown (numba's and LLVM's modules) would take most of a second more. With --view it ends
+    as any program does, its viewer's exit handlers run."""
+    code = main()
+    if _viewed:
+        raise SystemExit(code)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 class Progress:
