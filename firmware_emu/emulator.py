@@ -431,7 +431,9 @@ class Emulator:
             with self._lock:
                 if self._hand_off and self.port.master == fd:
                     self._send()
-            self._drained.set()
+                room = len(self._pending) <= QUEUE_BYTES - WRITE_CHUNK
+            if room:  # a whole run of the board fits again: the loop may go on
+                self._drained.set()
 
     def _wait(self, backlogged: bool) -> None:
         if not self.port.plugged:
@@ -439,10 +441,10 @@ class Emulator:
             return
         busy = bool(self._pending) or self.native.usb_collected > 0 or backlogged
         if self._hand_off:  # the writer thread writes what is queued
-            if len(self._pending) >= QUEUE_BYTES:  # the host's buffers full: wait for it to write
-                self._drained.clear()
-                if len(self._pending) >= QUEUE_BYTES:
-                    self._drained.wait(TICK_S[0])
+            if len(self._pending) >= QUEUE_BYTES:  # the host's buffers full: wait for the writer
+                self._drained.clear()  # to make room for a whole run of the board
+                if len(self._pending) > QUEUE_BYTES - WRITE_CHUNK:
+                    self._drained.wait(TICK_S[1])  # (the host's bytes read at least this often)
                 return
             if self.native.streaming and not getattr(self.source, "exhausted", False):
                 return  # the board has more to give: on at once
