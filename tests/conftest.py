@@ -15,7 +15,7 @@ import tempfile
 
 import pytest
 
-from helpers import make_recording, script
+from helpers import made_once, make_recording, run_folder as _run_folder, script
 
 
 @pytest.fixture
@@ -43,18 +43,14 @@ def simulated():
 @pytest.fixture(scope="session")
 def thesis_tlog(tmp_path_factory):
     """``razor-sim --scenario thesis --seconds 20 --out R.tlog``: a folder with R.tlog and its manifest R.json,
-    to read only (a test that writes beside them links or copies them into a folder of its own)."""
-    folder = tmp_path_factory.mktemp("thesis_tlog")
-    done = subprocess.run(script("razor-sim") + ["--scenario", "thesis", "--seconds", "20", "--out", str(folder / "R.tlog")],
-                          capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr
-    return folder
-
-
-def _run_folder(tmp_path_factory):
-    """A folder shared by every worker of this run (the workers' own base folders are in it)."""
-    base = tmp_path_factory.getbasetemp()
-    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    to read only (a test that writes beside them links or copies them into a folder of its own).
+    Made once for the run (made_once)."""
+    def make(folder):
+        done = subprocess.run(script("razor-sim") + ["--scenario", "thesis", "--seconds", "20", "--out", str(folder / "R.tlog")],
+                              capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+        return folder
+    return made_once(tmp_path_factory, "thesis_tlog", make)
 
 
 @pytest.fixture(scope="session")

@@ -1,6 +1,9 @@
 """Helpers shared by the tests (a module, not conftest.py, so any test can import it)."""
 
+import fcntl
 import os
+import pickle
+import shutil
 
 import numpy as np
 
@@ -174,3 +177,28 @@ def streaming(**board_options) -> "Bench":
                                                     mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 0, 0, 0, 0, 0, 0))
     bench.run(0.5)
     return bench
+
+
+def run_folder(tmp_path_factory):
+    """A folder shared by every worker of this run (the workers' own base folders are in it)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+def made_once(tmp_path_factory, name: str, make):
+    """``make(folder)`` once for the whole run, into a folder of the run's that every worker shares
+    (the first worker that needs it makes it, under a lock, and the others wait for it); what it
+    returned, unpickled, for each. For inputs that are the same whoever makes them (a seeded
+    simulation, a build) and that the tests only read: made once rather than once per worker. A
+    make that failed leaves nothing, so the next worker that needs it tries again (and fails as
+    the test would)."""
+    root = run_folder(tmp_path_factory)
+    folder, made = root / "shared" / name, root / "shared" / f"{name}.pickle"
+    (root / "shared").mkdir(exist_ok=True)
+    with open(root / "shared" / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not made.exists():
+            shutil.rmtree(folder, ignore_errors=True)  # what a failed make left
+            folder.mkdir()
+            made.write_bytes(pickle.dumps(make(folder)))
+    return pickle.loads(made.read_bytes())

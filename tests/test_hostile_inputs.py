@@ -13,7 +13,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from helpers import REPO, make_recording, script
+from helpers import REPO, made_once, make_recording, script
 from host.cli import ahrs as ahrs_cli
 from host.cli import imports as import_cli
 from host.cli import noise as noise_cli
@@ -55,14 +55,16 @@ def snapshot(folder) -> dict:
 
 @pytest.fixture(scope="module")
 def stopped_log(tmp_path_factory):
-    """A recording of razor-log (the emulator, 3 s), its manifest made that of a run that stopped."""
-    folder = tmp_path_factory.mktemp("stopped")
-    out = str(folder / "run")
-    proc = subprocess.run(script("razor-log") + ["--scenario", "stationary", "--speed", "max", "--seconds", "3",
-                                                 "--out", out], capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    edit_manifest(out + ".tlog", lambda m: m.update(complete=False, stop_reason="killed"))
-    return out
+    """A recording of razor-log (the emulator, 3 s), its manifest made that of a run that stopped;
+    made once for the run (made_once), to copy from."""
+    def make(folder):
+        out = str(folder / "run")
+        proc = subprocess.run(script("razor-log") + ["--scenario", "stationary", "--speed", "max", "--seconds", "3",
+                                                     "--out", out], capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        edit_manifest(out + ".tlog", lambda m: m.update(complete=False, stop_reason="killed"))
+        return out
+    return made_once(tmp_path_factory, "stopped_log", make)
 
 
 def _set(path: str, value):

@@ -11,6 +11,7 @@ import subprocess
 
 import pytest
 
+from helpers import made_once
 from protocol import firmware_tables
 
 pytestmark = pytest.mark.arm
@@ -47,8 +48,10 @@ def build(builder, tmp_path, sketch):
 
 @pytest.fixture(scope="module")
 def sketch(builder, tmp_path_factory):
-    """The sketch as the README builds it, once for the tests that read its build: (result, build folder)."""
-    return build(builder, tmp_path_factory.mktemp("sketch"), os.path.join(ROOT, "firmware", "razor_m0", "razor_m0.ino"))
+    """The sketch as the README builds it, once for the run (made_once) for the tests that read its
+    build: (result, build folder)."""
+    return made_once(tmp_path_factory, "sketch",
+                     lambda folder: build(builder, folder, os.path.join(ROOT, "firmware", "razor_m0", "razor_m0.ino")))
 
 
 def test_the_sketch_builds_with_arduinos_library_discovery(sketch):

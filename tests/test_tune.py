@@ -10,7 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from helpers import REPO, ideal_recording, script
+from helpers import REPO, ideal_recording, made_once, script
 from host.ahrs.thesis_ekf import THESIS_EKF
 from host.ahrs.metrics import attitude_errors
 from host.ahrs.settings import TUNABLE, TUNABLE_NAMES, MekfSettings, ThesisSettings, read_settings
@@ -325,14 +325,17 @@ def test_smoothed_reference_follows_slow_turns():
 
 @pytest.fixture(scope="module")
 def sims(tmp_path_factory):
-    d = tmp_path_factory.mktemp("tune")
-    paths = []
-    for seed in (21, 22, 23):
-        p = d / f"t{seed}.tlog"
-        subprocess.run(script("razor-sim") + ["--scenario", "thesis", "--seconds", "60", "--seed", str(seed),
-                                              "--out", str(p)], check=True, capture_output=True)
-        paths.append(str(p))
-    return d, paths
+    """Three simulated 60 s thesis recordings (seeds 21-23), made once for the run (made_once: the
+    same recordings whichever worker makes them), and a folder of this worker's for outputs."""
+    def make(folder):
+        paths = []
+        for seed in (21, 22, 23):
+            p = folder / f"t{seed}.tlog"
+            subprocess.run(script("razor-sim") + ["--scenario", "thesis", "--seconds", "60", "--seed", str(seed),
+                                                  "--out", str(p)], check=True, capture_output=True)
+            paths.append(str(p))
+        return paths
+    return tmp_path_factory.mktemp("tune"), made_once(tmp_path_factory, "tune_sims", make)
 
 
 @pytest.mark.slow
