@@ -112,3 +112,25 @@ def check_folder(folder, names, inputs=()) -> list[str]:
     paths = [os.path.join(folder, name) for name in names]
     check_outputs(paths, inputs)
     return paths
+
+
+def check_output_folder(path, inputs=(), *, marker: str, what: str, replace: bool = False) -> bool:
+    """RazorError (one line) unless a folder output (a ROS 2 bag) can be made at path: not an input
+    of the run, not a link, a name the file system holds (its temporary's too), its parent an
+    existing writable folder; where something is there already, it must be such a folder (it has
+    the file marker, 'metadata.yaml') and replace given. Returns whether one is there to replace."""
+    check_names(*replaced_names(path), made_from=path)
+    p = _real(path)
+    if p in set(inputs):
+        raise RazorError(f"{path} is an input of this run: choose another output")
+    parent = os.path.dirname(p)
+    if not os.path.isdir(parent):
+        raise RazorError(f"cannot write {path}: folder {parent} does not exist")
+    check_writable(path)
+    if not os.path.lexists(path):
+        return False
+    if not os.path.isdir(p) or not os.path.isfile(os.path.join(p, marker)):
+        raise RazorError(f"{path} exists and is not {what}: choose another output")
+    if not replace:
+        raise RazorError(f"{path} exists: give --force to replace it")
+    return True

@@ -3,6 +3,7 @@
     razor-import broad TRIAL.mat [MORE.mat ...] --out REC.tlog
     razor-import broad FOLDER|TRIAL.mat ... --out DIR [--force]
     razor-import sparkfun LOG0.TXT --out REC.tlog [--columns tagm]
+    razor-import rosbag2 BAG [MORE ...] --out REC.tlog|DIR [--topic /imu/data_raw] [--mag-topic /imu/mag]
 
 Each BROAD trial becomes REC.tlog (HIGHRES_IMU at the trial's rate, truth as ATT_POS_MOCAP body ->
 NED where the optical tracking had it) and REC.json (the movement mask as ``score_mask``, the
@@ -14,6 +15,13 @@ REC.tlog and REC.json: the axes into body FRD, SI units, the millisecond times u
 two printed decimals cost and every skipped line counted in the manifest's provenance. The columns
 are told from the number of values a line has; give --columns (letters of tagmqeh, time first)
 when that is not enough.
+
+A ROS 2 bag (its folder, or its .mcap or .db3 file) becomes REC.tlog and REC.json: the samples of
+a sensor_msgs/Imu topic (--topic, default the first), a sensor_msgs/MagneticField topic joined by
+time (--mag-topic, default the first) and a sensor_msgs/Temperature topic, from ROS's body FLU,
++g up and tesla back into the toolkit's FRD, specific force and gauss; stamps that go back or
+repeat left out and gaps measured, each counted in the manifest's provenance. A bag razor-export
+wrote gives back the device's own times and the truth.
 
 Existing files are not replaced without --force, and an input of the run never is. Each file that
 cannot be imported gets one line and the exit code is 2; the others are imported.
@@ -28,7 +36,7 @@ import os
 import sys
 
 from host.cli.helptext import doc_parser
-from host.datasets import broad, sparkfun
+from host.datasets import broad, rosbag2, sparkfun
 from protocol import RazorError
 from protocol.manifest import manifest_path, new_manifest, write_manifest
 from protocol.outputs import check_outputs, inputs_of
@@ -38,14 +46,18 @@ PROG = "razor-import"
 
 def parser() -> argparse.ArgumentParser:
     ap = doc_parser(PROG, __doc__)
-    ap.add_argument("dataset", choices=["broad", "sparkfun"],
-                    help="broad: BROAD's trials; sparkfun: logs of SparkFun's stock firmware")
+    ap.add_argument("dataset", choices=["broad", "sparkfun", "rosbag2"],
+                    help="broad: BROAD's trials; sparkfun: logs of SparkFun's stock firmware; rosbag2: ROS 2 bags")
     ap.add_argument("inputs", nargs="+", metavar="FILE|FOLDER",
-                    help="BROAD trials (.mat) or stock-firmware logs (.TXT), or folders of them")
+                    help="BROAD trials (.mat) or stock-firmware logs (.TXT), or folders of them; ROS 2 bags "
+                         "(each a folder, or its .mcap or .db3 file)")
     ap.add_argument("--out", required=True, metavar="REC.tlog|DIR",
                     help="REC.tlog for one input, else a folder (each recording keeps its input's name)")
     ap.add_argument("--columns", metavar="LETTERS",
                     help="sparkfun: the columns the log has, e.g. tagm (default: told from the lines)")
+    ap.add_argument("--topic", metavar="T", help="rosbag2: the sensor_msgs/Imu topic (default: the first)")
+    ap.add_argument("--mag-topic", metavar="T",
+                    help="rosbag2: the sensor_msgs/MagneticField topic (default: the first)")
     ap.add_argument("--force", action="store_true", help="replace existing recordings")
     return ap
 
@@ -56,7 +68,9 @@ PATTERNS = {"broad": ("*.mat",), "sparkfun": ("*.TXT", "*.txt")}
 def _inputs(paths, dataset: str = "broad") -> list[str]:
     files = []
     for p in paths:
-        if os.path.isdir(p):
+        if dataset == "rosbag2":  # a bag is a folder, or its storage file
+            files.append(p.rstrip("/") or p)
+        elif os.path.isdir(p):
             found = sorted({f for pattern in PATTERNS[dataset] for f in glob.glob(os.path.join(p, pattern))})
             if not found:
                 raise RazorError(f"{p}: no {' or '.join(PATTERNS[dataset])} files in this folder")
@@ -80,7 +94,7 @@ def _targets(files, out) -> list[str]:
     if not os.path.isdir(parent):
         raise RazorError(f"cannot write into {out}: folder {parent} does not exist")
     os.makedirs(out, exist_ok=True)
-    return [os.path.join(out, os.path.splitext(os.path.basename(f))[0] + ".tlog") for f in files]
+    return [os.path.join(out, os.path.splitext(os.path.basename(os.path.abspath(f)))[0] + ".tlog") for f in files]
 
 
 def _write(rec, extra: dict, target: str, params: dict) -> None:
@@ -116,6 +130,23 @@ def import_sparkfun(path: str, target: str, force: bool, columns: str | None) ->
             f"({said}) -> {target}")
 
 
+def import_rosbag2(path: str, target: str, force: bool, topic: str | None, mag_topic: str | None) -> str:
+    """One bag to target; returns the summary line (and warns of what was left out, and of gaps)."""
+    _refuse_existing(target, force)
+    rec, extra = rosbag2.read_bag(path, topic, mag_topic)
+    _write(rec, extra, target, params=rec.meta.get("params", {}))
+    p = extra["provenance"]
+    lost = {k: v for k, v in p["lost"].items() if v}
+    said = ", ".join(f"{v:,} {k.replace('_', ' ')}" for k, v in lost.items()) or "none"
+    gaps = p["gaps"]
+    topics = ", ".join(f"{t['name']}" for t in p["topics"].values())
+    if lost or gaps["count"]:
+        print(f"{PROG}: warning: {os.path.basename(path)}: messages left out: {said}; {gaps['count']:,} gaps "
+              f"(longest {gaps['longest_s']:.3f} s, {gaps['total_s']:.3f} s in all)", file=sys.stderr)
+    return (f"{os.path.basename(path)}: {len(rec):,} samples, {rec.duration_s:.1f} s at {p['rate_hz']:.1f} Hz "
+            f"from {topics}; device time: {p['device_time']}; left out: {said}; {gaps['count']:,} gaps -> {target}")
+
+
 def import_broad(path: str, target: str, force: bool) -> str:
     """One trial to target (tlog + manifest); returns the summary line."""
     _refuse_existing(target, force)
@@ -140,6 +171,8 @@ def main(argv=None) -> int:
     try:
         if args.columns and args.dataset != "sparkfun":
             raise RazorError("--columns is for sparkfun logs")
+        if (args.topic or args.mag_topic) and args.dataset != "rosbag2":
+            raise RazorError("--topic and --mag-topic are for rosbag2 bags")
         files = _inputs(args.inputs, args.dataset)
         targets = _targets(files, args.out)
         # never over an input, even with --force (which replaces earlier imports, file by file below)
@@ -152,6 +185,8 @@ def main(argv=None) -> int:
         try:
             if args.dataset == "sparkfun":
                 print(import_sparkfun(path, target, args.force, args.columns), flush=True)
+            elif args.dataset == "rosbag2":
+                print(import_rosbag2(path, target, args.force, args.topic, args.mag_topic), flush=True)
             else:
                 print(import_broad(path, target, args.force), flush=True)
         except (RazorError, OSError) as exc:
