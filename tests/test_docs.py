@@ -6,12 +6,13 @@ import re
 import pytest
 
 from firmware_emu.cli import emu_parser, sim_parser
-from host.cli import ahrs, imports, log, noise, tune, view
+from host.cli import ahrs, export, imports, log, noise, tune, view
 from host.cli.helptext import doc_parser
 from protocol import params
 
-PARSERS = {"razor-log": log.parser, "razor-ahrs": ahrs.parser, "razor-import": imports.parser, "razor-noise": noise.parser,
-           "razor-tune": tune.parser, "razor-view": view.parser, "razor-emu": emu_parser, "razor-sim": sim_parser}
+PARSERS = {"razor-log": log.parser, "razor-ahrs": ahrs.parser, "razor-import": imports.parser,
+           "razor-export": export.parser, "razor-noise": noise.parser, "razor-tune": tune.parser,
+           "razor-view": view.parser, "razor-emu": emu_parser, "razor-sim": sim_parser}
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,4 @@
-"""One vocabulary across the eight programs (issue 33, item 5): --version on each, the same exit-code
+"""One vocabulary across the nine programs (issue 33, item 5): --version on each, the same exit-code
 list at the end of every --help, --scenario and --hours/--minutes/--seconds where a motion or a
 duration is given (the old spellings still working, with a note), no Python reprs in messages."""
 
@@ -28,8 +28,8 @@ def words(text: str) -> str:
     return " ".join(text.split())
 
 
-def test_there_are_eight_programs():
-    assert len(PROGRAMS) == 8
+def test_there_are_nine_programs():
+    assert len(PROGRAMS) == 9
 
 
 @pytest.mark.parametrize("name", PROGRAMS)
