@@ -2,6 +2,8 @@
 four messages a sample) through ``razor-export --rosbag2`` and back through ``razor-import rosbag2``,
 each timed as a user runs it (the program's whole wall time, its start-up included), median of
 --repeat; then the round trip checked (the same samples, float32 exact, and the same device times).
+Beside them, in the same run, the alternative: the same messages written and read with rosbags'
+own per-message Writer.write and Reader.messages (what the programs do for sqlite3, and did first).
 
     python benchmarks/ros_speed.py [--hours 1] [--repeat 3] [--storage mcap] [--out DIR]
 
@@ -10,6 +12,7 @@ The figures and their goal (under 10 s each): docs/ros.md, docs/benchmarks.md.
 
 import argparse
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -18,14 +21,36 @@ import time
 
 import numpy as np
 
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+
 from common import stationary_recording
 from protocol import Recording
 
 
-def timed(cmd) -> float:
+def per_message(bag: str, copy: str) -> tuple[float, float]:
+    """rosbags' own way, on the bag's messages: read each with Reader.messages, write each with
+    Writer.write to copy (MCAP); the two times in seconds."""
+    start = time.perf_counter()
+    with Reader(bag) as reader:
+        conns = list(reader.connections)  # (the list is emptied when the reader closes)
+        msgs = [(conn.topic, t, raw) for conn, t, raw in reader.messages()]
+    read_s = time.perf_counter() - start
+    start = time.perf_counter()
+    with Writer(copy, version=8, storage_plugin=StoragePlugin.MCAP) as writer:
+        out = {c.topic: writer.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, rihs01=c.digest) for c in conns}
+        for topic, t, raw in msgs:
+            writer.write(out[topic], t, raw)
+    return read_s, time.perf_counter() - start
+
+
+def timed(cmd) -> tuple[float, float]:
+    """cmd's wall time and CPU time (user + system), in seconds."""
+    used = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    return time.perf_counter() - start
+    wall = time.perf_counter() - start
+    now = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, now.ru_utime + now.ru_stime - used.ru_utime - used.ru_stime
 
 
 def main():
@@ -54,8 +79,15 @@ def main():
     print(f"{len(rec):,} samples ({args.hours:g} h at 100 Hz), {args.storage}, bag {size / 2**20:.0f} MiB; "
           f"load average {os.getloadavg()[0]:.1f}")
     for what, t in times.items():
-        print(f"razor-{what}: median {np.median(t):.2f} s (runs: {', '.join(f'{x:.2f}' for x in t)})")
+        wall, cpu = zip(*t)
+        print(f"razor-{what}: median {np.median(wall):.2f} s wall (runs: {', '.join(f'{x:.2f}' for x in wall)}), "
+              f"{np.median(cpu):.2f} s CPU")
     print(f"round trip: samples and device times {'the same' if same else 'DIFFER'}")
+    if args.storage == "mcap":
+        shutil.rmtree(os.path.join(folder, "copy"), ignore_errors=True)
+        read_s, write_s = per_message(bag, os.path.join(folder, "copy"))
+        print(f"the alternative, rosbags one message at a time (in this process, the bag's messages only): "
+              f"Reader.messages {read_s:.2f} s, Writer.write {write_s:.2f} s")
     if not args.out:
         shutil.rmtree(folder)
 

@@ -168,7 +168,12 @@ def _mcap_blocks(reader: Reader, conns: dict) -> dict | None:
                 size = int(length[0]) - 22 if at.size else 0
                 if at.size and at.max() + 31 + size > data.size:
                     return None
-                parts[ids[cid]].append((logs, data[at[:, None] + 31 + np.arange(size)]))
+                step = 31 + size  # a message record: opcode, length, channel, sequence, two times, then the data
+                if at.size and (np.diff(at) == step).all():  # laid end to end (as razor-export writes them): a view
+                    rows = data[at[0]:at[0] + at.size * step].reshape(-1, step)[:, 31:]
+                else:
+                    rows = data[at[:, None] + 31 + np.arange(size)]
+                parts[ids[cid]].append((logs, rows))
     out = {}
     for key, conn in conns.items():
         sizes = {rows.shape[1] for _, rows in parts[key] if rows.size}

@@ -21,11 +21,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from collections import defaultdict
 from dataclasses import dataclass
+from io import BytesIO
 
 import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
-from rosbags.rosbag2.storage_mcap import McapWriter
+from rosbags.rosbag2.storage_mcap import McapWriter, PendingChunk, write_record, write_string, write_uint32, write_uint64
 from rosbags.typesys import Stores, get_typestore
 
 from protocol import ros
@@ -79,7 +81,9 @@ def noise_variances(noise: dict, rate_hz: float) -> tuple[np.ndarray, np.ndarray
 class _BulkMcapWriter(McapWriter):
     """rosbags' MCAP storage with ``write_block``: n messages of one channel, all one size, in one
     numpy pass (the records as MCAP lays them out: opcode 0x05, length, channel, sequence, log and
-    publish times, data) instead of n calls of ``write``."""
+    publish times, data) instead of n calls of ``write``; ``close_chunk`` writes the chunk's
+    message indexes (MCAP's opcode 0x07: channel, then log time and offset per message) from
+    numpy arrays, as rosbags' own does from its per-message list."""
 
     def write_block(self, cid: int, stamps_ns: np.ndarray, rows: np.ndarray) -> None:
         n, size = rows.shape
@@ -91,7 +95,7 @@ class _BulkMcapWriter(McapWriter):
         rec["data"] = rows
         at = self.chunk.bio.tell() + np.arange(n, dtype=np.int64) * rec.dtype.itemsize
         self.chunk.bio.write(rec.tobytes())
-        self.chunk.msgs[cid].extend(zip(stamps_ns.tolist(), at.tolist()))
+        self.chunk.msgs[cid].append(np.column_stack([stamps_ns, at]))
         lo, hi = int(stamps_ns.min()), int(stamps_ns.max())
         self.chunk.message_start_time = min(lo, self.chunk.message_start_time)
         self.chunk.message_end_time = max(hi, self.chunk.message_end_time)
@@ -100,6 +104,47 @@ class _BulkMcapWriter(McapWriter):
         self.channel_stats[cid] += n
         if self.chunk.bio.tell() > 2**20:
             self.close_chunk()
+
+    def close_chunk(self) -> None:
+        """The pending chunk (opcode 0x06), its message indexes and its chunk index entry, as
+        rosbags' ``McapWriter.close_chunk`` writes them."""
+        chunk = self.chunk
+        rec = BytesIO()
+        write_uint64(rec, chunk.message_start_time)
+        write_uint64(rec, chunk.message_end_time)
+        write_uint64(rec, chunk.bio.tell())
+        write_uint32(rec, 0)
+        compressed = self.compressor(chunk.bio.getvalue())
+        write_string(rec, self.compression)
+        write_uint64(rec, len(compressed))
+        rec.write(compressed)
+        chunk_start = self.bio.tell()
+        write_record(self.bio, 0x06, rec)
+        chunk_end = self.bio.tell()
+        offsets = []
+        for cid, parts in chunk.msgs.items():
+            entries = np.concatenate([np.asarray(p, np.int64).reshape(-1, 2) for p in parts]).astype("<u8")
+            offsets.append((cid, self.bio.tell()))
+            rec = BytesIO()
+            rec.write(int(cid).to_bytes(2, "little"))
+            write_uint32(rec, entries.size * 8)
+            rec.write(entries.tobytes())
+            write_record(self.bio, 0x07, rec)
+        rec = BytesIO()
+        write_uint64(rec, chunk.message_start_time)
+        write_uint64(rec, chunk.message_end_time)
+        write_uint64(rec, chunk_start)
+        write_uint64(rec, chunk_end - chunk_start)
+        write_uint32(rec, len(offsets) * 10)
+        for cid, offset in offsets:
+            rec.write(int(cid).to_bytes(2, "little"))
+            write_uint64(rec, offset)
+        write_uint64(rec, self.bio.tell() - chunk_end)
+        write_string(rec, self.compression)
+        write_uint64(rec, len(compressed))
+        write_uint64(rec, chunk.bio.tell())
+        self.chunks.append(rec)
+        self.chunk = PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
 
 
 def _write_block(writer: Writer, conn, stamps_ns: np.ndarray, rows: np.ndarray) -> None:
