@@ -162,6 +162,7 @@ def test_an_independent_reader_sees_ros_conventions(stationary, tmp_path):
     assert (np.diff(stamps) > 0).all()
     assert np.array_equal(stamps, [t for t, _ in got["/imu/data_raw"]])  # the log time is the stamp
     assert abs(stamps[0] / 1e3 - rec.host_usec[0]) < 50_000  # the host's UTC
+    assert {m.header.frame_id for _, m in got["/imu/truth"]} == {"map"}  # a pose is in the world's frame
     temps = [m.temperature for _, m in got["/imu/temperature"]]
     np.testing.assert_array_equal(np.float32(temps), rec.temperature.astype(np.float32))
 
@@ -328,3 +329,37 @@ def test_a_recording_without_host_stamps_still_exports(tmp_path):
 
     counts = write_bag(rec, str(tmp_path / "b"))
     assert counts["/imu/data_raw"] == 300 and counts["/imu/mag"] == 150
+
+
+@pytest.mark.parametrize("written_by", ["razor-export", "another driver"])
+def test_the_chunked_mcap_read_is_rosbags_own(thesis_tlog, tmp_path, written_by):
+    """The importer's read of an MCAP a chunk at a time gives what rosbags' reader gives one
+    message at a time, in bytes and log times."""
+    from host.datasets.rosbag2 import _mcap_blocks, _one_by_one
+
+    bag = tmp_path / "bag"
+    if written_by == "razor-export":
+        assert export(thesis_tlog / "R.tlog", "--rosbag2", bag).returncode == 0
+    else:
+        Imu, Header, Time = (STORE.types[t] for t in ("sensor_msgs/msg/Imu", "std_msgs/msg/Header",
+                                                         "builtin_interfaces/msg/Time"))
+        V, Q = STORE.types["geometry_msgs/msg/Vector3"], STORE.types["geometry_msgs/msg/Quaternion"]
+        with Writer(bag, version=8, storage_plugin=StoragePlugin.MCAP) as w:
+            c = w.add_connection("/imu", "sensor_msgs/msg/Imu", typestore=STORE)
+            t = w.add_connection("/t", "sensor_msgs/msg/Temperature", typestore=STORE)
+            for i in range(20_000):  # chunks of 1 MiB: several, the two topics interleaved in each
+                s = 10**18 + i * 10**7
+                h = Header(Time(s // 10**9, s % 10**9), "imu")
+                w.write(c, s, STORE.serialize_cdr(Imu(h, Q(0.0, 0.0, 0.0, 1.0), np.zeros(9), V(i, 0.0, 0.0), np.zeros(9),
+                                                      V(0.0, 0.0, 9.8), np.zeros(9)), "sensor_msgs/msg/Imu"))
+                if i % 3 == 0:
+                    w.write(t, s, STORE.serialize_cdr(STORE.types["sensor_msgs/msg/Temperature"](h, 20.0 + i, 0.0),
+                                                      "sensor_msgs/msg/Temperature"))
+    with Reader(bag) as reader:
+        conns = {f"k{i}": c for i, c in enumerate(reader.connections)}
+        fast, slow = _mcap_blocks(reader, conns), _one_by_one(reader, conns)
+    assert fast is not None
+    for key in conns:
+        order = np.argsort(fast[key][1], kind="stable")
+        np.testing.assert_array_equal(fast[key][1][order], slow[key][1])
+        assert fast[key][0][order].tobytes() == b"".join(slow[key][0])

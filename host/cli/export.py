@@ -1,6 +1,6 @@
 """razor-export: a recording as a ROS 2 bag (MCAP or sqlite3) or a CSV table, with a filter's estimate on request.
 
-    razor-export REC.tlog --rosbag2 OUT [--storage mcap|sqlite3] [--frame-id imu_link]
+    razor-export REC.tlog --rosbag2 OUT [--storage mcap|sqlite3] [--frame-id imu_link] [--world-frame-id map]
                           [--imu-topic T] [--mag-topic T] [--temperature-topic T] [--truth-topic T]
     razor-export REC.tlog --csv OUT.csv
                           [--filter mekf|thesis] [--params P.toml] [--declination DEG] [--noise noise.json] [--force]
@@ -58,7 +58,9 @@ def parser() -> argparse.ArgumentParser:
                     help="the filter's magnetic declination, degrees east of true north")
     ap.add_argument("--noise", metavar="noise.json",
                     help="razor-noise's noise model: the Imu messages' gyro and accelerometer covariances")
-    ap.add_argument("--frame-id", default="imu_link", help="the messages' header.frame_id (default imu_link)")
+    ap.add_argument("--frame-id", default="imu_link", help="the sensor messages' header.frame_id (default imu_link)")
+    ap.add_argument("--world-frame-id", default="map",
+                    help="the truth's header.frame_id, the world frame its pose is in (default map, REP-105)")
     defaults = rosbag2.Topics()
     ap.add_argument("--imu-topic", metavar="T", help="default /imu/data_raw, or /imu/data with an estimate")
     ap.add_argument("--mag-topic", metavar="T", default=defaults.mag, help=f"default {defaults.mag}")
@@ -124,7 +126,8 @@ def export(args, rec, est, noise, replace: bool) -> None:
         start = time.perf_counter()
         orientation = None if est is None else rosbag2.Orientation(est.q, est.p_diag[:, :3] if est.filter == "mekf" else None)
         topics = rosbag2.Topics(args.imu_topic, args.mag_topic, args.temperature_topic, args.truth_topic)
-        counts = rosbag2.write_bag(rec, args.rosbag2, storage=args.storage, frame_id=args.frame_id, topics=topics,
+        counts = rosbag2.write_bag(rec, args.rosbag2, storage=args.storage, frame_id=args.frame_id,
+                                   world_frame_id=args.world_frame_id, topics=topics,
                                    orientation=orientation, noise=noise,
                                    site=(recording_manifest(args.recording) or {}).get("site"), replace=replace)
         said = ", ".join(f"{topic} {n:,}" for topic, n in counts.items())

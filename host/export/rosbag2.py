@@ -4,7 +4,8 @@ Topics, as ROS IMU drivers lay them out (``Topics``): sensor_msgs/Imu on /imu/da
 /imu/data when it carries a filter's orientation; sensor_msgs/MagneticField (tesla) on /imu/mag
 where the magnetometer was fresh; sensor_msgs/Temperature on /imu/temperature; the truth, where
 the recording has it, as geometry_msgs/PoseStamped on /imu/truth (its position zero). Frames and
-units follow REP-103 and REP-145 (``protocol.ros``); header.stamp is the host's UTC from the
+units follow REP-103 and REP-145 (``protocol.ros``); the truth's frame_id is the world's (``map``,
+REP-105), the others' the sensor's (``imu_link``); header.stamp is the host's UTC from the
 recording's clock fit, and the bag's log time is the same stamp. Covariances a recording does not
 know are zero, and orientation_covariance[0] is -1 where there is no orientation (REP-145).
 
@@ -198,10 +199,11 @@ def _streams(rec: Recording, lo: int, hi: int, stamps: np.ndarray, orientation, 
 
 
 def write_bag(rec: Recording, out: str, *, storage: str = "mcap", frame_id: str = "imu_link",
-              topics: Topics = Topics(), orientation: Orientation | None = None, noise=None,
-              site: dict | None = None, replace: bool = False) -> dict:
-    """rec as the bag (a folder) out, built in a temporary folder beside it and renamed into
-    place (replace: over an earlier bag; the caller checks it is one). noise: the per-sample
+              world_frame_id: str = "map", topics: Topics = Topics(), orientation: Orientation | None = None,
+              noise=None, site: dict | None = None, replace: bool = False) -> dict:
+    """rec as the bag (a folder) out, built in a temporary folder beside it, synced and renamed
+    into place (replace: over an earlier bag; the caller checks it is one). frame_id: the sensor
+    messages' frame; world_frame_id: the truth's (a pose is given in the world's). noise: the per-sample
     variances of ``noise_variances``, or None; site: the manifest's ``site`` (kept in the bag's
     metadata with the recording's parameters and device). Returns the messages written per topic."""
     fit = ros.fit_clock(rec.time_usec, rec.host_usec, DEVICE_BACK_TOLERANCE_US)
@@ -209,9 +211,9 @@ def write_bag(rec: Recording, out: str, *, storage: str = "mcap", frame_id: str 
     names = {"imu": topics.imu_name(orientation is not None), "mag": topics.mag,
              "temperature": topics.temperature, "truth": topics.truth}
     types = {"imu": IMU, "mag": MAG, "temperature": TEMPERATURE, "truth": POSE}
-    layouts = {key: ros.Stamped(frame_id, k) for key, k in
-               (("imu", ros.IMU_FIELDS), ("mag", ros.MAG_FIELDS), ("temperature", ros.TEMP_FIELDS),
-                ("truth", ros.POSE_FIELDS))}
+    layouts = {key: ros.Stamped(frame, k) for key, frame, k in
+               (("imu", frame_id, ros.IMU_FIELDS), ("mag", frame_id, ros.MAG_FIELDS),
+                ("temperature", frame_id, ros.TEMP_FIELDS), ("truth", world_frame_id, ros.POSE_FIELDS))}
     work = temp_name(out)
     os.mkdir(work)
     try:
@@ -230,10 +232,27 @@ def write_bag(rec: Recording, out: str, *, storage: str = "mcap", frame_id: str 
                 for key, s, values in _streams(rec, lo, min(lo + BLOCK, len(rec)), stamps, orientation, noise):
                     _write_block(writer, conns[key], s, layouts[key].encode(s, values))
         counts = {conns[k].topic: writer.counts[conns[k].id] for k in keys}
+        _synced(bag)
         _into_place(bag, out, replace)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return counts
+
+
+def _synced(folder: str) -> None:
+    """Every file of folder, and the folder, on the disk (before the rename that publishes it)."""
+    for name in os.listdir(folder):
+        with open(os.path.join(folder, name), "rb") as f:
+            os.fsync(f.fileno())
+    _synced_folder(folder)
+
+
+def _synced_folder(folder: str) -> None:
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def _into_place(bag: str, out: str, replace: bool) -> None:
@@ -249,5 +268,6 @@ def _into_place(bag: str, out: str, replace: bool) -> None:
         if old is not None:
             os.rename(old, out)
         raise
+    _synced_folder(os.path.dirname(os.path.abspath(out)))
     if old is not None:
         shutil.rmtree(old)
