@@ -363,3 +363,20 @@ def test_the_chunked_mcap_read_is_rosbags_own(thesis_tlog, tmp_path, written_by)
         order = np.argsort(fast[key][1], kind="stable")
         np.testing.assert_array_equal(fast[key][1][order], slow[key][1])
         assert fast[key][0][order].tobytes() == b"".join(slow[key][0])
+
+
+def test_a_bag_never_stamped_takes_its_receive_times(tmp_path):
+    Imu, Header, Time = (STORE.types[t] for t in ("sensor_msgs/msg/Imu", "std_msgs/msg/Header", "builtin_interfaces/msg/Time"))
+    V, Q = STORE.types["geometry_msgs/msg/Vector3"], STORE.types["geometry_msgs/msg/Quaternion"]
+    bag = tmp_path / "unstamped"
+    with Writer(bag, version=8, storage_plugin=StoragePlugin.SQLITE3) as w:
+        c = w.add_connection("/imu", "sensor_msgs/msg/Imu", typestore=STORE)
+        for i in range(50):
+            msg = Imu(Header(Time(0, 0), "imu"), Q(0.0, 0.0, 0.0, 1.0), np.zeros(9), V(0.0, 0.0, 0.0), np.zeros(9),
+                      V(0.0, 0.0, 9.8), np.zeros(9))
+            w.write(c, 10**18 + i * 20_000_000, STORE.serialize_cdr(msg, "sensor_msgs/msg/Imu"))
+    done = import_bag(bag, "--out", tmp_path / "u.tlog")
+    assert done.returncode == 0, done.stderr
+    p = json.loads((tmp_path / "u.json").read_text())["provenance"]
+    assert p["stamps"].startswith("the bag's receive times") and abs(p["rate_hz"] - 50.0) < 1e-9
+    assert len(Recording.from_tlog(tmp_path / "u.tlog")) == 50

@@ -62,11 +62,14 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--world-frame-id", default="map",
                     help="the truth's header.frame_id, the world frame its pose is in (default map, REP-105)")
     defaults = rosbag2.Topics()
-    ap.add_argument("--imu-topic", metavar="T", help="default /imu/data_raw, or /imu/data with an estimate")
-    ap.add_argument("--mag-topic", metavar="T", default=defaults.mag, help=f"default {defaults.mag}")
+    ap.add_argument("--imu-topic", metavar="T",
+                    help="the Imu messages' topic (default /imu/data_raw, or /imu/data with an estimate)")
+    ap.add_argument("--mag-topic", metavar="T", default=defaults.mag,
+                    help=f"the field's topic (default {defaults.mag})")
     ap.add_argument("--temperature-topic", metavar="T", default=defaults.temperature,
-                    help=f"default {defaults.temperature}")
-    ap.add_argument("--truth-topic", metavar="T", default=defaults.truth, help=f"default {defaults.truth}")
+                    help=f"the temperature's topic (default {defaults.temperature})")
+    ap.add_argument("--truth-topic", metavar="T", default=defaults.truth,
+                    help=f"the truth's topic (default {defaults.truth})")
     ap.add_argument("--force", action="store_true", help="replace existing outputs")
     return ap
 
@@ -124,7 +127,8 @@ def export(args, rec, est, noise, replace: bool) -> None:
     """The outputs asked for, each said in a line."""
     if args.rosbag2:
         start = time.perf_counter()
-        orientation = None if est is None else rosbag2.Orientation(est.q, est.p_diag[:, :3] if est.filter == "mekf" else None)
+        orientation = None if est is None else rosbag2.Orientation(
+            est.q, est.p_diag[:, :3] if est.filter == "mekf" else None)  # the MEKF's: a rotation about the NED axes
         topics = rosbag2.Topics(args.imu_topic, args.mag_topic, args.temperature_topic, args.truth_topic)
         counts = rosbag2.write_bag(rec, args.rosbag2, storage=args.storage, frame_id=args.frame_id,
                                    world_frame_id=args.world_frame_id, topics=topics,

@@ -196,13 +196,10 @@ def _in_order(stamps: np.ndarray, counts: dict) -> np.ndarray:
 
 
 def _join(stamps: np.ndarray, other: np.ndarray, period_ns: float) -> tuple[np.ndarray, np.ndarray]:
-    """Each of the other messages' stamps matched to the nearest sample within half a period:
-    (sample index of each matched message, which of the other messages matched)."""
-    if not stamps.size or not other.size:
-        return np.zeros(0, np.int64), np.zeros(other.size, bool)
-    j = np.clip(np.searchsorted(stamps, other), 1, stamps.size - 1) if stamps.size > 1 else np.zeros(other.size, np.int64)
-    if stamps.size > 1:
-        j = np.where(np.abs(stamps[j - 1] - other) <= np.abs(stamps[j] - other), j - 1, j)
+    """Each of the other messages' stamps matched to the nearest of the samples' (increasing, at
+    least two) within half a period: (sample index of each matched message, which matched)."""
+    j = np.clip(np.searchsorted(stamps, other), 1, stamps.size - 1)
+    j = np.where(np.abs(stamps[j - 1] - other) <= np.abs(stamps[j] - other), j - 1, j)
     ok = np.abs(stamps[j] - other) <= 0.5 * period_ns
     return j[ok], ok
 
@@ -275,17 +272,19 @@ def read_bag(path: str, topic: str | None = None, mag_topic: str | None = None) 
 
 
 def _recording(reader: Reader, path: str, data: dict) -> tuple[Recording, dict]:
+    """The Recording of the messages read (``_read``), and the provenance's counts."""
     stamps, values, logs = data["imu"]
     counts = {"messages": {key: int(d[0].size) for key, d in data.items()}}
     lost = {}
-    if stamps.size and not stamps.any():
-        stamps, counts["stamps"] = logs, "the bag's receive times (every header stamp is zero)"
-    else:
-        counts["stamps"] = "the Imu messages' header stamps"
+    by_log = bool(stamps.size) and not stamps.any()  # a driver that never stamped: when they were logged
+    counts["stamps"] = ("the bag's receive times (every header stamp is zero)" if by_log
+                        else "the Imu messages' header stamps")
+    stamps = logs if by_log else stamps
     order = np.argsort(logs, kind="stable")  # the order the messages were recorded in
     stamps, values = stamps[order], values[order]
     keep = _in_order(stamps, lost)
-    finite = np.isfinite(values[:, ros.GYRO:ros.GYRO + 3]).all(axis=1) & np.isfinite(values[:, ros.ACCEL:ros.ACCEL + 3]).all(axis=1)
+    finite = (np.isfinite(values[:, ros.GYRO:ros.GYRO + 3]).all(axis=1)
+              & np.isfinite(values[:, ros.ACCEL:ros.ACCEL + 3]).all(axis=1))
     lost["not_finite"] = int((keep & ~finite).sum())
     keep &= finite
     stamps, values = stamps[keep], values[keep]
@@ -296,24 +295,8 @@ def _recording(reader: Reader, path: str, data: dict) -> tuple[Recording, dict]:
     gaps = steps > GAP_PERIODS * period
     counts["gaps"] = {"count": int(gaps.sum()), "longest_s": float(steps.max() * 1e-9) if gaps.any() else 0.0,
                       "total_s": float((steps[gaps] - period).sum() * 1e-9)}
-    n = stamps.size
-    fields = np.full(n, ACCEL_FIELDS | GYRO_FIELDS, np.uint16)
-    mag, temperature, truth = np.zeros((n, 3)), np.full(n, np.nan), None
-    for key in ("mag", "temperature", "truth"):
-        if key not in data:
-            continue
-        at, ok = _join(stamps, data[key][0], period)
-        lost[f"{key}_unmatched"] = int((~ok).sum())
-        v = data[key][1][ok]
-        if key == "mag":
-            mag, fresh = _held(n, at, ros.body_to_flu(v[:, :3]) * ros.GAUSS_PER_TESLA, 0.0)
-            fields[fresh] |= MAG_FIELDS
-        elif key == "temperature":
-            temperature, fresh = _held(n, at, v[:, 0], np.nan)
-            fields[fresh] |= TEMP_FIELD
-        else:
-            truth = np.full((n, 4), np.nan)
-            truth[at] = ros.q_from_ros(v[:, [6, 3, 4, 5]])
+    others = {key: (d[2] if by_log else d[0], d[1]) for key, d in data.items() if key != "imu"}
+    mag, temperature, truth, fields = _joined(others, stamps, period, lost)
     time_usec, counts["device_time"] = _device_time(reader, stamps)
     counts["lost"] = lost
     counts["rate_hz"] = 1e9 / period
@@ -322,4 +305,27 @@ def _recording(reader: Reader, path: str, data: dict) -> tuple[Recording, dict]:
                     fields_updated=fields, truth_q=truth, host_usec=stamps // 1000, mag_unit="gauss",
                     meta={"params": {}})
     return rec, counts
+
+
+def _joined(others: dict, stamps: np.ndarray, period: float, lost: dict):
+    """The field (gauss, FRD; held), the temperature (held) and the truth (NED / FRD) at the samples
+    stamped stamps, from the other topics' (stamps, values), and the fresh-field bits; the messages
+    no sample matched counted in lost."""
+    n = stamps.size
+    fields = np.full(n, ACCEL_FIELDS | GYRO_FIELDS, np.uint16)
+    mag, temperature, truth = np.zeros((n, 3)), np.full(n, np.nan), None
+    for key, (other, values) in others.items():
+        at, ok = _join(stamps, other, period)
+        lost[f"{key}_unmatched"] = int((~ok).sum())
+        v = values[ok]
+        if key == "mag":
+            mag, fresh = _held(n, at, ros.body_to_flu(v[:, :3]) * ros.GAUSS_PER_TESLA, 0.0)
+            fields[fresh] |= MAG_FIELDS
+        elif key == "temperature":
+            temperature, fresh = _held(n, at, v[:, 0], np.nan)
+            fields[fresh] |= TEMP_FIELD
+        else:
+            truth = np.full((n, 4), np.nan)
+            truth[at] = ros.q_from_ros(v[:, [6, 3, 4, 5]])  # the pose's orientation x, y, z, w as w, x, y, z
+    return mag, temperature, truth, fields
 
