@@ -1,6 +1,6 @@
 """Files beside a recording, attacked (issue 30, N2 and N17): a symbolic link planted at an output
 or at the temporary a program writes first, and names too long for the file system. The programs
-that write files (razor-ahrs, razor-noise, razor-tune, razor-sim, razor-import, razor-view --save)
+that write files (razor-ahrs, razor-noise, razor-tune, razor-sim, razor-import, razor-export, razor-view --save)
 refuse a link with one line, never write through one, and refuse a name too long, or one whose
 temporary would be, with one line naming it, before they compute anything."""
 
@@ -60,6 +60,8 @@ LINKED_OUTPUTS = [  # (argv, the output a link is planted at)
     (["razor-sim", "--scenario", "thesis", "--seconds", "5", "--out", "S.tlog"], "S.json"),
     (["razor-import", "sparkfun", "LOG0.TXT", "--out", "X.tlog"], "X.tlog"),
     (["razor-import", "sparkfun", "LOG0.TXT", "--out", "X.tlog"], "X.json"),
+    (["razor-export", "R.tlog", "--csv", "E.csv"], "E.csv"),
+    (["razor-export", "R.tlog", "--rosbag2", "B"], "B"),  # a bag is a folder
     (["razor-view", "R.tlog", "--save", "V.rrd"], "V.rrd"),
     (["razor-view", "R.tlog", "--save", "V.rrd", "--stats", "vs.json"], "vs.json"),
 ]

@@ -89,9 +89,9 @@ def check_args(args) -> bool:
         raise RazorError("each topic needs its own name")
     inputs = inputs_of(args.recording, args.params, args.noise)
     if args.csv:
-        if not args.force and os.path.exists(args.csv):
-            raise RazorError(f"{args.csv} exists: give --force to replace it")
         check_outputs([args.csv], inputs)
+        if not args.force and os.path.lexists(args.csv):
+            raise RazorError(f"{args.csv} exists: give --force to replace it")
     if args.rosbag2:
         return check_output_folder(args.rosbag2, inputs, marker="metadata.yaml", what="a ROS 2 bag",
                                    replace=args.force)
