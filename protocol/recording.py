@@ -282,7 +282,7 @@ class Recording:
         # position of each IMU row once the truth rows are interleaved after their samples
         imu_at = np.arange(hi - lo) + np.concatenate(([0], np.cumsum(has)[:-1]))
         rows[imu_at, :imu_rows.shape[1]] = imu_rows
-        rows[imu_at[has] + 1] = mocap.view(np.uint8).reshape(mocap.size, -1)
+        rows[imu_at[has] + 1] = mocap.view(np.uint8).reshape(mocap.size, width)
         msgids = np.full(rows.shape[0], ATT_POS_MOCAP, np.uint32)
         msgids[imu_at] = HIGHRES_IMU
         stamps = np.empty(rows.shape[0], np.int64)

@@ -1,4 +1,4 @@
-"""Issue 30: every importer's input and the tlog reader fuzzed with hypothesis. Arbitrary or
+"""Issue 30: every importer's input (a ROS 2 bag's MCAP too, issue 35) and the tlog reader fuzzed with hypothesis. Arbitrary or
 mutated bytes give a result or one RazorError (the error the programs turn into one line), never
 another exception; and what an importer writes never holds inf or NaN where a sample's values go.
 Each test is bounded (a few seconds); docs/logging.md, "Fuzzed inputs", says what they found.
@@ -196,6 +196,35 @@ def test_a_corrupted_stock_log_imports_or_fails_with_one_error(tmp_path, data):
     columns = data.draw(st.sampled_from([None, None, "tagm", "tag", "ta", "xyz", "tagmqeh"]))
     try:
         rec, _ = sparkfun.read_log(str(path), columns)
+    except RazorError:
+        return
+    written_samples_are_finite(rec, tmp_path)
+
+
+@pytest.fixture(scope="module")
+def small_bag(tmp_path_factory):
+    """A bag razor-export writes (300 samples, the field at half the rate, truth), its MCAP's bytes."""
+    from host.export.rosbag2 import write_bag
+
+    folder = tmp_path_factory.mktemp("fuzz_bag")
+    write_bag(make_recording(300), str(folder / "bag"))
+    return folder / "bag"
+
+
+@FUZZ
+@given(st.data())
+def test_a_corrupted_bag_imports_or_fails_with_one_error(small_bag, tmp_path, data):
+    """A ROS 2 bag whose MCAP has bytes flipped, inserted, deleted or cut off: a recording with
+    finite samples, or one RazorError (MCAP as rosbags writes it has no checksums: a flipped value
+    is imported as it is, where it is finite)."""
+    from host.datasets import rosbag2
+
+    bag = tmp_path / "bag"
+    bag.mkdir(exist_ok=True)
+    (bag / "metadata.yaml").write_bytes((small_bag / "metadata.yaml").read_bytes())
+    (bag / "bag.mcap").write_bytes(mutated((small_bag / "bag.mcap").read_bytes(), data.draw))
+    try:
+        rec, _ = rosbag2.read_bag(str(bag))
     except RazorError:
         return
     written_samples_are_finite(rec, tmp_path)

@@ -51,6 +51,15 @@ def test_round_trip_keeps_samples_truth_gaps_and_metadata(tmp_path, recording):
         assert getattr(back, name).base is None, name  # no view keeps the file's payloads alive
 
 
+def test_a_truth_with_no_sample_in_it_writes_no_mocap(tmp_path, recording):
+    """Truth rows that are all NaN (an importer's truth topic no sample matched) write a tlog of
+    samples alone (the empty block of truth once failed to reshape)."""
+    recording.truth_q[:] = np.nan
+    recording.to_tlog(tmp_path / "n.tlog", start_host_usec=0)
+    back = Recording.from_tlog(tmp_path / "n.tlog")
+    assert len(back) == len(recording) and back.truth_q is None
+
+
 def test_index_iterates_messages_through_pymavlink(tmp_path, recording):
     recording.to_tlog(tmp_path / "m.tlog", start_host_usec=5_000_000)
     index = read_index(tmp_path / "m.tlog")

@@ -8,8 +8,8 @@ their values held between messages as a board holds them, fresh where they came.
 bag ``razor-export`` wrote keeps the device's own clock in its metadata (``DEVICE_TIME_KEY``), and
 its truth (PoseStamped, ENU / FLU) is read back; any other bag's device time is the microseconds
 since its first stamp, and the host's the stamps themselves. Stamps that go back or repeat are
-left out, gaps are measured, and every message left out is counted by cause in the manifest's
-provenance. An Imu message's own orientation is not imported (the toolkit's filters make theirs).
+left out, as are samples not finite or beyond float32 (what a tlog holds), gaps are measured, and
+every message left out is counted by cause in the manifest's provenance. An Imu message's own orientation is not imported (the toolkit's filters make theirs).
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from protocol import RazorError, Recording, ros
 from protocol.recording import ACCEL_FIELDS, GYRO_FIELDS, MAG_FIELDS, TEMP_FIELD
 
 GAP_PERIODS = 1.5  # a step of more sample periods than this is a gap
+FLOAT32_MAX = float(np.finfo(np.float32).max)  # a tlog carries the samples as float32
 
 
 class BagError(RazorError):
@@ -283,8 +284,7 @@ def _recording(reader: Reader, path: str, data: dict) -> tuple[Recording, dict]:
     order = np.argsort(logs, kind="stable")  # the order the messages were recorded in
     stamps, values = stamps[order], values[order]
     keep = _in_order(stamps, lost)
-    finite = (np.isfinite(values[:, ros.GYRO:ros.GYRO + 3]).all(axis=1)
-              & np.isfinite(values[:, ros.ACCEL:ros.ACCEL + 3]).all(axis=1))
+    finite = _fits(values[:, ros.GYRO:ros.GYRO + 3]) & _fits(values[:, ros.ACCEL:ros.ACCEL + 3])
     lost["not_finite"] = int((keep & ~finite).sum())
     keep &= finite
     stamps, values = stamps[keep], values[keep]
@@ -307,6 +307,12 @@ def _recording(reader: Reader, path: str, data: dict) -> tuple[Recording, dict]:
     return rec, counts
 
 
+def _fits(v: np.ndarray) -> np.ndarray:
+    """Rows (n, 3) whose values are finite and within float32 (what a tlog holds)."""
+    with np.errstate(invalid="ignore"):
+        return (np.abs(v) <= FLOAT32_MAX).all(axis=1)
+
+
 def _joined(others: dict, stamps: np.ndarray, period: float, lost: dict):
     """The field (gauss, FRD; held), the temperature (held) and the truth (NED / FRD) at the samples
     stamped stamps, from the other topics' (stamps, values), and the fresh-field bits; the messages
@@ -315,9 +321,13 @@ def _joined(others: dict, stamps: np.ndarray, period: float, lost: dict):
     fields = np.full(n, ACCEL_FIELDS | GYRO_FIELDS, np.uint16)
     mag, temperature, truth = np.zeros((n, 3)), np.full(n, np.nan), None
     for key, (other, values) in others.items():
+        finite = {"mag": lambda v: _fits(v[:, :3] * ros.GAUSS_PER_TESLA), "temperature": lambda v: _fits(v[:, :1]),
+                  "truth": lambda v: np.ones(len(v), bool)}[key](values)
         at, ok = _join(stamps, other, period)
         lost[f"{key}_unmatched"] = int((~ok).sum())
-        v = values[ok]
+        if key != "truth":
+            lost[f"{key}_not_finite"] = int((ok & ~finite).sum())
+        at, v = at[finite[ok]], values[ok & finite]
         if key == "mag":
             mag, fresh = _held(n, at, ros.body_to_flu(v[:, :3]) * ros.GAUSS_PER_TESLA, 0.0)
             fields[fresh] |= MAG_FIELDS
