@@ -296,6 +296,8 @@ def test_export_refuses_what_it_must_not_replace(thesis_tlog, tmp_path):
     assert export(rec, "--rosbag2", bag).returncode == 0
     assert "give --force" in one_line(export(rec, "--rosbag2", bag))
     assert "nothing to write" in one_line(export(rec))
+    assert "give --filter or --params" in one_line(export(rec, "--rosbag2", tmp_path / "b2", "--declination", "3"))
+    assert "give --rosbag2" in one_line(export(rec, "--csv", tmp_path / "c.csv", "--noise", "n.json"))
     before = sorted(os.listdir(bag))
     again = export(rec, "--rosbag2", bag, "--force", "--filter", "mekf")
     assert again.returncode == 0, again.stderr

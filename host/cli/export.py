@@ -79,6 +79,10 @@ def check_args(args) -> bool:
     an earlier bag is to be replaced."""
     if not (args.rosbag2 or args.csv):
         raise RazorError("nothing to write: give --rosbag2 OUT, --csv OUT.csv or both")
+    if args.declination is not None and not (args.filter or args.params):
+        raise RazorError("--declination is the filter's: give --filter or --params with it")
+    if args.noise and not args.rosbag2:
+        raise RazorError("--noise fills the bag's covariances: give --rosbag2 OUT with it")
     if args.csv and not args.csv.endswith(".csv"):
         raise RazorError(f"--csv {args.csv}: name it .csv")
     topics = [args.imu_topic, args.mag_topic, args.temperature_topic, args.truth_topic]
