@@ -212,7 +212,7 @@ def test_covariances_from_the_noise_model(stationary, tmp_path):
 def _foreign_bag(path, storage=StoragePlugin.MCAP):
     """A bag another driver wrote, message by message with rosbags' serialiser, logged as they came:
     Imu at 200 Hz on /sensors/imu (frame ids of two lengths), one stamp repeated, two out of order,
-    a gap of 0.1 s; the field at half the rate on /sensors/mag."""
+    one an hour ahead, a gap of 0.1 s; the field at half the rate on /sensors/mag."""
     Imu, Header, Time = (STORE.types[t] for t in ("sensor_msgs/msg/Imu", "std_msgs/msg/Header", "builtin_interfaces/msg/Time"))
     V, Q, B = STORE.types["geometry_msgs/msg/Vector3"], STORE.types["geometry_msgs/msg/Quaternion"], \
         STORE.types["sensor_msgs/msg/MagneticField"]
@@ -220,6 +220,7 @@ def _foreign_bag(path, storage=StoragePlugin.MCAP):
     stamps = [t0 + i * 5_000_000 for i in range(400)]
     stamps[100] = stamps[99]  # repeated
     stamps[200], stamps[201] = stamps[201], stamps[200]  # out of order: 201 comes first, 200 after it
+    stamps[250] += 3600 * 10**9  # a lone stamp an hour ahead
     stamps = stamps[:300] + [s + 100_000_000 for s in stamps[300:]]  # a gap
     logged = [t0 + i * 5_000_000 + 700_000 + (100_000_000 if i >= 300 else 0) for i in range(400)]
     with Writer(path, version=8, storage_plugin=storage) as w:
@@ -243,17 +244,17 @@ def test_any_imu_bag_becomes_a_recording_with_its_losses_counted(tmp_path, stora
     done = import_bag(bag, "--out", out)
     assert done.returncode == 0, done.stderr
     # each message left out leaves a step of two periods: a gap, as the 0.1 s one
-    assert "warning" in done.stderr and "1 stamp backwards, 1 stamp repeated; 3 gaps" in done.stderr
+    assert "warning" in done.stderr and "1 stamp jump, 1 stamp backwards, 1 stamp repeated, 1 mag unmatched; 4 gaps" in done.stderr
     rec = Recording.from_tlog(out)
     p = json.loads(out.with_suffix(".json").read_text())["provenance"]
-    assert p["lost"]["stamp_backwards"] == 1 and p["lost"]["stamp_repeated"] == 1
-    assert p["gaps"]["count"] == 3 and abs(p["gaps"]["longest_s"] - 0.105) < 1e-6
-    assert len(rec) == 398 and p["device_time"].startswith("microseconds since the first")
+    assert p["lost"]["stamp_backwards"] == 1 and p["lost"]["stamp_repeated"] == 1 and p["lost"]["stamp_jump"] == 1
+    assert p["gaps"]["count"] == 4 and abs(p["gaps"]["longest_s"] - 0.105) < 1e-6
+    assert len(rec) == 397 and p["device_time"].startswith("microseconds since the first")
     assert (np.diff(rec.time_usec) > 0).all() and rec.time_usec[0] == 0
     np.testing.assert_allclose(rec.accel[0], [0.1, -0.2, -9.81], rtol=1e-6)  # FLU, +g up -> FRD specific force
     np.testing.assert_allclose(rec.gyro[3], [0.03, -0.02, -0.03], rtol=1e-6)
     fresh = rec.fresh(MAG_FIELDS)
-    assert fresh.sum() == 198 and fresh[0] and not fresh[1] and p["lost"]["mag_unmatched"] == 0
+    assert fresh.sum() == 197 and fresh[0] and not fresh[1] and p["lost"]["mag_unmatched"] == 1  # 250's
     np.testing.assert_allclose(rec.mag[1], [0.2, -0.01, 0.4], rtol=1e-6)  # tesla -> gauss, FRD, held
     analysed = run(*script("razor-ahrs"), str(out))
     assert analysed.returncode == 0, analysed.stderr

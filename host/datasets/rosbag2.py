@@ -27,6 +27,7 @@ from protocol import RazorError, Recording, ros
 from protocol.recording import ACCEL_FIELDS, GYRO_FIELDS, MAG_FIELDS, TEMP_FIELD
 
 GAP_PERIODS = 1.5  # a step of more sample periods than this is a gap
+JUMP_PERIODS = 1000  # a lone stamp this many periods ahead of the one before, the next back below it: corrupt
 FLOAT32_MAX = float(np.finfo(np.float32).max)  # a tlog carries the samples as float32
 
 
@@ -189,11 +190,21 @@ def _mcap_blocks(reader: Reader, conns: dict) -> dict | None:
 
 def _in_order(stamps: np.ndarray, counts: dict) -> np.ndarray:
     """The messages kept: each stamp after every one before it (counted: stamp_backwards,
-    stamp_repeated)."""
-    before = np.concatenate(([np.iinfo(np.int64).min], np.maximum.accumulate(stamps)[:-1])) if stamps.size else stamps
-    counts["stamp_backwards"] = int((stamps < before).sum())
-    counts["stamp_repeated"] = int((stamps == before).sum())
-    return stamps > before
+    stamp_repeated), once a lone stamp far ahead of its neighbours, which the next one does not
+    follow, is left out (stamp_jump; else every message after it would seem to go back)."""
+    keep = np.ones(stamps.size, bool)
+    if stamps.size >= 3:
+        prev, here, nxt = stamps[:-2], stamps[1:-1], stamps[2:]
+        typical = float(np.median(np.diff(stamps))) if stamps.size > 1 else 0.0
+        lone = (here - prev > JUMP_PERIODS * max(typical, 1.0)) & (nxt < here) & (nxt > prev)
+        keep[1:-1] = ~lone
+    counts["stamp_jump"] = int((~keep).sum())
+    kept = stamps[keep]
+    before = np.concatenate(([np.iinfo(np.int64).min], np.maximum.accumulate(kept)[:-1])) if kept.size else kept
+    counts["stamp_backwards"] = int((kept < before).sum())
+    counts["stamp_repeated"] = int((kept == before).sum())
+    keep[keep] = kept > before
+    return keep
 
 
 def _join(stamps: np.ndarray, other: np.ndarray, period_ns: float) -> tuple[np.ndarray, np.ndarray]:
