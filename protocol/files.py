@@ -70,7 +70,8 @@ def temp_name(path, token: str | None = None) -> str:
     return os.path.join(folder, f".{name}.{token or secrets.token_hex(TOKEN_CHARS // 2)}.tmp")
 
 
-def _fsync_folder(folder: str) -> None:
+def fsync_folder(folder: str) -> None:
+    """The folder's entries on the disk (after a rename into it)."""
     dir_fd = os.open(folder, os.O_RDONLY)
     try:
         os.fsync(dir_fd)
@@ -97,7 +98,7 @@ def replacing(path, mode: str = "wb"):
         except FileNotFoundError:
             pass
         raise
-    _fsync_folder(os.path.dirname(os.path.abspath(path)))
+    fsync_folder(os.path.dirname(os.path.abspath(path)))
 
 
 def write_atomic(path, data: str | bytes) -> None:

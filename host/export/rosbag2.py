@@ -32,7 +32,7 @@ from rosbags.rosbag2.storage_mcap import McapWriter, PendingChunk, write_record,
 from rosbags.typesys import Stores, get_typestore
 
 from protocol import ros
-from protocol.files import temp_name
+from protocol.files import fsync_folder, temp_name
 from protocol.recording import DEVICE_BACK_TOLERANCE_US, MAG_FIELDS, MAG_UNITS, TEMP_FIELD, Recording
 
 TYPESTORE = Stores.ROS2_JAZZY
@@ -244,15 +244,7 @@ def _synced(folder: str) -> None:
     for name in os.listdir(folder):
         with open(os.path.join(folder, name), "rb") as f:
             os.fsync(f.fileno())
-    _synced_folder(folder)
-
-
-def _synced_folder(folder: str) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    fsync_folder(folder)
 
 
 def _into_place(bag: str, out: str, replace: bool) -> None:
@@ -268,6 +260,6 @@ def _into_place(bag: str, out: str, replace: bool) -> None:
         if old is not None:
             os.rename(old, out)
         raise
-    _synced_folder(os.path.dirname(os.path.abspath(out)))
+    fsync_folder(os.path.dirname(os.path.abspath(out)))
     if old is not None:
         shutil.rmtree(old)
