@@ -71,8 +71,10 @@ def return_freed_arrays() -> None:
     it is freed. By default its threshold for that rises with the largest block freed, up to 32
     MiB: once a long log's first big array is freed, the next ones (a 7-hour log's columns are
     10 to 30 MB) come from the heap, whose freed space stays counted in the process (a 7-hour
-    load held 120 MB it no longer used, and the analysis after it added its own on top). Once per
-    process; nothing where the C library is not glibc."""
+    load held 120 MB it no longer used, and razor-noise's analysis added its own on top). For a
+    program that makes a few large arrays (razor-noise); one that makes and frees many in turn
+    (razor-ahrs's filter, a part at a time) pays each one's pages again (0.7 s on a 7-hour log),
+    and keeps the default. Once per process; nothing where the C library is not glibc."""
     mallopt = getattr(ctypes.CDLL(None), "mallopt", None)
     if mallopt is not None:
         mallopt(-3, 1 << 20)  # M_MMAP_THRESHOLD (fixed: no longer adjusted)
@@ -189,7 +191,6 @@ class Recording:
         Raises TlogError for a file that is not a tlog, RecordingError for one without HIGHRES_IMU
         samples.
         """
-        return_freed_arrays()
         index = read_index(path, warn=warn)
         is_imu = index.msgid == HIGHRES_IMU
         if not is_imu.any():

@@ -29,6 +29,7 @@ from protocol import RazorError
 from protocol.manifest import write_atomic
 from protocol.files import save_figure
 from protocol.outputs import check_folder, inputs_of
+from protocol.recording import return_freed_arrays
 from protocol.programs import note, warning
 
 PROG = "razor-noise"
@@ -221,6 +222,7 @@ def main(argv=None) -> int:
     args = parser().parse_args(argv)
     try:
         check_folder(args.out, OUTPUTS, inputs_of(args.recording))
+        return_freed_arrays()  # a few large arrays: their memory back as each goes
         rec = load_recording(args.recording, _warn, float32=True)
         rec.host_usec = None  # the analysis reads no host time: its memory back
         report = analyse(rec)
