@@ -6,6 +6,7 @@ options and the old spellings kept for a release.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from importlib.metadata import PackageNotFoundError, version
 
@@ -98,3 +99,13 @@ def duration_of(args) -> float | None:
 # against), for the host programs' --scenario: host never imports firmware_emu
 SCENARIO_NAMES = ("stationary", "thesis", "heading-wrap", "vehicle", "cart", "handheld", "weaving", "curves",
                   "turntable")
+
+
+def end_now(code: int) -> None:
+    """End the process at once with code, its output flushed: for a program whose work is all
+    written (files closed, children ended, its last line said), whose interpreter's teardown
+    (numba's and LLVM's modules: most of a second) a caller would wait through, or whose library's
+    exit handler could wait for a peer that is gone. No atexit handler runs."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -14,7 +14,8 @@ from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
 
 from helpers import make_recording, script
-from protocol import Recording, ros
+from host import ros
+from protocol import Recording
 from protocol.recording import MAG_FIELDS
 
 STORE = get_typestore(Stores.ROS2_JAZZY)

@@ -36,7 +36,7 @@ from host.ahrs import FILTERS
 from host.cli.helptext import doc_parser
 from protocol import RazorError, Recording, params as param_table
 from protocol.manifest import read_manifest
-from protocol.programs import SCENARIO_NAMES, Deprecated, add_duration, duration_of, note, warning
+from protocol.programs import SCENARIO_NAMES, Deprecated, add_duration, duration_of, end_now, note, warning
 
 PROG = "razor-log"
 _note = partial(note, PROG)
@@ -347,9 +347,7 @@ def run() -> None:
     code = main()
     if _viewed:
         raise SystemExit(code)
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
+    end_now(code)
 
 
 class Progress:

@@ -44,7 +44,7 @@ from host.view.sink import check_writable, open_sink
 from protocol import RazorError, params as param_table
 from protocol.manifest import json_finite, manifest_path, read_manifest, write_atomic
 from protocol.outputs import check_outputs, inputs_of
-from protocol.programs import SCENARIO_NAMES, Deprecated, add_duration, duration_of, note, warning
+from protocol.programs import SCENARIO_NAMES, Deprecated, add_duration, duration_of, end_now, note, warning
 from protocol.recording import MAG_FIELDS, MAG_UNITS
 
 PROG = "razor-view"
@@ -204,9 +204,7 @@ def play(args, module, settings) -> int:
         _serve_until_interrupted(sink)
         # the server is ended and everything written: rerun's own exit handler can wait without
         # end on its client of the server that is gone (seen once in five Ctrl-Cs), so end here
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(0)
+        end_now(0)
     if sink.kind == "file":
         stream.disconnect()
     return 0

@@ -2,7 +2,7 @@
 
 The samples are a sensor_msgs/Imu topic's (the one asked for, else the first), their header
 stamps in order: REP-145's body FLU and +g up at rest turned back into the toolkit's body FRD
-specific force (``protocol.ros``). A sensor_msgs/MagneticField topic (tesla) and a
+specific force (``host.ros``). A sensor_msgs/MagneticField topic (tesla) and a
 sensor_msgs/Temperature topic are joined to the samples by stamp (within half a sample period),
 their values held between messages as a board holds them, fresh where they came. Device time: a
 bag ``razor-export`` wrote keeps the device's own clock in its metadata (``DEVICE_TIME_KEY``), and
@@ -23,7 +23,8 @@ from rosbags.rosbag2.storage_mcap import McapReader, decompress
 from rosbags.typesys import get_typestore
 
 from host.export.rosbag2 import DEVICE_TIME_KEY, IMU, MAG, POSE, RECORDING_KEY, TEMPERATURE, TOPICS_KEY, TYPESTORE
-from protocol import RazorError, Recording, ros
+from host import ros
+from protocol import RazorError, Recording
 from protocol.recording import ACCEL_FIELDS, GYRO_FIELDS, MAG_FIELDS, TEMP_FIELD
 
 GAP_PERIODS = 1.5  # a step of more sample periods than this is a gap

@@ -4,7 +4,7 @@ Topics, as ROS IMU drivers lay them out (``Topics``): sensor_msgs/Imu on /imu/da
 /imu/data when it carries a filter's orientation; sensor_msgs/MagneticField (tesla) on /imu/mag
 where the magnetometer was fresh; sensor_msgs/Temperature on /imu/temperature; the truth, where
 the recording has it, as geometry_msgs/PoseStamped on /imu/truth (its position zero). Frames and
-units follow REP-103 and REP-145 (``protocol.ros``); the truth's frame_id is the world's (``map``,
+units follow REP-103 and REP-145 (``host.ros``); the truth's frame_id is the world's (``map``,
 REP-105), the others' the sensor's (``imu_link``); header.stamp is the host's UTC from the
 recording's clock fit, and the bag's log time is the same stamp. Covariances a recording does not
 know are zero, and orientation_covariance[0] is -1 where there is no orientation (REP-145).
@@ -31,7 +31,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.storage_mcap import McapWriter, PendingChunk, write_record, write_string, write_uint32, write_uint64
 from rosbags.typesys import Stores, get_typestore
 
-from protocol import ros
+from host import ros
 from protocol.files import fsync_folder, temp_name
 from protocol.recording import DEVICE_BACK_TOLERANCE_US, MAG_FIELDS, MAG_UNITS, TEMP_FIELD, Recording
 

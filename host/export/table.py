@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from host.ahrs.quaternion import to_euler
-from protocol import ros
+from host import ros
 from protocol.files import replacing
 from protocol.recording import DEVICE_BACK_TOLERANCE_US, MAG_UNITS, Recording
 

@@ -16,17 +16,17 @@ frame_id is fixed: ``Stamped`` builds and reads a whole topic's messages as one 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from host.ahrs.quaternion import ENU_TO_NED, conjugate, multiply
+
 GAUSS_PER_TESLA = 1e4
 CDR_LE = b"\x00\x01\x00\x00"  # the encapsulation header of little-endian plain CDR (what ROS 2 writes)
 
-_S = math.sqrt(0.5)
 Q_FLU_TO_FRD = np.array([0.0, 1.0, 0.0, 0.0])  # q_M: pi about x (its own inverse, up to sign)
-Q_NED_TO_ENU = np.array([0.0, _S, _S, 0.0])  # q_A: pi about (1, 1, 0) / sqrt(2)
+Q_NED_TO_ENU = np.array(ENU_TO_NED)  # q_A: pi about (1, 1, 0) / sqrt(2), its own inverse (up to sign)
 BODY = np.array([1.0, -1.0, -1.0])  # M's diagonal
 WORLD = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # A, a vector NED -> ENU
 
@@ -43,30 +43,18 @@ def body_to_flu(v: np.ndarray) -> np.ndarray:
     return np.asarray(v, np.float64) * BODY
 
 
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton products of [w, x, y, z] quaternions (broadcast over rows)."""
-    aw, ax, ay, az = np.moveaxis(np.asarray(a, np.float64), -1, 0)
-    bw, bx, by, bz = np.moveaxis(np.asarray(b, np.float64), -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1)
-
-
-def _conj(q: np.ndarray) -> np.ndarray:
-    return np.asarray(q, np.float64) * np.array([1.0, -1.0, -1.0, -1.0])
-
-
 def _positive(q: np.ndarray) -> np.ndarray:
     return np.where(q[..., :1] < 0, -q, q)
 
 
 def q_to_ros(q_ned_frd: np.ndarray) -> np.ndarray:
     """Attitudes [w, x, y, z] body FRD -> NED (N, 4) as body FLU -> ENU, [w, x, y, z], w >= 0."""
-    return _positive(_qmul(_qmul(Q_NED_TO_ENU, q_ned_frd), Q_FLU_TO_FRD))
+    return _positive(multiply(multiply(Q_NED_TO_ENU, q_ned_frd), Q_FLU_TO_FRD))
 
 
 def q_from_ros(q_enu_flu: np.ndarray) -> np.ndarray:
     """Attitudes [w, x, y, z] body FLU -> ENU (N, 4) as body FRD -> NED, w >= 0."""
-    return _positive(_qmul(_qmul(_conj(Q_NED_TO_ENU), q_enu_flu), _conj(Q_FLU_TO_FRD)))
+    return _positive(multiply(multiply(conjugate(Q_NED_TO_ENU), q_enu_flu), conjugate(Q_FLU_TO_FRD)))
 
 
 def world_covariance(p_ned: np.ndarray) -> np.ndarray:
