@@ -39,6 +39,10 @@ FIT_ZORDER = 3  # the plots' fitted lines and read-off points, over the data (li
 # the axes (the Allan figure's legend right of its axes, the autocorrelation's below each)
 ALLAN_MARGINS = dict(left=0.075, right=0.745, bottom=0.09, top=0.955)
 AUTOCORR_MARGINS = dict(left=0.05, right=0.99, bottom=0.25, top=0.87, wspace=0.14)
+# The axes' titles, at the top of their axes: given the height, matplotlib does not lay out every
+# tick label again at each draw to see whether something above the axes pushes a title up (nothing
+# is there in these figures: the same pixels, a tenth of each figure's time)
+TITLE = dict(fontsize=9, y=1.0)
 
 
 def nominal_toml(nominal: dict, source: str) -> str:
@@ -114,7 +118,7 @@ def plot_allan(report: NoiseReport, sensor: str, path: str) -> None:
             shown.add("gm")
     ax.set_xlabel("cluster time τ (s)")
     ax.set_ylabel(f"Allan deviation ({unit})")
-    ax.set_title(f"{sensor}: Allan deviation of each axis, with its noise terms", fontsize=9)
+    ax.set_title(f"{sensor}: Allan deviation of each axis, with its noise terms", **TITLE)
     ax.grid(True, which="both", alpha=0.3)
     axis_lines, _ = ax.get_legend_handles_labels()
     fig.legend(handles=axis_lines + [h for name, h in key.items() if name in shown], fontsize=8,
@@ -156,21 +160,21 @@ def plot_autocorr(report: NoiseReport, gyro: np.ndarray, path: str) -> None:
                              label=f"{a.axis}: white + Gauss-Markov fit, T = {a.gm.tau_s:.0f} s")
     axes[0].axhline(1 / math.e, color="k", lw=0.8, ls="-.", label="1/e: the thesis's read-off of T")
     axes[0].set_title(f"raw {report.rate_hz:g} Hz samples: white noise takes it to 0 in one sample\n"
-                      "(the thesis's 1/e method reads T = one sample)", fontsize=9)
+                      "(the thesis's 1/e method reads T = one sample)", **TITLE)
     if lags > 2:
         if slowest:
             axes[1].set_title("1 s means (the white noise averaged out) and the Allan curve's fit (--), from a lag\n"
                               f"of 1 s to one end for all axes: five time constants of the slowest fit (T = "
-                              f"{slowest:.0f} s)", fontsize=9)
+                              f"{slowest:.0f} s)", **TITLE)
         else:
             axes[1].set_title("1 s means (the white noise averaged out), from a lag of 1 s to a tenth of the\n"
-                              "record: no axis has a Gauss-Markov term to fit", fontsize=9)
+                              "record: no axis has a Gauss-Markov term to fit", **TITLE)
         parting = ("where data and fit part, the bias is not one Gauss-Markov process: it drifts with\n"
                    "the temperature (r), or it wanders more slowly than the record can resolve") if slowest else None
         axes[1].legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, title_fontsize=8,
                        title=parting)
     else:
-        axes[1].set_title("1 s means (the white noise averaged out)", fontsize=9)
+        axes[1].set_title("1 s means (the white noise averaged out)", **TITLE)
         axes[1].text(0.5, 0.5, "too short for the 1 s means' autocorrelation", ha="center",
                      transform=axes[1].transAxes, fontsize=9)
     fig.suptitle(f"gyro: autocorrelation of each axis's rate, {report.duration_s / 3600:.2f} h", fontsize=10)
