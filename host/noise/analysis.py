@@ -173,17 +173,19 @@ def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
     axes = []
     for name, data in sensors:
         for i, axis in enumerate("xyz"):
-            allan = allan_deviation(data[:, i], rate, taus_s)
+            y = np.asarray(data[:, i], np.float64)  # widened once (a float32 recording's): every step reads it
+            allan = allan_deviation(y, rate, taus_s)
             terms = noise_terms(allan)
             for note in terms.notes:
                 notes.append(f"{name} {axis}: {note}")
-            corr, coeff = _temp_relation(temp, data[:, i], rate)
+            corr, coeff = _temp_relation(temp, y, rate)
             gm = fit_gauss_markov(allan, terms)
             why = gm_left_out(gm, allan, terms)
             if why:
                 notes.append(f"{name} {axis}: Gauss-Markov term left out: {why}")
-            axes.append(AxisNoise(name, axis, allan, terms, None if why else gm,
-                                  gauss_markov_autocorr(data[:, i], rate, max_lag_s=3600.0), corr, coeff))
+            thesis = gauss_markov_autocorr(y, rate, max_lag_s=3600.0, overwrite_input=not np.may_share_memory(y, data))
+            del y
+            axes.append(AxisNoise(name, axis, allan, terms, None if why else gm, thesis, corr, coeff))
     temperature = {"min_degc": float(temp.min()), "max_degc": float(temp.max()),
                    "range_degc": float(np.ptp(temp))}
     del temp  # (its memory back before the field's)

@@ -198,10 +198,13 @@ def gm_left_out(gm: GaussMarkov, a: AllanResult, terms: NoiseTerms) -> str | Non
     return None
 
 
-def gauss_markov_autocorr(samples: np.ndarray, rate_hz: float, max_lag_s: float | None = None) -> GaussMarkov:
+def gauss_markov_autocorr(samples: np.ndarray, rate_hz: float, max_lag_s: float | None = None, *,
+                          overwrite_input: bool = False) -> GaussMarkov:
     """The thesis's method: the lag where the normalised autocorrelation of the raw samples first
-    falls below 1/e gives T; sigma is the samples' standard deviation."""
-    x = np.array(samples, dtype=np.float64)  # a copy, centred in place
+    falls below 1/e gives T; sigma is the samples' standard deviation. overwrite_input: samples
+    (float64, contiguous) are the scratch, centred in place (as ``np.median``'s: no copy of a long
+    recording's axis; the same figures)."""
+    x = samples if overwrite_input else np.array(samples, dtype=np.float64)  # centred in place
     x -= x.mean()
     n = x.size
     limit = n // 2 if max_lag_s is None else min(n // 2, int(max_lag_s * rate_hz))
