@@ -19,6 +19,7 @@ import sys
 import tempfile
 import time
 from abc import ABC, abstractmethod
+from concurrent.futures import ThreadPoolExecutor
 from typing import ClassVar
 
 import numpy as np
@@ -122,9 +123,7 @@ class Filter(ABC):
         out, t_s = _outputs(n if rows is None else rows.size), np.empty(n if rows is None else rows.size)
         s = self.kernels.new_state(coef)
         elapsed, heading = 0.0, False
-        for lo in range(0, max(n, 1), RUN_CHUNK):
-            hi = min(lo + RUN_CHUNK, n)
-            m = self._part(rec, settings, lo, hi)
+        for lo, hi, m in self._parts(rec, settings):
             part = [a[lo:hi] for a in out] if rows is None else _outputs(hi - lo)
             start = time.perf_counter()
             counts, bridged = self.kernels.run(s, coef, self._inputs(m), *part)
@@ -138,6 +137,18 @@ class Filter(ABC):
                 whole[at] = a[rows[at] - lo]
             t_s[at] = m.t_s[rows[at] - lo]
         return self._estimate("", t_s, out, counts, bridged, heading, elapsed, rows)
+
+    def _parts(self, rec: Recording | Measurements, settings: FilterSettings):
+        """(lo, hi, samples lo:hi prepared) for each RUN_CHUNK of rec in turn, the next part prepared
+        on another core while the caller filters this one (the kernels run without the GIL)."""
+        bounds = [(lo, min(lo + RUN_CHUNK, len(rec))) for lo in range(0, max(len(rec), 1), RUN_CHUNK)]
+        with ThreadPoolExecutor(1, thread_name_prefix="filter-prepare") as helper:
+            coming = helper.submit(self._part, rec, settings, *bounds[0])
+            for k, (lo, hi) in enumerate(bounds):
+                m = coming.result()
+                if k + 1 < len(bounds):
+                    coming = helper.submit(self._part, rec, settings, *bounds[k + 1])
+                yield lo, hi, m
 
     def _part(self, rec: Recording | Measurements, settings: FilterSettings, lo: int, hi: int) -> Measurements:
         """Samples lo:hi of rec prepared (``prepare_for``), or of prepared measurements."""

@@ -148,5 +148,5 @@ def compile_for(module_globals: dict) -> Kernels:
     names["_run_loop"] = _bound(run_loop, path, names, STEP)
     names["_score"] = _bound(score, path, names, STEP)
     return Kernels(new_state=module_globals["_new_state"], outputs=names["_outputs"],
-                   run=_bound(run, path, names, JIT), evaluate=_bound(evaluate, path, names, dict(JIT, parallel=True)),
+                   run=_bound(run, path, names, dict(JIT, nogil=True)), evaluate=_bound(evaluate, path, names, dict(JIT, parallel=True)),
                    step_raw=_bound(step_raw, path, names, JIT))

@@ -71,7 +71,7 @@ def measure(accel, mag, mag_fresh, declination):
     return TILT, roll, pitch, np.nan
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _prepare(accel, mag, mag_fresh, declination, flags, full, angles, z4, jac):
     """flags per sample and, if full, the angles, quaternions and Jacobians (else not touched)."""
     for i in range(accel.shape[0]):
