@@ -6,6 +6,7 @@ options and the old spellings kept for a release.
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import sys
 from importlib.metadata import PackageNotFoundError, version
@@ -99,6 +100,14 @@ def duration_of(args) -> float | None:
 # against), for the host programs' --scenario: host never imports firmware_emu
 SCENARIO_NAMES = ("stationary", "thesis", "heading-wrap", "vehicle", "cart", "handheld", "weaving", "curves",
                   "turntable")
+
+
+def modules_loaded() -> None:
+    """The program's modules are loaded: their objects live as long as the process, and the garbage
+    collector leaves them out of its walks from now on (``gc.freeze``), which every full collection
+    of a long run (numba's, scipy's and matplotlib's objects by the hundred thousand) would repeat.
+    Objects freed by their reference counts go as before."""
+    gc.freeze()
 
 
 def end_now(code: int) -> None:

@@ -40,7 +40,7 @@ from protocol import RazorError, Recording
 from protocol.manifest import json_finite, write_atomic
 from protocol.files import replacing, save_figure
 from protocol.outputs import check_folder, check_outputs, inputs_of
-from protocol.programs import note, warning
+from protocol.programs import modules_loaded, note, warning
 
 PROG = "razor-ahrs"
 MAX_PLOT_POINTS = 20_000
@@ -410,6 +410,7 @@ def write_outputs(args, rec: Recording, est, err, settings, compile_s: float, fi
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
+    modules_loaded()
     try:
         args.filter = filter_named(args.filter, args.params)
         module = FILTERS[args.filter]
@@ -434,3 +435,4 @@ def main(argv=None) -> int:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     return 0
+

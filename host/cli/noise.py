@@ -30,7 +30,7 @@ from protocol.manifest import write_atomic
 from protocol.files import save_figure
 from protocol.outputs import check_folder, inputs_of
 from protocol.recording import return_freed_arrays
-from protocol.programs import note, warning
+from protocol.programs import modules_loaded, note, warning
 
 PROG = "razor-noise"
 OUTPUTS = ("noise.json", "nominal.toml", "allan_gyro.png", "allan_accel.png", "autocorr.png")  # into --out
@@ -77,11 +77,18 @@ def nominal_toml(nominal: dict, source: str) -> str:
             f"gyro_white_deg_s_rt_hz = {vec(nominal['gyro_white_deg_s_rt_hz'])}\n")
 
 
-def plot_allan(report: NoiseReport, sensor: str, path: str) -> None:
+def pyplot():
+    """matplotlib's pyplot, drawing with the Agg backend (imported only by the plots)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_allan(report: NoiseReport, sensor: str, path: str) -> None:
+    plt = pyplot()
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
@@ -129,10 +136,7 @@ def plot_allan(report: NoiseReport, sensor: str, path: str) -> None:
 
 def plot_autocorr(report: NoiseReport, gyro: np.ndarray, path: str) -> None:
     """autocorr.png from the analysed stretch's gyro (report.used's samples, (N, 3) rad/s)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     gyro_axes = [a for a in report.axes if a.sensor == "gyro"]
     decimate = max(1, int(round(report.rate_hz)))  # one-second means: the white noise averages out
@@ -224,6 +228,7 @@ _warn = partial(warning, PROG)
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
+    modules_loaded()
     try:
         check_folder(args.out, OUTPUTS, inputs_of(args.recording))
         return_freed_arrays()  # a few large arrays: their memory back as each goes
@@ -237,6 +242,8 @@ def main(argv=None) -> int:
         write_atomic(os.path.join(args.out, "noise.json"), json.dumps(result, indent=1) + "\n")
         nominal = nominal_point(report, args.gm_method)
         write_atomic(os.path.join(args.out, "nominal.toml"), nominal_toml(nominal, os.path.abspath(args.recording)))
+        pyplot()
+        modules_loaded()  # matplotlib's too
         for sensor in ("gyro", "accel"):
             if any(a.sensor == sensor for a in report.axes):
                 plot_allan(report, sensor, os.path.join(args.out, f"allan_{sensor}.png"))
@@ -254,3 +261,4 @@ def main(argv=None) -> int:
     print(summary(report))
     print(f"wrote {os.path.join(args.out, 'noise.json')}, nominal.toml and plots")
     return 0
+
