@@ -1,6 +1,7 @@
 """razor-ahrs and razor-noise on a 7-hour stationary log at 100 Hz (2.52 million samples), as a user
-runs them, beside another revision's in the same run: each program's wall time and peak memory
-(the child process's maximum resident set), runs interleaved, medians.
+runs them (the installed programs, the process from its start to its end), beside another
+revision's in the same run: each program's wall time and peak memory (the process's maximum
+resident set, from its rusage), runs interleaved, medians.
 
     python benchmarks/long_log.py [--tlog REC.tlog] [--base OTHER/.venv/bin/python] [--repeat 3]
 
@@ -20,20 +21,21 @@ import tempfile
 import time
 
 BIN = os.path.dirname(sys.executable)
-# a program's own main in a child that reports its peak resident set (KB) as it exits
-CHILD = ("import resource, sys\nfrom host.cli.{prog} import main\ntry:\n    code = main(sys.argv[1:])\n"
-         "finally:\n    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\n"
-         "sys.exit(code)")
 
 
 def run(python: str, prog: str, args: list[str], folder: str) -> tuple[float, float]:
-    """(wall s, peak MB) of one run of prog's main under python (its revision's install), in folder
-    (not a checkout: python -c would import the package beside it)."""
+    """(wall s, peak MB) of one run of the program razor-PROG that python's install (its revision's)
+    has beside it, in folder (not a checkout)."""
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
     t0 = time.perf_counter()
-    done = subprocess.run([python, "-c", CHILD.format(prog=prog), *args], check=True, env=env, cwd=folder,
-                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    return time.perf_counter() - t0, int(done.stderr.split()[-1]) / 1024
+    child = subprocess.Popen([os.path.join(os.path.dirname(python), f"razor-{prog}"), *args], env=env, cwd=folder,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _, status, usage = os.wait4(child.pid, 0)
+    wall = time.perf_counter() - t0
+    child.returncode = os.waitstatus_to_exitcode(status)
+    if child.returncode:
+        raise subprocess.CalledProcessError(child.returncode, child.args)
+    return wall, usage.ru_maxrss / 1024
 
 
 def main():
