@@ -6,8 +6,38 @@ The CRC is CRC-16/MCRF4XX (MAVLink's "X.25"), seeded 0xFFFF, over the frame afte
 followed by the message's CRC_EXTRA byte (MAVLink 2 serialisation spec).
 """
 
+import importlib.machinery
+import importlib.util
+import os
+import sys
+
 import numpy as np
-from numba import njit
+
+
+def _blas_module_alone() -> None:
+    """scipy.linalg.cython_blas (the extension module itself, from its file) registered under its
+    name, scipy.linalg's package not run. numba's CPU target, loaded on the first compile or cache
+    load, imports numba.np.arraymath, whose check that BLAS is there imports that module and with it
+    all of scipy.linalg (a sixth of a second; no kernel here calls BLAS). numba's BLAS calls reach
+    the module by its name, as before; ``import scipy.linalg`` still loads the package. Nothing
+    where scipy or the file is not there (numba then looks as it always does)."""
+    name = "scipy.linalg.cython_blas"
+    scipy = importlib.util.find_spec("scipy")
+    if name in sys.modules or scipy is None or not scipy.submodule_search_locations:
+        return
+    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+        path = os.path.join(scipy.submodule_search_locations[0], "linalg", "cython_blas" + suffix)
+        if os.path.exists(path):
+            spec = importlib.util.spec_from_file_location(name, path)
+            module = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(module)
+            sys.modules[name] = module
+            return
+
+
+_blas_module_alone()
+
+from numba import njit  # noqa: E402 (after the BLAS module: numba's CPU target is loaded later, on a first call)
 
 MAGIC_V2 = 0xFD
 MAGIC_V1 = 0xFE
