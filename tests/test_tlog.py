@@ -527,3 +527,20 @@ def test_the_second_half_starts_where_records_check(tmp_path):
     assert found == index.offset[np.searchsorted(index.offset, data.size // 2)]  # the first record from there
     assert _kernels.record_chain_at(np.zeros(5000, np.uint8), 0, 5000, 8, CRC_EXTRA, PAYLOAD_LENGTHS,
                                     _kernels.CRC_TABLE) == -1
+
+
+def test_a_tlog_loads_without_scipy_linalg_and_numba_still_has_blas(tmp_path):
+    """A fresh process reads a tlog (numba's CPU target loaded by its kernels) without importing
+    scipy.linalg's package (protocol._kernels registers its BLAS module alone); a compiled matrix
+    product and scipy.linalg itself then work."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "r.tlog"
+    make_recording(50).to_tlog(path)
+    code = ("import sys\nfrom protocol import read_index\nread_index(sys.argv[1])\n"
+            "assert 'scipy.linalg' not in sys.modules, 'scipy.linalg imported'\n"
+            "import numba, numpy as np\nassert (numba.njit(lambda a: a @ a)(np.eye(2) * 2) == 4 * np.eye(2)).all()\n"
+            "import scipy.linalg\nassert scipy.linalg.blas.ddot(np.ones(3), np.ones(3)) == 3.0\n")
+    done = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
