@@ -8,14 +8,23 @@ pymavlink ships, and the firmware's tables (razor_tables.h/.c) from protocol/par
 protocol/sensors.py and protocol/device.py. Two
 libraries are built from the same sources: the firmware, and the naive build option
 (RAZOR_NAIVE_TIME: time_usec is the 32-bit micros()) that the emulator's `naive` fault runs.
+
+Then the build runs the programs once on small inputs (``FIRST_RUNS``), so that numba's on-disk
+cache, beside the sources (an editable install) or in the wheel, holds the kernels they compile:
+their first use loads them (docs/benchmarks.md, "First use"). That needs the project's own
+dependencies in the build's environment (``setup_requires``, from pyproject.toml).
 """
 
+import concurrent.futures
 import glob
 import os
 import shlex
 import shutil
+import subprocess
 import sys
 import sysconfig
+import tempfile
+import tomllib
 import types
 
 from setuptools import Extension, setup
@@ -27,6 +36,27 @@ INCLUDES = ["firmware/core", "firmware_emu/hw"]
 # C11, warnings as errors (the generated MAVLink headers need -Wno-address-of-packed-member)
 FLAGS = ["-std=c11", "-O2", "-Wall", "-Wextra", "-Werror", "-Wpedantic", "-Wshadow", "-Wundef",
          "-Wno-address-of-packed-member"]
+# The programs' first runs, made by the build (and by tests/warm_up.py) with a temporary folder
+# for {d}: every kernel the programs compile, each program's own and every filter's
+# (Filter.compile_all: razor-view's and razor-log --view's live step among them), into numba's
+# cache. In stages, each stage's lanes side by side on the cores, a lane's runs one after another.
+# Lanes never compile the same source file at once: numba's index of a file is read, added to and
+# written back by the process that compiles, so two at once could lose one's entries.
+FIRST_RUNS = (
+    (  # the emulator's kernels, then the logger's and the noise analysis's; beside them the filters'
+        (("razor-sim", "--scenario", "thesis", "--seconds", "20", "--out", "{d}/thesis.tlog"),
+         ("razor-sim", "--scenario", "stationary", "--seconds", "70", "--out", "{d}/still.tlog"),
+         ("razor-log", "--scenario", "stationary", "--speed", "max", "--seconds", "1", "--out", "{d}/log"),
+         ("razor-noise", "{d}/still.tlog", "--out", "{d}/noise")),
+        (("filters",),),
+    ),
+    (  # then what the programs that run a filter compile of their own
+        (("razor-ahrs", "{d}/thesis.tlog"),
+         ("razor-tune", "{d}/thesis.tlog", "--filter", "thesis", "--doe", "--pop", "4", "--gens", "1",
+          "--out", "{d}/tune")),
+    ),
+)
+COMPILE_FILTERS = "from host.ahrs import FILTERS\nfor f in FILTERS.values(): f.compile_all()"
 
 
 def _fail(message: str):
@@ -52,6 +82,49 @@ def generate(folder: str) -> list[str]:
         _fail(str(exc))
 
 
+def _pyproject() -> dict:
+    with open(os.path.join(HERE, "pyproject.toml"), "rb") as f:
+        return tomllib.load(f)
+
+
+def first_run(run: tuple, tree: str, folder: str, env=None) -> subprocess.CompletedProcess:
+    """One of FIRST_RUNS with the packages in tree: the program's entry point (pyproject.toml's
+    [project.scripts]) in a Python of its own, as its command runs it."""
+    name, *args = run
+    if name == "filters":
+        code = COMPILE_FILTERS
+    else:
+        module, function = _pyproject()["project"]["scripts"][name].split(":")
+        code = f"import sys; from {module} import {function}; sys.argv[0] = {name!r}; sys.exit({function}())"
+    env = dict(os.environ if env is None else env, MPLBACKEND="Agg")
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (tree, env.get("PYTHONPATH")) if p)  # pip's build keeps its own
+    return subprocess.run([sys.executable, "-c", code] + [a.format(d=folder) for a in args], cwd=folder, env=env,
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True)
+
+
+def warm_up(tree: str, stages=FIRST_RUNS, folder=None, env=None) -> list[str]:
+    """The stages of FIRST_RUNS with the packages in tree (folder: {d}, a temporary one if None);
+    what failed, one line each."""
+    if folder is None:
+        with tempfile.TemporaryDirectory() as temporary:
+            return warm_up(tree, stages, temporary, env)
+
+    def lane(runs) -> list[str]:
+        failed = []
+        for run in runs:
+            done = first_run(run, tree, folder, env)
+            if done.returncode:
+                last = (done.stderr.strip().splitlines() or ["no message"])[-1]
+                failed.append(f"{' '.join(run[:2])}: exit {done.returncode}: {last}")
+        return failed
+
+    failed = []
+    for stage in stages:
+        with concurrent.futures.ThreadPoolExecutor(len(stage)) as pool:
+            failed += [line for lines in pool.map(lane, stage) for line in lines]
+    return failed
+
+
 def _compiler_found(build) -> bool:
     compiler = getattr(build.compiler, "compiler_so", None) or shlex.split(sysconfig.get_config_var("CC") or "cc")
     return shutil.which(compiler[0]) is not None
@@ -65,6 +138,12 @@ class BuildFirmware(build_ext):
             ext.include_dirs += [generated]
             ext.sources += tables
         super().run()
+        tree = HERE if self.inplace else os.path.abspath(self.build_lib)  # inplace: an editable install
+        if os.path.exists(os.path.join(tree, "host", "__init__.py")):  # not a bare build_ext
+            failed = warm_up(tree)
+            for line in failed:
+                print(f"razor-toolkit: numba's cache not filled by the build ({line}); the programs "
+                      "compile their kernels on first use instead", file=sys.stderr)
 
     def build_extensions(self):
         if not _compiler_found(self):
@@ -94,4 +173,5 @@ if __name__ == "__main__":  # as pip's build runs it (tests import the functions
         ext_modules=[firmware("firmware_emu._razor_native"),
                      firmware("firmware_emu._razor_native_naive", ("RAZOR_NAIVE_TIME", "1"))],
         cmdclass={"build_ext": BuildFirmware},
+        setup_requires=_pyproject()["project"]["dependencies"],  # for the first runs (FIRST_RUNS)
     )

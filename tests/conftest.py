@@ -1,7 +1,7 @@
 """Fixtures the whole suite shares: a small synthetic recording, the simulator's recordings built
 once per session, and the firmware's ARM image built once per run. Under pytest-xdist a session
 is one worker's; the ARM image is shared by the workers too (built by the first, under a lock),
-and numba's cache is filled before they start. And the run's order: the slow tests first, so
+and numba's cache, where the install's is not fresh, is filled before they start. And the run's order: the slow tests first, so
 that the workers share them from the start."""
 
 import copy
@@ -85,9 +85,9 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
-def warm_up(part: str) -> tuple:
+def start_warm_up(part: str, folder: str) -> tuple:
     err = tempfile.TemporaryFile()  # not a pipe, which a busy part could fill
-    return subprocess.Popen([sys.executable, os.path.join(os.path.dirname(__file__), "warm_up.py"), part],
+    return subprocess.Popen([sys.executable, os.path.join(os.path.dirname(__file__), "warm_up.py"), part, folder],
                             stdout=subprocess.DEVNULL, stderr=err), err
 
 
@@ -106,19 +106,26 @@ def warmed_up(part: str, proc, err) -> None:
 
 
 def pytest_sessionstart(session):
-    """Under xdist, the run's controller fills numba's cache (tests/warm_up.py): the programs'
-    kernels before the workers start, the filters' beside the first tests, rather than each worker,
-    and each program the tests start, compiling the same kernels at once on a fresh checkout."""
+    """Under xdist, the run's controller fills numba's cache where the install's is not fresh
+    (tests/warm_up.py): the first lane of the install's first runs before the workers start, the
+    rest beside the first tests, rather than each worker, and each program the tests start,
+    compiling the same kernels at once."""
     config = session.config
     if getattr(config.option, "numprocesses", None) and not hasattr(config, "workerinput"):
-        warmed_up("programs", *warm_up("programs"))
-        config._razor_warm = warm_up("filters")
+        import warm_up as first_runs
+
+        if not first_runs.fresh():
+            folder = tempfile.mkdtemp(prefix="razor-warm-")
+            warmed_up("first", *start_warm_up("first", folder))
+            config._razor_warm = start_warm_up("rest", folder), folder
 
 
 def pytest_sessionfinish(session):
     warm = getattr(session.config, "_razor_warm", None)
     if warm is not None:
-        warmed_up("filters", *warm)
+        (proc, err), folder = warm
+        warmed_up("rest", proc, err)
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def pytest_addoption(parser):

@@ -197,6 +197,12 @@ class Filter(ABC):
         self._compiled[kind] = time.perf_counter() - start
         return self._compiled[kind]
 
+    def compile_all(self) -> None:
+        """``compile_seconds`` of every kind the filter has (the install's warm-up, setup.py)."""
+        for kind in ("run", "smooth", "evaluate", "step"):
+            if kind != "smooth" or self.smoother() is not None:
+                self.compile_seconds(kind)
+
     def _compile(self, kind: str) -> None:
         n = 3
         m = Measurements(t_s=np.arange(n) * 0.01, gyro=np.zeros((n, 3)), accel=np.tile([0.0, 0, -9.8], (n, 1)),
