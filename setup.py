@@ -18,6 +18,7 @@ dependencies in the build's environment (``setup_requires``, from pyproject.toml
 import concurrent.futures
 import glob
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -40,23 +41,29 @@ FLAGS = ["-std=c11", "-O2", "-Wall", "-Wextra", "-Werror", "-Wpedantic", "-Wshad
 # for {d}: every kernel the programs compile, each program's own and every filter's
 # (Filter.compile_all: razor-view's and razor-log --view's live step among them), into numba's
 # cache. In stages, each stage's lanes side by side on the cores, a lane's runs one after another.
-# Lanes never compile the same source file at once: numba's index of a file is read, added to and
-# written back by the process that compiles, so two at once could lose one's entries.
+# Lanes never compile the same kernel at once: numba's index of a function is read, added to and
+# written back by the process that compiles it, so two at once could lose one's entries. A filter's
+# kernels are its own file's (host.ahrs.kernels binds them there), so the two filters compile side
+# by side (about 45 and 50 s of CPU); the emulated board's, the logger's and the noise analysis's
+# are in other files.
+EMULATED_RUNS = (  # the emulator's kernels, the logger's and the noise analysis's: nearly every test's
+    ("razor-sim", "--scenario", "thesis", "--seconds", "20", "--out", "{d}/thesis.tlog"),
+    ("razor-sim", "--scenario", "stationary", "--seconds", "70", "--out", "{d}/still.tlog"),
+    ("razor-log", "--scenario", "stationary", "--speed", "max", "--seconds", "1", "--out", "{d}/log"),
+    ("razor-noise", "{d}/still.tlog", "--out", "{d}/noise"),
+)
 FIRST_RUNS = (
-    (  # the emulator's kernels, then the logger's and the noise analysis's; beside them the filters'
-        (("razor-sim", "--scenario", "thesis", "--seconds", "20", "--out", "{d}/thesis.tlog"),
-         ("razor-sim", "--scenario", "stationary", "--seconds", "70", "--out", "{d}/still.tlog"),
-         ("razor-log", "--scenario", "stationary", "--speed", "max", "--seconds", "1", "--out", "{d}/log"),
-         ("razor-noise", "{d}/still.tlog", "--out", "{d}/noise")),
-        (("filters",),),
-    ),
+    (EMULATED_RUNS + (("filters", "thesis"),), (("filters", "mekf"),)),
     (  # then what the programs that run a filter compile of their own
-        (("razor-ahrs", "{d}/thesis.tlog"),
-         ("razor-tune", "{d}/thesis.tlog", "--filter", "thesis", "--doe", "--pop", "4", "--gens", "1",
-          "--out", "{d}/tune")),
+        (("razor-ahrs", "{d}/thesis.tlog"),),
+        (("razor-tune", "{d}/thesis.tlog", "--filter", "thesis", "--doe", "--pop", "4", "--gens", "1",
+          "--out", "{d}/tune"),),
     ),
 )
-COMPILE_FILTERS = "from host.ahrs import FILTERS\nfor f in FILTERS.values(): f.compile_all()"
+COMPILE_FILTERS = "import sys\nfrom host.ahrs import FILTERS\nfor name in sys.argv[1:]: FILTERS[name].compile_all()"
+# What the first runs need not import (each only a program they do not run needs): left out of the
+# build's environment, which pip fills with the project's dependencies for them (setup_requires)
+NOT_FOR_FIRST_RUNS = ("rerun-sdk", "rosbags")
 
 
 def _fail(message: str):
@@ -85,6 +92,12 @@ def generate(folder: str) -> list[str]:
 def _pyproject() -> dict:
     with open(os.path.join(HERE, "pyproject.toml"), "rb") as f:
         return tomllib.load(f)
+
+
+def first_runs_need() -> list[str]:
+    """The project's dependencies the first runs import (pyproject.toml's, less NOT_FOR_FIRST_RUNS)."""
+    return [d for d in _pyproject()["project"]["dependencies"]
+            if re.match(r"[A-Za-z0-9_.-]+", d).group(0) not in NOT_FOR_FIRST_RUNS]
 
 
 def first_run(run: tuple, tree: str, folder: str, env=None) -> subprocess.CompletedProcess:
@@ -173,5 +186,5 @@ if __name__ == "__main__":  # as pip's build runs it (tests import the functions
         ext_modules=[firmware("firmware_emu._razor_native"),
                      firmware("firmware_emu._razor_native_naive", ("RAZOR_NAIVE_TIME", "1"))],
         cmdclass={"build_ext": BuildFirmware},
-        setup_requires=_pyproject()["project"]["dependencies"],  # for the first runs (FIRST_RUNS)
+        setup_requires=first_runs_need(),
     )

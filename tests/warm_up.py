@@ -1,9 +1,9 @@
 """numba's on-disk cache for a pytest-xdist run (conftest.py). ``pip install -e`` fills it (setup.py
 runs the programs' first runs, FIRST_RUNS), so after an install it is ``fresh`` and nothing is done.
 Where it is not (a kernel's source edited since the install, another numba), the same first runs:
-``python tests/warm_up.py first FOLDER`` the first lane (the emulated board, razor-log and
-razor-noise, which nearly every test needs) before the workers start, ``python tests/warm_up.py
-rest FOLDER`` the others beside the first tests (a test's program that needs a filter's kernel
+``python tests/warm_up.py first FOLDER`` the emulated board's, razor-log's and razor-noise's
+(EMULATED_RUNS, which nearly every test needs) before the workers start, ``python tests/warm_up.py
+rest FOLDER`` the rest beside the first tests (a test's program that needs a filter's kernel
 meanwhile waits for it: Filter.compile_seconds takes turns). Without it every worker, and every
 program the tests start, would compile the same kernels at the same time."""
 
@@ -54,8 +54,12 @@ def main(part: str, folder: str) -> int:
     from host.ahrs.filter import one_compiler
 
     setup = setup_py()
-    first, *beside = setup.FIRST_RUNS[0]
-    stages = ((first,),) if part == "first" else (tuple(beside),) + setup.FIRST_RUNS[1:]
+    emulated = setup.EMULATED_RUNS
+    if part == "first":
+        stages = ((emulated,),)
+    else:  # the first stage without them, then the others
+        stages = (tuple(lane[len(emulated):] if lane[:len(emulated)] == emulated else lane
+                        for lane in setup.FIRST_RUNS[0]),) + setup.FIRST_RUNS[1:]
     with one_compiler(WARM_UP_LOCK):
         failed = setup.warm_up(REPO, stages, folder)
     for line in failed:
