@@ -39,13 +39,14 @@ FLAGS = ["-std=c11", "-O2", "-Wall", "-Wextra", "-Werror", "-Wpedantic", "-Wshad
          "-Wno-address-of-packed-member"]
 # The programs' first runs, made by the build (and by tests/warm_up.py) with a temporary folder
 # for {d}: every kernel the programs compile, each program's own and every filter's
-# (Filter.compile_all: razor-view's and razor-log --view's live step among them), into numba's
-# cache. In stages, each stage's lanes side by side on the cores, a lane's runs one after another.
-# Lanes never compile the same kernel at once: numba's index of a function is read, added to and
-# written back by the process that compiles it, so two at once could lose one's entries. A filter's
-# kernels are its own file's (host.ahrs.kernels binds them there), so the two filters compile side
-# by side (about 45 and 50 s of CPU); the emulated board's, the logger's and the noise analysis's
-# are in other files.
+# (every kind of loop of each, Filter.kinds: razor-view's and razor-log --view's live step among them), into numba's
+# cache. In stages, each stage's lanes side by side on the cores, a lane's runs one after another;
+# a filter's kinds of kernel ("filters", "NAME:KIND", ...) spread over the lanes to even them out
+# (their cold compiles: docs/benchmarks.md, "First use"). numba adds a compiled function to its
+# index by reading the index, adding the entry and writing it back, and names the entry's file by
+# the first number free in what it read: two processes adding to one function's index at once
+# could lose an entry or, worse, write two signatures' code to one file. So in the first runs every
+# such addition takes a lock (CACHE_LOCK), and lanes may compile the same functions side by side.
 EMULATED_RUNS = (  # the emulator's kernels, the logger's and the noise analysis's: nearly every test's
     ("razor-sim", "--scenario", "thesis", "--seconds", "20", "--out", "{d}/thesis.tlog"),
     ("razor-sim", "--scenario", "stationary", "--seconds", "70", "--out", "{d}/still.tlog"),
@@ -53,14 +54,31 @@ EMULATED_RUNS = (  # the emulator's kernels, the logger's and the noise analysis
     ("razor-noise", "{d}/still.tlog", "--out", "{d}/noise"),
 )
 FIRST_RUNS = (
-    (EMULATED_RUNS + (("filters", "thesis"),), (("filters", "mekf"),)),
+    (EMULATED_RUNS + (("filters", "thesis:evaluate", "mekf:evaluate", "mekf:step"),),
+     (("filters", "thesis:run", "thesis:step", "mekf:run", "mekf:smooth"),)),
     (  # then what the programs that run a filter compile of their own
         (("razor-ahrs", "{d}/thesis.tlog"),),
         (("razor-tune", "{d}/thesis.tlog", "--filter", "thesis", "--doe", "--pop", "4", "--gens", "1",
           "--out", "{d}/tune"),),
     ),
 )
-COMPILE_FILTERS = "import sys\nfrom host.ahrs import FILTERS\nfor name in sys.argv[1:]: FILTERS[name].compile_all()"
+COMPILE_FILTERS = """import sys
+from host.ahrs import FILTERS
+for name, kind in (a.split(":") for a in sys.argv[1:]):
+    FILTERS[name].compile_seconds(kind)
+"""
+CACHE_LOCK = """import fcntl, os
+import numba.core.caching as caching
+
+def _locked(save):
+    def save_locked(self, key, data):
+        with open(os.environ["RAZOR_CACHE_LOCK"], "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            save(self, key, data)
+    return save_locked
+
+caching.IndexDataCacheFile.save = _locked(caching.IndexDataCacheFile.save)
+"""
 # What the first runs need not import (each only a program they do not run needs): left out of the
 # build's environment, which pip fills with the project's dependencies for them (setup_requires)
 NOT_FOR_FIRST_RUNS = ("rerun-sdk", "rosbags")
@@ -108,8 +126,9 @@ def first_run(run: tuple, tree: str, folder: str, env=None) -> subprocess.Comple
         code = COMPILE_FILTERS
     else:
         module, function = _pyproject()["project"]["scripts"][name].split(":")
-        code = f"import sys; from {module} import {function}; sys.argv[0] = {name!r}; sys.exit({function}())"
-    env = dict(os.environ if env is None else env, MPLBACKEND="Agg")
+        code = f"import sys\nfrom {module} import {function}\nsys.argv[0] = {name!r}\nsys.exit({function}())\n"
+    code = CACHE_LOCK + code
+    env = dict(os.environ if env is None else env, MPLBACKEND="Agg", RAZOR_CACHE_LOCK=os.path.join(folder, "numba-index.lock"))
     env["PYTHONPATH"] = os.pathsep.join(p for p in (tree, env.get("PYTHONPATH")) if p)  # pip's build keeps its own
     return subprocess.run([sys.executable, "-c", code] + [a.format(d=folder) for a in args], cwd=folder, env=env,
                           stdin=subprocess.DEVNULL, capture_output=True, text=True)

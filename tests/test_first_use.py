@@ -1,7 +1,7 @@
 """The install's first runs (setup.py's FIRST_RUNS) cover what the programs compile: once they are
 made, the programs run on other recordings and with other options compile nothing more: every
 process they start (the emulator's too) reports at exit what its numba dispatchers compiled rather
-than loaded (their ``stats.cache_misses``), through a sitecustomize on the path."""
+than loaded (their ``stats.cache_misses``), through a sitecustomize on the path (at exit, or before os._exit)."""
 
 import os
 import subprocess
@@ -10,6 +10,7 @@ import pytest
 
 import warm_up as first_runs
 from helpers import REPO, script
+from host.ahrs import FILTERS
 from host.ahrs.filter import one_compiler
 
 REPORT = """
@@ -26,6 +27,15 @@ def report():
             f.write("\\n".join(compiled))
 
 atexit.register(report)
+_exit = os._exit
+
+
+def exit_reported(code):  # the programs that end by os._exit once everything is written (end_now)
+    report()
+    _exit(code)
+
+
+os._exit = exit_reported
 """
 OTHER_RUNS = (  # {d}: a folder with thesis_tlog's R.tlog
     ("razor-sim", "--scenario", "turntable", "--seconds", "5", "--out", "{d}/turntable.tlog"),
@@ -37,6 +47,12 @@ OTHER_RUNS = (  # {d}: a folder with thesis_tlog's R.tlog
     ("razor-tune", "{d}/R.tlog", "--pop", "4", "--gens", "1", "--out", "{d}/tune"),
     ("razor-view", "{d}/R.tlog", "--save", "{d}/view.rrd", "--seconds", "5"),
 )
+
+
+def test_the_first_runs_compile_every_kind_of_every_filter():
+    named = [a for stage in first_runs.setup_py().FIRST_RUNS for lane in stage for run in lane
+             if run[0] == "filters" for a in run[1:]]
+    assert sorted(named) == sorted(f"{name}:{kind}" for name, f in FILTERS.items() for kind in f.kinds())
 
 
 @pytest.mark.slow

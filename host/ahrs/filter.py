@@ -208,11 +208,10 @@ class Filter(ABC):
         self._compiled[kind] = time.perf_counter() - start
         return self._compiled[kind]
 
-    def compile_all(self) -> None:
-        """``compile_seconds`` of every kind the filter has (the install's warm-up, setup.py)."""
-        for kind in ("run", "smooth", "evaluate", "step"):
-            if kind != "smooth" or self.smoother() is not None:
-                self.compile_seconds(kind)
+    def kinds(self) -> tuple[str, ...]:
+        """The kinds of compiled loop the filter has (``compile_seconds``'s): the install's first
+        runs compile each (setup.py's FIRST_RUNS)."""
+        return tuple(k for k in ("run", "smooth", "evaluate", "step") if k != "smooth" or self.smoother() is not None)
 
     def _compile(self, kind: str) -> None:
         n = 3
