@@ -13,6 +13,12 @@ Each is a template over the names a filter module defines (``FILTER_NAMES``):
   counts as updates;
 - ``AUX``: its aux offsets, ``initialised`` and ``bridged_s`` among them.
 
+A filter whose step runs several parameter sets side by side (lanes: its state lane-innermost, so
+that the arithmetic vectorises across them) also defines ``LANE_NAMES``: ``LANES``,
+``_new_lanes(coefs, lo, n, likelihood)`` (sets lo:lo + n in LANES lanes), ``_lane_attitude(s, l)``,
+``_lane_started(s, l)`` and ``_lane_diag(s, l)``; its population kernel is then ``evaluate_lanes``,
+each pass over the samples LANES parameter sets at once, in parallel over groups of lanes.
+
 ``compile_for`` compiles the templates against them. numba cannot cache a function that takes
 another one as an argument or closes over it, so each template's code is rebound to the filter's
 names and source file: its cache lives, and is invalidated, with the filter's (and with this
@@ -41,6 +47,7 @@ STEP = dict(JIT, _nrt=False, fastmath={"contract", "reassoc", "nsz", "arcp"})
 
 FILTER_NAMES = ("_new_state", "_sample", "_raw_sample", "_step", "_attitude", "_bias",
                 "_likelihood_updates", "AUX")
+LANE_NAMES = ("LANES", "_new_lanes", "_lane_attitude", "_lane_started", "_lane_diag")
 _SOURCE_HASH = hashlib.sha1(Path(__file__).read_bytes()).hexdigest()[:10]
 
 
@@ -107,6 +114,38 @@ def evaluate(coefs, inputs, q_ref, euler_ref, mask, which, out):
             out[k, 3] = out[k, 4] = out[k, 5] = np.nan
 
 
+def score_lanes(s, inputs, q_ref, euler_ref, mask, which, sums, n):
+    """``score`` for the first n lanes of s at once, into sums (LANES, N_SUMS)."""
+    for i in range(mask.size):
+        _step(s, s.v, _sample(inputs, i), False)
+        for l in range(n):
+            if which & LIKELIHOOD:
+                d = _lane_diag(s, l)
+                if d[0] == d[0]:
+                    sums[l, 7] += d[0] + d[5]
+                    sums[l, 8] += _likelihood_updates(d)
+            if mask[i] and which & BOTH and _lane_started(s, l):
+                accumulate_errors(sums[l], _lane_attitude(s, l), i, q_ref, euler_ref, which)
+
+
+def evaluate_lanes(coefs, inputs, q_ref, euler_ref, mask, which, out):
+    """``evaluate`` LANES parameter sets per pass over the samples, the groups in parallel."""
+    groups = (coefs.shape[0] + LANES - 1) // LANES
+    for g in prange(groups):
+        lo = g * LANES
+        n = min(LANES, coefs.shape[0] - lo)
+        s = _new_lanes(coefs, lo, n, which & LIKELIHOOD != 0)
+        sums = np.zeros((LANES, out.shape[1]))
+        _score_lanes(s, inputs, q_ref, euler_ref, mask, which, sums, n)
+        for k in range(n):
+            for e in range(out.shape[1]):
+                out[lo + k, e] = sums[k, e]
+            if not which & THESIS:
+                out[lo + k, 0] = out[lo + k, 1] = out[lo + k, 2] = np.nan
+            if not which & BROAD:
+                out[lo + k, 3] = out[lo + k, 4] = out[lo + k, 5] = np.nan
+
+
 def step_raw(s, coef, t, gyro, accel, mag, fresh, q_out, bias_out, pdiag_out, diag_out):
     """One raw sample (the live path), its outputs into the arrays' first rows: its status bits."""
     status = _step(s, coef, _raw_sample(coef, t, gyro, accel, mag, fresh), False)
@@ -141,12 +180,17 @@ def compile_for(module_globals: dict) -> Kernels:
     missing = [n for n in FILTER_NAMES if n not in module_globals]
     if missing:
         raise TypeError(f"{module_globals['__name__']} lacks {', '.join(missing)}")
-    names = {n: module_globals[n] for n in FILTER_NAMES}
+    lanes = "LANES" in module_globals
+    names = {n: module_globals[n] for n in FILTER_NAMES + (LANE_NAMES if lanes else ())}
     names["__name__"] = module_globals["__name__"]
     path = module_globals["__file__"]
     names["_outputs"] = _bound(outputs, path, names, dict(STEP, inline="always"))
     names["_run_loop"] = _bound(run_loop, path, names, STEP)
-    names["_score"] = _bound(score, path, names, STEP)
+    if lanes:
+        names["_score_lanes"] = _bound(score_lanes, path, names, STEP)
+        population = _bound(evaluate_lanes, path, names, dict(JIT, parallel=True))
+    else:
+        names["_score"] = _bound(score, path, names, STEP)
+        population = _bound(evaluate, path, names, dict(JIT, parallel=True))
     return Kernels(new_state=module_globals["_new_state"], outputs=names["_outputs"],
-                   run=_bound(run, path, names, JIT), evaluate=_bound(evaluate, path, names, dict(JIT, parallel=True)),
-                   step_raw=_bound(step_raw, path, names, JIT))
+                   run=_bound(run, path, names, JIT), evaluate=population, step_raw=_bound(step_raw, path, names, JIT))

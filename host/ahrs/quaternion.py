@@ -58,22 +58,36 @@ def q_rotate(q, v):
             v[2] + w * tz + x * ty - y * tx)
 
 
+ROTVEC_SERIES_MAX = 0.0025  # |r|^2 below which ``q_from_rotvec`` takes its series (|r| < 0.05 rad)
+
+
 @njit(cache=True)
-def q_from_rotvec(rx, ry, rz):
-    """exp of the rotation vector (rx, ry, rz) (rad): the rotation by |r| about r / |r|. Below
-    0.05 rad (a gyro sample's rotation) by its series to the sixth order, within 1e-14 of
-    cos / sin; normalised."""
+def rotvec_series(rx, ry, rz):
+    """``q_from_rotvec`` by its series to the sixth order, within 1e-14 of cos / sin for |r|^2 <
+    ROTVEC_SERIES_MAX (a gyro sample's rotation): branch-free, so a loop over filters vectorises."""
     a2 = rx * rx + ry * ry + rz * rz
-    if a2 < 0.0025:
-        c = 1.0 - a2 * (1.0 / 8.0 - a2 * (1.0 / 384.0 - a2 / 46080.0))
-        s = 0.5 - a2 * (1.0 / 48.0 - a2 * (1.0 / 3840.0 - a2 / 645120.0))
-    else:
-        angle = math.sqrt(a2)
-        c = math.cos(0.5 * angle)
-        s = math.sin(0.5 * angle) / angle
+    c = 1.0 - a2 * (1.0 / 8.0 - a2 * (1.0 / 384.0 - a2 / 46080.0))
+    s = 0.5 - a2 * (1.0 / 48.0 - a2 * (1.0 / 3840.0 - a2 / 645120.0))
+    return _rotvec_quaternion(c, s, rx, ry, rz, a2)
+
+
+@njit(cache=True, inline="always")
+def _rotvec_quaternion(c, s, rx, ry, rz, a2):
+    """(cos(|r|/2), sin(|r|/2) r/|r|) from c ~ cos(|r|/2), s ~ sin(|r|/2) / |r|, normalised."""
     n = 1.0 / math.sqrt(c * c + a2 * s * s)
     c, s = c * n, s * n
     return (c, s * rx, s * ry, s * rz)
+
+
+@njit(cache=True)
+def q_from_rotvec(rx, ry, rz):
+    """exp of the rotation vector (rx, ry, rz) (rad): the rotation by |r| about r / |r|; below
+    0.05 rad ``rotvec_series``. Normalised."""
+    a2 = rx * rx + ry * ry + rz * rz
+    if a2 < ROTVEC_SERIES_MAX:
+        return rotvec_series(rx, ry, rz)
+    angle = math.sqrt(a2)
+    return _rotvec_quaternion(math.cos(0.5 * angle), math.sin(0.5 * angle) / angle, rx, ry, rz, a2)
 
 
 @njit(cache=True)

@@ -24,9 +24,15 @@ from host.ahrs.filter import N_DIAG, Filter
 from host.ahrs.kernels import JIT, STEP, compile_for
 from host.ahrs.layout import Coef, Coefficients, Slots, counters
 from host.ahrs.measurement import HEADING, TILT, Measurements, measure
-from host.ahrs.quaternion import (euler_to_q, euler_to_q_jacobian, q_conj, q_from_rotvec, q_mul,
-                                  q_normalise, q_rotate, q_to_euler)
+from host.ahrs import quaternion
+from host.ahrs.quaternion import ROTVEC_SERIES_MAX, euler_to_q, euler_to_q_jacobian, q_from_rotvec, q_to_euler
 from host.ahrs.settings import ThesisSettings
+
+# The quaternion operations of the lanes' loops, inlined there so that the loops vectorise (the
+# same functions as host.ahrs.quaternion's, compiled into their callers).
+q_conj, q_mul, q_normalise, q_rotate, rotvec_series = (
+    njit(**dict(STEP, cache=False), inline="always")(getattr(quaternion, f).py_func)
+    for f in ("q_conj", "q_mul", "q_normalise", "q_rotate", "rotvec_series"))
 
 EARTH_RATE = 7.2921150e-5  # rad/s, WGS-84
 TILT_ONLY_MAX_PITCH = math.radians(80.0)  # beyond this, roll from the accelerometer is unusable
@@ -76,35 +82,104 @@ AUX_SLOTS = Slots("ThesisAux", """
 """)
 AUX = AUX_SLOTS.at
 
-# One filter's arrays: the state and its covariance, the chart, scratch (Phi P in the propagation,
-# J P in a chart's change, H P and the transposed gain in an update), aux, counts and the step's
-# diagnostics.
-ThesisState = namedtuple("ThesisState", "x P chart phi_p jp hp gain aux counts diag")
+# The state of L filters (lanes) side by side: one flat float64 array, lane-innermost (slot k of
+# lane l at k * L + l, L = len(lanes), so a loop over the lanes vectorises, L a compile-time
+# constant), and the counters the same way. Each lane holds its own coefficients (K), so that a
+# lane's loads and stores all fall in one array. One filter is the same with L = 1.
+LANE_SLOTS = Slots("ThesisLaneSlots", f"""
+    x[6]            the state: p (the attitude's vector part in the chart) and the gyro bias (rad/s)
+    P[36]           its covariance, row by row
+    chart[4]        the chart C: the attitude is C (x) p
+    aux[{AUX_SLOTS.size}]    AUX
+    coef[{COEFFICIENTS.size}]   the lane's coefficients (K)
+    diag[{N_DIAG}]  the step's diagnostics
+    phi[18]         scratch: the transition's attitude blocks A and B, row by row
+    noise[6]        scratch: the attitude's process noise, its upper triangle
+    phi_p[36]       scratch: Phi P in the propagation
+    nu[3]           scratch: an update's innovation
+    jp[18]          scratch: J P in a chart's change
+    h[6]            scratch: a tilt-only update's H (its first two rows)
+    r[6]            scratch: an update's R, its upper triangle
+    y[3]            scratch: its innovation in the measurement's units
+    s_inv[9]        scratch: S^-1
+    hp[18]          scratch: H P in an update
+    gain[18]        scratch: the transposed gain
+    p_old[4]        scratch: p before the mean's rotation
+    rotvec[3]       scratch: the mean's rotation vector
+    rot[4]          scratch: its rotation
+    z[4]            scratch: a tilt-only update's quaternion
+    jac[12]         scratch: and its angle Jacobian
+    flag            scratch: the lane's rare path (a large rotation, a chart to move)
+    ok              scratch: 1 where the lane's update is taken
+""")
+
+
+def _absolute(slots: Slots) -> tuple:
+    """Every slot's offset in the lane array, those of AUX and K too, by name."""
+    at = dict(zip(slots.names, slots.at))
+    for inner, base in ((AUX_SLOTS, slots.at.aux), (COEFFICIENTS, slots.at.coef)):
+        at.update((n, base + o) for n, o in zip(inner.names, inner.at))
+    return namedtuple("ThesisLaneAt", at)(**at)
+
+
+V = _absolute(LANE_SLOTS)
+N_SLOTS = LANE_SLOTS.size
+LANES = 8  # the population kernel's lanes: one AVX-512 register of doubles
+LANE_TUPLE = (0,) * LANES  # its state's ``lanes``: L in the type, a constant in the compiled step
+
+# One filter's state (the shared loops read P, aux and diag: views of v), and L lanes' (the
+# population kernel's; likelihood: take log det S, which only the likelihood asks for).
+ThesisState = namedtuple("ThesisState", "v counts lanes likelihood P aux diag")
+ThesisLanes = namedtuple("ThesisLanes", "v counts lanes likelihood")
 
 
 # --- the pieces of one step ---------------------------------------------------------------------
-# Small helpers take and return tuples; those that update arrays are inlined into ``_step``.
+# Small helpers take and return tuples; those that update a lane (v, l, L) are inlined into
+# ``_step``, whose loops over the lanes they are the bodies of.
 
 
-@njit(**JIT)
+@njit(**STEP, inline="always")
+def _count(counts, c, L):
+    for l in range(L):
+        counts[c * L + l] += 1
+
+
+@njit(**STEP, inline="always")
 def _p0(p1, p2, p3):
     return math.sqrt(max(0.0, 1.0 - p1 * p1 - p2 * p2 - p3 * p3))
 
 
-@njit(**JIT)
+@njit(**STEP, inline="always")
 def _chart_attitude(p1, p2, p3, chart):
     """The attitude q = C (x) p, body -> NED, w >= 0 (chart a 4-tuple)."""
     return q_normalise(q_mul(chart, (_p0(p1, p2, p3), p1, p2, p3)))
 
 
-@njit(**JIT, inline="always")
-def _state_attitude(x, chart, aux):
-    if aux[AUX.chart_identity] > 0.0:  # the identity chart: p itself
-        return _p0(x[0], x[1], x[2]), x[0], x[1], x[2]
-    return _chart_attitude(x[0], x[1], x[2], (chart[0], chart[1], chart[2], chart[3]))
+@njit(**STEP, inline="always")
+def _chart(v, l, L):
+    return v[V.chart * L + l], v[(V.chart + 1) * L + l], v[(V.chart + 2) * L + l], v[(V.chart + 3) * L + l]
 
 
-@njit(**JIT)
+@njit(**STEP, inline="always")
+def _set_chart(v, l, L, q):
+    for i in range(4):
+        v[(V.chart + i) * L + l] = q[i]
+
+
+@njit(**STEP, inline="always")
+def _p(v, l, L):
+    return v[V.x * L + l], v[(V.x + 1) * L + l], v[(V.x + 2) * L + l]
+
+
+@njit(**STEP, inline="always")
+def _state_attitude(v, l, L):
+    p1, p2, p3 = _p(v, l, L)
+    if v[V.chart_identity * L + l] > 0.0:  # the identity chart: p itself
+        return _p0(p1, p2, p3), p1, p2, p3
+    return _chart_attitude(p1, p2, p3, _chart(v, l, L))
+
+
+@njit(**STEP, inline="always")
 def _inv3(s00, s01, s02, s10, s11, s12, s20, s21, s22):
     """The inverse of a 3x3 matrix by cofactors, row by row (9-tuple), and its determinant (0 when
     the matrix is not invertible)."""
@@ -120,35 +195,30 @@ def _inv3(s00, s01, s02, s10, s11, s12, s20, s21, s22):
              c02 * d, (s01 * s20 - s00 * s21) * d, (s00 * s11 - s01 * s10) * d), det)
 
 
-@njit(**JIT, inline="always")
-def _initialise(x, P, chart, aux, coef, roll, pitch, heading):
+@njit(**STEP, inline="always")
+def _initialise(v, l, L, roll, pitch, heading):
     """Attitude from the first measured angles (heading 0 when there is none), bias 0."""
     q = q_normalise(euler_to_q(roll, pitch, heading))
-    P[:, :] = 0.0
+    for i in range(36):
+        v[(V.P + i) * L + l] = 0.0
     for i in range(3):
-        P[i, i] = coef[K.p0_attitude_var]
-        P[3 + i, 3 + i] = coef[K.p0_bias_var]
-        x[3 + i] = 0.0
+        v[(V.P + 7 * i) * L + l] = v[(V.coef + K.p0_attitude_var) * L + l]
+        v[(V.P + 7 * (3 + i)) * L + l] = v[(V.coef + K.p0_bias_var) * L + l]
+        v[(V.x + 3 + i) * L + l] = 0.0
     if q[0] >= 0.5:
-        chart[0], chart[1], chart[2], chart[3] = 1.0, 0.0, 0.0, 0.0
-        x[0], x[1], x[2] = q[1], q[2], q[3]
-        aux[AUX.chart_identity] = 1.0
+        _set_chart(v, l, L, (1.0, 0.0, 0.0, 0.0))
+        for i in range(3):
+            v[(V.x + i) * L + l] = q[1 + i]
+        v[V.chart_identity * L + l] = 1.0
     else:
-        chart[0], chart[1], chart[2], chart[3] = q[0], q[1], q[2], q[3]
-        x[0] = x[1] = x[2] = 0.0
-        aux[AUX.chart_identity] = 0.0
-    aux[AUX.initialised] = 1.0
+        _set_chart(v, l, L, q)
+        for i in range(3):
+            v[(V.x + i) * L + l] = 0.0
+        v[V.chart_identity * L + l] = 0.0
+    v[V.initialised * L + l] = 1.0
 
 
-@njit(**JIT, inline="always")
-def _flip_cross(P):
-    for i in range(3):
-        for j in range(3):
-            P[i, 3 + j] = -P[i, 3 + j]
-            P[3 + j, i] = -P[3 + j, i]
-
-
-@njit(**JIT)
+@njit(**STEP, inline="always")
 def _sandwich(M, d0, d1, d2):
     """M diag(d) M^T for a 3x3 M (rows, 9-tuple): its upper triangle 00, 01, 02, 11, 12, 22."""
     m00, m01, m02, m10, m11, m12, m20, m21, m22 = M
@@ -167,7 +237,7 @@ def attitude_rate(p0, p1, p2, p3, w0, w1, w2):
             0.5 * (p0 * w2 + p1 * w1 - p2 * w0))
 
 
-@njit(**JIT)
+@njit(**STEP, inline="always")
 def _jacobians(p0, p1, p2, p3, w0, w1, w2):
     """The continuous-time Jacobians of ``attitude_rate`` (rows, 9-tuples), p0 = sqrt(1 - |p_v|^2):
     F_qq = d p_v' / d p_v = 1/2 (-w p_v^T / p0 - [w x]); G = 1/2 (p0 I + [p_v x]) = -d p_v' / d b."""
@@ -179,79 +249,115 @@ def _jacobians(p0, p1, p2, p3, w0, w1, w2):
     return F, G
 
 
-@njit(**JIT, inline="always")
-def _predict(x, P, aux, coef, phi_p, w0, w1, w2, dt, dt_mean):
-    """Propagate the state by dt with the body rate w (gyro minus Earth rate; the bias is taken off
-    here), the mean by dt_mean (smaller across a bridged gap)."""
-    p1, p2, p3 = x[0], x[1], x[2]
+@njit(**STEP, inline="always")
+def _decay(v, l, L, dt):
+    """exp(-dt / tau) per axis, kept for the step dt: the sample period repeats (to float rounding of
+    the time stamps; 1 ns changes it by 1e-9 / tau)."""
+    for i in range(3):
+        v[(V.decay + i) * L + l] = math.exp(-dt * v[(V.coef + K.inv_tau + i) * L + l])
+    v[V.decay_dt * L + l] = dt
+
+
+@njit(**STEP, inline="always")
+def _transition(v, l, L, w0, w1, w2, dt, dt_mean):
+    """The transition over dt with the body rate w (gyro minus Earth rate; the bias is taken off
+    here): Phi = [[A, B], [0, D]] (A = I + F_qq dt, B = F_qb dt = -G dt, D = exp(-dt / tau) from
+    ``_decay``) into phi, the attitude's process noise G diag(n_g^2) G^T dt into noise; and the
+    mean's rotation over dt_mean (smaller across a bridged gap) by its series into rot. Returns 1.0
+    where that rotation is too large for the series (its vector in rotvec), else 0.0."""
+    p1, p2, p3 = _p(v, l, L)
     p0 = max(_p0(p1, p2, p3), 1e-9)
-    w0, w1, w2 = w0 - x[3], w1 - x[4], w2 - x[5]
-    # Phi = [[A, B], [0, D]]: A = I + F_qq dt, B = F_qb dt = -G dt, D = exp(-dt / tau)
+    w0, w1, w2 = w0 - v[(V.x + 3) * L + l], w1 - v[(V.x + 4) * L + l], w2 - v[(V.x + 5) * L + l]
     F, G = _jacobians(p0, p1, p2, p3, w0, w1, w2)
-    a00, a01, a02 = 1.0 + dt * F[0], dt * F[1], dt * F[2]
-    a10, a11, a12 = dt * F[3], 1.0 + dt * F[4], dt * F[5]
-    a20, a21, a22 = dt * F[6], dt * F[7], 1.0 + dt * F[8]
-    g00, g01, g02, g10, g11, g12, g20, g21, g22 = G
-    b00, b01, b02 = -dt * g00, -dt * g01, -dt * g02
-    b10, b11, b12 = -dt * g10, -dt * g11, -dt * g12
-    b20, b21, b22 = -dt * g20, -dt * g21, -dt * g22
-    if abs(dt - aux[AUX.decay_dt]) > 1e-9:  # exp(-dt / tau), kept: the sample period repeats (to
-        for i in range(3):  # float rounding of the time stamps; 1 ns changes D by 1e-9 / tau)
-            aux[AUX.decay + i] = math.exp(-dt * coef[K.inv_tau + i])
-        aux[AUX.decay_dt] = dt
-    D0, D1, D2 = aux[AUX.decay], aux[AUX.decay + 1], aux[AUX.decay + 2]
-    for j in range(6):  # Phi P
-        q0, q1, q2, c0, c1, c2 = P[0, j], P[1, j], P[2, j], P[3, j], P[4, j], P[5, j]
-        phi_p[0, j] = a00 * q0 + a01 * q1 + a02 * q2 + b00 * c0 + b01 * c1 + b02 * c2
-        phi_p[1, j] = a10 * q0 + a11 * q1 + a12 * q2 + b10 * c0 + b11 * c1 + b12 * c2
-        phi_p[2, j] = a20 * q0 + a21 * q1 + a22 * q2 + b20 * c0 + b21 * c1 + b22 * c2
-        phi_p[3, j] = D0 * c0
-        phi_p[4, j] = D1 * c1
-        phi_p[5, j] = D2 * c2
-    for i in range(6):  # P = (Phi P) Phi^T, the upper triangle, mirrored
-        t0, t1, t2, u0, u1, u2 = phi_p[i, 0], phi_p[i, 1], phi_p[i, 2], phi_p[i, 3], phi_p[i, 4], phi_p[i, 5]
-        if i == 0:
-            P[0, 0] = a00 * t0 + a01 * t1 + a02 * t2 + b00 * u0 + b01 * u1 + b02 * u2
-        if i <= 1:
-            P[i, 1] = a10 * t0 + a11 * t1 + a12 * t2 + b10 * u0 + b11 * u1 + b12 * u2
-        if i <= 2:
-            P[i, 2] = a20 * t0 + a21 * t1 + a22 * t2 + b20 * u0 + b21 * u1 + b22 * u2
-        if i <= 3:
-            P[i, 3] = D0 * u0
-        if i <= 4:
-            P[i, 4] = D1 * u1
-        P[i, 5] = D2 * u2
-    for i in range(1, 6):
-        for j in range(i):
-            P[i, j] = P[j, i]
-    # Q: G diag(n_g^2) G^T dt for the attitude, the exact Gauss-Markov increment for the bias
-    q00, q01, q02, q11, q12, q22 = _sandwich(G, coef[K.gyro_white_var] * dt, coef[K.gyro_white_var + 1] * dt, coef[K.gyro_white_var + 2] * dt)
-    P[0, 0] += q00
-    P[1, 1] += q11
-    P[2, 2] += q22
-    P[0, 1] += q01
-    P[1, 0] += q01
-    P[0, 2] += q02
-    P[2, 0] += q02
-    P[1, 2] += q12
-    P[2, 1] += q12
-    P[3, 3] += coef[K.gm_var] * (1.0 - D0 * D0)
-    P[4, 4] += coef[K.gm_var + 1] * (1.0 - D1 * D1)
-    P[5, 5] += coef[K.gm_var + 2] * (1.0 - D2 * D2)
-    # the mean: exact rotation over dt_mean, then the bias decay
-    # (a product of unit quaternions: the vector part is all the state keeps, p0 follows from it)
-    pq = q_mul((p0, p1, p2, p3), q_from_rotvec(w0 * dt_mean, w1 * dt_mean, w2 * dt_mean))
-    if pq[0] >= 0.0:
-        x[0], x[1], x[2] = pq[1], pq[2], pq[3]
-    else:  # the same rotation as -p: the cross-covariance changes sign
-        x[0], x[1], x[2] = -pq[1], -pq[2], -pq[3]
-        _flip_cross(P)
-    x[3] *= D0
-    x[4] *= D1
-    x[5] *= D2
+    for i in range(9):
+        v[(V.phi + i) * L + l] = dt * F[i] + (1.0 if i % 4 == 0 else 0.0)
+        v[(V.phi + 9 + i) * L + l] = -dt * G[i]
+    noise = _sandwich(G, v[(V.coef + K.gyro_white_var) * L + l] * dt, v[(V.coef + K.gyro_white_var + 1) * L + l] * dt,
+                      v[(V.coef + K.gyro_white_var + 2) * L + l] * dt)
+    for i in range(6):
+        v[(V.noise + i) * L + l] = noise[i]
+    r0, r1, r2 = w0 * dt_mean, w1 * dt_mean, w2 * dt_mean
+    v[V.p_old * L + l], v[(V.p_old + 1) * L + l], v[(V.p_old + 2) * L + l], v[(V.p_old + 3) * L + l] = p0, p1, p2, p3
+    v[V.rotvec * L + l], v[(V.rotvec + 1) * L + l], v[(V.rotvec + 2) * L + l] = r0, r1, r2
+    e = rotvec_series(r0, r1, r2)
+    for i in range(4):
+        v[(V.rot + i) * L + l] = e[i]
+    return 0.0 if r0 * r0 + r1 * r1 + r2 * r2 < ROTVEC_SERIES_MAX else 1.0
 
 
-@njit(**JIT)
+@njit(**STEP, inline="always")
+def _phi(v, l, L):
+    """A and B (rows, 9-tuples) and D (3-tuple) of ``_transition``."""
+    return ((v[V.phi * L + l], v[(V.phi + 1) * L + l], v[(V.phi + 2) * L + l], v[(V.phi + 3) * L + l],
+             v[(V.phi + 4) * L + l], v[(V.phi + 5) * L + l], v[(V.phi + 6) * L + l], v[(V.phi + 7) * L + l],
+             v[(V.phi + 8) * L + l]),
+            (v[(V.phi + 9) * L + l], v[(V.phi + 10) * L + l], v[(V.phi + 11) * L + l], v[(V.phi + 12) * L + l],
+             v[(V.phi + 13) * L + l], v[(V.phi + 14) * L + l], v[(V.phi + 15) * L + l], v[(V.phi + 16) * L + l],
+             v[(V.phi + 17) * L + l]),
+            (v[V.decay * L + l], v[(V.decay + 1) * L + l], v[(V.decay + 2) * L + l]))
+
+
+@njit(**STEP, inline="always")
+def _phi_p_column(v, j, l, L):
+    """Column j of Phi P."""
+    (a00, a01, a02, a10, a11, a12, a20, a21, a22), (b00, b01, b02, b10, b11, b12, b20, b21, b22), D = _phi(v, l, L)
+    q0, q1, q2 = v[(V.P + j) * L + l], v[(V.P + 6 + j) * L + l], v[(V.P + 12 + j) * L + l]
+    c0, c1, c2 = v[(V.P + 18 + j) * L + l], v[(V.P + 24 + j) * L + l], v[(V.P + 30 + j) * L + l]
+    v[(V.phi_p + j) * L + l] = a00 * q0 + a01 * q1 + a02 * q2 + b00 * c0 + b01 * c1 + b02 * c2
+    v[(V.phi_p + 6 + j) * L + l] = a10 * q0 + a11 * q1 + a12 * q2 + b10 * c0 + b11 * c1 + b12 * c2
+    v[(V.phi_p + 12 + j) * L + l] = a20 * q0 + a21 * q1 + a22 * q2 + b20 * c0 + b21 * c1 + b22 * c2
+    v[(V.phi_p + 18 + j) * L + l] = D[0] * c0
+    v[(V.phi_p + 24 + j) * L + l] = D[1] * c1
+    v[(V.phi_p + 30 + j) * L + l] = D[2] * c2
+
+
+@njit(**STEP, inline="always")
+def _p_row(v, i, l, L):
+    """Row i of P = (Phi P) Phi^T, its upper triangle."""
+    (a00, a01, a02, a10, a11, a12, a20, a21, a22), (b00, b01, b02, b10, b11, b12, b20, b21, b22), D = _phi(v, l, L)
+    t0, t1, t2 = v[(V.phi_p + 6 * i) * L + l], v[(V.phi_p + 6 * i + 1) * L + l], v[(V.phi_p + 6 * i + 2) * L + l]
+    u0, u1, u2 = v[(V.phi_p + 6 * i + 3) * L + l], v[(V.phi_p + 6 * i + 4) * L + l], v[(V.phi_p + 6 * i + 5) * L + l]
+    if i == 0:
+        v[V.P * L + l] = a00 * t0 + a01 * t1 + a02 * t2 + b00 * u0 + b01 * u1 + b02 * u2
+    if i <= 1:
+        v[(V.P + 6 * i + 1) * L + l] = a10 * t0 + a11 * t1 + a12 * t2 + b10 * u0 + b11 * u1 + b12 * u2
+    if i <= 2:
+        v[(V.P + 6 * i + 2) * L + l] = a20 * t0 + a21 * t1 + a22 * t2 + b20 * u0 + b21 * u1 + b22 * u2
+    if i <= 3:
+        v[(V.P + 6 * i + 3) * L + l] = D[0] * u0
+    if i <= 4:
+        v[(V.P + 6 * i + 4) * L + l] = D[1] * u1
+    v[(V.P + 6 * i + 5) * L + l] = D[2] * u2
+
+
+@njit(**STEP, inline="always")
+def _add_noise(v, l, L):
+    """Q: the attitude's (``_transition``), the exact Gauss-Markov increment for the bias."""
+    for at, i in ((0, 0), (1, 1), (2, 2), (3, 7), (4, 8), (5, 14)):  # noise 00 01 02 11 12 22: P's 0 1 2 7 8 14
+        v[(V.P + i) * L + l] += v[(V.noise + at) * L + l]
+    for at, i in ((1, 6), (2, 12), (4, 13)):  # and mirrored
+        v[(V.P + i) * L + l] += v[(V.noise + at) * L + l]
+    for i in range(3):
+        D = v[(V.decay + i) * L + l]
+        v[(V.P + 7 * (3 + i)) * L + l] += v[(V.coef + K.gm_var + i) * L + l] * (1.0 - D * D)
+
+
+@njit(**STEP, inline="always")
+def _move_mean(v, l, L):
+    """The mean: the exact rotation (a product of unit quaternions: the vector part is all the
+    state keeps, p0 follows from it), then the bias decay."""
+    pq = q_mul((v[V.p_old * L + l], v[(V.p_old + 1) * L + l], v[(V.p_old + 2) * L + l], v[(V.p_old + 3) * L + l]),
+               (v[V.rot * L + l], v[(V.rot + 1) * L + l], v[(V.rot + 2) * L + l], v[(V.rot + 3) * L + l]))
+    sign = 1.0 if pq[0] >= 0.0 else -1.0  # -pq is the same rotation: the cross-covariance changes sign
+    for i in range(3):
+        v[(V.x + i) * L + l] = sign * pq[1 + i]
+        for j in range(3):
+            v[(V.P + 6 * i + 3 + j) * L + l] *= sign
+            v[(V.P + 6 * (3 + j) + i) * L + l] *= sign
+        v[(V.x + 3 + i) * L + l] *= v[(V.decay + i) * L + l]
+
+
+@njit(**STEP, inline="always")
 def _chart_measurement(z, J, chart, identity, p):
     """The measured quaternion z and its angle Jacobian J (12-tuple) in the chart (z_c = C* z), in
     the hemisphere of p (4-tuple); returns z_c and the vector-part Jacobian Jv (9-tuple, rows)."""
@@ -268,72 +374,120 @@ def _chart_measurement(z, J, chart, identity, p):
              s * c0[3], s * c1[3], s * c2[3]))
 
 
-@njit(**JIT, inline="always")
-def _update(x, P, coef, hp, gain, z, Jv, tilt_only, diag):
-    """The quaternion measurement update, H = [I3 0], R = Jv diag(r^2) Jv^T; tilt only: the
-    innovation mapped to roll and pitch by the first two rows of Jv^-1. z (4-tuple) and Jv (9-tuple)
-    in the chart and the estimate's hemisphere. Writes NIS, its degrees of freedom, the
-    innovation and log det S into diag; returns False if rejected (S not positive definite)."""
-    nu0, nu1, nu2 = z[1] - x[0], z[2] - x[1], z[3] - x[2]
-    j00, j01, j02, j10, j11, j12, j20, j21, j22 = Jv
-    rr, rp, rh = coef[K.r_roll_var], coef[K.r_pitch_var], coef[K.r_heading_var]
-    if tilt_only:  # y = H nu with H the roll and pitch rows of Jv^-1 (the third row zero)
-        H, det_j = _inv3(j00, j01, j02, j10, j11, j12, j20, j21, j22)
+@njit(**STEP, inline="always")
+def _innovation(v, l, L, z, Jv, tilt_only):
+    """An update's first part: the innovation nu (into nu), y = H nu
+    (H = [I3 0], or tilt only: the innovation mapped to roll and pitch by the first two rows of
+    Jv^-1, into h), R = Jv diag(r^2) Jv^T (tilt only: diag(r_roll^2, r_pitch^2, 1)). z (4-tuple) and
+    Jv (9-tuple) in the chart and the estimate's hemisphere. ok: 0 if Jv is singular."""
+    x0, x1, x2 = _p(v, l, L)
+    nu0, nu1, nu2 = z[1] - x0, z[2] - x1, z[3] - x2
+    rr, rp, rh = v[(V.coef + K.r_roll_var) * L + l], v[(V.coef + K.r_pitch_var) * L + l], v[(V.coef + K.r_heading_var) * L + l]
+    v[V.ok * L + l] = 1.0
+    if tilt_only:  # (the third row of H zero)
+        H, det_j = _inv3(Jv[0], Jv[1], Jv[2], Jv[3], Jv[4], Jv[5], Jv[6], Jv[7], Jv[8])
         if det_j == 0.0:
-            return False
-        h00, h01, h02, h10, h11, h12 = H[0], H[1], H[2], H[3], H[4], H[5]
+            v[V.ok * L + l] = 0.0
+        for i in range(6):
+            v[(V.h + i) * L + l] = H[i]
+        y = (H[0] * nu0 + H[1] * nu1 + H[2] * nu2, H[3] * nu0 + H[4] * nu1 + H[5] * nu2, 0.0)
+        r = (rr, 0.0, 0.0, rp, 0.0, 1.0)
+    else:
+        y = (nu0, nu1, nu2)
+        r = _sandwich(Jv, rr, rp, rh)
+    for i in range(3):
+        v[(V.y + i) * L + l] = y[i]
+    for i in range(6):
+        v[(V.r + i) * L + l] = r[i]
+    v[V.nu * L + l], v[(V.nu + 1) * L + l], v[(V.nu + 2) * L + l] = nu0, nu1, nu2
+
+
+@njit(**STEP, inline="always")
+def _hp_column(v, j, l, L, tilt_only):
+    """Column j of H P[0:3, :]."""
+    p0j, p1j, p2j = v[(V.P + j) * L + l], v[(V.P + 6 + j) * L + l], v[(V.P + 12 + j) * L + l]
+    if tilt_only:
+        h00, h01, h02, h10, h11, h12 = (v[V.h * L + l], v[(V.h + 1) * L + l], v[(V.h + 2) * L + l],
+                                        v[(V.h + 3) * L + l], v[(V.h + 4) * L + l], v[(V.h + 5) * L + l])
+        v[(V.hp + j) * L + l] = h00 * p0j + h01 * p1j + h02 * p2j
+        v[(V.hp + 6 + j) * L + l] = h10 * p0j + h11 * p1j + h12 * p2j
+        v[(V.hp + 12 + j) * L + l] = 0.0
+    else:
+        v[(V.hp + j) * L + l], v[(V.hp + 6 + j) * L + l], v[(V.hp + 12 + j) * L + l] = p0j, p1j, p2j
+
+
+@njit(**STEP, inline="always")
+def _s_inverse(v, l, L, tilt_only):
+    """S = H P H^T + R and its inverse (into s_inv); the update is taken (ok) where S is positive
+    definite. Writes NIS, its degrees of freedom, the innovation and det S (``_correct`` takes its
+    log) into diag where it is taken."""
+    if tilt_only:
+        h00, h01, h02, h10, h11, h12 = (v[V.h * L + l], v[(V.h + 1) * L + l], v[(V.h + 2) * L + l],
+                                        v[(V.h + 3) * L + l], v[(V.h + 4) * L + l], v[(V.h + 5) * L + l])
         h20 = h21 = h22 = 0.0
-        r00, r01, r02, r11, r12, r22 = rr, 0.0, 0.0, rp, 0.0, 1.0
     else:
         h00, h01, h02, h10, h11, h12, h20, h21, h22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
-        r00, r01, r02, r11, r12, r22 = _sandwich(Jv, rr, rp, rh)
-    y0 = h00 * nu0 + h01 * nu1 + h02 * nu2
-    y1 = h10 * nu0 + h11 * nu1 + h12 * nu2
-    y2 = h20 * nu0 + h21 * nu1 + h22 * nu2
-    # hp = H P[0:3, :] (3 x 6)
-    if tilt_only:
-        for j in range(6):
-            hp[0, j] = h00 * P[0, j] + h01 * P[1, j] + h02 * P[2, j]
-            hp[1, j] = h10 * P[0, j] + h11 * P[1, j] + h12 * P[2, j]
-            hp[2, j] = 0.0
-    else:
-        for j in range(6):
-            hp[0, j], hp[1, j], hp[2, j] = P[0, j], P[1, j], P[2, j]
-    s00 = hp[0, 0] * h00 + hp[0, 1] * h01 + hp[0, 2] * h02 + r00
-    s01 = hp[0, 0] * h10 + hp[0, 1] * h11 + hp[0, 2] * h12 + r01
-    s02 = hp[0, 0] * h20 + hp[0, 1] * h21 + hp[0, 2] * h22 + r02
-    s11 = hp[1, 0] * h10 + hp[1, 1] * h11 + hp[1, 2] * h12 + r11
-    s12 = hp[1, 0] * h20 + hp[1, 1] * h21 + hp[1, 2] * h22 + r12
-    s22 = hp[2, 0] * h20 + hp[2, 1] * h21 + hp[2, 2] * h22 + r22
+    hp00, hp01, hp02 = v[V.hp * L + l], v[(V.hp + 1) * L + l], v[(V.hp + 2) * L + l]
+    hp10, hp11, hp12 = v[(V.hp + 6) * L + l], v[(V.hp + 7) * L + l], v[(V.hp + 8) * L + l]
+    hp20, hp21, hp22 = v[(V.hp + 12) * L + l], v[(V.hp + 13) * L + l], v[(V.hp + 14) * L + l]
+    r00, r01, r02, r11, r12, r22 = (v[V.r * L + l], v[(V.r + 1) * L + l], v[(V.r + 2) * L + l],
+                                    v[(V.r + 3) * L + l], v[(V.r + 4) * L + l], v[(V.r + 5) * L + l])
+    s00 = hp00 * h00 + hp01 * h01 + hp02 * h02 + r00
+    s01 = hp00 * h10 + hp01 * h11 + hp02 * h12 + r01
+    s02 = hp00 * h20 + hp01 * h21 + hp02 * h22 + r02
+    s11 = hp10 * h10 + hp11 * h11 + hp12 * h12 + r11
+    s12 = hp10 * h20 + hp11 * h21 + hp12 * h22 + r12
+    s22 = hp20 * h20 + hp21 * h21 + hp22 * h22 + r22
     Si, det_s = _inv3(s00, s01, s02, s01, s11, s12, s02, s12, s22)
-    if not det_s > 0.0:
-        return False
+    for i in range(9):
+        v[(V.s_inv + i) * L + l] = Si[i]
+    if not (det_s > 0.0 and v[V.ok * L + l] != 0.0):
+        v[V.ok * L + l] = 0.0
+        return
     i00, i01, i02, i10, i11, i12, i20, i21, i22 = Si
-    for j in range(6):  # the gain, transposed: S^-1 H P
-        u0, u1, u2 = hp[0, j], hp[1, j], hp[2, j]
-        gain[0, j] = i00 * u0 + i01 * u1 + i02 * u2
-        gain[1, j] = i10 * u0 + i11 * u1 + i12 * u2
-        gain[2, j] = i20 * u0 + i21 * u1 + i22 * u2
-    for i in range(6):
-        x[i] += gain[0, i] * y0 + gain[1, i] * y1 + gain[2, i] * y2
-    for i in range(6):  # P -= K H P, symmetric
-        k0, k1, k2 = gain[0, i], gain[1, i], gain[2, i]
-        for j in range(i, 6):
-            v = P[i, j] - (k0 * hp[0, j] + k1 * hp[1, j] + k2 * hp[2, j])
-            P[i, j] = v
-            P[j, i] = v
-    n2 = x[0] * x[0] + x[1] * x[1] + x[2] * x[2]
-    if n2 >= 1.0:  # keep p a rotation
+    y0, y1, y2 = v[V.y * L + l], v[(V.y + 1) * L + l], v[(V.y + 2) * L + l]
+    v[V.diag * L + l] = (y0 * (i00 * y0 + i01 * y1 + i02 * y2) + y1 * (i10 * y0 + i11 * y1 + i12 * y2)
+                            + y2 * (i20 * y0 + i21 * y1 + i22 * y2))
+    v[(V.diag + 1) * L + l] = 2.0 if tilt_only else 3.0
+    for i in range(3):
+        v[(V.diag + 2 + i) * L + l] = v[(V.nu + i) * L + l]
+    v[(V.diag + 5) * L + l] = det_s
+
+
+@njit(**STEP, inline="always")
+def _gain_column(v, j, l, L):
+    """Column j of the transposed gain, S^-1 H P."""
+    u0, u1, u2 = v[(V.hp + j) * L + l], v[(V.hp + 6 + j) * L + l], v[(V.hp + 12 + j) * L + l]
+    for i in range(3):
+        v[(V.gain + 6 * i + j) * L + l] = (v[(V.s_inv + 3 * i) * L + l] * u0 + v[(V.s_inv + 3 * i + 1) * L + l] * u1
+                                            + v[(V.s_inv + 3 * i + 2) * L + l] * u2)
+
+
+@njit(**STEP, inline="always")
+def _correct_mean(v, i, l, L):
+    """x_i += (K y)_i."""
+    v[(V.x + i) * L + l] += (v[(V.gain + i) * L + l] * v[V.y * L + l] + v[(V.gain + 6 + i) * L + l]
+                              * v[(V.y + 1) * L + l] + v[(V.gain + 12 + i) * L + l] * v[(V.y + 2) * L + l])
+
+
+@njit(**STEP, inline="always")
+def _correct_covariance(v, i, j, l, L):
+    """P_ij = P_ji -= (K H P)_ij."""
+    d = v[(V.P + 6 * i + j) * L + l] - (v[(V.gain + i) * L + l] * v[(V.hp + j) * L + l] + v[(V.gain + 6 + i) * L + l]
+                                         * v[(V.hp + 6 + j) * L + l] + v[(V.gain + 12 + i) * L + l] * v[(V.hp + 12 + j) * L + l])
+    v[(V.P + 6 * i + j) * L + l] = d
+    v[(V.P + 6 * j + i) * L + l] = d
+
+
+@njit(**STEP, inline="always")
+def _keep_rotation(v, l, L):
+    """Keep p a rotation (|p| < 1)."""
+    x0, x1, x2 = _p(v, l, L)
+    n2 = x0 * x0 + x1 * x1 + x2 * x2
+    if n2 >= 1.0:
         sc = math.sqrt((1.0 - 1e-12) / n2)
-        x[0] *= sc
-        x[1] *= sc
-        x[2] *= sc
-    diag[0] = (y0 * (i00 * y0 + i01 * y1 + i02 * y2) + y1 * (i10 * y0 + i11 * y1 + i12 * y2)
-               + y2 * (i20 * y0 + i21 * y1 + i22 * y2))
-    diag[1] = 2.0 if tilt_only else 3.0
-    diag[2], diag[3], diag[4] = nu0, nu1, nu2
-    diag[5] = math.log(det_s)  # with the NIS: the innovation's negative log-likelihood, less constants
-    return True
+        for i in range(3):
+            v[(V.x + i) * L + l] *= sc
 
 
 @njit(**JIT)
@@ -346,153 +500,269 @@ def chart_jacobian(D, p):
             -D[2] - D[3] * p[1] * h, D[1] - D[3] * p[2] * h, D[0] - D[3] * p[3] * h)
 
 
-@njit(**JIT, inline="always")
-def _rechart(x, P, jp, D):
+@njit(**STEP, inline="always")
+def _rechart(v, l, L, D):
     """Re-express p as D (x) p (the chart moves by D^-1), the covariance by ``chart_jacobian``."""
-    p = (max(_p0(x[0], x[1], x[2]), 1e-9), x[0], x[1], x[2])
+    x0, x1, x2 = _p(v, l, L)
+    p = (max(_p0(x0, x1, x2), 1e-9), x0, x1, x2)
     n = q_mul(D, p)
     J = chart_jacobian(D, p)
     sign = 1.0 if n[0] >= 0.0 else -1.0  # -n is the same rotation, its Jacobian -J
-    x[0], x[1], x[2] = sign * n[1], sign * n[2], sign * n[3]
+    for i in range(3):
+        v[(V.x + i) * L + l] = sign * n[1 + i]
     for i in range(3):  # sign J P[0:3, :] (3 x 6)
         j0, j1, j2 = sign * J[3 * i], sign * J[3 * i + 1], sign * J[3 * i + 2]
         for j in range(6):
-            jp[i, j] = j0 * P[0, j] + j1 * P[1, j] + j2 * P[2, j]
+            v[(V.jp + 6 * i + j) * L + l] = (j0 * v[(V.P + j) * L + l] + j1 * v[(V.P + 6 + j) * L + l]
+                                              + j2 * v[(V.P + 12 + j) * L + l])
     for i in range(3):
         for j in range(3):
-            P[i, j] = sign * (jp[i, 0] * J[3 * j] + jp[i, 1] * J[3 * j + 1] + jp[i, 2] * J[3 * j + 2])
+            v[(V.P + 6 * i + j) * L + l] = sign * (v[(V.jp + 6 * i) * L + l] * J[3 * j] + v[(V.jp + 6 * i + 1) * L + l]
+                                                    * J[3 * j + 1] + v[(V.jp + 6 * i + 2) * L + l] * J[3 * j + 2])
         for j in range(3, 6):
-            P[i, j] = jp[i, j]
-            P[j, i] = jp[i, j]
-
-
-@njit(**JIT, inline="always")
-def _keep_chart(x, P, chart, aux, counts, jp):
-    """Move the chart before p0 gets small; return to the identity chart when it can. Returns
-    RECHARTED (counted) if it moved, else 0."""
-    p0 = _p0(x[0], x[1], x[2])
-    if p0 < 0.5:  # rotation angle in the chart beyond 120 degrees: centre the chart on p
-        q = _state_attitude(x, chart, aux)
-        _rechart(x, P, jp, (p0, -x[0], -x[1], -x[2]))
-        chart[0], chart[1], chart[2], chart[3] = q[0], q[1], q[2], q[3]
-        x[0] = x[1] = x[2] = 0.0
-        aux[AUX.chart_identity] = 0.0
-        counts[C.chart_changes] += 1
-        return RECHARTED
-    if aux[AUX.chart_identity] == 0.0:
-        q = _state_attitude(x, chart, aux)
-        if q[0] > 0.7071067811865476:  # within 90 degrees of the identity: back to the thesis's form
-            _rechart(x, P, jp, (chart[0], chart[1], chart[2], chart[3]))
-            chart[0], chart[1], chart[2], chart[3] = 1.0, 0.0, 0.0, 0.0
-            x[0], x[1], x[2] = q[1], q[2], q[3]
-            aux[AUX.chart_identity] = 1.0
-            counts[C.chart_changes] += 1
-            return RECHARTED
-    return 0
+            v[(V.P + 6 * i + j) * L + l] = v[(V.jp + 6 * i + j) * L + l]
+            v[(V.P + 6 * j + i) * L + l] = v[(V.jp + 6 * i + j) * L + l]
 
 
 @njit(**STEP, inline="always")
-def _start(x, P, chart, aux, counts, coef, t, gyro, flags, angles):
+def _chart_moves(v, l, L):
+    """1.0 if the chart is to move: p0 small (the rotation in the chart beyond 120 degrees), or back
+    to the identity (within 90 degrees of it), else 0.0."""
+    if _p0(v[V.x * L + l], v[(V.x + 1) * L + l], v[(V.x + 2) * L + l]) < 0.5:
+        return 1.0
+    if v[V.chart_identity * L + l] == 0.0 and _state_attitude(v, l, L)[0] > 0.7071067811865476:
+        return 1.0
+    return 0.0
+
+
+@njit(**STEP, inline="always")
+def _move_chart(v, counts, l, L):
+    """Move the chart of a lane where ``_chart_moves``: centred on p when p0 is small, else back to
+    the identity (the thesis's form); counted."""
+    q = _state_attitude(v, l, L)
+    x0, x1, x2 = _p(v, l, L)
+    p0 = _p0(x0, x1, x2)
+    if p0 < 0.5:
+        _rechart(v, l, L, (p0, -x0, -x1, -x2))
+        _set_chart(v, l, L, q)
+        for i in range(3):
+            v[(V.x + i) * L + l] = 0.0
+        v[V.chart_identity * L + l] = 0.0
+    else:
+        _rechart(v, l, L, _chart(v, l, L))
+        _set_chart(v, l, L, (1.0, 0.0, 0.0, 0.0))
+        for i in range(3):
+            v[(V.x + i) * L + l] = q[1 + i]
+        v[V.chart_identity * L + l] = 1.0
+    counts[C.chart_changes * L + l] += 1
+
+
+@njit(**STEP, inline="always")
+def _keep_chart(v, counts, L):
+    """Move the chart before p0 gets small; return to the identity chart when it can. Returns
+    RECHARTED if it moved (in a lane), else 0."""
+    moves = 0.0
+    for l in range(L):
+        f = _chart_moves(v, l, L)
+        v[V.flag * L + l] = f
+        moves += f
+    if moves == 0.0:
+        return 0
+    for l in range(L):
+        if v[V.flag * L + l] != 0.0:
+            _move_chart(v, counts, l, L)
+    return RECHARTED
+
+
+@njit(**STEP, inline="always")
+def _start(v, counts, L, t, gyro, flags, angles):
     """Initialise from the first sample with a usable tilt; before it, samples are skipped."""
     if not flags & TILT:
-        counts[C.before_initialisation] += 1
+        _count(counts, C.before_initialisation, L)
         return SKIPPED
-    _initialise(x, P, chart, aux, coef, angles[0], angles[1], angles[2] if flags & HEADING else 0.0)
-    aux[AUX.t_last] = t
-    aux[AUX.gyro], aux[AUX.gyro + 1], aux[AUX.gyro + 2] = gyro[0], gyro[1], gyro[2]
+    for l in range(L):
+        _initialise(v, l, L, angles[0], angles[1], angles[2] if flags & HEADING else 0.0)
+        v[V.t_last * L + l] = t
+        for i in range(3):
+            v[(V.gyro + i) * L + l] = gyro[i]
     return INITIALISED
 
 
 @njit(**STEP, inline="always")
-def _time_step(aux, counts, coef, t):
+def _time_step(v, counts, L, t):
     """(dt, dt for the mean, status): SKIPPED for a step <= 0, BRIDGED for a gap longer than gap_s
-    (the mean then moves by the last normal step only)."""
-    dt = t - aux[AUX.t_last]
+    (the mean then moves by the last normal step only). The lanes' times and gap_s are the same."""
+    dt = t - v[V.t_last * L + 0]
     if not dt > 0.0:
-        counts[C.time_not_increasing] += 1
+        _count(counts, C.time_not_increasing, L)
         return 0.0, 0.0, SKIPPED
-    aux[AUX.t_last] = t
-    if dt > coef[K.gap]:
-        counts[C.gaps_bridged] += 1
-        aux[AUX.bridged_s] += dt
-        return dt, aux[AUX.dt_normal], PREDICTED | BRIDGED
-    aux[AUX.dt_normal] = dt
+    for l in range(L):
+        v[V.t_last * L + l] = t
+    if dt > v[(V.coef + K.gap) * L + 0]:
+        _count(counts, C.gaps_bridged, L)
+        for l in range(L):
+            v[V.bridged_s * L + l] += dt
+        return dt, v[V.dt_normal * L + 0], PREDICTED | BRIDGED
+    for l in range(L):
+        v[V.dt_normal * L + l] = dt
     return dt, dt, PREDICTED
 
 
 @njit(**STEP, inline="always")
-def _body_rate(x, chart, aux, coef, gyro):
+def _body_rate(v, l, L, gyro):
     """The trapezoidal gyro rate over the step, less the Earth rate seen in the body frame."""
-    w0, w1, w2 = 0.5 * (gyro[0] + aux[AUX.gyro]), 0.5 * (gyro[1] + aux[AUX.gyro + 1]), 0.5 * (gyro[2] + aux[AUX.gyro + 2])
-    aux[AUX.gyro], aux[AUX.gyro + 1], aux[AUX.gyro + 2] = gyro[0], gyro[1], gyro[2]
-    if coef[K.earth_rate_on] > 0.0:
-        e = q_rotate(q_conj(_state_attitude(x, chart, aux)), (coef[K.earth_rate], coef[K.earth_rate + 1], coef[K.earth_rate + 2]))
+    w0 = 0.5 * (gyro[0] + v[V.gyro * L + l])
+    w1 = 0.5 * (gyro[1] + v[(V.gyro + 1) * L + l])
+    w2 = 0.5 * (gyro[2] + v[(V.gyro + 2) * L + l])
+    for i in range(3):
+        v[(V.gyro + i) * L + l] = gyro[i]
+    if v[(V.coef + K.earth_rate_on) * L + l] > 0.0:
+        e = q_rotate(q_conj(_state_attitude(v, l, L)),
+                     (v[(V.coef + K.earth_rate) * L + l], v[(V.coef + K.earth_rate + 1) * L + l], v[(V.coef + K.earth_rate + 2) * L + l]))
         w0, w1, w2 = w0 - e[0], w1 - e[1], w2 - e[2]
     return w0, w1, w2
 
 
 @njit(**STEP, inline="always")
-def _measurement(x, chart, aux, counts, flags, angles, z, J):
-    """The measurement to use in the chart: (usable, tilt only, z_c, Jv). Without a heading the
-    estimate's own heading completes the angles and the update leaves it free; near vertical the
-    accelerometer's roll is unusable and there is no update."""
+def _predict(v, counts, L, gyro, dt, dt_mean, status):
+    """Every lane's prediction over dt: P = Phi P Phi^T + Q (``_transition``), the mean
+    (``_move_mean``); after a gap the attitude is as uncertain as at the start."""
+    if abs(dt - v[V.decay_dt * L + 0]) > 1e-9:  # (the lanes' steps are the same)
+        for l in range(L):
+            _decay(v, l, L, dt)
+    large = 0.0
+    for l in range(L):
+        w0, w1, w2 = _body_rate(v, l, L, gyro)
+        f = _transition(v, l, L, w0, w1, w2, dt, dt_mean)
+        v[V.flag * L + l] = f
+        large += f
+    for j in range(6):
+        for l in range(L):
+            _phi_p_column(v, j, l, L)
+    for i in range(6):
+        for l in range(L):
+            _p_row(v, i, l, L)
+    for i in range(1, 6):
+        for j in range(i):
+            for l in range(L):
+                v[(V.P + 6 * i + j) * L + l] = v[(V.P + 6 * j + i) * L + l]
+    for l in range(L):
+        _add_noise(v, l, L)
+    if large != 0.0:  # beyond the series: the rotation by cos / sin
+        for l in range(L):
+            if v[V.flag * L + l] != 0.0:
+                e = q_from_rotvec(v[V.rotvec * L + l], v[(V.rotvec + 1) * L + l], v[(V.rotvec + 2) * L + l])
+                for i in range(4):
+                    v[(V.rot + i) * L + l] = e[i]
+    for l in range(L):
+        _move_mean(v, l, L)
+    _count(counts, C.predicted, L)
+    if status & BRIDGED:  # unknown motion in the gap
+        for l in range(L):
+            for i in range(3):
+                v[(V.P + 7 * i) * L + l] += v[(V.coef + K.p0_attitude_var) * L + l]
+
+
+@njit(**STEP, inline="always")
+def _tilt_measurement(v, l, L, roll, pitch):
+    """A tilt-only sample's quaternion and its Jacobian, the estimate's own heading completing the
+    angles (into z and jac)."""
+    heading = q_to_euler(_state_attitude(v, l, L))[2]
+    z = euler_to_q(roll, pitch, heading)
+    J = euler_to_q_jacobian(roll, pitch, heading)
+    for i in range(4):
+        v[(V.z + i) * L + l] = z[i]
+    for i in range(12):
+        v[(V.jac + i) * L + l] = J[i]
+
+
+@njit(**STEP, inline="always")
+def _correct(s, v, counts, L, flags, angles, z, J):
+    """The measurement update in every lane if the sample has one; returns its status bits
+    (ACCEL_UPDATE with MAG_UPDATE, or with TILT_ONLY, where a lane took it) or 0. Without a heading
+    the estimate's own heading completes the angles and the update leaves it free; near vertical
+    the accelerometer's roll is unusable and there is no update."""
+    if not flags & TILT:
+        _count(counts, C.no_tilt, L)
+        return 0
     tilt_only = not flags & HEADING
     if tilt_only:
         if abs(angles[1]) > TILT_ONLY_MAX_PITCH:
-            counts[C.tilt_only_skipped_near_vertical] += 1
-            return False, True, z, (0.0,) * 9
-        heading = q_to_euler(_state_attitude(x, chart, aux))[2]
-        z = euler_to_q(angles[0], angles[1], heading)
-        J = euler_to_q_jacobian(angles[0], angles[1], heading)
-    p = (_p0(x[0], x[1], x[2]), x[0], x[1], x[2])
-    zc, Jv = _chart_measurement(z, J, (chart[0], chart[1], chart[2], chart[3]), aux[AUX.chart_identity] > 0.0, p)
-    return True, tilt_only, zc, Jv
-
-
-@njit(**STEP, inline="always")
-def _correct(x, P, chart, aux, counts, coef, hp, gain, diag, flags, angles, z, J):
-    """The measurement update if the sample has one; returns its status bits (ACCEL_UPDATE with
-    MAG_UPDATE, or with TILT_ONLY) or 0."""
-    if not flags & TILT:
-        counts[C.no_tilt] += 1
+            _count(counts, C.tilt_only_skipped_near_vertical, L)
+            return 0
+        for l in range(L):
+            _tilt_measurement(v, l, L, angles[0], angles[1])
+    for l in range(L):
+        zl, Jl = z, J
+        if tilt_only:
+            zl = (v[V.z * L + l], v[(V.z + 1) * L + l], v[(V.z + 2) * L + l], v[(V.z + 3) * L + l])
+            Jl = (v[V.jac * L + l], v[(V.jac + 1) * L + l], v[(V.jac + 2) * L + l], v[(V.jac + 3) * L + l],
+                  v[(V.jac + 4) * L + l], v[(V.jac + 5) * L + l], v[(V.jac + 6) * L + l], v[(V.jac + 7) * L + l],
+                  v[(V.jac + 8) * L + l], v[(V.jac + 9) * L + l], v[(V.jac + 10) * L + l], v[(V.jac + 11) * L + l])
+        x0, x1, x2 = _p(v, l, L)
+        zc, Jv = _chart_measurement(zl, Jl, _chart(v, l, L), v[V.chart_identity * L + l] > 0.0,
+                                    (_p0(x0, x1, x2), x0, x1, x2))
+        _innovation(v, l, L, zc, Jv, tilt_only)
+    for j in range(6):
+        for l in range(L):
+            _hp_column(v, j, l, L, tilt_only)
+    for l in range(L):
+        _s_inverse(v, l, L, tilt_only)
+    for j in range(6):
+        for l in range(L):
+            _gain_column(v, j, l, L)
+    for i in range(6):
+        for l in range(L):
+            if v[V.ok * L + l] != 0.0:
+                _correct_mean(v, i, l, L)
+    for i in range(6):  # P -= K H P, symmetric
+        for j in range(i, 6):
+            for l in range(L):
+                if v[V.ok * L + l] != 0.0:
+                    _correct_covariance(v, i, j, l, L)
+    updated = 0
+    for l in range(L):
+        if v[V.ok * L + l] != 0.0:
+            _keep_rotation(v, l, L)
+            counts[C.updated * L + l] += 1
+            counts[C.tilt_only_updates * L + l] += tilt_only
+            updated += 1
+        else:
+            counts[C.update_rejected * L + l] += 1
+    if updated == 0:
         return 0
-    usable, tilt_only, zc, Jv = _measurement(x, chart, aux, counts, flags, angles, z, J)
-    if not usable:
-        return 0
-    if not _update(x, P, coef, hp, gain, zc, Jv, tilt_only, diag):
-        counts[C.update_rejected] += 1
-        return 0
-    counts[C.updated] += 1
-    counts[C.tilt_only_updates] += tilt_only
+    if s.likelihood:  # log det S: the innovation's negative log-likelihood with the NIS, less constants
+        for l in range(L):
+            d = v[(V.diag + 5) * L + l]
+            if d == d:
+                v[(V.diag + 5) * L + l] = math.log(d)
     return ACCEL_UPDATE | (TILT_ONLY if tilt_only else MAG_UPDATE)
 
 
-@njit(**STEP, inline="always")
+@njit(**STEP)
 def _step(s, coef, sample, record):
-    """One sample (``_sample``: t (s), gyro (3-tuple, rad/s), the measurement flags, angles
-    (3-tuple) and, where HEADING, z (4-tuple) and J (12-tuple) from ``measurement``). Returns the
-    status bits; every sample not used in full is counted. (record: nothing to keep, no smoother.)"""
+    """One sample through every lane of s (``_sample``: t (s), gyro (3-tuple, rad/s), the measurement
+    flags, angles (3-tuple) and, where HEADING, z (4-tuple) and J (12-tuple) from ``measurement``).
+    Returns the status bits (of every lane, or'ed); every sample not used in full is counted. Each
+    lane's coefficients are in s (coef: the one filter's, as the shared loops pass it; record:
+    nothing to keep, no smoother)."""
     t, gyro, flags, angles, z, J = sample
-    x, P, chart, aux, counts, diag = s.x, s.P, s.chart, s.aux, s.counts, s.diag
-    counts[C.samples] += 1
-    diag[0] = diag[1] = diag[5] = np.nan
+    v, counts, L = s.v, s.counts, len(s.lanes)
+    _count(counts, C.samples, L)
+    for l in range(L):
+        v[V.diag * L + l] = v[(V.diag + 1) * L + l] = v[(V.diag + 5) * L + l] = np.nan
     if not (math.isfinite(gyro[0]) and math.isfinite(gyro[1]) and math.isfinite(gyro[2])):
-        counts[C.gyro_not_finite] += 1
+        _count(counts, C.gyro_not_finite, L)
         return SKIPPED
-    if aux[AUX.initialised] == 0.0:
-        return _start(x, P, chart, aux, counts, coef, t, gyro, flags, angles)
-    dt, dt_mean, status = _time_step(aux, counts, coef, t)
+    if v[V.initialised * L + 0] == 0.0:  # (the lanes see the same samples: they start together)
+        return _start(v, counts, L, t, gyro, flags, angles)
+    dt, dt_mean, status = _time_step(v, counts, L, t)
     if status & SKIPPED:
         return status
-    w0, w1, w2 = _body_rate(x, chart, aux, coef, gyro)
-    _predict(x, P, aux, coef, s.phi_p, w0, w1, w2, dt, dt_mean)
-    counts[C.predicted] += 1
-    if status & BRIDGED:  # unknown motion in the gap: the attitude is as uncertain as at the start
-        for i in range(3):
-            P[i, i] += coef[K.p0_attitude_var]
-    status |= _correct(x, P, chart, aux, counts, coef, s.hp, s.gain, diag, flags, angles, z, J)
+    _predict(v, counts, L, gyro, dt, dt_mean, status)
+    status |= _correct(s, v, counts, L, flags, angles, z, J)
     # (one step turns p by |w| dt / 2 at most, so p0 stays well away from 0 until this check)
-    return status | _keep_chart(x, P, chart, aux, counts, s.jp)
+    return status | _keep_chart(v, counts, L)
 
 
 # --- what host.ahrs.kernels builds the shared loops from -----------------------------------------
@@ -501,14 +771,32 @@ N_AUX, N_COUNTS = AUX_SLOTS.size, COUNTS.size  # (numba reads module constants)
 
 
 @njit(**JIT)
+def _new_lane(v, l, L, coef):
+    """Lane l's state before its first sample, with the coefficients coef."""
+    for k in range(coef.size):
+        v[(V.coef + k) * L + l] = coef[k]
+    v[V.dt_normal * L + l] = min(0.01, coef[K.gap])
+    v[V.chart_identity * L + l] = 1.0
+    v[V.chart * L + l] = 1.0
+    v[V.decay_dt * L + l] = -1.0  # no decay kept yet
+
+
+@njit(**JIT)
 def _new_state(coef):
-    aux = np.zeros(N_AUX)
-    aux[AUX.dt_normal] = min(0.01, coef[K.gap])
-    aux[AUX.chart_identity] = 1.0
-    aux[AUX.decay_dt] = -1.0  # no decay kept yet
-    return ThesisState(x=np.zeros(6), P=np.zeros((6, 6)), chart=np.array([1.0, 0.0, 0.0, 0.0]),
-                       phi_p=np.zeros((6, 6)), jp=np.zeros((3, 6)), hp=np.zeros((3, 6)), gain=np.zeros((3, 6)),
-                       aux=aux, counts=np.zeros(N_COUNTS, np.int64), diag=np.zeros(N_DIAG))
+    v = np.zeros(N_SLOTS)
+    _new_lane(v, 0, 1, coef)
+    return ThesisState(v=v, counts=np.zeros(N_COUNTS, np.int64), lanes=(0,), likelihood=True,
+                       P=v[V.P:V.P + 36].reshape((6, 6)), aux=v[V.aux:V.aux + N_AUX], diag=v[V.diag:V.diag + N_DIAG])
+
+
+@njit(**JIT)
+def _new_lanes(coefs, lo, n, likelihood):
+    """LANES lanes for the parameter sets lo:lo + n of coefs (n <= LANES; the spare lanes repeat the
+    last set)."""
+    v = np.zeros(N_SLOTS * LANES)
+    for l in range(LANES):
+        _new_lane(v, l, LANES, coefs[lo + min(l, n - 1)])
+    return ThesisLanes(v=v, counts=np.zeros(N_COUNTS * LANES, np.int64), lanes=LANE_TUPLE, likelihood=likelihood)
 
 
 @njit(**STEP, inline="always")
@@ -532,12 +820,29 @@ def _raw_sample(coef, t, gyro, accel, mag, fresh):
 
 @njit(**STEP, inline="always")
 def _attitude(s):
-    return _state_attitude(s.x, s.chart, s.aux)
+    return _state_attitude(s.v, 0, 1)
 
 
 @njit(**STEP, inline="always")
 def _bias(s):
-    return s.x[3], s.x[4], s.x[5]
+    return s.v[V.x + 3], s.v[V.x + 4], s.v[V.x + 5]
+
+
+@njit(**STEP, inline="always")
+def _lane_attitude(s, l):
+    return _state_attitude(s.v, l, len(s.lanes))
+
+
+@njit(**STEP, inline="always")
+def _lane_started(s, l):
+    return s.v[V.initialised * len(s.lanes) + l] != 0.0
+
+
+@njit(**STEP, inline="always")
+def _lane_diag(s, l):
+    L = len(s.lanes)
+    return (s.v[V.diag * L + l], s.v[(V.diag + 1) * L + l], s.v[(V.diag + 2) * L + l],
+            s.v[(V.diag + 3) * L + l], s.v[(V.diag + 4) * L + l], s.v[(V.diag + 5) * L + l])
 
 
 @njit(**STEP, inline="always")
