@@ -17,7 +17,8 @@ A filter whose step runs several parameter sets side by side (lanes: its state l
 that the arithmetic vectorises across them) also defines ``LANE_NAMES``: ``LANES``,
 ``_new_lanes(coefs, lo, n, likelihood)`` (sets lo:lo + n in LANES lanes), ``_lane_attitude(s, l)``,
 ``_lane_started(s, l)`` and ``_lane_diag(s, l)``; its population kernel is then ``evaluate_lanes``,
-each pass over the samples LANES parameter sets at once, in parallel over groups of lanes.
+each pass over the samples LANES parameter sets at once, in parallel over groups of lanes
+(``evaluate_each``, one filter per parameter set, remains, for comparison).
 
 ``compile_for`` compiles the templates against them. numba cannot cache a function that takes
 another one as an argument or closes over it, so each template's code is rebound to the filter's
@@ -160,8 +161,9 @@ class Kernels:
     new_state: object
     outputs: object
     run: object
-    evaluate: object
+    evaluate: object  # the population kernel: evaluate_lanes where the filter has lanes
     step_raw: object
+    evaluate_each: object  # one filter (one lane) per parameter set
 
 
 def _bound(template, path: str, names: dict, options: dict):
@@ -186,11 +188,12 @@ def compile_for(module_globals: dict) -> Kernels:
     path = module_globals["__file__"]
     names["_outputs"] = _bound(outputs, path, names, dict(STEP, inline="always"))
     names["_run_loop"] = _bound(run_loop, path, names, STEP)
+    names["_score"] = _bound(score, path, names, STEP)
+    each = _bound(evaluate, path, names, dict(JIT, parallel=True))
+    population = each
     if lanes:
         names["_score_lanes"] = _bound(score_lanes, path, names, STEP)
         population = _bound(evaluate_lanes, path, names, dict(JIT, parallel=True))
-    else:
-        names["_score"] = _bound(score, path, names, STEP)
-        population = _bound(evaluate, path, names, dict(JIT, parallel=True))
     return Kernels(new_state=module_globals["_new_state"], outputs=names["_outputs"],
-                   run=_bound(run, path, names, JIT), evaluate=population, step_raw=_bound(step_raw, path, names, JIT))
+                   run=_bound(run, path, names, JIT), evaluate=population, step_raw=_bound(step_raw, path, names, JIT),
+                   evaluate_each=each)
