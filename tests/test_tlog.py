@@ -13,10 +13,11 @@ from pymavlink.generator.mavcrc import x25crc
 
 from helpers import make_recording
 from protocol import Recording, RecordingError, TlogError, TlogWarning, TlogWriter, read_index
-from protocol.codec import Encoder
+from protocol.codec import CRC_EXTRA, PAYLOAD_LENGTHS, Encoder
 from protocol.manifest import new_manifest, write_manifest
-from protocol.recording import MAG_FIELDS, unwrap_micros32
-from protocol.tlog import trim_truncated_tail
+from protocol import _kernels
+from protocol.recording import DEVICE_BACK_TOLERANCE_US, MAG_FIELDS, unwrap_micros32
+from protocol.tlog import MAX_PLAUSIBLE_USEC, STAMP_BACK_TOLERANCE_US, TlogIndex, trim_truncated_tail
 
 
 def f32(a):
@@ -48,6 +49,15 @@ def test_round_trip_keeps_samples_truth_gaps_and_metadata(tmp_path, recording):
     assert back.rate_hz == pytest.approx(100.0)
     for name in ("time_usec", "gyro", "accel", "mag", "temperature", "fields_updated", "truth_q", "host_usec"):
         assert getattr(back, name).base is None, name  # no view keeps the file's payloads alive
+
+
+def test_a_truth_with_no_sample_in_it_writes_no_mocap(tmp_path, recording):
+    """Truth rows that are all NaN (an importer's truth topic no sample matched) write a tlog of
+    samples alone (the empty block of truth once failed to reshape)."""
+    recording.truth_q[:] = np.nan
+    recording.to_tlog(tmp_path / "n.tlog", start_host_usec=0)
+    back = Recording.from_tlog(tmp_path / "n.tlog")
+    assert len(back) == len(recording) and back.truth_q is None
 
 
 def test_index_iterates_messages_through_pymavlink(tmp_path, recording):
@@ -415,3 +425,105 @@ def test_a_windowed_mapped_read_gives_the_whole_file_read(tmp_path, monkeypatch)
             a, b = getattr(rec, name), getattr(whole, name)
             assert a.dtype == (np.float32 if kw and name in ("gyro", "accel", "mag", "temperature") else b.dtype)
             np.testing.assert_array_equal(a, b, err_msg=name)
+
+
+def _stamp_anomalies_by_numpy(stamps):
+    """The host stamps' checks as whole-array numpy (the compiled walk's oracle)."""
+    fine = np.flatnonzero(stamps <= MAX_PLAUSIBLE_USEC)
+    t = stamps[fine].astype(np.int64)
+    step = np.diff(t)
+    back = step < -STAMP_BACK_TOLERANCE_US
+    spike = np.zeros(t.size, bool)
+    spike[1:-1] = (back[:-1] | back[1:]) & (t[2:] - t[:-2] >= -STAMP_BACK_TOLERANCE_US)
+    damaged = np.union1d(np.flatnonzero(stamps > MAX_PLAUSIBLE_USEC), fine[spike])
+    back &= ~spike[:-1] & ~spike[1:]
+    return damaged, fine[1:][back], -step[back]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.sampled_from(["step", "back", "spike_up", "spike_down", "damaged", "joined"]), max_size=40),
+       st.integers(0, 2**32))
+def test_the_host_stamps_checks_are_the_whole_array_ones(events, seed):
+    rng = np.random.default_rng(seed)
+    t, stamps = 1_700_000_000_000_000, []
+    for e in events:  # a 10 ms step, a step back, a spike either way, a flipped high bit, a clock back by hours
+        t += 10_000
+        if e == "back":
+            t -= int(rng.integers(1, 3)) * STAMP_BACK_TOLERANCE_US
+        elif e == "joined":
+            t -= 3_600 * 10**6
+        stamp = t
+        if e.startswith("spike"):
+            stamp = t + (1 if e == "spike_up" else -1) * int(rng.integers(2, 50)) * STAMP_BACK_TOLERANCE_US
+        elif e == "damaged":
+            stamp = t | (1 << 63)
+        stamps.append(stamp)
+    index = TlogIndex(path="x", data=np.zeros(0, np.uint8), offset=np.arange(len(stamps), dtype=np.int64),
+                      frame_len=np.zeros(len(stamps), np.int32), host_usec=np.array(stamps, np.uint64),
+                      msgid=np.zeros(len(stamps), np.uint32), sysid=np.zeros(len(stamps), np.uint8),
+                      compid=np.zeros(len(stamps), np.uint8), seq=np.zeros(len(stamps), np.uint8), corrupt=(),
+                      truncated=None)
+    for got, expected in zip(index.stamp_anomalies(), _stamp_anomalies_by_numpy(np.array(stamps, np.uint64))):
+        np.testing.assert_array_equal(got, expected)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.integers(-3 * 10**6, 3 * 10**6), st.integers(-3 * 10**6, 3 * 10**6)), max_size=30))
+def test_the_device_time_s_steps_back_are_the_whole_array_ones(steps):
+    device = np.cumsum([0] + [d for d, _ in steps]).astype(np.int64)
+    host = np.cumsum([0] + [h for _, h in steps]).astype(np.int64)
+    out = np.empty(max(device.size - 1, 0), np.int64)
+    n = _kernels.device_steps_back(device, host, DEVICE_BACK_TOLERANCE_US, STAMP_BACK_TOLERANCE_US, out)
+    expected = np.flatnonzero((np.diff(device) < -DEVICE_BACK_TOLERANCE_US)
+                              & (np.diff(host) >= -STAMP_BACK_TOLERANCE_US))
+    np.testing.assert_array_equal(out[:n], expected)
+
+
+def _index_arrays(index):
+    return ([getattr(index, name) for name in ("offset", "frame_len", "host_usec", "msgid", "sysid", "compid", "seq")],
+            index.corrupt, index.truncated)
+
+
+@pytest.mark.parametrize("damage", ["none", "flip_near_middle", "garbage_at_middle", "truncated", "many"])
+def test_a_long_tlog_walked_in_two_halves_gives_the_one_walk(tmp_path, monkeypatch, damage):
+    """The two halves at once (the second from a record boundary found after the middle) give the
+    records, corrupt regions and truncated tail of one walk from the start, with damage where the
+    halves meet too (where the guessed boundary is none, the first half goes on alone)."""
+    path = tmp_path / "long.tlog"
+    make_recording(n=3000, seed=4).to_tlog(path, start_host_usec=1_700_000_000_000_000)
+    raw = bytearray(path.read_bytes())
+    middle = len(raw) // 2
+    rng = np.random.default_rng(len(damage))
+    if damage == "flip_near_middle":
+        for at in (middle - 40, middle + 3, middle + 90):
+            raw[at] ^= 0x5A
+    elif damage == "garbage_at_middle":
+        raw[middle:middle] = rng.integers(0, 256, 500, dtype=np.uint8).tobytes()
+    elif damage == "truncated":
+        del raw[-30:]
+    elif damage == "many":
+        for at in rng.integers(0, len(raw), 60):
+            raw[at] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    monkeypatch.setattr("protocol.tlog.SPLIT_BYTES", 1 << 62)
+    one = _index_arrays(read_index(path, warn=False))
+    monkeypatch.setattr("protocol.tlog.SPLIT_BYTES", 0)
+    for window in (1 << 24, 333):
+        monkeypatch.setattr("protocol.tlog.SCAN_WINDOW", window)
+        halves = _index_arrays(read_index(path, warn=False))
+        for a, b in zip(halves[0], one[0]):
+            np.testing.assert_array_equal(a, b)
+        assert halves[1:] == one[1:]
+    assert bool(one[1]) == (damage != "none" and damage != "truncated") and bool(one[2]) == (damage == "truncated")
+
+
+def test_the_second_half_starts_where_records_check(tmp_path):
+    path = tmp_path / "long.tlog"
+    make_recording(n=400, seed=5).to_tlog(path)
+    data = np.fromfile(path, np.uint8)
+    index = read_index(path, warn=False)
+    found = _kernels.record_chain_at(data, data.size // 2, data.size, 8, CRC_EXTRA, PAYLOAD_LENGTHS,
+                                     _kernels.CRC_TABLE)
+    assert found == index.offset[np.searchsorted(index.offset, data.size // 2)]  # the first record from there
+    assert _kernels.record_chain_at(np.zeros(5000, np.uint8), 0, 5000, 8, CRC_EXTRA, PAYLOAD_LENGTHS,
+                                    _kernels.CRC_TABLE) == -1
