@@ -6,11 +6,13 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from numba import njit
 from scipy.spatial.transform import Rotation
 
 from firmware_emu.motion import EarthField
 from helpers import ideal_recording
 from host.ahrs import quaternion as Q
+from host.ahrs import vecmath
 from host.ahrs import thesis_ekf as te
 from host.ahrs.thesis_ekf import THESIS_EKF
 from host.ahrs.magcal import fit_hard_iron
@@ -48,6 +50,78 @@ def test_quaternion_operations_match_scipy():
     np.testing.assert_allclose(euler[:, ::-1], ra.as_euler("ZYX"), atol=1e-9)
     assert same_rotation(Q.from_euler(euler), a, atol=1e-9)
     assert same_rotation(Q.multiply(a, Q.conjugate(a)), np.tile([1.0, 0, 0, 0], (200, 1)))
+
+
+@njit
+def _vec_rows(which, a, b, out):
+    for i in range(out.size):
+        if which == 0:
+            out[i] = vecmath.atan2(a[i], b[i])
+        elif which == 1:
+            out[i] = vecmath.asin(a[i])
+        elif which == 2:
+            out[i] = vecmath.acos(a[i])
+        else:
+            out[i] = vecmath.exp(a[i])
+
+
+def _vec(which, a, b=None):
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    out = np.empty_like(a)
+    _vec_rows(which, a, a if b is None else np.ascontiguousarray(b, dtype=np.float64), out)
+    return out
+
+
+def _ulps(ours, ref):
+    return np.abs(ours - ref) / np.spacing(np.maximum(np.abs(ref), np.finfo(float).tiny))
+
+
+def test_branch_free_functions_match_numpy():
+    """host.ahrs.vecmath against numpy (libm) over millions of arguments across the magnitudes, the
+    octants, near-equal magnitudes (atan2's pi / 4 reduction), and the domains' ends."""
+    rng = np.random.default_rng(11)
+    n = 1_000_000
+    y = rng.standard_normal(n) * np.exp(rng.uniform(-300, 300, n))
+    x = rng.standard_normal(n) * np.exp(rng.uniform(-300, 300, n))
+    near = rng.uniform(-1, 1, n)
+    for a, b in ((y, x), (near, near * rng.uniform(0.3, 3.0, n) * rng.choice([-1.0, 1.0], n))):
+        assert _ulps(_vec(0, a, b), np.arctan2(a, b)).max() <= 2.0
+    s = np.concatenate([rng.uniform(-1, 1, n), 1 - np.exp(rng.uniform(-36, 0, 1000)), [1.0, -1.0, 0.0, -0.0]])
+    s = np.concatenate([s, -s])
+    assert _ulps(_vec(1, s), np.arcsin(s)).max() <= 2.0
+    assert _ulps(_vec(2, s), np.arccos(s)).max() <= 2.0
+    e = np.concatenate([rng.uniform(-708, 709.78, n), rng.uniform(-1e-3, 1e-3, n), [0.0, -0.0, 1.0, 709.78]])
+    assert _ulps(_vec(3, e), np.exp(e)).max() <= 2.0
+
+
+def test_branch_free_functions_special_values():
+    """IEEE 754's signed zeros, infinities and NaN, as numpy gives them (exp: no subnormal results)."""
+    special = np.array([0.0, -0.0, 1.0, -1.0, np.inf, -np.inf, np.nan, 1e-310, -1e-310, 5e-324, -5e-324,
+                        1e308, -1e308])
+    a, b = (g.ravel() for g in np.meshgrid(special, special))
+    ours, ref = _vec(0, a, b), np.arctan2(a, b)
+    same = ((ours == ref) & (np.signbit(ours) == np.signbit(ref))) | (np.isnan(ours) & np.isnan(ref))
+    exact = np.isinf(a) | np.isinf(b) | (a == 0) | (b == 0) | np.isnan(a) | np.isnan(b)
+    assert np.all(same[exact]) and np.all(_ulps(ours, ref)[~exact] <= 1.0)
+    with np.errstate(invalid="ignore"):
+        for which, f in ((1, np.arcsin), (2, np.arccos)):
+            args = np.array([1.0, -1.0, 0.0, -0.0, 1.5, -1.5, np.inf, np.nan])
+            np.testing.assert_array_equal(_vec(which, args), f(args))
+            assert np.signbit(_vec(which, args)[3]) == np.signbit(f(args)[3])
+    e = np.array([0.0, -0.0, 709.79, 1e300, np.inf, -1e300, -np.inf, np.nan])
+    with np.errstate(over="ignore"):
+        np.testing.assert_array_equal(_vec(3, e), np.exp(e))
+    assert _vec(3, np.array([-708.5]))[0] == 0.0  # (numpy: 2.2e-308, subnormal)
+
+
+def test_euler_angles_match_numpy_arctan2():
+    """q_to_euler (vecmath's atan2 and asin) against the same formula with numpy's."""
+    q = random_quats(100_000)
+    w, x, y, z = q.T
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1, 1))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    np.testing.assert_allclose(Q.to_euler(q), np.stack([roll, pitch, yaw], axis=1), rtol=0, atol=2e-15)
 
 
 @pytest.mark.parametrize("angle", [0.0, 1e-12, 1e-6, 0.01, 0.049, 0.051, 0.5, 3.1])

@@ -17,6 +17,8 @@ import math
 import numpy as np
 from numba import njit
 
+from host.ahrs.vecmath import asin, atan2, select
+
 # sensor -> ENU to sensor -> NED: NED = c ENU with c the 180 degree turn about (1, 1, 0)/sqrt(2)
 # (x_ned = y_enu, y_ned = x_enu, z_ned = -z_enu)
 ENU_TO_NED = (0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0)
@@ -40,8 +42,7 @@ def q_conj(q):
 def q_normalise(q):
     """q / |q|, with w >= 0 (q and -q are the same rotation)."""
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    if q[0] < 0.0:
-        n = -n
+    n = select(q[0] < 0.0, -n, n)
     return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
 
 
@@ -90,14 +91,15 @@ def q_from_rotvec(rx, ry, rz):
     return _rotvec_quaternion(math.cos(0.5 * angle), math.sin(0.5 * angle) / angle, rx, ry, rz, a2)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def q_to_euler(q):
-    """ZYX Euler angles (roll, pitch, yaw) of unit q, yaw in (-pi, pi]; pitch clipped to +-pi/2."""
+    """ZYX Euler angles (roll, pitch, yaw) of unit q, yaw in (-pi, pi]; pitch clipped to +-pi/2.
+    Branch-free (``host.ahrs.vecmath``), so that a loop over filters vectorises."""
     w, x, y, z = q[0], q[1], q[2], q[3]
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    roll = atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     s = 2.0 * (w * y - z * x)
-    pitch = math.asin(min(1.0, max(-1.0, s)))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    pitch = asin(select(s > 1.0, 1.0, select(s < -1.0, -1.0, s)))
+    yaw = atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
     return roll, pitch, yaw
 
 
