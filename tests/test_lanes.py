@@ -1,8 +1,9 @@
 """The thesis EKF's population kernel, LANES parameter sets per pass over the samples
 (``host.ahrs.kernels.evaluate_lanes``), against the same sets run one filter at a time (its step
-with one lane, ``Filter.run``) and scored apart (``attitude_errors``, the run's own NIS and
-log det S): populations not a multiple of LANES, over recordings with chart changes, tilt-only
-updates, non-finite gyro samples, gaps, and sets that diverge."""
+with one lane, ``Filter.run``) and scored apart with numpy (its arctan2, arcsin and arccos, not
+the kernel's branch-free ones; the run's own NIS and log det S): populations not a multiple of
+LANES, over recordings with chart changes, tilt-only updates, non-finite gyro samples, gaps, and
+sets that diverge."""
 
 import math
 import os
@@ -13,7 +14,7 @@ import pytest
 
 from host.ahrs import thesis_ekf
 from host.ahrs.magcal import fit_hard_iron
-from host.ahrs.metrics import BOTH, LIKELIHOOD, N_ERRORS, attitude_errors
+from host.ahrs.metrics import BOTH, LIKELIHOOD, N_ERRORS
 from host.ahrs.thesis_ekf import LANES, THESIS_EKF
 from host.tuning.fitness import DIVERGED, fitness_from_sums
 from protocol.recording import MAG_FIELDS
@@ -39,17 +40,40 @@ def population(settings, size, seed):
     return thetas
 
 
+def euler(q):
+    w, x, y, z = q.T
+    return np.stack([np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
+                     np.arcsin(np.clip(2 * (w * y - z * x), -1, 1)),
+                     np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))], axis=1)
+
+
+def numpy_sums(q_est, q_ref):
+    """The six sums of squared errors (metrics' module docstring) and the samples counted, by numpy."""
+    used = np.isfinite(q_est).all(axis=1) & np.isfinite(q_ref).all(axis=1)
+    q_est, q_ref = q_est[used], q_ref[used]
+    d = euler(q_est) - euler(q_ref)
+    d[:, 0] = (d[:, 0] + np.pi) % (2 * np.pi) - np.pi
+    d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    w, x, y, z = q_est.T
+    rw, rx, ry, rz = (q_ref * [1, -1, -1, -1]).T  # q_est conj(q_ref)
+    ew = w * rw - x * rx - y * ry - z * rz
+    ez = w * rz + x * ry - y * rx + z * rw
+    n = np.linalg.norm(np.stack([ew, w * rx + x * rw + y * rz - z * ry, w * ry - x * rz + y * rw + z * rx, ez]), axis=0)
+    ew, ez = np.abs(ew) / n, np.abs(ez) / n
+    broad = np.stack([2 * np.arccos(np.minimum(1, ew)), 2 * np.arctan2(ez, ew),
+                      2 * np.arccos(np.minimum(1, np.hypot(ew, ez)))], axis=1)
+    return np.concatenate([np.sum(d ** 2, axis=0), np.sum(broad ** 2, axis=0), [used.sum()]])
+
+
 def one_at_a_time(m, rec, thetas, settings):
-    """(K, 9) the kernel's sums from one run per set: the squared errors (from attitude_errors'
-    RMSE), the samples counted, NIS + log det S over the updates and their number."""
+    """(K, 9) the kernel's sums from one run per set: the squared errors and the samples counted
+    (numpy_sums), NIS + log det S over the updates and their number."""
     rows = []
     for theta in thetas:
         est = THESIS_EKF.run(m, settings.with_tunables(theta))
-        e = attitude_errors(est.q, rec.truth_q)
-        rms = np.radians([e.roll, e.pitch, e.heading, e.total, e.heading_broad, e.inclination])
         upd = np.isfinite(est.nis)
-        rows.append(np.concatenate([rms ** 2 * e.samples, [e.samples, np.sum(est.nis[upd] + est.log_det_s[upd]),
-                                                           upd.sum()]]))
+        rows.append(np.concatenate([numpy_sums(est.q, rec.truth_q),
+                                    [np.sum(est.nis[upd] + est.log_det_s[upd]), upd.sum()]]))
     return np.array(rows)
 
 

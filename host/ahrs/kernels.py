@@ -16,7 +16,10 @@ Each is a template over the names a filter module defines (``FILTER_NAMES``):
 A filter whose step runs several parameter sets side by side (lanes: its state lane-innermost, so
 that the arithmetic vectorises across them) also defines ``LANE_NAMES``: ``LANES``,
 ``_new_lanes(coefs, lo, n, likelihood)`` (sets lo:lo + n in LANES lanes), ``_lane_attitude(s, l)``,
-``_lane_started(s, l)`` and ``_lane_diag(s, l)``; its population kernel is then ``evaluate_lanes``,
+``_lane_started(s, l)``, ``_lane_diag(s, l)`` and ``LANE_SUMS``, the slot in the lanes' array
+``s.v`` where the kernel's N_SUMS sums go (there, loads and stores have fixed distances, and LLVM
+needs no run-time alias checks, which it will not make for 8 trips); its population kernel is then
+``evaluate_lanes``,
 each pass over the samples LANES parameter sets at once, in parallel over groups of lanes
 (``evaluate_each``, one filter per parameter set, remains, for comparison).
 
@@ -37,6 +40,7 @@ import numpy as np
 from numba import njit, prange
 
 from host.ahrs.metrics import BOTH, BROAD, LIKELIHOOD, THESIS, accumulate_errors
+from host.ahrs.vecmath import select
 
 # Compiled with the cache on disk; divisions are guarded, so numpy's error model (no
 # ZeroDivisionError checks). The per-sample functions, which only index arrays they are given, are
@@ -48,8 +52,18 @@ STEP = dict(JIT, _nrt=False, fastmath={"contract", "reassoc", "nsz", "arcp"})
 
 FILTER_NAMES = ("_new_state", "_sample", "_raw_sample", "_step", "_attitude", "_bias",
                 "_likelihood_updates", "AUX")
-LANE_NAMES = ("LANES", "_new_lanes", "_lane_attitude", "_lane_started", "_lane_diag")
+LANE_NAMES = ("LANES", "_new_lanes", "_lane_attitude", "_lane_started", "_lane_diag", "LANE_SUMS")
 _SOURCE_HASH = hashlib.sha1(Path(__file__).read_bytes()).hexdigest()[:10]
+
+
+@njit(**STEP, inline="always")
+def _row3(a, i):
+    return a[i, 0], a[i, 1], a[i, 2]
+
+
+@njit(**STEP, inline="always")
+def _row4(a, i):
+    return a[i, 0], a[i, 1], a[i, 2], a[i, 3]
 
 
 def outputs(i, s, q_out, bias_out, pdiag_out, diag_out):
@@ -97,7 +111,7 @@ def score(s, coef, inputs, q_ref, euler_ref, mask, which, sums):
             sums[7] += s.diag[0] + s.diag[5]
             sums[8] += _likelihood_updates(s.diag)
         if mask[i] and s.aux[AUX.initialised] != 0.0 and which & BOTH:
-            accumulate_errors(sums, _attitude(s), i, q_ref, euler_ref, which)
+            accumulate_errors(sums, 0, 1, _attitude(s), _row3(euler_ref, i), _row4(q_ref, i), which)
 
 
 def evaluate(coefs, inputs, q_ref, euler_ref, mask, which, out):
@@ -115,18 +129,23 @@ def evaluate(coefs, inputs, q_ref, euler_ref, mask, which, out):
             out[k, 3] = out[k, 4] = out[k, 5] = np.nan
 
 
-def score_lanes(s, inputs, q_ref, euler_ref, mask, which, sums, n):
-    """``score`` for the first n lanes of s at once, into sums (LANES, N_SUMS)."""
+def score_lanes(s, inputs, q_ref, euler_ref, mask, which):
+    """``score`` for every lane of s at once, into the lanes' sums (``LANE_SUMS``: sum k of lane l
+    at s.v[(LANE_SUMS + k) * LANES + l]); each loop over the lanes without branches, and with the
+    references read before it (it vectorises)."""
+    L, v = LANES, s.v
     for i in range(mask.size):
-        _step(s, s.v, _sample(inputs, i), False)
-        for l in range(n):
-            if which & LIKELIHOOD:
+        _step(s, v, _sample(inputs, i), False)
+        if which & LIKELIHOOD:
+            for l in range(L):
                 d = _lane_diag(s, l)
-                if d[0] == d[0]:
-                    sums[l, 7] += d[0] + d[5]
-                    sums[l, 8] += _likelihood_updates(d)
-            if mask[i] and which & BOTH and _lane_started(s, l):
-                accumulate_errors(sums[l], _lane_attitude(s, l), i, q_ref, euler_ref, which)
+                update = d[0] == d[0]  # (the NIS is NaN without one)
+                v[(LANE_SUMS + 7) * L + l] += select(update, d[0] + d[5], 0.0)
+                v[(LANE_SUMS + 8) * L + l] += select(update, _likelihood_updates(d), 0.0)
+        if mask[i] and which & BOTH and _lane_started(s, 0):  # (the lanes start together)
+            e_ref, q_r = _row3(euler_ref, i), _row4(q_ref, i)
+            for l in range(L):
+                accumulate_errors(v, LANE_SUMS * L + l, L, _lane_attitude(s, l), e_ref, q_r, which)
 
 
 def evaluate_lanes(coefs, inputs, q_ref, euler_ref, mask, which, out):
@@ -136,11 +155,10 @@ def evaluate_lanes(coefs, inputs, q_ref, euler_ref, mask, which, out):
         lo = g * LANES
         n = min(LANES, coefs.shape[0] - lo)
         s = _new_lanes(coefs, lo, n, which & LIKELIHOOD != 0)
-        sums = np.zeros((LANES, out.shape[1]))
-        _score_lanes(s, inputs, q_ref, euler_ref, mask, which, sums, n)
+        _score_lanes(s, inputs, q_ref, euler_ref, mask, which)
         for k in range(n):
             for e in range(out.shape[1]):
-                out[lo + k, e] = sums[k, e]
+                out[lo + k, e] = s.v[(LANE_SUMS + e) * LANES + k]
             if not which & THESIS:
                 out[lo + k, 0] = out[lo + k, 1] = out[lo + k, 2] = np.nan
             if not which & BROAD:

@@ -26,24 +26,21 @@ import numpy as np
 from numba import njit
 
 from host.ahrs.quaternion import q_conj, q_mul, q_to_euler
+from host.ahrs.vecmath import acos, atan2, select
 
 N_ERRORS = 6  # roll, pitch, heading (thesis), total, heading, inclination (BROAD)
 THESIS, BROAD, BOTH = 1, 2, 3  # which errors a compiled kernel accumulates
 LIKELIHOOD = 4  # ... and the innovations' NIS + log det S (needs no truth)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def angle_difference(a, b):
     """a - b wrapped to [-pi, pi) for angles a, b in [-pi, pi]."""
     d = a - b
-    if d >= math.pi:
-        d -= 2.0 * math.pi
-    elif d < -math.pi:
-        d += 2.0 * math.pi
-    return d
+    return select(d >= math.pi, d - 2.0 * math.pi, select(d < -math.pi, d + 2.0 * math.pi, d))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def euler_errors(q_est, euler_ref):
     """The thesis's per-sample errors (rad): roll, pitch and wrapped heading of q_est minus the
     reference ZYX angles euler_ref (roll, pitch, yaw)."""
@@ -51,33 +48,36 @@ def euler_errors(q_est, euler_ref):
     return angle_difference(r, euler_ref[0]), p - euler_ref[1], angle_difference(y, euler_ref[2])
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def broad_errors(q_est, q_ref):
     """BROAD's per-sample error angles (rad): total, heading, inclination of q_est conj(q_ref)."""
     e = q_mul(q_est, q_conj(q_ref))
     n = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2] + e[3] * e[3])
     w, z = abs(e[0]) / n, abs(e[3]) / n
-    return (2.0 * math.acos(min(1.0, w)), 2.0 * math.atan2(z, w),
-            2.0 * math.acos(min(1.0, math.sqrt(w * w + z * z))))
+    wz = math.sqrt(w * w + z * z)
+    return 2.0 * acos(select(w > 1.0, 1.0, w)), 2.0 * atan2(z, w), 2.0 * acos(select(wz > 1.0, 1.0, wz))
 
 
 @njit(cache=True, inline="always")
-def accumulate_errors(sums, q_est, i, q_ref, euler_ref, which):
-    """A compiled kernel's error sums for sample i of the references (its counted samples): the
-    thesis's squared roll, pitch and heading errors into sums[0:3] (which & THESIS), BROAD's total,
-    heading and inclination into sums[3:6] (which & BROAD), and the sample counted in sums[6]. Every
-    filter's kernel adds its errors here."""
+def accumulate_errors(sums, at, stride, q_est, euler_ref, q_ref, which):
+    """A compiled kernel's error sums for a counted sample, against the reference's ZYX angles
+    euler_ref (3-tuple) and its quaternion q_ref (4-tuple), sum k at
+    sums[k * stride + at] (one filter: at 0, stride 1; lane l of L: at l, stride L): the thesis's
+    squared roll, pitch and heading errors into sums 0-2 (which & THESIS), BROAD's total, heading
+    and inclination into sums 3-5 (which & BROAD), and the sample counted in sum 6. Every filter's
+    kernel adds its errors here; without branches (``host.ahrs.vecmath``), so that a loop over
+    lanes vectorises."""
     if which & THESIS:
-        e = euler_errors(q_est, (euler_ref[i, 0], euler_ref[i, 1], euler_ref[i, 2]))
-        sums[0] += e[0] * e[0]
-        sums[1] += e[1] * e[1]
-        sums[2] += e[2] * e[2]
+        e = euler_errors(q_est, euler_ref)
+        sums[at] += e[0] * e[0]
+        sums[stride + at] += e[1] * e[1]
+        sums[2 * stride + at] += e[2] * e[2]
     if which & BROAD:
-        e = broad_errors(q_est, (q_ref[i, 0], q_ref[i, 1], q_ref[i, 2], q_ref[i, 3]))
-        sums[3] += e[0] * e[0]
-        sums[4] += e[1] * e[1]
-        sums[5] += e[2] * e[2]
-    sums[6] += 1.0
+        e = broad_errors(q_est, q_ref)
+        sums[3 * stride + at] += e[0] * e[0]
+        sums[4 * stride + at] += e[1] * e[1]
+        sums[5 * stride + at] += e[2] * e[2]
+    sums[6 * stride + at] += 1.0
 
 
 @njit(cache=True)

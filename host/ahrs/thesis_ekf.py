@@ -20,13 +20,14 @@ import numpy as np
 from numba import njit
 
 from host.ahrs.estimate import ACCEL_UPDATE, BRIDGED, INITIALISED, MAG_UPDATE, PREDICTED, RECHARTED, SKIPPED, TILT_ONLY
-from host.ahrs.filter import N_DIAG, Filter
+from host.ahrs.filter import N_DIAG, N_SUMS, Filter
 from host.ahrs.kernels import JIT, STEP, compile_for
 from host.ahrs.layout import Coef, Coefficients, Slots, counters
 from host.ahrs.measurement import HEADING, TILT, Measurements, measure
 from host.ahrs import quaternion
 from host.ahrs.quaternion import ROTVEC_SERIES_MAX, euler_to_q, euler_to_q_jacobian, q_from_rotvec, q_to_euler
 from host.ahrs.settings import ThesisSettings
+from host.ahrs.vecmath import exp, select
 
 # The quaternion operations of the lanes' loops, inlined there so that the loops vectorise (the
 # same functions as host.ahrs.quaternion's, compiled into their callers).
@@ -77,8 +78,7 @@ AUX_SLOTS = Slots("ThesisAux", """
     bridged_s       seconds bridged over gaps
     chart_identity  1 while the chart is the identity (the thesis's own form)
     gyro[3]         the last gyro sample (the trapezoidal rate)
-    decay_dt        the step whose bias decay is kept (-1: none yet)
-    decay[3]        exp(-dt / tau) per axis for that step
+    decay[3]        exp(-dt / tau) per axis for the last step
 """)
 AUX = AUX_SLOTS.at
 
@@ -111,6 +111,7 @@ LANE_SLOTS = Slots("ThesisLaneSlots", f"""
     jac[12]         scratch: and its angle Jacobian
     flag            scratch: the lane's rare path (a large rotation, a chart to move)
     ok              scratch: 1 where the lane's update is taken
+    sums[{N_SUMS}]     the population kernel's sums (``host.ahrs.kernels.score_lanes``)
 """)
 
 
@@ -123,6 +124,7 @@ def _absolute(slots: Slots) -> tuple:
 
 
 V = _absolute(LANE_SLOTS)
+LANE_SUMS = V.sums
 N_SLOTS = LANE_SLOTS.size
 LANES = 8  # the population kernel's lanes: one AVX-512 register of doubles
 LANE_TUPLE = (0,) * LANES  # its state's ``lanes``: L in the type, a constant in the compiled step
@@ -150,6 +152,12 @@ def _p0(p1, p2, p3):
 
 
 @njit(**STEP, inline="always")
+def _select4(c, a, b):
+    """a (a 4-tuple) where c, else b."""
+    return select(c, a[0], b[0]), select(c, a[1], b[1]), select(c, a[2], b[2]), select(c, a[3], b[3])
+
+
+@njit(**STEP, inline="always")
 def _chart_attitude(p1, p2, p3, chart):
     """The attitude q = C (x) p, body -> NED, w >= 0 (chart a 4-tuple)."""
     return q_normalise(q_mul(chart, (_p0(p1, p2, p3), p1, p2, p3)))
@@ -174,9 +182,8 @@ def _p(v, l, L):
 @njit(**STEP, inline="always")
 def _state_attitude(v, l, L):
     p1, p2, p3 = _p(v, l, L)
-    if v[V.chart_identity * L + l] > 0.0:  # the identity chart: p itself
-        return _p0(p1, p2, p3), p1, p2, p3
-    return _chart_attitude(p1, p2, p3, _chart(v, l, L))
+    identity = v[V.chart_identity * L + l] > 0.0  # the identity chart: p itself
+    return _select4(identity, (_p0(p1, p2, p3), p1, p2, p3), _chart_attitude(p1, p2, p3, _chart(v, l, L)))
 
 
 @njit(**STEP, inline="always")
@@ -187,12 +194,13 @@ def _inv3(s00, s01, s02, s10, s11, s12, s20, s21, s22):
     c01 = s12 * s20 - s10 * s22
     c02 = s10 * s21 - s11 * s20
     det = s00 * c00 + s01 * c01 + s02 * c02
-    if not (math.isfinite(det) and abs(det) > 1e-300):
-        return (0.0,) * 9, 0.0
+    ok = math.isfinite(det) & (abs(det) > 1e-300)
     d = 1.0 / det
-    return ((c00 * d, (s02 * s21 - s01 * s22) * d, (s01 * s12 - s02 * s11) * d,
-             c01 * d, (s00 * s22 - s02 * s20) * d, (s02 * s10 - s00 * s12) * d,
-             c02 * d, (s01 * s20 - s00 * s21) * d, (s00 * s11 - s01 * s10) * d), det)
+    return ((select(ok, c00 * d, 0.0), select(ok, (s02 * s21 - s01 * s22) * d, 0.0),
+             select(ok, (s01 * s12 - s02 * s11) * d, 0.0), select(ok, c01 * d, 0.0),
+             select(ok, (s00 * s22 - s02 * s20) * d, 0.0), select(ok, (s02 * s10 - s00 * s12) * d, 0.0),
+             select(ok, c02 * d, 0.0), select(ok, (s01 * s20 - s00 * s21) * d, 0.0),
+             select(ok, (s00 * s11 - s01 * s10) * d, 0.0)), select(ok, det, 0.0))
 
 
 @njit(**STEP, inline="always")
@@ -251,18 +259,17 @@ def _jacobians(p0, p1, p2, p3, w0, w1, w2):
 
 @njit(**STEP, inline="always")
 def _decay(v, l, L, dt):
-    """exp(-dt / tau) per axis, kept for the step dt: the sample period repeats (to float rounding of
-    the time stamps; 1 ns changes it by 1e-9 / tau)."""
+    """exp(-dt / tau) per axis (``host.ahrs.vecmath.exp``: the sample period varies by the time
+    stamps' microseconds, so it is taken every step)."""
     for i in range(3):
-        v[(V.decay + i) * L + l] = math.exp(-dt * v[(V.coef + K.inv_tau + i) * L + l])
-    v[V.decay_dt * L + l] = dt
+        v[(V.decay + i) * L + l] = exp(-dt * v[(V.coef + K.inv_tau + i) * L + l])
 
 
 @njit(**STEP, inline="always")
 def _transition(v, l, L, w0, w1, w2, dt, dt_mean):
     """The transition over dt with the body rate w (gyro minus Earth rate; the bias is taken off
     here): Phi = [[A, B], [0, D]] (A = I + F_qq dt, B = F_qb dt = -G dt, D = exp(-dt / tau) from
-    ``_decay``) into phi, the attitude's process noise G diag(n_g^2) G^T dt into noise; and the
+    ``_decay``, already taken) into phi, the attitude's process noise G diag(n_g^2) G^T dt into noise; and the
     mean's rotation over dt_mean (smaller across a bridged gap) by its series into rot. Returns 1.0
     where that rotation is too large for the series (its vector in rotvec), else 0.0."""
     p1, p2, p3 = _p(v, l, L)
@@ -282,7 +289,7 @@ def _transition(v, l, L, w0, w1, w2, dt, dt_mean):
     e = rotvec_series(r0, r1, r2)
     for i in range(4):
         v[(V.rot + i) * L + l] = e[i]
-    return 0.0 if r0 * r0 + r1 * r1 + r2 * r2 < ROTVEC_SERIES_MAX else 1.0
+    return select(r0 * r0 + r1 * r1 + r2 * r2 < ROTVEC_SERIES_MAX, 0.0, 1.0)
 
 
 @njit(**STEP, inline="always")
@@ -348,7 +355,7 @@ def _move_mean(v, l, L):
     state keeps, p0 follows from it), then the bias decay."""
     pq = q_mul((v[V.p_old * L + l], v[(V.p_old + 1) * L + l], v[(V.p_old + 2) * L + l], v[(V.p_old + 3) * L + l]),
                (v[V.rot * L + l], v[(V.rot + 1) * L + l], v[(V.rot + 2) * L + l], v[(V.rot + 3) * L + l]))
-    sign = 1.0 if pq[0] >= 0.0 else -1.0  # -pq is the same rotation: the cross-covariance changes sign
+    sign = select(pq[0] >= 0.0, 1.0, -1.0)  # -pq is the same rotation: the cross-covariance changes sign
     for i in range(3):
         v[(V.x + i) * L + l] = sign * pq[1 + i]
         for j in range(3):
@@ -361,14 +368,12 @@ def _move_mean(v, l, L):
 def _chart_measurement(z, J, chart, identity, p):
     """The measured quaternion z and its angle Jacobian J (12-tuple) in the chart (z_c = C* z), in
     the hemisphere of p (4-tuple); returns z_c and the vector-part Jacobian Jv (9-tuple, rows)."""
-    c0 = (J[0], J[1], J[2], J[3])
-    c1 = (J[4], J[5], J[6], J[7])
-    c2 = (J[8], J[9], J[10], J[11])
-    if not identity:
-        cc = q_conj(chart)
-        z = q_mul(cc, z)
-        c0, c1, c2 = q_mul(cc, c0), q_mul(cc, c1), q_mul(cc, c2)
-    s = 1.0 if z[0] * p[0] + z[1] * p[1] + z[2] * p[2] + z[3] * p[3] >= 0.0 else -1.0
+    cc = q_conj(chart)
+    z = _select4(identity, z, q_mul(cc, z))
+    c0 = _select4(identity, (J[0], J[1], J[2], J[3]), q_mul(cc, (J[0], J[1], J[2], J[3])))
+    c1 = _select4(identity, (J[4], J[5], J[6], J[7]), q_mul(cc, (J[4], J[5], J[6], J[7])))
+    c2 = _select4(identity, (J[8], J[9], J[10], J[11]), q_mul(cc, (J[8], J[9], J[10], J[11])))
+    s = select(z[0] * p[0] + z[1] * p[1] + z[2] * p[2] + z[3] * p[3] >= 0.0, 1.0, -1.0)
     return ((s * z[0], s * z[1], s * z[2], s * z[3]),
             (s * c0[1], s * c1[1], s * c2[1], s * c0[2], s * c1[2], s * c2[2],
              s * c0[3], s * c1[3], s * c2[3]))
@@ -386,8 +391,7 @@ def _innovation(v, l, L, z, Jv, tilt_only):
     v[V.ok * L + l] = 1.0
     if tilt_only:  # (the third row of H zero)
         H, det_j = _inv3(Jv[0], Jv[1], Jv[2], Jv[3], Jv[4], Jv[5], Jv[6], Jv[7], Jv[8])
-        if det_j == 0.0:
-            v[V.ok * L + l] = 0.0
+        v[V.ok * L + l] = select(det_j == 0.0, 0.0, 1.0)
         for i in range(6):
             v[(V.h + i) * L + l] = H[i]
         y = (H[0] * nu0 + H[1] * nu1 + H[2] * nu2, H[3] * nu0 + H[4] * nu1 + H[5] * nu2, 0.0)
@@ -420,7 +424,7 @@ def _hp_column(v, j, l, L, tilt_only):
 def _s_inverse(v, l, L, tilt_only):
     """S = H P H^T + R and its inverse (into s_inv); the update is taken (ok) where S is positive
     definite. Writes NIS, its degrees of freedom, the innovation and det S (``_correct`` takes its
-    log) into diag where it is taken."""
+    log) into diag where it is taken (selects, not branches: the loop over the lanes vectorises)."""
     if tilt_only:
         h00, h01, h02, h10, h11, h12 = (v[V.h * L + l], v[(V.h + 1) * L + l], v[(V.h + 2) * L + l],
                                         v[(V.h + 3) * L + l], v[(V.h + 4) * L + l], v[(V.h + 5) * L + l])
@@ -441,17 +445,24 @@ def _s_inverse(v, l, L, tilt_only):
     Si, det_s = _inv3(s00, s01, s02, s01, s11, s12, s02, s12, s22)
     for i in range(9):
         v[(V.s_inv + i) * L + l] = Si[i]
-    if not (det_s > 0.0 and v[V.ok * L + l] != 0.0):
-        v[V.ok * L + l] = 0.0
-        return
+    ok = (det_s > 0.0) & (v[V.ok * L + l] != 0.0)
+    v[V.ok * L + l] = select(ok, 1.0, 0.0)
     i00, i01, i02, i10, i11, i12, i20, i21, i22 = Si
     y0, y1, y2 = v[V.y * L + l], v[(V.y + 1) * L + l], v[(V.y + 2) * L + l]
-    v[V.diag * L + l] = (y0 * (i00 * y0 + i01 * y1 + i02 * y2) + y1 * (i10 * y0 + i11 * y1 + i12 * y2)
-                            + y2 * (i20 * y0 + i21 * y1 + i22 * y2))
-    v[(V.diag + 1) * L + l] = 2.0 if tilt_only else 3.0
-    for i in range(3):
-        v[(V.diag + 2 + i) * L + l] = v[(V.nu + i) * L + l]
-    v[(V.diag + 5) * L + l] = det_s
+    nis = (y0 * (i00 * y0 + i01 * y1 + i02 * y2) + y1 * (i10 * y0 + i11 * y1 + i12 * y2)
+           + y2 * (i20 * y0 + i21 * y1 + i22 * y2))
+    _keep_if(v, V.diag, l, L, ok, nis)
+    _keep_if(v, V.diag + 1, l, L, ok, select(tilt_only, 2.0, 3.0))
+    _keep_if(v, V.diag + 2, l, L, ok, v[V.nu * L + l])
+    _keep_if(v, V.diag + 3, l, L, ok, v[(V.nu + 1) * L + l])
+    _keep_if(v, V.diag + 4, l, L, ok, v[(V.nu + 2) * L + l])
+    _keep_if(v, V.diag + 5, l, L, ok, det_s)
+
+
+@njit(**STEP, inline="always")
+def _keep_if(v, at, l, L, ok, value):
+    """Slot at of lane l set to value where ok, else left as it is (a select)."""
+    v[at * L + l] = select(ok, value, v[at * L + l])
 
 
 @njit(**STEP, inline="always")
@@ -464,30 +475,75 @@ def _gain_column(v, j, l, L):
 
 
 @njit(**STEP, inline="always")
-def _correct_mean(v, i, l, L):
-    """x_i += (K y)_i."""
-    v[(V.x + i) * L + l] += (v[(V.gain + i) * L + l] * v[V.y * L + l] + v[(V.gain + 6 + i) * L + l]
-                              * v[(V.y + 1) * L + l] + v[(V.gain + 12 + i) * L + l] * v[(V.y + 2) * L + l])
+def _correct_mean(v, i, l, L, ok):
+    """x_i += (K y)_i where ok."""
+    x = v[(V.x + i) * L + l]
+    _keep_if(v, V.x + i, l, L, ok, x + (v[(V.gain + i) * L + l] * v[V.y * L + l] + v[(V.gain + 6 + i) * L + l]
+                                         * v[(V.y + 1) * L + l] + v[(V.gain + 12 + i) * L + l] * v[(V.y + 2) * L + l]))
 
 
 @njit(**STEP, inline="always")
-def _correct_covariance(v, i, j, l, L):
-    """P_ij = P_ji -= (K H P)_ij."""
-    d = v[(V.P + 6 * i + j) * L + l] - (v[(V.gain + i) * L + l] * v[(V.hp + j) * L + l] + v[(V.gain + 6 + i) * L + l]
-                                         * v[(V.hp + 6 + j) * L + l] + v[(V.gain + 12 + i) * L + l] * v[(V.hp + 12 + j) * L + l])
-    v[(V.P + 6 * i + j) * L + l] = d
-    v[(V.P + 6 * j + i) * L + l] = d
+def _correct_covariance(v, i, l, L, ok):
+    """Row i of P, P_ij = P_ji -= (K H P)_ij for j >= i, where ok."""
+    for j in range(i, 6):
+        d = v[(V.P + 6 * i + j) * L + l] - (v[(V.gain + i) * L + l] * v[(V.hp + j) * L + l] + v[(V.gain + 6 + i) * L + l]
+                                             * v[(V.hp + 6 + j) * L + l] + v[(V.gain + 12 + i) * L + l] * v[(V.hp + 12 + j) * L + l])
+        _keep_if(v, V.P + 6 * i + j, l, L, ok, d)
+        _keep_if(v, V.P + 6 * j + i, l, L, ok, d)
 
 
 @njit(**STEP, inline="always")
-def _keep_rotation(v, l, L):
-    """Keep p a rotation (|p| < 1)."""
+def _keep_rotation(v, l, L, ok):
+    """Keep p a rotation (|p| < 1) where ok."""
     x0, x1, x2 = _p(v, l, L)
     n2 = x0 * x0 + x1 * x1 + x2 * x2
-    if n2 >= 1.0:
-        sc = math.sqrt((1.0 - 1e-12) / n2)
-        for i in range(3):
-            v[(V.x + i) * L + l] *= sc
+    scale = ok & (n2 >= 1.0)
+    sc = math.sqrt((1.0 - 1e-12) / n2)
+    _keep_if(v, V.x, l, L, scale, x0 * sc)
+    _keep_if(v, V.x + 1, l, L, scale, x1 * sc)
+    _keep_if(v, V.x + 2, l, L, scale, x2 * sc)
+
+
+@njit(**STEP)
+def _update(v, lanes, z, J, tilt_only):
+    """Every lane's measurement update from z (4-tuple) and its angle Jacobian J (12-tuple; tilt
+    only: the lane's own, from ``_tilt_measurement``), taken where S is positive definite (ok).
+    The body of its loop over the lanes is one lane's update, its loops over slots written out
+    (with constant indices), so that the loop over the lanes is the only loop, and vectorises."""
+    L = len(lanes)
+    for l in range(L):
+        zl, Jl = z, J
+        if tilt_only:
+            zl = (v[V.z * L + l], v[(V.z + 1) * L + l], v[(V.z + 2) * L + l], v[(V.z + 3) * L + l])
+            Jl = (v[V.jac * L + l], v[(V.jac + 1) * L + l], v[(V.jac + 2) * L + l], v[(V.jac + 3) * L + l],
+                  v[(V.jac + 4) * L + l], v[(V.jac + 5) * L + l], v[(V.jac + 6) * L + l], v[(V.jac + 7) * L + l],
+                  v[(V.jac + 8) * L + l], v[(V.jac + 9) * L + l], v[(V.jac + 10) * L + l], v[(V.jac + 11) * L + l])
+        x0, x1, x2 = _p(v, l, L)
+        zc, Jv = _chart_measurement(zl, Jl, _chart(v, l, L), v[V.chart_identity * L + l] > 0.0, (_p0(x0, x1, x2), x0, x1, x2))
+        _innovation(v, l, L, zc, Jv, tilt_only)
+        _hp_column(v, 0, l, L, tilt_only)
+        _hp_column(v, 1, l, L, tilt_only)
+        _hp_column(v, 2, l, L, tilt_only)
+        _hp_column(v, 3, l, L, tilt_only)
+        _hp_column(v, 4, l, L, tilt_only)
+        _hp_column(v, 5, l, L, tilt_only)
+        _s_inverse(v, l, L, tilt_only)
+        _gain_column(v, 0, l, L)
+        _gain_column(v, 1, l, L)
+        _gain_column(v, 2, l, L)
+        _gain_column(v, 3, l, L)
+        _gain_column(v, 4, l, L)
+        _gain_column(v, 5, l, L)
+        ok = v[V.ok * L + l] != 0.0
+        for i in range(6):
+            _correct_mean(v, i, l, L, ok)
+        _correct_covariance(v, 0, l, L, ok)  # P -= K H P, symmetric
+        _correct_covariance(v, 1, l, L, ok)
+        _correct_covariance(v, 2, l, L, ok)
+        _correct_covariance(v, 3, l, L, ok)
+        _correct_covariance(v, 4, l, L, ok)
+        _correct_covariance(v, 5, l, L, ok)
+        _keep_rotation(v, l, L, ok)
 
 
 @njit(**JIT)
@@ -528,39 +584,33 @@ def _rechart(v, l, L, D):
 def _chart_moves(v, l, L):
     """1.0 if the chart is to move: p0 small (the rotation in the chart beyond 120 degrees), or back
     to the identity (within 90 degrees of it), else 0.0."""
-    if _p0(v[V.x * L + l], v[(V.x + 1) * L + l], v[(V.x + 2) * L + l]) < 0.5:
-        return 1.0
-    if v[V.chart_identity * L + l] == 0.0 and _state_attitude(v, l, L)[0] > 0.7071067811865476:
-        return 1.0
-    return 0.0
+    small = _p0(v[V.x * L + l], v[(V.x + 1) * L + l], v[(V.x + 2) * L + l]) < 0.5
+    back = (v[V.chart_identity * L + l] == 0.0) & (_state_attitude(v, l, L)[0] > 0.7071067811865476)
+    return select(small | back, 1.0, 0.0)
 
 
-@njit(**STEP, inline="always")
-def _move_chart(v, counts, l, L):
-    """Move the chart of a lane where ``_chart_moves``: centred on p when p0 is small, else back to
-    the identity (the thesis's form); counted."""
+@njit(**STEP)
+def _move_chart(v, counts, l, lanes):
+    """Move the chart of lane l where ``_chart_moves``: centred on p when p0 is small, else back to
+    the identity (the thesis's form); counted. (A rare path: a function of its own, called.)"""
+    L = len(lanes)
     q = _state_attitude(v, l, L)
     x0, x1, x2 = _p(v, l, L)
     p0 = _p0(x0, x1, x2)
-    if p0 < 0.5:
-        _rechart(v, l, L, (p0, -x0, -x1, -x2))
-        _set_chart(v, l, L, q)
-        for i in range(3):
-            v[(V.x + i) * L + l] = 0.0
-        v[V.chart_identity * L + l] = 0.0
-    else:
-        _rechart(v, l, L, _chart(v, l, L))
-        _set_chart(v, l, L, (1.0, 0.0, 0.0, 0.0))
-        for i in range(3):
-            v[(V.x + i) * L + l] = q[1 + i]
-        v[V.chart_identity * L + l] = 1.0
+    away = p0 < 0.5
+    _rechart(v, l, L, _select4(away, (p0, -x0, -x1, -x2), _chart(v, l, L)))
+    _set_chart(v, l, L, _select4(away, q, (1.0, 0.0, 0.0, 0.0)))
+    for i in range(3):
+        v[(V.x + i) * L + l] = select(away, 0.0, q[1 + i])
+    v[V.chart_identity * L + l] = select(away, 0.0, 1.0)
     counts[C.chart_changes * L + l] += 1
 
 
-@njit(**STEP, inline="always")
-def _keep_chart(v, counts, L):
+@njit(**STEP)
+def _keep_chart(v, counts, lanes):
     """Move the chart before p0 gets small; return to the identity chart when it can. Returns
     RECHARTED if it moved (in a lane), else 0."""
+    L = len(lanes)
     moves = 0.0
     for l in range(L):
         f = _chart_moves(v, l, L)
@@ -570,7 +620,7 @@ def _keep_chart(v, counts, L):
         return 0
     for l in range(L):
         if v[V.flag * L + l] != 0.0:
-            _move_chart(v, counts, l, L)
+            _move_chart(v, counts, l, lanes)
     return RECHARTED
 
 
@@ -616,72 +666,77 @@ def _body_rate(v, l, L, gyro):
     w2 = 0.5 * (gyro[2] + v[(V.gyro + 2) * L + l])
     for i in range(3):
         v[(V.gyro + i) * L + l] = gyro[i]
-    if v[(V.coef + K.earth_rate_on) * L + l] > 0.0:
-        e = q_rotate(q_conj(_state_attitude(v, l, L)),
-                     (v[(V.coef + K.earth_rate) * L + l], v[(V.coef + K.earth_rate + 1) * L + l], v[(V.coef + K.earth_rate + 2) * L + l]))
-        w0, w1, w2 = w0 - e[0], w1 - e[1], w2 - e[2]
-    return w0, w1, w2
+    on = v[(V.coef + K.earth_rate_on) * L + l] > 0.0
+    e = q_rotate(q_conj(_state_attitude(v, l, L)),
+                 (v[(V.coef + K.earth_rate) * L + l], v[(V.coef + K.earth_rate + 1) * L + l], v[(V.coef + K.earth_rate + 2) * L + l]))
+    return select(on, w0 - e[0], w0), select(on, w1 - e[1], w1), select(on, w2 - e[2], w2)
 
 
-@njit(**STEP, inline="always")
-def _predict(v, counts, L, gyro, dt, dt_mean, status):
-    """Every lane's prediction over dt: P = Phi P Phi^T + Q (``_transition``), the mean
-    (``_move_mean``); after a gap the attitude is as uncertain as at the start."""
-    if abs(dt - v[V.decay_dt * L + 0]) > 1e-9:  # (the lanes' steps are the same)
-        for l in range(L):
-            _decay(v, l, L, dt)
+@njit(**STEP)
+def _predict(v, counts, lanes, gyro, dt, dt_mean, status):
+    """Every lane's prediction over dt: its covariance, P = Phi P Phi^T + Q (``_transition``), then
+    its mean (``_move_mean``); after a gap the attitude is as uncertain as at the start. Each loop
+    over the lanes has one lane's whole part as its body, so that LLVM vectorises it across them
+    (a small body it would unroll into scalar code: numba leaves the SLP vectoriser off), and
+    the slots' loops within it written out (a loop LLVM leaves rolled in the body, the loop over
+    the lanes around it stays scalar)."""
+    L = len(lanes)
     large = 0.0
     for l in range(L):
+        _decay(v, l, L, dt)
         w0, w1, w2 = _body_rate(v, l, L, gyro)
         f = _transition(v, l, L, w0, w1, w2, dt, dt_mean)
+        _phi_p_column(v, 0, l, L)
+        _phi_p_column(v, 1, l, L)
+        _phi_p_column(v, 2, l, L)
+        _phi_p_column(v, 3, l, L)
+        _phi_p_column(v, 4, l, L)
+        _phi_p_column(v, 5, l, L)
+        for i in range(6):
+            _p_row(v, i, l, L)
+        for i in range(1, 6):
+            for j in range(i):
+                v[(V.P + 6 * i + j) * L + l] = v[(V.P + 6 * j + i) * L + l]
+        _add_noise(v, l, L)
         v[V.flag * L + l] = f
         large += f
-    for j in range(6):
-        for l in range(L):
-            _phi_p_column(v, j, l, L)
-    for i in range(6):
-        for l in range(L):
-            _p_row(v, i, l, L)
-    for i in range(1, 6):
-        for j in range(i):
-            for l in range(L):
-                v[(V.P + 6 * i + j) * L + l] = v[(V.P + 6 * j + i) * L + l]
-    for l in range(L):
-        _add_noise(v, l, L)
     if large != 0.0:  # beyond the series: the rotation by cos / sin
         for l in range(L):
             if v[V.flag * L + l] != 0.0:
                 e = q_from_rotvec(v[V.rotvec * L + l], v[(V.rotvec + 1) * L + l], v[(V.rotvec + 2) * L + l])
                 for i in range(4):
                     v[(V.rot + i) * L + l] = e[i]
+    bridged = status & BRIDGED != 0  # unknown motion in the gap
     for l in range(L):
         _move_mean(v, l, L)
-    _count(counts, C.predicted, L)
-    if status & BRIDGED:  # unknown motion in the gap
-        for l in range(L):
+        if bridged:
             for i in range(3):
                 v[(V.P + 7 * i) * L + l] += v[(V.coef + K.p0_attitude_var) * L + l]
+    _count(counts, C.predicted, L)
 
 
-@njit(**STEP, inline="always")
-def _tilt_measurement(v, l, L, roll, pitch):
-    """A tilt-only sample's quaternion and its Jacobian, the estimate's own heading completing the
-    angles (into z and jac)."""
-    heading = q_to_euler(_state_attitude(v, l, L))[2]
-    z = euler_to_q(roll, pitch, heading)
-    J = euler_to_q_jacobian(roll, pitch, heading)
-    for i in range(4):
-        v[(V.z + i) * L + l] = z[i]
-    for i in range(12):
-        v[(V.jac + i) * L + l] = J[i]
+@njit(**STEP)
+def _tilt_measurement(v, lanes, roll, pitch):
+    """A tilt-only sample's quaternion and its Jacobian in every lane, the lane's own heading
+    completing the angles (into z and jac)."""
+    L = len(lanes)
+    for l in range(L):
+        heading = q_to_euler(_state_attitude(v, l, L))[2]
+        z = euler_to_q(roll, pitch, heading)
+        J = euler_to_q_jacobian(roll, pitch, heading)
+        for i in range(4):
+            v[(V.z + i) * L + l] = z[i]
+        for i in range(12):
+            v[(V.jac + i) * L + l] = J[i]
 
 
-@njit(**STEP, inline="always")
-def _correct(s, v, counts, L, flags, angles, z, J):
+@njit(**STEP)
+def _correct(v, counts, lanes, likelihood, flags, angles, z, J):
     """The measurement update in every lane if the sample has one; returns its status bits
     (ACCEL_UPDATE with MAG_UPDATE, or with TILT_ONLY, where a lane took it) or 0. Without a heading
     the estimate's own heading completes the angles and the update leaves it free; near vertical
     the accelerometer's roll is unusable and there is no update."""
+    L = len(lanes)
     if not flags & TILT:
         _count(counts, C.no_tilt, L)
         return 0
@@ -690,48 +745,18 @@ def _correct(s, v, counts, L, flags, angles, z, J):
         if abs(angles[1]) > TILT_ONLY_MAX_PITCH:
             _count(counts, C.tilt_only_skipped_near_vertical, L)
             return 0
-        for l in range(L):
-            _tilt_measurement(v, l, L, angles[0], angles[1])
-    for l in range(L):
-        zl, Jl = z, J
-        if tilt_only:
-            zl = (v[V.z * L + l], v[(V.z + 1) * L + l], v[(V.z + 2) * L + l], v[(V.z + 3) * L + l])
-            Jl = (v[V.jac * L + l], v[(V.jac + 1) * L + l], v[(V.jac + 2) * L + l], v[(V.jac + 3) * L + l],
-                  v[(V.jac + 4) * L + l], v[(V.jac + 5) * L + l], v[(V.jac + 6) * L + l], v[(V.jac + 7) * L + l],
-                  v[(V.jac + 8) * L + l], v[(V.jac + 9) * L + l], v[(V.jac + 10) * L + l], v[(V.jac + 11) * L + l])
-        x0, x1, x2 = _p(v, l, L)
-        zc, Jv = _chart_measurement(zl, Jl, _chart(v, l, L), v[V.chart_identity * L + l] > 0.0,
-                                    (_p0(x0, x1, x2), x0, x1, x2))
-        _innovation(v, l, L, zc, Jv, tilt_only)
-    for j in range(6):
-        for l in range(L):
-            _hp_column(v, j, l, L, tilt_only)
-    for l in range(L):
-        _s_inverse(v, l, L, tilt_only)
-    for j in range(6):
-        for l in range(L):
-            _gain_column(v, j, l, L)
-    for i in range(6):
-        for l in range(L):
-            if v[V.ok * L + l] != 0.0:
-                _correct_mean(v, i, l, L)
-    for i in range(6):  # P -= K H P, symmetric
-        for j in range(i, 6):
-            for l in range(L):
-                if v[V.ok * L + l] != 0.0:
-                    _correct_covariance(v, i, j, l, L)
+        _tilt_measurement(v, lanes, angles[0], angles[1])
+    _update(v, lanes, z, J, tilt_only)
     updated = 0
     for l in range(L):
-        if v[V.ok * L + l] != 0.0:
-            _keep_rotation(v, l, L)
-            counts[C.updated * L + l] += 1
-            counts[C.tilt_only_updates * L + l] += tilt_only
-            updated += 1
-        else:
-            counts[C.update_rejected * L + l] += 1
+        ok = v[V.ok * L + l] != 0.0
+        counts[C.updated * L + l] += ok
+        counts[C.tilt_only_updates * L + l] += ok and tilt_only
+        counts[C.update_rejected * L + l] += not ok
+        updated += ok
     if updated == 0:
         return 0
-    if s.likelihood:  # log det S: the innovation's negative log-likelihood with the NIS, less constants
+    if likelihood:  # log det S: the innovation's negative log-likelihood with the NIS, less constants
         for l in range(L):
             d = v[(V.diag + 5) * L + l]
             if d == d:
@@ -759,10 +784,11 @@ def _step(s, coef, sample, record):
     dt, dt_mean, status = _time_step(v, counts, L, t)
     if status & SKIPPED:
         return status
-    _predict(v, counts, L, gyro, dt, dt_mean, status)
-    status |= _correct(s, v, counts, L, flags, angles, z, J)
+    # (each part a function of its own, not inlined: numba's inlining grows faster than the code)
+    _predict(v, counts, s.lanes, gyro, dt, dt_mean, status)
+    status |= _correct(v, counts, s.lanes, s.likelihood, flags, angles, z, J)
     # (one step turns p by |w| dt / 2 at most, so p0 stays well away from 0 until this check)
-    return status | _keep_chart(v, counts, L)
+    return status | _keep_chart(v, counts, s.lanes)
 
 
 # --- what host.ahrs.kernels builds the shared loops from -----------------------------------------
@@ -778,7 +804,6 @@ def _new_lane(v, l, L, coef):
     v[V.dt_normal * L + l] = min(0.01, coef[K.gap])
     v[V.chart_identity * L + l] = 1.0
     v[V.chart * L + l] = 1.0
-    v[V.decay_dt * L + l] = -1.0  # no decay kept yet
 
 
 @njit(**JIT)
