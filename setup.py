@@ -54,8 +54,8 @@ EMULATED_RUNS = (  # the emulator's kernels, the logger's and the noise analysis
     ("razor-noise", "{d}/still.tlog", "--out", "{d}/noise"),
 )
 FIRST_RUNS = (
-    (EMULATED_RUNS + (("filters", "thesis:evaluate", "mekf:evaluate", "mekf:step"),),
-     (("filters", "thesis:run", "thesis:step", "mekf:run", "mekf:smooth"),)),
+    (EMULATED_RUNS + (("filters", "thesis:evaluate", "mekf:evaluate"),),
+     (("filters", "thesis:run", "thesis:step", "mekf:run", "mekf:smooth", "mekf:step"),)),
     (  # then what the programs that run a filter compile of their own
         (("razor-ahrs", "{d}/thesis.tlog"),),
         (("razor-tune", "{d}/thesis.tlog", "--filter", "thesis", "--doe", "--pop", "4", "--gens", "1",
