@@ -17,6 +17,8 @@ import math
 import numpy as np
 from numba import njit
 
+from host.ahrs.vecmath import asin, atan2, select
+
 # sensor -> ENU to sensor -> NED: NED = c ENU with c the 180 degree turn about (1, 1, 0)/sqrt(2)
 # (x_ned = y_enu, y_ned = x_enu, z_ned = -z_enu)
 ENU_TO_NED = (0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0)
@@ -40,8 +42,7 @@ def q_conj(q):
 def q_normalise(q):
     """q / |q|, with w >= 0 (q and -q are the same rotation)."""
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    if q[0] < 0.0:
-        n = -n
+    n = select(q[0] < 0.0, -n, n)
     return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
 
 
@@ -58,32 +59,47 @@ def q_rotate(q, v):
             v[2] + w * tz + x * ty - y * tx)
 
 
+ROTVEC_SERIES_MAX = 0.0025  # |r|^2 below which ``q_from_rotvec`` takes its series (|r| < 0.05 rad)
+
+
 @njit(cache=True)
-def q_from_rotvec(rx, ry, rz):
-    """exp of the rotation vector (rx, ry, rz) (rad): the rotation by |r| about r / |r|. Below
-    0.05 rad (a gyro sample's rotation) by its series to the sixth order, within 1e-14 of
-    cos / sin; normalised."""
+def rotvec_series(rx, ry, rz):
+    """``q_from_rotvec`` by its series to the sixth order, within 1e-14 of cos / sin for |r|^2 <
+    ROTVEC_SERIES_MAX (a gyro sample's rotation): branch-free, so a loop over filters vectorises."""
     a2 = rx * rx + ry * ry + rz * rz
-    if a2 < 0.0025:
-        c = 1.0 - a2 * (1.0 / 8.0 - a2 * (1.0 / 384.0 - a2 / 46080.0))
-        s = 0.5 - a2 * (1.0 / 48.0 - a2 * (1.0 / 3840.0 - a2 / 645120.0))
-    else:
-        angle = math.sqrt(a2)
-        c = math.cos(0.5 * angle)
-        s = math.sin(0.5 * angle) / angle
+    c = 1.0 - a2 * (1.0 / 8.0 - a2 * (1.0 / 384.0 - a2 / 46080.0))
+    s = 0.5 - a2 * (1.0 / 48.0 - a2 * (1.0 / 3840.0 - a2 / 645120.0))
+    return _rotvec_quaternion(c, s, rx, ry, rz, a2)
+
+
+@njit(cache=True, inline="always")
+def _rotvec_quaternion(c, s, rx, ry, rz, a2):
+    """(cos(|r|/2), sin(|r|/2) r/|r|) from c ~ cos(|r|/2), s ~ sin(|r|/2) / |r|, normalised."""
     n = 1.0 / math.sqrt(c * c + a2 * s * s)
     c, s = c * n, s * n
     return (c, s * rx, s * ry, s * rz)
 
 
 @njit(cache=True)
+def q_from_rotvec(rx, ry, rz):
+    """exp of the rotation vector (rx, ry, rz) (rad): the rotation by |r| about r / |r|; below
+    0.05 rad ``rotvec_series``. Normalised."""
+    a2 = rx * rx + ry * ry + rz * rz
+    if a2 < ROTVEC_SERIES_MAX:
+        return rotvec_series(rx, ry, rz)
+    angle = math.sqrt(a2)
+    return _rotvec_quaternion(math.cos(0.5 * angle), math.sin(0.5 * angle) / angle, rx, ry, rz, a2)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def q_to_euler(q):
-    """ZYX Euler angles (roll, pitch, yaw) of unit q, yaw in (-pi, pi]; pitch clipped to +-pi/2."""
+    """ZYX Euler angles (roll, pitch, yaw) of unit q, yaw in (-pi, pi]; pitch clipped to +-pi/2.
+    Branch-free (``host.ahrs.vecmath``), so that a loop over filters vectorises."""
     w, x, y, z = q[0], q[1], q[2], q[3]
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    roll = atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     s = 2.0 * (w * y - z * x)
-    pitch = math.asin(min(1.0, max(-1.0, s)))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    pitch = asin(select(s > 1.0, 1.0, select(s < -1.0, -1.0, s)))
+    yaw = atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
     return roll, pitch, yaw
 
 
