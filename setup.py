@@ -16,7 +16,9 @@ dependencies in the build's environment (``setup_requires``, from pyproject.toml
 """
 
 import concurrent.futures
+import contextlib
 import glob
+import hashlib
 import os
 import re
 import shlex
@@ -157,6 +159,67 @@ def warm_up(tree: str, stages=FIRST_RUNS, folder=None, env=None) -> list[str]:
     return failed
 
 
+STAMP = os.path.join("host", "__pycache__", "first-runs.sha256")  # in the tree: what the cache was filled from
+
+
+def _packages() -> list[str]:
+    return [p.rstrip("*") for p in _pyproject()["tool"]["setuptools"]["packages"]["find"]["include"]]
+
+
+def kernels_digest(tree: str) -> str:
+    """SHA-256 of the numba that runs and of every Python source of the project's packages in
+    tree. numba keys a cached kernel by its own file's content only, not by that of what it
+    inlines from other files (host/ahrs/quaternion.py's helpers into a filter's step): a cache
+    filled by the first runs holds for exactly the sources it was filled from."""
+    from importlib.metadata import version
+
+    digest = hashlib.sha256(f"numba {version('numba')}\n".encode())
+    for package in _packages():
+        for source in sorted(glob.glob(os.path.join(tree, package, "**", "*.py"), recursive=True)):
+            digest.update(os.path.relpath(source, tree).encode() + b"\0")
+            with open(source, "rb") as f:
+                digest.update(f.read())
+    return digest.hexdigest()
+
+
+def cache_filled(tree: str) -> bool:
+    """Whether the first runs filled numba's cache in tree from the sources there now."""
+    try:
+        with open(os.path.join(tree, STAMP)) as f:
+            return f.read().strip() == kernels_digest(tree)
+    except OSError:
+        return False
+
+
+def clear_cache(tree: str) -> None:
+    """numba's cache files in the project's packages in tree, and the stamp, removed."""
+    for package in _packages():
+        for path in glob.glob(os.path.join(tree, package, "**", "__pycache__", "*.nb[ic]"), recursive=True):
+            os.remove(path)
+    with contextlib.suppress(FileNotFoundError):
+        os.remove(os.path.join(tree, STAMP))
+
+
+def mark_filled(tree: str) -> None:
+    """The stamp: the cache in tree was filled from the sources there now."""
+    os.makedirs(os.path.dirname(os.path.join(tree, STAMP)), exist_ok=True)
+    with open(os.path.join(tree, STAMP), "w") as f:
+        f.write(kernels_digest(tree) + "\n")
+
+
+def fill_cache(tree: str) -> list[str]:
+    """numba's cache in tree filled by the first runs, from nothing (what an older cache holds may
+    be stale: ``kernels_digest``), unless the stamp says it holds these very sources; what
+    failed, one line each."""
+    if cache_filled(tree):
+        return []
+    clear_cache(tree)
+    failed = warm_up(tree)
+    if not failed:
+        mark_filled(tree)
+    return failed
+
+
 def _compiler_found(build) -> bool:
     compiler = getattr(build.compiler, "compiler_so", None) or shlex.split(sysconfig.get_config_var("CC") or "cc")
     return shutil.which(compiler[0]) is not None
@@ -172,7 +235,7 @@ class BuildFirmware(build_ext):
         super().run()
         tree = HERE if self.inplace else os.path.abspath(self.build_lib)  # inplace: an editable install
         if os.path.exists(os.path.join(tree, "host", "__init__.py")):  # not a bare build_ext
-            failed = warm_up(tree)
+            failed = fill_cache(tree)
             for line in failed:
                 print(f"razor-toolkit: numba's cache not filled by the build ({line}); the programs "
                       "compile their kernels on first use instead", file=sys.stderr)

@@ -1,17 +1,16 @@
 """numba's on-disk cache for a pytest-xdist run (conftest.py). ``pip install -e`` fills it (setup.py
 runs the programs' first runs, FIRST_RUNS), so after an install it is ``fresh`` and nothing is done.
-Where it is not (a kernel's source edited since the install, another numba), the same first runs:
+Where it is not (a source of the packages edited since the install, another numba: setup.py's
+stamp), the cache is cleared (numba would serve a kernel whose inlined helpers changed in another
+file) and the same first runs made:
 ``python tests/warm_up.py first FOLDER`` the emulated board's, razor-log's and razor-noise's
 (EMULATED_RUNS, which nearly every test needs) before the workers start, ``python tests/warm_up.py
 rest FOLDER`` the rest beside the first tests (a test's program that needs a filter's kernel
 meanwhile waits for it: Filter.compile_seconds takes turns). Without it every worker, and every
 program the tests start, would compile the same kernels at the same time."""
 
-import glob
-import hashlib
 import importlib.util
 import os
-import pickle
 import sys
 
 from helpers import REPO
@@ -28,26 +27,9 @@ def setup_py():
 
 
 def fresh(tree: str = REPO) -> bool:
-    """Whether numba's cache in the project's packages holds something, every index of it written
-    by this numba for its source file as it is now (numba's index: its version, then the source's
-    SHA-256 and the entries; an index of another form counts as not fresh)."""
-    import numba
-
-    packages = [p.rstrip("*") for p in setup_py()._pyproject()["tool"]["setuptools"]["packages"]["find"]["include"]]
-    indexes = [i for p in packages for i in glob.glob(os.path.join(tree, p, "**", "__pycache__", "*.nbi"), recursive=True)]
-    for index in indexes:
-        source = os.path.join(os.path.dirname(os.path.dirname(index)), os.path.basename(index).split(".")[0] + ".py")
-        try:
-            with open(index, "rb") as f:
-                if pickle.load(f) != numba.__version__:
-                    return False
-                stamp = pickle.loads(f.read())[0]
-            with open(source, "rb") as f:
-                if stamp != hashlib.sha256(f.read()).digest():
-                    return False
-        except (OSError, pickle.UnpicklingError, EOFError, TypeError, IndexError):
-            return False
-    return bool(indexes)
+    """Whether the install's first runs (or this warm-up's) filled numba's cache in the project's
+    packages from the sources as they are now, with this numba (setup.py's stamp)."""
+    return setup_py().cache_filled(tree)
 
 
 def main(part: str, folder: str) -> int:
@@ -61,7 +43,11 @@ def main(part: str, folder: str) -> int:
         stages = (tuple(lane[len(emulated):] if lane[:len(emulated)] == emulated else lane
                         for lane in setup.FIRST_RUNS[0]),) + setup.FIRST_RUNS[1:]
     with one_compiler(WARM_UP_LOCK):
+        if part == "first":  # what the cache holds may be stale (setup.kernels_digest): from nothing
+            setup.clear_cache(REPO)
         failed = setup.warm_up(REPO, stages, folder)
+        if part != "first" and not failed:
+            setup.mark_filled(REPO)
     for line in failed:
         print(line, file=sys.stderr)
     return 1 if failed else 0
