@@ -521,6 +521,8 @@ def _update(v, lanes, z, J, tilt_only):
         x0, x1, x2 = _p(v, l, L)
         zc, Jv = _chart_measurement(zl, Jl, _chart(v, l, L), v[V.chart_identity * L + l] > 0.0, (_p0(x0, x1, x2), x0, x1, x2))
         _innovation(v, l, L, zc, Jv, tilt_only)
+        # the columns written out, not looped over: a rolled loop in this body would make the loop
+        # over the lanes an outer one, which LLVM does not vectorise (docs/filters.md, the lanes)
         _hp_column(v, 0, l, L, tilt_only)
         _hp_column(v, 1, l, L, tilt_only)
         _hp_column(v, 2, l, L, tilt_only)
