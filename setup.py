@@ -9,7 +9,8 @@ protocol/sensors.py and protocol/device.py. Two
 libraries are built from the same sources: the firmware, and the naive build option
 (RAZOR_NAIVE_TIME: time_usec is the 32-bit micros()) that the emulator's `naive` fault runs.
 
-Then the build runs the programs once on small inputs (``FIRST_RUNS``), so that numba's on-disk
+Then the build compiles the packages' modules to bytecode beside their sources (``byte_compile``),
+and runs the programs once on small inputs (``FIRST_RUNS``), so that numba's on-disk
 cache, beside the sources (an editable install) or in the wheel, holds the kernels they compile:
 their first use loads them (docs/benchmarks.md, "First use"). That needs the project's own
 dependencies in the build's environment (``setup_requires``, from pyproject.toml).
@@ -207,6 +208,19 @@ def mark_filled(tree: str) -> None:
         f.write(kernels_digest(tree) + "\n")
 
 
+def byte_compile(tree: str) -> None:
+    """The packages' modules in tree compiled to bytecode (their __pycache__), as pip compiles a
+    wheel's on install but not an editable install's sources: every program's start then loads
+    them instead of compiling each module (about 0.1 s a start) where PYTHONDONTWRITEBYTECODE keeps
+    Python from writing them itself. A module edited later is compiled from its source again (the
+    bytecode records its source's time and size)."""
+    import compileall
+
+    for package in _packages():
+        if not compileall.compile_dir(os.path.join(tree, package), quiet=1):
+            _fail(f"byte-compiling {package} failed (the lines above say where)")
+
+
 def fill_cache(tree: str) -> list[str]:
     """numba's cache in tree filled by the first runs, from nothing (what an older cache holds may
     be stale: ``kernels_digest``), unless the stamp says it holds these very sources; what
@@ -235,6 +249,7 @@ class BuildFirmware(build_ext):
         super().run()
         tree = HERE if self.inplace else os.path.abspath(self.build_lib)  # inplace: an editable install
         if os.path.exists(os.path.join(tree, "host", "__init__.py")):  # not a bare build_ext
+            byte_compile(tree)  # (the first runs' programs load it too)
             failed = fill_cache(tree)
             for line in failed:
                 print(f"razor-toolkit: numba's cache not filled by the build ({line}); the programs "
