@@ -1,7 +1,10 @@
 """razor-ahrs and razor-noise on a 7-hour stationary log at 100 Hz (2.52 million samples), as a user
 runs them (the installed programs, the process from its start to its end), beside another
-revision's in the same run: each program's wall time and peak memory (the process's maximum
-resident set, from its rusage), runs interleaved, medians.
+revision's in the same run: each program's wall time and peak memory, runs interleaved, medians.
+The peak is the process's maximum resident set (its rusage), or, while it has children of its own
+(razor-noise draws a figure in a forked copy of itself), the most that the process and its children
+hold together, by proportional set size (each shared page counted once: /proc's smaps_rollup, read
+every 20 ms while a child lives), whichever is the larger.
 
     python benchmarks/long_log.py [--tlog REC.tlog] [--base OTHER/.venv/bin/python] [--repeat 3]
 
@@ -14,13 +17,35 @@ The figures and their goal: docs/benchmarks.md, "Long recordings (issue 34)".
 
 import argparse
 import os
+import re
 import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 
 BIN = os.path.dirname(sys.executable)
+
+
+def children(pid: int) -> list[int]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            return [int(c) for c in f.read().split()]
+    except OSError:
+        return []
+
+
+def pss_mb(pids: list[int]) -> float:
+    """The proportional set size of the processes pids, together (MB); a process that has ended counts 0."""
+    total = 0
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/smaps_rollup") as f:
+                total += int(re.search(r"^Pss:\s+(\d+) kB", f.read(), re.M).group(1))
+        except (OSError, AttributeError):
+            pass
+    return total / 1024
 
 
 def run(python: str, prog: str, args: list[str], folder: str) -> tuple[float, float]:
@@ -30,12 +55,24 @@ def run(python: str, prog: str, args: list[str], folder: str) -> tuple[float, fl
     t0 = time.perf_counter()
     child = subprocess.Popen([os.path.join(os.path.dirname(python), f"razor-{prog}"), *args], env=env, cwd=folder,
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    together = [0.0]  # the most the program and its own children held at once, while it had any
+    ended = threading.Event()
+
+    def watch():
+        while not ended.wait(0.02):
+            if kids := children(child.pid):
+                together[0] = max(together[0], pss_mb([child.pid, *kids]))
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
     _, status, usage = os.wait4(child.pid, 0)
     wall = time.perf_counter() - t0
+    ended.set()
+    watcher.join()
     child.returncode = os.waitstatus_to_exitcode(status)
     if child.returncode:
         raise subprocess.CalledProcessError(child.returncode, child.args)
-    return wall, usage.ru_maxrss / 1024
+    return wall, max(usage.ru_maxrss / 1024, together[0])
 
 
 def main():

@@ -9,6 +9,8 @@ import argparse
 import gc
 import os
 import sys
+import traceback
+from collections.abc import Callable
 from importlib.metadata import PackageNotFoundError, version
 
 from protocol.errors import RazorError
@@ -118,3 +120,43 @@ def end_now(code: int) -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)
+
+
+def beside(job: Callable[[], None]) -> Callable[[], None]:
+    """job started in a forked copy of this process, on the other core while this one goes on (a
+    program's figures, each drawn by matplotlib in Python: one process draws one at a time); the
+    function returned waits for it, and raises RazorError with the copy's one line if job failed
+    (RazorError or OSError; any other exception's traceback goes to stderr first). Where there is no
+    fork (Windows), job runs here and now. The copy shares this process's memory until either
+    writes a page; it ends with os._exit (no atexit handler, no teardown), its output flushed."""
+    if not hasattr(os, "fork"):
+        job()
+        return lambda: None
+    sys.stdout.flush()
+    sys.stderr.flush()
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the copy
+        os.close(read)
+        code = 0
+        try:
+            job()
+        except (RazorError, OSError) as exc:
+            os.write(write, str(exc).encode())
+            code = 1
+        except BaseException as exc:  # a defect: its traceback, then the line the parent raises
+            traceback.print_exc()
+            os.write(write, f"the process beside this one failed: {type(exc).__name__}".encode())
+            code = 1
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    os.close(write)
+
+    def wait() -> None:
+        with os.fdopen(read, "rb") as pipe:
+            said = pipe.read().decode(errors="replace")
+        _, status = os.waitpid(pid, 0)
+        if os.waitstatus_to_exitcode(status):
+            raise RazorError(said or f"the process beside this one ended with status {status}")
+    return wait

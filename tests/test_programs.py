@@ -131,3 +131,28 @@ def test_razor_log_shows_a_whole_recording_as_its_request():
     from host.cli.log import Progress
 
     assert Progress._hms(599.998) == "0:10:00" and Progress._hms(3599.4) == "0:59:59"
+
+
+def test_a_job_beside_runs_in_another_process_and_its_failure_is_one_line(tmp_path, capfd):
+    import os
+
+    from protocol import RazorError
+    from protocol.programs import beside
+
+    here = os.getpid()
+    done = tmp_path / "done"
+    wait = beside(lambda: done.write_text(str(os.getpid())))
+    wait()
+    assert int(done.read_text()) != here  # another process wrote it, and it had by the time wait returned
+
+    def refuse():
+        raise RazorError("plot.png: no room left")
+    with pytest.raises(RazorError, match="^plot.png: no room left$"):
+        beside(refuse)()
+
+    def defect():
+        raise ZeroDivisionError("a defect")
+    with pytest.raises(RazorError, match="ZeroDivisionError"):
+        beside(defect)()
+    assert "Traceback" in capfd.readouterr().err  # a defect's traceback, from the other process
+    assert os.getpid() == here

@@ -30,7 +30,7 @@ from protocol.manifest import write_atomic
 from protocol.files import save_figure
 from protocol.outputs import check_folder, inputs_of
 from protocol.recording import return_freed_arrays
-from protocol.programs import end_now, modules_loaded, note, warning
+from protocol.programs import beside, end_now, modules_loaded, note, warning
 
 PROG = "razor-noise"
 OUTPUTS = ("noise.json", "nominal.toml", "allan_gyro.png", "allan_accel.png", "autocorr.png")  # into --out
@@ -244,10 +244,15 @@ def main(argv=None) -> int:
         write_atomic(os.path.join(args.out, "nominal.toml"), nominal_toml(nominal, os.path.abspath(args.recording)))
         pyplot()
         modules_loaded()  # matplotlib's too
-        for sensor in ("gyro", "accel"):
-            if any(a.sensor == sensor for a in report.axes):
-                plot_allan(report, sensor, os.path.join(args.out, f"allan_{sensor}.png"))
-        plot_autocorr(report, gyro, os.path.join(args.out, "autocorr.png"))
+        sensors = [sensor for sensor in ("gyro", "accel") if any(a.sensor == sensor for a in report.axes)]
+        # the Allan figures on the other core (matplotlib alone), the autocorrelation's here (its sums
+        # on numba's and scipy's threads, which a forked copy would not have)
+        allan = beside(lambda: [plot_allan(report, sensor, os.path.join(args.out, f"allan_{sensor}.png"))
+                                for sensor in sensors])
+        try:
+            plot_autocorr(report, gyro, os.path.join(args.out, "autocorr.png"))
+        finally:
+            allan()
     except (RazorError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2

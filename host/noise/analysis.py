@@ -6,6 +6,7 @@ and the EKF's nominal design point. Pure computation: a Recording in, dataclasse
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -79,7 +80,9 @@ def motion_ranges(gyro: np.ndarray, rate_hz: float) -> list[tuple[int, int]]:
                             .reshape(-1, block, 3).mean(axis=1) for lo in range(0, n, WIDEN_BLOCKS)])
     med = np.median(means, axis=0)
     spread = 1.4826 * np.median(np.abs(means - med), axis=0)
-    white = np.array([_mad(np.diff(np.asarray(gyro[:, i], np.float64))) for i in range(3)])  # (each diff a scratch)
+    with ThreadPoolExecutor(2) as pool:  # two axes at once: numpy's partitions let go of the GIL
+        white = np.array(list(pool.map(lambda i: _mad(np.diff(np.asarray(gyro[:, i], np.float64))),
+                                       range(3))))  # (each diff a scratch)
     spread = np.minimum(spread, MOTION_NOISE * white / math.sqrt(2.0 * block)) + 1e-12
     moving = (np.abs(means - med) / spread > MOTION_Z).any(axis=1)
     edges = np.flatnonzero(np.diff(np.concatenate(([0], moving.astype(int), [0]))))
