@@ -16,7 +16,6 @@ import ctypes
 import functools
 import os
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -296,27 +295,17 @@ class Recording:
 def _samples(data: np.ndarray, records: np.ndarray, floats) -> dict:
     """The HIGHRES_IMU records at byte offsets records of a tlog's bytes data as Recording's arrays
     (time_usec as sent, in int64: the same bits; floats of dtype floats), gathered LOAD_CHUNK
-    samples at a time, two chunks at once (the gather's kernel and numpy's copies let go of the
-    GIL): no copy of every payload at once."""
+    samples at a time: no copy of every payload at once."""
     n = records.size
     out = {"time_usec": np.empty(n, np.int64), **{name: np.empty((n, 3), floats) for name in VECTORS},
            "temperature": np.empty(n, floats), "fields_updated": np.empty(n, np.uint16)}
-
-    def chunk(lo: int) -> None:
+    for lo in range(0, n, LOAD_CHUNK):
         p = payloads(data, records[lo:lo + LOAD_CHUNK], HIGHRES_IMU)
         for name in ("time_usec", "temperature", "fields_updated"):
             out[name][lo:lo + p.size] = p[name]
         for name, fields in VECTORS.items():
             for i, f in enumerate(fields):
                 out[name][lo:lo + p.size, i] = p[f]
-
-    starts = range(0, n, LOAD_CHUNK)
-    if len(starts) > 1:
-        with ThreadPoolExecutor(2) as pool:
-            list(pool.map(chunk, starts))  # (list: a chunk's exception raised here)
-    else:
-        for lo in starts:
-            chunk(lo)
     return out
 
 

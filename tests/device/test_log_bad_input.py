@@ -106,10 +106,10 @@ def test_a_port_that_streams_ascii(tmp_path, fake_port):
 
 @pytest.fixture
 def small_disk(tmp_path):
-    """A 4 MB tmpfs of its own (mount needs root, as CI has)."""
+    """A 16 MB tmpfs of its own (mount needs root, as CI has)."""
     mount = tmp_path / "small"
     mount.mkdir()
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mount)],
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(mount)],
                           capture_output=True, text=True)
     if done.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
@@ -167,14 +167,21 @@ def file_size_limit(limit):
 @pytest.mark.parametrize("when", ["early", "midway"])
 def test_a_disk_that_fills_while_logging(small_disk, when):
     out = str(small_disk / "full")
+    # 120 s at 1 kHz, about 10 MB of the 16 MB disk; at full speed (the emulator paced by the
+    # logger's reads: nothing lost by a slow machine) the logger is held (SIGSTOP) while the filler
+    # takes the rest of the disk, and so cannot end the run first, however loaded the machine
     proc = subprocess.Popen(script("razor-log") + ["--scenario", "stationary", "--speed", "max",
-                                                   "--rate", "1000", "--seconds", "30", "--out", out],
+                                                   "--rate", "1000", "--seconds", "120", "--out", out],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     # early: the first samples are on disk (the handshake's records before them are about 1.2 KB)
     threshold = 2_000 if when == "early" else 1_000_000
     wait_for(lambda: os.path.exists(out + ".tlog") and os.path.getsize(out + ".tlog") >= threshold,
              60, f"{threshold} bytes logged")
-    fill(small_disk / "filler")
+    proc.send_signal(signal.SIGSTOP)
+    try:
+        fill(small_disk / "filler")
+    finally:
+        proc.send_signal(signal.SIGCONT)
     stdout, stderr = proc.communicate(timeout=120)
     rec = assert_stopped_at_the_full_disk(subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr), out)
     if when == "midway":
