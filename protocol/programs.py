@@ -112,6 +112,18 @@ def modules_loaded() -> None:
     gc.freeze()
 
 
+def run_to_end(prog: str, main: Callable[[], int]) -> None:
+    """A program that ends once its work is written: main, then ``end_now`` with its code; stopped
+    by SIGINT (Ctrl-C) on the way, one line and 130 rather than a traceback (what it wrote so far
+    is whole: each output file is replaced atomically)."""
+    try:
+        code = main()
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted by SIGINT", file=sys.stderr)
+        code = 130
+    end_now(code)
+
+
 def end_now(code: int) -> None:
     """End the process at once with code, its output flushed: for a program whose work is all
     written (files closed, children ended, its last line said), whose interpreter's teardown
@@ -126,7 +138,8 @@ def beside(job: Callable[[], None]) -> Callable[[], None]:
     """job started in a forked copy of this process, on the other core while this one goes on (a
     program's figures, each drawn by matplotlib in Python: one process draws one at a time); the
     function returned waits for it, and raises RazorError with the copy's one line if job failed
-    (RazorError or OSError; any other exception's traceback goes to stderr first). Where there is no
+    (RazorError or OSError; any other exception's traceback goes to stderr first), or
+    KeyboardInterrupt if SIGINT stopped it. Where there is no
     fork (Windows), job runs here and now. The copy shares this process's memory until either
     writes a page; it ends with os._exit (no atexit handler, no teardown), its output flushed."""
     if not hasattr(os, "fork"):
@@ -144,6 +157,8 @@ def beside(job: Callable[[], None]) -> Callable[[], None]:
         except (RazorError, OSError) as exc:
             os.write(write, str(exc).encode())
             code = 1
+        except KeyboardInterrupt:  # (the parent has it too, and says so)
+            code = 130
         except BaseException as exc:  # a defect: its traceback, then the line the parent raises
             traceback.print_exc()
             os.write(write, f"the process beside this one failed: {type(exc).__name__}".encode())
@@ -157,6 +172,9 @@ def beside(job: Callable[[], None]) -> Callable[[], None]:
         with os.fdopen(read, "rb") as pipe:
             said = pipe.read().decode(errors="replace")
         _, status = os.waitpid(pid, 0)
-        if os.waitstatus_to_exitcode(status):
-            raise RazorError(said or f"the process beside this one ended with status {status}")
+        code = os.waitstatus_to_exitcode(status)
+        if code == 130:
+            raise KeyboardInterrupt
+        if code:
+            raise RazorError(said or f"the process beside this one ended with {code} (a negative code: by that signal)")
     return wait

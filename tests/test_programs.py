@@ -156,3 +156,23 @@ def test_a_job_beside_runs_in_another_process_and_its_failure_is_one_line(tmp_pa
         beside(defect)()
     assert "Traceback" in capfd.readouterr().err  # a defect's traceback, from the other process
     assert os.getpid() == here
+
+
+def test_a_program_stopped_by_ctrl_c_says_so_in_one_line():
+    code = ("import os, signal\nfrom protocol.programs import beside, run_to_end\n"
+            "def main():\n"
+            "    beside(lambda: None)()\n"  # a forked copy, ended before the interrupt
+            "    os.kill(os.getpid(), signal.SIGINT)\n"
+            "    return 0\n"
+            "run_to_end('razor-x', main)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert (done.returncode, done.stderr) == (130, "razor-x: interrupted by SIGINT\n")
+
+
+def test_a_job_beside_stopped_by_ctrl_c_stops_the_program_too():
+    from protocol.programs import beside
+
+    def interrupted():
+        raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        beside(interrupted)()

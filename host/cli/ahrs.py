@@ -40,7 +40,7 @@ from protocol import RazorError, Recording
 from protocol.manifest import json_finite, write_atomic
 from protocol.files import replacing, save_figure
 from protocol.outputs import check_folder, check_outputs, inputs_of
-from protocol.programs import end_now, modules_loaded, note, warning
+from protocol.programs import modules_loaded, note, run_to_end, warning
 
 PROG = "razor-ahrs"
 MAX_PLOT_POINTS = 20_000
@@ -440,5 +440,5 @@ def main(argv=None) -> int:
 def run() -> None:
     """The razor-ahrs program: ``main``, then the process ends at once, everything written (its files
     closed, its last line said): the interpreter's teardown (numba's and LLVM's modules) would take
-    most of a second more."""
-    end_now(main())
+    most of a second more. Ctrl-C: one line, 130."""
+    run_to_end(PROG, main)

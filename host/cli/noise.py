@@ -30,7 +30,7 @@ from protocol.manifest import write_atomic
 from protocol.files import save_figure
 from protocol.outputs import check_folder, inputs_of
 from protocol.recording import return_freed_arrays
-from protocol.programs import beside, end_now, modules_loaded, note, warning
+from protocol.programs import beside, modules_loaded, note, run_to_end, warning
 
 PROG = "razor-noise"
 OUTPUTS = ("noise.json", "nominal.toml", "allan_gyro.png", "allan_accel.png", "autocorr.png")  # into --out
@@ -271,5 +271,5 @@ def main(argv=None) -> int:
 def run() -> None:
     """The razor-noise program: ``main``, then the process ends at once, everything written (its files
     closed, its last line said): the interpreter's teardown (numba's and LLVM's modules) would take
-    most of a second more."""
-    end_now(main())
+    most of a second more. Ctrl-C: one line, 130."""
+    run_to_end(PROG, main)
