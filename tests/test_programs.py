@@ -160,6 +160,9 @@ def test_a_job_beside_runs_in_another_process_and_its_failure_is_one_line(tmp_pa
 
 def test_a_program_stopped_by_ctrl_c_says_so_in_one_line():
     code = ("import os, signal\nfrom protocol.programs import beside, run_to_end\n"
+            # Python's own handler, as in a terminal (a shell's background job, as CI's may be,
+            # starts with SIGINT ignored)
+            "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
             "def main():\n"
             "    beside(lambda: None)()\n"  # a forked copy, ended before the interrupt
             "    os.kill(os.getpid(), signal.SIGINT)\n"
