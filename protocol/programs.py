@@ -139,10 +139,11 @@ def beside(job: Callable[[], None]) -> Callable[[], None]:
     program's figures, each drawn by matplotlib in Python: one process draws one at a time); the
     function returned waits for it, and raises RazorError with the copy's one line if job failed
     (RazorError or OSError; any other exception's traceback goes to stderr first), or
-    KeyboardInterrupt if SIGINT stopped it. Where there is no
-    fork (Windows), job runs here and now. The copy shares this process's memory until either
-    writes a page; it ends with os._exit (no atexit handler, no teardown), its output flushed."""
-    if not hasattr(os, "fork"):
+    KeyboardInterrupt if SIGINT stopped it. Only on Linux: elsewhere job runs here and now
+    (Windows has no fork, and macOS's system libraries, its BLAS among them, are not safe in a
+    copy forked without exec). The copy shares this process's memory until either writes a page;
+    it ends with os._exit (no atexit handler, no teardown), its output flushed."""
+    if not sys.platform.startswith("linux"):
         job()
         return lambda: None
     sys.stdout.flush()
