@@ -142,7 +142,7 @@ def beside(job: Callable[[], None]) -> Callable[[], None]:
     KeyboardInterrupt if SIGINT stopped it. Only on Linux: elsewhere job runs here and now
     (Windows has no fork, and macOS's system libraries, its BLAS among them, are not safe in a
     copy forked without exec). The copy shares this process's memory until either writes a page;
-    it ends with os._exit (no atexit handler, no teardown), its output flushed."""
+    it ends as ``end_now`` ends a program."""
     if not sys.platform.startswith("linux"):
         job()
         return lambda: None
@@ -164,9 +164,7 @@ def beside(job: Callable[[], None]) -> Callable[[], None]:
             traceback.print_exc()
             os.write(write, f"the process beside this one failed: {type(exc).__name__}".encode())
             code = 1
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
+        end_now(code)
     os.close(write)
 
     def wait() -> None:

@@ -1,6 +1,7 @@
 """Helpers shared by the tests (a module, not conftest.py, so any test can import it)."""
 
 import fcntl
+import importlib.util
 import os
 import pickle
 import shutil
@@ -11,6 +12,15 @@ from protocol import Recording
 from protocol.recording import IMU_FIELDS, MAG_FIELDS
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def repo_module(path: str, name: str):
+    """The project's file at path (from the repository's root: setup.py, a script) as a module
+    named name, loaded afresh (it is not a package's module the tests could import)."""
+    spec = importlib.util.spec_from_file_location(name, os.path.join(REPO, path))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def make_recording(n=500, rate_hz=100.0, truth=True, seed=0, t0_usec=1_000_000, meta=None):

@@ -1,7 +1,6 @@
 """Building the firmware for the host: what the generated C tables hold, and a build that cannot
 work (no C compiler, mavgen failing) stopping with one line that says why."""
 
-import importlib.util
 import os
 import subprocess
 import sys
@@ -9,15 +8,9 @@ import sys
 import numpy as np
 import pytest
 
-from helpers import REPO
+from helpers import REPO, repo_module
 from protocol import firmware_tables, params, sensors
 
-
-def _setup_module():
-    spec = importlib.util.spec_from_file_location("razor_setup", os.path.join(REPO, "setup.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_the_c_tables_are_generated_from_the_python_declarations(tmp_path):
@@ -42,7 +35,7 @@ def test_a_build_without_a_c_compiler_says_what_to_install(tmp_path):
 
 
 def test_a_failing_mavgen_stops_the_build_with_one_line(tmp_path, monkeypatch):
-    setup = _setup_module()
+    setup = repo_module("setup.py", "razor_setup")
     from pymavlink.generator import mavgen
 
     def broken(opts, args):

@@ -3,28 +3,21 @@
 CI installs it, and under RAZOR_REQUIRE_ARM the test fails rather than skips without it."""
 
 import glob
-import importlib.util
 import os
 
 import pytest
 
-from helpers import REPO
+from helpers import repo_module
 
 pytestmark = pytest.mark.arm
 
 SECONDS = 30
 
 
-def _fuzz_build():
-    spec = importlib.util.spec_from_file_location("razor_fuzz_build", os.path.join(REPO, "firmware", "fuzz", "build.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
 
 @pytest.mark.slow
 def test_the_firmware_input_path_survives_a_short_fuzzing_pass(tmp_path):
-    fuzz = _fuzz_build()
+    fuzz = repo_module(os.path.join("firmware", "fuzz", "build.py"), "razor_fuzz_build")
     if fuzz.clang() is None:
         if os.environ.get("RAZOR_REQUIRE_ARM"):
             pytest.fail("clang is required here (RAZOR_REQUIRE_ARM)")

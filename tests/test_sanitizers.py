@@ -2,30 +2,23 @@
 (scripts/sanitized_tests.py): a short pass of the tests that send the board hostile input. The
 whole emulator session under the sanitizers, and what it found: docs/firmware.md, "Sanitizers"."""
 
-import importlib.util
 import os
 import subprocess
 import sys
 
 import pytest
 
-from helpers import REPO
+from helpers import REPO, repo_module
 
 pytestmark = pytest.mark.arm
 
 HOSTILE = ["tests/test_firmware.py", "-k", "garbage or hostile or accepts_exactly or longer_than or reboot"]
 
 
-def _script():
-    spec = importlib.util.spec_from_file_location("razor_sanitized", os.path.join(REPO, "scripts", "sanitized_tests.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
 
 @pytest.mark.slow
 def test_the_hostile_input_tests_pass_on_the_sanitized_firmware(tmp_path):
-    script = _script()
+    script = repo_module(os.path.join("scripts", "sanitized_tests.py"), "razor_sanitized")
     preload = script.runtime()
     if preload is None:
         pytest.skip("gcc has no libasan/libubsan here")

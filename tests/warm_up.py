@@ -9,21 +9,16 @@ rest FOLDER`` the rest beside the first tests (a test's program that needs a fil
 meanwhile waits for it: Filter.compile_seconds takes turns). Without it every worker, and every
 program the tests start, would compile the same kernels at the same time."""
 
-import importlib.util
-import os
 import sys
 
-from helpers import REPO
+from helpers import REPO, repo_module
 
 WARM_UP_LOCK = "the programs' first runs"  # host.ahrs.filter.one_compiler: one warm-up at a time
 
 
 def setup_py():
     """setup.py as a module (its FIRST_RUNS, first_run and warm_up)."""
-    spec = importlib.util.spec_from_file_location("razor_setup", os.path.join(REPO, "setup.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return repo_module("setup.py", "razor_setup")
 
 
 def fresh(tree: str = REPO) -> bool:
