@@ -230,6 +230,49 @@ def gather_payloads(data, frame_offsets, width):
     return out
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _payload_u32(data, start, plen, at):
+    """The little-endian 32 bits at byte at of a payload of plen bytes from data[start] (the bytes
+    past plen: the zeros MAVLink 2 truncated)."""
+    if at + 4 <= plen:
+        return (np.uint32(data[start + at]) | (np.uint32(data[start + at + 1]) << np.uint32(8))
+                | (np.uint32(data[start + at + 2]) << np.uint32(16)) | (np.uint32(data[start + at + 3]) << np.uint32(24)))
+    v = np.uint32(0)
+    for k in range(4):
+        if at + k < plen:
+            v |= np.uint32(data[start + at + k]) << np.uint32(8 * k)
+    return v
+
+
+@njit(cache=True, nogil=True)
+def gather_imu(data, frame_offsets, at, time_usec, vectors, temperature, fields_updated):
+    """The HIGHRES_IMU payloads of the frames at frame_offsets (MAVLink 2's truncated zeros
+    restored) straight into a Recording's arrays: time_usec (n,) int64, the bits as sent;
+    vectors, three (n, 3) arrays of floats (float32 or float64: the wire's float32 values), the
+    payload's three float triples; temperature (n,) of floats; fields_updated (n,) uint16. at:
+    the payload byte offsets of time_usec, of each triple's first float, of temperature and of
+    fields_updated (``protocol.recording``: from the codec's wire layout). One pass over the
+    file's bytes, no payload rows between."""
+    bits = np.empty(1, dtype=np.uint32)
+    value = bits.view(np.float32)  # a float32's bits, as the wire has them
+    for i in range(frame_offsets.size):
+        f = frame_offsets[i]
+        plen = np.int64(data[f + 1])
+        start = f + (HEADER_V2 if data[f] == MAGIC_V2 else HEADER_V1)
+        low = np.uint64(_payload_u32(data, start, plen, at[0]))
+        high = np.uint64(_payload_u32(data, start, plen, at[0] + 4))
+        time_usec[i] = np.int64(low | (high << np.uint64(32)))
+        for v in range(3):
+            for k in range(3):
+                bits[0] = _payload_u32(data, start, plen, at[1 + v] + 4 * k)
+                vectors[v][i, k] = value[0]
+        bits[0] = _payload_u32(data, start, plen, at[4])
+        temperature[i] = value[0]
+        fields_updated[i] = np.uint16((np.uint32(data[start + at[5]]) if at[5] < plen else np.uint32(0))
+                                      | ((np.uint32(data[start + at[5] + 1]) if at[5] + 1 < plen else np.uint32(0))
+                                         << np.uint32(8)))
+
+
 @njit(cache=True, nogil=True)
 def pack_frames(payloads, msgid, crc_extra, seq, sysid, compid, host_usec, with_stamp, table):
     """Serialise rows of wire-order payloads as MAVLink 2 frames (tlog records if with_stamp).

@@ -4,9 +4,9 @@ Arrays are SI and in the body frame FRD (DESIGN.md): gyro in rad/s, acceleromete
 m/s^2 (level and at rest z reads about -9.81), magnetic field in ``mag_unit``, temperature in degC.
 Ground truth ``truth_q`` is [w, x, y, z], body -> NED, NaN rows where there is none.
 
-``Recording.from_tlog`` is a bulk decoder: one compiled pass over the file indexes every record, and
-the HIGHRES_IMU and ATT_POS_MOCAP payloads are unpacked as numpy structured arrays; only the few
-metadata messages (HEARTBEAT, AUTOPILOT_VERSION, PARAM_VALUE, STATUSTEXT) go through pymavlink.
+``Recording.from_tlog`` is a bulk decoder: one compiled pass over the file indexes every record, a
+second reads the HIGHRES_IMU payloads' fields straight into the arrays, the ATT_POS_MOCAP payloads
+are unpacked as numpy structured arrays; only the few metadata messages (HEARTBEAT, AUTOPILOT_VERSION, PARAM_VALUE, STATUSTEXT) go through pymavlink.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from protocol import _kernels, codec, files, params as params_table
 from protocol.errors import ManifestError, RecordingError, TlogWarning
 from protocol.manifest import manifest_path, read_manifest
-from protocol.tlog import STAMP_BACK_TOLERANCE_US, TlogWriter, host_now_usec, offsets_text, payloads, read_index
+from protocol.tlog import STAMP, STAMP_BACK_TOLERANCE_US, TlogWriter, host_now_usec, offsets_text, read_index, release
 
 HIGHRES_IMU = mavlink.MAVLINK_MSG_ID_HIGHRES_IMU
 ATT_POS_MOCAP = mavlink.MAVLINK_MSG_ID_ATT_POS_MOCAP
@@ -294,19 +294,35 @@ class Recording:
 
 def _samples(data: np.ndarray, records: np.ndarray, floats) -> dict:
     """The HIGHRES_IMU records at byte offsets records of a tlog's bytes data as Recording's arrays
-    (time_usec as sent, in int64: the same bits; floats of dtype floats), gathered LOAD_CHUNK
-    samples at a time: no copy of every payload at once."""
+    (time_usec as sent, in int64: the same bits; floats of dtype floats), each payload's fields
+    read straight into them (``_kernels.gather_imu``), LOAD_CHUNK samples at a time, the file's
+    pages let go behind."""
     n = records.size
     out = {"time_usec": np.empty(n, np.int64), **{name: np.empty((n, 3), floats) for name in VECTORS},
            "temperature": np.empty(n, floats), "fields_updated": np.empty(n, np.uint16)}
+    vectors = tuple(out[name] for name in VECTORS)
     for lo in range(0, n, LOAD_CHUNK):
-        p = payloads(data, records[lo:lo + LOAD_CHUNK], HIGHRES_IMU)
-        for name in ("time_usec", "temperature", "fields_updated"):
-            out[name][lo:lo + p.size] = p[name]
-        for name, fields in VECTORS.items():
-            for i, f in enumerate(fields):
-                out[name][lo:lo + p.size, i] = p[f]
+        hi = min(lo + LOAD_CHUNK, n)
+        frames = records[lo:hi] + STAMP
+        _kernels.gather_imu(data, frames, IMU_FIELD_AT, out["time_usec"][lo:hi], tuple(v[lo:hi] for v in vectors),
+                            out["temperature"][lo:hi], out["fields_updated"][lo:hi])
+        release(data, int(frames.min()), int(frames.max()) + _kernels.MAX_FRAME)
     return out
+
+
+def _imu_field_at() -> np.ndarray:
+    """The payload byte offsets ``gather_imu`` reads HIGHRES_IMU's fields at, from the codec's
+    wire layout: time_usec, each vector's x (its y and z the floats after it), temperature,
+    fields_updated."""
+    fields = codec.wire_dtype(HIGHRES_IMU).fields
+    for name, axes in VECTORS.items():  # (what gather_imu takes for granted)
+        assert [fields[a][1] for a in axes] == [fields[axes[0]][1] + 4 * k for k in range(3)], name
+        assert all(fields[a][0] == np.float32 for a in axes), name
+    names = ("time_usec", *(axes[0] for axes in VECTORS.values()), "temperature", "fields_updated")
+    return np.array([fields[name][1] for name in names], np.int64)
+
+
+IMU_FIELD_AT = _imu_field_at()
 
 
 def _device_time_back(path: str, records: np.ndarray, host_usec: np.ndarray, time_usec: np.ndarray) -> list[str]:

@@ -235,7 +235,7 @@ def main(argv=None) -> int:
         rec = load_recording(args.recording, _warn, float32=True)
         rec.host_usec = None  # the analysis reads no host time: its memory back
         report = analyse(rec)
-        gyro = rec.gyro[slice(*report.used)].copy()  # what the plots read; the rest of the recording let go
+        gyro = rec.gyro[slice(*report.used)]  # what the plots read (a view): the rest of the recording let go
         del rec
         os.makedirs(args.out, exist_ok=True)
         result = report_dict(report, os.path.abspath(args.recording))

@@ -81,12 +81,19 @@ def motion_ranges(gyro: np.ndarray, rate_hz: float) -> list[tuple[int, int]]:
     med = np.median(means, axis=0)
     spread = 1.4826 * np.median(np.abs(means - med), axis=0)
     with ThreadPoolExecutor(2) as pool:  # two axes at once: numpy's partitions let go of the GIL
-        white = np.array(list(pool.map(lambda i: _mad(np.diff(np.asarray(gyro[:, i], np.float64))),
-                                       range(3))))  # (each diff a scratch)
+        white = np.array(list(pool.map(lambda i: _mad(_diff64(gyro[:, i])), range(3))))
     spread = np.minimum(spread, MOTION_NOISE * white / math.sqrt(2.0 * block)) + 1e-12
     moving = (np.abs(means - med) / spread > MOTION_Z).any(axis=1)
     edges = np.flatnonzero(np.diff(np.concatenate(([0], moving.astype(int), [0]))))
     return [(int(lo * block), int(min(hi * block, gyro.shape[0]))) for lo, hi in zip(edges[::2], edges[1::2])]
+
+
+def _diff64(x: np.ndarray) -> np.ndarray:
+    """np.diff of x widened to float64, without a widened copy of x (a long log's float32 axis):
+    the same figures, in one new array."""
+    out = np.empty(max(x.size - 1, 0))
+    np.subtract(x[1:], x[:-1], out=out, dtype=np.float64)
+    return out
 
 
 def _mad(x: np.ndarray) -> float:
@@ -97,6 +104,17 @@ def _mad(x: np.ndarray) -> float:
     return 1.4826 * np.median(x, overwrite_input=True)
 
 
+def _horizontal_field(mag: np.ndarray, fresh: np.ndarray, unit: float) -> tuple[np.ndarray, np.ndarray]:
+    """The mean and the variance of the fresh samples' horizontal field (x, y), times unit, in
+    float64: one component widened at a time (not the fresh samples' float64 copy)."""
+    stats = []
+    for c in range(2):
+        x = np.multiply(mag[fresh, c], unit, dtype=np.float64)
+        stats.append((x.mean(), np.var(x)))
+        del x
+    return np.array([m for m, _ in stats]), np.array([v for _, v in stats])
+
+
 def _longest_still(n: int, moving: list[tuple[int, int]]) -> tuple[int, int]:
     """The longest sample range [start, end) of n between the motion ranges."""
     starts = [0] + [hi for _, hi in moving]
@@ -105,15 +123,22 @@ def _longest_still(n: int, moving: list[tuple[int, int]]) -> tuple[int, int]:
     return starts[k], ends[k]
 
 
-def _temp_relation(temp: np.ndarray, x: np.ndarray, rate_hz: float):
-    """The correlation of the minute means of temp (float64) and x, and x's slope against temp."""
-    x = np.asarray(x, np.float64)
+def _minute_means(x: np.ndarray, rate_hz: float) -> np.ndarray:
+    """The means of x (float64, or float32 widened a block of rows at a time: the same figures)
+    over whole AVERAGE_S windows."""
     w = max(1, int(AVERAGE_S * rate_hz))
     n = x.size // w
-    if n < 5 or np.ptp(temp) < 0.05:
+    rows = max(1, int(WIDEN_BLOCKS * rate_hz) // w)
+    return np.concatenate([np.asarray(x[lo * w:min(lo + rows, n) * w], np.float64).reshape(-1, w).mean(axis=1)
+                           for lo in range(0, n, rows)] or [np.zeros(0)])
+
+
+def _temp_relation(tm: np.ndarray, temp_span: float, x: np.ndarray, rate_hz: float):
+    """The correlation of the minute means tm of the temperature (spanning temp_span) and of x,
+    and x's slope against the temperature."""
+    if tm.size < 5 or temp_span < 0.05:
         return None, None
-    tm = temp[: n * w].reshape(n, w).mean(axis=1)
-    xm = x[: n * w].reshape(n, w).mean(axis=1)
+    xm = _minute_means(x, rate_hz)
     if np.std(tm) == 0 or np.std(xm) == 0:
         return None, None
     return float(np.corrcoef(tm, xm)[0, 1]), float(np.polyfit(tm, xm, 1)[0])
@@ -172,7 +197,9 @@ def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
         raise RecordingError(f"{', '.join(constant)}: the same value in every sample of the {n / rate:.0f} s "
                              "analysed: no noise to measure (a stuck sensor, or a channel that is not "
                              "recorded); a noise model needs readings that vary")
-    temp = np.asarray(part.temperature, np.float64)  # (a long log's samples are float32: arithmetic in float64)
+    # the temperature's extremes (float32's exact values: their span in float64) and minute means
+    temp_min, temp_max = float(part.temperature.min()), float(part.temperature.max())
+    temp_means = _minute_means(part.temperature, rate)
     axes = []
     for name, data in sensors:
         for i, axis in enumerate("xyz"):
@@ -181,7 +208,7 @@ def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
             terms = noise_terms(allan)
             for note in terms.notes:
                 notes.append(f"{name} {axis}: {note}")
-            corr, coeff = _temp_relation(temp, y, rate)
+            corr, coeff = _temp_relation(temp_means, temp_max - temp_min, y, rate)
             gm = fit_gauss_markov(allan, terms)
             why = gm_left_out(gm, allan, terms)
             if why:
@@ -189,16 +216,14 @@ def analyse(rec: Recording, *, taus_s=None) -> NoiseReport:
             thesis = gauss_markov_autocorr(y, rate, max_lag_s=3600.0, overwrite_input=not np.may_share_memory(y, data))
             del y
             axes.append(AxisNoise(name, axis, allan, terms, None if why else gm, thesis, corr, coeff))
-    temperature = {"min_degc": float(temp.min()), "max_degc": float(temp.max()),
-                   "range_degc": float(np.ptp(temp))}
-    del temp  # (its memory back before the field's)
+    temperature = {"min_degc": temp_min, "max_degc": temp_max, "range_degc": temp_max - temp_min}
     heading = None
     fresh = part.fresh(MAG_FIELDS)
     if fresh.sum() > 100:
-        mag = np.multiply(part.mag[fresh, :2], MAG_UNITS[part.mag_unit], dtype=np.float64)  # the horizontal field's
-        horizontal = float(np.hypot(*mag.mean(axis=0)))
+        mean, var = _horizontal_field(part.mag, fresh, MAG_UNITS[part.mag_unit])
+        horizontal = float(np.hypot(*mean))
         if horizontal > 0:
-            heading = float(np.degrees(np.sqrt(np.var(mag[:, 0]) + np.var(mag[:, 1])) / horizontal / math.sqrt(2)))
+            heading = float(np.degrees(np.sqrt(var.sum()) / horizontal / math.sqrt(2)))
     else:
         notes.append("no magnetometer data: heading noise falls back to its default")
     return NoiseReport(rate_hz=rate, samples=len(rec), used=(lo, hi), duration_s=n / rate,
