@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 from pymavlink import mavutil
+from pymavlink.dialects.v10 import common as mavlink_v1
 from pymavlink.dialects.v20 import ardupilotmega, common as mavlink
 from pymavlink.generator.mavcrc import x25crc
 
@@ -425,6 +426,54 @@ def test_a_windowed_mapped_read_gives_the_whole_file_read(tmp_path, monkeypatch)
             a, b = getattr(rec, name), getattr(whole, name)
             assert a.dtype == (np.float32 if kw and name in ("gyro", "accel", "mag", "temperature") else b.dtype)
             np.testing.assert_array_equal(a, b, err_msg=name)
+
+
+def test_the_samples_are_pymavlinks_fields_whatever_the_frame(tmp_path):
+    """Recording.from_tlog's gather of HIGHRES_IMU fields (``_kernels.gather_imu``, straight from
+    the file's bytes) against pymavlink's decoding of every frame: MAVLink 1 frames, signed frames,
+    and MAVLink 2 payloads truncated anywhere (trailing zero fields: a payload of the time alone,
+    of the time and one float, a fields_updated with a zero high byte), extreme values (NaN, inf,
+    signed zeros, subnormals, a time past 2^63), in float64 and in float32."""
+    rng = np.random.default_rng(5)
+    link = mavlink.MAVLink(None, srcSystem=1, srcComponent=200)
+    link_v1 = mavlink_v1.MAVLink(None, srcSystem=1, srcComponent=200)
+    signing = mavlink.MAVLink(None, srcSystem=1, srcComponent=200)
+    signing.signing.secret_key, signing.signing.sign_outgoing, signing.signing.link_id = bytes(range(32)), True, 1
+    odd = [np.nan, np.inf, -np.inf, -0.0, 1e-45, 3.4e38, -1.5]
+    frames, messages = [], []
+    for i in range(400):
+        floats = [float(v) for v in rng.normal(0, 3, 13).astype(np.float32)]
+        zeros_from = int(rng.integers(0, 14)) if i % 3 else 13  # trailing fields zero: the payload truncated
+        floats[zeros_from:] = [0.0] * (13 - zeros_from)
+        if i % 11 == 0:
+            floats[int(rng.integers(0, 13))] = odd[i % len(odd)]
+        fields = 0 if zeros_from < 13 and i % 2 else int(rng.choice([0x00FF, 0x1FFF, 0x0100, 0xFFFF]))
+        time_usec = 2**63 + i if i == 7 else (0 if i == 8 else 10_000 * i)
+        if i % 4 == 2:  # MAVLink 1, as its dialect packs it (no extension field)
+            frame = mavlink_v1.MAVLink_highres_imu_message(time_usec, *floats, fields).pack(link_v1)
+        else:
+            frame = mavlink.MAVLink_highres_imu_message(time_usec, *floats, fields, 0).pack(signing if i % 5 == 1 else link)
+        frames.append(frame)
+        messages.append(mavlink.MAVLink(None).decode(bytearray(frame)))
+    path = tmp_path / "mixed.tlog"
+    with open(path, "wb") as f:
+        for i, frame in enumerate(frames):
+            f.write(struct.pack(">Q", 1_600_000_000_000_000 + 10_000 * i) + frame)
+    lengths = {f[1] for f in frames if f[0] == 0xFD}  # MAVLink 2 payloads' lengths: truncated ones among them
+    assert min(lengths) < 8 and 62 in lengths and len(lengths) > 10
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # (the device time goes back at the odd times)
+        for kw in ({}, {"float32": True}):
+            rec = Recording.from_tlog(path, **kw)
+            floats = np.float32 if kw else np.float64
+            assert len(rec) == len(messages)
+            np.testing.assert_array_equal(rec.time_usec.view(np.uint64), [m.time_usec for m in messages])
+            for name, axes in (("accel", "acc"), ("gyro", "gyro"), ("mag", "mag")):
+                expect = np.array([[getattr(m, c + axes) for c in "xyz"] for m in messages], np.float32)
+                assert getattr(rec, name).dtype == floats
+                np.testing.assert_array_equal(getattr(rec, name), expect.astype(floats), err_msg=name)
+            np.testing.assert_array_equal(rec.temperature, np.array([m.temperature for m in messages], np.float32))
+            np.testing.assert_array_equal(rec.fields_updated, [m.fields_updated for m in messages])
 
 
 def _stamp_anomalies_by_numpy(stamps):
