@@ -30,7 +30,7 @@ from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
-from numba import njit
+from protocol.jit import njit
 
 from firmware_emu.motion import EarthField, Scenario, euler_to_quat, kinematics
 from protocol import sensors

@@ -37,7 +37,7 @@ def _blas_module_alone() -> None:
 
 _blas_module_alone()
 
-from numba import njit  # noqa: E402 (after the BLAS module: numba's CPU target is loaded later, on a first call)
+from protocol.jit import njit  # noqa: E402 (after the BLAS module: numba and its CPU target are loaded later, on a first call)
 
 MAGIC_V2 = 0xFD
 MAGIC_V1 = 0xFE

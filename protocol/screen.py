@@ -19,7 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from protocol.jit import njit
 
 from protocol.recording import DEVICE_BACK_TOLERANCE_US, MAG_FIELDS, MAG_UNITS, Recording
 from protocol.sensors import FULL_SCALE_MARGIN, GAUSS_PER_UT, STANDARD_GRAVITY, full_scale

@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
+from protocol.jit import njit
 
 from protocol.manifest import LOSS_CAUSES
 

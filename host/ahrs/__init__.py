@@ -10,6 +10,7 @@ from __future__ import annotations
 from host.ahrs.settings import read_toml
 
 DEFAULT_FILTER = "mekf"  # docs/filters.md compares the two
+FILTER_NAMES = ("mekf", "thesis")  # FILTERS' names, sorted (--filter's choices): known without loading a filter
 
 
 def __getattr__(name: str):
@@ -20,6 +21,7 @@ def __getattr__(name: str):
         from host.ahrs.thesis_ekf import THESIS_EKF
 
         globals()["FILTERS"] = filters = {"thesis": THESIS_EKF, "mekf": MEKF}
+        assert tuple(sorted(filters)) == FILTER_NAMES
         return filters
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 

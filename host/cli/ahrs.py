@@ -29,7 +29,8 @@ from functools import partial
 
 import numpy as np
 
-from host.ahrs import FILTERS, filter_named
+import host.ahrs
+from host.ahrs import FILTER_NAMES, filter_named
 from host.ahrs.magcal import HardIronFit, field_norms, fit_hard_iron, fit_soft_iron
 from host.ahrs.metrics import attitude_errors
 from host.ahrs.quaternion import to_euler
@@ -215,7 +216,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--params", metavar="P.toml",
                     help="filter settings (razor-noise's nominal.toml, razor-tune's tuned.toml); "
                          "default: the filter's defaults")
-    ap.add_argument("--filter", choices=sorted(FILTERS), help=FILTER_HELP)
+    ap.add_argument("--filter", choices=FILTER_NAMES, help=FILTER_HELP)
     ap.add_argument("--json", metavar="OUT.json", help="write the results as JSON")
     ap.add_argument("--plots", metavar="DIR", help="write attitude.png, errors.png and bias.png")
     ap.add_argument("--estimate", metavar="OUT", help="write the per-sample estimate (.csv or .npz)")
@@ -413,7 +414,7 @@ def main(argv=None) -> int:
     modules_loaded()
     try:
         args.filter = filter_named(args.filter, args.params)
-        module = FILTERS[args.filter]
+        module = host.ahrs.FILTERS[args.filter]
         check_args(args)
         rec = load_recording(args.recording, _warn, float32=True)
         mask = recording_score_mask(args.recording, rec) if rec.has_truth else None

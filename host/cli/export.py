@@ -29,7 +29,8 @@ import sys
 import time
 from functools import partial
 
-from host.ahrs import FILTERS, filter_named
+import host.ahrs
+from host.ahrs import FILTER_NAMES, filter_named
 from host.ahrs.site import filter_settings, load_recording, recording_manifest, recording_site
 from host.cli.helptext import doc_parser
 from host.export import rosbag2, table
@@ -50,7 +51,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--storage", choices=sorted(rosbag2.STORAGES), default="mcap",
                     help="the bag's storage: mcap (default) or sqlite3")
     ap.add_argument("--csv", metavar="OUT.csv", help="write a CSV table, one row a sample")
-    ap.add_argument("--filter", choices=sorted(FILTERS),
+    ap.add_argument("--filter", choices=FILTER_NAMES,
                     help="run this attitude filter and export its estimate (default: none, or the filter "
                          "whose settings --params holds)")
     ap.add_argument("--params", metavar="P.toml", help="the filter's settings (and export its estimate)")
@@ -118,7 +119,7 @@ def estimate_of(args, rec):
     if not (args.filter or args.params):
         return None
     name = filter_named(args.filter, args.params)
-    module = FILTERS[name]
+    module = host.ahrs.FILTERS[name]
     settings = filter_settings(module, args.params, args.declination, recording_site(args.recording, rec), _note)
     est = module.run(rec, settings)
     if name != "mekf":

@@ -32,7 +32,8 @@ from host.acquire.emulated import EmulatorProcess
 from host.acquire.link import LinkError
 from host.acquire.logger import Logger, LoggerError, LogSettings, out_base
 from host.acquire.session import HandshakeError
-from host.ahrs import FILTERS
+import host.ahrs
+from host.ahrs import FILTER_NAMES
 from host.cli.helptext import doc_parser
 from protocol import RazorError, Recording, params as param_table
 from protocol.manifest import read_manifest
@@ -74,7 +75,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--view", action="store_true",
                     help="also stream to the rerun viewer while logging (as razor-view does)")
     ap.add_argument("--params", metavar="P.toml", help="with --view: the filter's settings")
-    ap.add_argument("--filter", choices=sorted(FILTERS),
+    ap.add_argument("--filter", choices=FILTER_NAMES,
                     help="with --view: the filter (default mekf, or the filter whose settings --params holds)")
     ap.add_argument("--fsync-interval", type=float, default=5.0, metavar="S",
                     help="force data to disk at least this often (default 5 s)")
@@ -196,7 +197,7 @@ def start_view(args, base: str, emulator):
     from host.view.sink import open_sink
 
     name = filter_named(args.filter, args.params)
-    module = FILTERS[name]
+    module = host.ahrs.FILTERS[name]
     fs = filter_settings(module, args.params, None,
                          emulator_site(emulator.stats()) if emulator else Site(), _note,
                          "the emulated board")

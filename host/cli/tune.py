@@ -25,7 +25,8 @@ from functools import partial
 from dataclasses import replace
 from importlib.metadata import entry_points
 
-from host.ahrs import FILTERS, filter_named
+import host.ahrs
+from host.ahrs import FILTER_NAMES, filter_named
 from host.ahrs.settings import settings_toml
 from host.cli.ahrs import FILTER_HELP
 from host.cli.helptext import doc_parser
@@ -81,7 +82,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--gens", type=int, default=20, metavar="N",
                     help="the GA's generations (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="random seed of the GA and of --simulate (default %(default)s)")
-    ap.add_argument("--filter", choices=sorted(FILTERS), help=FILTER_HELP)
+    ap.add_argument("--filter", choices=FILTER_NAMES, help=FILTER_HELP)
     ap.add_argument("--fitness", choices=OBJECTIVES, default="rmse",
                     help="rmse: the thesis's overall error; broad: BROAD's total error; nis: the "
                          "innovations' likelihood (no reference needed)")
@@ -128,7 +129,7 @@ def config_of(args) -> TuneConfig:
 def with_files(config: TuneConfig, bounds_path: str | None) -> TuneConfig:
     """config with its files read: the nominal point, the noise model (checked as the config is
     made), then the bounds."""
-    module = FILTERS[config.filter]
+    module = host.ahrs.FILTERS[config.filter]
     config = replace(config, settings=module.read_settings(config.nominal_path) if config.nominal_path
                      else module.Settings(), noise=read_noise_model(config.noise_path) if config.noise_path else None)
     return replace(config, bounds=read_bounds(bounds_path) if bounds_path else {})
@@ -234,7 +235,7 @@ def plan_line(config: TuneConfig, trials: list, sims: list) -> str:
         + ([f"{config.cv} folds of cross-validation"] if config.cv else [])
     default_rate = param_table.get("IMU_ODR_HZ").default
     seconds = runs * (samples + sum(r.duration_s * r.params.get("IMU_ODR_HZ", default_rate) for r in sims)) / ROUGH_RATE
-    return (f"{PROG}: tuning the {FILTERS[config.filter].label}'s {len(FILTERS[config.filter].TUNABLE)} parameters on "
+    return (f"{PROG}: tuning the {host.ahrs.FILTERS[config.filter].label}'s {len(host.ahrs.FILTERS[config.filter].TUNABLE)} parameters on "
             f"{len(trials)} recording(s) ({samples:,} samples{f', and {simulated} simulated' if simulated else ''}): "
             f"GA of {', '.join(parts)}, about {runs:,} parameter sets, each run over "
             f"{len(trials) + simulated} recording(s): roughly {_duration(seconds)} "

@@ -34,7 +34,8 @@ from host.acquire.emulated import EmulatorProcess
 from host.acquire.link import LinkError
 from host.acquire.session import HandshakeError
 from host.acquire.stream import LiveStream
-from host.ahrs import FILTERS, filter_named
+import host.ahrs
+from host.ahrs import FILTER_NAMES, filter_named
 from host.ahrs.site import Site, emulator_site, load_recording, recording_site, with_site
 from host.cli.ahrs import FILTER_HELP
 from host.cli.helptext import doc_parser
@@ -62,7 +63,7 @@ def parser() -> argparse.ArgumentParser:
                     help=f"the emulated board, live, with this motion: {', '.join(SCENARIO_NAMES)}")
     ap.add_argument("--emulate", dest="emulate", metavar="SCENARIO", action=Deprecated, use="--scenario")
     ap.add_argument("--params", metavar="P.toml", help="filter settings (default: the filter's defaults)")
-    ap.add_argument("--filter", choices=sorted(FILTERS), help=FILTER_HELP)
+    ap.add_argument("--filter", choices=FILTER_NAMES, help=FILTER_HELP)
     out = ap.add_mutually_exclusive_group()
     out.add_argument("--save", metavar="OUT.rrd", help="write an .rrd instead of opening a viewer")
     out.add_argument("--serve", action="store_true",
@@ -335,7 +336,7 @@ def main(argv=None) -> int:
     try:
         _check_args(args)
         args.filter = filter_named(args.filter, args.params)
-        module = FILTERS[args.filter]
+        module = host.ahrs.FILTERS[args.filter]
         # read now (a bad file stops before any source opens); with the source's site once it is open
         settings = module.read_settings(args.params) if args.params else module.Settings()
         return play(args, module, settings) if args.recording else live(args, module, settings)

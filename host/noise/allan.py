@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit, prange
+from protocol.jit import njit, prange
 from scipy.special import gammaincinv
 
 ONE_SIGMA = 0.6826894921370859  # a +-1 sigma interval
