@@ -20,8 +20,11 @@ import time
 import tomllib
 
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CODE = ("import sys\nsys.argv[0] = {name!r}\nfrom {module} import {function}\ncode = {function}()\n"
-        "print('numba' in sys.modules, file=sys.stderr)\nsys.exit(code)\n")
+CODE = ("import atexit, os, sys\nsys.argv[0] = {name!r}\n"
+        "def said():\n    print('numba' in sys.modules, file=sys.stderr)\n"
+        "atexit.register(said)\n_exit = os._exit\n"
+        "os._exit = lambda code: (said(), _exit(code))  # (the programs that end by os._exit)\n"
+        "from {module} import {function}\nsys.exit({function}())\n")
 MISSING = "/nonexistent/recording.tlog"
 CASES = {  # program: (--help, the one line for a missing recording)
     "razor-log": (["--help"], ["--resume", MISSING]),

@@ -11,6 +11,8 @@ from host.ahrs.settings import read_toml
 
 DEFAULT_FILTER = "mekf"  # docs/filters.md compares the two
 FILTER_NAMES = ("mekf", "thesis")  # FILTERS' names, sorted (--filter's choices): known without loading a filter
+FILTER_HELP = ("the attitude filter: mekf (a disturbance-robust multiplicative EKF) or thesis (the thesis's "
+               "EKF); default mekf, or the filter whose settings the parameter file holds")  # every --filter
 
 
 def __getattr__(name: str):

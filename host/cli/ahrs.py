@@ -30,7 +30,7 @@ from functools import partial
 import numpy as np
 
 import host.ahrs
-from host.ahrs import FILTER_NAMES, filter_named
+from host.ahrs import FILTER_HELP, FILTER_NAMES, filter_named
 from host.ahrs.magcal import HardIronFit, field_norms, fit_hard_iron, fit_soft_iron
 from host.ahrs.metrics import attitude_errors
 from host.ahrs.quaternion import to_euler
@@ -204,10 +204,6 @@ def plot(rec: Recording, est, out: str, title: str, truth_bias: TruthBias | None
     save_figure(fig, written[-1])
     plt.close(fig)
     return written
-
-
-FILTER_HELP = ("the attitude filter: mekf (a disturbance-robust multiplicative EKF) or thesis (the thesis's "
-               "EKF); default mekf, or the filter whose settings the parameter file holds")  # every --filter
 
 
 def parser() -> argparse.ArgumentParser:

@@ -26,9 +26,8 @@ from dataclasses import replace
 from importlib.metadata import entry_points
 
 import host.ahrs
-from host.ahrs import FILTER_NAMES, filter_named
+from host.ahrs import FILTER_HELP, FILTER_NAMES, filter_named
 from host.ahrs.settings import settings_toml
-from host.cli.ahrs import FILTER_HELP
 from host.cli.helptext import doc_parser
 from host.tuning.doe import DEFAULT_FACTOR, DESIGNS, pareto_chart
 from host.tuning.fitness import DEFAULT_WORST_SHARE, DIVERGED, OBJECTIVES

@@ -35,9 +35,8 @@ from host.acquire.link import LinkError
 from host.acquire.session import HandshakeError
 from host.acquire.stream import LiveStream
 import host.ahrs
-from host.ahrs import FILTER_NAMES, filter_named
+from host.ahrs import FILTER_HELP, FILTER_NAMES, filter_named
 from host.ahrs.site import Site, emulator_site, load_recording, recording_site, with_site
-from host.cli.ahrs import FILTER_HELP
 from host.cli.helptext import doc_parser
 from host.view import scene
 from host.view.live import LiveView
