@@ -54,10 +54,10 @@ def made(kernel: Kernel):
             import numba
 
             names = kernel.py_func.__globals__
+            if names.get("prange") is prange:  # (first: a kernel another thread calls now must see numba's)
+                names["prange"] = numba.prange
             for name, value in list(names.items()):
                 if isinstance(value, Kernel) and value.dispatcher is None:
                     value.dispatcher = numba.njit(**value.options)(value.py_func)
                     names[name] = value.dispatcher
-            if names.get("prange") is prange:
-                names["prange"] = numba.prange
     return kernel.dispatcher

@@ -413,6 +413,7 @@ def main(argv=None) -> int:
         module = host.ahrs.FILTERS[args.filter]
         check_args(args)
         rec = load_recording(args.recording, _warn, float32=True)
+        modules_loaded()  # numba's too (its first kernel, the load's, imported it)
         mask = recording_score_mask(args.recording, rec) if rec.has_truth else None
         fit = fit_magnetometer(args, rec)
         site = recording_site(args.recording, rec)

@@ -235,7 +235,7 @@ def main(argv=None) -> int:
         rec = load_recording(args.recording, _warn, float32=True)
         rec.host_usec = None  # the analysis reads no host time: its memory back
         report = analyse(rec)
-        gyro = rec.gyro[slice(*report.used)]  # what the plots read (a view): the rest of the recording let go
+        gyro = rec.gyro[slice(*report.used)]  # what the plots read (a view): the recording's other arrays let go
         del rec
         os.makedirs(args.out, exist_ok=True)
         result = report_dict(report, os.path.abspath(args.recording))
@@ -243,7 +243,7 @@ def main(argv=None) -> int:
         nominal = nominal_point(report, args.gm_method)
         write_atomic(os.path.join(args.out, "nominal.toml"), nominal_toml(nominal, os.path.abspath(args.recording)))
         pyplot()
-        modules_loaded()  # matplotlib's too
+        modules_loaded()  # numba's (imported by the load's first kernel) and matplotlib's too
         sensors = [sensor for sensor in ("gyro", "accel") if any(a.sensor == sensor for a in report.axes)]
         # the Allan figures on the other core (matplotlib alone), the autocorrelation's here (its sums
         # on numba's and scipy's threads, which a forked copy would not have)
