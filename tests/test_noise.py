@@ -322,3 +322,34 @@ def test_no_settings_file_is_written_with_a_value_that_is_not_finite():
     assert "r_pitch_deg = 0.5" in nominal_toml({**nominal, "r_deg": {**nominal["r_deg"], "roll": 0.5}}, "x")
     with pytest.raises(RazorError, match="no finite r_roll_deg: nominal.toml not written"):
         nominal_toml(nominal, "x")
+
+
+@pytest.mark.parametrize("span", [(1e-2, 3e3), (1.1e-3, 4e-3)])  # many decades (base labels only), and few
+def test_the_allan_figures_tick_labels_are_matplotlibs_in_unicode(span):
+    """razor-noise's log axes label the ticks matplotlib labels, as matplotlib writes them, with
+    Unicode superscripts for its mathtext (10⁻³, 2×10⁻³)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import LogFormatterSciNotation
+
+    from host.cli.noise import power_of_ten_labels
+
+    def labels(axis):
+        fig = axis.figure
+        fig.canvas.draw()
+        return [t.get_text() for t in axis.get_majorticklabels() + axis.get_minorticklabels()]
+
+    fig, ax = plt.subplots()
+    ax.loglog(span, [1.0, 2.0])
+    theirs = labels(ax.xaxis)
+    assert isinstance(ax.xaxis.get_major_formatter(), LogFormatterSciNotation) and any(t.startswith("$") for t in theirs)
+    power_of_ten_labels(ax.xaxis)
+    ours = labels(ax.xaxis)
+    plt.close(fig)
+    expected = {r"$\mathdefault{10^{-2}}$": "10⁻²", r"$\mathdefault{10^{0}}$": "10⁰", r"$\mathdefault{10^{3}}$": "10³",
+                r"$\mathdefault{10^{-3}}$": "10⁻³", r"$\mathdefault{2\times10^{-3}}$": "2×10⁻³"}
+    assert len(ours) == len(theirs) and not any("$" in t or "\\" in t for t in ours)
+    assert all((a == "") == (b == "") for a, b in zip(ours, theirs))  # the same ticks labelled
+    assert all(expected[b] == a for a, b in zip(ours, theirs) if b in expected)
+    assert sum(b in expected for b in theirs) >= 2

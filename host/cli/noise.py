@@ -16,6 +16,7 @@ import argparse
 import json
 import math
 import os
+import re
 import sys
 from functools import partial
 
@@ -87,6 +88,28 @@ def pyplot():
     return plt
 
 
+SUPERSCRIPT = str.maketrans("0123456789-", "⁰¹²³⁴⁵⁶⁷⁸⁹⁻")
+
+
+def power_of_ten_labels(axis) -> None:
+    """axis's log-scale tick labels (10⁻³, 2×10⁻³: matplotlib's own choice of label) written in
+    Unicode superscripts rather than mathtext: the same look, without mathtext's parser and layout
+    for every label (a third of the two Allan figures' time)."""
+    from matplotlib.ticker import LogFormatterSciNotation
+
+    class PowerOfTen(LogFormatterSciNotation):
+        def __call__(self, x, pos=None):
+            label = super().__call__(x, pos)
+            if not label.startswith("$"):
+                return label
+            label = label.strip("$").replace(r"\mathdefault", "").replace(r"\times", "×")
+            label = re.sub(r"\^\{([^}]*)\}", lambda m: m.group(1).translate(SUPERSCRIPT), label)
+            return label.replace("{", "").replace("}", "")
+
+    axis.set_major_formatter(PowerOfTen())
+    axis.set_minor_formatter(PowerOfTen(labelOnlyBase=False))  # (matplotlib's log scale's own minor labels)
+
+
 def plot_allan(report: NoiseReport, sensor: str, path: str) -> None:
     plt = pyplot()
     from matplotlib.lines import Line2D
@@ -123,6 +146,8 @@ def plot_allan(report: NoiseReport, sensor: str, path: str) -> None:
             model = np.sqrt(a.gm.white ** 2 / al.taus_s + gm_avar(al.taus_s, a.gm.sigma, a.gm.tau_s))
             ax.loglog(al.taus_s, model * scale, "-", color=color, **fit)
             shown.add("gm")
+    for axis in (ax.xaxis, ax.yaxis):  # (after loglog: setting the scale resets an axis's formatters)
+        power_of_ten_labels(axis)
     ax.set_xlabel("cluster time τ (s)")
     ax.set_ylabel(f"Allan deviation ({unit})")
     ax.set_title(f"{sensor}: Allan deviation of each axis, with its noise terms", **TITLE)
