@@ -87,6 +87,12 @@ def crc16(data, start, stop, extra, table):
     return crc
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _header_len(magic):
+    """The header's length of the frame whose first byte is magic (MAVLink 2's, else 1's)."""
+    return HEADER_V2 if magic == MAGIC_V2 else HEADER_V1
+
+
 @njit(cache=True, nogil=True)
 def _frame_at(data, f, crc_extra, payload_len, table):
     """Check the MAVLink frame that starts at byte f. Returns (status, frame length). A frame
@@ -223,7 +229,7 @@ def gather_payloads(data, frame_offsets, width):
     for i in range(n):
         f = frame_offsets[i]
         plen = np.int64(data[f + 1])
-        start = f + (HEADER_V2 if data[f] == MAGIC_V2 else HEADER_V1)
+        start = f + _header_len(data[f])
         m = min(plen, width)
         for k in range(m):
             out[i, k] = data[start + k]
@@ -258,7 +264,7 @@ def gather_imu(data, frame_offsets, at, time_usec, vectors, temperature, fields_
     for i in range(frame_offsets.size):
         f = frame_offsets[i]
         plen = np.int64(data[f + 1])
-        start = f + (HEADER_V2 if data[f] == MAGIC_V2 else HEADER_V1)
+        start = f + _header_len(data[f])
         low = np.uint64(_payload_u32(data, start, plen, at[0]))
         high = np.uint64(_payload_u32(data, start, plen, at[0] + 4))
         time_usec[i] = np.int64(low | (high << np.uint64(32)))
@@ -268,9 +274,8 @@ def gather_imu(data, frame_offsets, at, time_usec, vectors, temperature, fields_
                 vectors[v][i, k] = value[0]
         bits[0] = _payload_u32(data, start, plen, at[4])
         temperature[i] = value[0]
-        fields_updated[i] = np.uint16((np.uint32(data[start + at[5]]) if at[5] < plen else np.uint32(0))
-                                      | ((np.uint32(data[start + at[5] + 1]) if at[5] + 1 < plen else np.uint32(0))
-                                         << np.uint32(8)))
+        # (a uint16: the payload read as ending after it, so the two bytes beyond come as zeros)
+        fields_updated[i] = np.uint16(_payload_u32(data, start, min(plen, at[5] + 2), at[5]))
 
 
 @njit(cache=True, nogil=True)
@@ -378,7 +383,7 @@ def _possible(buf, i, msgid, payload_len):
 @njit(cache=True, nogil=True)
 def _crc_ok(buf, i, length, msgid, crc_extra, table):
     """The frame at i (length bytes, its whole span present, msgid known) checks."""
-    header = HEADER_V2 if buf[i] == MAGIC_V2 else HEADER_V1
+    header = _header_len(buf[i])
     end = i + header + np.int64(buf[i + 1])
     crc = crc16(buf, i + 1, end, crc_extra[msgid], table)
     return crc == (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8))
@@ -395,7 +400,7 @@ def _followed(buf, end, n, settle, crc_extra, payload_len):
     0 no, -1 its bytes have not all arrived (and more are coming)."""
     if end == n or not _magic(buf[end]):
         return -1 if end == n and not settle else 0
-    if end + (HEADER_V2 if buf[end] == MAGIC_V2 else HEADER_V1) > n:
+    if end + _header_len(buf[end]) > n:
         return 0 if settle else -1
     _, msgid, incompat = _header(buf, end)
     if incompat & 0xFE or not _known(msgid, crc_extra):
@@ -474,7 +479,7 @@ def scan_stream(buf, n, final, settle, state, counters, last_seq, crc_extra, pay
             counters[C_DISCARDED] += i - pos
             state[S_POS] = i
         avail = n - i
-        if avail < (HEADER_V2 if buf[i] == MAGIC_V2 else HEADER_V1):
+        if avail < _header_len(buf[i]):
             if final:
                 _reject(state, counters, i, avail)
                 continue

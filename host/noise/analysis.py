@@ -27,7 +27,7 @@ MOTION_Z = 8.0  # a one-second mean this many robust sigmas off the median is mo
 MOTION_NOISE = 20.0
 MOSTLY_MOVING = 0.5  # a recording moving more than this share of its time is refused
 MIN_STRETCH_S = 60.0  # shorter, and not even the white noise is measured (1/sqrt(2 (N - 1)) at tau = 1 s)
-WIDEN_BLOCKS = 4096  # one-second blocks of a float32 recording widened to float64 at a time
+WIDEN_BLOCKS = 4096  # seconds of a float32 recording widened to float64 at a time (``_block_means``)
 
 
 @dataclass(frozen=True)
@@ -77,8 +77,7 @@ def motion_ranges(gyro: np.ndarray, rate_hz: float) -> list[tuple[int, int]]:
     n = gyro.shape[0] // block
     if n < 10:
         return []
-    means = np.concatenate([np.asarray(gyro[lo * block:min(lo + WIDEN_BLOCKS, n) * block], np.float64)
-                            .reshape(-1, block, 3).mean(axis=1) for lo in range(0, n, WIDEN_BLOCKS)])
+    means = _block_means(gyro, block, rate_hz)
     med = np.median(means, axis=0)
     spread = 1.4826 * np.median(np.abs(means - med), axis=0)
     with ThreadPoolExecutor(2) as pool:  # two axes at once: numpy's partitions let go of the GIL
@@ -108,12 +107,12 @@ def _mad(x: np.ndarray) -> float:
 def _horizontal_field(mag: np.ndarray, fresh: np.ndarray, unit: float) -> tuple[np.ndarray, np.ndarray]:
     """The mean and the variance of the fresh samples' horizontal field (x, y), times unit, in
     float64: one component widened at a time (not the fresh samples' float64 copy)."""
-    stats = []
+    mean, var = np.empty(2), np.empty(2)
     for c in range(2):
         x = np.multiply(mag[fresh, c], unit, dtype=np.float64)
-        stats.append((x.mean(), np.var(x)))
-        del x
-    return np.array([m for m, _ in stats]), np.array([v for _, v in stats])
+        mean[c], var[c] = x.mean(), np.var(x)
+        del x  # (before the next component's)
+    return mean, var
 
 
 def _longest_still(n: int, moving: list[tuple[int, int]]) -> tuple[int, int]:
@@ -124,14 +123,18 @@ def _longest_still(n: int, moving: list[tuple[int, int]]) -> tuple[int, int]:
     return starts[k], ends[k]
 
 
-def _minute_means(x: np.ndarray, rate_hz: float) -> np.ndarray:
-    """The means of x (float64, or float32 widened a block of rows at a time: the same figures)
-    over whole AVERAGE_S windows."""
-    w = max(1, int(AVERAGE_S * rate_hz))
-    n = x.size // w
+def _block_means(x: np.ndarray, w: int, rate_hz: float) -> np.ndarray:
+    """The means of x (float64, or float32 widened WIDEN_BLOCKS seconds of samples at a time: the
+    same figures) over its whole blocks of w samples, along its first axis (shape (N,) or (N, k))."""
+    n = x.shape[0] // w
     rows = max(1, int(WIDEN_BLOCKS * rate_hz) // w)
-    return np.concatenate([np.asarray(x[lo * w:min(lo + rows, n) * w], np.float64).reshape(-1, w).mean(axis=1)
-                           for lo in range(0, n, rows)] or [np.zeros(0)])
+    return np.concatenate([np.asarray(x[lo * w:min(lo + rows, n) * w], np.float64).reshape(-1, w, *x.shape[1:])
+                           .mean(axis=1) for lo in range(0, n, rows)] or [np.zeros((0, *x.shape[1:]))])
+
+
+def _minute_means(x: np.ndarray, rate_hz: float) -> np.ndarray:
+    """The means of x over whole AVERAGE_S windows (``_block_means``)."""
+    return _block_means(x, max(1, int(AVERAGE_S * rate_hz)), rate_hz)
 
 
 def _temp_relation(tm: np.ndarray, temp_span: float, x: np.ndarray, rate_hz: float):
